@@ -1,0 +1,33 @@
+# Quick start: `make reproduce` (full run) and `make test` (test suite).
+# Each creates the pinned Python 3.11 virtual environment first if missing.
+PYTHON ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+JOBS ?= 2
+
+.PHONY: venv reproduce data test lint clean
+
+$(BIN)/snakemake: envs/requirements.lock pyproject.toml
+	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (transdyn needs Python 3.11; set PYTHON=...)"; exit 1; }
+	test -d $(VENV) || $(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -r envs/requirements.lock
+	$(BIN)/pip install --quiet --no-deps -e .
+	touch $(BIN)/snakemake
+
+venv: $(BIN)/snakemake
+
+reproduce: venv
+	$(BIN)/snakemake -j$(JOBS)
+
+data: venv
+	$(BIN)/snakemake -j$(JOBS) data
+
+test: venv
+	$(BIN)/python -m pytest -ra
+
+lint: venv
+	$(BIN)/snakemake --lint
+
+clean:
+	rm -rf results .snakemake

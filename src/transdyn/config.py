@@ -1,0 +1,106 @@
+"""Configuration: the workflow's YAML files, loaded and validated for use
+without Snakemake (the Snakefile validates the same schema at start-up).
+
+Overlays (smoke.yaml, paper.yaml, a user's file) are deep-merged over
+config.yaml in order, as ``snakemake --configfile`` does.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import yaml
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+WORKFLOW_DIR = REPO_ROOT / "workflow"
+DEFAULT_CONFIG = WORKFLOW_DIR / "config" / "config.yaml"
+SCHEMA = WORKFLOW_DIR / "schemas" / "config.schema.yaml"
+
+
+class ConfigError(ValueError):
+    """A config value that is missing, unknown or inconsistent; names the key."""
+
+
+def deep_merge(base: dict, overlay: dict) -> dict:
+    """Recursively merge overlay into a copy of base (overlay wins)."""
+    merged = dict(base)
+    for key, value in overlay.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = deep_merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def _read_yaml(path: Path) -> dict:
+    try:
+        with open(path) as fh:
+            content = yaml.safe_load(fh) or {}
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} does not exist") from None
+    except yaml.YAMLError as err:
+        raise ConfigError(f"config file {path}: not valid YAML: {err}") from None
+    if not isinstance(content, dict):
+        raise ConfigError(f"config file {path}: expected a mapping at the top level")
+    return content
+
+
+def validate(config: dict) -> dict:
+    """Check the config against the schema and the cross-key rules."""
+    import jsonschema
+
+    schema = _read_yaml(SCHEMA)
+    validator = jsonschema.Draft202012Validator(schema)
+    errors = sorted(validator.iter_errors(config), key=lambda e: list(e.absolute_path))
+    if errors:
+        err = errors[0]
+        key = ".".join(str(p) for p in err.absolute_path) or "<top level>"
+        raise ConfigError(f"config key '{key}': {err.message}")
+    check_consistency(config)
+    return config
+
+
+def _check_interval(key: str, interval) -> None:
+    if not interval[0] < interval[1]:
+        raise ConfigError(f"config key '{key}': expected [low, high] with low < high, got {interval}")
+
+
+def check_consistency(config: dict) -> None:
+    """Rules the schema cannot express, each naming its key."""
+    layout = config["layout"]
+    steps = layout["n_steps_recorded"] - layout["n_prefix"]
+    longest = max(config["benchmark"]["horizons"]) + max(config["benchmark"]["histories"])
+    if steps < longest + 10:
+        raise ConfigError(
+            f"config key 'layout': n_steps_recorded - n_prefix = {steps} steps per rollout, "
+            f"too short for horizon + history = {longest} (need at least {longest + 10})"
+        )
+    block = layout["n_test"] + layout["n_validation"] + layout["n_training"]
+    if config["figures"]["rollout"] >= block:
+        raise ConfigError(f"config key 'figures.rollout': {config['figures']['rollout']} >= block size {block}")
+    for name, section in (("Sines.frequency", config["controllers"]["Sines"]["frequency"]),
+                          ("GPs.length_scale", config["controllers"]["GPs"]["length_scale"]),
+                          ("GPs.std", config["controllers"]["GPs"]["std"])):
+        for level, interval in section.items():
+            _check_interval(f"controllers.{name}.{level}", interval)
+    lower, upper = config["safety"]["soft_lower"], config["safety"]["soft_upper"]
+    if not all(lo < hi for lo, hi in zip(lower, upper)):
+        raise ConfigError(f"config keys 'safety.soft_lower' < 'safety.soft_upper' expected, got {lower}, {upper}")
+    data = config["data"]
+    if data["source"] == "local" and not data["local_dir"]:
+        raise ConfigError("config key 'data.local_dir': required when data.source is 'local'")
+    if data["source"] == "edmond":
+        missing = [d for d in data["datasets"] if d not in data["edmond"]["urls"]]
+        if missing:
+            raise ConfigError(f"config key 'data.edmond.urls': no URL for {missing}")
+    absent = [d for d in config["benchmark"]["datasets"] if d not in data["datasets"]]
+    if absent:
+        raise ConfigError(f"config key 'benchmark.datasets': {absent} not in data.datasets")
+
+
+def load_config(*overlays: str | Path) -> dict:
+    """config.yaml deep-merged with each overlay in order, validated."""
+    config = _read_yaml(DEFAULT_CONFIG)
+    for path in overlays:
+        config = deep_merge(config, _read_yaml(Path(path)))
+    return validate(config)

@@ -1,0 +1,95 @@
+# Default budget: the full protocol with reduced training budgets (DESIGN.md).
+# smoke.yaml and paper.yaml overlay this file (snakemake --configfile ...).
+budget: default
+
+data:
+  # emulator (offline default: the lab emulator records both datasets) |
+  # edmond (download the real release) | local (a directory in the release format)
+  source: emulator
+  datasets: [Sines, GPs]
+  local_dir: null
+  edmond:
+    doi: "10.17617/3.ZT6K7P"
+    # Direct file URLs of the release on Edmond. They could not be fetched from
+    # the build machine (no network), so no checksum is pinned yet (null).
+    urls:
+      Sines: "https://edmond.mpg.de/api/access/datafile/:persistentId?persistentId=doi:10.17617/3.ZT6K7P/Sines_full.npz"
+      GPs: "https://edmond.mpg.de/api/access/datafile/:persistentId?persistentId=doi:10.17617/3.ZT6K7P/GPs_full.npz"
+    sha256:
+      Sines: null
+      GPs: null
+    cache_dir: results/cache/edmond
+    timeout_s: 60
+
+# Layout of a _full recording: n_blocks blocks of block_size rollouts,
+# one block per controller distribution; block 0 is the training distribution.
+layout:
+  n_blocks: 4
+  n_test: 9
+  n_validation: 3
+  n_training: 38
+  n_steps_recorded: 15000   # emulator records this many steps per rollout
+  n_prefix: 1000            # discarded when splitting, so T = 14000
+
+emulator:
+  seed: 20200601
+  dt: 0.001
+  initial_position: [0.0, 0.9, -1.7]         # rad, every rollout starts here
+  # How the emulated robot differs from its CAD model (FACTS.md; estimates).
+  link_param_scale_std: 0.04      # multiplicative error of each inertial parameter
+  rotor_inertia: [0.002, 0.002, 0.002]      # kg m^2, reflected at the joint
+  viscous_friction: [0.0016, 0.0016, 0.0016]  # Nms/rad
+  coulomb_friction: [0.006, 0.006, 0.004]    # Nm
+  coulomb_velocity_scale: 0.01               # rad/s, smooths sign(qdot)
+  current_loop_time_constant: 0.0004         # s
+  torque_constant_ratio: 1.3                 # true / driver's 0.02 Nm/A
+  max_current: 2.0                           # A
+  motor_torque_constant: 0.02                # Nm/A (driver's value)
+  gear_ratio: 9.0
+  encoder_resolution: 3.5e-5                 # rad per count at the joint
+  velocity_noise_std: 0.01                   # rad/s
+  torque_noise_std: 0.002                    # Nm
+
+safety:
+  max_torque: 0.36                           # Nm
+  kd: [0.08, 0.08, 0.04]                     # Nms/rad
+  soft_lower: [-1.6, -1.4, -3.1]             # rad
+  soft_upper: [1.6, 4.5, 3.1]                # rad
+  limit_kp: 2.0                              # Nm/rad pull back beyond a soft limit
+  limit_kd: 0.02                             # Nms/rad
+
+controllers:
+  Sines:       # closed loop, eq. (4); block order = distributions order
+    kp: [6.0, 6.0, 6.0]
+    kd: [0.03, 0.03, 0.03]
+    n_components: 3
+    frequency: {low: [0.0, 23.5619449], high: [23.5619449, 47.1238898]}   # rad/s: [0, 7.5 pi), [7.5 pi, 15 pi)
+    range:
+      left: {center: [-0.4, 0.7, -1.4], amplitude: [0.4, 0.5, 0.6]}
+      full: {center: [0.0, 0.7, -1.4], amplitude: [0.9, 0.9, 1.1]}
+    distributions:                # (range, frequency) per block
+      - [left, low]
+      - [left, high]
+      - [full, low]
+      - [full, high]
+  GPs:         # open loop, eq. (3)
+    length_scale: {low: [16, 64], high: [64, 255]}      # steps
+    std: {low: [0.015, 0.06], high: [0.06, 0.24]}       # Nm
+    distributions:                # (length scale, std) per block
+      - [low, low]
+      - [low, high]
+      - [high, low]
+      - [high, high]
+
+twin:
+  viscous_friction: [0.01, 0.01, 0.01]       # Nms/rad, as the published twin
+
+benchmark:
+  datasets: [Sines]
+  variants: [real, sim]
+  horizons: [1, 10, 100, 1000]
+  histories: [1, 10]
+  averaging: [true, false]
+
+figures:
+  rollout: 0                                 # which rollout of each block is plotted

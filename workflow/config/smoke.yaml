@@ -1,0 +1,11 @@
+# Smoke budget: the whole DAG on tiny data (tests and CI). Overlays config.yaml.
+# Trimmed: 2 test / 1 validation / 3 training rollouts per block (release: 9/3/38)
+# and 2600 recorded steps per rollout (release: 15000), so T = 1600 after the prefix.
+budget: smoke
+
+layout:
+  n_test: 2
+  n_validation: 1
+  n_training: 3
+  n_steps_recorded: 2600
+  n_prefix: 1000

@@ -1,0 +1,72 @@
+# Input functions, wildcard constraints and cross-key config checks.
+from transdyn.config import check_consistency
+from transdyn.splits import SPLITS
+
+check_consistency(config)
+
+
+wildcard_constraints:
+    variant="real|sim",
+    dataset="Sines|GPs",
+    split="|".join(SPLITS),
+    p=r"\d+",
+    h=r"\d+",
+    avg="avg|raw",
+
+
+DATA_CONFIG_SECTIONS = ("data", "layout", "emulator", "safety", "controllers")
+
+
+def data_params(wildcards=None):
+    """The config sections a recording depends on, passed as params so that
+    editing any of them reruns exactly the data stages."""
+    return {key: config[key] for key in DATA_CONFIG_SECTIONS}
+
+
+def full_recordings():
+    return expand(
+        "results/data/{variant}/{dataset}_full.npz",
+        variant=["real", "sim"],
+        dataset=config["data"]["datasets"],
+    )
+
+
+def split_files():
+    return expand(
+        "results/data/{variant}/splits/{dataset}_{split}.npz",
+        variant=["real", "sim"],
+        dataset=config["data"]["datasets"],
+        split=SPLITS,
+    )
+
+
+def averaging_tag(averaging):
+    return "avg" if averaging else "raw"
+
+
+def settings():
+    """Every (variant, dataset, p, h, avg) of the benchmark grid."""
+    bench = config["benchmark"]
+    return [
+        dict(variant=v, dataset=d, p=p, h=h, avg=averaging_tag(a))
+        for v in bench["variants"]
+        for d in bench["datasets"]
+        for p in bench["horizons"]
+        for h in bench["histories"]
+        for a in bench["averaging"]
+    ]
+
+
+def normalization_files():
+    pattern = "results/data/{variant}/normalization/{dataset}_p{p}_h{h}_{avg}.npz"
+    return [pattern.format(**s) for s in settings()]
+
+
+def data_figures():
+    if "Sines" not in config["data"]["datasets"]:
+        return []
+    return ["results/figures/figure2_Sines.png", "results/figures/twin_overlay_Sines.png"]
+
+
+def data_targets():
+    return full_recordings() + split_files() + normalization_files() + data_figures()

@@ -1,0 +1,231 @@
+$schema: "https://json-schema.org/draft/2020-12/schema"
+description: transdyn workflow configuration (workflow/config/config.yaml and its overlays)
+type: object
+additionalProperties: false
+required: [budget, data, layout, emulator, safety, controllers, twin, benchmark, figures]
+
+$defs:
+  vec3:
+    type: array
+    items: {type: number}
+    minItems: 3
+    maxItems: 3
+  nonneg3:
+    type: array
+    items: {type: number, minimum: 0}
+    minItems: 3
+    maxItems: 3
+  interval:
+    type: array
+    items: {type: number}
+    minItems: 2
+    maxItems: 2
+  positive_int: {type: integer, minimum: 1}
+  sine_range:
+    type: object
+    additionalProperties: false
+    required: [center, amplitude]
+    properties:
+      center: {$ref: "#/$defs/vec3"}
+      amplitude: {$ref: "#/$defs/nonneg3"}
+
+properties:
+  budget:
+    description: name of the budget, printed in the report next to every figure
+    type: string
+    enum: [smoke, default, paper]
+
+  data:
+    type: object
+    additionalProperties: false
+    required: [source, datasets, local_dir, edmond]
+    properties:
+      source:
+        description: where the real recordings come from
+        type: string
+        enum: [emulator, edmond, local]
+      datasets:
+        type: array
+        items: {type: string, enum: [Sines, GPs]}
+        minItems: 1
+        uniqueItems: true
+      local_dir: {type: [string, "null"]}
+      edmond:
+        type: object
+        additionalProperties: false
+        required: [doi, urls, sha256, cache_dir, timeout_s]
+        properties:
+          doi: {type: string}
+          urls:
+            type: object
+            additionalProperties: false
+            properties:
+              Sines: {type: string}
+              GPs: {type: string}
+          sha256:
+            type: object
+            additionalProperties: false
+            properties:
+              Sines: {type: [string, "null"], pattern: "^[0-9a-f]{64}$"}
+              GPs: {type: [string, "null"], pattern: "^[0-9a-f]{64}$"}
+          cache_dir: {type: string}
+          timeout_s: {type: number, exclusiveMinimum: 0}
+
+  layout:
+    type: object
+    additionalProperties: false
+    required: [n_blocks, n_test, n_validation, n_training, n_steps_recorded, n_prefix]
+    properties:
+      n_blocks: {type: integer, const: 4, description: "one block per controller distribution; block 0 trains"}
+      n_test: {$ref: "#/$defs/positive_int"}
+      n_validation: {$ref: "#/$defs/positive_int"}
+      n_training: {$ref: "#/$defs/positive_int"}
+      n_steps_recorded: {type: integer, minimum: 1100}
+      n_prefix: {type: integer, minimum: 0}
+
+  emulator:
+    type: object
+    additionalProperties: false
+    required: [seed, dt, initial_position, link_param_scale_std, rotor_inertia, viscous_friction,
+               coulomb_friction, coulomb_velocity_scale, current_loop_time_constant,
+               torque_constant_ratio, max_current, motor_torque_constant, gear_ratio,
+               encoder_resolution, velocity_noise_std, torque_noise_std]
+    properties:
+      seed: {type: integer, minimum: 0}
+      dt: {type: number, exclusiveMinimum: 0}
+      initial_position: {$ref: "#/$defs/vec3"}
+      link_param_scale_std: {type: number, minimum: 0, maximum: 0.5}
+      rotor_inertia: {$ref: "#/$defs/nonneg3"}
+      viscous_friction: {$ref: "#/$defs/nonneg3"}
+      coulomb_friction: {$ref: "#/$defs/nonneg3"}
+      coulomb_velocity_scale: {type: number, exclusiveMinimum: 0}
+      current_loop_time_constant: {type: number, exclusiveMinimum: 0}
+      torque_constant_ratio: {type: number, exclusiveMinimum: 0}
+      max_current: {type: number, exclusiveMinimum: 0}
+      motor_torque_constant: {type: number, exclusiveMinimum: 0}
+      gear_ratio: {type: number, exclusiveMinimum: 0}
+      encoder_resolution: {type: number, minimum: 0}
+      velocity_noise_std: {type: number, minimum: 0}
+      torque_noise_std: {type: number, minimum: 0}
+
+  safety:
+    type: object
+    additionalProperties: false
+    required: [max_torque, kd, soft_lower, soft_upper, limit_kp, limit_kd]
+    properties:
+      max_torque: {type: number, exclusiveMinimum: 0}
+      kd: {$ref: "#/$defs/nonneg3"}
+      soft_lower: {$ref: "#/$defs/vec3"}
+      soft_upper: {$ref: "#/$defs/vec3"}
+      limit_kp: {type: number, minimum: 0}
+      limit_kd: {type: number, minimum: 0}
+
+  controllers:
+    type: object
+    additionalProperties: false
+    required: [Sines, GPs]
+    properties:
+      Sines:
+        type: object
+        additionalProperties: false
+        required: [kp, kd, n_components, frequency, range, distributions]
+        properties:
+          kp: {$ref: "#/$defs/nonneg3"}
+          kd: {$ref: "#/$defs/nonneg3"}
+          n_components: {$ref: "#/$defs/positive_int"}
+          frequency:
+            type: object
+            additionalProperties: false
+            required: [low, high]
+            properties:
+              low: {$ref: "#/$defs/interval"}
+              high: {$ref: "#/$defs/interval"}
+          range:
+            type: object
+            additionalProperties: false
+            required: [left, full]
+            properties:
+              left: {$ref: "#/$defs/sine_range"}
+              full: {$ref: "#/$defs/sine_range"}
+          distributions:
+            type: array
+            minItems: 4
+            maxItems: 4
+            items:
+              type: array
+              prefixItems: [{enum: [left, full]}, {enum: [low, high]}]
+              minItems: 2
+              maxItems: 2
+      GPs:
+        type: object
+        additionalProperties: false
+        required: [length_scale, std, distributions]
+        properties:
+          length_scale:
+            type: object
+            additionalProperties: false
+            required: [low, high]
+            properties:
+              low: {$ref: "#/$defs/interval"}
+              high: {$ref: "#/$defs/interval"}
+          std:
+            type: object
+            additionalProperties: false
+            required: [low, high]
+            properties:
+              low: {$ref: "#/$defs/interval"}
+              high: {$ref: "#/$defs/interval"}
+          distributions:
+            type: array
+            minItems: 4
+            maxItems: 4
+            items:
+              type: array
+              prefixItems: [{enum: [low, high]}, {enum: [low, high]}]
+              minItems: 2
+              maxItems: 2
+
+  twin:
+    type: object
+    additionalProperties: false
+    required: [viscous_friction]
+    properties:
+      viscous_friction: {$ref: "#/$defs/nonneg3"}
+
+  benchmark:
+    type: object
+    additionalProperties: false
+    required: [datasets, variants, horizons, histories, averaging]
+    properties:
+      datasets:
+        type: array
+        items: {type: string, enum: [Sines, GPs]}
+        minItems: 1
+        uniqueItems: true
+      variants:
+        type: array
+        items: {type: string, enum: [real, sim]}
+        minItems: 1
+        uniqueItems: true
+      horizons:
+        type: array
+        items: {type: integer, enum: [1, 10, 100, 1000]}
+        minItems: 1
+        uniqueItems: true
+      histories:
+        type: array
+        items: {type: integer, enum: [1, 10]}
+        minItems: 1
+        uniqueItems: true
+      averaging:
+        type: array
+        items: {type: boolean}
+        minItems: 1
+        uniqueItems: true
+
+  figures:
+    type: object
+    additionalProperties: false
+    required: [rollout]
+    properties:
+      rollout: {type: integer, minimum: 0}

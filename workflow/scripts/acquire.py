@@ -1,0 +1,10 @@
+"""rule acquire: the real recording from the emulator, Edmond or a local dir."""
+from pathlib import Path
+
+from transdyn.acquire import acquire
+from transdyn.logs import run_logged
+
+run_logged(
+    lambda: acquire(snakemake.params.config, snakemake.wildcards.dataset, Path(snakemake.output.npz)),
+    snakemake.log[0],
+)
