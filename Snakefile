@@ -1,14 +1,17 @@
 # transdyn: the benchmark of PAPER.md as one workflow. Thin by design: the
 # logic lives in src/transdyn; rules only call it. See README.md.
+import os
+
 from snakemake.utils import min_version, validate
 
 min_version("9.0")
 
 
-configfile: "workflow/config/config.yaml"
+# Paths from the Snakefile, so `--directory elsewhere` (the tests) works too.
+configfile: os.path.join(workflow.basedir, "workflow/config/config.yaml")
 
 
-validate(config, "workflow/schemas/config.schema.yaml")
+validate(config, os.path.join(workflow.basedir, "workflow/schemas/config.schema.yaml"))
 
 
 report: "workflow/report/workflow.rst"

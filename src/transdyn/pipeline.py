@@ -24,13 +24,16 @@ def write_twin(real_path, out_path, twin_cfg: dict, dt: float) -> None:
     recordings.save_recording(out_path, sim, metadata)
 
 
-def write_normalization(training_path, out_path, horizon: int, history: int, averaging: bool) -> None:
-    """Standardization statistics of the training windows (never materialized)."""
-    train = windows.windows_from_split(training_path, horizon, history, averaging)
-    stats = windows.compute_standardization(train)
-    log.info("p=%d h=%d averaging=%s: %d training windows, input dim %d",
-             horizon, history, averaging, train.n, train.input_dim)
-    stats.save(out_path)
+def write_normalization(training_path, out_paths, settings) -> None:
+    """Standardization statistics of the training windows (never materialized),
+    one file per (p, h, "avg" | "raw") in settings, from one load of the split."""
+    arrays = recordings.load_recording(training_path)
+    observations, actions = recordings.observations_actions(arrays)
+    for out_path, (horizon, history, avg) in zip(out_paths, settings):
+        train = windows.Windows(observations, actions, int(horizon), int(history), avg == "avg")
+        windows.compute_standardization(train).save(out_path)
+        log.info("p=%s h=%s %s: %d training windows, input dim %d -> %s",
+                 horizon, history, avg, train.n, train.input_dim, out_path)
 
 
 def source_label(source: str) -> str:

@@ -57,9 +57,29 @@ def settings():
     ]
 
 
+NORMALIZATION = "results/data/{variant}/normalization/{dataset}_p{p}_h{h}_{avg}.npz"
+
+
 def normalization_files():
-    pattern = "results/data/{variant}/normalization/{dataset}_p{p}_h{h}_{avg}.npz"
-    return [pattern.format(**s) for s in settings()]
+    return [NORMALIZATION.format(**s) for s in settings()]
+
+
+def normalization_settings():
+    """[p, h, avg] of every grid cell: one job per (variant, dataset) computes
+    them all from one load of the training split."""
+    bench = config["benchmark"]
+    return [
+        [p, h, averaging_tag(a)]
+        for p in bench["horizons"]
+        for h in bench["histories"]
+        for a in bench["averaging"]
+    ]
+
+
+def normalization_grid():
+    """The same cells as expand(..., zip) keyword lists."""
+    cells = normalization_settings()
+    return dict(p=[c[0] for c in cells], h=[c[1] for c in cells], avg=[c[2] for c in cells])
 
 
 def data_figures():

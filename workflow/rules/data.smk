@@ -57,13 +57,19 @@ rule normalize:
     input:
         "results/data/{variant}/splits/{dataset}_training.npz",
     output:
-        "results/data/{variant}/normalization/{dataset}_p{p}_h{h}_{avg}.npz",
+        expand(
+            "results/data/{{variant}}/normalization/{{dataset}}_p{p}_h{h}_{avg}.npz",
+            zip,
+            **normalization_grid(),
+        ),
+    params:
+        settings=normalization_settings(),
     conda:
         "../../envs/transdyn.yaml"
     log:
-        "results/logs/normalize/{variant}_{dataset}_p{p}_h{h}_{avg}.log",
+        "results/logs/normalize/{variant}_{dataset}.log",
     benchmark:
-        "results/benchmarks/normalize/{variant}_{dataset}_p{p}_h{h}_{avg}.tsv"
+        "results/benchmarks/normalize/{variant}_{dataset}.tsv"
     script:
         "../scripts/normalize.py"
 

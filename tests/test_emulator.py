@@ -1,0 +1,222 @@
+"""The lab emulator on a shrunk layout: release format, actuation, sensing, determinism."""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from transdyn import emulator, recordings, robot, safety
+
+CONFIG_PATH = Path(__file__).resolve().parents[1] / "workflow" / "config" / "config.yaml"
+# 4 blocks x (2 + 1 + 1) = 16 rollouts of 600 steps: about 1 s per recording.
+SMALL_LAYOUT = {"n_test": 2, "n_validation": 1, "n_training": 1,
+                "n_steps_recorded": 600, "n_prefix": 100}
+MAX_TORQUE = 0.36
+
+
+def small_config(n_steps: int = 600, **emulator_overrides) -> dict:
+    with open(CONFIG_PATH) as handle:
+        config = yaml.safe_load(handle)
+    config["layout"].update(SMALL_LAYOUT, n_steps_recorded=n_steps)
+    config["emulator"].update(emulator_overrides)
+    return config
+
+
+@pytest.fixture(scope="module")
+def config():
+    return small_config()
+
+
+@pytest.fixture(scope="module", params=["Sines", "GPs"])
+def recorded(request, config):
+    arrays, metadata = emulator.record(request.param, copy.deepcopy(config))
+    return request.param, arrays, metadata
+
+
+def _npz_sha256(arrays) -> str:
+    buffer = io.BytesIO()
+    np.savez(buffer, **{key: arrays[key] for key in recordings.CHANNELS})
+    return hashlib.sha256(buffer.getvalue()).hexdigest()
+
+
+# ---------------------------------------------------------------- format
+
+
+def test_release_format(recorded, config):
+    _, arrays, _ = recorded
+    layout = config["layout"]
+    block = layout["n_test"] + layout["n_validation"] + layout["n_training"]
+    shape = (layout["n_blocks"] * block, layout["n_steps_recorded"], 3)
+    assert set(recordings.CHANNELS) <= set(arrays)
+    for key in recordings.CHANNELS:
+        assert arrays[key].shape == shape, key
+        assert arrays[key].dtype == np.float64, key
+        assert np.all(np.isfinite(arrays[key])), key
+    recordings.check_arrays(arrays, "emulated", n_rollouts=recordings.expected_rollouts(layout),
+                            min_steps=layout["n_prefix"] + 1)
+
+
+def test_unknown_dataset_refused(config):
+    with pytest.raises(ValueError):
+        emulator.record("Steps", copy.deepcopy(config))
+
+
+# ---------------------------------------------------------------- torques
+
+
+def test_constrained_torques_within_motor_limit(recorded):
+    _, arrays, _ = recorded
+    assert np.abs(arrays["constrained_torques"]).max() <= MAX_TORQUE + 1e-12
+
+
+def test_measured_torques_within_limit_plus_noise(recorded, config):
+    _, arrays, _ = recorded
+    bound = MAX_TORQUE + 6 * config["emulator"]["torque_noise_std"]
+    assert np.abs(arrays["measured_torques"]).max() <= bound
+
+
+def test_constrained_is_the_safety_layer_of_desired(recorded, config):
+    """The driver sees the measured state: replaying the safety layer on the
+    recorded desired torques and measured state gives the recorded constrained torques."""
+    _, arrays, _ = recorded
+    s, t, _ = arrays["desired_torques"].shape
+    flat = {key: arrays[key].reshape(s * t, 3) for key in recordings.CHANNELS}
+    again = safety.constrain_torques_from_config(
+        flat["desired_torques"], flat["measured_angles"], flat["measured_velocities"],
+        config["safety"],
+    )
+    np.testing.assert_array_equal(again, flat["constrained_torques"])
+
+
+def test_desired_beyond_limit_is_clamped(recorded):
+    _, arrays, _ = recorded
+    desired, constrained = arrays["desired_torques"], arrays["constrained_torques"]
+    beyond = np.abs(desired) > MAX_TORQUE
+    # both controller families ask for more than the motors give, at times
+    assert beyond.sum() > 100
+    assert np.all(np.abs(constrained[beyond]) <= MAX_TORQUE + 1e-12)
+    assert np.all(constrained[beyond] != desired[beyond])
+    # and the damping term makes constrained differ from desired almost everywhere
+    assert np.mean(constrained != desired) > 0.9
+
+
+def _mean_abs_lagged(measured, constrained, lag):
+    """mean |measured[t + lag] - constrained[t]| over all rollouts, steps, joints."""
+    n = measured.shape[1] - lag
+    return np.abs(measured[:, lag : lag + n] - constrained[:, :n]).mean()
+
+
+def test_measured_torque_lags_constrained_by_one_step(recorded, config):
+    """A torque sent at t shows up at t + 1 (through the current loop's 0.4 ms lag),
+    so measured[t + 1] is closest to constrained[t]; measured and constrained differ."""
+    _, arrays, _ = recorded
+    measured, constrained = arrays["measured_torques"], arrays["constrained_torques"]
+    lag = {k: _mean_abs_lagged(measured, constrained, k) for k in (0, 1, 2)}
+    # Sines: lag 0: 7.4e-3, lag 1: 1.9e-3, lag 2: 5.9e-3 Nm;
+    # GPs: 2.5e-3, 1.6e-3, 2.2e-3 Nm (noise floor 0.8 * 0.002 Nm = 1.6e-3 Nm)
+    assert lag[0] > config["emulator"]["torque_noise_std"] * 0.5
+    assert lag[1] < 0.85 * lag[0]
+    assert lag[1] < 0.85 * lag[2]
+    # The first torque measured is that of the resting motor: the current starts at 0.
+    np.testing.assert_allclose(
+        measured[:, 0], 0.0, atol=6 * config["emulator"]["torque_noise_std"]
+    )
+
+
+# ---------------------------------------------------------------- sensing
+
+
+def test_angles_are_encoder_counts(recorded, config):
+    _, arrays, _ = recorded
+    counts = arrays["measured_angles"] / config["emulator"]["encoder_resolution"]
+    assert np.abs(counts - np.round(counts)).max() < 1e-6
+
+
+def test_rollouts_start_at_the_initial_position(recorded, config):
+    _, arrays, _ = recorded
+    res = config["emulator"]["encoder_resolution"]
+    initial = np.asarray(config["emulator"]["initial_position"])
+    np.testing.assert_allclose(arrays["measured_angles"][:, 0], np.broadcast_to(initial, (16, 3)),
+                               rtol=0, atol=res / 2 + 1e-12)
+
+
+def test_angles_inside_urdf_limits(recorded, config):
+    _, arrays, _ = recorded
+    kin = robot.kinematics()
+    res = config["emulator"]["encoder_resolution"]
+    q = arrays["measured_angles"]
+    assert np.all(q >= kin.lower_limit - res) and np.all(q <= kin.upper_limit + res)
+
+
+# ---------------------------------------------------------------- determinism
+
+
+@pytest.mark.parametrize("dataset", ["Sines", "GPs"])
+def test_same_seed_same_bytes_other_seed_other_data(dataset):
+    n_steps = 200
+    first, _ = emulator.record(dataset, small_config(n_steps))
+    again, _ = emulator.record(dataset, small_config(n_steps))
+    for key in recordings.CHANNELS:
+        np.testing.assert_array_equal(first[key], again[key])
+    assert _npz_sha256(first) == _npz_sha256(again)
+    seed = small_config()["emulator"]["seed"]
+    other, _ = emulator.record(dataset, small_config(n_steps, seed=seed + 1))
+    assert _npz_sha256(other) != _npz_sha256(first)
+    for key in ("measured_angles", "measured_torques", "desired_torques"):
+        assert not np.array_equal(other[key], first[key]), key
+
+
+def test_datasets_use_different_streams(config):
+    sines, _ = emulator.record("Sines", small_config(50))
+    gps, _ = emulator.record("GPs", small_config(50))
+    assert not np.array_equal(sines["measured_velocities"], gps["measured_velocities"])
+
+
+# ---------------------------------------------------------------- metadata
+
+
+def test_metadata_has_seed_and_every_emulator_parameter(recorded, config):
+    dataset, _, metadata = recorded
+    em = config["emulator"]
+    assert metadata["dataset"] == dataset
+    assert metadata["seed"][0] == em["seed"]
+    for key, value in em.items():
+        assert metadata["emulator"][key] == value, key
+    assert metadata["layout"] == config["layout"]
+    assert metadata["safety"] == config["safety"]
+    # the sidecar is JSON
+    json.loads(recordings.metadata_text(metadata))
+
+
+def test_true_parameters_differ_from_cad_by_a_few_percent(recorded, config):
+    _, _, metadata = recorded
+    true = np.asarray(metadata["true_parameters"])
+    cad = np.asarray(metadata["cad_parameters"])
+    np.testing.assert_array_equal(cad, robot.cad_parameters())
+    nonzero = cad[:30] != 0
+    relative = np.abs(true[:30][nonzero] / cad[:30][nonzero] - 1.0)
+    assert 1e-3 < relative.mean() < 0.2  # link_param_scale_std = 0.04: about 3 %
+    # the CAD model's structural zeros stay zero
+    assert np.all(true[:30][~nonzero] == 0)
+    np.testing.assert_array_equal(true[30:33], config["emulator"]["viscous_friction"])
+    np.testing.assert_array_equal(true[33:36], config["emulator"]["coulomb_friction"])
+
+
+def test_emulated_robot_from_config(config):
+    em = config["emulator"]
+    rob = emulator.EmulatedRobot.from_config(em)
+    np.testing.assert_allclose(rob.current_alpha, 1 - np.exp(-em["dt"] / em["current_loop_time_constant"]))
+    np.testing.assert_allclose(rob.torque_per_amp, 0.18)
+    # delivered torque uses the true torque constant, measured the driver's
+    current = np.array([[1.0, -2.0, 0.5]])
+    np.testing.assert_allclose(rob.delivered_torque(current), current * 0.18 * em["torque_constant_ratio"])
+    # the current loop saturates at max_current
+    sat = rob.actuate(np.zeros((1, 3)), np.array([[10.0, -10.0, 0.0]]))
+    np.testing.assert_allclose(sat, rob.current_alpha * np.array([[2.0, -2.0, 0.0]]))
