@@ -57,7 +57,7 @@ def run_streamed(windows: Windows) -> dict:
     start, checksum = time.perf_counter(), 0.0
     for x, y, y_now in windows.minibatches(BATCH, np.random.default_rng(1)):
         checksum += float(x[0, 0] + y[0, 0] - y_now[0, 0])    # touch every batch
-    return {"build_s": 0.0, "standardize_s": standardize_s,
+    return {"build_s": None, "standardize_s": standardize_s,
             "epoch_s": time.perf_counter() - start, "checksum": checksum}
 
 
@@ -107,8 +107,9 @@ def measure(approach: str, horizon: int, history: int) -> dict:
 
 def main() -> None:
     header = (f"{'p':>5} {'h':>3} {'approach':<13} {'windows':>8} {'dim':>5} {'matrix GB':>9} "
-              f"{'build s':>8} {'stats s':>8} {'epoch s':>8} {'peak RSS MB':>11}")
-    print(f"training split {N_ROLLOUTS} x {N_STEPS} steps, batch {BATCH}, averaging off, float64")
+              f"{'build s':>8} {'stats s':>8} {'epoch s':>8} {'peak RSS MB':>11} {'data MB':>8}")
+    print(f"training split {N_ROLLOUTS} x {N_STEPS} steps, batch {BATCH}, averaging off, float64; "
+          "data MB = peak RSS after making the split (interpreter + random data)")
     print(header)
     print("-" * len(header))
     streamed_peak = {}
@@ -121,8 +122,9 @@ def main() -> None:
                       f"(building it needs about {2 * gb:.0f} GB)")
                 continue
             r = measure(approach, horizon, history)
-            print(f"{prefix} {r['build_s']:>8.2f} {r['standardize_s']:>8.2f} "
-                  f"{r['epoch_s']:>8.2f} {r['peak_rss_mb']:>11.0f}")
+            build = "-" if approach == "streamed" else f"{r['build_s']:.2f}"
+            print(f"{prefix} {build:>8} {r['standardize_s']:>8.2f} "
+                  f"{r['epoch_s']:>8.2f} {r['peak_rss_mb']:>11.0f} {r['data_rss_mb']:>8.0f}")
             if approach == "streamed":
                 streamed_peak[(horizon, history)] = r["peak_rss_mb"]
     peak = streamed_peak[(1000, 10)]

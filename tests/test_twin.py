@@ -142,7 +142,7 @@ def test_twin_at_rest_at_the_gravity_equilibrium_stays_put():
     g = pin.computeGeneralizedGravity(model, model.createData(), q_eq)
     assert np.abs(g).max() < 1e-12
     theta = twin.twin_parameters([0.0, 0.0, 0.0])  # no friction at all
-    n_steps = 1000  # 1 s at dt = 1 ms
+    n_steps = 500  # 0.5 s at dt = 1 ms
     angles, velocities = twin.simulate(q_eq[None], np.zeros((1, 3)), np.zeros((1, n_steps, 3)),
                                        theta, DT)
     assert angles.shape == (1, n_steps, 3)

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Iterator
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 N_OBS = 9
 N_ACT = 3
@@ -173,13 +174,11 @@ class Windows:
     def _fill_raw(self, out: np.ndarray, rollout: np.ndarray, t: np.ndarray) -> None:
         """History U, history Y, future U, each gathered by one fancy index."""
         h, p = self.history, self.horizon
-        history = np.arange(-(h - 1), 1)          # t-h+1 .. t, in time order
-        future = np.arange(1, p)                   # t+1 .. t+p-1
         a, b = h * N_ACT, h * (N_ACT + N_OBS)
-        out[:, :a] = _gather(self.actions, rollout, t, history)
-        out[:, a:b] = _gather(self.observations, rollout, t, history)
+        out[:, :a] = _gather(self.actions, rollout, t - h + 1, h)          # U_{t-h+1..t}
+        out[:, a:b] = _gather(self.observations, rollout, t - h + 1, h)    # Y_{t-h+1..t}
         if p > 1:
-            out[:, b:] = _gather(self.actions, rollout, t, future)
+            out[:, b:] = _gather(self.actions, rollout, t + 1, p - 1)      # U_{t+1..t+p-1}
 
     def _fill_averaged(self, out: np.ndarray, rollout: np.ndarray, t: np.ndarray) -> None:
         """Means over the history and the future, each from two cumsum reads."""
@@ -223,14 +222,19 @@ class Windows:
             yield self.inputs(rows, dtype), self.targets(rows), self.current(rows)
 
 
-def _gather(x: np.ndarray, rollout: np.ndarray, t: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """x[rollout, t + offset] for every offset, flattened step-major.
+def _gather(x: np.ndarray, rollout: np.ndarray, first: np.ndarray, n_steps: int) -> np.ndarray:
+    """x[rollout, first : first + n_steps] per row, flattened step-major.
 
-    x (S, T, C), rollout and t (m,), offsets (k,) -> (m, k*C): each step's C
-    values contiguous, steps in the order of `offsets`.
+    x (S, T, C) C-contiguous, rollout and first (m,) -> (m, n_steps*C): each
+    step's C values contiguous, steps in time order. Those n_steps*C values are
+    one contiguous run of x's memory, so a read-only sliding-window view over
+    the flat buffer turns the gather into copying m rows (about 10x faster than
+    element-wise fancy indexing at p = 1000). Rows of the view that straddle
+    two rollouts exist but are never selected: windows stay inside a rollout.
     """
-    steps = t[:, None] + offsets[None, :]
-    return x[rollout[:, None], steps].reshape(rollout.size, -1)
+    n_channels = x.shape[2]
+    rows = sliding_window_view(x.reshape(-1), n_steps * n_channels)[::n_channels]
+    return rows[rollout * x.shape[1] + first]
 
 
 def windows_from_split(path, horizon: int, history: int, averaging: bool,

@@ -1,0 +1,9 @@
+"""Dynamics-learning methods behind one interface (see base.py) and a registry.
+
+Importing this package registers every built-in method. Heavy frameworks
+(torch, TensorFlow, cvxpy) are imported inside the modules that need them.
+"""
+
+from transdyn.methods.base import REGISTRY, Method, Support, get, no_change_prediction, register
+
+__all__ = ["REGISTRY", "Method", "Support", "get", "no_change_prediction", "register"]

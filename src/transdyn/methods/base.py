@@ -1,0 +1,165 @@
+"""One small interface for every dynamics-learning method.
+
+In the spirit of scikit-learn: hyper-parameters go to the constructor, `fit`
+learns state kept in attributes ending in `_`, `predict` maps a batch of
+windows to y_{t+p}. A method sees windows (transdyn.windows.Windows), never
+the full window matrix, so it must train from minibatches or streamed sums.
+
+Adding a method: subclass `Method`, declare `support`, implement `_fit`,
+`_predict`, `_save_state`, `_load_state`, decorate with `@register("name")`,
+import the module in `transdyn.methods.__init__`, and add a config block
+under `methods:` (see README, "Adding a method").
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+
+from transdyn.windows import Standardization, Windows
+
+REGISTRY: dict[str, type["Method"]] = {}
+
+
+@dataclass(frozen=True)
+class Support:
+    """The settings a method can be run at (None = any)."""
+
+    horizons: tuple[int, ...] | None = None
+    histories: tuple[int, ...] | None = None
+    averaging: tuple[bool, ...] = (False, True)
+
+    def allows(self, horizon: int, history: int, averaging: bool) -> bool:
+        return (
+            (self.horizons is None or horizon in self.horizons)
+            and (self.histories is None or history in self.histories)
+            and averaging in self.averaging
+        )
+
+
+def register(name: str):
+    """Class decorator: add a method to the registry under `name`."""
+
+    def add(cls):
+        if name in REGISTRY:
+            raise ValueError(f"method {name!r} is registered twice")
+        cls.name = name
+        REGISTRY[name] = cls
+        return cls
+
+    return add
+
+
+def get(name: str) -> type["Method"]:
+    try:
+        return REGISTRY[name]
+    except KeyError:
+        raise KeyError(f"unknown method {name!r}; registered: {sorted(REGISTRY)}") from None
+
+
+class Method:
+    """Base class. Subclasses implement the four underscored hooks."""
+
+    name: ClassVar[str] = ""
+    support: ClassVar[Support] = Support()
+
+    def __init__(self, seed: int = 0, **hyperparameters):
+        self.seed = seed
+        self.hyperparameters = hyperparameters
+        self.setting_: dict | None = None  # horizon, history, averaging
+        self.stats_: Standardization | None = None
+        self.validation_score_: float | None = None  # mean |error| per dim, physical units
+        self.training_log_: list[dict] = []
+
+    # ---- public API ---------------------------------------------------------
+    def fit(self, train: Windows, validation: Windows, stats: Standardization) -> "Method":
+        """Learn from the training windows; select/early-stop on validation."""
+        setting = dict(horizon=train.horizon, history=train.history, averaging=train.averaging)
+        if not self.support.allows(**setting):
+            raise ValueError(f"method {self.name!r} does not support {setting}")
+        self.setting_, self.stats_ = setting, stats
+        self._fit(train, validation, np.random.default_rng(self.seed))
+        self.validation_score_ = float(np.mean(np.abs(self.predict_windows(validation) - validation.targets(np.arange(validation.n)))))
+        return self
+
+    def predict(self, inputs: np.ndarray, current: np.ndarray) -> np.ndarray:
+        """inputs (n, input_dim) physical units, FACTS.md order; current y_t (n, 9)
+        -> predicted y_{t+p} (n, 9) in physical units."""
+        if self.stats_ is None:
+            raise RuntimeError(f"method {self.name!r}: predict called before fit/load")
+        return self._predict(np.asarray(inputs, dtype=np.float64), np.asarray(current, dtype=np.float64))
+
+    def predict_windows(self, windows: Windows, rows=None, batch_size: int = 8192) -> np.ndarray:
+        """Predict y_{t+p} for the given rows of a window set, batch by batch."""
+        rows = np.arange(windows.n) if rows is None else np.asarray(rows)
+        out = np.empty((rows.size, windows.output_dim))
+        for lo in range(0, rows.size, batch_size):
+            chunk = rows[lo : lo + batch_size]
+            out[lo : lo + chunk.size] = self.predict(windows.inputs(chunk), windows.current(chunk))
+        return out
+
+    def save(self, directory) -> None:
+        """Write the model to `directory` atomically (a temp dir, then rename)."""
+        directory = Path(directory)
+        directory.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(dir=directory.parent, prefix=f".{directory.name}."))
+        try:
+            meta = dict(method=self.name, seed=self.seed, hyperparameters=self.hyperparameters,
+                        setting=self.setting_, validation_score=self.validation_score_)
+            (tmp / "method.json").write_text(json.dumps(meta, indent=2, default=_jsonable))
+            (tmp / "training_log.json").write_text(json.dumps(self.training_log_, indent=1, default=_jsonable))
+            self.stats_.save(tmp / "standardization.npz")
+            self._save_state(tmp)
+            if directory.exists():
+                shutil.rmtree(directory)
+            os.replace(tmp, directory)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+
+    @classmethod
+    def load(cls, directory) -> "Method":
+        """Load any registered method from a directory written by save()."""
+        directory = Path(directory)
+        meta = json.loads((directory / "method.json").read_text())
+        impl = get(meta["method"])
+        model = impl(seed=meta["seed"], **meta["hyperparameters"])
+        model.setting_ = meta["setting"]
+        model.validation_score_ = meta["validation_score"]
+        model.stats_ = Standardization.load(directory / "standardization.npz")
+        model.training_log_ = json.loads((directory / "training_log.json").read_text())
+        model._load_state(directory)
+        return model
+
+    # ---- hooks ----------------------------------------------------------------
+    def _fit(self, train: Windows, validation: Windows, rng: np.random.Generator) -> None:
+        raise NotImplementedError
+
+    def _predict(self, inputs: np.ndarray, current: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def _save_state(self, directory: Path) -> None:
+        raise NotImplementedError
+
+    def _load_state(self, directory: Path) -> None:
+        raise NotImplementedError
+
+
+def _jsonable(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON serializable: {type(value).__name__}")
+
+
+def no_change_prediction(current: np.ndarray) -> np.ndarray:
+    """The "predict no change" baseline: y_{t+p} = y_t."""
+    return np.array(current, dtype=np.float64)

@@ -1,0 +1,146 @@
+"""Linear models of the standardized change y_{t+p} - y_t.
+
+- `linear`: ridge regression in closed form, from normal equations streamed
+  over minibatches, so even p = 1000, h = 10 (3012 inputs) needs only the
+  (d+1) x (d+1) Gram matrix (73 MB), never the window matrix.
+- `linear-sgd`: the paper's variant, least squares fitted by minibatch
+  stochastic gradients (Adam steps; plain SGD diverges or crawls on the highly
+  correlated future-action features unless its step is tiny), with early
+  stopping on the validation split.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from transdyn.methods.base import Method, register
+from transdyn.windows import Windows
+
+
+def _design(stats, inputs: np.ndarray) -> np.ndarray:
+    """Standardized inputs with a bias column: (b, d) -> (b, d+1)."""
+    x = stats.scale_inputs(inputs)
+    return np.hstack([x, np.ones((x.shape[0], 1))])
+
+
+def _training_rows(train: Windows, max_windows, rng) -> np.ndarray:
+    """All training windows, or a seeded random subset of max_windows of them."""
+    if max_windows is None or max_windows >= train.n:
+        return np.arange(train.n)
+    return np.sort(rng.choice(train.n, size=int(max_windows), replace=False))
+
+
+class _LinearBase(Method):
+    """Shared state: weights_ (d+1, 9) mapping the design to the scaled change."""
+
+    weights_: np.ndarray
+
+    def _scaled_target(self, train: Windows, rows) -> np.ndarray:
+        return self.stats_.scale_change(train.targets(rows) - train.current(rows))
+
+    def _predict(self, inputs, current):
+        return current + self.stats_.unscale_change(_design(self.stats_, inputs) @ self.weights_)
+
+    def _save_state(self, directory: Path) -> None:
+        np.savez(directory / "weights.npz", weights=self.weights_)
+
+    def _load_state(self, directory: Path) -> None:
+        with np.load(directory / "weights.npz") as data:
+            self.weights_ = data["weights"]
+
+
+@register("linear")
+class LinearRidge(_LinearBase):
+    """Closed-form ridge. Hyper-parameters: ridge (penalty on the weights,
+    not the bias, in standardized units), batch_size, max_windows."""
+
+    def __init__(self, seed=0, ridge=1e-6, batch_size=8192, max_windows=None, **kw):
+        super().__init__(seed=seed, ridge=ridge, batch_size=batch_size, max_windows=max_windows, **kw)
+
+    def normal_equations(self, train: Windows, rows: np.ndarray):
+        """Streamed sums: gram = X^T X (d+1, d+1), cross = X^T Z (d+1, 9)."""
+        d = train.input_dim + 1
+        gram, cross = np.zeros((d, d)), np.zeros((d, 9))
+        step = int(self.hyperparameters["batch_size"])
+        for lo in range(0, rows.size, step):
+            chunk = rows[lo : lo + step]
+            x = _design(self.stats_, train.inputs(chunk))
+            gram += x.T @ x
+            cross += x.T @ self._scaled_target(train, chunk)
+        return gram, cross
+
+    def _fit(self, train, validation, rng):
+        start = time.perf_counter()
+        rows = _training_rows(train, self.hyperparameters["max_windows"], rng)
+        gram, cross = self.normal_equations(train, rows)
+        penalty = np.full(gram.shape[0], float(self.hyperparameters["ridge"]) * rows.size)
+        penalty[-1] = 0.0  # the bias is not shrunk
+        self.weights_ = np.linalg.solve(gram + np.diag(penalty), cross)
+        self.training_log_.append(dict(windows=int(rows.size), seconds=time.perf_counter() - start))
+
+
+@register("linear-sgd")
+class LinearSGD(_LinearBase):
+    """Least squares by minibatch stochastic gradient (Adam) with early
+    stopping. Hyper-parameters: lr, batch_size, max_epochs, patience,
+    max_batches_per_epoch (None = a full pass), validation_windows."""
+
+    def __init__(self, seed=0, lr=1e-3, batch_size=512, max_epochs=20, patience=3,
+                 max_batches_per_epoch=None, validation_windows=20000, **kw):
+        super().__init__(seed=seed, lr=lr, batch_size=batch_size, max_epochs=max_epochs,
+                         patience=patience, max_batches_per_epoch=max_batches_per_epoch,
+                         validation_windows=validation_windows, **kw)
+
+    def _validation_loss(self, validation: Windows, rows) -> float:
+        x = _design(self.stats_, validation.inputs(rows))
+        return float(np.mean((x @ self.weights_ - self._scaled_target(validation, rows)) ** 2))
+
+    def _epoch(self, train: Windows, rng, adam: "_Adam") -> float:
+        hp, losses = self.hyperparameters, []
+        for i, rows in enumerate(train.batches(int(hp["batch_size"]), rng)):
+            if hp["max_batches_per_epoch"] is not None and i >= hp["max_batches_per_epoch"]:
+                break
+            x = _design(self.stats_, train.inputs(rows))
+            residual = x @ self.weights_ - self._scaled_target(train, rows)
+            adam.step(self.weights_, 2.0 * x.T @ residual / rows.size)
+            losses.append(float(np.mean(residual**2)))
+        return float(np.mean(losses))
+
+    def _fit(self, train, validation, rng):
+        hp = self.hyperparameters
+        self.weights_ = np.zeros((train.input_dim + 1, 9))
+        val_rows = _training_rows(validation, hp["validation_windows"], rng)
+        adam = _Adam(self.weights_.shape, float(hp["lr"]))
+        best, best_weights, stale = np.inf, self.weights_.copy(), 0
+        for epoch in range(int(hp["max_epochs"])):
+            start = time.perf_counter()
+            train_loss = self._epoch(train, rng, adam)
+            val_loss = self._validation_loss(validation, val_rows)
+            self.training_log_.append(dict(epoch=epoch, train_loss=train_loss, val_loss=val_loss,
+                                           seconds=time.perf_counter() - start))
+            if val_loss < best:
+                best, best_weights, stale = val_loss, self.weights_.copy(), 0
+            else:
+                stale += 1
+                if stale >= int(hp["patience"]):
+                    break
+        self.weights_ = best_weights
+
+
+class _Adam:
+    """Adam (Kingma & Ba) on one parameter array, updated in place."""
+
+    def __init__(self, shape, lr, beta1=0.9, beta2=0.999, eps=1e-8):
+        self.lr, self.beta1, self.beta2, self.eps = lr, beta1, beta2, eps
+        self.m, self.v, self.t = np.zeros(shape), np.zeros(shape), 0
+
+    def step(self, param: np.ndarray, grad: np.ndarray) -> None:
+        self.t += 1
+        self.m = self.beta1 * self.m + (1 - self.beta1) * grad
+        self.v = self.beta2 * self.v + (1 - self.beta2) * grad**2
+        m_hat = self.m / (1 - self.beta1**self.t)
+        v_hat = self.v / (1 - self.beta2**self.t)
+        param -= self.lr * m_hat / (np.sqrt(v_hat) + self.eps)

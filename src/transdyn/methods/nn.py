@@ -1,0 +1,270 @@
+"""Neural network (PAPER.md V.B a): a ReLU MLP trained with Adam, l2 and grid search.
+
+The network maps standardized inputs x = stats.scale_inputs(inputs) to the
+standardized change z = stats.scale_change(y_{t+p} - y_t); a prediction is
+y_t + stats.unscale_change(net(x)).
+
+Protocol (FACTS.md, "NN"): minibatch Adam (paper batch 512); l2 penalty on the
+hidden layers' kernels; grid search over learning rate, l2, number of hidden
+layers and units per layer, each candidate early-stopped on the validation
+split, the one with the lowest validation MSE kept.
+
+The training helpers at the top (device, grid, epoch rows, standardized
+batches, validation MSE) are shared with the equation learner (eql.py).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from transdyn.methods.base import Method, Support, register
+from transdyn.windows import Standardization, Windows
+
+# ---- training helpers shared with eql.py ---------------------------------------
+
+
+def resolve_device(name: str) -> torch.device:
+    """"auto" -> cuda when available else cpu; "cpu" / "cuda" as given."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name not in ("cpu", "cuda"):
+        raise ValueError(f"device must be 'auto', 'cpu' or 'cuda', got {name!r}")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device 'cuda' requested but torch.cuda.is_available() is False")
+    return torch.device(name)
+
+
+def grid_candidates(grid: dict, keys: tuple[str, ...]) -> list[dict]:
+    """The full product of the grid's value lists, in `keys` order.
+
+    grid {key: value or [values]} -> [{key: value}, ...]; a scalar counts as a
+    one-value list. Unknown or missing keys are refused, so a typo in the
+    config does not silently train the defaults.
+    """
+    unknown = sorted(set(grid) - set(keys))
+    missing = [key for key in keys if key not in grid]
+    if unknown or missing:
+        raise ValueError(f"grid keys must be exactly {list(keys)}; unknown {unknown}, missing {missing}")
+    values = [grid[key] if isinstance(grid[key], (list, tuple)) else [grid[key]] for key in keys]
+    if any(len(v) == 0 for v in values):
+        raise ValueError(f"every grid entry needs at least one value, got {grid}")
+    return [dict(zip(keys, combo)) for combo in itertools.product(*values)]
+
+
+def epoch_rows(windows: Windows, batch_size: int, max_batches: int | None,
+               rng: np.random.Generator) -> list[np.ndarray]:
+    """Row batches of one epoch: a shuffled pass, or a random subset of windows.
+
+    max_batches None -> every window once; else at most max_batches * batch_size
+    windows drawn without replacement, so one epoch costs a bounded budget
+    however large the training split is.
+    """
+    if max_batches is None:
+        return list(windows.batches(batch_size, rng))
+    size = min(windows.n, int(max_batches) * int(batch_size))
+    rows = rng.choice(windows.n, size=size, replace=False)
+    return [rows[lo:lo + batch_size] for lo in range(0, size, batch_size)]
+
+
+def validation_rows(windows: Windows, max_windows: int | None, rng: np.random.Generator) -> np.ndarray:
+    """Validation rows scored every epoch: all, or a fixed random subset (sorted)."""
+    if max_windows is None or max_windows >= windows.n:
+        return np.arange(windows.n)
+    return np.sort(rng.choice(windows.n, size=int(max_windows), replace=False))
+
+
+def standardized_inputs(stats: Standardization, inputs: np.ndarray, device: torch.device) -> torch.Tensor:
+    """inputs (b, input_dim) physical float64 -> standardized float32 tensor on device."""
+    return torch.as_tensor(stats.scale_inputs(inputs), dtype=torch.float32).to(device)
+
+
+def standardized_batch(windows: Windows, rows: np.ndarray, stats: Standardization,
+                       device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows -> (x (b, input_dim), z (b, 9)) standardized float32 tensors on device."""
+    x = standardized_inputs(stats, windows.inputs(rows), device)
+    change = windows.targets(rows) - windows.current(rows)
+    z = torch.as_tensor(stats.scale_change(change), dtype=torch.float32).to(device)
+    return x, z
+
+
+@torch.no_grad()
+def validation_mse(net, windows: Windows, rows: np.ndarray, stats: Standardization,
+                   device: torch.device, chunk: int = 8192) -> float:
+    """Mean squared error of net (eval mode) on standardized targets, over rows x 9."""
+    net.eval()
+    total = 0.0
+    for lo in range(0, rows.size, chunk):
+        x, z = standardized_batch(windows, rows[lo:lo + chunk], stats, device)
+        total += float(torch.sum(torch.square(net(x) - z)))
+    return total / (rows.size * windows.output_dim)
+
+
+def clone_state(net: nn.Module) -> dict:
+    """A detached copy of the state dict (the best weights so far)."""
+    return {key: value.detach().clone() for key, value in net.state_dict().items()}
+
+
+@torch.no_grad()
+def predict_change(net: nn.Module, stats: Standardization, inputs: np.ndarray,
+                   current: np.ndarray, device: torch.device) -> np.ndarray:
+    """inputs (n, input_dim), current (n, 9) physical -> y_{t+p} (n, 9) float64."""
+    net.eval()
+    z = net(standardized_inputs(stats, inputs, device)).cpu().numpy().astype(np.float64)
+    return current + stats.unscale_change(z)
+
+
+def save_torch_state(directory: Path, net: nn.Module, architecture: dict) -> None:
+    """state_dict.pt (CPU tensors) + architecture.json, enough to rebuild net."""
+    state = {key: value.detach().cpu() for key, value in net.state_dict().items()}
+    torch.save(state, directory / "state_dict.pt")
+    (directory / "architecture.json").write_text(json.dumps(architecture, indent=2))
+
+
+def load_torch_state(directory: Path) -> tuple[dict, dict]:
+    """-> (state_dict, architecture) written by save_torch_state."""
+    state = torch.load(directory / "state_dict.pt", map_location="cpu", weights_only=True)
+    architecture = json.loads((directory / "architecture.json").read_text())
+    return state, architecture
+
+
+# ---- the network ---------------------------------------------------------------
+
+
+def build_mlp(input_dim: int, layers: int, units: int, output_dim: int) -> nn.Sequential:
+    """`layers` hidden ReLU layers of `units` each, then a linear output layer."""
+    if int(layers) < 1 or int(units) < 1:
+        raise ValueError(f"need layers >= 1 and units >= 1, got layers={layers}, units={units}")
+    modules, width = [], input_dim
+    for _ in range(int(layers)):
+        modules += [nn.Linear(width, int(units)), nn.ReLU()]
+        width = int(units)
+    modules.append(nn.Linear(width, output_dim))
+    return nn.Sequential(*modules)
+
+
+def hidden_kernel_l2(net: nn.Sequential) -> torch.Tensor:
+    """sum ||W||^2 over the hidden layers' kernels (not biases, not the output layer).
+
+    Keras' kernel_regularizer=l2(c) form, as in the reference implementation:
+    loss = MSE + c * sum ||W||^2. With Adam this equals coupled weight decay
+    of 2c on those kernels.
+    """
+    linears = [m for m in net if isinstance(m, nn.Linear)][:-1]
+    return sum(torch.sum(torch.square(m.weight)) for m in linears)
+
+
+GRID_KEYS = ("lr", "l2", "layers", "units")
+
+
+@register("nn")
+class NeuralNetwork(Method):
+    """ReLU MLP on the standardized change; every (p, h, averaging) supported.
+
+    Hyper-parameters (config block `methods: nn:`):
+      grid: {lr, l2, layers, units} lists; the full product is searched.
+        layers = number of hidden layers; l2 = c in loss + c * sum ||W||^2.
+      batch_size: Adam minibatch size (paper 512).
+      max_epochs, patience: early stopping on validation MSE (epochs without
+        improvement); the best epoch's weights are kept.
+      max_batches_per_epoch: null = full epoch, else a random subset of
+        max_batches_per_epoch * batch_size windows per epoch.
+      max_validation_windows: null = score all validation windows each epoch,
+        else a fixed random subset of that many.
+      device: auto | cpu | cuda.
+    """
+
+    support = Support()
+
+    def __init__(self, seed: int = 0, grid: dict | None = None, batch_size: int = 512,
+                 max_epochs: int = 20, patience: int = 3, max_batches_per_epoch: int | None = None,
+                 max_validation_windows: int | None = None, device: str = "auto"):
+        grid = dict(lr=[1e-3], l2=[1e-4], layers=[2], units=[128]) if grid is None else grid
+        super().__init__(seed, grid=grid, batch_size=batch_size, max_epochs=max_epochs,
+                         patience=patience, max_batches_per_epoch=max_batches_per_epoch,
+                         max_validation_windows=max_validation_windows, device=device)
+        self.candidates = grid_candidates(grid, GRID_KEYS)
+        self.batch_size, self.max_epochs, self.patience = int(batch_size), int(max_epochs), int(patience)
+        self.max_batches_per_epoch = max_batches_per_epoch
+        self.max_validation_windows = max_validation_windows
+        self.device = device
+        self.net_: nn.Sequential | None = None
+        self.architecture_: dict | None = None
+        self.device_: torch.device | None = None
+
+    # ---- fitting -----------------------------------------------------------
+    def _fit(self, train: Windows, validation: Windows, rng: np.random.Generator) -> None:
+        """Train every grid candidate, keep the lowest validation MSE."""
+        self.device_ = resolve_device(self.device)
+        val_rows = validation_rows(validation, self.max_validation_windows, rng)
+        best = None
+        for index, params in enumerate(self.candidates):
+            net, val_loss = self._train_candidate(index, params, train, validation, val_rows)
+            if best is None or val_loss < best[1]:
+                best = (net, val_loss, index, params)
+        net, val_loss, index, params = best
+        self.net_ = net
+        self.architecture_ = dict(input_dim=train.input_dim, output_dim=train.output_dim,
+                                  layers=int(params["layers"]), units=int(params["units"]),
+                                  selected=dict(candidate=index, val_loss=val_loss, **params))
+
+    def _train_candidate(self, index: int, params: dict, train: Windows, validation: Windows,
+                         val_rows: np.ndarray) -> tuple[nn.Sequential, float]:
+        """One candidate with early stopping -> (net with its best weights, best val MSE)."""
+        # Re-seeding per candidate makes a candidate's result independent of
+        # its position in the grid (and equal to a one-candidate fit).
+        torch.manual_seed(self.seed)
+        shuffle_rng = np.random.default_rng(self.seed)
+        net = build_mlp(train.input_dim, params["layers"], params["units"], train.output_dim).to(self.device_)
+        optimizer = torch.optim.Adam(net.parameters(), lr=float(params["lr"]))
+        best_state, best_loss, since_best = clone_state(net), np.inf, 0
+        for epoch in range(self.max_epochs):
+            started = time.perf_counter()
+            train_loss = self._train_epoch(net, optimizer, float(params["l2"]), train, shuffle_rng)
+            val_loss = validation_mse(net, validation, val_rows, self.stats_, self.device_)
+            self.training_log_.append(dict(candidate=index, epoch=epoch, train_loss=train_loss,
+                                           val_loss=val_loss, seconds=time.perf_counter() - started, **params))
+            if val_loss < best_loss:
+                best_state, best_loss, since_best = clone_state(net), val_loss, 0
+            else:
+                since_best += 1
+                if since_best >= self.patience:
+                    break
+        net.load_state_dict(best_state)
+        return net, float(best_loss)
+
+    def _train_epoch(self, net: nn.Sequential, optimizer, l2: float, train: Windows,
+                     rng: np.random.Generator) -> float:
+        """One (possibly capped) epoch of Adam steps -> mean minibatch MSE (standardized)."""
+        net.train()
+        losses = []
+        for rows in epoch_rows(train, self.batch_size, self.max_batches_per_epoch, rng):
+            x, z = standardized_batch(train, rows, self.stats_, self.device_)
+            mse = torch.mean(torch.square(net(x) - z))
+            loss = mse + l2 * hidden_kernel_l2(net) if l2 > 0 else mse
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            losses.append(float(mse))
+        return float(np.mean(losses))
+
+    # ---- prediction and persistence ------------------------------------------
+    def _predict(self, inputs: np.ndarray, current: np.ndarray) -> np.ndarray:
+        return predict_change(self.net_, self.stats_, inputs, current, self.device_)
+
+    def _save_state(self, directory: Path) -> None:
+        save_torch_state(directory, self.net_, self.architecture_)
+
+    def _load_state(self, directory: Path) -> None:
+        state, self.architecture_ = load_torch_state(directory)
+        arch = self.architecture_
+        self.device_ = resolve_device(self.device)
+        self.net_ = build_mlp(arch["input_dim"], arch["layers"], arch["units"], arch["output_dim"])
+        self.net_.load_state_dict(state)
+        self.net_.to(self.device_).eval()

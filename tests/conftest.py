@@ -1,0 +1,44 @@
+"""Shared fixtures: small real (emulated) and twin recordings, made once per session."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+
+from transdyn import emulator, recordings, splits, twin
+from transdyn.config import load_config
+
+SMALL_LAYOUT = dict(n_blocks=4, n_test=2, n_validation=1, n_training=3, n_steps_recorded=2200, n_prefix=200)
+
+
+@pytest.fixture(scope="session")
+def default_config() -> dict:
+    return load_config()
+
+
+@pytest.fixture(scope="session")
+def small_config(default_config) -> dict:
+    """The default config with a tiny layout (6 rollouts per block, T = 2000)."""
+    config = copy.deepcopy(default_config)
+    config["layout"] = dict(SMALL_LAYOUT)
+    return config
+
+
+@pytest.fixture(scope="session")
+def small_recordings(small_config) -> dict:
+    """{"real": arrays, "sim": arrays} for Sines (five channels, (24, 2200, 3))."""
+    real, _ = emulator.record("Sines", small_config)
+    sim, _ = twin.make_twin(real, small_config["twin"]["viscous_friction"], small_config["emulator"]["dt"])
+    return {"real": real, "sim": sim}
+
+
+@pytest.fixture(scope="session")
+def small_splits(small_recordings, small_config) -> dict:
+    """{variant: {split: (observations (S,T,9), actions (S,T,3))}}."""
+    out = {}
+    for variant, arrays in small_recordings.items():
+        parts = splits.split_recording(arrays, small_config["layout"])
+        out[variant] = {name: recordings.observations_actions(part) for name, part in parts.items()}
+    return out
