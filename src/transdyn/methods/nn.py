@@ -251,7 +251,7 @@ class NeuralNetwork(Method):
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
-            losses.append(float(mse))
+            losses.append(float(mse.detach()))
         return float(np.mean(losses))
 
     # ---- prediction and persistence ------------------------------------------

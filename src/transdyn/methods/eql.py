@@ -1,0 +1,289 @@
+"""Equation learner (PAPER.md V.B c): EQL with division output and L0 gates.
+
+Architecture (Sahoo, Lampert, Martius, "Learning equations for extrapolation
+and control", ICML 2018), written from the paper's description:
+
+* hidden layer: a linear map, then four unit groups side by side. With
+  `unit_groups` = u there are u identity, u sin, u cos and u multiplication
+  units; a multiplication unit multiplies two linear outputs, so the linear
+  map has 5u outputs and the layer 4u.
+* output layer: a linear map to 2 x 9 values (a, b); division units give
+  a / b where b > theta and 0 elsewhere, and the loss gets the penalty
+  sum_units max(theta - b, 0) (averaged over the batch), which pushes
+  denominators above the threshold instead of leaving them in the dead zone.
+
+Sparsity: every weight (not the biases) is multiplied by a hard-concrete gate
+(Louizos, Welling, Kingma, "Learning sparse neural networks through L0
+regularization", ICLR 2018) with beta = 2/3, stretch (gamma, zeta) =
+(-0.1, 1.1). Training samples the gates (one draw per minibatch); validation,
+test and saving use the deterministic gate clamp(sigmoid(log_alpha) *
+(zeta - gamma) + gamma, 0, 1).
+
+Training: phase 1 (`epochs_phase1`) minimizes MSE + division penalty with the
+gates active but unpenalized; phase 2 (`epochs_phase2`) adds
+l0_lambda * E[L0] / n_gates, i.e. lambda times the expected *fraction* of
+weights kept. Dividing by the number of gates (not by the number of training
+windows, as in Louizos et al.'s per-example bound) keeps lambda meaningful on
+the standardized-MSE scale whatever the layer sizes and the training-set size:
+lambda = 0.1 costs at most 0.1, the MSE of a mediocre fit. The model at the
+end of phase 2 is the candidate; the grid (lr, layers, unit_groups, l0_lambda)
+is searched and the lowest validation MSE (standardized) kept.
+
+The network predicts the standardized change, as every learner here does.
+Averaged inputs only (FACTS.md, DESIGN.md: "EQL: averaging only").
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from transdyn.methods.base import Method, Support, register
+from transdyn.methods.nn import (clone_state, epoch_rows, grid_candidates, load_torch_state,
+                                 predict_change, resolve_device, save_torch_state,
+                                 standardized_batch, validation_mse, validation_rows)
+from transdyn.windows import Windows
+
+# Hard-concrete constants (Louizos et al. 2018).
+BETA = 2.0 / 3.0
+GAMMA = -0.1
+ZETA = 1.1
+#: log(1 - 0.7) - log(0.7) = log(3/7) ~ -0.847: Louizos et al.'s initialisation
+#: log(1 - d) - log(d) with "drop rate" d = 0.7 (the reference setting). It
+#: gives P(gate != 0) = sigmoid(log_alpha - beta log(-gamma/zeta)) ~ 0.68 and a
+#: deterministic gate of sigmoid(log_alpha) * 1.2 - 0.1 = 0.26 at the start.
+LOG_ALPHA_INIT = math.log(3.0 / 7.0)
+LOG_ALPHA_INIT_STD = 0.01
+#: Uniform noise is kept inside (eps, 1 - eps) so the logit stays finite.
+NOISE_EPS = 1e-6
+
+
+# ---- hard-concrete gates -----------------------------------------------------------
+
+
+def deterministic_gate(log_alpha: torch.Tensor) -> torch.Tensor:
+    """Test-time gate clamp(sigmoid(log_alpha) * (zeta - gamma) + gamma, 0, 1), same shape."""
+    return torch.clamp(torch.sigmoid(log_alpha) * (ZETA - GAMMA) + GAMMA, 0.0, 1.0)
+
+
+def sampled_gate(log_alpha: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """Training-time gate from uniform noise u in (0, 1), same shape as log_alpha.
+
+    s = sigmoid((log u - log(1 - u) + log_alpha) / beta), stretched to
+    (gamma, zeta) and clamped to [0, 1], so exact zeros and ones occur.
+    """
+    s = torch.sigmoid((torch.log(u) - torch.log1p(-u) + log_alpha) / BETA)
+    return torch.clamp(s * (ZETA - GAMMA) + GAMMA, 0.0, 1.0)
+
+
+def expected_l0(log_alpha: torch.Tensor) -> torch.Tensor:
+    """Expected number of non-zero gates: sum sigmoid(log_alpha - beta log(-gamma/zeta))."""
+    return torch.sum(torch.sigmoid(log_alpha - BETA * math.log(-GAMMA / ZETA)))
+
+
+class GatedLinear(nn.Module):
+    """y = x (W * z)^T + b with one hard-concrete gate z per weight (biases ungated).
+
+    x (b, in_features) -> (b, out_features). In train mode z is sampled once
+    per forward call (per minibatch); in eval mode z is deterministic.
+    """
+
+    def __init__(self, in_features: int, out_features: int):
+        super().__init__()
+        # std 1/sqrt(fan_in): unit-variance standardized inputs give O(1)
+        # pre-activations, the range where sin, cos and products stay informative.
+        self.weight = nn.Parameter(torch.randn(out_features, in_features) / math.sqrt(in_features))
+        self.bias = nn.Parameter(torch.zeros(out_features))
+        self.log_alpha = nn.Parameter(LOG_ALPHA_INIT + LOG_ALPHA_INIT_STD * torch.randn(out_features, in_features))
+
+    def gates(self) -> torch.Tensor:
+        """(out_features, in_features) gates: sampled in train mode, deterministic in eval."""
+        if not self.training:
+            return deterministic_gate(self.log_alpha)
+        u = torch.rand_like(self.log_alpha).clamp(NOISE_EPS, 1.0 - NOISE_EPS)
+        return sampled_gate(self.log_alpha, u)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return nn.functional.linear(x, self.weight * self.gates(), self.bias)
+
+
+# ---- units -------------------------------------------------------------------------
+
+
+def eql_units(h: torch.Tensor, groups: int) -> torch.Tensor:
+    """Linear outputs h (b, 5u) -> [h_id, sin h, cos h, h_m1 * h_m2] (b, 4u), u = groups."""
+    u = groups
+    return torch.cat([h[:, :u], torch.sin(h[:, u:2 * u]), torch.cos(h[:, 2 * u:3 * u]),
+                      h[:, 3 * u:4 * u] * h[:, 4 * u:5 * u]], dim=1)
+
+
+def division(a: torch.Tensor, b: torch.Tensor, theta: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Division units -> (a / b where b > theta else 0 (same shape), penalty scalar).
+
+    penalty = sum over units of max(theta - b, 0), averaged over the batch (axis 0).
+    The division uses b = 1 where the unit is off, so no inf/NaN reaches the
+    gradient through the masked branch.
+    """
+    on = b > theta
+    quotient = a / torch.where(on, b, torch.ones_like(b))
+    out = torch.where(on, quotient, torch.zeros_like(quotient))
+    penalty = torch.sum(torch.clamp(theta - b, min=0.0)) / b.shape[0]
+    return out, penalty
+
+
+class EQLNetwork(nn.Module):
+    """`layers` EQL hidden layers of `unit_groups` units per type, division output.
+
+    x (b, input_dim) -> (out (b, output_dim), division penalty scalar) via
+    forward_with_penalty; forward returns only out (for validation / predict).
+    """
+
+    def __init__(self, input_dim: int, layers: int, unit_groups: int, output_dim: int, theta: float):
+        super().__init__()
+        if int(layers) < 1 or int(unit_groups) < 1:
+            raise ValueError(f"need layers >= 1 and unit_groups >= 1, got {layers}, {unit_groups}")
+        self.unit_groups, self.output_dim, self.theta = int(unit_groups), int(output_dim), float(theta)
+        widths = [input_dim] + [4 * self.unit_groups] * int(layers)
+        self.hidden = nn.ModuleList(GatedLinear(w, 5 * self.unit_groups) for w in widths[:-1])
+        self.output = GatedLinear(widths[-1], 2 * self.output_dim)
+        with torch.no_grad():
+            # Denominators start at 1, far above theta: every division unit
+            # starts "on" and behaves like a linear output.
+            self.output.bias[self.output_dim:] = 1.0
+
+    def forward_with_penalty(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        for layer in self.hidden:
+            x = eql_units(layer(x), self.unit_groups)
+        ab = self.output(x)
+        return division(ab[:, :self.output_dim], ab[:, self.output_dim:], self.theta)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.forward_with_penalty(x)[0]
+
+    def gated_layers(self) -> list[GatedLinear]:
+        return [*self.hidden, self.output]
+
+    def l0_fraction(self) -> torch.Tensor:
+        """Expected fraction of non-zero weights, E[L0] / n_gates (scalar in (0, 1))."""
+        layers = self.gated_layers()
+        return sum(expected_l0(m.log_alpha) for m in layers) / sum(m.log_alpha.numel() for m in layers)
+
+
+GRID_KEYS = ("lr", "layers", "unit_groups", "l0_lambda")
+
+
+@register("eql")
+class EquationLearner(Method):
+    """EQL with division output and L0 gates; averaged inputs only.
+
+    Hyper-parameters (config block `methods: eql:`):
+      grid: {lr, layers, unit_groups, l0_lambda} lists; the full product is
+        searched. layers = number of hidden layers; unit_groups = u, the number
+        of units of *each* type (identity, sin, cos, multiplication) per layer.
+      epochs_phase1, epochs_phase2: epochs without / with the L0 penalty.
+      division_threshold: theta of the division units (train and test).
+      batch_size, adam_beta1, max_batches_per_epoch, max_validation_windows,
+      device: as for nn (adam_beta1 0.4 in the reference settings).
+    """
+
+    support = Support(averaging=(True,))
+
+    def __init__(self, seed: int = 0, grid: dict | None = None, epochs_phase1: int = 20,
+                 epochs_phase2: int = 20, division_threshold: float = 1e-3, batch_size: int = 512,
+                 adam_beta1: float = 0.9, max_batches_per_epoch: int | None = None,
+                 max_validation_windows: int | None = None, device: str = "auto"):
+        grid = dict(lr=[1e-3], layers=[2], unit_groups=[10], l0_lambda=[1e-3]) if grid is None else grid
+        super().__init__(seed, grid=grid, epochs_phase1=epochs_phase1, epochs_phase2=epochs_phase2,
+                         division_threshold=division_threshold, batch_size=batch_size,
+                         adam_beta1=adam_beta1, max_batches_per_epoch=max_batches_per_epoch,
+                         max_validation_windows=max_validation_windows, device=device)
+        self.candidates = grid_candidates(grid, GRID_KEYS)
+        self.epochs_phase1, self.epochs_phase2 = int(epochs_phase1), int(epochs_phase2)
+        self.division_threshold, self.batch_size = float(division_threshold), int(batch_size)
+        self.adam_beta1 = float(adam_beta1)
+        self.max_batches_per_epoch = max_batches_per_epoch
+        self.max_validation_windows = max_validation_windows
+        self.device = device
+        self.net_: EQLNetwork | None = None
+        self.architecture_: dict | None = None
+        self.device_: torch.device | None = None
+
+    # ---- fitting -----------------------------------------------------------
+    def _fit(self, train: Windows, validation: Windows, rng: np.random.Generator) -> None:
+        """Train every grid candidate through both phases, keep the lowest validation MSE."""
+        self.device_ = resolve_device(self.device)
+        val_rows = validation_rows(validation, self.max_validation_windows, rng)
+        best = None
+        for index, params in enumerate(self.candidates):
+            net, val_loss = self._train_candidate(index, params, train, validation, val_rows)
+            if best is None or val_loss < best[1]:
+                best = (net, val_loss, index, params)
+        net, val_loss, index, params = best
+        self.net_ = net
+        self.architecture_ = dict(input_dim=train.input_dim, output_dim=train.output_dim,
+                                  layers=int(params["layers"]), unit_groups=int(params["unit_groups"]),
+                                  division_threshold=self.division_threshold,
+                                  selected=dict(candidate=index, val_loss=val_loss, **params))
+
+    def _train_candidate(self, index: int, params: dict, train: Windows, validation: Windows,
+                         val_rows: np.ndarray) -> tuple[EQLNetwork, float]:
+        """Phase 1 then phase 2 -> (net at the end of phase 2, its validation MSE)."""
+        # Re-seeded per candidate: its result does not depend on the grid order.
+        torch.manual_seed(self.seed)
+        shuffle_rng = np.random.default_rng(self.seed)
+        net = EQLNetwork(train.input_dim, params["layers"], params["unit_groups"],
+                         train.output_dim, self.division_threshold).to(self.device_)
+        optimizer = torch.optim.Adam(net.parameters(), lr=float(params["lr"]), betas=(self.adam_beta1, 0.999))
+        phases = [(1, 0.0)] * self.epochs_phase1 + [(2, float(params["l0_lambda"]))] * self.epochs_phase2
+        val_loss = np.inf if phases else validation_mse(net, validation, val_rows, self.stats_, self.device_)
+        for epoch, (phase, l0_lambda) in enumerate(phases):
+            started = time.perf_counter()
+            sums = self._train_epoch(net, optimizer, l0_lambda, train, shuffle_rng)
+            val_loss = validation_mse(net, validation, val_rows, self.stats_, self.device_)
+            self.training_log_.append(dict(candidate=index, phase=phase, epoch=epoch, **sums, val_loss=val_loss,
+                                           seconds=time.perf_counter() - started, **params))
+        if not np.isfinite(val_loss):
+            val_loss = np.inf             # a diverged candidate never wins the grid
+        return net, float(val_loss)
+
+    def _train_epoch(self, net: EQLNetwork, optimizer, l0_lambda: float, train: Windows,
+                     rng: np.random.Generator) -> dict:
+        """One (possibly capped) epoch -> mean train MSE, division penalty, final L0 fraction."""
+        net.train()
+        mses, penalties = [], []
+        for rows in epoch_rows(train, self.batch_size, self.max_batches_per_epoch, rng):
+            x, z = standardized_batch(train, rows, self.stats_, self.device_)
+            out, penalty = net.forward_with_penalty(x)
+            mse = torch.mean(torch.square(out - z))
+            loss = mse + penalty
+            if l0_lambda > 0:
+                loss = loss + l0_lambda * net.l0_fraction()
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            mses.append(float(mse.detach()))
+            penalties.append(float(penalty.detach()))
+        with torch.no_grad():
+            l0 = float(net.l0_fraction())
+        return dict(train_loss=float(np.mean(mses)), division_penalty=float(np.mean(penalties)), l0_fraction=l0)
+
+    # ---- prediction and persistence ------------------------------------------
+    def _predict(self, inputs: np.ndarray, current: np.ndarray) -> np.ndarray:
+        return predict_change(self.net_, self.stats_, inputs, current, self.device_)
+
+    def _save_state(self, directory: Path) -> None:
+        save_torch_state(directory, self.net_, self.architecture_)
+
+    def _load_state(self, directory: Path) -> None:
+        state, self.architecture_ = load_torch_state(directory)
+        arch = self.architecture_
+        self.device_ = resolve_device(self.device)
+        self.net_ = EQLNetwork(arch["input_dim"], arch["layers"], arch["unit_groups"],
+                               arch["output_dim"], arch["division_threshold"])
+        self.net_.load_state_dict(state)
+        self.net_.to(self.device_).eval()

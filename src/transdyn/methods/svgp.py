@@ -1,0 +1,249 @@
+"""Sparse variational GP (SVGP, Hensman et al. 2013) in GPflow, paper Sec. V.B.b.
+
+Model: 9 independent GPs f_d(x), one per output dimension, each with its own
+squared-exponential ARD kernel (a variance and input_dim lengthscales), all
+sharing one set of M inducing inputs Z (M, input_dim). In GPflow terms:
+`SeparateIndependent` kernels (one kernel per output; `SharedIndependent`
+would tie the hyper-parameters of all outputs) with
+`SharedIndependentInducingVariables` (one Z for every output). The
+variational posterior over u = f(Z) is whitened, q_mu (M, 9) and full
+q_sqrt (9, M, M). Gaussian likelihood with one noise variance per output,
+as independent per-output GPs would have.
+
+Training: Adam on the minibatch ELBO; every minibatch of windows is gathered
+from `Windows.inputs(rows)`, because at p = 1000 the window matrix (input_dim
+3012) does not fit in memory. Learners predict the standardized change
+z = scale_change(y_{t+p} - y_t) from x = scale_inputs(inputs).
+
+TensorFlow and GPflow are imported lazily (importing transdyn.methods must
+stay cheap); TF_USE_LEGACY_KERAS must be set before the first TF import so
+GPflow gets the Keras 2 optimizers it was written for.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("TF_USE_LEGACY_KERAS", "1")
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from transdyn.methods.base import Method, Support, register
+from transdyn.windows import Windows
+
+STATE_FILE = "svgp_parameters.npz"
+SHAPE_FILE = "svgp.json"
+
+
+def build_model(input_dim: int, n_outputs: int, inducing: np.ndarray, num_data: int,
+                lengthscale: float, noise_variance: float):
+    """A fresh GPflow SVGP.
+
+    inducing (M, input_dim) standardized inputs -> gpflow.models.SVGP with
+    SeparateIndependent(n_outputs SE-ARD kernels) and one shared Z.
+    num_data scales the minibatch likelihood term to the full training set.
+    """
+    import gpflow
+
+    kernels = [gpflow.kernels.SquaredExponential(variance=1.0, lengthscales=np.full(input_dim, lengthscale))
+               for _ in range(n_outputs)]
+    shared_z = gpflow.inducing_variables.SharedIndependentInducingVariables(
+        gpflow.inducing_variables.InducingPoints(np.array(inducing, dtype=np.float64)))
+    likelihood = gpflow.likelihoods.Gaussian(variance=np.full(n_outputs, noise_variance))
+    return gpflow.models.SVGP(gpflow.kernels.SeparateIndependent(kernels), likelihood, shared_z,
+                              num_latent_gps=n_outputs, whiten=True, num_data=num_data)
+
+
+def unconstrained_values(model) -> dict[str, np.ndarray]:
+    """{parameter path: unconstrained value} of every parameter, in a fixed order.
+
+    The unconstrained variables are what Adam updates; copying them (rather
+    than the constrained values, whose softplus inverse need not round-trip
+    bit for bit) makes snapshots and save/load exact.
+    """
+    from gpflow.utilities import parameter_dict
+
+    return {name: param.unconstrained_variable.numpy().copy() for name, param in parameter_dict(model).items()}
+
+
+def assign_unconstrained(model, values: dict[str, np.ndarray]) -> None:
+    """Inverse of unconstrained_values: write every parameter's unconstrained variable."""
+    from gpflow.utilities import parameter_dict
+
+    params = parameter_dict(model)
+    if set(params) != set(values):
+        raise KeyError(f"parameter names differ: {sorted(set(params) ^ set(values))}")
+    for name, param in params.items():
+        param.unconstrained_variable.assign(values[name])
+
+
+def row_stream(n: int, batch_size: int, rng: np.random.Generator):
+    """Endless row-index batches of exactly min(batch_size, n) rows.
+
+    Epochs of a fresh permutation each, carried across epoch boundaries so
+    every batch has the same size (one traced graph, equal ELBO scaling).
+    """
+    size = min(int(batch_size), n)
+    pending = np.empty(0, dtype=np.int64)
+    while True:
+        while pending.size < size:
+            pending = np.concatenate([pending, rng.permutation(n)])
+        yield pending[:size]
+        pending = pending[size:]
+
+
+@register("svgp")
+class SparseVariationalGP(Method):
+    """SVGP with 9 SE-ARD kernels over one shared set of inducing points.
+
+    Hyper-parameters:
+      n_inducing     inducing points M (paper 1000), initialized at a seeded
+                     random subset of the standardized training inputs.
+      batch_size     minibatch of the ELBO (paper 1000).
+      n_steps        Adam steps.
+      learning_rate  Adam step size.
+      eval_every     steps between validation checks (0: only at the end);
+                     the parameters with the lowest validation MSE are kept.
+      patience       stop after this many checks without improvement (None: never).
+      n_eval         validation windows used for the checks (a seeded subset;
+                     the full validation set at p = 1000 is slow to predict).
+      lengthscale    initial lengthscale in units of sqrt(input_dim): inputs
+                     are standardized, so squared distances grow like
+                     2 * input_dim and lengthscale 1 would start every kernel
+                     at exp(-input_dim) ~ 0 with vanishing gradients.
+      noise_variance initial noise variance (targets are standardized).
+      predict_batch  rows per prediction batch.
+    """
+
+    support = Support()
+
+    def __init__(self, seed: int = 0, n_inducing: int = 1000, batch_size: int = 1000, n_steps: int = 1000,
+                 learning_rate: float = 0.01, eval_every: int = 100, patience: int | None = None,
+                 n_eval: int = 4096, lengthscale: float = 1.0, noise_variance: float = 0.1,
+                 predict_batch: int = 4096):
+        super().__init__(seed, n_inducing=n_inducing, batch_size=batch_size, n_steps=n_steps,
+                         learning_rate=learning_rate, eval_every=eval_every, patience=patience,
+                         n_eval=n_eval, lengthscale=lengthscale, noise_variance=noise_variance,
+                         predict_batch=predict_batch)
+        self.model_ = None
+        self.shape_: dict | None = None    # input_dim, n_outputs, n_inducing, num_data
+
+    # ---- fitting ------------------------------------------------------------
+    def _fit(self, train: Windows, validation: Windows, rng: np.random.Generator) -> None:
+        import tensorflow as tf
+
+        hp = self.hyperparameters
+        tf.random.set_seed(self.seed)           # nothing here draws from TF, but cheap insurance
+        m = min(int(hp["n_inducing"]), train.n)
+        inducing_rows = np.sort(rng.choice(train.n, size=m, replace=False))
+        self.shape_ = dict(input_dim=train.input_dim, n_outputs=train.output_dim, n_inducing=m, num_data=train.n)
+        self.model_ = self._new_model(self.stats_.scale_inputs(train.inputs(inducing_rows)))
+        eval_rows = np.sort(rng.choice(validation.n, size=min(int(hp["n_eval"]), validation.n), replace=False))
+        self._optimize(train, validation, eval_rows, rng)
+
+    def _new_model(self, inducing: np.ndarray):
+        """Build the SVGP for self.shape_ with inducing inputs (M, input_dim)."""
+        hp, shape = self.hyperparameters, self.shape_
+        return build_model(shape["input_dim"], shape["n_outputs"], inducing, shape["num_data"],
+                           float(hp["lengthscale"]) * np.sqrt(shape["input_dim"]), float(hp["noise_variance"]))
+
+    def _train_step(self):
+        """A compiled Adam step on the negative minibatch ELBO: (x (b, D), z (b, 9)) -> loss."""
+        import tensorflow as tf
+
+        model = self.model_
+        variables = model.trainable_variables
+        optimizer = tf.keras.optimizers.Adam(learning_rate=float(self.hyperparameters["learning_rate"]))
+        optimizer.build(variables)              # slots made eagerly, not inside the traced step
+        spec = [tf.TensorSpec([None, self.shape_["input_dim"]], tf.float64),
+                tf.TensorSpec([None, self.shape_["n_outputs"]], tf.float64)]
+
+        @tf.function(input_signature=spec)
+        def step(x, z):
+            with tf.GradientTape() as tape:
+                loss = model.training_loss((x, z))
+            optimizer.apply_gradients(zip(tape.gradient(loss, variables), variables))
+            return loss
+
+        return step
+
+    def _optimize(self, train: Windows, validation: Windows, eval_rows: np.ndarray,
+                  rng: np.random.Generator) -> None:
+        """Adam for n_steps, validating every eval_every steps; keeps the best snapshot."""
+        hp = self.hyperparameters
+        n_steps, every = int(hp["n_steps"]), int(hp["eval_every"]) or int(hp["n_steps"])
+        patience = hp["patience"]
+        step, rows = self._train_step(), row_stream(train.n, int(hp["batch_size"]), rng)
+        best, best_mse, stale, losses, start = None, np.inf, 0, [], time.perf_counter()
+        for k in range(1, n_steps + 1):
+            batch = next(rows)
+            x = self.stats_.scale_inputs(train.inputs(batch))
+            z = self.stats_.scale_change(train.targets(batch) - train.current(batch))
+            losses.append(float(step(x, z)))
+            if k % every and k != n_steps:
+                continue
+            mse = self._validation_mse(validation, eval_rows)
+            # ELBO: GPflow's full-data estimate (loss = -ELBO), averaged since the last check
+            self.training_log_.append(dict(step=k, elbo=-float(np.mean(losses)), validation_mse=mse,
+                                           seconds=time.perf_counter() - start))
+            losses = []
+            if mse < best_mse:
+                best, best_mse, stale = unconstrained_values(self.model_), mse, 0
+            else:
+                stale += 1
+                if patience is not None and stale >= int(patience):
+                    break
+        if best is not None:
+            assign_unconstrained(self.model_, best)
+
+    def _validation_mse(self, validation: Windows, rows: np.ndarray) -> float:
+        """Mean squared error of the standardized change on the given validation rows."""
+        z = self.stats_.scale_change(validation.targets(rows) - validation.current(rows))
+        return float(np.mean(np.square(self._predict_z(self.stats_.scale_inputs(validation.inputs(rows))) - z)))
+
+    # ---- prediction -----------------------------------------------------------
+    def _predict_z(self, x: np.ndarray) -> np.ndarray:
+        """Posterior mean of the standardized change, (n, input_dim) -> (n, 9), in batches."""
+        size = int(self.hyperparameters["predict_batch"])
+        out = np.empty((x.shape[0], self.shape_["n_outputs"]))
+        for lo in range(0, x.shape[0], size):
+            mean, _ = self.model_.predict_f(x[lo:lo + size])
+            out[lo:lo + size] = mean.numpy()
+        return out
+
+    def _predict(self, inputs: np.ndarray, current: np.ndarray) -> np.ndarray:
+        """inputs (n, input_dim), current y_t (n, 9) -> y_{t+p} (n, 9), physical units."""
+        return current + self.stats_.unscale_change(self._predict_z(self.stats_.scale_inputs(inputs)))
+
+    # ---- persistence ----------------------------------------------------------
+    def _save_state(self, directory: Path) -> None:
+        """Unconstrained parameter values (npz, keyed by position) + shapes and names (json)."""
+        values = unconstrained_values(self.model_)
+        names = list(values)
+        np.savez(directory / STATE_FILE, **{f"p{i:03d}": values[name] for i, name in enumerate(names)})
+        (directory / SHAPE_FILE).write_text(json.dumps(dict(self.shape_, names=names), indent=1))
+
+    def _load_state(self, directory: Path) -> None:
+        """Rebuild the SVGP from the saved shapes, then write back every parameter."""
+        meta = json.loads((directory / SHAPE_FILE).read_text())
+        names = meta.pop("names")
+        self.shape_ = meta
+        with np.load(directory / STATE_FILE) as data:
+            values = {name: data[f"p{i:03d}"] for i, name in enumerate(names)}
+        self.model_ = self._new_model(np.zeros((meta["n_inducing"], meta["input_dim"])))
+        assign_unconstrained(self.model_, values)
+
+    # ---- introspection (tests, reports) -----------------------------------------
+    @property
+    def inducing_points_(self) -> np.ndarray:
+        """The one shared Z, (n_inducing, input_dim)."""
+        return self.model_.inducing_variable.inducing_variable.Z.numpy()
+
+    @property
+    def lengthscales_(self) -> np.ndarray:
+        """ARD lengthscales, (9, input_dim): one kernel per output."""
+        return np.stack([k.lengthscales.numpy() for k in self.model_.kernel.kernels])

@@ -1,0 +1,112 @@
+"""The Snakemake workflow for real: lint, dry runs, config validation, and
+the smoke config's data stages end to end (in a temporary directory)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from transdyn.recordings import load_recording
+from transdyn.splits import SPLITS
+from transdyn.windows import Standardization
+
+REPO = Path(__file__).resolve().parents[1]
+SNAKEMAKE = str(Path(sys.executable).with_name("snakemake"))
+SMOKE = REPO / "workflow" / "config" / "smoke.yaml"
+
+pytestmark = pytest.mark.workflow
+
+
+def snakemake(*args, cwd=REPO, check=True) -> subprocess.CompletedProcess:
+    cmd = [SNAKEMAKE, "-s", str(REPO / "Snakefile"), *args]
+    proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=1200)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{' '.join(cmd)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    return proc
+
+
+def test_lint_is_clean():
+    proc = snakemake("--lint", check=False)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_dry_run_lists_every_data_stage(tmp_path):
+    out = snakemake("-n", "--directory", str(tmp_path)).stdout
+    for rule in ("acquire", "twin", "split", "normalize", "data_figures"):
+        assert f"rule {rule}:" in out, rule
+    # 2 datasets recorded, their twins, 4 split jobs, 2 normalization jobs (Sines real/sim)
+    assert "acquire             2" in out and "split               4" in out
+
+
+@pytest.mark.parametrize(
+    "overlay,message",
+    [
+        ({"emulatr": {"seed": 1}}, "emulatr"),
+        ({"data": {"source": "ftp"}}, "ftp"),
+        ({"layout": {"n_test": 0}}, "n_test"),
+        ({"benchmark": {"horizons": [1, 7]}}, "7"),
+    ],
+)
+def test_bad_config_is_refused_before_any_job(tmp_path, overlay, message):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(overlay))
+    proc = snakemake("-n", "--configfile", str(bad), "--directory", str(tmp_path), check=False)
+    assert proc.returncode != 0
+    assert message in proc.stdout + proc.stderr
+    assert not (tmp_path / "results").exists()
+
+
+@pytest.fixture(scope="module")
+def smoke_data(tmp_path_factory) -> Path:
+    workdir = tmp_path_factory.mktemp("smoke")
+    snakemake("-j2", "--configfile", str(SMOKE), "--directory", str(workdir), "data")
+    return workdir
+
+
+def test_smoke_data_stages_write_release_format(smoke_data):
+    layout = yaml.safe_load(SMOKE.read_text())["layout"]
+    n_rollouts = 4 * (layout["n_test"] + layout["n_validation"] + layout["n_training"])
+    for variant in ("real", "sim"):
+        for dataset in ("Sines", "GPs"):
+            arrays = load_recording(smoke_data / f"results/data/{variant}/{dataset}_full.npz")
+            assert arrays["measured_angles"].shape == (n_rollouts, layout["n_steps_recorded"], 3)
+            for split in SPLITS:
+                part = load_recording(smoke_data / f"results/data/{variant}/splits/{dataset}_{split}.npz")
+                steps = layout["n_steps_recorded"] - layout["n_prefix"]
+                expected = layout["n_training"] if split == "training" else (
+                    layout["n_validation"] if split == "validation" else layout["n_test"])
+                assert part["measured_angles"].shape == (expected, steps, 3)
+
+
+def test_smoke_normalization_and_figures(smoke_data):
+    stats = Standardization.load(smoke_data / "results/data/real/normalization/Sines_p10_h10_raw.npz")
+    assert stats.input_mean.shape == (10 * 12 + 9 * 3,)
+    assert np.all(stats.input_std > 0)
+    for name in ("figure2_Sines.png", "twin_overlay_Sines.png"):
+        png = smoke_data / "results/figures" / name
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+    for rule in ("acquire", "twin", "split", "normalize", "data_figures"):
+        assert any((smoke_data / "results/logs" / rule).iterdir()), rule
+        assert any((smoke_data / "results/benchmarks" / rule).iterdir()), rule
+
+
+def test_smoke_rerun_has_nothing_to_do(smoke_data):
+    out = snakemake("-n", "--configfile", str(SMOKE), "--directory", str(smoke_data), "data").stdout
+    assert "Nothing to be done" in out
+
+
+def test_cli_checks_a_recording(smoke_data, tmp_path):
+    cli = str(Path(sys.executable).with_name("transdyn"))
+    good = smoke_data / "results/data/real/Sines_full.npz"
+    proc = subprocess.run([cli, "check", str(good), "--configfile", str(SMOKE)], capture_output=True, text=True)
+    assert proc.returncode == 0 and "valid release-format recording, 24 rollouts x 2600 steps" in proc.stdout
+    bad = tmp_path / "Sines_full.npz"
+    bad.write_bytes(good.read_bytes()[:1000])
+    proc = subprocess.run([cli, "check", str(bad)], capture_output=True, text=True)
+    assert proc.returncode == 1 and "Sines_full.npz" in proc.stderr
