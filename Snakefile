@@ -19,14 +19,21 @@ report: "workflow/report/workflow.rst"
 
 include: "workflow/rules/common.smk"
 include: "workflow/rules/data.smk"
+include: "workflow/rules/train.smk"
 
 
 rule all:
     default_target: True
     input:
         data_targets(),
+        model_dirs(),
 
 
 rule data:
     input:
         data_targets(),
+
+
+rule models:
+    input:
+        model_dirs(),

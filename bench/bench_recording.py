@@ -75,15 +75,16 @@ def worker_emulator(dataset: str, layout_name: str, out: str | None) -> dict:
 
     config = _config(layout_name)
     base = _rss_now_mb()
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     arrays, _ = emulator.record(dataset, copy.deepcopy(config))
-    wall = time.perf_counter() - start
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
     peak_self = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     s, t, _ = arrays["measured_angles"].shape
     if out:
         with open(out, "wb") as handle:
             np.savez(handle, **arrays)
-    return {"S": s, "T": t, "wall_s": wall, "base_mb": base, "peak_before_save_mb": peak_self}
+    return {"S": s, "T": t, "wall_s": wall, "cpu_s": cpu, "base_mb": base,
+            "peak_before_save_mb": peak_self}
 
 
 def worker_twin(path: str) -> dict:
@@ -95,11 +96,11 @@ def worker_twin(path: str) -> dict:
     base = _rss_now_mb()
     with np.load(path) as npz:
         arrays = {key: npz[key] for key in npz.files}
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     twin_arrays, _ = twin.make_twin(arrays, config["twin"]["viscous_friction"], config["emulator"]["dt"])
-    wall = time.perf_counter() - start
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
     s, t, _ = twin_arrays["measured_angles"].shape
-    return {"S": s, "T": t, "wall_s": wall, "base_mb": base}
+    return {"S": s, "T": t, "wall_s": wall, "cpu_s": cpu, "base_mb": base}
 
 
 def worker_profile(dataset: str) -> dict:
@@ -183,15 +184,19 @@ def main() -> None:
                 print(f"  done: {dataset} {layout_name}", file=sys.stderr, flush=True)
 
     print(f"\nRecording throughput and peak RSS ({os.cpu_count()} CPUs, one process each)\n")
-    header = (f"{'what':<9} {'dataset':<6} {'layout':<8} {'S':>4} {'T':>6} {'wall s':>8} "
-              f"{'steps/s':>10} {'rollout-steps/s':>16} {'base MiB':>9} {'peak MiB':>9}")
+    header = (f"{'what':<9} {'dataset':<6} {'layout':<8} {'S':>4} {'T':>6} {'wall s':>7} "
+              f"{'cpu s':>7} {'steps/s':>8} {'rollout-steps/s':>15} {'(per cpu s)':>11} "
+              f"{'base MiB':>8} {'peak MiB':>8}")
     print(header)
     print("-" * len(header))
     for what, dataset, layout_name, res, peak in rows:
-        s, t, wall = res["S"], res["T"], res["wall_s"]
-        print(f"{what:<9} {dataset:<6} {layout_name:<8} {s:>4} {t:>6} {wall:>8.1f} "
-              f"{t / wall:>10.0f} {s * t / wall:>16.0f} {res['base_mb']:>9.0f} {peak:>9.0f}")
-    print("\n(steps/s = lockstep ticks per second; rollout-steps/s = S x ticks per second;\n"
+        s, t, wall, cpu = res["S"], res["T"], res["wall_s"], res["cpu_s"]
+        print(f"{what:<9} {dataset:<6} {layout_name:<8} {s:>4} {t:>6} {wall:>7.1f} {cpu:>7.1f} "
+              f"{t / wall:>8.0f} {s * t / wall:>15.0f} {s * t / cpu:>11.0f} "
+              f"{res['base_mb']:>8.0f} {peak:>8.0f}")
+    print("\n(steps/s = lockstep ticks per wall second; rollout-steps/s = S x ticks per wall\n"
+          " second, and per CPU second of the process, which other load on the machine\n"
+          " distorts less;\n"
           " peak = the child's ru_maxrss, interpreter and imports included; for the emulator\n"
           " it includes writing the npz for the twin run, which adds little: np.savez streams)")
 

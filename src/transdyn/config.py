@@ -57,6 +57,7 @@ def validate(config: dict) -> dict:
         key = ".".join(str(p) for p in err.absolute_path) or "<top level>"
         raise ConfigError(f"config key '{key}': {err.message}")
     check_consistency(config)
+    check_methods(config)
     return config
 
 
@@ -96,6 +97,48 @@ def check_consistency(config: dict) -> None:
     absent = [d for d in config["benchmark"]["datasets"] if d not in data["datasets"]]
     if absent:
         raise ConfigError(f"config key 'benchmark.datasets': {absent} not in data.datasets")
+
+
+def check_methods(config: dict) -> None:
+    """Every configured method is registered and asked only for settings it supports."""
+    from transdyn.methods import REGISTRY
+
+    for name, block in config["methods"].items():
+        if name not in REGISTRY:
+            raise ConfigError(f"config key 'methods.{name}': no such method; registered: {sorted(REGISTRY)}")
+        support = REGISTRY[name].support
+        allowed = {"horizons": support.horizons, "histories": support.histories,
+                   "averaging": support.averaging}
+        for key, supported in allowed.items():
+            asked = block.get(key)
+            if asked is None or supported is None:
+                continue
+            bad = [v for v in asked if v not in supported]
+            if bad:
+                raise ConfigError(
+                    f"config key 'methods.{name}.{key}': {name} does not support {bad} "
+                    f"(supported: {list(supported)})"
+                )
+
+
+def method_settings(config: dict, name: str) -> list[dict]:
+    """The (variant, dataset, p, h, averaging) cells method `name` trains on:
+    the benchmark grid, narrowed by its config block and by its support."""
+    from transdyn.methods import REGISTRY
+
+    block, bench = config["methods"][name], config["benchmark"]
+    support = REGISTRY[name].support
+    cells = []
+    for variant in bench["variants"]:
+        if variant not in block["variants"]:
+            continue
+        for dataset in bench["datasets"]:
+            for p in block.get("horizons", bench["horizons"]):
+                for h in block.get("histories", bench["histories"]):
+                    for avg in block.get("averaging", bench["averaging"]):
+                        if p in bench["horizons"] and h in bench["histories"] and support.allows(p, h, avg):
+                            cells.append(dict(variant=variant, dataset=dataset, p=p, h=h, averaging=avg))
+    return cells
 
 
 def load_config(*overlays: str | Path) -> dict:

@@ -50,3 +50,22 @@ def write_data_figures(real_path, sim_path, figure2_path, overlay_path,
     label = source_label(source)
     figures.figure2(real, layout, distributions, rollout, figure2_path, label)
     figures.twin_overlay(real, sim, rollout, overlay_path, label)
+
+
+def train_model(method: str, hyperparameters: dict, training: dict, training_path, validation_path,
+                normalization_path, out_dir, horizon: int, history: int, averaging: bool) -> None:
+    """Fit one registered method on one grid cell and save it to out_dir."""
+    from transdyn.methods import get
+
+    train = windows.windows_from_split(training_path, horizon, history, averaging)
+    validation = windows.windows_from_split(validation_path, horizon, history, averaging,
+                                            stride=int(training["validation_stride"]))
+    stats = windows.Standardization.load(normalization_path)
+    model = get(method)(seed=int(training["seed"]), **hyperparameters)
+    log.info("%s at p=%d h=%d averaging=%s: %d training / %d validation windows, input dim %d",
+             method, horizon, history, averaging, train.n, validation.n, train.input_dim)
+    start = time.perf_counter()
+    model.fit(train, validation, stats)
+    model.fit_seconds_ = time.perf_counter() - start
+    log.info("fitted in %.1f s; validation mean |error| %.4g", model.fit_seconds_, model.validation_score_)
+    model.save(out_dir)

@@ -91,5 +91,23 @@ benchmark:
   histories: [1, 10]
   averaging: [true, false]
 
+training:
+  seed: 0                  # every method's generators are seeded from this
+  validation_stride: 5     # score validation on every k-th start index
+
+# One block per method (registry name). variants: where it runs (the paper ran
+# EQL on real data only). Optional horizons / histories / averaging narrow the
+# benchmark grid for that method; asking for a setting the method does not
+# support is refused before any job runs. hyperparameters go to the method's
+# constructor. The default budget trims them; paper.yaml restores the paper's.
+methods:
+  linear:
+    variants: [real, sim]
+    hyperparameters: {ridge: 1.0e-6, batch_size: 8192, max_windows: 200000}
+  linear-sgd:
+    variants: [real, sim]
+    hyperparameters: {lr: 0.01, batch_size: 512, max_epochs: 10, patience: 3,
+                      max_batches_per_epoch: 200, validation_windows: 20000}
+
 figures:
   rollout: 0                                 # which rollout of each block is plotted

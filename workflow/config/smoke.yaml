@@ -9,3 +9,7 @@ layout:
   n_training: 3
   n_steps_recorded: 2600
   n_prefix: 1000
+
+# Every method, on a narrowed grid: horizons {1, 10} (default: {1, 10, 100, 1000}).
+benchmark:
+  horizons: [1, 10]

@@ -1,8 +1,9 @@
 # Input functions, wildcard constraints and cross-key config checks.
-from transdyn.config import check_consistency
+from transdyn.config import check_consistency, check_methods, method_settings
 from transdyn.splits import SPLITS
 
 check_consistency(config)
+check_methods(config)
 
 
 wildcard_constraints:
@@ -90,3 +91,30 @@ def data_figures():
 
 def data_targets():
     return full_recordings() + split_files() + normalization_files() + data_figures()
+
+
+MODEL = "results/models/{variant}/{dataset}/{method}/p{p}_h{h}_{avg}"
+
+
+def rule_name(method):
+    """train_<method>, with "-" as "_" since names must be identifiers: train_sysid_ls."""
+    return f"train_{method.replace('-', '_')}"
+
+
+def model_dirs(method=None):
+    """Model directories of every (method, cell) the protocol allows."""
+    methods = [method] if method else list(config["methods"])
+    return [
+        MODEL.format(method=m, avg=averaging_tag(c["averaging"]), **{k: c[k] for k in ("variant", "dataset", "p", "h")})
+        for m in methods
+        for c in method_settings(config, m)
+    ]
+
+
+def training_inputs(wildcards):
+    base = f"results/data/{wildcards.variant}"
+    return {
+        "training": f"{base}/splits/{wildcards.dataset}_training.npz",
+        "validation": f"{base}/splits/{wildcards.dataset}_validation.npz",
+        "normalization": f"{base}/normalization/{wildcards.dataset}_p{wildcards.p}_h{wildcards.h}_{wildcards.avg}.npz",
+    }

@@ -2,7 +2,7 @@ $schema: "https://json-schema.org/draft/2020-12/schema"
 description: transdyn workflow configuration (workflow/config/config.yaml and its overlays)
 type: object
 additionalProperties: false
-required: [budget, data, layout, emulator, safety, controllers, twin, benchmark, figures]
+required: [budget, data, layout, emulator, safety, controllers, twin, benchmark, training, methods, figures]
 
 $defs:
   vec3:
@@ -222,6 +222,37 @@ properties:
         items: {type: boolean}
         minItems: 1
         uniqueItems: true
+
+  training:
+    type: object
+    additionalProperties: false
+    required: [seed, validation_stride]
+    properties:
+      seed: {type: integer, minimum: 0}
+      validation_stride: {$ref: "#/$defs/positive_int"}
+
+  methods:
+    description: one block per registered method (transdyn.methods.REGISTRY)
+    type: object
+    additionalProperties:
+      type: object
+      additionalProperties: false
+      required: [variants, hyperparameters]
+      properties:
+        variants:
+          type: array
+          items: {type: string, enum: [real, sim]}
+          uniqueItems: true
+        horizons:
+          type: array
+          items: {type: integer, enum: [1, 10, 100, 1000]}
+        histories:
+          type: array
+          items: {type: integer, enum: [1, 10]}
+        averaging:
+          type: array
+          items: {type: boolean}
+        hyperparameters: {type: object}
 
   figures:
     type: object

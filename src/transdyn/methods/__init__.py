@@ -7,3 +7,6 @@ Importing this package registers every built-in method. Heavy frameworks
 from transdyn.methods.base import REGISTRY, Method, Support, get, no_change_prediction, register
 
 __all__ = ["REGISTRY", "Method", "Support", "get", "no_change_prediction", "register"]
+
+# Built-in methods register themselves on import.
+from transdyn.methods import linear  # noqa: E402,F401

@@ -77,6 +77,7 @@ class Method:
         self.stats_: Standardization | None = None
         self.validation_score_: float | None = None  # mean |error| per dim, physical units
         self.training_log_: list[dict] = []
+        self.fit_seconds_: float | None = None
 
     # ---- public API ---------------------------------------------------------
     def fit(self, train: Windows, validation: Windows, stats: Standardization) -> "Method":
@@ -112,7 +113,8 @@ class Method:
         tmp = Path(tempfile.mkdtemp(dir=directory.parent, prefix=f".{directory.name}."))
         try:
             meta = dict(method=self.name, seed=self.seed, hyperparameters=self.hyperparameters,
-                        setting=self.setting_, validation_score=self.validation_score_)
+                        setting=self.setting_, validation_score=self.validation_score_,
+                        fit_seconds=self.fit_seconds_)
             (tmp / "method.json").write_text(json.dumps(meta, indent=2, default=_jsonable))
             (tmp / "training_log.json").write_text(json.dumps(self.training_log_, indent=1, default=_jsonable))
             self.stats_.save(tmp / "standardization.npz")
@@ -133,6 +135,7 @@ class Method:
         model = impl(seed=meta["seed"], **meta["hyperparameters"])
         model.setting_ = meta["setting"]
         model.validation_score_ = meta["validation_score"]
+        model.fit_seconds_ = meta.get("fit_seconds")
         model.stats_ = Standardization.load(directory / "standardization.npz")
         model.training_log_ = json.loads((directory / "training_log.json").read_text())
         model._load_state(directory)

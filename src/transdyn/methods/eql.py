@@ -93,13 +93,13 @@ class GatedLinear(nn.Module):
     per forward call (per minibatch); in eval mode z is deterministic.
     """
 
-    def __init__(self, in_features: int, out_features: int):
+    def __init__(self, in_features: int, out_features: int, log_alpha_init: float = LOG_ALPHA_INIT):
         super().__init__()
         # std 1/sqrt(fan_in): unit-variance standardized inputs give O(1)
         # pre-activations, the range where sin, cos and products stay informative.
         self.weight = nn.Parameter(torch.randn(out_features, in_features) / math.sqrt(in_features))
         self.bias = nn.Parameter(torch.zeros(out_features))
-        self.log_alpha = nn.Parameter(LOG_ALPHA_INIT + LOG_ALPHA_INIT_STD * torch.randn(out_features, in_features))
+        self.log_alpha = nn.Parameter(log_alpha_init + LOG_ALPHA_INIT_STD * torch.randn(out_features, in_features))
 
     def gates(self) -> torch.Tensor:
         """(out_features, in_features) gates: sampled in train mode, deterministic in eval."""
@@ -143,14 +143,15 @@ class EQLNetwork(nn.Module):
     forward_with_penalty; forward returns only out (for validation / predict).
     """
 
-    def __init__(self, input_dim: int, layers: int, unit_groups: int, output_dim: int, theta: float):
+    def __init__(self, input_dim: int, layers: int, unit_groups: int, output_dim: int, theta: float,
+                 log_alpha_init: float = LOG_ALPHA_INIT):
         super().__init__()
         if int(layers) < 1 or int(unit_groups) < 1:
             raise ValueError(f"need layers >= 1 and unit_groups >= 1, got {layers}, {unit_groups}")
         self.unit_groups, self.output_dim, self.theta = int(unit_groups), int(output_dim), float(theta)
         widths = [input_dim] + [4 * self.unit_groups] * int(layers)
-        self.hidden = nn.ModuleList(GatedLinear(w, 5 * self.unit_groups) for w in widths[:-1])
-        self.output = GatedLinear(widths[-1], 2 * self.output_dim)
+        self.hidden = nn.ModuleList(GatedLinear(w, 5 * self.unit_groups, log_alpha_init) for w in widths[:-1])
+        self.output = GatedLinear(widths[-1], 2 * self.output_dim, log_alpha_init)
         with torch.no_grad():
             # Denominators start at 1, far above theta: every division unit
             # starts "on" and behaves like a linear output.
@@ -186,7 +187,11 @@ class EquationLearner(Method):
         searched. layers = number of hidden layers; unit_groups = u, the number
         of units of *each* type (identity, sin, cos, multiplication) per layer.
       epochs_phase1, epochs_phase2: epochs without / with the L0 penalty.
-      division_threshold: theta of the division units (train and test).
+      division_threshold: theta of the division units, the same in training
+        and at test. Default 0.1, about Sahoo et al.'s annealed training
+        threshold 1/sqrt(epoch + 1) after the paper's 40 epochs; with 1e-3 the
+        denominators could approach zero and small-data fits blew up (measured).
+      log_alpha_init: initial log_alpha of every gate (default log(3/7)).
       batch_size, adam_beta1, max_batches_per_epoch, max_validation_windows,
       device: as for nn (adam_beta1 0.4 in the reference settings).
     """
@@ -194,18 +199,19 @@ class EquationLearner(Method):
     support = Support(averaging=(True,))
 
     def __init__(self, seed: int = 0, grid: dict | None = None, epochs_phase1: int = 20,
-                 epochs_phase2: int = 20, division_threshold: float = 1e-3, batch_size: int = 512,
-                 adam_beta1: float = 0.9, max_batches_per_epoch: int | None = None,
+                 epochs_phase2: int = 20, division_threshold: float = 0.1, batch_size: int = 512,
+                 adam_beta1: float = 0.9, log_alpha_init: float = LOG_ALPHA_INIT,
+                 max_batches_per_epoch: int | None = None,
                  max_validation_windows: int | None = None, device: str = "auto"):
         grid = dict(lr=[1e-3], layers=[2], unit_groups=[10], l0_lambda=[1e-3]) if grid is None else grid
         super().__init__(seed, grid=grid, epochs_phase1=epochs_phase1, epochs_phase2=epochs_phase2,
                          division_threshold=division_threshold, batch_size=batch_size,
-                         adam_beta1=adam_beta1, max_batches_per_epoch=max_batches_per_epoch,
+                         adam_beta1=adam_beta1, log_alpha_init=log_alpha_init, max_batches_per_epoch=max_batches_per_epoch,
                          max_validation_windows=max_validation_windows, device=device)
         self.candidates = grid_candidates(grid, GRID_KEYS)
         self.epochs_phase1, self.epochs_phase2 = int(epochs_phase1), int(epochs_phase2)
         self.division_threshold, self.batch_size = float(division_threshold), int(batch_size)
-        self.adam_beta1 = float(adam_beta1)
+        self.adam_beta1, self.log_alpha_init = float(adam_beta1), float(log_alpha_init)
         self.max_batches_per_epoch = max_batches_per_epoch
         self.max_validation_windows = max_validation_windows
         self.device = device
@@ -237,7 +243,7 @@ class EquationLearner(Method):
         torch.manual_seed(self.seed)
         shuffle_rng = np.random.default_rng(self.seed)
         net = EQLNetwork(train.input_dim, params["layers"], params["unit_groups"],
-                         train.output_dim, self.division_threshold).to(self.device_)
+                         train.output_dim, self.division_threshold, self.log_alpha_init).to(self.device_)
         optimizer = torch.optim.Adam(net.parameters(), lr=float(params["lr"]), betas=(self.adam_beta1, 0.999))
         phases = [(1, 0.0)] * self.epochs_phase1 + [(2, float(params["l0_lambda"]))] * self.epochs_phase2
         val_loss = np.inf if phases else validation_mse(net, validation, val_rows, self.stats_, self.device_)

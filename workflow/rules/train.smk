@@ -1,0 +1,24 @@
+# Stage 5 of DESIGN.md: one rule per method (train_<method>), one job per
+# (variant, dataset, p, h, averaging) cell that the method supports.
+
+for _method in config["methods"]:
+
+    rule:
+        name:
+            rule_name(_method)
+        input:
+            unpack(training_inputs),
+        output:
+            directory(MODEL.replace("{method}", _method)),
+        params:
+            method=_method,
+            hyperparameters=config["methods"][_method]["hyperparameters"],
+            training=config["training"],
+        conda:
+            "../../envs/transdyn.yaml"
+        log:
+            f"results/logs/{rule_name(_method)}/{{variant}}_{{dataset}}_p{{p}}_h{{h}}_{{avg}}.log",
+        benchmark:
+            f"results/benchmarks/{rule_name(_method)}/{{variant}}_{{dataset}}_p{{p}}_h{{h}}_{{avg}}.tsv"
+        script:
+            "../scripts/train.py"

@@ -1,0 +1,12 @@
+"""rule train_<method>: fit one method on one (variant, dataset, p, h, averaging) cell."""
+from transdyn.logs import run_logged
+from transdyn.pipeline import train_model
+
+w, p = snakemake.wildcards, snakemake.params
+run_logged(
+    lambda: train_model(
+        p.method, p.hyperparameters, p.training, snakemake.input.training, snakemake.input.validation,
+        snakemake.input.normalization, snakemake.output[0], int(w.p), int(w.h), w.avg == "avg",
+    ),
+    snakemake.log[0],
+)
