@@ -143,8 +143,8 @@ def test_rollouts_start_at_the_initial_position(recorded, config):
     _, arrays, _ = recorded
     res = config["emulator"]["encoder_resolution"]
     initial = np.asarray(config["emulator"]["initial_position"])
-    np.testing.assert_allclose(arrays["measured_angles"][:, 0], np.broadcast_to(initial, (16, 3)),
-                               rtol=0, atol=res / 2 + 1e-12)
+    first = arrays["measured_angles"][:, 0]
+    np.testing.assert_allclose(first, np.broadcast_to(initial, first.shape), rtol=0, atol=res / 2 + 1e-12)
 
 
 def test_angles_inside_urdf_limits(recorded, config):
@@ -173,7 +173,7 @@ def test_same_seed_same_bytes_other_seed_other_data(dataset):
         assert not np.array_equal(other[key], first[key]), key
 
 
-def test_datasets_use_different_streams(config):
+def test_datasets_use_different_streams():
     sines, _ = emulator.record("Sines", small_config(50))
     gps, _ = emulator.record("GPs", small_config(50))
     assert not np.array_equal(sines["measured_velocities"], gps["measured_velocities"])
