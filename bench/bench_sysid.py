@@ -40,8 +40,8 @@ except ImportError:        # run from a checkout without `pip install -e .`
 
 from transdyn import robot, twin
 from transdyn.methods.sysid import (
-    SysIdLMI, SysIdLS, identification_data, integrate, normal_equations, sample_steps,
-    solve_lmi, solve_ls, torque_rmse,
+    SysIdLMI, SysIdLS, identification_data, integrate, normal_equations, pseudo_inertias,
+    sample_steps, solve_lmi, solve_ls, torque_rmse,
 )
 from transdyn.windows import Windows, compute_standardization
 
@@ -133,7 +133,8 @@ def bench_prediction(observations, actions) -> None:
     pin_s = (time.perf_counter() - start) * N_WINDOWS / LOOP_WINDOWS
     print(f"\n1. prediction, p = {HORIZON}, {N_WINDOWS} windows ({window_steps} window-steps); "
           f"loops timed on {LOOP_WINDOWS} windows and extrapolated")
-    header = f"{'approach':<34} {'total s':>9} {'window-steps/s':>15} {'us/window-step':>15} {'ms/window':>10}"
+    header = (f"{'approach':<34} {'total s':>9} {'window-steps/s':>15} "
+              f"{'us/window-step':>15} {'ms/window':>10}")
     print(header + "\n" + "-" * len(header))
     for name, seconds in (("vectorized (numpy, batch)", vectorized_s),
                           ("per-window loop (numpy)", loop_s),
@@ -154,9 +155,11 @@ def bench_fitting(splits: dict) -> None:
     for label, (observations, actions) in splits.items():
         start = time.perf_counter()
         data = identification_data(observations, actions, DT, 1.0, 0.1)
-        steps = sample_steps(data["q"].shape[0] * data["q"].shape[1], N_SAMPLES, np.random.default_rng(0))
+        n_total = data["q"].shape[0] * data["q"].shape[1]
+        steps = sample_steps(n_total, N_SAMPLES, np.random.default_rng(0))
         a, b, c = normal_equations(data, steps)
-        _row(label, "normal equations", time.perf_counter() - start, "-", torque_rmse(prior, a, b, c), prior)
+        seconds = time.perf_counter() - start
+        _row(label, "normal equations", seconds, "-", torque_rmse(prior, a, b, c), prior)
         start = time.perf_counter()
         theta = solve_ls(a, b, 1e-8, prior)
         _row(label, "ls (numpy solve)", time.perf_counter() - start, "-", torque_rmse(theta, a, b, c), theta)
@@ -168,12 +171,12 @@ def bench_fitting(splits: dict) -> None:
 
 
 def _row(label, step, seconds, status, rmse, theta, solve_s=None) -> None:
-    from transdyn.methods.sysid import pseudo_inertias
-
+    """One table line: timing, residual, and the solution's consistency."""
     eig = np.linalg.eigvalsh(pseudo_inertias(theta)).min()
     masses = " ".join(f"{m:.3f}" for m in theta[[0, 10, 20]])
     note = f"  (solver {solve_s:.2f} s)" if solve_s is not None else ""
-    print(f"{label:<10} {step:<26} {seconds:>8.2f} {status:>10} {rmse:>15.5f} {eig:>10.1e} {masses:>22}{note}")
+    print(f"{label:<10} {step:<26} {seconds:>8.2f} {status:>10} {rmse:>15.5f} "
+          f"{eig:>10.1e} {masses:>22}{note}")
 
 
 # ---- 3. peak RSS of a fit -------------------------------------------------------

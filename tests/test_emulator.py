@@ -220,3 +220,28 @@ def test_emulated_robot_from_config(config):
     # the current loop saturates at max_current
     sat = rob.actuate(np.zeros((1, 3)), np.array([[10.0, -10.0, 0.0]]))
     np.testing.assert_allclose(sat, rob.current_alpha * np.array([[2.0, -2.0, 0.0]]))
+
+
+def _pseudo_inertia(link: np.ndarray) -> np.ndarray:
+    """4x4 pseudo-inertia [[0.5 tr(I) 1 - I, h], [h^T, m]] of 10 inertial parameters
+    (inertia about the frame origin); PSD iff a real mass distribution has them."""
+    mass, first_moment = link[0], link[1:4]
+    inertia = robot.inertia_matrix(link)
+    sigma = 0.5 * np.trace(inertia) * np.eye(3) - inertia
+    return np.block([[sigma, first_moment[:, None]], [first_moment[None, :], np.array([[mass]])]])
+
+
+def test_cad_links_are_physically_consistent():
+    cad = robot.split_parameters(robot.cad_parameters())[0]
+    for link in cad:
+        assert np.linalg.eigvalsh(_pseudo_inertia(link)).min() >= 0
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "EmulatedRobot.from_config scales each of the 30 inertial parameters independently; "
+    "with the default seed all three links' pseudo-inertias get a negative eigenvalue "
+    "(-1.1e-5, -4.5e-5, -4.5e-6), i.e. no real body has the emulated 'true' parameters"))
+def test_emulated_links_are_physically_consistent(config):
+    true = emulator.EmulatedRobot.from_config(config["emulator"]).theta
+    for link in robot.split_parameters(true)[0]:
+        assert np.linalg.eigvalsh(_pseudo_inertia(link)).min() >= 0

@@ -9,7 +9,10 @@ real robot differing from its CAD model:
 - link inertial parameters off from CAD by a few percent;
 - reflected rotor inertia and viscous + Coulomb joint friction;
 - the current loop's first-order lag, current saturation and a torque
-  constant that differs from the driver's 0.02 Nm/A;
+  constant that differs from the driver's 0.02 Nm/A and droops at high
+  current (magnetic saturation);
+- cogging torque, periodic in the motor angle (9x the joint angle), which no
+  rigid-body-plus-friction model can represent;
 - the driver's safety layer (desired -> constrained torque) and hard stops at
   the URDF joint limits;
 - encoder quantization, velocity noise and torque (current) noise.
@@ -43,6 +46,9 @@ class EmulatedRobot:
     current_alpha: float  # per-tick fraction of the current-loop step response
     torque_per_amp: float  # Nm/A at the joint as the driver believes it (0.02 * 9)
     torque_constant_ratio: float  # true / believed torque constant
+    torque_constant_droop: float  # fraction of the constant lost at max current
+    cogging_torque: float  # Nm at the joint, amplitude
+    cogging_frequency: float  # periods per joint radian (periods per motor rev x gear / 2 pi)
     max_current: float  # A
     encoder_resolution: float  # rad
     velocity_noise_std: float  # rad/s
@@ -61,6 +67,9 @@ class EmulatedRobot:
             current_alpha=float(1.0 - np.exp(-em["dt"] / em["current_loop_time_constant"])),
             torque_per_amp=float(em["motor_torque_constant"] * em["gear_ratio"]),
             torque_constant_ratio=float(em["torque_constant_ratio"]),
+            torque_constant_droop=float(em["torque_constant_droop"]),
+            cogging_torque=float(em["cogging_torque"]),
+            cogging_frequency=float(em["cogging_periods_per_motor_revolution"] * em["gear_ratio"]),
             max_current=float(em["max_current"]),
             encoder_resolution=float(em["encoder_resolution"]),
             velocity_noise_std=float(em["velocity_noise_std"]),
@@ -80,13 +89,16 @@ class EmulatedRobot:
         setpoint = np.clip(tau_command / self.torque_per_amp, -self.max_current, self.max_current)
         return current + self.current_alpha * (setpoint - current)
 
-    def delivered_torque(self, current):
-        return current * self.torque_per_amp * self.torque_constant_ratio
+    def delivered_torque(self, current, q):
+        """Joint torque from the motor current, plus the cogging torque."""
+        droop = 1.0 - self.torque_constant_droop * np.abs(current) / self.max_current
+        motor = current * self.torque_per_amp * self.torque_constant_ratio * droop
+        return motor + self.cogging_torque * np.sin(self.cogging_frequency * q)
 
     def step(self, q, qd, current, dt):
         """Advance the true state one tick with symplectic Euler and hard stops."""
         qdd = robot.forward_dynamics(
-            q, qd, self.delivered_torque(current), self.theta,
+            q, qd, self.delivered_torque(current, q), self.theta,
             self.rotor_inertia, self.coulomb_velocity_scale,
         )
         q, qd = robot.symplectic_euler_step(q, qd, qdd, dt)

@@ -43,6 +43,9 @@ emulator:
   coulomb_velocity_scale: 0.01               # rad/s, smooths sign(qdot)
   current_loop_time_constant: 0.0004         # s
   torque_constant_ratio: 1.3                 # true / driver's 0.02 Nm/A
+  torque_constant_droop: 0.15                # fraction of the constant lost at max current
+  cogging_torque: 0.004                      # Nm at the joint (amplitude)
+  cogging_periods_per_motor_revolution: 12
   max_current: 2.0                           # A
   motor_torque_constant: 0.02                # Nm/A (driver's value)
   gear_ratio: 9.0
@@ -108,6 +111,24 @@ methods:
     variants: [real, sim]
     hyperparameters: {lr: 0.01, batch_size: 512, max_epochs: 10, patience: 3,
                       max_batches_per_epoch: 200, validation_windows: 20000}
+  sysid-cad:
+    variants: [real, sim]
+    histories: [1]
+    averaging: [false]
+    hyperparameters: {dt: 0.001, viscous_friction: 0.01}
+  sysid-ls:
+    variants: [real, sim]
+    histories: [1]
+    averaging: [false]
+    hyperparameters: {dt: 0.001, smoothing_sigma: 1.0, cut_fraction: 0.1,
+                      n_samples: 100000, regularization: 1.0e-8}
+  sysid-lmi:
+    variants: [real, sim]
+    histories: [1]
+    averaging: [false]
+    hyperparameters: {dt: 0.001, smoothing_sigma: 1.0, cut_fraction: 0.1,
+                      n_samples: 100000, regularization: 1.0e-8,
+                      solver: CLARABEL, mass_bounds: [0.01, 0.5]}
 
 figures:
   rollout: 0                                 # which rollout of each block is plotted

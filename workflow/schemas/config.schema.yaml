@@ -88,7 +88,8 @@ properties:
     additionalProperties: false
     required: [seed, dt, initial_position, link_param_scale_std, rotor_inertia, viscous_friction,
                coulomb_friction, coulomb_velocity_scale, current_loop_time_constant,
-               torque_constant_ratio, max_current, motor_torque_constant, gear_ratio,
+               torque_constant_ratio, torque_constant_droop, cogging_torque,
+               cogging_periods_per_motor_revolution, max_current, motor_torque_constant, gear_ratio,
                encoder_resolution, velocity_noise_std, torque_noise_std]
     properties:
       seed: {type: integer, minimum: 0}
@@ -101,6 +102,9 @@ properties:
       coulomb_velocity_scale: {type: number, exclusiveMinimum: 0}
       current_loop_time_constant: {type: number, exclusiveMinimum: 0}
       torque_constant_ratio: {type: number, exclusiveMinimum: 0}
+      torque_constant_droop: {type: number, minimum: 0, maximum: 0.9}
+      cogging_torque: {type: number, minimum: 0}
+      cogging_periods_per_motor_revolution: {type: number, minimum: 0}
       max_current: {type: number, exclusiveMinimum: 0}
       motor_torque_constant: {type: number, exclusiveMinimum: 0}
       gear_ratio: {type: number, exclusiveMinimum: 0}

@@ -58,6 +58,71 @@ def build_model(input_dim: int, n_outputs: int, inducing: np.ndarray, num_data: 
                               num_latent_gps=n_outputs, whiten=True, num_data=num_data)
 
 
+def se_ard_covariances(model, x):
+    """Kmm (L, M, M) with jitter, Kmn (L, M, N), diag Knn (L, N) of the L SE-ARD kernels.
+
+    Equal to gpflow.covariances.Kuu / Kuf for SeparateIndependent kernels with
+    shared Z (tests check it), but as a handful of batched ops over the L
+    outputs: GPflow's per-kernel graph, differentiated, took tens of seconds
+    to trace on 2 cores. k_l(a, b) = s_l exp(-|a/ls_l - b/ls_l|^2 / 2); the
+    squared distance is expanded into matrix products so no (L, N, D) tensor
+    is built (D = 3012 at p = 1000).
+    """
+    import gpflow
+    import tensorflow as tf
+
+    kernels = model.kernel.kernels
+    inv_sq = tf.stack([1.0 / tf.square(k.lengthscales) for k in kernels])      # (L, D)
+    variance = tf.stack([k.variance for k in kernels])                          # (L,)
+    z = model.inducing_variable.inducing_variable.Z                             # (M, D)
+    z_scaled = z[None] * inv_sq[:, None, :]                                     # (L, M, D)
+    z_norm = tf.reduce_sum(z_scaled * z, axis=2)                                # (L, M)
+
+    def cov(b, b_norm):
+        """(L, M, n) covariances between Z and rows b (n, D) with norms (L, n)."""
+        cross = tf.einsum("lmd,nd->lmn", z_scaled, b)
+        sq = tf.maximum(z_norm[:, :, None] + b_norm[:, None, :] - 2.0 * cross, 0.0)
+        return variance[:, None, None] * tf.exp(-0.5 * sq)
+
+    kmm = cov(z, z_norm) + gpflow.config.default_jitter() * tf.eye(tf.shape(z)[0], dtype=z.dtype)
+    kmn = cov(x, tf.matmul(inv_sq, tf.square(x), transpose_b=True))
+    knn = tf.tile(variance[:, None], [1, tf.shape(x)[0]])
+    return kmm, kmn, knn
+
+
+def posterior_marginals(model, x):
+    """q(f(x)) of every output: x (N, D) tensor -> mean (N, L), variance (N, L).
+
+    The whitened SVGP conditional GPflow computes for SeparateIndependent
+    kernels with shared Z (tests check they agree), as batched linear algebra
+    over the L outputs instead of GPflow's tf.map_fn over them. With
+    A = Lmm^-1 Kmn (L, M, N), whitened u = Lmm v, q(v) = N(q_mu, S S^T):
+    mean = A^T q_mu, var = diag(Knn) - sum_m A^2 + sum_m (S^T A)^2.
+    """
+    import tensorflow as tf
+
+    kmm, kmn, knn = se_ard_covariances(model, x)
+    a = tf.linalg.triangular_solve(tf.linalg.cholesky(kmm), kmn, lower=True)   # (L, M, N)
+    mean = tf.einsum("lmn,ml->nl", a, model.q_mu)
+    s_a = tf.linalg.matmul(model.q_sqrt, a, transpose_a=True)                   # (L, M, N)
+    var = knn - tf.reduce_sum(tf.square(a), axis=1) + tf.reduce_sum(tf.square(s_a), axis=1)
+    return mean + model.mean_function(x), tf.transpose(var)
+
+
+def negative_elbo(model, x, z):
+    """-ELBO estimated from a minibatch: x (b, D), z (b, L) tensors -> scalar.
+
+    As gpflow's SVGP.training_loss: the expected log likelihood of the batch,
+    scaled by num_data / b to the full training set, minus KL(q(v) || N(0, I)).
+    """
+    import tensorflow as tf
+
+    mean, var = posterior_marginals(model, x)
+    expected = tf.reduce_sum(model.likelihood.variational_expectations(x, mean, var, z))
+    scale = tf.cast(model.num_data, expected.dtype) / tf.cast(tf.shape(x)[0], expected.dtype)
+    return model.prior_kl() - scale * expected
+
+
 def unconstrained_values(model) -> dict[str, np.ndarray]:
     """{parameter path: unconstrained value} of every parameter, in a fixed order.
 
@@ -131,6 +196,7 @@ class SparseVariationalGP(Method):
                          predict_batch=predict_batch)
         self.model_ = None
         self.shape_: dict | None = None    # input_dim, n_outputs, n_inducing, num_data
+        self._mean_fn = None               # compiled posterior mean of model_
 
     # ---- fitting ------------------------------------------------------------
     def _fit(self, train: Windows, validation: Windows, rng: np.random.Generator) -> None:
@@ -148,6 +214,7 @@ class SparseVariationalGP(Method):
     def _new_model(self, inducing: np.ndarray):
         """Build the SVGP for self.shape_ with inducing inputs (M, input_dim)."""
         hp, shape = self.hyperparameters, self.shape_
+        self._mean_fn = None
         return build_model(shape["input_dim"], shape["n_outputs"], inducing, shape["num_data"],
                            float(hp["lengthscale"]) * np.sqrt(shape["input_dim"]), float(hp["noise_variance"]))
 
@@ -165,7 +232,7 @@ class SparseVariationalGP(Method):
         @tf.function(input_signature=spec)
         def step(x, z):
             with tf.GradientTape() as tape:
-                loss = model.training_loss((x, z))
+                loss = negative_elbo(model, x, z)
             optimizer.apply_gradients(zip(tape.gradient(loss, variables), variables))
             return loss
 
@@ -206,13 +273,26 @@ class SparseVariationalGP(Method):
         return float(np.mean(np.square(self._predict_z(self.stats_.scale_inputs(validation.inputs(rows))) - z)))
 
     # ---- prediction -----------------------------------------------------------
+    def _mean_function(self):
+        """The compiled posterior mean x (b, D) -> (b, 9), traced once per model.
+
+        Compiled because eager GPflow is slow; the same graph serves validation
+        checks, predictions after fit and after load, so they agree exactly.
+        """
+        import tensorflow as tf
+
+        if self._mean_fn is None:
+            model = self.model_
+            spec = [tf.TensorSpec([None, self.shape_["input_dim"]], tf.float64)]
+            self._mean_fn = tf.function(lambda x: posterior_marginals(model, x)[0], input_signature=spec)
+        return self._mean_fn
+
     def _predict_z(self, x: np.ndarray) -> np.ndarray:
         """Posterior mean of the standardized change, (n, input_dim) -> (n, 9), in batches."""
-        size = int(self.hyperparameters["predict_batch"])
+        size, mean = int(self.hyperparameters["predict_batch"]), self._mean_function()
         out = np.empty((x.shape[0], self.shape_["n_outputs"]))
         for lo in range(0, x.shape[0], size):
-            mean, _ = self.model_.predict_f(x[lo:lo + size])
-            out[lo:lo + size] = mean.numpy()
+            out[lo:lo + size] = mean(x[lo:lo + size]).numpy()
         return out
 
     def _predict(self, inputs: np.ndarray, current: np.ndarray) -> np.ndarray:

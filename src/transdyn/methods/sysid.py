@@ -163,6 +163,19 @@ def _inertial_from_pseudo(j) -> list:
             j[1, 1] + j[2, 2], -j[0, 1], j[0, 0] + j[2, 2], -j[0, 2], -j[1, 2], j[0, 0] + j[1, 1]]
 
 
+def _consistent_parameters(cp, prior):
+    """cvxpy expressions theta (36,) and link masses (3,) built from one PSD
+    cone per link and non-negative frictions: PSD and friction >= 0 hold by
+    construction. Each cone is scaled by its CAD pseudo-inertia's trace so its
+    entries are O(1) for the solver (link 3 is 17x lighter than links 1, 2)."""
+    scales = np.trace(pseudo_inertias(prior), axis1=1, axis2=2)
+    cones = [cp.Variable((4, 4), PSD=True) for _ in range(robot.N_JOINTS)]
+    friction = cp.Variable(2 * robot.N_JOINTS, nonneg=True)
+    entries = [s * e for s, cone in zip(scales, cones) for e in _inertial_from_pseudo(cone)]
+    masses = cp.hstack([s * cone[3, 3] for s, cone in zip(scales, cones)])
+    return cp.hstack(entries + [friction]), masses
+
+
 def solve_lmi(a, b, regularization: float, prior, solver: str = "CLARABEL",
               mass_bounds=(0.01, 0.5)):
     """Constrained least squares on the normal equations.
@@ -170,8 +183,7 @@ def solve_lmi(a, b, regularization: float, prior, solver: str = "CLARABEL",
     minimize ||L^T z - L^{-1} D b_reg||^2 = z^T (D A_reg D) z - 2 (D b_reg)^T z + const,
     theta = D z, L = cholesky(D A_reg D), subject to every pseudo-inertia PSD,
     mass_bounds[0] <= m <= mass_bounds[1], viscous and Coulomb >= 0.
-    The pseudo-inertias are the variables (PSD cones, one per link, each
-    scaled by its CAD trace so the cone entries are O(1)); theta is linear in them.
+    The pseudo-inertias are the variables; theta is linear in them.
     Returns theta (36,) and a dict with the solver's status and time.
     """
     import cvxpy as cp  # heavy: imported only where needed
@@ -180,14 +192,8 @@ def solve_lmi(a, b, regularization: float, prior, solver: str = "CLARABEL",
     d = jacobi_scale(a_reg)
     chol = np.linalg.cholesky(d[:, None] * a_reg * d[None, :])
     target = np.linalg.solve(chol, d * b_reg)  # L^{-1} D b_reg (36 x 36: no need for triangular)
-
-    scales = np.trace(pseudo_inertias(prior), axis1=1, axis2=2)
-    cones = [cp.Variable((4, 4), PSD=True) for _ in range(robot.N_JOINTS)]
-    friction = cp.Variable(2 * robot.N_JOINTS, nonneg=True)
-    entries = [s * e for s, cone in zip(scales, cones) for e in _inertial_from_pseudo(cone)]
-    theta = cp.hstack(entries + [friction])
+    theta, masses = _consistent_parameters(cp, prior)
     objective = cp.Minimize(cp.sum_squares(chol.T @ cp.multiply(1.0 / d, theta) - target))
-    masses = cp.hstack([s * cone[3, 3] for s, cone in zip(scales, cones)])
     constraints = [masses >= mass_bounds[0], masses <= mass_bounds[1]]
     problem = cp.Problem(objective, constraints)
     start = time.perf_counter()
@@ -256,7 +262,8 @@ class _SystemIdentification(Method):
         horizon = self.setting_["horizon"]
         q, qd, torques = split_inputs(inputs, current)
         if torques.shape[1] != horizon:
-            raise ValueError(f"sysid: inputs hold {torques.shape[1]} torques, model was fitted at p={horizon}")
+            raise ValueError(f"sysid: inputs hold {torques.shape[1]} torques, "
+                             f"the model was fitted at p={horizon}")
         q, qd = integrate(self.theta_, q, qd, torques, float(self.hyperparameters["dt"]))
         return np.concatenate([q, qd, torques[:, -1]], axis=1)
 

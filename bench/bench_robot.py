@@ -1,0 +1,108 @@
+"""Benchmark: the batched dynamics of `transdyn.robot`.
+
+Not a test: prints a table of `forward_dynamics` (with rotor inertia and a
+smoothed Coulomb term, as the emulator calls it) at the batch sizes of the
+emulator (24, 200) and of system identification (2000, 8000), and of
+`regressor` at the chunk size system identification uses (10000).
+
+Each case reports the best of several repeats, in microseconds per call and
+per (call x batch element). Set ROBOT_BASELINE=/path/to/robot.py to time an
+older copy of the module side by side (columns "base" and "speedup"); the
+outputs of both are also compared.
+
+Run: .venv/bin/python bench/bench_robot.py [--seconds 0.3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+try:
+    import transdyn  # noqa: F401
+except ImportError:        # run from a checkout without `pip install -e .`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+
+from transdyn import robot
+
+FORWARD_BATCHES = (24, 200, 2000, 8000)
+REGRESSOR_BATCH = 10000
+REPEATS = 5
+
+
+def load_baseline():
+    """The module at $ROBOT_BASELINE, imported under its own name, or None."""
+    path = os.environ.get("ROBOT_BASELINE")
+    if not path:
+        return None
+    spec = importlib.util.spec_from_file_location("robot_baseline", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def time_call(fn, seconds: float) -> float:
+    """Best-of-REPEATS seconds per call, each repeat lasting about `seconds`."""
+    fn()  # warm caches (kinematics, lru_cache) outside the timing
+    start = time.perf_counter()
+    fn()
+    once = max(time.perf_counter() - start, 1e-7)
+    calls = max(1, int(seconds / once))
+    best = np.inf
+    for _ in range(REPEATS):
+        start = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        best = min(best, (time.perf_counter() - start) / calls)
+    return best
+
+
+def cases(rng):
+    """(label, batch, function of a module -> callable) for each benchmark."""
+    kin = robot.kinematics()
+    theta = robot.cad_parameters()
+    theta[30:36] = [0.0016, 0.002, 0.001, 0.006, 0.005, 0.004]
+    rotor = np.array([2e-3, 2e-3, 2e-3])
+    out = []
+    for b in FORWARD_BATCHES:
+        q = rng.uniform(kin.lower_limit, kin.upper_limit, size=(b, 3))
+        qd = rng.normal(scale=2.0, size=(b, 3))
+        tau = rng.uniform(-0.36, 0.36, size=(b, 3))
+        out.append((f"forward_dynamics B={b}", b,
+                    lambda m, q=q, qd=qd, tau=tau: (
+                        lambda: m.forward_dynamics(q, qd, tau, theta, rotor, 0.01))))
+    b = REGRESSOR_BATCH
+    q = rng.uniform(kin.lower_limit, kin.upper_limit, size=(b, 3))
+    qd = rng.normal(scale=2.0, size=(b, 3))
+    qdd = rng.normal(scale=20.0, size=(b, 3))
+    out.append((f"regressor B={b}", b, lambda m: (lambda: m.regressor(q, qd, qdd))))
+    return out
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=0.3, help="per repeat")
+    args = parser.parse_args()
+    base = load_baseline()
+    header = f"{'case':<26}{'us/call':>12}{'us/elem':>10}"
+    if base is not None:
+        header += f"{'base us/call':>14}{'base us/elem':>14}{'speedup':>9}{'max |diff|':>12}"
+    print(header)
+    for label, batch, make in cases(np.random.default_rng(0)):
+        new = time_call(make(robot), args.seconds)
+        row = f"{label:<26}{new * 1e6:>12.1f}{new * 1e6 / batch:>10.3f}"
+        if base is not None:
+            old = time_call(make(base), args.seconds)
+            diff = np.abs(make(robot)() - make(base)()).max()
+            row += f"{old * 1e6:>14.1f}{old * 1e6 / batch:>14.3f}{old / new:>9.1f}{diff:>12.1e}"
+        print(row, flush=True)
+
+
+if __name__ == "__main__":
+    main()
