@@ -43,6 +43,7 @@ def load_baseline():
         return None
     spec = importlib.util.spec_from_file_location("robot_baseline", path)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
     spec.loader.exec_module(module)
     return module
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import hashlib
 import io
 import json
@@ -214,12 +215,18 @@ def test_emulated_robot_from_config(config):
     rob = emulator.EmulatedRobot.from_config(em)
     np.testing.assert_allclose(rob.current_alpha, 1 - np.exp(-em["dt"] / em["current_loop_time_constant"]))
     np.testing.assert_allclose(rob.torque_per_amp, 0.18)
-    # delivered torque uses the true torque constant, measured the driver's
-    current = np.array([[1.0, -2.0, 0.5]])
-    np.testing.assert_allclose(rob.delivered_torque(current), current * 0.18 * em["torque_constant_ratio"])
     # the current loop saturates at max_current
     sat = rob.actuate(np.zeros((1, 3)), np.array([[10.0, -10.0, 0.0]]))
     np.testing.assert_allclose(sat, rob.current_alpha * np.array([[2.0, -2.0, 0.0]]))
+    # delivered torque uses the true torque constant (measured uses the driver's):
+    # without cogging and droop it is ratio * 0.18 Nm/A * current
+    ideal = dataclasses.replace(rob, cogging_torque=0.0, torque_constant_droop=0.0)
+    current, q = np.array([[1.0, -2.0, 0.5]]), np.array([[0.3, -0.2, 1.0]])
+    np.testing.assert_allclose(ideal.delivered_torque(current, q),
+                               current * 0.18 * em["torque_constant_ratio"])
+    # at zero current only the cogging torque remains, bounded by its amplitude
+    cogging = rob.delivered_torque(np.zeros((1, 3)), q)
+    assert np.all(np.abs(cogging) <= em["cogging_torque"] + 1e-15)
 
 
 def _pseudo_inertia(link: np.ndarray) -> np.ndarray:

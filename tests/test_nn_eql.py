@@ -150,7 +150,8 @@ def test_grid_search_keeps_lowest_validation_loss(small_splits, name):
     assert best == 1 and model.architecture_["selected"]["candidate"] == best
     # The kept network is that candidate's (best) weights, not the last trained.
     rows = np.arange(validation.n)
-    assert validation_mse(model.net_, validation, rows, model.stats_, model.device_) == pytest.approx(losses[best], rel=1e-9)
+    kept = validation_mse(model.net_, validation, rows, model.stats_, model.device_)
+    assert kept == pytest.approx(losses[best], rel=1e-9)
 
 
 def test_grid_is_the_full_product_and_refuses_unknown_keys():

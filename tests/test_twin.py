@@ -81,8 +81,8 @@ def test_twin_diverges_from_the_emulated_recording(twinned):
     """The emulated robot is not its CAD model (rotor inertia, 1.3x torque
     constant, current lag, friction, noise), so the replay drifts off quickly.
     Measured on the 16-rollout, 600-step layout here: mean |angle difference|
-    100 steps in is 0.24 rad for Sines and 0.13 rad for GPs (~4000-7000 encoder
-    counts), and 0.03 / 0.007 rad after only 10 steps."""
+    100 steps in is 0.26 rad for Sines and 0.14 rad for GPs (~4000-7400 encoder
+    counts, i.e. 70-150x the asserted bound), and 0.03 / 0.007 rad after only 10 steps."""
     _, arrays, twin_arrays, _ = twinned
     diff = np.abs(twin_arrays["measured_angles"] - arrays["measured_angles"])
     assert diff[:, 100].mean() > 100 * ENCODER_RESOLUTION

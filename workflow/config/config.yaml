@@ -111,6 +111,29 @@ methods:
     variants: [real, sim]
     hyperparameters: {lr: 0.01, batch_size: 512, max_epochs: 10, patience: 3,
                       max_batches_per_epoch: 200, validation_windows: 20000}
+  nn:
+    variants: [real, sim]
+    hyperparameters:
+      grid: {lr: [0.001], l2: [0.0001], layers: [2], units: [128]}   # one point of the paper's grid
+      batch_size: 512
+      max_epochs: 10
+      patience: 3
+      max_batches_per_epoch: 100      # 51,200 of ~494k training windows per epoch
+      max_validation_windows: null    # training.validation_stride already thins validation
+      device: auto
+  eql:
+    variants: [real]                  # the paper ran EQL on real data only
+    averaging: [true]
+    hyperparameters:
+      grid: {lr: [0.01], layers: [2], unit_groups: [10], l0_lambda: [0.001]}
+      epochs_phase1: 5
+      epochs_phase2: 5
+      division_threshold: 0.1
+      batch_size: 512
+      adam_beta1: 0.9
+      max_batches_per_epoch: 100
+      max_validation_windows: null
+      device: auto
   sysid-cad:
     variants: [real, sim]
     histories: [1]

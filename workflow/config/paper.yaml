@@ -1,3 +1,40 @@
 # The paper's budgets (PAPER.md section V), meant for a GPU or a cluster.
 # Overlays config.yaml: data stages and layout are the release's already.
 budget: paper
+
+methods:
+  nn:
+    hyperparameters:
+      grid:
+        lr: [0.01, 0.001, 0.0001]
+        l2: [0.0, 0.01, 0.0001]
+        layers: [2, 3, 4]
+        units: [64, 128, 256, 512]
+      batch_size: 512
+      max_epochs: 40        # reference settings files; the paper states none
+      patience: 40          # reference: no early stopping (the best epoch is still kept)
+      max_batches_per_epoch: null
+      max_validation_windows: null
+      device: auto
+  eql:
+    hyperparameters:
+      grid:
+        lr: [0.01, 0.001, 0.0001]
+        layers: [2, 3]
+        unit_groups: [10, 20]
+        l0_lambda: [0.0001, 0.0001438, 0.0002069, 0.0002976, 0.0004281, 0.0006158, 0.0008859,
+                    0.001274, 0.001833, 0.002637, 0.003793, 0.005456, 0.007848, 0.01129,
+                    0.01624, 0.02336, 0.0336, 0.04833, 0.06952, 0.1]   # np.logspace(-4, -1, 20)
+      epochs_phase1: 20
+      epochs_phase2: 20
+      division_threshold: 0.1
+      batch_size: 512
+      adam_beta1: 0.4       # reference settings file
+      max_batches_per_epoch: null
+      max_validation_windows: null
+      device: auto
+  linear:
+    hyperparameters: {ridge: 1.0e-6, batch_size: 8192, max_windows: null}
+  linear-sgd:
+    hyperparameters: {lr: 0.001, batch_size: 512, max_epochs: 40, patience: 5,
+                      max_batches_per_epoch: null, validation_windows: null}

@@ -11,3 +11,4 @@ __all__ = ["REGISTRY", "Method", "Support", "get", "no_change_prediction", "regi
 # Built-in methods register themselves on import.
 from transdyn.methods import linear  # noqa: E402,F401
 from transdyn.methods import sysid  # noqa: E402,F401
+from transdyn.methods import eql, nn  # noqa: E402,F401

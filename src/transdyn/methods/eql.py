@@ -9,7 +9,7 @@ and control", ICML 2018), written from the paper's description:
   map has 5u outputs and the layer 4u.
 * output layer: a linear map to 2 x 9 values (a, b); division units give
   a / b where b > theta and 0 elsewhere, and the loss gets the penalty
-  sum_units max(theta - b, 0) (averaged over the batch), which pushes
+  sum_units max(theta - b, 0) (averaged over the batch, weight 1), which pushes
   denominators above the threshold instead of leaving them in the dead zone.
 
 Sparsity: every weight (not the biases) is multiplied by a hard-concrete gate
@@ -206,7 +206,8 @@ class EquationLearner(Method):
         grid = dict(lr=[1e-3], layers=[2], unit_groups=[10], l0_lambda=[1e-3]) if grid is None else grid
         super().__init__(seed, grid=grid, epochs_phase1=epochs_phase1, epochs_phase2=epochs_phase2,
                          division_threshold=division_threshold, batch_size=batch_size,
-                         adam_beta1=adam_beta1, log_alpha_init=log_alpha_init, max_batches_per_epoch=max_batches_per_epoch,
+                         adam_beta1=adam_beta1, log_alpha_init=log_alpha_init,
+                         max_batches_per_epoch=max_batches_per_epoch,
                          max_validation_windows=max_validation_windows, device=device)
         self.candidates = grid_candidates(grid, GRID_KEYS)
         self.epochs_phase1, self.epochs_phase2 = int(epochs_phase1), int(epochs_phase2)

@@ -169,7 +169,9 @@ class NeuralNetwork(Method):
 
     Hyper-parameters (config block `methods: nn:`):
       grid: {lr, l2, layers, units} lists; the full product is searched.
-        layers = number of hidden layers; l2 = c in loss + c * sum ||W||^2.
+        layers = number of hidden layers, as the paper words it (the
+        reference code's num_layers also counted the output layer);
+        l2 = c in loss + c * sum ||W||^2 over the hidden kernels.
       batch_size: Adam minibatch size (paper 512).
       max_epochs, patience: early stopping on validation MSE (epochs without
         improvement); the best epoch's weights are kept.

@@ -1,0 +1,413 @@
+"""Stage 7: tables, the paper's Figures 4 and 5, rank correlation, HTML report.
+
+Everything here reads only errors files (transdyn.evaluate.save_errors),
+gathered into one long table by `error_table`: one row per (model, split,
+test rollout, error type). Split kinds: "iid" is test_iid, "transfer" pools
+the rollouts of test_transfer_1..3 (the paper's "transfer test set").
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only; no display on CI or a cluster node
+import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.patches import Patch  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+from scipy import stats  # noqa: E402
+
+from transdyn.evaluate import ERROR_TYPES, check_test_split, git_commit, load_errors  # noqa: E402
+from transdyn.recordings import write_atomically  # noqa: E402
+
+COLUMNS = ("variant", "dataset", "method", "label", "p", "h", "averaging", "split", "split_kind",
+           "rollout", "error_type", "error", "baseline")
+_MODEL_KEYS = ("variant", "dataset", "method", "p", "h", "averaging")
+KIND_COLORS = {"iid": "tab:blue", "transfer": "tab:orange"}
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+EMULATOR_WARNING = "These data come from the lab emulator, not from the real robot"
+
+
+# ---- labels and the long table --------------------------------------------------
+
+def method_label(method: str, history: int, averaging: bool) -> str:
+    """The paper's name of a method setting, e.g. "avg-nn-his10", "linear-his1".
+
+    System identification methods ("sysid-*") only take h = 1, so they carry
+    no history suffix (the paper's Figure 4 names them plainly).
+    """
+    label = f"avg-{method}" if averaging else method
+    if method.startswith("sysid-"):
+        return label
+    return f"{label}-his{int(history)}"
+
+
+def split_kind(split: str) -> str:
+    """"iid" for test_iid, "transfer" for test_transfer_k."""
+    check_test_split(split)
+    return "iid" if split == "test_iid" else "transfer"
+
+
+def _file_table(path) -> pd.DataFrame:
+    """The long-format rows of one errors file."""
+    errors, meta = load_errors(path)
+    for key in _MODEL_KEYS:
+        if key not in meta:
+            raise KeyError(f"{path}: metadata lacks {key!r} (need {', '.join(_MODEL_KEYS)})")
+    fixed = {key: meta[key] for key in _MODEL_KEYS}
+    fixed["label"] = method_label(meta["method"], meta["h"], meta["averaging"])
+    frames = []
+    for split in sorted(errors):
+        for error_type in ERROR_TYPES:
+            error = errors[split][error_type]
+            frames.append(pd.DataFrame(dict(
+                fixed, split=split, split_kind=split_kind(split), rollout=np.arange(error.size),
+                error_type=error_type, error=error, baseline=errors[split][f"baseline_{error_type}"])))
+    return pd.concat(frames, ignore_index=True)
+
+
+def error_table(paths) -> pd.DataFrame:
+    """Long table of per-rollout errors from errors files, columns COLUMNS.
+
+    error: eq. (2) of the model (inf where it diverged); baseline: the
+    no-change prediction's error on the same windows. Two files for the same
+    (variant, dataset, label, p) are refused: they would be averaged together.
+    """
+    frames, seen = [], {}
+    for path in paths:
+        frame = _file_table(path)
+        key = tuple(frame.loc[0, ["variant", "dataset", "label", "p"]])
+        if key in seen:
+            raise ValueError(f"{path} and {seen[key]} both hold (variant, dataset, label, p) = {key}")
+        seen[key] = path
+        frames.append(frame)
+    if not frames:
+        raise ValueError("error_table: no errors files given")
+    df = pd.concat(frames, ignore_index=True)[list(COLUMNS)]
+    return df.astype(dict(p="int64", h="int64", averaging="bool", rollout="int64",
+                          error="float64", baseline="float64"))
+
+
+def _select(df: pd.DataFrame, variant=None, dataset=None, error_types=None) -> pd.DataFrame:
+    """Rows of one variant / dataset / some error types; dataset None means
+    "the only one": mixing Sines and GPs in one ranking would be meaningless."""
+    if variant is not None:
+        df = df[df["variant"] == variant]
+    if error_types is not None:
+        df = df[df["error_type"].isin(error_types)]
+    if dataset is not None:
+        df = df[df["dataset"] == dataset]
+    elif df["dataset"].nunique() > 1:
+        raise ValueError(f"several datasets {sorted(df['dataset'].unique())}: pass dataset=")
+    if df.empty:
+        raise ValueError(f"no rows for variant={variant!r}, dataset={dataset!r}, error_types={error_types}")
+    return df
+
+
+# ---- summaries -------------------------------------------------------------------
+
+_SUMMARY_KEYS = ["variant", "dataset", "label", "p", "split_kind", "error_type"]
+
+
+def summary_table(df: pd.DataFrame) -> pd.DataFrame:
+    """Mean and median per-rollout error per (variant, dataset, label, p,
+    split_kind, error_type); transfer pools the three transfer splits' rollouts.
+    Columns: the keys, mean, median, baseline_mean, n_rollouts."""
+    grouped = df.groupby(_SUMMARY_KEYS, sort=True)
+    return grouped.agg(mean=("error", "mean"), median=("error", "median"),
+                       baseline_mean=("baseline", "mean"), n_rollouts=("error", "size")).reset_index()
+
+
+def transfer_gap(df: pd.DataFrame) -> pd.DataFrame:
+    """Per (variant, dataset, label, p, error_type): iid_mean, transfer_mean,
+    gap = transfer_mean - iid_mean (physical units) and ratio = transfer / iid."""
+    summary = summary_table(df)
+    keys = [k for k in _SUMMARY_KEYS if k != "split_kind"]
+    wide = summary.pivot_table(index=keys, columns="split_kind", values="mean", aggfunc="first")
+    out = pd.DataFrame({"iid_mean": wide.get("iid"), "transfer_mean": wide.get("transfer")})
+    out["gap"] = out["transfer_mean"] - out["iid_mean"]
+    out["ratio"] = out["transfer_mean"] / out["iid_mean"]
+    return out.reset_index()
+
+
+# ---- ranks -----------------------------------------------------------------------
+
+def _kind_matrix(df: pd.DataFrame, kind: str) -> tuple[pd.MultiIndex, np.ndarray, list[np.ndarray]]:
+    """Errors of one split kind as a matrix, for exact and bootstrapped means.
+
+    Returns cells: MultiIndex (label, p, error_type) of the rows; values
+    (n_cells, n_columns), the columns being the kind's test rollouts, split by
+    split (transfer: the three splits' rollouts side by side, so a row mean
+    pools them); blocks: the column positions of each split, for resampling
+    within a split.
+    """
+    part = df[df["split_kind"] == kind]
+    wide = part.pivot_table(index=["label", "p", "error_type"], columns=["split", "rollout"],
+                            values="error", aggfunc="first").sort_index(axis=1)
+    if wide.isna().to_numpy().any():
+        # A model evaluated on fewer rollouts than the others would be
+        # compared on different test data.
+        missing = wide.index[wide.isna().any(axis=1)].tolist()
+        raise ValueError(f"{kind}: some models lack test rollouts the others have, e.g. {missing[:3]}")
+    splits = wide.columns.get_level_values("split")
+    blocks = [np.flatnonzero(splits == s) for s in pd.unique(splits)]
+    return wide.index, wide.to_numpy(dtype=np.float64), blocks
+
+
+def _average_ranks(cells: pd.MultiIndex, means: np.ndarray) -> pd.DataFrame:
+    """Rank labels within each (p, error_type) group, then average per label.
+
+    cells (n_cells,) (label, p, error_type); means (n_cells, B), B resamples.
+    Returns (n_labels, B) average ranks, index label. A label is averaged
+    over the groups it appears in only.
+    """
+    labels = cells.get_level_values("label")
+    groups = pd.MultiIndex.from_arrays([cells.get_level_values("p"), cells.get_level_values("error_type")])
+    ranks = np.empty_like(means)
+    for group in groups.unique():
+        rows = np.flatnonzero(groups == group)
+        # "average" gives tied labels the mean of the ranks they span; inf
+        # (diverged) sorts last like any large error.
+        ranks[rows] = stats.rankdata(means[rows], axis=0, method="average")
+    return pd.DataFrame(ranks, index=labels).groupby(level=0).mean()
+
+
+def average_ranks(df: pd.DataFrame, variant="real", error_types=("angle", "velocity"),
+                  dataset=None) -> pd.DataFrame:
+    """The paper's Figure 5 ranks: per label, iid_rank and transfer_rank.
+
+    Labels are ranked by mean error (rank 1 = best, ties averaged) within
+    each (p, error_type, split_kind) group, then the ranks are averaged over
+    p and error types. Choice (what Figure 5 needs): a label is averaged only
+    over the groups where it exists, and is ranked only against the labels
+    present at that p, so system identification (no p = 1000) gets the mean
+    of its ranks at p <= 100. Index label; columns iid_rank, transfer_rank,
+    n_groups (groups averaged), sorted by iid_rank.
+    """
+    df = _select(df, variant, dataset, error_types)
+    out = {}
+    for kind in ("iid", "transfer"):
+        cells, values, _ = _kind_matrix(df, kind)
+        out[f"{kind}_rank"] = _average_ranks(cells, values.mean(axis=1, keepdims=True))[0]
+        if kind == "iid":
+            out["n_groups"] = pd.Series(cells.get_level_values("label")).value_counts()
+    ranks = pd.DataFrame(out)[["iid_rank", "transfer_rank", "n_groups"]]
+    ranks.index.name = "label"
+    return ranks.sort_values(["iid_rank", "transfer_rank"])
+
+
+def rank_correlation(df: pd.DataFrame, n_bootstrap: int = 1000, seed: int = 0, variant="real",
+                     error_types=("angle", "velocity"), dataset=None) -> dict:
+    """Kendall tau between the iid and transfer average-rank orderings.
+
+    Point estimate: scipy.stats.kendalltau (tau-b, ties allowed) of
+    average_ranks' two columns. Interval: percentile bootstrap (2.5, 97.5):
+    each resample draws the test rollouts of every split with replacement,
+    the same draw for every model (they are scored on the same rollouts), and
+    recomputes the means, ranks and tau. Seeded by `seed`.
+    Returns tau, p_value, low, high, n_bootstrap, n_labels.
+    """
+    df = _select(df, variant, dataset, error_types)
+    rng = np.random.default_rng(seed)
+    point = average_ranks(df, variant=None, error_types=None)
+    if len(point) < 2:
+        raise ValueError(f"rank correlation needs at least 2 method labels, got {list(point.index)}")
+    tau, p_value = stats.kendalltau(point["iid_rank"], point["transfer_rank"])
+    resampled = {}
+    for kind in ("iid", "transfer"):
+        cells, values, blocks = _kind_matrix(df, kind)
+        columns = np.concatenate([rng.choice(block, size=(n_bootstrap, block.size)) for block in blocks], axis=1)
+        means = values[:, columns].mean(axis=2)                         # (n_cells, B)
+        resampled[kind] = _average_ranks(cells, means).reindex(point.index)
+    taus = np.array([stats.kendalltau(resampled["iid"][b], resampled["transfer"][b])[0]
+                     for b in range(n_bootstrap)])
+    # tau is undefined (NaN) for a resample where every label ties.
+    low, high = np.nanpercentile(taus, [2.5, 97.5]) if np.isfinite(taus).any() else (np.nan, np.nan)
+    return dict(tau=float(tau), p_value=float(p_value), low=float(low), high=float(high),
+                n_bootstrap=int(n_bootstrap), n_labels=int(len(point)))
+
+
+# ---- figures ---------------------------------------------------------------------
+
+def _save_figure(fig, path) -> Path:
+    """PNG written atomically, so an interrupted job leaves no half figure."""
+    path = Path(path)
+    try:
+        write_atomically({path: lambda temp: fig.savefig(temp, format="png", dpi=110, bbox_inches="tight")})
+    finally:
+        plt.close(fig)
+    return path
+
+
+def _box_panel(ax, panel: pd.DataFrame, labels: list[str]) -> None:
+    """iid and transfer box plots of per-rollout angle errors per label."""
+    floor = 1e-12  # log axis: an exact fit (sysid in simulation) would vanish at 0
+    for k, (kind, shift) in enumerate((("iid", -0.2), ("transfer", 0.2))):
+        values, positions = [], []
+        for i, label in enumerate(labels):
+            error = panel.loc[(panel["label"] == label) & (panel["split_kind"] == kind), "error"].to_numpy()
+            finite = error[np.isfinite(error)]   # diverged rollouts are flagged in the tick label
+            if finite.size:
+                values.append(np.maximum(finite, floor))
+                positions.append(i + shift)
+        if values:
+            ax.boxplot(values, positions=positions, widths=0.35, patch_artist=True, manage_ticks=False,
+                       boxprops=dict(facecolor=KIND_COLORS[kind], alpha=0.6),
+                       medianprops=dict(color="black"), flierprops=dict(markersize=3))
+        baseline = panel.loc[panel["split_kind"] == kind, "baseline"]
+        if baseline.size:  # the same windows for every label: one line per kind
+            ax.axhline(baseline.median(), color=KIND_COLORS[kind], ls="--", lw=0.8)
+    if panel.empty:
+        ax.text(0.5, 0.5, "no models at this setting", transform=ax.transAxes, ha="center", color="gray")
+    diverged = set(panel.loc[~np.isfinite(panel["error"]), "label"])
+    ax.set_xlim(-0.6, len(labels) - 0.4)   # room for the outer boxes and ticks
+    ax.set_xticks(range(len(labels)))
+    ax.set_xticklabels([f"{lab} \u2020" if lab in diverged else lab for lab in labels], rotation=60, ha="right")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3, axis="y")
+
+
+def figure4(df: pd.DataFrame, path, caption: str, dataset=None) -> Path:
+    """The paper's Figure 4: per-rollout angle errors (rad, log scale).
+
+    Rows: horizons p; columns: variants (real, sim); per label an iid (blue)
+    and a transfer (orange) box, the no-change baseline's median as dashed
+    lines. Labels marked with a dagger diverged on some rollouts (not drawn).
+    caption: the budget and data source, shown as the title.
+    """
+    df = _select(df, dataset=dataset, error_types=("angle",))
+    variants = [v for v in ("real", "sim") if v in set(df["variant"])] or sorted(df["variant"].unique())
+    horizons = sorted(df["p"].unique())
+    labels = sorted(df["label"].unique())
+    fig, axes = plt.subplots(len(horizons), len(variants), squeeze=False, sharey="row",
+                             figsize=(max(6.0, 0.45 * len(labels)) * len(variants), 3.2 * len(horizons)))
+    for r, p in enumerate(horizons):
+        for c, variant in enumerate(variants):
+            ax = axes[r, c]
+            _box_panel(ax, df[(df["p"] == p) & (df["variant"] == variant)], labels)
+            ax.set_title(f"{variant}, p = {p}")
+            if c == 0:
+                ax.set_ylabel("angle error per rollout [rad]")
+    handles = [Patch(color=color, alpha=0.6, label=kind) for kind, color in KIND_COLORS.items()]
+    fig.legend(handles=handles, loc="upper right")
+    fig.suptitle(f"Figure 4 - {caption}\n(dashed: no-change baseline median; \u2020: diverged on some rollouts)")
+    fig.tight_layout()
+    return _save_figure(fig, path)
+
+
+def figure5(ranks: pd.DataFrame, path, caption: str) -> Path:
+    """The paper's Figure 5: average ranks (lower is better), methods on the
+    x axis ordered by iid rank (top panel) and by transfer rank (bottom);
+    blue dot = iid rank, orange dot = transfer rank. ranks: average_ranks()."""
+    fig, axes = plt.subplots(2, 1, figsize=(max(6.0, 0.5 * len(ranks)), 7.5))
+    for ax, order in zip(axes, ("iid_rank", "transfer_rank")):
+        ordered = ranks.sort_values([order, "iid_rank" if order == "transfer_rank" else "transfer_rank"])
+        x = np.arange(len(ordered))
+        for kind, color in KIND_COLORS.items():
+            ax.plot(x, ordered[f"{kind}_rank"], "o", color=color, label=f"{kind} rank")
+        ax.set_xticks(x)
+        ax.set_xticklabels(ordered.index, rotation=60, ha="right")
+        ax.set_ylabel("average rank (lower is better)")
+        ax.set_title(f"ordered by {order.replace('_', ' ')}")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle(f"Figure 5 - {caption}")
+    fig.tight_layout()
+    return _save_figure(fig, path)
+
+
+# ---- report ----------------------------------------------------------------------
+
+def _png_data_uri(path) -> str:
+    """A PNG file as a data: URI, so the report works when moved alone."""
+    data = Path(path).read_bytes()
+    if not data.startswith(_PNG_MAGIC):
+        raise ValueError(f"{path}: not a PNG file; the report embeds PNG figures only")
+    return "data:image/png;base64," + base64.b64encode(data).decode("ascii")
+
+
+def _tau_text(corr: dict | None) -> str:
+    if not corr:
+        return "<p>Rank correlation: not computed.</p>"
+    return (f"<p class='tau'>Kendall &tau; between iid and transfer average-rank orderings: "
+            f"<b>{corr['tau']:.3f}</b> (95% bootstrap interval [{corr['low']:.3f}, {corr['high']:.3f}], "
+            f"{corr['n_bootstrap']} resamples of the test rollouts, {corr['n_labels']} methods).</p>")
+
+
+def _header(context: dict) -> list[str]:
+    """Title, budget, data source (with the emulator box), budget notes, tau."""
+    esc = html.escape
+    source = str(context.get("data_source", "unknown"))
+    parts = [f"<h1>{esc(context.get('title', 'transdyn report'))}</h1>",
+             f"<p><b>Budget:</b> {esc(str(context.get('budget', 'unknown')))} &nbsp; "
+             f"<b>Data source:</b> {esc(source)} &nbsp; "
+             f"<b>Code commit:</b> {esc(str(context.get('git_commit') or git_commit()))}</p>"]
+    if source == "emulator":
+        parts.append(f"<div class='warning'>{EMULATOR_WARNING}.</div>")
+    notes = context.get("budget_notes") or {}
+    if notes:
+        parts.append("<h2>What this budget trims (compared with the paper)</h2><ul>")
+        parts += [f"<li><b>{esc(str(k))}</b>: {esc(str(v))}</li>" for k, v in notes.items()]
+        parts.append("</ul>")
+    parts.append(_tau_text(context.get("rank_correlation")))
+    return parts
+
+
+def _body(tables: dict, figures: dict, context: dict) -> list[str]:
+    """Figures (embedded), tables, MLflow links, timings."""
+    esc = html.escape
+    parts = []
+    for name, path in figures.items():
+        parts.append(f"<figure><img src=\"{_png_data_uri(path)}\" alt=\"{esc(name)}\">"
+                     f"<figcaption>{esc(name)}</figcaption></figure>")
+    for name, table in tables.items():
+        parts.append(f"<h2>{esc(name)}</h2>" + table.to_html(float_format=lambda v: f"{v:.4g}", border=0))
+    links = context.get("mlflow_links") or []
+    if links:
+        parts.append("<h2>MLflow runs</h2><ul>")
+        parts += [f"<li><a href=\"{esc(str(url))}\">{esc(str(label))}</a></li>" for label, url in links]
+        parts.append("</ul>")
+    timings = context.get("timings")
+    if timings is not None:
+        parts.append("<h2>Per-rule timings</h2>" + timings.to_html(index=False, border=0))
+    return parts
+
+
+_STYLE = ("body{font-family:sans-serif;max-width:1200px;margin:auto;padding:1em}"
+          "table{border-collapse:collapse;font-size:0.85em}td,th{padding:2px 8px;border-bottom:1px solid #ddd}"
+          ".warning{border:3px solid #c00;background:#fee;padding:0.8em;font-weight:bold;font-size:1.2em}"
+          "img{max-width:100%}")
+
+
+def write_report(path, tables: dict, figures: dict, context: dict) -> Path:
+    """A self-contained HTML report, written atomically.
+
+    tables: {name: DataFrame}; figures: {name: PNG path} (embedded as base64);
+    context: budget, data_source ("emulator" adds a warning box),
+    budget_notes {setting: what is trimmed}, rank_correlation
+    (rank_correlation()'s dict), mlflow_links [(label, url)], timings
+    (DataFrame), optional title and git_commit.
+    """
+    page = ["<!DOCTYPE html><html><head><meta charset='utf-8'>",
+            f"<title>{html.escape(context.get('title', 'transdyn report'))}</title>",
+            f"<style>{_STYLE}</style></head><body>",
+            *_header(context), *_body(tables, figures, context), "</body></html>"]
+    text = "\n".join(page) + "\n"
+    path = Path(path)
+    write_atomically({path: lambda temp: temp.write_text(text, encoding="utf-8")})
+    return path
+
+
+def write_csv(df: pd.DataFrame, path, index: bool = False) -> Path:
+    """A table as CSV, written atomically (for results/tables/)."""
+    path = Path(path)
+    write_atomically({path: lambda temp: df.to_csv(temp, index=index)})
+    return path
+
+
+__all__ = ["method_label", "split_kind", "error_table", "summary_table", "transfer_gap", "average_ranks",
+           "rank_correlation", "figure4", "figure5", "write_report", "write_csv", "EMULATOR_WARNING"]

@@ -1,0 +1,214 @@
+"""Stage 6: the paper's eq. (2) per test rollout, for one trained model.
+
+For every test split (test_iid, test_transfer_1..3) and every rollout in it,
+the error of a channel (angle, velocity, torque) is the mean over that
+rollout's windows and over the channel's 3 joints of |y_{t+p} - yhat_{t+p}|,
+in physical units (rad, rad/s, Nm). Windows start at the shared indices
+t = 9 .. T-1001 (transdyn.windows, starts="shared"), so errors at different
+horizons p and histories h are computed on the same (rollout, t) pairs.
+
+The result of one model is written as an npz "errors file" (DESIGN.md,
+"Errors" contract); everything downstream (transdyn.aggregate) reads only
+these files.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+
+from transdyn.methods import Method, no_change_prediction
+from transdyn.recordings import write_atomically
+from transdyn.windows import Windows, windows_from_split
+
+#: Error types and the observation columns they average over (FACTS.md order).
+CHANNELS = {"angle": slice(0, 3), "velocity": slice(3, 6), "torque": slice(6, 9)}
+ERROR_TYPES = tuple(CHANNELS)
+#: Split names an errors file may hold: the iid test set and any transfer set.
+_TEST_SPLIT = re.compile(r"^test_(iid|transfer_\d+)$")
+_METADATA_KEY = "metadata"
+
+
+# ---- eq. (2) ---------------------------------------------------------------------
+
+def rollout_errors(predicted, target, rollout, n_rollouts: int) -> dict[str, np.ndarray]:
+    """Eq. (2) per rollout and channel.
+
+    predicted, target: (n, 9) y_{t+p} in physical units; rollout: (n,) int,
+    the rollout of each window, in [0, n_rollouts).
+    Returns {"angle", "velocity", "torque"}: (n_rollouts,) float64 mean
+    absolute errors, and {"nonfinite_angle", ...}: (n_rollouts,) int64 counts
+    of windows whose prediction of that channel holds NaN or inf. A rollout
+    with any such window gets error +inf for the channel, so a diverged model
+    ranks last instead of its bad windows silently dropping out of the mean.
+    """
+    predicted = np.asarray(predicted, dtype=np.float64)
+    target = np.asarray(target, dtype=np.float64)
+    rollout = np.asarray(rollout, dtype=np.int64).ravel()
+    _check_error_inputs(predicted, target, rollout, n_rollouts)
+    counts = np.bincount(rollout, minlength=n_rollouts)
+    if np.any(counts == 0):
+        raise ValueError(f"rollouts {np.flatnonzero(counts == 0).tolist()} have no windows")
+    out = {}
+    for name, columns in CHANNELS.items():
+        bad = ~np.all(np.isfinite(predicted[:, columns]), axis=1)               # (n,)
+        per_window = np.abs(target[:, columns] - predicted[:, columns]).mean(axis=1)
+        # Zero the bad windows before summing: inf - inf or NaN would otherwise
+        # leak NaN into the sum; the rollout is set to inf just below anyway.
+        sums = np.bincount(rollout, weights=np.where(bad, 0.0, per_window), minlength=n_rollouts)
+        n_bad = np.bincount(rollout, weights=bad, minlength=n_rollouts).astype(np.int64)
+        out[name] = np.where(n_bad > 0, np.inf, sums / counts)
+        out[f"nonfinite_{name}"] = n_bad
+    return out
+
+
+def _check_error_inputs(predicted, target, rollout, n_rollouts) -> None:
+    """Refuse mismatched shapes and out-of-range rollout ids, saying which."""
+    if predicted.ndim != 2 or predicted.shape[1] != 9:
+        raise ValueError(f"predicted: expected (n, 9), got {predicted.shape}")
+    if target.shape != predicted.shape:
+        raise ValueError(f"target {target.shape} and predicted {predicted.shape} differ")
+    if rollout.shape != (predicted.shape[0],):
+        raise ValueError(f"rollout: expected ({predicted.shape[0]},), got {rollout.shape}")
+    if rollout.size and (rollout.min() < 0 or rollout.max() >= n_rollouts):
+        raise ValueError(f"rollout ids must lie in [0, {n_rollouts}), got {rollout.min()}..{rollout.max()}")
+
+
+# ---- one model ---------------------------------------------------------------------
+
+def evaluate_split(model: Method, windows: Windows, batch_size: int = 4096) -> dict[str, np.ndarray]:
+    """Errors of `model` and of the no-change baseline on one split's windows.
+
+    Returns rollout_errors' keys, plus "baseline_angle", "baseline_velocity",
+    "baseline_torque" (n_rollouts,) on the very same windows, and "starts"
+    (n_starts,) int64, the evaluated start indices t (same for every rollout).
+    """
+    rows = np.arange(windows.n)
+    rollout = windows.index[:, 0]
+    target, current = windows.targets(rows), windows.current(rows)
+    with np.errstate(over="ignore", invalid="ignore"):   # a diverging model is reported, not warned about
+        predicted = model.predict_windows(windows, batch_size=batch_size)
+    out = rollout_errors(predicted, target, rollout, windows.n_rollouts)
+    baseline = rollout_errors(no_change_prediction(current), target, rollout, windows.n_rollouts)
+    out.update({f"baseline_{name}": baseline[name] for name in ERROR_TYPES})
+    out["starts"] = windows.starts.copy()
+    return out
+
+
+def check_test_split(split: str) -> None:
+    """Refuse anything but test_iid / test_transfer_k: training and validation
+    windows are not test data, and a typo must not become a new split."""
+    if not _TEST_SPLIT.match(split):
+        raise ValueError(f"split {split!r}: only test splits (test_iid, test_transfer_k) are evaluated")
+
+
+def evaluate_model(model_dir, split_paths: dict, stride: int, metadata: dict | None = None,
+                   batch_size: int = 4096) -> dict:
+    """Eq. (2) errors of the model saved in `model_dir` on every given test split.
+
+    split_paths: {split: path to `{dataset}_{split}.npz`}, splits from SPLITS
+    minus training/validation. stride k keeps every k-th shared start index.
+    metadata: the caller's provenance (variant, dataset, budget, data_source,
+    seeds, ...); method, p, h, averaging, validation_score, fit_seconds,
+    stride and git_commit are filled from the model where not given, and a
+    given method/p/h/averaging/stride that contradicts the model is refused.
+    Returns {"errors": {split: evaluate_split(...) dict}, "n_windows": {split:
+    int}, "seconds": float (load + predict), "metadata": dict}.
+    """
+    start = time.perf_counter()
+    model = Method.load(model_dir)
+    setting = model.setting_
+    errors, n_windows = {}, {}
+    for split, path in split_paths.items():
+        check_test_split(split)
+        windows = windows_from_split(path, setting["horizon"], setting["history"],
+                                     setting["averaging"], starts="shared", stride=stride)
+        errors[split] = evaluate_split(model, windows, batch_size)
+        n_windows[split] = int(windows.n)
+    seconds = time.perf_counter() - start
+    meta = _run_metadata(model, model_dir, stride, metadata or {})
+    meta.update(n_windows=n_windows, evaluate_seconds=seconds)
+    return dict(errors=errors, n_windows=n_windows, seconds=seconds, metadata=meta)
+
+
+def _run_metadata(model: Method, model_dir, stride: int, given: dict) -> dict:
+    """The model's own facts, overlaid with the caller's provenance."""
+    setting = model.setting_
+    meta = dict(method=model.name, p=int(setting["horizon"]), h=int(setting["history"]),
+                averaging=bool(setting["averaging"]), stride=int(stride),
+                validation_score=model.validation_score_, fit_seconds=model.fit_seconds_,
+                seeds=dict(model=model.seed), git_commit=git_commit())
+    for key in ("method", "p", "h", "averaging", "stride"):
+        # A mislabelled errors file would put a model in the wrong figure cell.
+        if key in given and given[key] != meta[key]:
+            raise ValueError(f"metadata {key}={given[key]!r}, but the model in {model_dir} has {meta[key]!r}")
+    meta.update(given)
+    return meta
+
+
+def git_commit() -> str:
+    """Short hash of the checkout this library runs from, or "unknown"
+    (no git, not a repository, e.g. an installed wheel)."""
+    try:
+        done = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent,
+                              capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    commit = done.stdout.strip()
+    return commit if done.returncode == 0 and commit else "unknown"
+
+
+# ---- errors files ------------------------------------------------------------------
+
+def save_errors(path, result: dict) -> Path:
+    """Write evaluate_model's result as an npz, atomically; return the path.
+
+    Keys "{split}/{name}" (e.g. "test_iid/angle", "test_iid/baseline_angle",
+    "test_iid/nonfinite_angle", "test_iid/starts"), each a 1-d array, and
+    "metadata", the run's metadata as a JSON string (no pickles, so the file
+    loads with allow_pickle=False).
+    """
+    path = Path(path)
+    arrays = {f"{split}/{name}": np.asarray(value)
+              for split, per_split in result["errors"].items() for name, value in per_split.items()}
+    # Serialise before touching the disk: bad metadata must leave no file.
+    arrays[_METADATA_KEY] = np.array(json.dumps(result["metadata"], sort_keys=True, default=_jsonable))
+
+    def write(temp: Path) -> None:
+        with open(temp, "wb") as handle:  # a file object stops numpy appending ".npz"
+            np.savez(handle, **arrays)
+
+    write_atomically({path: write})
+    return path
+
+
+def load_errors(path) -> tuple[dict[str, dict[str, np.ndarray]], dict]:
+    """Read a file written by save_errors -> ({split: {name: array}}, metadata)."""
+    path = Path(path)
+    with np.load(path, allow_pickle=False) as data:
+        if _METADATA_KEY not in data.files:
+            raise KeyError(f"{path}: not an errors file, no key {_METADATA_KEY!r}")
+        metadata = json.loads(str(data[_METADATA_KEY]))
+        errors: dict[str, dict[str, np.ndarray]] = {}
+        for key in data.files:
+            if key == _METADATA_KEY:
+                continue
+            split, _, name = key.partition("/")
+            errors.setdefault(split, {})[name] = data[key]
+    return errors, metadata
+
+
+def _jsonable(value):
+    """Let numpy scalars/arrays and paths go into the metadata JSON."""
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"metadata value of type {type(value).__name__} is not JSON serializable")

@@ -1,0 +1,406 @@
+"""MLflow tracking: one run per trained model (and per report), keyed by a stable tag.
+
+Contract (DESIGN.md, "Tracking"):
+
+* The tracking URI comes from ``MLFLOW_TRACKING_URI``, else the config, else a
+  sqlite store at ``results/mlflow/mlflow.db``; artifacts of a sqlite store
+  live in ``artifacts/`` beside the database (``results/mlflow/artifacts`` by
+  default). For an ``http(s)://`` URI the server decides where artifacts go.
+* ``init_store`` runs once, in one process, before any parallel job. MLflow
+  3.18 corrupts a *fresh* sqlite store when several processes migrate it at
+  once, and racing processes can create the same experiment twice; so the
+  logging functions refuse to create either (they raise and name
+  ``init_store``).
+* Every run carries the tag ``transdyn.key``. Logging a key again replaces its
+  run: the new run is logged completely first, then the older runs with that
+  key are deleted, so a failed rerun leaves the previous result in place.
+* The find-create-delete sequence holds an exclusive ``fcntl.flock`` on a
+  lock file beside the sqlite database (``<db>.lock``). For an http URI the
+  lock is ``results/mlflow/tracking.lock`` under the working directory, which
+  serializes the jobs of one host only: on several nodes use an
+  ``mlflow server`` (its database serializes the writes) and accept that two
+  hosts logging the *same* key at once may leave two runs for it.
+* Replaced runs are purged (metadata and artifacts, as ``mlflow gc`` does)
+  where the store supports hard deletion, i.e. the sqlite store; against a
+  server they are only soft-deleted (lifecycle stage ``deleted``, hidden from
+  the UI and from default searches) until someone runs ``mlflow gc`` there.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import logging
+import math
+import os
+import time
+from pathlib import Path
+from typing import Iterator, Mapping
+from urllib.parse import urlparse
+
+log = logging.getLogger(__name__)
+
+KEY_TAG = "transdyn.key"
+KIND_TAG = "transdyn.kind"
+NONFINITE_TAG = "transdyn.nonfinite_metrics"
+DEFAULT_DB = Path("results") / "mlflow" / "mlflow.db"
+HTTP_LOCK = Path("results") / "mlflow" / "tracking.lock"
+# MLflow 3.18's limits (mlflow.utils.validation); longer params are truncated
+# here so that a long config value never makes a whole run fail.
+MAX_PARAM_VALUE = 6000
+MAX_TAG_VALUE = 8000
+BATCH = 100  # params/tags per log_batch call (MLflow's per-batch limit)
+RETRIES = 5
+BACKOFF_S = 0.5
+
+
+# --------------------------------------------------------------------- URIs
+
+
+def tracking_uri(configured: str | None = None) -> str:
+    """The tracking URI: ``MLFLOW_TRACKING_URI`` wins, then ``configured``,
+    else the default sqlite store under ``results/mlflow``.
+
+    Relative sqlite paths are made absolute against the working directory,
+    because MLflow resolves them against whatever directory a job runs in.
+    """
+    uri = os.environ.get("MLFLOW_TRACKING_URI") or configured
+    if not uri:
+        return _sqlite_uri(Path.cwd() / DEFAULT_DB)
+    db = sqlite_path(uri)
+    return _sqlite_uri(db) if db is not None else uri
+
+
+def _sqlite_uri(path: Path) -> str:
+    """``sqlite:///`` plus an absolute path (four slashes in all)."""
+    return "sqlite:///" + str(path.absolute())
+
+
+def sqlite_path(uri: str) -> Path | None:
+    """The database file of a ``sqlite:///`` URI (absolute), else None."""
+    if not uri.startswith("sqlite:///"):
+        return None
+    path = uri[len("sqlite:///"):].split("?", 1)[0]
+    return Path(path).absolute() if path else None
+
+
+def is_sqlite(uri: str) -> bool:
+    """True for a file-backed sqlite tracking store."""
+    return sqlite_path(uri) is not None
+
+
+def artifact_root(uri: str) -> str | None:
+    """Where a store's experiments keep artifacts: ``artifacts/`` beside a
+    sqlite database, as an absolute ``file://`` URI; None for a server,
+    which decides itself."""
+    db = sqlite_path(uri)
+    return (db.parent / "artifacts").as_uri() if db is not None else None
+
+
+def run_url(uri: str, experiment_id: str, run_id: str, ui: str = "http://127.0.0.1:5000") -> str:
+    """Link to a run in the MLflow UI. ``uri`` is unused for a sqlite store
+    (the UI serves it); for a server URI the server itself is the UI."""
+    base = uri if urlparse(uri).scheme in ("http", "https") else ui
+    return f"{base.rstrip('/')}/#/experiments/{experiment_id}/runs/{run_id}"
+
+
+# ------------------------------------------------------------ lock, retries
+
+
+def lock_path(uri: str) -> Path:
+    """The lock file serializing writes: beside the sqlite DB, else local."""
+    db = sqlite_path(uri)
+    return db.with_name(db.name + ".lock") if db is not None else Path.cwd() / HTTP_LOCK
+
+
+@contextlib.contextmanager
+def store_lock(uri: str) -> Iterator[None]:
+    """Hold an exclusive flock for the store (blocks until it is free)."""
+    path = lock_path(uri)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _is_locked_error(err: BaseException) -> bool:
+    """True when the error (or one it wraps) is sqlite's 'database is locked'."""
+    seen: BaseException | None = err
+    while seen is not None:
+        if "database is locked" in str(seen):
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
+
+
+def _with_retries(action, what: str):
+    """Run ``action()``, retrying with backoff while sqlite says it is locked
+    (another reader, e.g. the UI, can hold it past the busy timeout)."""
+    for attempt in range(RETRIES):
+        try:
+            return action()
+        except Exception as err:  # MLflow wraps the OperationalError variously
+            if attempt == RETRIES - 1 or not _is_locked_error(err):
+                raise
+            delay = BACKOFF_S * 2**attempt
+            log.warning("%s: database is locked, retrying in %.1f s", what, delay)
+            time.sleep(delay)
+    raise AssertionError("unreachable")
+
+
+# -------------------------------------------------------------- the store
+
+
+def _client(uri: str):
+    """An MlflowClient for ``uri`` (imported late: mlflow is slow to import)."""
+    from mlflow.tracking import MlflowClient
+
+    return MlflowClient(tracking_uri=uri)
+
+
+def init_store(uri: str, artifact_root_uri: str | None, experiment_names: list[str]) -> dict[str, str]:
+    """Create/migrate the store and create the missing experiments; return
+    ``{name: experiment_id}``. Idempotent. Run it once, in one process,
+    before any parallel job (see the module docstring for why).
+
+    Each experiment's artifacts go to ``<artifact_root_uri>/<name>``; with
+    ``artifact_root_uri`` None the server (or MLflow's default) decides.
+    """
+    db = sqlite_path(uri)
+    if db is not None:
+        db.parent.mkdir(parents=True, exist_ok=True)
+    # The lock makes even two accidental concurrent inits safe.
+    with store_lock(uri):
+        client = _client(uri)
+        client.search_experiments(max_results=1)  # creates and migrates the schema
+        return {name: _ensure_experiment(client, name, artifact_root_uri) for name in experiment_names}
+
+
+def _ensure_experiment(client, name: str, root: str | None) -> str:
+    """The id of experiment ``name``, created (or restored) if need be."""
+    experiment = client.get_experiment_by_name(name)
+    if experiment is None:
+        location = f"{root.rstrip('/')}/{name}" if root else None
+        return client.create_experiment(name, artifact_location=location)
+    if experiment.lifecycle_stage == "deleted":
+        client.restore_experiment(experiment.experiment_id)
+    return experiment.experiment_id
+
+
+def _experiment_id(client, uri: str, name: str) -> str:
+    """The id of an existing experiment; refuse to create one here, since
+    racing jobs would duplicate it (and could corrupt a fresh store)."""
+    experiment = client.get_experiment_by_name(name)
+    if experiment is None or experiment.lifecycle_stage != "active":
+        raise RuntimeError(f"MLflow experiment {name!r} does not exist in {uri}: run tracking.init_store first")
+    return experiment.experiment_id
+
+
+def _require_store(uri: str) -> None:
+    """Refuse to touch a sqlite store that init_store has not created."""
+    db = sqlite_path(uri)
+    if db is not None and not db.exists():
+        raise RuntimeError(f"MLflow store {db} does not exist: run tracking.init_store first")
+
+
+# ------------------------------------------------------------------ search
+
+
+def _key_filter(key: str) -> str:
+    """search_runs filter for one key (MLflow's grammar has no quote escape)."""
+    return f"tags.\"{KEY_TAG}\" = '{key}'"
+
+
+def _validate_key(key: str) -> None:
+    """Keys go into a filter string, so quotes would break the search."""
+    if not key or "'" in key or '"' in key:
+        raise ValueError(f"run key must be non-empty and free of quotes: {key!r}")
+
+
+def _search_all(client, experiment_id: str, filter_string: str = "") -> list:
+    """Every active run matching the filter (search_runs pages at 1000)."""
+    runs, token = [], None
+    while True:
+        page = client.search_runs(
+            [experiment_id], filter_string=filter_string, max_results=1000, page_token=token
+        )
+        runs.extend(page)
+        token = page.token
+        if not token:
+            return runs
+
+
+def runs_by_key(uri: str, experiment_name: str) -> dict:
+    """``{key: Run}`` for the active keyed runs of an experiment (newest run
+    per key if, transiently, a key has two). Empty if it does not exist."""
+    client = _client(uri)
+    experiment = client.get_experiment_by_name(experiment_name)
+    if experiment is None:
+        return {}
+    runs = _search_all(client, experiment.experiment_id, f"tags.\"{KEY_TAG}\" != ''")
+    out: dict = {}
+    for run in sorted(runs, key=lambda r: r.info.start_time or 0):
+        out[run.data.tags[KEY_TAG]] = run
+    return out
+
+
+# ----------------------------------------------------------------- logging
+
+
+def _params(params: Mapping) -> dict[str, str]:
+    """Params as strings, truncated to MLflow's value limit."""
+    return {str(k): _truncate(str(v), MAX_PARAM_VALUE) for k, v in params.items()}
+
+
+def _truncate(text: str, limit: int) -> str:
+    """``text`` cut to ``limit`` characters, marking the cut."""
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _metrics(metrics: Mapping) -> tuple[dict[str, float], list[str]]:
+    """(finite metrics as floats, names of the non-finite ones skipped):
+    MLflow would store NaN/inf but the UI and comparisons choke on them."""
+    finite, skipped = {}, []
+    for name, value in metrics.items():
+        number = float(value)
+        if math.isfinite(number):
+            finite[str(name)] = number
+        else:
+            skipped.append(str(name))
+    return finite, sorted(skipped)
+
+
+def _check_artifacts(artifacts: Mapping) -> dict[str, Path]:
+    """Artifact paths, checked before any run exists (no half-logged runs)."""
+    out = {}
+    for name, path in artifacts.items():
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"artifact {name!r}: {path} does not exist")
+        out[str(name)] = path
+    return out
+
+
+def _log_contents(client, run_id: str, params, metrics, tags, artifacts) -> None:
+    """Log params, metrics, tags and artifacts into an open run."""
+    from mlflow.entities import Metric, Param, RunTag
+
+    now = int(time.time() * 1000)
+    param_list = [Param(k, v) for k, v in params.items()]
+    tag_list = [RunTag(k, v) for k, v in tags.items()]
+    metric_list = [Metric(k, v, now, 0) for k, v in metrics.items()]
+    for start in range(0, max(len(param_list), len(tag_list), len(metric_list), 1), BATCH):
+        client.log_batch(
+            run_id,
+            metrics=metric_list[start : start + BATCH],
+            params=param_list[start : start + BATCH],
+            tags=tag_list[start : start + BATCH],
+        )
+    for name, path in artifacts.items():
+        if path.is_dir():
+            client.log_artifacts(run_id, str(path), artifact_path=name)
+        else:
+            client.log_artifact(run_id, str(path), artifact_path=name)
+
+
+def _purge(client, run_id: str) -> None:
+    """Delete a run; where the store can hard-delete (sqlite), also drop its
+    rows and artifacts as ``mlflow gc`` does, so reruns leave no debris."""
+    from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository
+
+    run = client.get_run(run_id)
+    client.delete_run(run_id)
+    # MLflow exposes hard deletion only to `mlflow gc` (a private store
+    # method); without it (a server), the run stays soft-deleted.
+    store = getattr(getattr(client, "_tracking_client", None), "store", None)
+    if not hasattr(store, "_hard_delete_run"):
+        return
+    try:
+        get_artifact_repository(run.info.artifact_uri).delete_artifacts()
+        _remove_empty_run_dir(run.info.artifact_uri)
+    except Exception as err:  # debris only: the run is already deleted
+        log.warning("could not delete artifacts of replaced run %s: %s", run_id, err)
+    store._hard_delete_run(run_id)
+
+
+def _remove_empty_run_dir(artifact_uri: str) -> None:
+    """Remove the ``<run_id>/`` folder that a local artifact store leaves
+    behind once the run's ``artifacts/`` folder is gone (if now empty)."""
+    parsed = urlparse(artifact_uri)
+    if parsed.scheme not in ("", "file"):
+        return
+    with contextlib.suppress(OSError):
+        Path(parsed.path).parent.rmdir()
+
+
+def _replace_run(client, uri, experiment_name, key, kind, params, metrics, tags, artifacts) -> str:
+    """Log a complete new run for ``key``, then delete its older runs."""
+    from mlflow.entities import RunStatus
+
+    experiment_id = _experiment_id(client, uri, experiment_name)
+    old = [r.info.run_id for r in _search_all(client, experiment_id, _key_filter(key))]
+    run = client.create_run(experiment_id, tags={KEY_TAG: key, KIND_TAG: kind}, run_name=key)
+    run_id = run.info.run_id
+    try:
+        _log_contents(client, run_id, params, metrics, tags, artifacts)
+        client.set_terminated(run_id, RunStatus.to_string(RunStatus.FINISHED))
+    except BaseException:
+        # Keep the previous result: drop the half-logged run, not the old one.
+        with contextlib.suppress(Exception):
+            _purge(client, run_id)
+        raise
+    for old_id in old:
+        _purge(client, old_id)
+    return run_id
+
+
+def _log_keyed_run(uri, experiment_name, key, kind, params, metrics, tags, artifacts) -> str:
+    """Validate, then replace the run for ``key`` under the store lock."""
+    _validate_key(key)
+    _require_store(uri)
+    finite, skipped = _metrics(metrics)
+    all_tags = {str(k): _truncate(str(v), MAX_TAG_VALUE) for k, v in tags.items()}
+    if skipped:
+        all_tags[NONFINITE_TAG] = ",".join(skipped)
+    all_tags.pop(KEY_TAG, None)  # the key is set by create_run, never overridden
+    files = _check_artifacts(artifacts)
+    # Build the client (which imports MLflow's store, seconds of work) before
+    # taking the lock, so that parallel jobs do not queue behind imports.
+    client = _client(uri)
+    with store_lock(uri):
+        return _with_retries(
+            lambda: _replace_run(client, uri, experiment_name, key, kind, _params(params), finite, all_tags, files),
+            f"logging {key}",
+        )
+
+
+def log_model_run(
+    uri: str,
+    experiment_name: str,
+    key: str,
+    params: Mapping,
+    metrics: Mapping,
+    tags: Mapping,
+    artifacts: Mapping[str, str | os.PathLike],
+) -> str:
+    """Log one trained model's run (replacing any earlier run with ``key``);
+    return its run id. ``artifacts`` maps an artifact directory name to a
+    file or directory. Non-finite metrics are skipped and named in the tag
+    ``transdyn.nonfinite_metrics``."""
+    return _log_keyed_run(uri, experiment_name, key, "model", params, metrics, tags, artifacts)
+
+
+def log_report_run(
+    uri: str,
+    experiment_name: str,
+    key: str,
+    files: Mapping[str, str | os.PathLike],
+    params: Mapping,
+    tags: Mapping,
+) -> str:
+    """Log the report's run (replacing any earlier one with ``key``): its
+    ``files`` as artifacts, plus params and tags; return its run id."""
+    return _log_keyed_run(uri, experiment_name, key, "report", params, {}, tags, files)

@@ -1,0 +1,195 @@
+"""Stage 6: eq. (2) per rollout, shared start indices, errors files."""
+
+import numpy as np
+import pytest
+
+from transdyn.evaluate import (evaluate_model, evaluate_split, git_commit, load_errors, rollout_errors,
+                               save_errors)
+from transdyn.methods import Method
+from transdyn.methods.linear import LinearRidge
+from transdyn.recordings import save_recording
+from transdyn.windows import Windows, compute_standardization, windows_from_split
+
+T = 1200  # shared starts t = 9 .. T-1001 = 199: 191 per rollout
+N_STARTS = 191
+ROLLOUTS = dict(training=3, validation=1, test_iid=2, test_transfer_1=2, test_transfer_2=2, test_transfer_3=2)
+TEST_SPLITS = [s for s in ROLLOUTS if s.startswith("test")]
+
+
+def _random_walk(rng, n_rollouts: int) -> dict:
+    """Five release channels (S, T, 3): observations a random walk driven by the actions."""
+    act = rng.normal(size=(n_rollouts, T, 3))
+    obs = np.cumsum(0.01 * np.concatenate([act, act, act], axis=2)
+                    + 0.001 * rng.normal(size=(n_rollouts, T, 9)), axis=1)
+    return dict(measured_angles=obs[..., 0:3], measured_velocities=obs[..., 3:6],
+                measured_torques=obs[..., 6:9], constrained_torques=act, desired_torques=act.copy())
+
+
+@pytest.fixture(scope="module")
+def split_files(tmp_path_factory):
+    """{split: path} of a small random-walk dataset "Walk" (T = 1200)."""
+    root, rng = tmp_path_factory.mktemp("splits"), np.random.default_rng(7)
+    return {split: save_recording(root / f"Walk_{split}.npz", _random_walk(rng, n))
+            for split, n in ROLLOUTS.items()}
+
+
+def _fit_and_save(split_files, directory, p, h, avg=False):
+    train = windows_from_split(split_files["training"], p, h, avg)
+    val = windows_from_split(split_files["validation"], p, h, avg)
+    model = LinearRidge(ridge=1e-3).fit(train, val, compute_standardization(train))
+    model.save(directory)
+    return model
+
+
+# ---- eq. (2) -----------------------------------------------------------------
+
+def _hand_example():
+    """3 windows: two of rollout 0, one of rollout 1; target 0.5 everywhere.
+
+    |error| per window (angle | velocity | torque joints):
+      w0 (rollout 0): 1 2 3 | 0 0 0 | 3 3 3   -> means 2,   0, 3
+      w1 (rollout 0): 3 0 0 | 6 0 0 | 3 3 3   -> means 1,   2, 3
+      w2 (rollout 1): .3 .3 .3 | 1 2 6 | 0 0 0 -> means 0.3, 3, 0
+    rollout 0: angle (2+1)/2 = 1.5, velocity (0+2)/2 = 1, torque 3;
+    rollout 1: angle 0.3, velocity 3, torque 0.
+    """
+    error = np.array([[1, 2, 3, 0, 0, 0, 3, 3, 3],
+                      [-3, 0, 0, 6, 0, 0, -3, -3, -3],
+                      [0.3, 0.3, 0.3, 1, -2, 6, 0, 0, 0]], dtype=float)
+    target = np.full((3, 9), 0.5)
+    return target + error, target, np.array([0, 0, 1])
+
+
+def test_rollout_errors_hand_computed():
+    predicted, target, rollout = _hand_example()
+    out = rollout_errors(predicted, target, rollout, n_rollouts=2)
+    np.testing.assert_allclose(out["angle"], [1.5, 0.3])
+    np.testing.assert_allclose(out["velocity"], [1.0, 3.0])
+    np.testing.assert_allclose(out["torque"], [3.0, 0.0])
+    assert out["nonfinite_angle"].tolist() == [0, 0]
+
+
+def test_nonfinite_prediction_makes_that_rollout_inf():
+    predicted, target, rollout = _hand_example()
+    predicted[1, 4] = np.nan      # velocity of rollout 0
+    predicted[2, 0] = np.inf      # angle of rollout 1
+    out = rollout_errors(predicted, target, rollout, n_rollouts=2)
+    assert out["velocity"].tolist() == [np.inf, 3.0]
+    assert out["angle"].tolist() == [1.5, np.inf]
+    np.testing.assert_allclose(out["torque"], [3.0, 0.0])   # other channels untouched
+    assert out["nonfinite_velocity"].tolist() == [1, 0]
+    assert out["nonfinite_angle"].tolist() == [0, 1]
+
+
+def test_rollout_errors_refuses_bad_input():
+    predicted, target, rollout = _hand_example()
+    with pytest.raises(ValueError, match="differ"):
+        rollout_errors(predicted, target[:2], rollout, 2)
+    with pytest.raises(ValueError, match="rollout ids"):
+        rollout_errors(predicted, target, np.array([0, 0, 2]), 2)
+    with pytest.raises(ValueError, match="no windows"):
+        rollout_errors(predicted, target, rollout, 3)
+
+
+# ---- shared start indices ------------------------------------------------------
+
+def test_windows_share_starts_across_p_and_h():
+    rng = np.random.default_rng(0)
+    obs, act = rng.normal(size=(2, T, 9)), rng.normal(size=(2, T, 3))
+    sets = {(p, h): {tuple(r) for r in Windows(obs, act, p, h, False, starts="shared").index}
+            for p in (1, 10, 100) for h in (1, 10)}
+    reference = sets[(1, 1)]
+    assert len(reference) == 2 * N_STARTS
+    assert all(s == reference for s in sets.values())
+
+
+def test_evaluate_model_uses_the_same_starts_for_every_setting(split_files, tmp_path):
+    starts = {}
+    for p in (1, 10, 100):
+        for h in (1, 10):
+            _fit_and_save(split_files, tmp_path / f"p{p}_h{h}", p, h)
+            result = evaluate_model(tmp_path / f"p{p}_h{h}", {"test_iid": split_files["test_iid"]}, stride=1)
+            starts[(p, h)] = result["errors"]["test_iid"]["starts"]
+            assert result["n_windows"]["test_iid"] == ROLLOUTS["test_iid"] * N_STARTS
+    for value in starts.values():
+        np.testing.assert_array_equal(value, np.arange(9, T - 1000))
+
+
+# ---- one model, end to end -------------------------------------------------------
+
+META = dict(variant="real", dataset="Walk", budget="smoke", data_source="emulator",
+            seeds=dict(emulator=1, model=0), git_commit="abc1234")
+
+
+@pytest.fixture(scope="module")
+def evaluated(split_files, tmp_path_factory):
+    directory = tmp_path_factory.mktemp("models") / "linear"
+    model = _fit_and_save(split_files, directory, p=10, h=1)
+    paths = {s: split_files[s] for s in TEST_SPLITS}
+    return model, directory, evaluate_model(directory, paths, stride=3, metadata=dict(META, method="linear"))
+
+
+def test_evaluate_model_shapes_and_baseline(evaluated, split_files):
+    model, _, result = evaluated
+    assert set(result["errors"]) == set(TEST_SPLITS)
+    n_starts = -(-N_STARTS // 3)  # stride 3 keeps every third start
+    for split, errors in result["errors"].items():
+        n = ROLLOUTS[split]
+        assert result["n_windows"][split] == n * n_starts
+        for name in ("angle", "velocity", "torque"):
+            assert errors[name].shape == (n,) and errors[f"baseline_{name}"].shape == (n,)
+            assert np.all(np.isfinite(errors[name])) and np.all(errors[f"baseline_{name}"] > 0)
+        # the same numbers as eq. (2) applied by hand to the model's predictions
+        windows = windows_from_split(split_files[split], 10, 1, False, starts="shared", stride=3)
+        rows = np.arange(windows.n)
+        direct = rollout_errors(model.predict_windows(windows), windows.targets(rows), windows.index[:, 0], n)
+        np.testing.assert_allclose(errors["angle"], direct["angle"], rtol=1e-12)
+    assert result["seconds"] > 0
+
+
+def test_linear_beats_no_change_on_iid(evaluated):
+    # the walk is driven linearly by the actions: a working pipeline must see it
+    errors = evaluated[2]["errors"]["test_iid"]
+    assert np.all(errors["angle"] < 0.5 * errors["baseline_angle"])
+
+
+def test_errors_file_round_trip(evaluated, tmp_path):
+    model, _, result = evaluated
+    path = save_errors(tmp_path / "errors" / "p10_h1_raw.npz", result)
+    errors, metadata = load_errors(path)
+    assert set(errors) == set(result["errors"])
+    for split, arrays in result["errors"].items():
+        assert set(errors[split]) == set(arrays)
+        for name, value in arrays.items():
+            np.testing.assert_array_equal(errors[split][name], value)
+    for key, value in META.items():
+        assert metadata[key] == value
+    assert (metadata["method"], metadata["p"], metadata["h"], metadata["averaging"]) == ("linear", 10, 1, False)
+    assert metadata["stride"] == 3
+    assert metadata["validation_score"] == pytest.approx(model.validation_score_)
+    assert metadata["n_windows"] == result["n_windows"]
+    assert [p.name for p in path.parent.iterdir()] == [path.name]   # no temp file left behind
+
+
+def test_evaluate_model_refuses_contradictions(evaluated, split_files):
+    _, directory, _ = evaluated
+    with pytest.raises(ValueError, match="only test splits"):
+        evaluate_model(directory, {"training": split_files["training"]}, stride=1)
+    with pytest.raises(ValueError, match="p=100"):
+        evaluate_model(directory, {"test_iid": split_files["test_iid"]}, stride=1, metadata=dict(p=100))
+
+
+def test_evaluate_split_reports_divergence(split_files, tmp_path):
+    model = _fit_and_save(split_files, tmp_path / "m", p=1, h=1)
+    loaded = Method.load(tmp_path / "m")
+    loaded.weights_ = loaded.weights_ * np.inf   # a diverged model
+    windows = windows_from_split(split_files["test_iid"], 1, 1, False, starts="shared", stride=10)
+    out = evaluate_split(loaded, windows)
+    assert np.all(np.isinf(out["angle"])) and np.all(out["nonfinite_angle"] > 0)
+    assert np.all(np.isfinite(out["baseline_angle"]))
+    assert model.validation_score_ is not None
+
+
+def test_git_commit_is_a_string():
+    commit = git_commit()
+    assert isinstance(commit, str) and commit

@@ -1,0 +1,103 @@
+"""SVGP: beats "no change", is one shared Z with 9 SE-ARD kernels, matches GPflow's
+own conditional, and is reproducible (same seed, save -> load)."""
+
+import os
+
+os.environ.setdefault("TF_USE_LEGACY_KERAS", "1")   # before anything imports TensorFlow
+
+import numpy as np
+import pytest
+
+from transdyn.methods import Method
+from transdyn.methods.svgp import SparseVariationalGP, negative_elbo, posterior_marginals
+from transdyn.windows import Windows, compute_standardization
+
+# Tiny budget: a few seconds per fit on 2 cores, still a clear win at p = 10.
+BUDGET = dict(n_inducing=50, n_steps=300, batch_size=256, learning_rate=0.05, eval_every=100, n_eval=1024)
+
+
+def _windows(small_splits, split, avg, p=10, h=1):
+    obs, act = small_splits["real"][split]
+    return Windows(obs, act, p, h, avg, starts="shared" if split.startswith("test") else "all")
+
+
+def _fit(small_splits, avg, seed=0, **budget):
+    train, val = _windows(small_splits, "training", avg), _windows(small_splits, "validation", avg)
+    model = SparseVariationalGP(seed=seed, **dict(BUDGET, **budget))
+    return model.fit(train, val, compute_standardization(train))
+
+
+@pytest.fixture(scope="module")
+def fitted(small_splits):
+    """{averaging: model fitted at p = 10, h = 1} — each fit is shared by several tests."""
+    return {avg: _fit(small_splits, avg) for avg in (False, True)}
+
+
+@pytest.mark.parametrize("avg", [False, True])
+def test_beats_no_change(small_splits, fitted, avg):
+    test = _windows(small_splits, "test_iid", avg)
+    rows = np.arange(test.n)
+    target = test.targets(rows)
+    error = np.abs(fitted[avg].predict_windows(test) - target)[:, :3].mean()
+    baseline = np.abs(test.current(rows) - target)[:, :3].mean()
+    # measured ratio about 0.31 (raw) and 0.25 (averaged); 0.7 leaves room for
+    # platform-dependent rounding in 300 Adam steps
+    assert error <= 0.7 * baseline, (error, baseline)
+
+
+def test_training_log(fitted):
+    log = fitted[False].training_log_
+    assert [entry["step"] for entry in log] == [100, 200, 300]
+    assert all({"step", "elbo", "validation_mse", "seconds"} <= set(entry) for entry in log)
+    assert log[-1]["elbo"] > log[0]["elbo"]           # Adam raised the ELBO
+
+
+def test_one_shared_z_and_nine_ard_kernels(small_splits, fitted):
+    import gpflow
+
+    model = fitted[False]
+    input_dim = _windows(small_splits, "training", False).input_dim
+    svgp = model.model_
+    assert isinstance(svgp.kernel, gpflow.kernels.SeparateIndependent)
+    assert isinstance(svgp.inducing_variable, gpflow.inducing_variables.SharedIndependentInducingVariables)
+    assert model.inducing_points_.shape == (BUDGET["n_inducing"], input_dim)
+    assert len(svgp.kernel.kernels) == 9
+    assert all(isinstance(k, gpflow.kernels.SquaredExponential) for k in svgp.kernel.kernels)
+    assert model.lengthscales_.shape == (9, input_dim)
+    assert np.unique(model.lengthscales_, axis=0).shape[0] == 9   # learned separately per output
+
+
+def test_batched_conditional_equals_gpflow(small_splits, fitted):
+    """Our batched kernels/conditional/ELBO == GPflow's SVGP on the trained model."""
+    model = fitted[True]
+    val = _windows(small_splits, "validation", True)
+    rows = np.arange(0, val.n, 97)[:40]      # few rows: eager GPflow is slow
+    x = model.stats_.scale_inputs(val.inputs(rows))
+    z = model.stats_.scale_change(val.targets(rows) - val.current(rows))
+    mean, var = posterior_marginals(model.model_, x)
+    ref_mean, ref_var = model.model_.predict_f(x)
+    np.testing.assert_allclose(mean.numpy(), ref_mean.numpy(), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(var.numpy(), ref_var.numpy(), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(float(negative_elbo(model.model_, x, z)),
+                               float(model.model_.training_loss((x, z))), rtol=1e-9)
+
+
+def test_save_load_identical(small_splits, fitted, tmp_path):
+    """Exact equality: the unconstrained variables are stored bit for bit and
+    the loaded model runs the same compiled graph on them."""
+    model = fitted[False]
+    model.save(tmp_path / "svgp")
+    loaded = Method.load(tmp_path / "svgp")
+    test = _windows(small_splits, "test_iid", False)
+    assert np.array_equal(model.predict_windows(test), loaded.predict_windows(test))
+    assert loaded.validation_score_ == model.validation_score_
+    assert loaded.training_log_ == model.training_log_
+
+
+def test_same_seed_same_predictions(small_splits):
+    """Same seed -> same inducing subset, minibatches, Adam path -> equal predictions on CPU."""
+    short = dict(n_steps=40, eval_every=20)
+    a, b = _fit(small_splits, True, seed=3, **short), _fit(small_splits, True, seed=3, **short)
+    test = _windows(small_splits, "test_iid", True)
+    assert np.array_equal(a.predict_windows(test), b.predict_windows(test))
+    assert a.training_log_[-1]["elbo"] == b.training_log_[-1]["elbo"]

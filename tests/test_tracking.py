@@ -1,0 +1,290 @@
+"""MLflow tracking against a real sqlite store: replace-by-key, parallel jobs."""
+
+from __future__ import annotations
+
+import math
+import shutil
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from transdyn import tracking
+
+mlflow = pytest.importorskip("mlflow")
+from mlflow.entities import ViewType  # noqa: E402
+from mlflow.exceptions import MlflowException  # noqa: E402
+from mlflow.tracking import MlflowClient  # noqa: E402
+
+EXPERIMENT = "transdyn-Sines"
+
+
+@pytest.fixture(scope="module")
+def template(tmp_path_factory):
+    """A store created from scratch by init_store, once per module: creating
+    and migrating a fresh sqlite store takes 10-20 s on two cores, so the
+    other tests start from a copy of its database."""
+    root = tmp_path_factory.mktemp("template")
+    uri = tracking.tracking_uri(tracking._sqlite_uri(root / "mlflow" / "mlflow.db"))
+    ids = tracking.init_store(uri, tracking.artifact_root(uri), ["transdyn-Template"])
+    return uri, ids
+
+
+@pytest.fixture
+def store(template, tmp_path):
+    """(uri, experiment id) of a store in tmp_path with EXPERIMENT created."""
+    db = tmp_path / "mlflow" / "mlflow.db"
+    db.parent.mkdir()
+    shutil.copy(tracking.sqlite_path(template[0]), db)
+    uri = tracking._sqlite_uri(db)
+    ids = tracking.init_store(uri, tracking.artifact_root(uri), [EXPERIMENT, "transdyn-Faster"])
+    return uri, ids[EXPERIMENT]
+
+
+@pytest.fixture
+def files(tmp_path):
+    """A model file and an artifact directory with a nested file."""
+    model = tmp_path / "model.pt"
+    model.write_text("weights")
+    folder = tmp_path / "preds"
+    (folder / "sub").mkdir(parents=True)
+    (folder / "pred.npz").write_text("p")
+    (folder / "sub" / "more.txt").write_text("m")
+    return {"model": model, "predictions": folder}
+
+
+def _log(uri, key, value, artifacts=None):
+    """Log a model run with one metric ``rmse`` = value."""
+    return tracking.log_model_run(uri, EXPERIMENT, key, {"p": 10}, {"rmse": value}, {"dataset": "Sines"}, artifacts or {})
+
+
+def _all_runs(uri, experiment_id, key=None):
+    """Every run, deleted ones included (to see what a rerun left behind)."""
+    filter_string = tracking._key_filter(key) if key else ""
+    return MlflowClient(uri).search_runs([experiment_id], filter_string, run_view_type=ViewType.ALL)
+
+
+# ------------------------------------------------------------------- URIs
+
+
+def test_tracking_uri_precedence(monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    default = tracking.tracking_uri()
+    assert default == "sqlite:///" + str(tmp_path / "results" / "mlflow" / "mlflow.db")
+    assert tracking.sqlite_path(default).is_absolute()
+    assert tracking.tracking_uri(None) == default
+    assert tracking.tracking_uri("http://127.0.0.1:5000") == "http://127.0.0.1:5000"
+    # A relative sqlite path in the config is resolved against the cwd.
+    assert tracking.tracking_uri("sqlite:///x/db.sqlite") == "sqlite:///" + str(tmp_path / "x" / "db.sqlite")
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://example:5000")
+    assert tracking.tracking_uri("http://127.0.0.1:5000") == "http://example:5000"
+    assert tracking.tracking_uri() == "http://example:5000"
+
+
+def test_artifact_root_lock_and_url(tmp_path, monkeypatch):
+    uri = tracking._sqlite_uri(tmp_path / "m" / "mlflow.db")
+    assert tracking.artifact_root(uri) == (tmp_path / "m" / "artifacts").as_uri()
+    assert tracking.artifact_root("http://h:5000") is None
+    assert tracking.lock_path(uri) == tmp_path / "m" / "mlflow.db.lock"
+    monkeypatch.chdir(tmp_path)
+    assert tracking.lock_path("http://h:5000") == tmp_path / "results" / "mlflow" / "tracking.lock"
+    assert tracking.run_url(uri, "3", "abc") == "http://127.0.0.1:5000/#/experiments/3/runs/abc"
+    assert tracking.run_url(uri, "3", "abc", ui="http://ui:1/") == "http://ui:1/#/experiments/3/runs/abc"
+    assert tracking.run_url("http://srv:5000", "3", "abc") == "http://srv:5000/#/experiments/3/runs/abc"
+
+
+# ------------------------------------------------------------------- init
+
+
+def test_init_store_creates_a_fresh_store(template):
+    uri, ids = template
+    assert tracking.sqlite_path(uri).exists()
+    experiment = MlflowClient(uri).get_experiment(ids["transdyn-Template"])
+    assert experiment.name == "transdyn-Template"
+    assert experiment.artifact_location == tracking.artifact_root(uri) + "/transdyn-Template"
+
+
+def test_init_store_is_idempotent(store):
+    uri, experiment_id = store
+    before = MlflowClient(uri).search_experiments()
+    again = tracking.init_store(uri, tracking.artifact_root(uri), [EXPERIMENT, "transdyn-Faster"])
+    after = MlflowClient(uri).search_experiments()
+    assert again[EXPERIMENT] == experiment_id
+    assert sorted(e.experiment_id for e in after) == sorted(e.experiment_id for e in before)
+    names = [e.name for e in after]
+    assert names.count(EXPERIMENT) == 1 and names.count("transdyn-Faster") == 1
+
+
+def test_logging_refuses_an_uninitialised_store(tmp_path, store):
+    missing = tracking._sqlite_uri(tmp_path / "none" / "mlflow.db")
+    with pytest.raises(RuntimeError, match="init_store"):
+        _log(missing, "k", 1.0)
+    assert not (tmp_path / "none" / "mlflow.db").exists()
+    with pytest.raises(RuntimeError, match="init_store"):
+        tracking.log_model_run(store[0], "transdyn-Nope", "k", {}, {}, {}, {})
+    with pytest.raises(FileNotFoundError):
+        _log(store[0], "k", 1.0, {"model": tmp_path / "absent.pt"})
+    with pytest.raises(ValueError):
+        _log(store[0], "it's", 1.0)
+    assert _all_runs(*store) == []
+
+
+# ---------------------------------------------------------------- logging
+
+
+def test_log_model_run_records_everything(store, files):
+    uri, experiment_id = store
+    long_value = "x" * 7000
+    run_id = tracking.log_model_run(
+        uri,
+        EXPERIMENT,
+        "real/Sines/nn/p10_h1_raw",
+        {"p": 10, "lr": 1e-3, "long": long_value},
+        {"rmse": 0.25, "nll": -1},
+        {"dataset": "Sines", "method": "nn"},
+        files,
+    )
+    client = MlflowClient(uri)
+    run = client.get_run(run_id)
+    assert run.info.status == "FINISHED" and run.info.experiment_id == experiment_id
+    assert run.data.metrics == {"rmse": 0.25, "nll": -1.0}
+    assert run.data.params["p"] == "10" and run.data.params["lr"] == "0.001"
+    assert len(run.data.params["long"]) == tracking.MAX_PARAM_VALUE
+    tags = run.data.tags
+    assert tags["transdyn.key"] == "real/Sines/nn/p10_h1_raw"
+    assert tags["transdyn.kind"] == "model" and tags["method"] == "nn"
+    assert tracking.NONFINITE_TAG not in tags
+    assert sorted(a.path for a in client.list_artifacts(run_id)) == ["model", "predictions"]
+    assert [a.path for a in client.list_artifacts(run_id, "model")] == ["model/model.pt"]
+    listed = {a.path for a in client.list_artifacts(run_id, "predictions")}
+    assert listed == {"predictions/pred.npz", "predictions/sub"}
+    assert [a.path for a in client.list_artifacts(run_id, "predictions/sub")] == ["predictions/sub/more.txt"]
+    assert tracking.runs_by_key(uri, EXPERIMENT)["real/Sines/nn/p10_h1_raw"].info.run_id == run_id
+
+
+def test_rerun_replaces_only_its_own_run(store, files):
+    uri, experiment_id = store
+    first = _log(uri, "real/Sines/nn/a", 1.0, {"model": files["model"]})
+    other = _log(uri, "real/Sines/nn/b", 2.0)
+    old_dir = Path(MlflowClient(uri).get_run(first).info.artifact_uri.removeprefix("file://"))
+    assert old_dir.exists()
+    second = _log(uri, "real/Sines/nn/a", 3.0, {"model": files["model"]})
+    assert second != first
+    runs = tracking.runs_by_key(uri, EXPERIMENT)
+    assert set(runs) == {"real/Sines/nn/a", "real/Sines/nn/b"}
+    assert runs["real/Sines/nn/a"].info.run_id == second
+    assert runs["real/Sines/nn/a"].data.metrics["rmse"] == 3.0
+    assert runs["real/Sines/nn/b"].info.run_id == other
+    # The replaced run is purged: no deleted row, no artifact folder left.
+    assert [r.info.run_id for r in _all_runs(uri, experiment_id, "real/Sines/nn/a")] == [second]
+    assert not old_dir.parent.exists()
+
+
+def test_failed_rerun_keeps_the_previous_run(store, monkeypatch):
+    uri, experiment_id = store
+    first = _log(uri, "k", 1.0)
+
+    def broken(*args):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(tracking, "_log_contents", broken)
+    with pytest.raises(OSError, match="disk full"):
+        _log(uri, "k", 2.0)
+    assert [r.info.run_id for r in _all_runs(uri, experiment_id)] == [first]
+
+
+def test_non_finite_metrics_are_skipped_and_listed(store):
+    uri, _ = store
+    metrics = {"rmse": 0.5, "nll": math.nan, "gain": math.inf, "bias": -math.inf}
+    run_id = tracking.log_model_run(uri, EXPERIMENT, "k", {}, metrics, {}, {})
+    run = MlflowClient(uri).get_run(run_id)
+    assert run.data.metrics == {"rmse": 0.5}
+    assert run.data.tags[tracking.NONFINITE_TAG] == "bias,gain,nll"
+
+
+def test_report_run_is_replaced_by_key(store, files, tmp_path):
+    uri, experiment_id = store
+    page = tmp_path / "report.html"
+    page.write_text("<html></html>")
+    first = tracking.log_report_run(uri, EXPERIMENT, "report", {"report": page}, {"n_runs": 3}, {"git": "abc"})
+    second = tracking.log_report_run(uri, EXPERIMENT, "report", {"report": page, "figures": files["predictions"]}, {}, {})
+    client = MlflowClient(uri)
+    run = client.get_run(second)
+    assert run.data.tags["transdyn.kind"] == "report" and run.info.status == "FINISHED"
+    assert [a.path for a in client.list_artifacts(second, "report")] == ["report/report.html"]
+    assert second != first
+    assert [r.info.run_id for r in _all_runs(uri, experiment_id)] == [second]
+
+
+def test_retries_only_when_the_database_is_locked(monkeypatch):
+    monkeypatch.setattr(tracking, "BACKOFF_S", 0.0)
+    calls = []
+
+    def flaky():
+        calls.append(1)
+        if len(calls) < 3:
+            raise MlflowException("(sqlite3.OperationalError) database is locked")
+        return "ok"
+
+    assert tracking._with_retries(flaky, "test") == "ok" and len(calls) == 3
+
+    def broken():
+        calls.append(1)
+        raise MlflowException("no such table")
+
+    calls.clear()
+    with pytest.raises(MlflowException, match="no such table"):
+        tracking._with_retries(broken, "test")
+    assert len(calls) == 1
+
+
+# --------------------------------------------------------------- parallel
+
+WORKER = textwrap.dedent(
+    """
+    import sys, pathlib
+    from transdyn import tracking
+    uri, worker, scratch = sys.argv[1], int(sys.argv[2]), pathlib.Path(sys.argv[3])
+    def log(j, value):
+        art = scratch / f"w{worker}_k{j}_{value}.txt"
+        art.write_text(str(value))
+        tracking.log_model_run(uri, "transdyn-Sines", f"w{worker}/k{j}", {"worker": worker, "j": j},
+                               {"rmse": value}, {"worker": str(worker)}, {"model": art})
+    for j in range(8):
+        log(j, worker * 100 + j)
+        if j == 3:  # re-log an earlier key while the other workers are busy
+            log(0, worker * 100 + 50)
+    log(0, worker * 100 + 51)
+    """
+)
+
+
+def test_parallel_jobs_lose_nothing(store, tmp_path):
+    uri, experiment_id = store
+    start = time.monotonic()
+    workers = [
+        subprocess.Popen(
+            [sys.executable, "-c", WORKER, uri, str(w), str(tmp_path)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for w in range(4)
+    ]
+    outputs = [w.communicate(timeout=100) for w in workers]
+    elapsed = time.monotonic() - start
+    for worker, (_, err) in zip(workers, outputs):
+        assert worker.returncode == 0, err
+        assert "Traceback" not in err
+    runs = tracking.runs_by_key(uri, EXPERIMENT)
+    expected = {f"w{w}/k{j}": w * 100 + (51 if j == 0 else j) for w in range(4) for j in range(8)}
+    assert {key: run.data.metrics["rmse"] for key, run in runs.items()} == expected
+    assert all(run.info.status == "FINISHED" for run in runs.values())
+    assert all(MlflowClient(uri).list_artifacts(run.info.run_id, "model") for run in runs.values())
+    # 32 rows in all: the re-logged runs were purged, none duplicated.
+    assert len(_all_runs(uri, experiment_id)) == 32
+    print(f"4 processes x 10 logs: {elapsed:.1f} s")
