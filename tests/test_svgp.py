@@ -69,17 +69,21 @@ def test_one_shared_z_and_nine_ard_kernels(small_splits, fitted):
 
 def test_batched_conditional_equals_gpflow(small_splits, fitted):
     """Our batched kernels/conditional/ELBO == GPflow's SVGP on the trained model."""
+    from check_shapes import disable_check_shapes
+
     model = fitted[True]
     val = _windows(small_splits, "validation", True)
     rows = np.arange(0, val.n, 97)[:40]      # few rows: eager GPflow is slow
     x = model.stats_.scale_inputs(val.inputs(rows))
     z = model.stats_.scale_change(val.targets(rows) - val.current(rows))
     mean, var = posterior_marginals(model.model_, x)
-    ref_mean, ref_var = model.model_.predict_f(x)
+    with disable_check_shapes():        # GPflow's eager shape checks cost ~8 s of CPU here
+        ref_mean, ref_var = model.model_.predict_f(x)
+        ref_loss = float(model.model_.training_loss((x, z)))
+    # float64 round-off of two different operation orders, far below any modelling effect
     np.testing.assert_allclose(mean.numpy(), ref_mean.numpy(), rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(var.numpy(), ref_var.numpy(), rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(float(negative_elbo(model.model_, x, z)),
-                               float(model.model_.training_loss((x, z))), rtol=1e-9)
+    np.testing.assert_allclose(float(negative_elbo(model.model_, x, z)), ref_loss, rtol=1e-9)
 
 
 def test_save_load_identical(small_splits, fitted, tmp_path):

@@ -12,6 +12,13 @@ Pinocchio's order [m, m c_x, m c_y, m c_z, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz]
 (inertia about the joint frame's origin, in the joint frame), then 3 viscous
 and 3 Coulomb friction coefficients. Joint torque is linear in them:
 ``regressor(q, qd, qdd) @ theta == inverse_dynamics(q, qd, qdd, theta)``.
+
+How the batched code is fast (see "batched algebra" and "recorded programs"
+below): every quantity is handled per component as a contiguous (B,) array,
+products with constant zeros and ones (principal joint axes, identity
+placements, zero inertial parameters) are folded away, and the resulting
+sequence of numpy calls is recorded once per parameter set and replayed, so a
+call costs only its numpy operations, a few hundred whatever the batch size.
 """
 
 from __future__ import annotations
@@ -102,30 +109,24 @@ def inertia_matrix(inertial_link: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------- batched algebra
 #
-# The batched code below stores every vector as a 3-tuple and every rotation
-# as a 3x3 nested tuple of *entries*, each either a (B,) array (one value per
-# batch element, contiguous) or a Python float (a constant: a kinematic or
-# inertial parameter, or an exact 0 or 1). Two reasons:
-#   * numpy loops over B contiguous values per call instead of over the 3
-#     components of a (B, 3) array, which is what made the batched code slow;
-#   * products with constant 0 or +-1 are folded away before numpy sees them,
-#     so a joint axis along +-x/y/z, an identity placement rotation, a zero
-#     placement offset or a zero inertial parameter cost no numpy call, while
-#     arbitrary axes and rotations go through the same code unchanged.
-# Arrays are never modified in place: an entry may be shared by several tuples.
+# Vectors are 3-tuples and rotations 3x3 nested tuples of *entries*. An entry
+# is either a Python float, a constant (a kinematic or inertial parameter, or
+# an exact 0 or 1), or a batched value: a (B,) array, or a `_Symbol` standing
+# for one while a program is recorded. Per-component (B,) arrays keep numpy's
+# inner loop over B contiguous values rather than over 3 components, and
+# constant zeros and ones are folded away here, before numpy sees them, so an
+# axis along +-x/y/z, an identity placement rotation, a zero offset or a zero
+# inertial parameter costs nothing, while arbitrary axes and rotations go
+# through the same code. Batched values are never modified in place.
 
 
-def _is_array(x) -> bool:
-    return isinstance(x, np.ndarray)
-
-
-def _neg(a):
-    return -a
+def _is_const(x) -> bool:
+    return isinstance(x, float)
 
 
 def _mul(a, b):
     for x, y in ((a, b), (b, a)):
-        if not _is_array(x):
+        if _is_const(x):
             if x == 0.0:
                 return 0.0
             if x == 1.0:
@@ -136,36 +137,34 @@ def _mul(a, b):
 
 
 def _add(a, b):
-    if not _is_array(b) and b == 0.0:
+    if _is_const(b) and b == 0.0:
         return a
-    if not _is_array(a) and a == 0.0:
+    if _is_const(a) and a == 0.0:
         return b
     return a + b
 
 
 def _sub(a, b):
-    if not _is_array(b) and b == 0.0:
+    if _is_const(b) and b == 0.0:
         return a
-    if not _is_array(a) and a == 0.0:
+    if _is_const(a) and a == 0.0:
         return -b
     return a - b
 
 
 def _sum(terms):
-    """Sum of entries: the constants first (no numpy call), then the arrays."""
+    """Sum of entries: the constants first (no numpy call), then the rest."""
     const, total = 0.0, None
     for t in terms:
-        if _is_array(t):
-            total = t if total is None else total + t
-        else:
+        if _is_const(t):
             const += t
-    if total is None:
-        return const
-    return _add(total, const)
+        else:
+            total = t if total is None else total + t
+    return const if total is None else _add(total, const)
 
 
 def _dot(a, b):
-    return _sum(_mul(x, y) for x, y in zip(a, b))
+    return _sum([_mul(x, y) for x, y in zip(a, b)])
 
 
 def _scale(v, s):
@@ -185,16 +184,169 @@ def _cross(a, b):
 
 
 def _mv(r, v):
-    """Rotation entries @ vector."""
+    """Matrix entries @ vector."""
     return tuple(_dot(row, v) for row in r)
 
 
 def _mtv(r, v):
-    """transpose(rotation entries) @ vector."""
+    """transpose(matrix entries) @ vector."""
     return tuple(_dot(col, v) for col in zip(*r))
 
 
 _ZERO = (0.0, 0.0, 0.0)
+
+
+# ---------------------------------------------------------------- recorded programs
+#
+# Walking the entry algebra above costs thousands of Python calls per
+# evaluation, more than the numpy calls it issues when B is in the tens or
+# hundreds. But which calls it issues depends only on the constants (the chain
+# and the parameters), so it runs once on `_Symbol`s, recording a `_Program`:
+# the flat list of numpy calls, which each later evaluation just replays.
+
+
+class _Symbol:
+    """Stands for a (B,) array while a `_Tape` records; arithmetic records."""
+
+    __slots__ = ("tape", "index")
+    __array_ufunc__ = None  # a numpy scalar operand defers to the methods below
+
+    def __init__(self, tape: "_Tape", index: int):
+        self.tape, self.index = tape, index
+
+    def __add__(self, other):
+        return self.tape.record(np.add, self, other)
+
+    def __radd__(self, other):
+        return self.tape.record(np.add, other, self)
+
+    def __sub__(self, other):
+        return self.tape.record(np.subtract, self, other)
+
+    def __rsub__(self, other):
+        return self.tape.record(np.subtract, other, self)
+
+    def __mul__(self, other):
+        return self.tape.record(np.multiply, self, other)
+
+    def __rmul__(self, other):
+        return self.tape.record(np.multiply, other, self)
+
+    def __truediv__(self, other):
+        return self.tape.record(np.divide, self, other)
+
+    def __rtruediv__(self, other):
+        return self.tape.record(np.divide, other, self)
+
+    def __neg__(self):
+        return self.tape.record(np.multiply, -1.0, self)  # exact, like negation
+
+
+_COMMUTATIVE = (np.add, np.multiply)
+
+
+class _Tape:
+    """Records binary numpy calls on values numbered in order of creation."""
+
+    def __init__(self):
+        self.n_values = 0
+        self.inputs: list = []  # value numbers, in argument order
+        self.constants: dict = {}  # float.hex -> (value number, value)
+        self.ops: list = []  # (out, ufunc, a, b), in value numbers
+        self.seen: dict = {}  # (ufunc, a, b) -> its symbol
+
+    def _new(self) -> _Symbol:
+        self.n_values += 1
+        return _Symbol(self, self.n_values - 1)
+
+    def input(self, n: int) -> tuple:
+        """n new inputs, to be passed to the program in this order."""
+        symbols = tuple(self._new() for _ in range(n))
+        self.inputs += [s.index for s in symbols]
+        return symbols
+
+    def _number(self, x) -> int:
+        if isinstance(x, _Symbol):
+            return x.index
+        x = float(x)
+        if x.hex() not in self.constants:
+            self.constants[x.hex()] = (self._new().index, x)
+        return self.constants[x.hex()][0]
+
+    def record(self, ufunc, a, b) -> _Symbol:
+        """The symbol for ufunc(a, b); a call already recorded is reused
+        (common subexpressions: the same products recur across the passes)."""
+        key = (ufunc, self._number(a), self._number(b))
+        if ufunc in _COMMUTATIVE and key[1] > key[2]:  # exact in IEEE arithmetic
+            key = (ufunc, key[2], key[1])
+        if key not in self.seen:
+            out = self._new()
+            self.ops.append((out.index,) + key)
+            self.seen[key] = out
+        return self.seen[key]
+
+    def program(self, outputs) -> "_Program":
+        return _Program(self, outputs)
+
+
+class _Program:
+    """A recorded tape, ready to replay: dead calls dropped, and registers
+    reused so that an array is released (overwritten) after its last use,
+    which keeps the working set small at large B."""
+
+    def __init__(self, tape: _Tape, outputs):
+        wanted = {o.index for o in outputs if isinstance(o, _Symbol)}
+        ops = []
+        for op in reversed(tape.ops):  # keep only the calls an output needs
+            if op[0] in wanted:
+                wanted.update(op[2:])
+                ops.append(op)
+        ops.reverse()
+        last_use = {}
+        for step, (_, _, a, b) in enumerate(ops):
+            last_use[a] = last_use[b] = step
+        fixed = tape.inputs + [number for number, _ in tape.constants.values()]
+        register = {number: r for r, number in enumerate(fixed)}
+        self.template = [None] * len(tape.inputs) + [v for _, v in tape.constants.values()]
+        free: list = []
+        self.ops = []
+        outputs_wanted = {o.index for o in outputs if isinstance(o, _Symbol)}
+        for step, (out, ufunc, a, b) in enumerate(ops):
+            args = register[a], register[b]
+            for v in {a, b}:  # temporaries dying here give their register back
+                if last_use[v] == step and v not in outputs_wanted and register[v] >= len(fixed):
+                    free.append(register[v])
+            if free:
+                register[out] = free.pop()
+            else:
+                register[out] = len(self.template)
+                self.template.append(None)
+            self.ops.append((register[out], ufunc) + args)
+        self.n_inputs = len(tape.inputs)
+        self.outputs = [(True, register[o.index]) if isinstance(o, _Symbol) else (False, o)
+                        for o in outputs]
+
+    def __call__(self, *inputs) -> list:
+        assert len(inputs) == self.n_inputs
+        regs = self.template.copy()
+        regs[: self.n_inputs] = inputs
+        for out, ufunc, a, b in self.ops:
+            regs[out] = ufunc(regs[a], regs[b])
+        return [regs[v] if is_register else v for is_register, v in self.outputs]
+
+
+@lru_cache(maxsize=32)
+def _program(build, *constants) -> _Program:
+    """The program `build(tape, *constants)` records, once per distinct
+    (hashable) constants: the callers reuse one parameter set for thousands of
+    steps, so recording is paid once."""
+    tape = _Tape()
+    return tape.program(build(tape, *constants))
+
+
+def _inertial_key(inertial) -> tuple:
+    """(3, 10) inertial parameters as nested tuples of floats (a cache key)."""
+    return tuple(map(tuple, np.asarray(inertial, dtype=float).reshape(N_JOINTS, N_INERTIAL).tolist()))
 
 
 # ---------------------------------------------------------------- the chain
@@ -216,14 +368,14 @@ def _joints() -> tuple:
     kin = kinematics()
     joints = []
     for i in range(N_JOINTS):
-        axis = tuple(float(x) for x in kin.axis[i])
+        axis = tuple(kin.axis[i].tolist())
         nonzero = [k for k in range(3) if axis[k] != 0.0]
         principal = None
         if len(nonzero) == 1 and abs(axis[nonzero[0]]) == 1.0:
             principal = (nonzero[0], axis[nonzero[0]])
         joints.append(_Joint(
-            placement=tuple(tuple(float(x) for x in row) for row in kin.placement_rotation[i]),
-            translation=tuple(float(x) for x in kin.placement_translation[i]),
+            placement=tuple(map(tuple, kin.placement_rotation[i].tolist())),
+            translation=tuple(kin.placement_translation[i].tolist()),
             axis=axis,
             principal=principal,
         ))
@@ -231,10 +383,10 @@ def _joints() -> tuple:
 
 
 def _axis_rotation(joint: _Joint, s, c):
-    """Entries of the rotation by angle (sin s, cos c) about the joint's axis."""
+    """Entries of the rotation by an angle (sine s, cosine c) about the axis."""
     if joint.principal is not None:
-        # About sign * e_k: the exact principal-axis matrix, 1 on e_k and no
-        # rounding from the general formula's 1 - (1 - c).
+        # About sign * e_k: written out, so that the entries that are exactly
+        # 0 or 1 are constants (the general formula below gives 1 - (1 - c)).
         k, sign = joint.principal
         i, j = (k + 1) % 3, (k + 2) % 3
         minus_s = -s
@@ -242,28 +394,27 @@ def _axis_rotation(joint: _Joint, s, c):
         r[k][k], r[i][i], r[j][j] = 1.0, c, c
         r[j][i], r[i][j] = (s, minus_s) if sign > 0 else (minus_s, s)
         return tuple(map(tuple, r))
-    # Rodrigues for any unit axis a: c I + s [a]x + (1 - c) a a^T.
+    # Rodrigues, for any unit axis a: c I + s [a]x + (1 - c) a a^T.
     a = joint.axis
     skew = ((0.0, -a[2], a[1]), (a[2], 0.0, -a[0]), (-a[1], a[0], 0.0))
     one_minus_c = 1.0 - c
     return tuple(
         tuple(
-            _sum((c if i == j else 0.0, _mul(s, skew[i][j]), _mul(one_minus_c, a[i] * a[j])))
+            _sum([c if i == j else 0.0, _mul(s, skew[i][j]), _mul(one_minus_c, a[i] * a[j])])
             for j in range(3)
         )
         for i in range(3)
     )
 
 
-def _rotations(q_cm: np.ndarray) -> list:
-    """(3, B) joint angles -> each joint frame's rotation in its parent's."""
-    sin, cos = np.sin(q_cm), np.cos(q_cm)  # one call each for all joints
+def _rotations(sin, cos) -> list:
+    """Per-joint sines and cosines -> each joint frame's rotation in its parent's."""
     rotations = []
-    for i, joint in enumerate(_joints()):
-        axis_rot = _axis_rotation(joint, sin[i], cos[i])
-        p = joint.placement  # placement @ axis_rot; free when p is the identity
+    for joint, s, c in zip(_joints(), sin, cos):
+        axis_rot = _axis_rotation(joint, s, c)
+        p = joint.placement  # placement @ axis_rot, free when p is the identity
         rotations.append(tuple(
-            tuple(_sum(_mul(p[i][k], axis_rot[k][j]) for k in range(3)) for j in range(3))
+            tuple(_sum([_mul(p[i][k], axis_rot[k][j]) for k in range(3)]) for j in range(3))
             for i in range(3)
         ))
     return rotations
@@ -281,7 +432,7 @@ class _Link:
 
 
 def _forward_pass(rotations, qd, qdd, base_accel) -> list:
-    """Newton-Euler outward pass. qd, qdd: one entry per joint (0.0 allowed)."""
+    """Newton-Euler outward pass; qd, qdd: one entry per joint (0.0 allowed)."""
     links = []
     omega_p, alpha_p, accel_p = _ZERO, _ZERO, base_accel
     for joint, r, qd_i, qdd_i in zip(_joints(), rotations, qd, qdd):
@@ -298,8 +449,8 @@ def _forward_pass(rotations, qd, qdd, base_accel) -> list:
 
 
 def _inertial_entries(inertial_link):
-    """10 parameters -> mass, first moment h (3,), rotational inertia entries."""
-    m, hx, hy, hz, ixx, ixy, iyy, ixz, iyz, izz = (float(x) for x in inertial_link)
+    """10 parameters (floats) -> mass, first moment h, rotational inertia."""
+    m, hx, hy, hz, ixx, ixy, iyy, ixz, iyz, izz = inertial_link
     return m, (hx, hy, hz), ((ixx, ixy, ixz), (ixy, iyy, iyz), (ixz, iyz, izz))
 
 
@@ -327,8 +478,12 @@ def _backward_pass(rotations, wrenches) -> list:
     return tau
 
 
-def _rnea(rotations, qd, qdd, inertial, gravity: bool = True) -> list:
-    base = tuple(float(-g) for g in GRAVITY) if gravity else _ZERO
+def _gravity_base(gravity: bool = True) -> tuple:
+    """Gravity as the base's upward acceleration."""
+    return tuple((-GRAVITY).tolist()) if gravity else _ZERO
+
+
+def _rnea(rotations, qd, qdd, inertial, base) -> list:
     links = _forward_pass(rotations, qd, qdd, base)
     return _backward_pass(rotations, [_link_wrench(lk, p) for lk, p in zip(links, inertial)])
 
@@ -362,12 +517,12 @@ def _mass_matrix(rotations, inertial) -> list:
         m, h, inertia = _inertial_entries(inertial[i])
         for k in range(i + 1):
             u, v = jac[k][i]
-            # the wrench that link i needs for joint k's unit acceleration at rest
+            # the wrench link i needs for a unit acceleration of joint k at rest
             n = _vsum(_mv(inertia, u), _cross(h, v))
             f = _vsum(_scale(v, m), _cross(u, h))
             for j in range(k + 1):
                 uj, vj = jac[j][i]
-                mass[j][k] = _sum((mass[j][k], _dot(uj, n), _dot(vj, f)))
+                mass[j][k] = _sum([mass[j][k], _dot(uj, n), _dot(vj, f)])
     for j in range(N_JOINTS):
         for k in range(j):
             mass[j][k] = mass[k][j]
@@ -376,17 +531,81 @@ def _mass_matrix(rotations, inertial) -> list:
 
 def _solve_spd(m, r) -> list:
     """x with M x = r for symmetric positive definite 3x3 entries M: the
-    adjugate over the determinant (Cramer), a fixed handful of elementwise
+    adjugate over the determinant (Cramer), a fixed few dozen elementwise
     calls instead of a batched LAPACK solve. M's condition number is ~1e2."""
     (a, b, c), (_, d, e), (_, _, f) = m
-    cof = (
-        (_sub(_mul(d, f), _mul(e, e)), _sub(_mul(c, e), _mul(b, f)), _sub(_mul(b, e), _mul(c, d))),
-        (None, _sub(_mul(a, f), _mul(c, c)), _sub(_mul(b, c), _mul(a, e))),
-        (None, None, _sub(_mul(a, d), _mul(b, b))),
-    )
-    adj = [[cof[min(i, j)][max(i, j)] for j in range(3)] for i in range(3)]
+    cof = {
+        (0, 0): _sub(_mul(d, f), _mul(e, e)),
+        (0, 1): _sub(_mul(c, e), _mul(b, f)),
+        (0, 2): _sub(_mul(b, e), _mul(c, d)),
+        (1, 1): _sub(_mul(a, f), _mul(c, c)),
+        (1, 2): _sub(_mul(b, c), _mul(a, e)),
+        (2, 2): _sub(_mul(a, d), _mul(b, b)),
+    }
+    adj = [[cof[min(i, j), max(i, j)] for j in range(3)] for i in range(3)]
     inv_det = 1.0 / _dot((a, b, c), adj[0])
     return [_mul(_dot(row, r), inv_det) for row in adj]
+
+
+# ---------------------------------------------------------------- programs
+
+
+def _rigid_body_tape(tape, inertial, gravity):
+    sin, cos, qd, qdd = (tape.input(N_JOINTS) for _ in range(4))
+    return _rnea(_rotations(sin, cos), qd, qdd, inertial, _gravity_base(gravity))
+
+
+def _mass_and_bias_tape(tape, inertial):
+    """Outputs: M's 9 entries row by row, then the bias (RNEA at qdd = 0)."""
+    sin, cos, qd = (tape.input(N_JOINTS) for _ in range(3))
+    rotations = _rotations(sin, cos)
+    bias = _rnea(rotations, qd, _ZERO, inertial, _gravity_base())
+    return [x for row in _mass_matrix(rotations, inertial) for x in row] + bias
+
+
+def _forward_dynamics_tape(tape, inertial, rotor):
+    """qdd from sin q, cos q, qd and the net torque tau - friction."""
+    sin, cos, qd, net = (tape.input(N_JOINTS) for _ in range(4))
+    rotations = _rotations(sin, cos)
+    bias = _rnea(rotations, qd, _ZERO, inertial, _gravity_base())
+    mass = _mass_matrix(rotations, inertial)
+    for j in range(N_JOINTS):
+        mass[j][j] = _add(mass[j][j], rotor[j])
+    return _solve_spd(mass, [_sub(x, y) for x, y in zip(net, bias)])
+
+
+def _symmetric_outer(x, y):
+    """The coefficients of [I_xx, I_xy, I_yy, I_xz, I_yz, I_zz] in x^T I y."""
+    def pair(i, j):
+        return _add(_mul(x[i], y[j]), _mul(x[j], y[i]))
+
+    return (_mul(x[0], y[0]), pair(0, 1), _mul(x[1], y[1]), pair(0, 2), pair(1, 2),
+            _mul(x[2], y[2]))
+
+
+def _regressor_tape(tape):
+    """Outputs: the inertial regressor entries, joint by joint (3 x 30)."""
+    sin, cos, qd, qdd = (tape.input(N_JOINTS) for _ in range(4))
+    rotations = _rotations(sin, cos)
+    links = _forward_pass(rotations, qd, qdd, _gravity_base())
+    jac = _jacobians(rotations)
+    cols = [[0.0] * (N_JOINTS * N_INERTIAL) for _ in range(N_JOINTS)]
+    for i, link in enumerate(links):
+        w, alpha, acc = link.omega, link.alpha, link.accel
+        for j in range(i + 1):
+            u, v = jac[j][i]
+            # u . moment + v . force (see `_link_wrench`) one parameter of link
+            # i at a time: the mass multiplies v . acc; the first moment h the
+            # vector h_coef in v . (alpha x h + w x (w x h)) + u . (h x acc);
+            # the inertia I the terms of u^T I alpha + (u x w)^T I w.
+            h_coef = _vsum(_cross(v, alpha), _cross(_cross(v, w), w), _cross(acc, u))
+            i_coef = tuple(map(_add, _symmetric_outer(u, alpha),
+                               _symmetric_outer(_cross(u, w), w)))
+            cols[j][N_INERTIAL * i: N_INERTIAL * (i + 1)] = (_dot(v, acc),) + h_coef + i_coef
+    return [x for row in cols for x in row]
+
+
+# ---------------------------------------------------------------- public
 
 
 def _component_major(*arrays):
@@ -401,15 +620,12 @@ def _component_major(*arrays):
     return shape[0], [np.ascontiguousarray(a.T) for a in arrays]
 
 
-def _batch_major(entries, b: int) -> np.ndarray:
-    """One entry per joint -> (B, 3); constant entries are broadcast."""
+def _batch_major(entries, b: int, shape=(N_JOINTS,)) -> np.ndarray:
+    """Entries (row-major over `shape`) -> (B, *shape); constants broadcast."""
     out = np.empty((b, len(entries)))
     for j, e in enumerate(entries):
         out[:, j] = e
-    return out
-
-
-# ---------------------------------------------------------------- public
+    return out.reshape((b,) + tuple(shape))
 
 
 def friction_torque(qd, viscous, coulomb, velocity_scale: float = 0.0) -> np.ndarray:
@@ -421,43 +637,27 @@ def friction_torque(qd, viscous, coulomb, velocity_scale: float = 0.0) -> np.nda
     return viscous * qd + coulomb * sign
 
 
-def _friction_cm(qd_cm, viscous, coulomb, velocity_scale: float = 0.0) -> np.ndarray:
-    """friction_torque on component-major (3, B) velocities."""
-    return friction_torque(qd_cm, viscous[:, None], coulomb[:, None], velocity_scale)
-
-
 def rigid_body_torque(q, qd, qdd, inertial: np.ndarray, gravity: bool = True) -> np.ndarray:
     """Batched RNEA without friction: (B,3) x3, inertial (3,10) -> (B,3) Nm."""
     b, (q, qd, qdd) = _component_major(q, qd, qdd)
-    tau = _rnea(_rotations(q), list(qd), list(qdd), inertial, gravity)
-    return _batch_major(tau, b)
+    program = _program(_rigid_body_tape, _inertial_key(inertial), bool(gravity))
+    return _batch_major(program(*np.sin(q), *np.cos(q), *qd, *qdd), b)
 
 
 def inverse_dynamics(q, qd, qdd, theta: np.ndarray) -> np.ndarray:
     """Joint torque (B,3) Nm that produces qdd: rigid body + friction."""
     inertial, viscous, coulomb = split_parameters(theta)
-    b, (q, qd, qdd) = _component_major(q, qd, qdd)
-    tau = _rnea(_rotations(q), list(qd), list(qdd), inertial)
-    friction = _friction_cm(qd, viscous, coulomb)
-    return _batch_major([_add(t, fr) for t, fr in zip(tau, friction)], b)
-
-
-def _mass_and_bias_entries(q_cm, qd_cm, inertial):
-    rotations = _rotations(q_cm)
-    bias = _rnea(rotations, list(qd_cm), [0.0] * N_JOINTS, inertial)
-    return _mass_matrix(rotations, inertial), bias
+    q, qd, qdd = (np.atleast_2d(np.asarray(x, dtype=float)) for x in (q, qd, qdd))
+    return rigid_body_torque(q, qd, qdd, inertial) + friction_torque(qd, viscous, coulomb)
 
 
 def mass_matrix_and_bias(q, qd, inertial: np.ndarray):
-    """M(q) (B,3,3) and bias c(q,qd) + g(q) (B,3): M from the joint Jacobians
-    of each link (exactly symmetric), the bias from one RNEA pass at qdd = 0."""
+    """M(q) (B,3,3) and bias c(q,qd) + g(q) (B,3): M from each link's joint
+    Jacobians (exactly symmetric), the bias from one RNEA pass at qdd = 0."""
     b, (q, qd) = _component_major(q, qd)
-    mass, bias = _mass_and_bias_entries(q, qd, inertial)
-    out = np.empty((b, N_JOINTS, N_JOINTS))
-    for j in range(N_JOINTS):
-        for k in range(N_JOINTS):
-            out[:, j, k] = mass[j][k]
-    return out, _batch_major(bias, b)
+    out = _program(_mass_and_bias_tape, _inertial_key(inertial))(*np.sin(q), *np.cos(q), *qd)
+    n_mass = N_JOINTS * N_JOINTS
+    return _batch_major(out[:n_mass], b, (N_JOINTS, N_JOINTS)), _batch_major(out[n_mass:], b)
 
 
 def forward_dynamics(q, qd, tau, theta, rotor_inertia=0.0, velocity_scale: float = 0.0):
@@ -467,21 +667,10 @@ def forward_dynamics(q, qd, tau, theta, rotor_inertia=0.0, velocity_scale: float
     inertia, which the URDF lacks."""
     inertial, viscous, coulomb = split_parameters(theta)
     b, (q, qd, tau) = _component_major(q, qd, tau)
-    mass, bias = _mass_and_bias_entries(q, qd, inertial)
-    rotor = np.broadcast_to(np.asarray(rotor_inertia, dtype=float), (N_JOINTS,))
-    for j in range(N_JOINTS):
-        mass[j][j] = _add(mass[j][j], float(rotor[j]))
-    friction = _friction_cm(qd, viscous, coulomb, velocity_scale)
-    rhs = [_sub(_sub(tau[j], bias[j]), friction[j]) for j in range(N_JOINTS)]
-    return _batch_major(_solve_spd(mass, rhs), b)
-
-
-def _symmetric_outer(x, y):
-    """The coefficients of [I_xx, I_xy, I_yy, I_xz, I_yz, I_zz] in x^T I y."""
-    def pair(i, j):
-        return _add(_mul(x[i], y[j]), _mul(x[j], y[i]))
-
-    return (_mul(x[0], y[0]), pair(0, 1), _mul(x[1], y[1]), pair(0, 2), pair(1, 2), _mul(x[2], y[2]))
+    rotor = tuple(np.broadcast_to(np.asarray(rotor_inertia, dtype=float), (N_JOINTS,)).tolist())
+    program = _program(_forward_dynamics_tape, _inertial_key(inertial), rotor)
+    net = tau - friction_torque(qd, viscous[:, None], coulomb[:, None], velocity_scale)
+    return _batch_major(program(*np.sin(q), *np.cos(q), *qd, *net), b)
 
 
 def regressor(q, qd, qdd) -> np.ndarray:
@@ -489,27 +678,16 @@ def regressor(q, qd, qdd) -> np.ndarray:
     wrench, linear in its 10 parameters, projected on the joints through the
     Jacobians (see `_jacobians`), + friction columns."""
     b, (q, qd, qdd) = _component_major(q, qd, qdd)
-    rotations = _rotations(q)
-    base = tuple(float(-g) for g in GRAVITY)
-    links = _forward_pass(rotations, list(qd), list(qdd), base)
-    jac = _jacobians(rotations)
-    cols = np.zeros((N_JOINTS, N_PARAMETERS, b))  # component-major while filling
-    for i, link in enumerate(links):
-        w, alpha, acc = link.omega, link.alpha, link.accel
-        for j in range(i + 1):
-            u, v = jac[j][i]
-            # u . moment + v . force, one parameter of link i at a time:
-            # mass: v . acc; first moment h: the vector multiplying h in
-            # v . (alpha x h + w x (w x h)) + u . (h x acc); inertia: u^T I alpha
-            # + (u x w)^T I w.
-            h_coef = _vsum(_cross(v, alpha), _cross(_cross(v, w), w), _cross(acc, u))
-            i_coef = tuple(map(_add, _symmetric_outer(u, alpha), _symmetric_outer(_cross(u, w), w)))
-            for k, value in enumerate((_dot(v, acc),) + h_coef + i_coef):
-                cols[j, N_INERTIAL * i + k] = value
+    inertial = _program(_regressor_tape)(*np.sin(q), *np.cos(q), *qd, *qdd)
+    n = N_JOINTS * N_INERTIAL
+    cols = np.zeros((b, N_JOINTS, N_PARAMETERS))
     for j in range(N_JOINTS):
-        cols[j, 30 + j] = qd[j]
-        cols[j, 33 + j] = np.sign(qd[j])
-    return np.ascontiguousarray(cols.transpose(2, 0, 1))
+        for k, value in enumerate(inertial[n * j: n * (j + 1)]):
+            if not (_is_const(value) and value == 0.0):
+                cols[:, j, k] = value
+        cols[:, j, n + j] = qd[j]
+        cols[:, j, n + N_JOINTS + j] = np.sign(qd[j])
+    return cols
 
 
 def symplectic_euler_step(q, qd, qdd, dt: float):

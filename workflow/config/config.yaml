@@ -153,5 +153,17 @@ methods:
                       n_samples: 100000, regularization: 1.0e-8,
                       solver: CLARABEL, mass_bounds: [0.01, 0.5]}
 
+evaluation:
+  # Every k-th shared start index t = 9 .. T-1001 (the same k for every method,
+  # recorded with the results). Paper: 1. Trimmed here for time.
+  stride: 10
+
+tracking:
+  uri: null          # MLFLOW_TRACKING_URI wins; default sqlite:///<cwd>/results/mlflow/mlflow.db
+  ui: "http://127.0.0.1:5000"   # where `mlflow ui` serves, for the report's links
+
+report:
+  n_bootstrap: 1000  # bootstrap resamples of test rollouts for the Kendall tau interval
+
 figures:
   rollout: 0                                 # which rollout of each block is plotted

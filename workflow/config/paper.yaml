@@ -38,3 +38,6 @@ methods:
   linear-sgd:
     hyperparameters: {lr: 0.001, batch_size: 512, max_epochs: 40, patience: 5,
                       max_batches_per_epoch: null, validation_windows: null}
+
+evaluation:
+  stride: 1          # every shared start index, as the paper

@@ -13,3 +13,9 @@ layout:
 # Every method, on a narrowed grid: horizons {1, 10} (default: {1, 10, 100, 1000}).
 benchmark:
   horizons: [1, 10]
+
+evaluation:
+  stride: 2
+
+report:
+  n_bootstrap: 100

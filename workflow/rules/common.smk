@@ -13,6 +13,7 @@ wildcard_constraints:
     p=r"\d+",
     h=r"\d+",
     avg="avg|raw",
+    method="|".join(config["methods"]),
 
 
 DATA_CONFIG_SECTIONS = ("data", "layout", "emulator", "safety", "controllers")
@@ -118,3 +119,52 @@ def training_inputs(wildcards):
         "validation": f"{base}/splits/{wildcards.dataset}_validation.npz",
         "normalization": f"{base}/normalization/{wildcards.dataset}_p{wildcards.p}_h{wildcards.h}_{wildcards.avg}.npz",
     }
+
+
+ERRORS = "results/errors/{variant}/{dataset}/{method}/p{p}_h{h}_{avg}"
+TEST_SPLITS = [s for s in SPLITS if s.startswith("test_")]
+
+
+def errors_files(suffix=".npz"):
+    """Errors file (or MLflow run record, suffix .run.json) of every model."""
+    return [
+        d.replace("results/models/", "results/errors/", 1) + suffix for d in model_dirs()
+    ]
+
+
+def test_split_files(wildcards):
+    return {
+        split: f"results/data/{wildcards.variant}/splits/{wildcards.dataset}_{split}.npz"
+        for split in TEST_SPLITS
+    }
+
+
+def evaluation_context():
+    return {
+        "budget": config["budget"],
+        "data_source": config["data"]["source"],
+        "stride": config["evaluation"]["stride"],
+        "seeds": {"training": config["training"]["seed"], "emulator": config["emulator"]["seed"]},
+        "tracking": config["tracking"],
+    }
+
+
+def report_outputs():
+    datasets = config["benchmark"]["datasets"]
+    return {
+        "figure4": {d: f"results/figures/figure4_{d}.png" for d in datasets},
+        "figure5": {d: f"results/figures/figure5_{d}.png" for d in datasets},
+        "summary": "results/tables/summary.csv",
+        "transfer_gap": "results/tables/transfer_gap.csv",
+        "ranks": "results/tables/average_ranks.csv",
+        "rank_correlation": "results/tables/rank_correlation.csv",
+        "report": "results/report.html",
+        "run": "results/mlflow/report_run.json",
+    }
+
+
+def report_targets():
+    out = report_outputs()
+    return list(out["figure4"].values()) + list(out["figure5"].values()) + [
+        out[k] for k in ("summary", "transfer_gap", "ranks", "rank_correlation", "report", "run")
+    ]

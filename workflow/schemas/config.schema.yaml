@@ -2,7 +2,7 @@ $schema: "https://json-schema.org/draft/2020-12/schema"
 description: transdyn workflow configuration (workflow/config/config.yaml and its overlays)
 type: object
 additionalProperties: false
-required: [budget, data, layout, emulator, safety, controllers, twin, benchmark, training, methods, figures]
+required: [budget, data, layout, emulator, safety, controllers, twin, benchmark, training, methods, evaluation, tracking, report, figures]
 
 $defs:
   vec3:
@@ -257,6 +257,28 @@ properties:
           type: array
           items: {type: boolean}
         hyperparameters: {type: object}
+
+  evaluation:
+    type: object
+    additionalProperties: false
+    required: [stride]
+    properties:
+      stride: {$ref: "#/$defs/positive_int"}
+
+  tracking:
+    type: object
+    additionalProperties: false
+    required: [uri, ui]
+    properties:
+      uri: {type: [string, "null"]}
+      ui: {type: string}
+
+  report:
+    type: object
+    additionalProperties: false
+    required: [n_bootstrap]
+    properties:
+      n_bootstrap: {type: integer, minimum: 0}
 
   figures:
     type: object

@@ -1,0 +1,180 @@
+"""Stages 6-7 over files: evaluate one model and track it in MLflow; aggregate
+every errors file into the paper's figures, tables and the HTML report.
+
+Snakemake's scripts call these; they work without Snakemake too."""
+
+from __future__ import annotations
+
+import glob
+import json
+import logging
+from pathlib import Path
+
+import pandas as pd
+
+from transdyn import aggregate, evaluate, tracking
+from transdyn.recordings import write_atomically
+
+log = logging.getLogger(__name__)
+
+
+def experiment_name(dataset: str) -> str:
+    return f"transdyn-{dataset}"
+
+
+def model_key(variant: str, dataset: str, method: str, p: int, h: int, avg: str) -> str:
+    """The stable key of one trained model: its place in the grid."""
+    return f"{variant}/{dataset}/{method}/p{p}_h{h}_{avg}"
+
+
+def _write_json(path, content: dict) -> None:
+    text = json.dumps(content, indent=2, default=str)
+    write_atomically({Path(path): lambda temp: temp.write_text(text)})
+
+
+def init_tracking(tracking_cfg: dict, datasets: list[str], marker_path) -> None:
+    """Create and migrate the store and its experiments once, before any
+    parallel job logs (FACTS.md: racing processes corrupt a fresh sqlite store)."""
+    uri = tracking.tracking_uri(tracking_cfg.get("uri"))
+    ids = tracking.init_store(uri, tracking.artifact_root(uri), [experiment_name(d) for d in datasets])
+    log.info("MLflow store %s ready: %s", uri, ids)
+    _write_json(marker_path, {"uri": uri, "experiments": ids})
+
+
+def _metrics(result: dict, model_meta: dict) -> dict:
+    metrics = {"validation_score": model_meta.get("validation_score"),
+               "fit_seconds": model_meta.get("fit_seconds"),
+               "evaluate_seconds": result["seconds"]}
+    for split, errors in result["errors"].items():
+        for kind in evaluate.ERROR_TYPES:
+            metrics[f"{split}.{kind}"] = float(errors[kind].mean())
+            metrics[f"{split}.baseline_{kind}"] = float(errors[f"baseline_{kind}"].mean())
+    return {k: v for k, v in metrics.items() if v is not None}
+
+
+def evaluate_and_track(model_dir, split_paths: dict, errors_path, run_path, marker_path,
+                       cell: dict, context: dict) -> None:
+    """Score one model on the test splits, save its errors, log its MLflow run.
+
+    cell: variant, dataset, method, p, h, avg; context: budget, data_source,
+    stride, seeds, hyperparameters, tracking (config section)."""
+    meta = {**cell, "budget": context["budget"], "data_source": context["data_source"],
+            "seeds": context["seeds"]}
+    result = evaluate.evaluate_model(model_dir, split_paths, int(context["stride"]), meta)
+    evaluate.save_errors(errors_path, result)
+    model_meta = json.loads((Path(model_dir) / "method.json").read_text())
+    key = model_key(**cell)
+    params = {"method": cell["method"], "variant": cell["variant"], "dataset": cell["dataset"],
+              "horizon": cell["p"], "history": cell["h"], "averaging": cell["avg"] == "avg",
+              "budget": context["budget"], "data_source": context["data_source"],
+              "evaluation_stride": context["stride"],
+              **{f"hp.{k}": v for k, v in model_meta["hyperparameters"].items()}}
+    tags = {"data_source": context["data_source"], "git_commit": evaluate.git_commit(),
+            "budget": context["budget"], "method": cell["method"], "variant": cell["variant"]}
+    if context["data_source"] == "emulator":
+        tags["note"] = "lab emulator data, not the real robot"
+    uri = tracking.tracking_uri(context["tracking"].get("uri"))
+    artifacts = {"model": model_dir, "errors": errors_path,
+                 "training_log": Path(model_dir) / "training_log.json"}
+    run_id = tracking.log_model_run(uri, experiment_name(cell["dataset"]), key, params,
+                                    _metrics(result, model_meta), tags, artifacts)
+    log.info("%s: logged MLflow run %s", key, run_id)
+    experiment_ids = json.loads(Path(marker_path).read_text())["experiments"]
+    _write_json(run_path, {"key": key, "run_id": run_id, "uri": uri,
+                           "experiment": experiment_name(cell["dataset"]),
+                           "experiment_id": experiment_ids[experiment_name(cell["dataset"])]})
+
+
+def timings_table(benchmark_dir="results/benchmarks") -> pd.DataFrame:
+    """Per-rule wall time from Snakemake's benchmark: files (sum and max)."""
+    rows = []
+    for path in sorted(glob.glob(f"{benchmark_dir}/*/*.tsv")):
+        frame = pd.read_csv(path, sep="\t")
+        if len(frame):
+            rows.append({"rule": Path(path).parent.name, "s": float(frame["s"].iloc[-1]),
+                         "max_rss_mb": float(pd.to_numeric(frame["max_rss"], errors="coerce").iloc[-1])})
+    if not rows:
+        return pd.DataFrame(columns=["rule", "jobs", "total_s", "max_job_s", "max_rss_mb"])
+    df = pd.DataFrame(rows)
+    return (df.groupby("rule").agg(jobs=("s", "size"), total_s=("s", "sum"), max_job_s=("s", "max"),
+                                   max_rss_mb=("max_rss_mb", "max"))
+            .reset_index().sort_values("total_s", ascending=False))
+
+
+def _links(run_paths, ui: str) -> list[tuple[str, str]]:
+    """(key, MLflow UI url) of every model run, for the report."""
+    links = []
+    for path in run_paths:
+        record = json.loads(Path(path).read_text())
+        links.append((record["key"], tracking.run_url(record["uri"], record["experiment_id"],
+                                                      record["run_id"], ui)))
+    return links
+
+
+def budget_notes(config: dict) -> dict:
+    """What this budget trims, printed next to the figures."""
+    methods = config["methods"]
+    notes = {
+        "budget": config["budget"],
+        "rollouts per block (test/validation/training)":
+            f"{config['layout']['n_test']}/{config['layout']['n_validation']}/{config['layout']['n_training']}",
+        "steps per rollout": config["layout"]["n_steps_recorded"] - config["layout"]["n_prefix"],
+        "horizons": config["benchmark"]["horizons"],
+        "evaluation stride (every k-th shared start index; paper: 1)": config["evaluation"]["stride"],
+    }
+    for name, block in methods.items():
+        notes[f"{name} hyper-parameters"] = json.dumps(block["hyperparameters"], sort_keys=True)
+    return notes
+
+
+def aggregate_all(errors_paths, run_paths, outputs: dict, config: dict) -> None:
+    """Figures 4 and 5, the tables and the report, and the report's MLflow run.
+
+    outputs: figure4, figure5 ({dataset: path}), summary, transfer_gap, ranks,
+    rank_correlation (CSV paths), report (HTML path), run (JSON path)."""
+    df = aggregate.error_table(errors_paths)
+    source = config["data"]["source"]
+    caption = f"budget: {config['budget']}; data: {source}" + (
+        " (lab emulator, not the real robot)" if source == "emulator" else "")
+    tables = {"Mean / median error per method, horizon and split": aggregate.summary_table(df),
+              "Transfer gap (transfer minus iid)": aggregate.transfer_gap(df)}
+    figures, correlations, rank_tables = {}, [], []
+    for dataset in config["benchmark"]["datasets"]:
+        ranks = aggregate.average_ranks(df, dataset=dataset)
+        tau = aggregate.rank_correlation(df, n_bootstrap=int(config["report"]["n_bootstrap"]),
+                                         seed=int(config["training"]["seed"]), dataset=dataset)
+        aggregate.figure4(df, outputs["figure4"][dataset], f"{dataset}, {caption}", dataset=dataset)
+        aggregate.figure5(ranks, outputs["figure5"][dataset], f"{dataset}, {caption}")
+        figures[f"Figure 4 ({dataset})"] = outputs["figure4"][dataset]
+        figures[f"Figure 5 ({dataset})"] = outputs["figure5"][dataset]
+        rank_tables.append(ranks.assign(dataset=dataset).reset_index())
+        correlations.append({"dataset": dataset, **tau})
+        log.info("%s: Kendall tau(iid, transfer) = %.3f [%.3f, %.3f]",
+                 dataset, tau["tau"], tau["low"], tau["high"])
+    ranks_df, tau_df = pd.concat(rank_tables), pd.DataFrame(correlations)
+    tables["Average rank (real data; angle and velocity; all horizons)"] = ranks_df
+    aggregate.write_csv(tables["Mean / median error per method, horizon and split"], outputs["summary"])
+    aggregate.write_csv(tables["Transfer gap (transfer minus iid)"], outputs["transfer_gap"])
+    aggregate.write_csv(ranks_df, outputs["ranks"])
+    aggregate.write_csv(tau_df, outputs["rank_correlation"])
+    context = {"budget": config["budget"], "data_source": source, "budget_notes": budget_notes(config),
+               "rank_correlation": correlations[0], "mlflow_links": _links(run_paths, config["tracking"]["ui"]),
+               "timings": timings_table(), "git_commit": evaluate.git_commit()}
+    aggregate.write_report(outputs["report"], tables, figures, context)
+    _track_report(outputs, config, correlations)
+
+
+def _track_report(outputs: dict, config: dict, correlations: list[dict]) -> None:
+    uri = tracking.tracking_uri(config["tracking"].get("uri"))
+    files = {"report": outputs["report"], "tables": Path(outputs["summary"]).parent}
+    for dataset in config["benchmark"]["datasets"]:
+        files[f"figures/{dataset}/figure4"] = outputs["figure4"][dataset]
+        files[f"figures/{dataset}/figure5"] = outputs["figure5"][dataset]
+    for corr in correlations:
+        params = {"budget": config["budget"], "data_source": config["data"]["source"],
+                  "kendall_tau": corr["tau"], "kendall_tau_low": corr["low"], "kendall_tau_high": corr["high"]}
+        run_id = tracking.log_report_run(uri, experiment_name(corr["dataset"]), f"report/{corr['dataset']}",
+                                         files, params, {"data_source": config["data"]["source"],
+                                                         "git_commit": evaluate.git_commit()})
+        log.info("report run for %s: %s", corr["dataset"], run_id)
+    _write_json(outputs["run"], {"uri": uri, "datasets": [c["dataset"] for c in correlations]})
