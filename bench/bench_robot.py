@@ -6,11 +6,12 @@ emulator (24, 200) and of system identification (2000, 8000), and of
 `regressor` at the chunk size system identification uses (10000).
 
 Each case reports the best of several repeats, in microseconds per call and
-per (call x batch element). Set ROBOT_BASELINE=/path/to/robot.py to time an
-older copy of the module side by side (columns "base" and "speedup"); the
-outputs of both are also compared.
+per (call x batch element); wall-clock time unless --cpu-time. Set
+ROBOT_BASELINE=/path/to/robot.py to time an older copy of the module side by
+side (columns "base" and "speedup", repeats interleaved); the outputs of both
+are also compared.
 
-Run: .venv/bin/python bench/bench_robot.py [--seconds 0.3]
+Run: .venv/bin/python bench/bench_robot.py [--seconds 0.3] [--cpu-time]
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from transdyn import robot
 
 FORWARD_BATCHES = (24, 200, 2000, 8000)
 REGRESSOR_BATCH = 10000
-REPEATS = 5
+REPEATS = 7
 
 
 def load_baseline():
@@ -48,19 +49,23 @@ def load_baseline():
     return module
 
 
-def time_call(fn, seconds: float) -> float:
-    """Best-of-REPEATS seconds per call, each repeat lasting about `seconds`."""
-    fn()  # warm caches (kinematics, lru_cache) outside the timing
-    start = time.perf_counter()
-    fn()
-    once = max(time.perf_counter() - start, 1e-7)
-    calls = max(1, int(seconds / once))
-    best = np.inf
+def time_calls(fns, seconds: float, clock) -> list:
+    """Best-of-REPEATS seconds per call of each of `fns`, each repeat lasting
+    about `seconds`; the functions' repeats alternate, so that a load that
+    comes and goes on the machine hits them alike."""
+    counts = []
+    for fn in fns:
+        fn()  # warm caches (kinematics, recorded programs) outside the timing
+        start = clock()
+        fn()
+        counts.append(max(1, int(seconds / max(clock() - start, 1e-7))))
+    best = [np.inf] * len(fns)
     for _ in range(REPEATS):
-        start = time.perf_counter()
-        for _ in range(calls):
-            fn()
-        best = min(best, (time.perf_counter() - start) / calls)
+        for k, (fn, calls) in enumerate(zip(fns, counts)):
+            start = clock()
+            for _ in range(calls):
+                fn()
+            best[k] = min(best[k], (clock() - start) / calls)
     return best
 
 
@@ -89,17 +94,22 @@ def cases(rng):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=0.3, help="per repeat")
+    parser.add_argument("--cpu-time", action="store_true",
+                        help="time with this thread's CPU time (steadier on a shared machine)")
     args = parser.parse_args()
+    clock = time.thread_time if args.cpu_time else time.perf_counter
     base = load_baseline()
     header = f"{'case':<26}{'us/call':>12}{'us/elem':>10}"
     if base is not None:
         header += f"{'base us/call':>14}{'base us/elem':>14}{'speedup':>9}{'max |diff|':>12}"
     print(header)
     for label, batch, make in cases(np.random.default_rng(0)):
-        new = time_call(make(robot), args.seconds)
+        modules = [robot] if base is None else [robot, base]
+        times = time_calls([make(m) for m in modules], args.seconds, clock)
+        new = times[0]
         row = f"{label:<26}{new * 1e6:>12.1f}{new * 1e6 / batch:>10.3f}"
         if base is not None:
-            old = time_call(make(base), args.seconds)
+            old = times[1]
             diff = np.abs(make(robot)() - make(base)()).max()
             row += f"{old * 1e6:>14.1f}{old * 1e6 / batch:>14.3f}{old / new:>9.1f}{diff:>12.1e}"
         print(row, flush=True)

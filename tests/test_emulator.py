@@ -229,26 +229,24 @@ def test_emulated_robot_from_config(config):
     assert np.all(np.abs(cogging) <= em["cogging_torque"] + 1e-15)
 
 
-def _pseudo_inertia(link: np.ndarray) -> np.ndarray:
-    """4x4 pseudo-inertia [[0.5 tr(I) 1 - I, h], [h^T, m]] of 10 inertial parameters
-    (inertia about the frame origin); PSD iff a real mass distribution has them."""
-    mass, first_moment = link[0], link[1:4]
-    inertia = robot.inertia_matrix(link)
-    sigma = 0.5 * np.trace(inertia) * np.eye(3) - inertia
-    return np.block([[sigma, first_moment[:, None]], [first_moment[None, :], np.array([[mass]])]])
+def test_pseudo_inertia_round_trip():
+    for link in robot.split_parameters(robot.cad_parameters())[0]:
+        j = robot.pseudo_inertia(link)
+        # hand check of one entry: J[3, 3] is the mass, J[:3, 3] = m c
+        assert j[3, 3] == link[0] and np.array_equal(j[:3, 3], link[1:4])
+        np.testing.assert_allclose(robot.inertial_from_pseudo_inertia(j), link, rtol=1e-12, atol=1e-18)
 
 
 def test_cad_links_are_physically_consistent():
     cad = robot.split_parameters(robot.cad_parameters())[0]
     for link in cad:
-        assert np.linalg.eigvalsh(_pseudo_inertia(link)).min() >= 0
+        assert np.linalg.eigvalsh(robot.pseudo_inertia(link)).min() >= 0
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "EmulatedRobot.from_config scales each of the 30 inertial parameters independently; "
-    "with the default seed all three links' pseudo-inertias get a negative eigenvalue "
-    "(-1.1e-5, -4.5e-5, -4.5e-6), i.e. no real body has the emulated 'true' parameters"))
-def test_emulated_links_are_physically_consistent(config):
-    true = emulator.EmulatedRobot.from_config(config["emulator"]).theta
+@pytest.mark.parametrize("seed", range(10))
+def test_emulated_links_are_physically_consistent(config, seed):
+    # independent scaling of the 30 parameters broke this for 9 of 10 seeds
+    em = dict(config["emulator"], seed=seed)
+    true = emulator.EmulatedRobot.from_config(em).theta
     for link in robot.split_parameters(true)[0]:
-        assert np.linalg.eigvalsh(_pseudo_inertia(link)).min() >= 0
+        assert np.linalg.eigvalsh(robot.pseudo_inertia(link)).min() >= 0

@@ -64,8 +64,9 @@ def test_bad_config_is_refused_before_any_job(tmp_path, overlay, message):
 
 @pytest.fixture(scope="module")
 def smoke_data(tmp_path_factory) -> Path:
+    """The whole smoke DAG, run once at -j4: parallel jobs must lose no MLflow run."""
     workdir = tmp_path_factory.mktemp("smoke")
-    snakemake("-j2", "--configfile", str(SMOKE), "--directory", str(workdir), "data")
+    snakemake("-j4", "--configfile", str(SMOKE), "--directory", str(workdir))
     return workdir
 
 
@@ -85,8 +86,8 @@ def test_smoke_data_stages_write_release_format(smoke_data):
 
 
 def test_smoke_normalization_and_figures(smoke_data):
-    stats = Standardization.load(smoke_data / "results/data/real/normalization/Sines_p10_h10_raw.npz")
-    assert stats.input_mean.shape == (10 * 12 + 9 * 3,)
+    stats = Standardization.load(smoke_data / "results/data/real/normalization/Sines_p10_h1_raw.npz")
+    assert stats.input_mean.shape == (1 * 12 + 9 * 3,)
     assert np.all(stats.input_std > 0)
     for name in ("figure2_Sines.png", "twin_overlay_Sines.png"):
         png = smoke_data / "results/figures" / name
@@ -96,8 +97,71 @@ def test_smoke_normalization_and_figures(smoke_data):
         assert any((smoke_data / "results/benchmarks" / rule).iterdir()), rule
 
 
+def _expected_models() -> list[str]:
+    """Model keys the smoke config must produce, from the library's own grid."""
+    from transdyn.config import load_config, method_settings
+
+    config = load_config(SMOKE)
+    return sorted(
+        f"{c['variant']}/{c['dataset']}/{m}/p{c['p']}_h{c['h']}_{'avg' if c['averaging'] else 'raw'}"
+        for m in config["methods"]
+        for c in method_settings(config, m)
+    )
+
+
+def _model_runs(workdir: Path) -> dict:
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(f"sqlite:///{workdir}/results/mlflow/mlflow.db")
+    experiment = client.get_experiment_by_name("transdyn-Sines")
+    runs = client.search_runs([experiment.experiment_id], max_results=5000)
+    return runs, client
+
+
+def test_smoke_every_model_evaluated_and_reported(smoke_data):
+    expected = _expected_models()
+    assert len(expected) == 36  # 4 cells x 2 variants x 4 methods, 2 eql, 3 sysid x 2 x 2
+    for key in expected:
+        assert (smoke_data / "results/models" / key / "method.json").exists(), key
+        assert (smoke_data / "results/errors" / f"{key}.npz").exists(), key
+    for name in ("figure4_Sines.png", "figure5_Sines.png"):
+        assert (smoke_data / "results/figures" / name).read_bytes()[:4] == b"\x89PNG"
+    for name in ("summary", "transfer_gap", "average_ranks", "rank_correlation"):
+        table = (smoke_data / "results/tables" / f"{name}.csv").read_text()
+        assert len(table.splitlines()) > 1, name
+    html = (smoke_data / "results/report.html").read_text()
+    assert "lab emulator" in html and "data:image/png;base64," in html
+
+
+def test_smoke_mlflow_has_one_run_per_model(smoke_data):
+    runs, client = _model_runs(smoke_data)
+    model_runs = [r for r in runs if r.data.tags.get("transdyn.kind") == "model"]
+    keys = sorted(r.data.tags["transdyn.key"] for r in model_runs)
+    assert keys == _expected_models()  # none lost, none duplicated, after -j4
+    for run in model_runs:
+        assert run.info.status == "FINISHED"
+        assert "test_iid.angle" in run.data.metrics and "validation_score" in run.data.metrics
+        assert run.data.params["data_source"] == "emulator"
+        names = {a.path for a in client.list_artifacts(run.info.run_id)}
+        assert {"model", "errors", "training_log"} <= names, names
+    assert sum(r.data.tags.get("transdyn.kind") == "report" for r in runs) == 1
+
+
+def test_smoke_rerun_of_one_method_replaces_only_its_runs(smoke_data):
+    before = {r.data.tags["transdyn.key"]: r.info.run_id for r in _model_runs(smoke_data)[0]
+              if r.data.tags.get("transdyn.kind") == "model"}
+    proc = snakemake("-j2", "--configfile", str(SMOKE), "--directory", str(smoke_data), "-R", "train_linear")
+    assert "rule train_nn:" not in proc.stdout + proc.stderr
+    after = {r.data.tags["transdyn.key"]: r.info.run_id for r in _model_runs(smoke_data)[0]
+             if r.data.tags.get("transdyn.kind") == "model"}
+    assert sorted(after) == sorted(before)
+    for key in before:
+        changed = before[key] != after[key]
+        assert changed == (key.split("/")[2] == "linear"), key
+
+
 def test_smoke_rerun_has_nothing_to_do(smoke_data):
-    out = snakemake("-n", "--configfile", str(SMOKE), "--directory", str(smoke_data), "data").stdout
+    out = snakemake("-n", "--configfile", str(SMOKE), "--directory", str(smoke_data)).stdout
     assert "Nothing to be done" in out
 
 

@@ -57,9 +57,8 @@ class EmulatedRobot:
     @classmethod
     def from_config(cls, em: dict) -> "EmulatedRobot":
         rng = np.random.default_rng([em["seed"], 0])  # the robot is one, shared by datasets
-        inertial = robot.cad_parameters()[:30]
-        scale = 1.0 + em["link_param_scale_std"] * rng.standard_normal(inertial.shape)
-        theta = np.concatenate([inertial * scale, em["viscous_friction"], em["coulomb_friction"]])
+        inertial = _perturbed_links(robot.cad_parameters()[:30], em["link_param_scale_std"], rng)
+        theta = np.concatenate([inertial, em["viscous_friction"], em["coulomb_friction"]])
         return cls(
             theta=theta,
             rotor_inertia=np.asarray(em["rotor_inertia"], dtype=float),
@@ -103,6 +102,22 @@ class EmulatedRobot:
         )
         q, qd = robot.symplectic_euler_step(q, qd, qdd, dt)
         return _hard_stops(q, qd)
+
+
+def _perturbed_links(inertial: np.ndarray, scale_std: float, rng) -> np.ndarray:
+    """(30,) CAD inertial parameters off by a few percent, but still a real body.
+
+    Scaling the 10 parameters independently can make a link's pseudo-inertia
+    indefinite (the tip link's margin I_yy + I_zz - I_xx is only 7e-7), so each
+    pseudo-inertia is congruence-transformed instead: J' = D J D with D =
+    diag(1 + scale_std/2 * N(0, 1)) stays positive semidefinite, scales every
+    entry by d_i d_j (a few percent) and keeps the CAD model's zeros."""
+    links = []
+    for link in inertial.reshape(robot.N_JOINTS, robot.N_INERTIAL):
+        d = 1.0 + 0.5 * scale_std * rng.standard_normal(4)
+        j = robot.pseudo_inertia(link) * np.outer(d, d)
+        links.append(robot.inertial_from_pseudo_inertia(j))
+    return np.concatenate(links)
 
 
 def _hard_stops(q, qd):

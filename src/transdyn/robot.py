@@ -23,6 +23,7 @@ call costs only its numpy operations, a few hundred whatever the batch size.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -119,6 +120,27 @@ def inertia_matrix(inertial_link: np.ndarray) -> np.ndarray:
 # inertial parameter costs nothing, while arbitrary axes and rotations go
 # through the same code. Batched values are never modified in place.
 
+
+
+def pseudo_inertia(inertial_link) -> np.ndarray:
+    """10 inertial parameters -> (4, 4) pseudo-inertia J = [[0.5 tr(I) 1 - I, h], [h^T, m]].
+
+    A link is physically consistent exactly when J is positive semidefinite
+    (Wensing et al. 2017), which is what system identification's LMI imposes."""
+    inertia = inertia_matrix(inertial_link)
+    j = np.empty((4, 4))
+    j[:3, :3] = 0.5 * np.trace(inertia) * np.eye(3) - inertia
+    j[:3, 3] = j[3, :3] = inertial_link[1:4]
+    j[3, 3] = inertial_link[0]
+    return j
+
+
+def inertial_from_pseudo_inertia(j) -> list:
+    """The inverse map, entry by entry (so it also works on cvxpy expressions):
+    with Sigma = J[:3, :3], I = tr(Sigma) 1 - Sigma, h = J[:3, 3], m = J[3, 3].
+    Returns the 10 parameters in Pinocchio's order."""
+    return [j[3, 3], j[0, 3], j[1, 3], j[2, 3],
+            j[1, 1] + j[2, 2], -j[0, 1], j[0, 0] + j[2, 2], -j[0, 2], -j[1, 2], j[0, 0] + j[1, 1]]
 
 def _is_const(x) -> bool:
     return isinstance(x, float)
@@ -242,97 +264,174 @@ class _Symbol:
         return self.tape.record(np.multiply, -1.0, self)  # exact, like negation
 
 
-_COMMUTATIVE = (np.add, np.multiply)
-
-
 class _Tape:
-    """Records binary numpy calls on values numbered in order of creation."""
+    """Records binary numpy calls on values numbered in order of creation.
+
+    While recording it reuses a call already recorded (common
+    subexpressions) and removes negations where an identity allows; both are
+    exact in IEEE arithmetic (+ and * commute, rounding is symmetric under
+    negation), so the program computes bit for bit what the algebra asks."""
 
     def __init__(self):
         self.n_values = 0
         self.inputs: list = []  # value numbers, in argument order
-        self.constants: dict = {}  # float.hex -> (value number, value)
+        self.constants: dict = {}  # float.hex -> value number
+        self.constant_value: dict = {}  # value number -> float
         self.ops: list = []  # (out, ufunc, a, b), in value numbers
-        self.seen: dict = {}  # (ufunc, a, b) -> its symbol
+        self.seen: dict = {}  # (ufunc, a, b) -> out
+        self.defs: dict = {}  # out -> (ufunc, a, b)
 
-    def _new(self) -> _Symbol:
+    def _new(self) -> int:
         self.n_values += 1
-        return _Symbol(self, self.n_values - 1)
+        return self.n_values - 1
 
     def input(self, n: int) -> tuple:
         """n new inputs, to be passed to the program in this order."""
-        symbols = tuple(self._new() for _ in range(n))
-        self.inputs += [s.index for s in symbols]
-        return symbols
+        numbers = [self._new() for _ in range(n)]
+        self.inputs += numbers
+        return tuple(_Symbol(self, i) for i in numbers)
 
     def _number(self, x) -> int:
         if isinstance(x, _Symbol):
             return x.index
         x = float(x)
         if x.hex() not in self.constants:
-            self.constants[x.hex()] = (self._new().index, x)
-        return self.constants[x.hex()][0]
+            number = self._new()
+            self.constants[x.hex()], self.constant_value[number] = number, x
+        return self.constants[x.hex()]
+
+    def _negated(self, number):
+        """y when value `number` was recorded as -1.0 * y, else None."""
+        op = self.defs.get(number)
+        if op and op[0] is np.multiply and self.constant_value.get(op[1]) == -1.0:
+            return op[2]
+        return None
+
+    def _simplify(self, ufunc, a, b):
+        """An equivalent, cheaper call, or the value number it reduces to."""
+        neg_a, neg_b = self._negated(a), self._negated(b)
+        if ufunc is np.add and neg_b is not None:
+            return np.subtract, a, neg_b  # a + (-y) = a - y
+        if ufunc is np.add and neg_a is not None:
+            return np.subtract, b, neg_a
+        if ufunc is np.subtract and neg_b is not None:
+            return np.add, a, neg_b  # a - (-y) = a + y
+        if ufunc is np.multiply and a in self.constant_value:
+            c, inner = self.constant_value[a], self.defs.get(b)
+            if neg_b is not None:  # c (-y) = (-c) y
+                return neg_b if c == -1.0 else (np.multiply, self._number(-c), neg_b)
+            if c == -1.0 and inner and inner[0] is np.subtract:
+                return np.subtract, inner[2], inner[1]  # -(x - y) = y - x
+            if c == -1.0 and inner and inner[0] is np.multiply and inner[1] in self.constant_value:
+                return np.multiply, self._number(-self.constant_value[inner[1]]), inner[2]
+        if ufunc is np.multiply and (neg_a is not None or neg_b is not None):
+            # x (-y) = -(x y): the negation then usually merges into a sum
+            x, y = (neg_a, b) if neg_a is not None else (a, neg_b)
+            return (-self.record(np.multiply, _Symbol(self, x), _Symbol(self, y))).index
+        return ufunc, a, b
+
+    def _ordered(self, ufunc, a, b):
+        """One order for commuting operands (constants first): finds repeats."""
+        if ufunc in (np.add, np.multiply):
+            key = lambda x: (x not in self.constant_value, x)  # noqa: E731
+            if key(b) < key(a):
+                a, b = b, a
+        return ufunc, a, b
 
     def record(self, ufunc, a, b) -> _Symbol:
-        """The symbol for ufunc(a, b); a call already recorded is reused
-        (common subexpressions: the same products recur across the passes)."""
-        key = (ufunc, self._number(a), self._number(b))
-        if ufunc in _COMMUTATIVE and key[1] > key[2]:  # exact in IEEE arithmetic
-            key = (ufunc, key[2], key[1])
-        if key not in self.seen:
+        call = self._ordered(ufunc, self._number(a), self._number(b))
+        while (simpler := self._simplify(*call)) != call:
+            if not isinstance(simpler, tuple):
+                return _Symbol(self, simpler)  # reduced to an existing value
+            call = self._ordered(*simpler)
+        if call not in self.seen:
             out = self._new()
-            self.ops.append((out.index,) + key)
-            self.seen[key] = out
-        return self.seen[key]
+            self.ops.append((out,) + call)
+            self.seen[call], self.defs[out] = out, call
+        return _Symbol(self, self.seen[call])
 
     def program(self, outputs) -> "_Program":
         return _Program(self, outputs)
 
 
 class _Program:
-    """A recorded tape, ready to replay: dead calls dropped, and registers
-    reused so that an array is released (overwritten) after its last use,
-    which keeps the working set small at large B."""
+    """A recorded tape, ready to replay into caller-given output arrays.
+
+    Calls no output needs are dropped; the call computing an output writes
+    straight into its output array (no copy afterwards); and registers are
+    reused, so that an array is released (overwritten) after its last use,
+    which keeps the working set small at large B.
+
+    Register layout: inputs, outputs, one None (the `out` argument of calls
+    that allocate), constants, then temporaries."""
 
     def __init__(self, tape: _Tape, outputs):
+        self.n_inputs, self.n_outputs = len(tape.inputs), len(outputs)
+        ops = self._live_ops(tape.ops, outputs)
+        computed = {op[0] for op in ops}
+        self.direct = {}  # value number -> the output it is written into
+        for k, o in enumerate(outputs):
+            if isinstance(o, _Symbol) and o.index in computed and o.index not in self.direct:
+                self.direct[o.index] = k
+        self.no_out = self.n_inputs + self.n_outputs
+        # constants as 0-d arrays: numpy takes those faster than Python floats
+        constants = [np.array(v) for v in tape.constant_value.values()]
+        self.template = [None] * (self.no_out + 1) + constants
+        fixed = tape.inputs + [None] * (self.n_outputs + 1) + list(tape.constant_value)
+        register = {number: r for r, number in enumerate(fixed) if number is not None}
+        self.ops = self._allocate(ops, register, keep=set(self.direct))
+        # outputs not written by a call: inputs, constants, repeated values
+        self.copies = [
+            (k, (True, register[o.index]) if isinstance(o, _Symbol) else (False, o))
+            for k, o in enumerate(outputs)
+            if not (isinstance(o, _Symbol) and self.direct.get(o.index) == k)
+        ]
+
+    @staticmethod
+    def _live_ops(ops, outputs) -> list:
+        """The recorded calls that some output needs, in order."""
         wanted = {o.index for o in outputs if isinstance(o, _Symbol)}
-        ops = []
-        for op in reversed(tape.ops):  # keep only the calls an output needs
+        live = []
+        for op in reversed(ops):
             if op[0] in wanted:
                 wanted.update(op[2:])
-                ops.append(op)
-        ops.reverse()
+                live.append(op)
+        return live[::-1]
+
+    def _allocate(self, ops, register: dict, keep: set) -> list:
+        """Give each computed value a register, reusing those of temporaries
+        past their last use: -> (register, ufunc, a, b, out) per call."""
         last_use = {}
         for step, (_, _, a, b) in enumerate(ops):
             last_use[a] = last_use[b] = step
-        fixed = tape.inputs + [number for number, _ in tape.constants.values()]
-        register = {number: r for r, number in enumerate(fixed)}
-        self.template = [None] * len(tape.inputs) + [v for _, v in tape.constants.values()]
-        free: list = []
-        self.ops = []
-        outputs_wanted = {o.index for o in outputs if isinstance(o, _Symbol)}
+        first_temp = len(self.template)
+        free, program = [], []
         for step, (out, ufunc, a, b) in enumerate(ops):
             args = register[a], register[b]
-            for v in {a, b}:  # temporaries dying here give their register back
-                if last_use[v] == step and v not in outputs_wanted and register[v] >= len(fixed):
+            for v in {a, b}:
+                if last_use[v] == step and v not in keep and register[v] >= first_temp:
                     free.append(register[v])
             if free:
                 register[out] = free.pop()
             else:
                 register[out] = len(self.template)
                 self.template.append(None)
-            self.ops.append((register[out], ufunc) + args)
-        self.n_inputs = len(tape.inputs)
-        self.outputs = [(True, register[o.index]) if isinstance(o, _Symbol) else (False, o)
-                        for o in outputs]
+            target = self.n_inputs + self.direct[out] if out in self.direct else self.no_out
+            program.append((register[out], ufunc) + args + (target,))
+        return program
 
-    def __call__(self, *inputs) -> list:
-        assert len(inputs) == self.n_inputs
+    def __call__(self, inputs, outputs, zeroed: bool = False) -> None:
+        """Evaluate on `inputs` (B,) arrays, writing into `outputs` (B,) arrays
+        (already zero where the program's output is a constant 0 if `zeroed`)."""
+        assert len(inputs) == self.n_inputs and len(outputs) == self.n_outputs
         regs = self.template.copy()
         regs[: self.n_inputs] = inputs
-        for out, ufunc, a, b in self.ops:
-            regs[out] = ufunc(regs[a], regs[b])
-        return [regs[v] if is_register else v for is_register, v in self.outputs]
+        regs[self.n_inputs: self.no_out] = outputs
+        for r, ufunc, a, b, out in self.ops:
+            regs[r] = ufunc(regs[a], regs[b], regs[out])
+        for k, (is_register, v) in self.copies:
+            if is_register or not (zeroed and v == 0.0):
+                outputs[k][...] = regs[v] if is_register else v
 
 
 @lru_cache(maxsize=32)
@@ -345,8 +444,10 @@ def _program(build, *constants) -> _Program:
 
 
 def _inertial_key(inertial) -> tuple:
-    """(3, 10) inertial parameters as nested tuples of floats (a cache key)."""
-    return tuple(map(tuple, np.asarray(inertial, dtype=float).reshape(N_JOINTS, N_INERTIAL).tolist()))
+    """(3, 10) inertial parameters as nested tuples of floats: constants for
+    the algebra, and a cache key for `_program`."""
+    rows = np.asarray(inertial, dtype=float).reshape(N_JOINTS, N_INERTIAL).tolist()
+    return tuple(map(tuple, rows))
 
 
 # ---------------------------------------------------------------- the chain
@@ -611,21 +712,29 @@ def _regressor_tape(tape):
 def _component_major(*arrays):
     """(B, 3) or (3,) joint arrays -> B and each as a contiguous (3, B) array,
     so that row j (joint j over the batch) is a contiguous (B,) array."""
-    arrays = [np.atleast_2d(np.asarray(a, dtype=float)) for a in arrays]
+    arrays = [np.array(a, dtype=float, ndmin=2, copy=False) for a in arrays]
     if any(a.shape != arrays[0].shape for a in arrays):
         arrays = np.broadcast_arrays(*arrays)
     shape = arrays[0].shape
     if len(shape) != 2 or shape[1] != N_JOINTS:
         raise ValueError(f"expected joint arrays of shape (B, {N_JOINTS}), got {shape}")
-    return shape[0], [np.ascontiguousarray(a.T) for a in arrays]
+    return shape[0], [a.T.copy() for a in arrays]
 
 
-def _batch_major(entries, b: int, shape=(N_JOINTS,)) -> np.ndarray:
-    """Entries (row-major over `shape`) -> (B, *shape); constants broadcast."""
-    out = np.empty((b, len(entries)))
-    for j, e in enumerate(entries):
-        out[:, j] = e
-    return out.reshape((b,) + tuple(shape))
+def _run(program: _Program, inputs, b: int, shapes=((N_JOINTS,),)) -> list:
+    """Evaluate a program on component-major (3, B) inputs: its outputs, in
+    order and row-major, fill one (B, *shape) array per shape."""
+    outs = [np.empty((b, math.prod(shape))) for shape in shapes]
+    program([x for arr in inputs for x in arr], [o[:, k] for o in outs for k in range(o.shape[1])])
+    return [o.reshape((b,) + shape) for o, shape in zip(outs, shapes)]
+
+
+def _per_joint(x) -> tuple:
+    """A scalar or (3,) array -> 3 floats."""
+    x = np.asarray(x, dtype=float)
+    if x.shape != (N_JOINTS,):
+        x = np.broadcast_to(x, (N_JOINTS,))
+    return tuple(x.tolist())
 
 
 def friction_torque(qd, viscous, coulomb, velocity_scale: float = 0.0) -> np.ndarray:
@@ -641,23 +750,25 @@ def rigid_body_torque(q, qd, qdd, inertial: np.ndarray, gravity: bool = True) ->
     """Batched RNEA without friction: (B,3) x3, inertial (3,10) -> (B,3) Nm."""
     b, (q, qd, qdd) = _component_major(q, qd, qdd)
     program = _program(_rigid_body_tape, _inertial_key(inertial), bool(gravity))
-    return _batch_major(program(*np.sin(q), *np.cos(q), *qd, *qdd), b)
+    return _run(program, (np.sin(q), np.cos(q), qd, qdd), b)[0]
 
 
 def inverse_dynamics(q, qd, qdd, theta: np.ndarray) -> np.ndarray:
     """Joint torque (B,3) Nm that produces qdd: rigid body + friction."""
     inertial, viscous, coulomb = split_parameters(theta)
-    q, qd, qdd = (np.atleast_2d(np.asarray(x, dtype=float)) for x in (q, qd, qdd))
-    return rigid_body_torque(q, qd, qdd, inertial) + friction_torque(qd, viscous, coulomb)
+    b, (q, qd, qdd) = _component_major(q, qd, qdd)
+    program = _program(_rigid_body_tape, _inertial_key(inertial), True)
+    rigid = _run(program, (np.sin(q), np.cos(q), qd, qdd), b)[0]
+    return rigid + friction_torque(qd, viscous[:, None], coulomb[:, None]).T
 
 
 def mass_matrix_and_bias(q, qd, inertial: np.ndarray):
     """M(q) (B,3,3) and bias c(q,qd) + g(q) (B,3): M from each link's joint
     Jacobians (exactly symmetric), the bias from one RNEA pass at qdd = 0."""
     b, (q, qd) = _component_major(q, qd)
-    out = _program(_mass_and_bias_tape, _inertial_key(inertial))(*np.sin(q), *np.cos(q), *qd)
-    n_mass = N_JOINTS * N_JOINTS
-    return _batch_major(out[:n_mass], b, (N_JOINTS, N_JOINTS)), _batch_major(out[n_mass:], b)
+    program = _program(_mass_and_bias_tape, _inertial_key(inertial))
+    mass, bias = _run(program, (np.sin(q), np.cos(q), qd), b, ((N_JOINTS, N_JOINTS), (N_JOINTS,)))
+    return mass, bias
 
 
 def forward_dynamics(q, qd, tau, theta, rotor_inertia=0.0, velocity_scale: float = 0.0):
@@ -667,10 +778,10 @@ def forward_dynamics(q, qd, tau, theta, rotor_inertia=0.0, velocity_scale: float
     inertia, which the URDF lacks."""
     inertial, viscous, coulomb = split_parameters(theta)
     b, (q, qd, tau) = _component_major(q, qd, tau)
-    rotor = tuple(np.broadcast_to(np.asarray(rotor_inertia, dtype=float), (N_JOINTS,)).tolist())
+    rotor = _per_joint(rotor_inertia)
     program = _program(_forward_dynamics_tape, _inertial_key(inertial), rotor)
     net = tau - friction_torque(qd, viscous[:, None], coulomb[:, None], velocity_scale)
-    return _batch_major(program(*np.sin(q), *np.cos(q), *qd, *net), b)
+    return _run(program, (np.sin(q), np.cos(q), qd, net), b)[0]
 
 
 def regressor(q, qd, qdd) -> np.ndarray:
@@ -678,13 +789,12 @@ def regressor(q, qd, qdd) -> np.ndarray:
     wrench, linear in its 10 parameters, projected on the joints through the
     Jacobians (see `_jacobians`), + friction columns."""
     b, (q, qd, qdd) = _component_major(q, qd, qdd)
-    inertial = _program(_regressor_tape)(*np.sin(q), *np.cos(q), *qd, *qdd)
-    n = N_JOINTS * N_INERTIAL
     cols = np.zeros((b, N_JOINTS, N_PARAMETERS))
+    n = N_INERTIAL * N_JOINTS
+    inputs = [x for arr in (np.sin(q), np.cos(q), qd, qdd) for x in arr]
+    outputs = [cols[:, j, k] for j in range(N_JOINTS) for k in range(n)]
+    _program(_regressor_tape)(inputs, outputs, zeroed=True)
     for j in range(N_JOINTS):
-        for k, value in enumerate(inertial[n * j: n * (j + 1)]):
-            if not (_is_const(value) and value == 0.0):
-                cols[:, j, k] = value
         cols[:, j, n + j] = qd[j]
         cols[:, j, n + N_JOINTS + j] = np.sign(qd[j])
     return cols

@@ -10,9 +10,11 @@ layout:
   n_steps_recorded: 2600
   n_prefix: 1000
 
-# Every method, on a narrowed grid: horizons {1, 10} (default: {1, 10, 100, 1000}).
+# Every method, on a narrowed grid: horizons {1, 10} and history 1
+# (default: horizons {1, 10, 100, 1000}, histories {1, 10}).
 benchmark:
   horizons: [1, 10]
+  histories: [1]
 
 evaluation:
   stride: 2

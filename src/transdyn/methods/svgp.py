@@ -181,7 +181,7 @@ class SparseVariationalGP(Method):
                      2 * input_dim and lengthscale 1 would start every kernel
                      at exp(-input_dim) ~ 0 with vanishing gradients.
       noise_variance initial noise variance (targets are standardized).
-      predict_batch  rows per prediction batch.
+      predict_batch  rows per prediction batch (memory ~ 3 * 9 * n_inducing * rows floats).
     """
 
     support = Support()
@@ -189,7 +189,7 @@ class SparseVariationalGP(Method):
     def __init__(self, seed: int = 0, n_inducing: int = 1000, batch_size: int = 1000, n_steps: int = 1000,
                  learning_rate: float = 0.01, eval_every: int = 100, patience: int | None = None,
                  n_eval: int = 4096, lengthscale: float = 1.0, noise_variance: float = 0.1,
-                 predict_batch: int = 4096):
+                 predict_batch: int = 1024):
         super().__init__(seed, n_inducing=n_inducing, batch_size=batch_size, n_steps=n_steps,
                          learning_rate=learning_rate, eval_every=eval_every, patience=patience,
                          n_eval=n_eval, lengthscale=lengthscale, noise_variance=noise_variance,
@@ -229,7 +229,8 @@ class SparseVariationalGP(Method):
         spec = [tf.TensorSpec([None, self.shape_["input_dim"]], tf.float64),
                 tf.TensorSpec([None, self.shape_["n_outputs"]], tf.float64)]
 
-        @tf.function(input_signature=spec)
+        # autograph off: nothing here branches on tensors, and converting costs ~1 s per trace
+        @tf.function(input_signature=spec, autograph=False)
         def step(x, z):
             with tf.GradientTape() as tape:
                 loss = negative_elbo(model, x, z)
@@ -284,7 +285,8 @@ class SparseVariationalGP(Method):
         if self._mean_fn is None:
             model = self.model_
             spec = [tf.TensorSpec([None, self.shape_["input_dim"]], tf.float64)]
-            self._mean_fn = tf.function(lambda x: posterior_marginals(model, x)[0], input_signature=spec)
+            self._mean_fn = tf.function(lambda x: posterior_marginals(model, x)[0],
+                                        input_signature=spec, autograph=False)
         return self._mean_fn
 
     def _predict_z(self, x: np.ndarray) -> np.ndarray:

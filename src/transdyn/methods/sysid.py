@@ -139,28 +139,10 @@ def solve_ls(a, b, regularization: float, prior) -> np.ndarray:
 
 # ---- physical consistency ----------------------------------------------------
 
-def pseudo_inertia(inertial_link) -> np.ndarray:
-    """10 inertial parameters -> (4, 4) J = [[0.5 tr(I) 1 - I, h], [h^T, m]]."""
-    inertia = robot.inertia_matrix(inertial_link)
-    j = np.empty((4, 4))
-    j[:3, :3] = 0.5 * np.trace(inertia) * np.eye(3) - inertia
-    j[:3, 3] = j[3, :3] = inertial_link[1:4]
-    j[3, 3] = inertial_link[0]
-    return j
-
-
 def pseudo_inertias(theta) -> np.ndarray:
     """(36,) -> (3, 4, 4), one per link."""
     inertial, _, _ = robot.split_parameters(theta)
-    return np.stack([pseudo_inertia(link) for link in inertial])
-
-
-def _inertial_from_pseudo(j) -> list:
-    """The inverse map, entry by entry (works on cvxpy expressions): with
-    Sigma = J[:3, :3], I = tr(Sigma) 1 - Sigma, h = J[:3, 3], m = J[3, 3].
-    Returns the 10 parameters in Pinocchio's order."""
-    return [j[3, 3], j[0, 3], j[1, 3], j[2, 3],
-            j[1, 1] + j[2, 2], -j[0, 1], j[0, 0] + j[2, 2], -j[0, 2], -j[1, 2], j[0, 0] + j[1, 1]]
+    return np.stack([robot.pseudo_inertia(link) for link in inertial])
 
 
 def _consistent_parameters(cp, prior):
@@ -171,7 +153,7 @@ def _consistent_parameters(cp, prior):
     scales = np.trace(pseudo_inertias(prior), axis1=1, axis2=2)
     cones = [cp.Variable((4, 4), PSD=True) for _ in range(robot.N_JOINTS)]
     friction = cp.Variable(2 * robot.N_JOINTS, nonneg=True)
-    entries = [s * e for s, cone in zip(scales, cones) for e in _inertial_from_pseudo(cone)]
+    entries = [s * e for s, cone in zip(scales, cones) for e in robot.inertial_from_pseudo_inertia(cone)]
     masses = cp.hstack([s * cone[3, 3] for s, cone in zip(scales, cones)])
     return cp.hstack(entries + [friction]), masses
 
