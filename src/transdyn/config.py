@@ -101,8 +101,9 @@ def check_consistency(config: dict) -> None:
 
 def check_methods(config: dict) -> None:
     """Every configured method is registered and asked only for settings it supports."""
-    from transdyn.methods import REGISTRY
+    from transdyn.methods import all_methods
 
+    REGISTRY = all_methods()
     for name, block in config["methods"].items():
         if name not in REGISTRY:
             raise ConfigError(f"config key 'methods.{name}': no such method; registered: {sorted(REGISTRY)}")
@@ -124,10 +125,10 @@ def check_methods(config: dict) -> None:
 def method_settings(config: dict, name: str) -> list[dict]:
     """The (variant, dataset, p, h, averaging) cells method `name` trains on:
     the benchmark grid, narrowed by its config block and by its support."""
-    from transdyn.methods import REGISTRY
+    from transdyn.methods import get
 
     block, bench = config["methods"][name], config["benchmark"]
-    support = REGISTRY[name].support
+    support = get(name).support
     cells = []
     for variant in bench["variants"]:
         if variant not in block["variants"]:

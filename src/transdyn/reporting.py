@@ -10,9 +10,8 @@ import json
 import logging
 from pathlib import Path
 
-import pandas as pd
 
-from transdyn import aggregate, evaluate, tracking
+from transdyn import evaluate, tracking
 from transdyn.recordings import write_atomically
 
 log = logging.getLogger(__name__)
@@ -85,8 +84,10 @@ def evaluate_and_track(model_dir, split_paths: dict, errors_path, run_path, mark
                            "experiment_id": experiment_ids[experiment_name(cell["dataset"])]})
 
 
-def timings_table(benchmark_dir="results/benchmarks") -> pd.DataFrame:
+def timings_table(benchmark_dir="results/benchmarks"):
     """Per-rule wall time from Snakemake's benchmark: files (sum and max)."""
+    import pandas as pd
+
     rows = []
     for path in sorted(glob.glob(f"{benchmark_dir}/*/*.tsv")):
         frame = pd.read_csv(path, sep="\t")
@@ -132,6 +133,7 @@ def aggregate_all(errors_paths, run_paths, outputs: dict, config: dict) -> None:
 
     outputs: figure4, figure5 ({dataset: path}), summary, transfer_gap, ranks,
     rank_correlation (CSV paths), report (HTML path), run (JSON path)."""
+    from transdyn import aggregate  # matplotlib, pandas, scipy: only this job needs them
     df = aggregate.error_table(errors_paths)
     source = config["data"]["source"]
     caption = f"budget: {config['budget']}; data: {source}" + (
@@ -151,6 +153,8 @@ def aggregate_all(errors_paths, run_paths, outputs: dict, config: dict) -> None:
         correlations.append({"dataset": dataset, **tau})
         log.info("%s: Kendall tau(iid, transfer) = %.3f [%.3f, %.3f]",
                  dataset, tau["tau"], tau["low"], tau["high"])
+    import pandas as pd
+
     ranks_df, tau_df = pd.concat(rank_tables), pd.DataFrame(correlations)
     tables["Average rank (real data; angle and velocity; all horizons)"] = ranks_df
     aggregate.write_csv(tables["Mean / median error per method, horizon and split"], outputs["summary"])

@@ -57,13 +57,6 @@ def register(name: str):
     return add
 
 
-def get(name: str) -> type["Method"]:
-    try:
-        return REGISTRY[name]
-    except KeyError:
-        raise KeyError(f"unknown method {name!r}; registered: {sorted(REGISTRY)}") from None
-
-
 class Method:
     """Base class. Subclasses implement the four underscored hooks."""
 
@@ -130,6 +123,8 @@ class Method:
     def load(cls, directory) -> "Method":
         """Load any registered method from a directory written by save()."""
         directory = Path(directory)
+        from transdyn.methods import get  # imports the method's module on demand
+
         meta = json.loads((directory / "method.json").read_text())
         impl = get(meta["method"])
         model = impl(seed=meta["seed"], **meta["hyperparameters"])

@@ -63,10 +63,11 @@ def se_ard_covariances(model, x):
 
     Equal to gpflow.covariances.Kuu / Kuf for SeparateIndependent kernels with
     shared Z (tests check it), but as a handful of batched ops over the L
-    outputs: GPflow's per-kernel graph, differentiated, took tens of seconds
-    to trace on 2 cores. k_l(a, b) = s_l exp(-|a/ls_l - b/ls_l|^2 / 2); the
-    squared distance is expanded into matrix products so no (L, N, D) tensor
-    is built (D = 3012 at p = 1000).
+    outputs: GPflow's per-kernel graph with its tf.map_fn conditional took
+    about 4x longer to trace and differentiate (15-25 s on 2 shared cores).
+    k_l(a, b) = s_l exp(-|a/ls_l - b/ls_l|^2 / 2); the squared distance is
+    expanded into matrix products so no (L, N, D) tensor is built (D is
+    about 3000 at p = 1000).
     """
     import gpflow
     import tensorflow as tf
@@ -204,6 +205,7 @@ class SparseVariationalGP(Method):
 
         hp = self.hyperparameters
         tf.random.set_seed(self.seed)           # nothing here draws from TF, but cheap insurance
+        self.training_log_ = []                 # a refit starts a fresh log
         m = min(int(hp["n_inducing"]), train.n)
         inducing_rows = np.sort(rng.choice(train.n, size=m, replace=False))
         self.shape_ = dict(input_dim=train.input_dim, n_outputs=train.output_dim, n_inducing=m, num_data=train.n)
@@ -214,7 +216,7 @@ class SparseVariationalGP(Method):
     def _new_model(self, inducing: np.ndarray):
         """Build the SVGP for self.shape_ with inducing inputs (M, input_dim)."""
         hp, shape = self.hyperparameters, self.shape_
-        self._mean_fn = None
+        self._mean_fn = None                    # a compiled mean of an old model must not be reused
         return build_model(shape["input_dim"], shape["n_outputs"], inducing, shape["num_data"],
                            float(hp["lengthscale"]) * np.sqrt(shape["input_dim"]), float(hp["noise_variance"]))
 
