@@ -40,7 +40,7 @@ def test_beats_no_change(small_splits, fitted, avg):
     target = test.targets(rows)
     error = np.abs(fitted[avg].predict_windows(test) - target)[:, :3].mean()
     baseline = np.abs(test.current(rows) - target)[:, :3].mean()
-    # measured ratio about 0.31 (raw) and 0.25 (averaged); 0.7 leaves room for
+    # measured ratio 0.321 (raw) and 0.252 (averaged); 0.7 leaves room for
     # platform-dependent rounding in 300 Adam steps
     assert error <= 0.7 * baseline, (error, baseline)
 

@@ -120,7 +120,7 @@ def _model_runs(workdir: Path) -> dict:
 
 def test_smoke_every_model_evaluated_and_reported(smoke_data):
     expected = _expected_models()
-    assert len(expected) == 36  # 4 cells x 2 variants x 4 methods, 2 eql, 3 sysid x 2 x 2
+    assert len(expected) == 46  # 4 cells x 2 variants x 4 methods, 2 eql, 3 sysid x 2 variants x 2 horizons
     for key in expected:
         assert (smoke_data / "results/models" / key / "method.json").exists(), key
         assert (smoke_data / "results/errors" / f"{key}.npz").exists(), key

@@ -121,6 +121,11 @@ methods:
       max_batches_per_epoch: 100      # 51,200 of ~494k training windows per epoch
       max_validation_windows: null    # training.validation_stride already thins validation
       device: auto
+  svgp:
+    variants: [real, sim]
+    hyperparameters: {n_inducing: 50, batch_size: 256, n_steps: 150, learning_rate: 0.05,
+                      eval_every: 50, patience: null, n_eval: 1024, lengthscale: 1.0,
+                      noise_variance: 0.1, predict_batch: 1024}   # paper: 1000 inducing points, batch 1000
   eql:
     variants: [real]                  # the paper ran EQL on real data only
     averaging: [true]

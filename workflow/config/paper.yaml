@@ -33,6 +33,18 @@ methods:
       max_batches_per_epoch: null
       max_validation_windows: null
       device: auto
+  svgp:
+    hyperparameters:
+      n_inducing: 1000
+      batch_size: 1000
+      n_steps: 20000        # about 40 epochs of ~494k windows; the paper states none
+      learning_rate: 0.01
+      eval_every: 500
+      patience: 10
+      n_eval: 4096
+      lengthscale: 1.0
+      noise_variance: 0.1
+      predict_batch: 1024
   linear:
     hyperparameters: {ridge: 1.0e-6, batch_size: 8192, max_windows: null}
   linear-sgd:
