@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from transdyn.methods import Method, no_change_prediction
-from transdyn.recordings import write_atomically
+from transdyn.recordings import json_default, write_atomically
 from transdyn.windows import Windows, windows_from_split
 
 #: Error types and the observation columns they average over (FACTS.md order).
@@ -177,7 +177,7 @@ def save_errors(path, result: dict) -> Path:
     arrays = {f"{split}/{name}": np.asarray(value)
               for split, per_split in result["errors"].items() for name, value in per_split.items()}
     # Serialise before touching the disk: bad metadata must leave no file.
-    arrays[_METADATA_KEY] = np.array(json.dumps(result["metadata"], sort_keys=True, default=_jsonable))
+    arrays[_METADATA_KEY] = np.array(json.dumps(result["metadata"], sort_keys=True, default=json_default))
 
     def write(temp: Path) -> None:
         with open(temp, "wb") as handle:  # a file object stops numpy appending ".npz"
@@ -203,12 +203,3 @@ def load_errors(path) -> tuple[dict[str, dict[str, np.ndarray]], dict]:
     return errors, metadata
 
 
-def _jsonable(value):
-    """Let numpy scalars/arrays and paths go into the metadata JSON."""
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"metadata value of type {type(value).__name__} is not JSON serializable")

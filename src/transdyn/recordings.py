@@ -165,7 +165,7 @@ def metadata_path(path: str | os.PathLike) -> Path:
     return path.with_name(f"{path.stem}.meta.json")
 
 
-def _json_default(value):
+def json_default(value):
     """Let numpy scalars and arrays (seeds, parameters) go into the sidecar."""
     if isinstance(value, np.generic):
         return value.item()
@@ -207,7 +207,7 @@ def write_atomically(writers: Mapping[Path, Callable[[Path], object]]) -> None:
 
 def metadata_text(metadata: Mapping) -> str:
     """Sorted, indented JSON so the same metadata always give the same bytes."""
-    return json.dumps(dict(metadata), indent=2, sort_keys=True, default=_json_default) + "\n"
+    return json.dumps(dict(metadata), indent=2, sort_keys=True, default=json_default) + "\n"
 
 
 def save_metadata(path: str | os.PathLike, metadata: Mapping) -> Path:

@@ -23,6 +23,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from transdyn.recordings import json_default
 from transdyn.windows import Standardization, Windows
 
 REGISTRY: dict[str, type["Method"]] = {}
@@ -108,8 +109,8 @@ class Method:
             meta = dict(method=self.name, seed=self.seed, hyperparameters=self.hyperparameters,
                         setting=self.setting_, validation_score=self.validation_score_,
                         fit_seconds=self.fit_seconds_)
-            (tmp / "method.json").write_text(json.dumps(meta, indent=2, default=_jsonable))
-            (tmp / "training_log.json").write_text(json.dumps(self.training_log_, indent=1, default=_jsonable))
+            (tmp / "method.json").write_text(json.dumps(meta, indent=2, default=json_default))
+            (tmp / "training_log.json").write_text(json.dumps(self.training_log_, indent=1, default=json_default))
             self.stats_.save(tmp / "standardization.npz")
             self._save_state(tmp)
             if directory.exists():
@@ -148,14 +149,6 @@ class Method:
 
     def _load_state(self, directory: Path) -> None:
         raise NotImplementedError
-
-
-def _jsonable(value):
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    raise TypeError(f"not JSON serializable: {type(value).__name__}")
 
 
 def no_change_prediction(current: np.ndarray) -> np.ndarray:

@@ -44,7 +44,7 @@ import torch
 from torch import nn
 
 from transdyn.methods.base import Method, Support, register
-from transdyn.methods.nn import (clone_state, epoch_rows, grid_candidates, load_torch_state,
+from transdyn.methods.nn import (best_candidate, clone_state, epoch_rows, grid_candidates, load_torch_state,
                                  predict_change, resolve_device, save_torch_state,
                                  standardized_batch, validation_mse, validation_rows)
 from transdyn.windows import Windows
@@ -225,12 +225,8 @@ class EquationLearner(Method):
         """Train every grid candidate through both phases, keep the lowest validation MSE."""
         self.device_ = resolve_device(self.device)
         val_rows = validation_rows(validation, self.max_validation_windows, rng)
-        best = None
-        for index, params in enumerate(self.candidates):
-            net, val_loss = self._train_candidate(index, params, train, validation, val_rows)
-            if best is None or val_loss < best[1]:
-                best = (net, val_loss, index, params)
-        net, val_loss, index, params = best
+        net, val_loss, index, params = best_candidate(
+            self.candidates, lambda i, cand: self._train_candidate(i, cand, train, validation, val_rows))
         self.net_ = net
         self.architecture_ = dict(input_dim=train.input_dim, output_dim=train.output_dim,
                                   layers=int(params["layers"]), unit_groups=int(params["unit_groups"]),

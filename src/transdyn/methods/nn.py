@@ -106,6 +106,17 @@ def validation_mse(net, windows: Windows, rows: np.ndarray, stats: Standardizati
     return total / (rows.size * windows.output_dim)
 
 
+def best_candidate(candidates: list[dict], train_candidate):
+    """Train each grid candidate (train_candidate(index, params) -> (net, val_loss))
+    and return (net, val_loss, index, params) of the lowest validation loss."""
+    best = None
+    for index, params in enumerate(candidates):
+        net, val_loss = train_candidate(index, params)
+        if best is None or val_loss < best[1]:
+            best = (net, val_loss, index, params)
+    return best
+
+
 def clone_state(net: nn.Module) -> dict:
     """A detached copy of the state dict (the best weights so far)."""
     return {key: value.detach().clone() for key, value in net.state_dict().items()}
@@ -205,12 +216,8 @@ class NeuralNetwork(Method):
         """Train every grid candidate, keep the lowest validation MSE."""
         self.device_ = resolve_device(self.device)
         val_rows = validation_rows(validation, self.max_validation_windows, rng)
-        best = None
-        for index, params in enumerate(self.candidates):
-            net, val_loss = self._train_candidate(index, params, train, validation, val_rows)
-            if best is None or val_loss < best[1]:
-                best = (net, val_loss, index, params)
-        net, val_loss, index, params = best
+        net, val_loss, index, params = best_candidate(
+            self.candidates, lambda i, cand: self._train_candidate(i, cand, train, validation, val_rows))
         self.net_ = net
         self.architecture_ = dict(input_dim=train.input_dim, output_dim=train.output_dim,
                                   layers=int(params["layers"]), units=int(params["units"]),
