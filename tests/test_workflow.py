@@ -4,6 +4,7 @@ the smoke config's data stages end to end (in a temporary directory)."""
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -41,7 +42,9 @@ def test_dry_run_lists_every_data_stage(tmp_path):
     for rule in ("acquire", "twin", "split", "normalize", "data_figures"):
         assert f"rule {rule}:" in out, rule
     # 2 datasets recorded, their twins, 4 split jobs, 2 normalization jobs (Sines real/sim)
-    assert "acquire             2" in out and "split               4" in out
+    counts = dict(re.findall(r"^(\w+)\s+(\d+)$", out, flags=re.M))
+    assert counts["acquire"] == "2" and counts["twin"] == "2" and counts["split"] == "4"
+    assert counts["normalize"] == "2" and counts["data_figures"] == "1"
 
 
 @pytest.mark.parametrize(
