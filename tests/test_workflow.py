@@ -54,6 +54,10 @@ def test_dry_run_lists_every_data_stage(tmp_path):
         ({"data": {"source": "ftp"}}, "ftp"),
         ({"layout": {"n_test": 0}}, "n_test"),
         ({"benchmark": {"horizons": [1, 7]}}, "7"),
+        # a method asked for a setting it does not support
+        ({"methods": {"sysid-ls": {"histories": [1, 10]}}}, "methods.sysid-ls.histories"),
+        ({"methods": {"eql": {"averaging": [False]}}}, "methods.eql.averaging"),
+        ({"methods": {"no-such-method": {"variants": ["real"], "hyperparameters": {}}}}, "no-such-method"),
     ],
 )
 def test_bad_config_is_refused_before_any_job(tmp_path, overlay, message):
