@@ -8,12 +8,15 @@
 #   1. apt-get install slurm-wlm munge           (skipped when already installed)
 #   2. a munge key, if missing; munged started as user munge
 #   3. /etc/slurm/slurm.conf for this host: select/cons_tres, proctrack/linuxproc,
-#      task/none, no accounting, SlurmUser=root, CPUs/RealMemory from `slurmd -C`.
+#      task/none, no accounting, SlurmUser=root, CPUs/RealMemory from `slurmd -C`,
+#      one default partition whose cores two jobs may share (OverSubscribe=FORCE:2).
 #      It must be /etc/slurm/slurm.conf: the executor plugin's job steps drop
 #      SLURM_* variables, so SLURM_CONF alone does not reach srun inside a job.
 #   4. slurmctld and slurmd started (restarted when the config changed)
 #   5. waits until `sinfo` reports the node idle; exits non-zero, saying why, if not.
 #
+# Environment: TRANSDYN_SLURM_TEST_PARTITION (partition name, default debug),
+# TRANSDYN_SLURM_WAIT_S (seconds to wait for the node, default 60).
 # No GPU is configured (GresTypes unset): the profile requests GPUs only when
 # TRANSDYN_SLURM_GPUS is set (see workflow/profiles/slurm/config.yaml).
 set -euo pipefail
@@ -118,7 +121,10 @@ SlurmdLogFile=$LOG_DIR/slurmd.log
 SlurmctldPort=6817
 SlurmdPort=6818
 NodeName=$HOST NodeAddr=127.0.0.1 CPUs=$CPUS $TOPOLOGY RealMemory=$MEM State=UNKNOWN
-PartitionName=$PARTITION Nodes=$HOST Default=YES MaxTime=INFINITE State=UP
+# OverSubscribe=FORCE:2 lets two jobs share a core (like snakemake -j4 on 2
+# cores): most of a smoke job is Snakemake starting up, and without it one
+# 2-CPU job (train_nn, train_eql, train_svgp) holds the whole 2-core node.
+PartitionName=$PARTITION Nodes=$HOST Default=YES MaxTime=INFINITE State=UP OverSubscribe=FORCE:2
 EOF
 
 changed=0
@@ -131,34 +137,42 @@ else
 fi
 
 # ------------------------------------------------------------------ 4. daemons
-pid_alive() { [ -s "$1" ] && kill -0 "$(cat "$1")" 2>/dev/null; }
+# The pid of a running daemon: from its pid file, else by its exact process name
+# (one started some other way, e.g. by the package's systemd unit).
+daemon_pid() {  # name pidfile
+    if [ -s "$2" ] && kill -0 "$(cat "$2")" 2>/dev/null; then cat "$2"; else pgrep -x "$1" | head -1 || true; fi
+}
 
-stop_daemon() {  # pidfile name
-    if pid_alive "$1"; then
-        say "stopping $2 (config changed)"
-        kill "$(cat "$1")"
-        for _ in $(seq 40); do pid_alive "$1" || break; sleep 0.25; done
-        pid_alive "$1" && die "$2 (pid $(cat "$1")) did not stop"
+stop_daemon() {  # name pidfile
+    local pid
+    pid=$(daemon_pid "$1" "$2")
+    if [ -n "$pid" ]; then
+        say "stopping $1 (pid $pid; config changed)"
+        kill "$pid"
+        for _ in $(seq 60); do kill -0 "$pid" 2>/dev/null || break; sleep 0.25; done
+        kill -0 "$pid" 2>/dev/null && die "$1 (pid $pid) did not stop"
     fi
-    rm -f "$1"
+    rm -f "$2"
 }
 
 if [ "$changed" -eq 1 ]; then
-    stop_daemon /run/slurmd.pid slurmd
-    stop_daemon /run/slurmctld.pid slurmctld
+    stop_daemon slurmd /run/slurmd.pid
+    stop_daemon slurmctld /run/slurmctld.pid
 fi
 
-if pid_alive /run/slurmctld.pid; then
-    say "slurmctld already running (pid $(cat /run/slurmctld.pid))"
+pid=$(daemon_pid slurmctld /run/slurmctld.pid)
+if [ -n "$pid" ]; then
+    say "slurmctld already running (pid $pid)"
 else
     say "starting slurmctld"
     /usr/sbin/slurmctld || die "slurmctld failed to start (see $LOG_DIR/slurmctld.log)"
 fi
-for _ in $(seq 40); do scontrol ping >/dev/null 2>&1 && break; sleep 0.5; done
+for _ in $(seq 40); do scontrol ping 2>/dev/null | grep -q UP && break; sleep 0.5; done
 scontrol ping 2>/dev/null | grep -q UP || die "slurmctld does not answer 'scontrol ping' (see $LOG_DIR/slurmctld.log)"
 
-if pid_alive /run/slurmd.pid; then
-    say "slurmd already running (pid $(cat /run/slurmd.pid))"
+pid=$(daemon_pid slurmd /run/slurmd.pid)
+if [ -n "$pid" ]; then
+    say "slurmd already running (pid $pid)"
 else
     say "starting slurmd"
     /usr/sbin/slurmd || die "slurmd failed to start (see $LOG_DIR/slurmd.log)"

@@ -21,17 +21,21 @@
 #                                 plugin then guesses one, or submits without)
 # e.g. for the paper's budgets on a GPU cluster:
 #   TRANSDYN_SLURM_GPUS=1 TRANSDYN_SLURM_GPU_PARTITION=gpu snakemake --workflow-profile ...
-# The GPU request is opt-in because a job asking for a GPU that no node has is
-# refused by sbatch ("Requested node configuration is not available"): with
+# The GPU request is opt-in because sbatch refuses a job asking for a GPU that
+# no node has ("Invalid generic resource (gres) specification", or "Requested
+# node configuration is not available"), and the workflow stops there: with
 # the default, the same profile also schedules on CPU-only nodes. The three
 # methods pick the GPU up themselves (hyperparameters.device: auto).
 #
 # Tracking: on several nodes the default sqlite store under results/mlflow
 # is unsafe (its lock is an fcntl lock, unreliable across NFS clients). Start
 #   mlflow server --backend-store-uri sqlite:///$PWD/mlflow.db \
-#       --default-artifact-root file://$PWD/mlartifacts --host 0.0.0.0 --port 5000
-# on a host every node reaches, with the artifact root on the shared file system,
-# and export MLFLOW_TRACKING_URI=http://<that host>:5000 before snakemake: sbatch
+#       --default-artifact-root file://$PWD/mlartifacts --host 0.0.0.0 --port 5000 \
+#       --allowed-hosts "<host>,<host>:5000"
+# on a host every node reaches, with the artifact root on the shared file system
+# (MLflow 3.18 answers 403 to a Host header other than localhost or a private IP
+# unless --allowed-hosts names it), and
+# export MLFLOW_TRACKING_URI=http://<host>:5000 before snakemake: sbatch
 # is called with --export=ALL, so the variable reaches every job (the plugin's
 # job steps drop SLURM_* variables only). Where a site strips the environment,
 # pass it as config instead, which travels on each job's command line:
@@ -40,8 +44,9 @@
 # Resources are sized for the default and paper budgets (DESIGN.md: default
 # peaks below 8 GB; the data are the release's size in both). mem_mb doubles on
 # the retry of a job that failed (e.g. killed for memory). Tune them here, or
-# per run: --set-resources train_nn:runtime=2880 (a command-line --set-resources
-# replaces this file's whole set-resources table, so repeat what you keep).
+# per run: --set-resources train_nn:runtime=2880 -- but a command-line
+# --set-resources (or --default-resources) replaces this file's whole table,
+# so repeat every entry you keep.
 # cpus_per_task is at most 2 so that every job fits a 2-core node; torch and
 # TensorFlow use the CPUs Slurm gives the job.
 __use_yte__: true
