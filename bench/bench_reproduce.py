@@ -1,0 +1,89 @@
+"""Wall time and peak memory of a whole reproduction, from a fresh clone.
+
+Clones this repository (committed state) into a scratch directory, runs
+`make reproduce` there (or the command given after --), samples the resident
+memory of the whole process tree once a second, and prints the total wall
+time, the peak of the summed RSS (an upper bound: shared pages count once per
+process) and the per-rule times from Snakemake's benchmark: files.
+
+    .venv/bin/python bench/bench_reproduce.py --dir /tmp/repro [-- make reproduce JOBS=2]
+
+The clone reuses this checkout's .venv (symlinked) unless --fresh-venv is
+given, so the figure is the workflow's time, not pip's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def tree_rss(process: psutil.Process) -> int:
+    """Summed RSS in bytes of `process` and all its descendants."""
+    total = 0
+    for proc in [process, *process.children(recursive=True)]:
+        try:
+            total += proc.memory_info().rss
+        except psutil.Error:   # exited between listing and reading
+            pass
+    return total
+
+
+def run_sampled(command: list[str], cwd: Path, log_path: Path, interval: float = 1.0) -> tuple[int, float, int]:
+    """Run `command`, returning (exit code, wall seconds, peak tree RSS bytes)."""
+    start = time.perf_counter()
+    peak = 0
+    with open(log_path, "w") as log:
+        child = subprocess.Popen(command, cwd=cwd, stdout=log, stderr=subprocess.STDOUT)
+        watched = psutil.Process(child.pid)
+        last_report = start
+        while child.poll() is None:
+            peak = max(peak, tree_rss(watched))
+            now = time.perf_counter()
+            if now - last_report > 60:   # progress for a run that takes most of an hour
+                print(f"  {now - start:7.0f} s elapsed, peak so far {peak / 2**30:.2f} GiB", flush=True)
+                last_report = now
+            time.sleep(interval)
+    return child.returncode, time.perf_counter() - start, peak
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dir", type=Path, default=Path("/tmp/transdyn-reproduce"),
+                        help="scratch clone (removed first if it exists)")
+    parser.add_argument("--fresh-venv", action="store_true", help="build the clone's own .venv (adds pip's time)")
+    parser.add_argument("command", nargs="*", default=["make", "reproduce"],
+                        help="what to run in the clone (default: make reproduce)")
+    args = parser.parse_args(argv)
+
+    if args.dir.exists():
+        shutil.rmtree(args.dir)
+    subprocess.run(["git", "clone", "--quiet", str(REPO), str(args.dir)], check=True)
+    if not args.fresh_venv:
+        (args.dir / ".venv").symlink_to(REPO / ".venv")
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=args.dir, capture_output=True,
+                            text=True, check=True).stdout.strip()
+    print(f"commit {commit}, running {' '.join(args.command)} in {args.dir}", flush=True)
+    code, wall, peak = run_sampled(args.command, args.dir, args.dir / "reproduce.log")
+    print(f"exit code {code}; wall {wall:.0f} s ({wall / 60:.1f} min); peak summed RSS {peak / 2**30:.2f} GiB")
+
+    sys.path.insert(0, str(REPO / "src"))
+    from transdyn.reporting import timings_table
+
+    table = timings_table(str(args.dir / "results" / "benchmarks"))
+    if len(table):
+        print(table.to_string(index=False, float_format=lambda v: f"{v:.1f}"))
+        print(f"sum of job wall times: {table['total_s'].sum():.0f} s")
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
