@@ -8,8 +8,9 @@ process) and the per-rule times from Snakemake's benchmark: files.
 
     .venv/bin/python bench/bench_reproduce.py --dir /tmp/repro [-- make reproduce JOBS=2]
 
-The clone reuses this checkout's .venv (symlinked) unless --fresh-venv is
-given, so the figure is the workflow's time, not pip's.
+The clone builds its own .venv first (`make venv`, timed separately), as a
+user's fresh clone does; a shared venv would not do, since its editable
+install of transdyn would be re-pointed at the clone.
 """
 
 from __future__ import annotations
@@ -59,7 +60,6 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dir", type=Path, default=Path("/tmp/transdyn-reproduce"),
                         help="scratch clone (removed first if it exists)")
-    parser.add_argument("--fresh-venv", action="store_true", help="build the clone's own .venv (adds pip's time)")
     parser.add_argument("command", nargs="*", default=["make", "reproduce"],
                         help="what to run in the clone (default: make reproduce)")
     args = parser.parse_args(argv)
@@ -67,11 +67,12 @@ def main(argv=None) -> int:
     if args.dir.exists():
         shutil.rmtree(args.dir)
     subprocess.run(["git", "clone", "--quiet", str(REPO), str(args.dir)], check=True)
-    if not args.fresh_venv:
-        (args.dir / ".venv").symlink_to(REPO / ".venv")
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=args.dir, capture_output=True,
                             text=True, check=True).stdout.strip()
-    print(f"commit {commit}, running {' '.join(args.command)} in {args.dir}", flush=True)
+    start = time.perf_counter()
+    subprocess.run(["make", "venv"], cwd=args.dir, check=True, stdout=subprocess.DEVNULL)
+    print(f"commit {commit}: make venv {time.perf_counter() - start:.0f} s; "
+          f"running {' '.join(args.command)} in {args.dir}", flush=True)
     code, wall, peak = run_sampled(args.command, args.dir, args.dir / "reproduce.log")
     print(f"exit code {code}; wall {wall:.0f} s ({wall / 60:.1f} min); peak summed RSS {peak / 2**30:.2f} GiB")
 

@@ -101,13 +101,12 @@ def check_consistency(config: dict) -> None:
 
 def check_methods(config: dict) -> None:
     """Every configured method is registered and asked only for settings it supports."""
-    from transdyn.methods import all_methods
+    from transdyn import methods  # declarations only: no torch/TensorFlow import here
 
-    REGISTRY = all_methods()
     for name, block in config["methods"].items():
-        if name not in REGISTRY:
-            raise ConfigError(f"config key 'methods.{name}': no such method; registered: {sorted(REGISTRY)}")
-        support = REGISTRY[name].support
+        if name not in methods.names():
+            raise ConfigError(f"config key 'methods.{name}': no such method; registered: {methods.names()}")
+        support = methods.support(name)
         allowed = {"horizons": support.horizons, "histories": support.histories,
                    "averaging": support.averaging}
         for key, supported in allowed.items():
@@ -125,10 +124,10 @@ def check_methods(config: dict) -> None:
 def method_settings(config: dict, name: str) -> list[dict]:
     """The (variant, dataset, p, h, averaging) cells method `name` trains on:
     the benchmark grid, narrowed by its config block and by its support."""
-    from transdyn.methods import get
+    from transdyn import methods
 
     block, bench = config["methods"][name], config["benchmark"]
-    support = get(name).support
+    support = methods.support(name)
     cells = []
     for variant in bench["variants"]:
         if variant not in block["variants"]:

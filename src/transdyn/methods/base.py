@@ -5,10 +5,11 @@ learns state kept in attributes ending in `_`, `predict` maps a batch of
 windows to y_{t+p}. A method sees windows (transdyn.windows.Windows), never
 the full window matrix, so it must train from minibatches or streamed sums.
 
-Adding a method: subclass `Method`, declare `support`, implement `_fit`,
-`_predict`, `_save_state`, `_load_state`, decorate with `@register("name")`,
-import the module in `transdyn.methods.__init__`, and add a config block
-under `methods:` (see README, "Adding a method").
+Adding a method: subclass `Method`, implement `_fit`, `_predict`,
+`_save_state`, `_load_state`, decorate with `@register("name")`, add the
+module and the settings it supports to `BUILTIN` in `transdyn.methods`, and
+add a config block under `methods:` (see README, "Adding a method"). A class
+registered at run time, outside `BUILTIN`, declares `support` itself.
 """
 
 from __future__ import annotations
@@ -49,8 +50,15 @@ def register(name: str):
     """Class decorator: add a method to the registry under `name`."""
 
     def add(cls):
+        from transdyn.methods import BUILTIN  # the package is fully imported before any method module
+
         if name in REGISTRY:
             raise ValueError(f"method {name!r} is registered twice")
+        if name in BUILTIN:
+            declared = BUILTIN[name].support
+            if "support" in vars(cls) and cls.support != declared:
+                raise ValueError(f"method {name!r}: class declares {cls.support}, BUILTIN {declared}")
+            cls.support = declared
         cls.name = name
         REGISTRY[name] = cls
         return cls

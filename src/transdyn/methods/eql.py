@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from transdyn.methods.base import Method, Support, register
+from transdyn.methods.base import Method, register
 from transdyn.methods.nn import (best_candidate, clone_state, epoch_rows, grid_candidates, load_torch_state,
                                  predict_change, resolve_device, save_torch_state,
                                  standardized_batch, validation_mse, validation_rows)
@@ -195,8 +195,6 @@ class EquationLearner(Method):
       batch_size, adam_beta1, max_batches_per_epoch, max_validation_windows,
       device: as for nn (adam_beta1 0.4 in the reference settings).
     """
-
-    support = Support(averaging=(True,))
 
     def __init__(self, seed: int = 0, grid: dict | None = None, epochs_phase1: int = 20,
                  epochs_phase2: int = 20, division_threshold: float = 0.1, batch_size: int = 512,

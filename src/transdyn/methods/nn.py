@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from transdyn.methods.base import Method, Support, register
+from transdyn.methods.base import Method, register
 from transdyn.windows import Standardization, Windows
 
 # ---- training helpers shared with eql.py ---------------------------------------
@@ -192,8 +192,6 @@ class NeuralNetwork(Method):
         else a fixed random subset of that many.
       device: auto | cpu | cuda.
     """
-
-    support = Support()
 
     def __init__(self, seed: int = 0, grid: dict | None = None, batch_size: int = 512,
                  max_epochs: int = 20, patience: int = 3, max_batches_per_epoch: int | None = None,

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from transdyn.methods.base import Method, Support, register
+from transdyn.methods.base import Method, register
 from transdyn.windows import Windows
 
 STATE_FILE = "svgp_parameters.npz"
@@ -184,8 +184,6 @@ class SparseVariationalGP(Method):
       noise_variance initial noise variance (targets are standardized).
       predict_batch  rows per prediction batch (memory ~ 3 * 9 * n_inducing * rows floats).
     """
-
-    support = Support()
 
     def __init__(self, seed: int = 0, n_inducing: int = 1000, batch_size: int = 1000, n_steps: int = 1000,
                  learning_rate: float = 0.01, eval_every: int = 100, patience: int | None = None,

@@ -49,12 +49,9 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
 from transdyn import robot
-from transdyn.methods.base import Method, Support, register
+from transdyn.methods.base import Method, register
 from transdyn.windows import N_ACT, N_OBS, Windows
 
-#: History 1 only (the model takes one state), no averaging (it needs every
-#: torque), and no p = 1000 (forward integration too costly, as in the paper).
-SUPPORT = Support(horizons=(1, 10, 100), histories=(1,), averaging=(False,))
 #: Time steps per regressor chunk: (CHUNK, 3, 36) float64 is 8.6 MB.
 CHUNK = 10_000
 N_PARAMS = robot.N_PARAMETERS
@@ -213,7 +210,6 @@ def integrate(theta, q, qd, torques, dt: float):
 class _SystemIdentification(Method):
     """Shared: theta_ (36,) identified parameters; prediction by integration."""
 
-    support = SUPPORT
     theta_: np.ndarray
 
     def _identify(self, train: Windows, rng: np.random.Generator) -> np.ndarray:
