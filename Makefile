@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 JOBS ?= 2
 
-.PHONY: venv reproduce data test lint clean
+.PHONY: venv reproduce data test test-slurm lint clean
 
 $(BIN)/snakemake: envs/requirements.lock pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (transdyn needs Python 3.11; set PYTHON=...)"; exit 1; }
@@ -24,7 +24,11 @@ data: venv
 	$(BIN)/snakemake -j$(JOBS) data
 
 test: venv
-	$(BIN)/python -m pytest -ra
+	$(BIN)/python -m pytest -ra -m "not slurm"
+
+# Needs root: installs slurm-wlm + munge (apt) and starts a one-node cluster.
+test-slurm: venv
+	$(BIN)/python -m pytest -ra -m slurm tests/test_slurm.py
 
 lint: venv
 	$(BIN)/snakemake --lint

@@ -106,7 +106,9 @@ training:
 methods:
   linear:
     variants: [real, sim]
-    hyperparameters: {ridge: 1.0e-6, batch_size: 8192, max_windows: 200000}
+    # The Gram matrix costs windows x d^2 flops: at p = 1000 raw (d = 3118)
+    # 100k windows (32x d) of the ~494k are about a minute on one core.
+    hyperparameters: {ridge: 1.0e-6, batch_size: 8192, max_windows: 100000}
   linear-sgd:
     variants: [real, sim]
     hyperparameters: {lr: 0.01, batch_size: 512, max_epochs: 10, patience: 3,

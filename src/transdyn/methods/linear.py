@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.linalg import blas
 
 from transdyn.methods.base import Method, register
 from transdyn.windows import Windows
@@ -68,9 +69,12 @@ class LinearRidge(_LinearBase):
         for lo in range(0, rows.size, step):
             chunk = rows[lo : lo + step]
             x = _design(self.stats_, train.inputs(chunk))
-            gram += x.T @ x
+            # syrk on the F-ordered view x.T: upper triangle of x.T @ x, without
+            # a copy. numpy's x.T @ x took 9x longer (14 s vs 1.5 s at d = 3118).
+            gram = blas.dsyrk(1.0, x.T, beta=1.0, c=gram, trans=0, lower=0, overwrite_c=1)
             cross += x.T @ self._scaled_target(train, chunk)
-        return gram, cross
+        upper = np.triu(gram)
+        return upper + np.triu(upper, 1).T, cross
 
     def _fit(self, train, validation, rng):
         start = time.perf_counter()

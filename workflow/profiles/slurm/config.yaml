@@ -1,7 +1,7 @@
 # Slurm profile: every job of the workflow becomes one Slurm job through
-# snakemake-executor-plugin-slurm (pins: envs/requirements-slurm.in).
+# snakemake-executor-plugin-slurm (pinned in envs/requirements.lock).
 #
-#   pip install -r envs/requirements-slurm.in       # once, into the project's venv
+#   make venv                                       # the plugin is in the lock
 #   export MLFLOW_TRACKING_URI=http://<host>:5000   # an `mlflow server` (see below)
 #   snakemake --workflow-profile workflow/profiles/slurm --configfile workflow/config/paper.yaml
 #

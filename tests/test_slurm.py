@@ -1,4 +1,3 @@
-# Work in progress (issue 5): not collected by pytest (name lacks test_); rename to tests/test_slurm.py once it passes reliably.
 """The Slurm profile for real: a single-node cluster on this machine
 (.ci/slurm-setup.sh), an ``mlflow server`` over http, and the smoke config
 submitted job by job through snakemake-executor-plugin-slurm with
@@ -65,7 +64,7 @@ def cluster() -> None:
             pytest.skip(f"Slurm is not installed and .ci/slurm-setup.sh could not install it:\n{output[-2000:]}")
         pytest.fail(f".ci/slurm-setup.sh failed:\n{output[-3000:]}")
     if importlib.util.find_spec("snakemake_executor_plugin_slurm") is None:
-        pytest.fail("snakemake-executor-plugin-slurm is missing: pip install -r envs/requirements-slurm.in")
+        pytest.fail("snakemake-executor-plugin-slurm is missing: make venv (envs/requirements.lock pins it)")
 
 
 def _free_port() -> int:
