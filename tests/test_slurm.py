@@ -40,7 +40,7 @@ SETUP = REPO / ".ci" / "slurm-setup.sh"
 RUN_TIMEOUT_S = 2700
 SERVER_TIMEOUT_S = 300  # mlflow server takes ~20 s idle, minutes on a loaded machine
 
-RULES = ["acquire", "twin", "split", "normalize", "data_figures", "mlflow_init", "evaluate",
+RULES = ["acquire", "twin", "split", "normalize", "data_figures", "track", "evaluate",
          "aggregate", "train_linear", "train_linear_sgd", "train_nn", "train_svgp", "train_eql",
          "train_sysid_cad", "train_sysid_ls", "train_sysid_lmi"]
 SUBMITTED = re.compile(r"Job \d+ has been submitted with SLURM jobid (\d+) \(log: (\S+)\)")
@@ -284,8 +284,8 @@ def test_mlflow_server_has_one_finished_run_per_model(slurm_smoke, mlflow_server
     workdir, _, _ = slurm_smoke
     # MLFLOW_TRACKING_URI reached every Slurm job: nothing fell back to the local sqlite store
     assert not (workdir / "results/mlflow/mlflow.db").exists()
-    marker = yaml.safe_load((workdir / "results/mlflow/initialized.json").read_text())
-    assert marker["uri"] == mlflow_server
+    tracked = yaml.safe_load((workdir / "results/mlflow/runs.json").read_text())
+    assert tracked["uri"] == mlflow_server
     client = MlflowClient(mlflow_server)
     experiment = client.get_experiment_by_name("transdyn-Sines")
     runs = client.search_runs([experiment.experiment_id], max_results=5000)
@@ -303,12 +303,15 @@ def test_tracking_uri_from_config_reaches_slurm_jobs(slurm_smoke, mlflow_server)
     """Where a site strips the environment: tracking.uri on the command line
     travels with each job (here with MLFLOW_TRACKING_URI unset)."""
     workdir, _, _ = slurm_smoke
-    marker = workdir / "results/mlflow/initialized.json"
-    marker.unlink()
+    tracked = workdir / "results/mlflow/runs.json"
+    before = yaml.safe_load(tracked.read_text())["runs"]
+    tracked.unlink()
     overlay = f'tracking={{uri: "{mlflow_server}", ui: "{mlflow_server}"}}'
-    _, text = _snakemake_slurm(workdir, "config_uri", _environment(), "--config", overlay, "--until", "mlflow_init")
-    assert set(_submissions(text).values()) == {"mlflow_init"}
-    assert yaml.safe_load(marker.read_text())["uri"] == mlflow_server
+    _, text = _snakemake_slurm(workdir, "config_uri", _environment(), "--config", overlay, "--until", "track")
+    assert set(_submissions(text).values()) == {"track"}
+    after = yaml.safe_load(tracked.read_text())
+    assert after["uri"] == mlflow_server
+    assert after["runs"] == before   # every record was already logged: no run replaced
     assert not (workdir / "results/mlflow/mlflow.db").exists()
 
 

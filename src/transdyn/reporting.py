@@ -1,20 +1,25 @@
-"""Stages 6-7 over files: evaluate one model and track it in MLflow; aggregate
-every errors file into the paper's figures, tables and the HTML report.
+"""Stages 6-7 over files: evaluate one model (errors + the record of its run);
+log every record to MLflow in one tracking job; aggregate every errors file
+into the paper's figures, tables and the HTML report.
 
 Snakemake's scripts call these; they work without Snakemake too."""
 
 from __future__ import annotations
 
 import glob
+import hashlib
 import json
 import logging
+import time
 from pathlib import Path
-
 
 from transdyn import evaluate, tracking
 from transdyn.recordings import write_atomically
 
 log = logging.getLogger(__name__)
+
+#: tag holding the sha256 of the record a model run was logged from
+RECORD_TAG = "transdyn.record"
 
 
 def experiment_name(dataset: str) -> str:
@@ -31,15 +36,6 @@ def _write_json(path, content: dict) -> None:
     write_atomically({Path(path): lambda temp: temp.write_text(text)})
 
 
-def init_tracking(tracking_cfg: dict, datasets: list[str], marker_path) -> None:
-    """Create and migrate the store and its experiments once, before any
-    parallel job logs (FACTS.md: racing processes corrupt a fresh sqlite store)."""
-    uri = tracking.tracking_uri(tracking_cfg.get("uri"))
-    ids = tracking.init_store(uri, tracking.artifact_root(uri), [experiment_name(d) for d in datasets])
-    log.info("MLflow store %s ready: %s", uri, ids)
-    _write_json(marker_path, {"uri": uri, "experiments": ids})
-
-
 def _metrics(result: dict, model_meta: dict) -> dict:
     metrics = {"validation_score": model_meta.get("validation_score"),
                "fit_seconds": model_meta.get("fit_seconds"),
@@ -51,18 +47,20 @@ def _metrics(result: dict, model_meta: dict) -> dict:
     return {k: v for k, v in metrics.items() if v is not None}
 
 
-def evaluate_and_track(model_dir, split_paths: dict, errors_path, run_path, marker_path,
-                       cell: dict, context: dict) -> None:
-    """Score one model on the test splits, save its errors, log its MLflow run.
+def evaluate_and_record(model_dir, split_paths: dict, errors_path, record_path, cell: dict,
+                        context: dict) -> None:
+    """Score one model on the test splits, save its errors, and write the
+    record of its MLflow run (params, metrics, tags, artifacts) for `track_models`.
 
+    No MLflow here: importing it costs seconds per job, and one tracking job
+    logging every run is also the simplest way to serialize the writes.
     cell: variant, dataset, method, p, h, avg; context: budget, data_source,
-    stride, seeds, hyperparameters, tracking (config section)."""
+    stride, seeds."""
     meta = {**cell, "budget": context["budget"], "data_source": context["data_source"],
             "seeds": context["seeds"]}
     result = evaluate.evaluate_model(model_dir, split_paths, int(context["stride"]), meta)
     evaluate.save_errors(errors_path, result)
     model_meta = json.loads((Path(model_dir) / "method.json").read_text())
-    key = model_key(**cell)
     params = {"method": cell["method"], "variant": cell["variant"], "dataset": cell["dataset"],
               "horizon": cell["p"], "history": cell["h"], "averaging": cell["avg"] == "avg",
               "budget": context["budget"], "data_source": context["data_source"],
@@ -72,16 +70,44 @@ def evaluate_and_track(model_dir, split_paths: dict, errors_path, run_path, mark
             "budget": context["budget"], "method": cell["method"], "variant": cell["variant"]}
     if context["data_source"] == "emulator":
         tags["note"] = "lab emulator data, not the real robot"
-    uri = tracking.tracking_uri(context["tracking"].get("uri"))
-    artifacts = {"model": model_dir, "errors": errors_path,
-                 "training_log": Path(model_dir) / "training_log.json"}
-    run_id = tracking.log_model_run(uri, experiment_name(cell["dataset"]), key, params,
-                                    _metrics(result, model_meta), tags, artifacts)
-    log.info("%s: logged MLflow run %s", key, run_id)
-    experiment_ids = json.loads(Path(marker_path).read_text())["experiments"]
-    _write_json(run_path, {"key": key, "run_id": run_id, "uri": uri,
-                           "experiment": experiment_name(cell["dataset"]),
-                           "experiment_id": experiment_ids[experiment_name(cell["dataset"])]})
+    _write_json(record_path, {
+        "key": model_key(**cell), "experiment": experiment_name(cell["dataset"]),
+        "params": params, "metrics": _metrics(result, model_meta), "tags": tags,
+        "artifacts": {"model": str(model_dir), "errors": str(errors_path),
+                      "training_log": str(Path(model_dir) / "training_log.json")},
+        # a re-evaluated model gets a new record, hence a new run, even when
+        # its numbers are the same (seeded)
+        "evaluated_at": time.time(),
+    })
+
+
+def track_models(record_paths, runs_path, tracking_cfg: dict, datasets: list[str]) -> None:
+    """The one job that writes model runs: create and migrate the store and
+    its experiments (FACTS.md: never from racing processes), then log a run
+    per record, replacing the run of the same key. A record already logged
+    (same digest, tag transdyn.record) keeps its run, so a partial rerun
+    replaces only the runs of the models it re-evaluated. Writes
+    {uri, experiments, runs: {key: run_id}} to `runs_path`."""
+    uri = tracking.tracking_uri(tracking_cfg.get("uri"))
+    experiments = tracking.init_store(uri, tracking.artifact_root(uri), [experiment_name(d) for d in datasets])
+    log.info("MLflow store %s ready: %s", uri, experiments)
+    existing = {name: tracking.runs_by_key(uri, name) for name in experiments}
+    runs, logged = {}, 0
+    for i, path in enumerate(sorted(map(str, record_paths)), 1):
+        text = Path(path).read_text()
+        record, digest = json.loads(text), hashlib.sha256(text.encode()).hexdigest()
+        old = existing.get(record["experiment"], {}).get(record["key"])
+        if old is not None and old.data.tags.get(RECORD_TAG) == digest:
+            runs[record["key"]] = old.info.run_id
+            continue
+        runs[record["key"]] = tracking.log_model_run(
+            uri, record["experiment"], record["key"], record["params"], record["metrics"],
+            {**record["tags"], RECORD_TAG: digest}, record["artifacts"])
+        logged += 1
+        if logged % 20 == 0:
+            log.info("logged %d runs (%d of %d records read)", logged, i, len(record_paths))
+    log.info("%d runs logged, %d unchanged", logged, len(runs) - logged)
+    _write_json(runs_path, {"uri": uri, "experiments": experiments, "runs": runs})
 
 
 def timings_table(benchmark_dir="results/benchmarks"):
@@ -102,13 +128,13 @@ def timings_table(benchmark_dir="results/benchmarks"):
             .reset_index().sort_values("total_s", ascending=False))
 
 
-def _links(run_paths, ui: str) -> list[tuple[str, str]]:
+def _links(runs_path, ui: str) -> list[tuple[str, str]]:
     """(key, MLflow UI url) of every model run, for the report."""
+    tracked = json.loads(Path(runs_path).read_text())
     links = []
-    for path in run_paths:
-        record = json.loads(Path(path).read_text())
-        links.append((record["key"], tracking.run_url(record["uri"], record["experiment_id"],
-                                                      record["run_id"], ui)))
+    for key, run_id in sorted(tracked["runs"].items()):
+        experiment_id = tracked["experiments"][experiment_name(key.split("/")[1])]
+        links.append((key, tracking.run_url(tracked["uri"], experiment_id, run_id, ui)))
     return links
 
 
@@ -128,7 +154,7 @@ def budget_notes(config: dict) -> dict:
     return notes
 
 
-def aggregate_all(errors_paths, run_paths, outputs: dict, config: dict) -> None:
+def aggregate_all(errors_paths, runs_path, outputs: dict, config: dict) -> None:
     """Figures 4 and 5, the tables and the report, and the report's MLflow run.
 
     outputs: figure4, figure5 ({dataset: path}), summary, transfer_gap, ranks,
@@ -162,7 +188,7 @@ def aggregate_all(errors_paths, run_paths, outputs: dict, config: dict) -> None:
     aggregate.write_csv(ranks_df, outputs["ranks"])
     aggregate.write_csv(tau_df, outputs["rank_correlation"])
     context = {"budget": config["budget"], "data_source": source, "budget_notes": budget_notes(config),
-               "rank_correlation": correlations[0], "mlflow_links": _links(run_paths, config["tracking"]["ui"]),
+               "rank_correlation": correlations[0], "mlflow_links": _links(runs_path, config["tracking"]["ui"]),
                "timings": timings_table(), "git_commit": evaluate.git_commit()}
     aggregate.write_report(outputs["report"], tables, figures, context)
     _track_report(outputs, config, correlations)

@@ -126,7 +126,7 @@ TEST_SPLITS = [s for s in SPLITS if s.startswith("test_")]
 
 
 def errors_files(suffix=".npz"):
-    """Errors file (or MLflow run record, suffix .run.json) of every model."""
+    """Errors file (or its MLflow run record, suffix .record.json) of every model."""
     return [
         d.replace("results/models/", "results/errors/", 1) + suffix for d in model_dirs()
     ]
@@ -145,7 +145,6 @@ def evaluation_context():
         "data_source": config["data"]["source"],
         "stride": config["evaluation"]["stride"],
         "seeds": {"training": config["training"]["seed"], "emulator": config["emulator"]["seed"]},
-        "tracking": config["tracking"],
     }
 
 

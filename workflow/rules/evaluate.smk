@@ -1,33 +1,15 @@
-# Stages 6-7 of DESIGN.md: evaluate every model per test split (and log its
-# MLflow run), then aggregate figures, tables, the report and its run.
-
-
-rule mlflow_init:
-    # The store and its experiments are created once, here, before any
-    # parallel job logs; the database itself is never a rule input.
-    output:
-        "results/mlflow/initialized.json",
-    params:
-        tracking=config["tracking"],
-        datasets=config["benchmark"]["datasets"],
-    conda:
-        "../../envs/transdyn.yaml"
-    log:
-        "results/logs/mlflow_init/mlflow_init.log",
-    benchmark:
-        "results/benchmarks/mlflow_init/mlflow_init.tsv"
-    script:
-        "../scripts/mlflow_init.py"
+# Stages 6-7 of DESIGN.md: evaluate every model per test split, log every
+# model's MLflow run in one tracking job, then aggregate figures, tables, the
+# report and its run.
 
 
 rule evaluate:
     input:
         unpack(test_split_files),
         model=MODEL,
-        tracking="results/mlflow/initialized.json",
     output:
         errors=f"{ERRORS}.npz",
-        run=f"{ERRORS}.run.json",
+        record=f"{ERRORS}.record.json",
     params:
         context=evaluation_context(),
     conda:
@@ -40,10 +22,32 @@ rule evaluate:
         "../scripts/evaluate.py"
 
 
+rule track:
+    # The only job that writes model runs: it creates and migrates the store
+    # and its experiments, then logs one run per record (unchanged records
+    # keep their runs). One writer, one MLflow import; the database itself is
+    # never a rule input.
+    input:
+        records=errors_files(".record.json"),
+    output:
+        "results/mlflow/runs.json",
+    params:
+        tracking=config["tracking"],
+        datasets=config["benchmark"]["datasets"],
+    conda:
+        "../../envs/transdyn.yaml"
+    log:
+        "results/logs/track/track.log",
+    benchmark:
+        "results/benchmarks/track/track.tsv"
+    script:
+        "../scripts/track.py"
+
+
 rule aggregate:
     input:
         errors=errors_files(),
-        runs=errors_files(".run.json"),
+        runs="results/mlflow/runs.json",
     output:
         [
             report(f, caption="../report/figure4.rst", category="Results")

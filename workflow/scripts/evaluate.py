@@ -1,15 +1,14 @@
-"""rule evaluate: errors of one model per test split, and its MLflow run."""
+"""rule evaluate: errors of one model per test split, and the record of its MLflow run."""
 from transdyn.logs import run_logged
-from transdyn.reporting import evaluate_and_track
+from transdyn.reporting import evaluate_and_record
 from transdyn.splits import SPLITS
 
 w, inp = snakemake.wildcards, snakemake.input
 cell = dict(variant=w.variant, dataset=w.dataset, method=w.method, p=int(w.p), h=int(w.h), avg=w.avg)
 splits = {name: inp[name] for name in SPLITS if name.startswith("test_")}
 run_logged(
-    lambda: evaluate_and_track(
-        inp.model, splits, snakemake.output.errors, snakemake.output.run, inp.tracking, cell,
-        snakemake.params.context,
+    lambda: evaluate_and_record(
+        inp.model, splits, snakemake.output.errors, snakemake.output.record, cell, snakemake.params.context,
     ),
     snakemake.log[0],
 )

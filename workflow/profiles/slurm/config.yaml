@@ -100,9 +100,9 @@ set-resources:
   data_figures:
     mem_mb: "2000 * attempt"
     runtime: 30
-  mlflow_init:
-    mem_mb: "1000 * attempt"
-    runtime: 15
+  track:                       # logs every model's MLflow run (paper grid: 154)
+    mem_mb: "2000 * attempt"
+    runtime: 60
   # training, one job per (method, variant, dataset, horizon, history, averaging)
   train_linear:
     mem_mb: "8000 * attempt"
