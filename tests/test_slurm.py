@@ -165,14 +165,9 @@ def slurm_smoke(cluster, mlflow_server, tmp_path_factory):
 
 def _expected_models() -> list[str]:
     """Model keys the smoke config must produce, from the library's own grid."""
-    from transdyn.config import load_config, method_settings
+    from transdyn.config import load_config, model_keys
 
-    config = load_config(SMOKE)
-    return sorted(
-        f"{c['variant']}/{c['dataset']}/{m}/p{c['p']}_h{c['h']}_{'avg' if c['averaging'] else 'raw'}"
-        for m in config["methods"]
-        for c in method_settings(config, m)
-    )
+    return sorted(model_keys(load_config(SMOKE)))
 
 
 def _submissions(text: str) -> dict[str, str]:

@@ -106,14 +106,9 @@ def test_smoke_normalization_and_figures(smoke_data):
 
 def _expected_models() -> list[str]:
     """Model keys the smoke config must produce, from the library's own grid."""
-    from transdyn.config import load_config, method_settings
+    from transdyn.config import load_config, model_keys
 
-    config = load_config(SMOKE)
-    return sorted(
-        f"{c['variant']}/{c['dataset']}/{m}/p{c['p']}_h{c['h']}_{'avg' if c['averaging'] else 'raw'}"
-        for m in config["methods"]
-        for c in method_settings(config, m)
-    )
+    return sorted(model_keys(load_config(SMOKE)))
 
 
 def _model_runs(workdir: Path) -> dict:

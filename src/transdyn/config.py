@@ -141,6 +141,17 @@ def method_settings(config: dict, name: str) -> list[dict]:
     return cells
 
 
+def model_keys(config: dict, method: str | None = None) -> list[str]:
+    """Stable key `{variant}/{dataset}/{method}/p{p}_h{h}_{avg|raw}` of every
+    model the protocol trains (of one method, if given): paths and MLflow runs use it."""
+    names = [method] if method else list(config["methods"])
+    return [
+        f"{c['variant']}/{c['dataset']}/{m}/p{c['p']}_h{c['h']}_{'avg' if c['averaging'] else 'raw'}"
+        for m in names
+        for c in method_settings(config, m)
+    ]
+
+
 def load_config(*overlays: str | Path) -> dict:
     """config.yaml deep-merged with each overlay in order, validated."""
     config = _read_yaml(DEFAULT_CONFIG)

@@ -1,5 +1,5 @@
 # Input functions, wildcard constraints and cross-key config checks.
-from transdyn.config import check_consistency, check_methods, method_settings
+from transdyn.config import check_consistency, check_methods, model_keys
 from transdyn.splits import SPLITS
 
 check_consistency(config)
@@ -104,12 +104,7 @@ def rule_name(method):
 
 def model_dirs(method=None):
     """Model directories of every (method, cell) the protocol allows."""
-    methods = [method] if method else list(config["methods"])
-    return [
-        MODEL.format(method=m, avg=averaging_tag(c["averaging"]), **{k: c[k] for k in ("variant", "dataset", "p", "h")})
-        for m in methods
-        for c in method_settings(config, m)
-    ]
+    return [f"results/models/{key}" for key in model_keys(config, method)]
 
 
 def training_inputs(wildcards):
