@@ -70,7 +70,8 @@ def main(argv=None) -> int:
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=args.dir, capture_output=True,
                             text=True, check=True).stdout.strip()
     start = time.perf_counter()
-    subprocess.run(["make", "venv"], cwd=args.dir, check=True, stdout=subprocess.DEVNULL)
+    with open(args.dir / "venv.log", "w") as venv_log:   # pip's warnings stay out of the figures
+        subprocess.run(["make", "venv"], cwd=args.dir, check=True, stdout=venv_log, stderr=subprocess.STDOUT)
     print(f"commit {commit}: make venv {time.perf_counter() - start:.0f} s; "
           f"running {' '.join(args.command)} in {args.dir}", flush=True)
     code, wall, peak = run_sampled(args.command, args.dir, args.dir / "reproduce.log")
