@@ -2,6 +2,8 @@
 own conditional, and is reproducible (same seed, save -> load)."""
 
 import os
+import subprocess
+import sys
 
 os.environ.setdefault("TF_USE_LEGACY_KERAS", "1")   # before anything imports TensorFlow
 
@@ -86,9 +88,38 @@ def test_batched_conditional_equals_gpflow(small_splits, fitted):
     np.testing.assert_allclose(float(negative_elbo(model.model_, x, z)), ref_loss, rtol=1e-9)
 
 
+def test_numpy_posterior_mean_equals_the_graph(small_splits, fitted):
+    """Predictions use the numpy posterior mean; it is the TF graph's mean."""
+    for avg, model in fitted.items():
+        val = _windows(small_splits, "validation", avg)
+        x = model.stats_.scale_inputs(val.inputs(np.arange(0, val.n, 7)))
+        graph = model._graph_predict_z(x)
+        assert np.abs(graph).max() > 0.05                   # a trained, non-trivial mean
+        np.testing.assert_allclose(model._predict_z(x), graph, rtol=1e-9, atol=1e-10)
+
+
+def test_loaded_model_predicts_without_tensorflow(small_splits, fitted, tmp_path):
+    """An evaluate job loads and predicts without importing TF or GPflow."""
+    model = fitted[False]
+    model.save(tmp_path / "svgp")
+    test = _windows(small_splits, "test_iid", False)
+    rows = np.arange(0, test.n, 11)
+    np.savez(tmp_path / "batch.npz", inputs=test.inputs(rows), current=test.current(rows),
+             expected=model.predict(test.inputs(rows), test.current(rows)))
+    code = ("import sys, numpy as np\n"
+            "from transdyn.methods import Method\n"
+            f"model = Method.load({str(tmp_path / 'svgp')!r})\n"
+            f"batch = np.load({str(tmp_path / 'batch.npz')!r})\n"
+            "assert np.array_equal(model.predict(batch['inputs'], batch['current']), batch['expected'])\n"
+            "print(sorted(m for m in ('tensorflow', 'gpflow') if m in sys.modules))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "[]"
+
+
 def test_save_load_identical(small_splits, fitted, tmp_path):
-    """Exact equality: the unconstrained variables are stored bit for bit and
-    the loaded model runs the same compiled graph on them."""
+    """Exact equality: the posterior arrays and the unconstrained variables
+    are stored bit for bit."""
     model = fitted[False]
     model.save(tmp_path / "svgp")
     loaded = Method.load(tmp_path / "svgp")

@@ -15,6 +15,12 @@ from `Windows.inputs(rows)`, because at p = 1000 the window matrix (input_dim
 3012) does not fit in memory. Learners predict the standardized change
 z = scale_change(y_{t+p} - y_t) from x = scale_inputs(inputs).
 
+Prediction: the posterior mean is a fixed linear map of kernel values,
+mean_l(x) = k_l(x, Z) alpha_l with alpha_l = Lmm_l^-T q_mu_l, so after fitting
+it is kept as numpy arrays (Z, lengthscales, variances, alpha) and evaluated
+without TensorFlow: an evaluate job then imports neither TF nor GPflow
+(that import and the graph tracing took ~30 s of a 38 s job).
+
 TensorFlow and GPflow are imported lazily (importing transdyn.methods must
 stay cheap); TF_USE_LEGACY_KERAS must be set before the first TF import so
 GPflow gets the Keras 2 optimizers it was written for.
@@ -37,6 +43,7 @@ from transdyn.windows import Windows
 
 STATE_FILE = "svgp_parameters.npz"
 SHAPE_FILE = "svgp.json"
+POSTERIOR_FILE = "svgp_posterior_mean.npz"
 
 
 def build_model(input_dim: int, n_outputs: int, inducing: np.ndarray, num_data: int,
@@ -147,6 +154,43 @@ def assign_unconstrained(model, values: dict[str, np.ndarray]) -> None:
         param.unconstrained_variable.assign(values[name])
 
 
+def posterior_mean_arrays(model) -> dict[str, np.ndarray]:
+    """The posterior mean of a whitened shared-Z SVGP as numpy arrays:
+    z (M, D), inv_lengthscale (L, D), variance (L,), alpha (L, M), where
+    mean_l(x) = variance_l exp(-|x - z|^2_l / 2) @ alpha_l (zero mean function)."""
+    import gpflow
+    from scipy.linalg import solve_triangular
+
+    if not isinstance(model.mean_function, gpflow.mean_functions.Zero):
+        raise ValueError("posterior_mean_arrays assumes GPflow's zero mean function")
+    kernels = model.kernel.kernels
+    z = model.inducing_variable.inducing_variable.Z.numpy()
+    arrays = dict(z=z, inv_lengthscale=np.stack([1.0 / k.lengthscales.numpy() for k in kernels]),
+                  variance=np.array([float(k.variance.numpy()) for k in kernels]))
+    q_mu, jitter = model.q_mu.numpy(), gpflow.config.default_jitter()
+    alpha = np.empty((len(kernels), z.shape[0]))
+    for l in range(len(kernels)):
+        kmm = se_ard(arrays, l, z) + jitter * np.eye(z.shape[0])
+        chol = np.linalg.cholesky(kmm)
+        alpha[l] = solve_triangular(chol.T, q_mu[:, l], lower=False)
+    arrays["alpha"] = alpha
+    return arrays
+
+
+def se_ard(arrays: dict, l: int, x: np.ndarray) -> np.ndarray:
+    """k_l(x, Z): (n, D) -> (n, M), squared distance expanded into products
+    so no (n, M, D) array is built (D is about 3000 at p = 1000)."""
+    scale = arrays["inv_lengthscale"][l]
+    xs, zs = x * scale, arrays["z"] * scale
+    sq = np.maximum((xs * xs).sum(1)[:, None] + (zs * zs).sum(1)[None, :] - 2.0 * xs @ zs.T, 0.0)
+    return arrays["variance"][l] * np.exp(-0.5 * sq)
+
+
+def posterior_mean(arrays: dict, x: np.ndarray) -> np.ndarray:
+    """mean (n, L) of q(f(x)) from posterior_mean_arrays, for x (n, D)."""
+    return np.stack([se_ard(arrays, l, x) @ arrays["alpha"][l] for l in range(arrays["alpha"].shape[0])], axis=1)
+
+
 def row_stream(n: int, batch_size: int, rng: np.random.Generator):
     """Endless row-index batches of exactly min(batch_size, n) rows.
 
@@ -193,9 +237,23 @@ class SparseVariationalGP(Method):
                          learning_rate=learning_rate, eval_every=eval_every, patience=patience,
                          n_eval=n_eval, lengthscale=lengthscale, noise_variance=noise_variance,
                          predict_batch=predict_batch)
-        self.model_ = None
+        self._model = None                 # the GPflow SVGP (rebuilt on demand after load)
+        self._saved_values: dict | None = None   # its unconstrained values, after load
         self.shape_: dict | None = None    # input_dim, n_outputs, n_inducing, num_data
-        self._mean_fn = None               # compiled posterior mean of model_
+        self._mean_fn = None               # compiled posterior mean of the model (training checks)
+        self.posterior_: dict | None = None   # numpy posterior mean (posterior_mean_arrays)
+
+    @property
+    def model_(self):
+        """The GPflow SVGP; after `load`, built (importing TF) only when asked for."""
+        if self._model is None and self._saved_values is not None:
+            self._model = self._new_model(np.zeros((self.shape_["n_inducing"], self.shape_["input_dim"])))
+            assign_unconstrained(self._model, self._saved_values)
+        return self._model
+
+    @model_.setter
+    def model_(self, model) -> None:
+        self._model, self._saved_values = model, None
 
     # ---- fitting ------------------------------------------------------------
     def _fit(self, train: Windows, validation: Windows, rng: np.random.Generator) -> None:
@@ -210,6 +268,7 @@ class SparseVariationalGP(Method):
         self.model_ = self._new_model(self.stats_.scale_inputs(train.inputs(inducing_rows)))
         eval_rows = np.sort(rng.choice(validation.n, size=min(int(hp["n_eval"]), validation.n), replace=False))
         self._optimize(train, validation, eval_rows, rng)
+        self.posterior_ = posterior_mean_arrays(self.model_)
 
     def _new_model(self, inducing: np.ndarray):
         """Build the SVGP for self.shape_ with inducing inputs (M, input_dim)."""
@@ -271,15 +330,12 @@ class SparseVariationalGP(Method):
     def _validation_mse(self, validation: Windows, rows: np.ndarray) -> float:
         """Mean squared error of the standardized change on the given validation rows."""
         z = self.stats_.scale_change(validation.targets(rows) - validation.current(rows))
-        return float(np.mean(np.square(self._predict_z(self.stats_.scale_inputs(validation.inputs(rows))) - z)))
+        return float(np.mean(np.square(self._graph_predict_z(self.stats_.scale_inputs(validation.inputs(rows))) - z)))
 
     # ---- prediction -----------------------------------------------------------
     def _mean_function(self):
-        """The compiled posterior mean x (b, D) -> (b, 9), traced once per model.
-
-        Compiled because eager GPflow is slow; the same graph serves validation
-        checks, predictions after fit and after load, so they agree exactly.
-        """
+        """The compiled posterior mean x (b, D) -> (b, 9), traced once per model,
+        for the validation checks during training (eager GPflow is slow)."""
         import tensorflow as tf
 
         if self._mean_fn is None:
@@ -289,13 +345,16 @@ class SparseVariationalGP(Method):
                                         input_signature=spec, autograph=False)
         return self._mean_fn
 
-    def _predict_z(self, x: np.ndarray) -> np.ndarray:
-        """Posterior mean of the standardized change, (n, input_dim) -> (n, 9), in batches."""
+    def _graph_predict_z(self, x: np.ndarray) -> np.ndarray:
+        """Posterior mean of the standardized change by the TF graph, in batches."""
         size, mean = int(self.hyperparameters["predict_batch"]), self._mean_function()
-        out = np.empty((x.shape[0], self.shape_["n_outputs"]))
-        for lo in range(0, x.shape[0], size):
-            out[lo:lo + size] = mean(x[lo:lo + size]).numpy()
-        return out
+        return np.concatenate([mean(x[lo:lo + size]).numpy() for lo in range(0, x.shape[0], size)])
+
+    def _predict_z(self, x: np.ndarray) -> np.ndarray:
+        """Posterior mean of the standardized change, (n, input_dim) -> (n, 9), in
+        numpy batches (predict_batch rows: memory ~ 2 * rows * n_inducing floats)."""
+        size = int(self.hyperparameters["predict_batch"])
+        return np.concatenate([posterior_mean(self.posterior_, x[lo:lo + size]) for lo in range(0, x.shape[0], size)])
 
     def _predict(self, inputs: np.ndarray, current: np.ndarray) -> np.ndarray:
         """inputs (n, input_dim), current y_t (n, 9) -> y_{t+p} (n, 9), physical units."""
@@ -307,25 +366,28 @@ class SparseVariationalGP(Method):
         values = unconstrained_values(self.model_)
         names = list(values)
         np.savez(directory / STATE_FILE, **{f"p{i:03d}": values[name] for i, name in enumerate(names)})
+        np.savez(directory / POSTERIOR_FILE, **self.posterior_)
         (directory / SHAPE_FILE).write_text(json.dumps(dict(self.shape_, names=names), indent=1))
 
     def _load_state(self, directory: Path) -> None:
-        """Rebuild the SVGP from the saved shapes, then write back every parameter."""
+        """Read the numpy posterior mean (all that prediction needs, no TF) and
+        the unconstrained values from which `model_` is rebuilt on demand."""
         meta = json.loads((directory / SHAPE_FILE).read_text())
         names = meta.pop("names")
         self.shape_ = meta
         with np.load(directory / STATE_FILE) as data:
             values = {name: data[f"p{i:03d}"] for i, name in enumerate(names)}
-        self.model_ = self._new_model(np.zeros((meta["n_inducing"], meta["input_dim"])))
-        assign_unconstrained(self.model_, values)
+        with np.load(directory / POSTERIOR_FILE) as data:
+            self.posterior_ = {key: data[key] for key in data.files}
+        self._model, self._saved_values = None, values
 
     # ---- introspection (tests, reports) -----------------------------------------
     @property
     def inducing_points_(self) -> np.ndarray:
         """The one shared Z, (n_inducing, input_dim)."""
-        return self.model_.inducing_variable.inducing_variable.Z.numpy()
+        return self.posterior_["z"]
 
     @property
     def lengthscales_(self) -> np.ndarray:
         """ARD lengthscales, (9, input_dim): one kernel per output."""
-        return np.stack([k.lengthscales.numpy() for k in self.model_.kernel.kernels])
+        return 1.0 / self.posterior_["inv_lengthscale"]
