@@ -178,8 +178,7 @@ def posterior_mean_arrays(model) -> dict[str, np.ndarray]:
 
 
 def se_ard(arrays: dict, l: int, x: np.ndarray) -> np.ndarray:
-    """k_l(x, Z): (n, D) -> (n, M), squared distance expanded into products
-    so no (n, M, D) array is built (D is about 3000 at p = 1000)."""
+    """k_l(x, Z) of one output: (n, D) -> (n, M)."""
     scale = arrays["inv_lengthscale"][l]
     xs, zs = x * scale, arrays["z"] * scale
     sq = np.maximum((xs * xs).sum(1)[:, None] + (zs * zs).sum(1)[None, :] - 2.0 * xs @ zs.T, 0.0)
@@ -187,8 +186,20 @@ def se_ard(arrays: dict, l: int, x: np.ndarray) -> np.ndarray:
 
 
 def posterior_mean(arrays: dict, x: np.ndarray) -> np.ndarray:
-    """mean (n, L) of q(f(x)) from posterior_mean_arrays, for x (n, D)."""
-    return np.stack([se_ard(arrays, l, x) @ arrays["alpha"][l] for l in range(arrays["alpha"].shape[0])], axis=1)
+    """mean (n, L) of q(f(x)) from posterior_mean_arrays, for x (n, D).
+
+    All L kernels at once, the ARD squared distance expanded into products
+    with w = 1 / lengthscale^2: |x - z|^2_w = x^2 w - 2 x (z w)^T + z^2 w, so
+    the work is one (n, D) x (D, L M) product and nothing (n, D)-sized is
+    built per output (D is about 3000 at p = 1000)."""
+    z, w, alpha = arrays["z"], arrays["inv_lengthscale"] ** 2, arrays["alpha"]
+    n_out, m = alpha.shape
+    zw = (z[None] * w[:, None, :]).reshape(n_out * m, -1)               # (L M, D)
+    cross = (x @ zw.T).reshape(x.shape[0], n_out, m)                     # (n, L, M)
+    sq = (x * x) @ w.T                                                   # (n, L)
+    sq = np.maximum(sq[:, :, None] + ((z * z) @ w.T).T[None] - 2.0 * cross, 0.0)
+    k = arrays["variance"][None, :, None] * np.exp(-0.5 * sq)            # (n, L, M)
+    return np.einsum("nlm,lm->nl", k, alpha)
 
 
 def row_stream(n: int, batch_size: int, rng: np.random.Generator):
@@ -354,6 +365,8 @@ class SparseVariationalGP(Method):
         """Posterior mean of the standardized change, (n, input_dim) -> (n, 9), in
         numpy batches (predict_batch rows: memory ~ 2 * rows * n_inducing floats)."""
         size = int(self.hyperparameters["predict_batch"])
+        if self.posterior_ is None:
+            self.posterior_ = posterior_mean_arrays(self.model_)
         return np.concatenate([posterior_mean(self.posterior_, x[lo:lo + size]) for lo in range(0, x.shape[0], size)])
 
     def _predict(self, inputs: np.ndarray, current: np.ndarray) -> np.ndarray:
@@ -377,9 +390,11 @@ class SparseVariationalGP(Method):
         self.shape_ = meta
         with np.load(directory / STATE_FILE) as data:
             values = {name: data[f"p{i:03d}"] for i, name in enumerate(names)}
-        with np.load(directory / POSTERIOR_FILE) as data:
-            self.posterior_ = {key: data[key] for key in data.files}
         self._model, self._saved_values = None, values
+        self.posterior_ = None   # a model saved before the numpy posterior existed: computed on demand
+        if (directory / POSTERIOR_FILE).exists():
+            with np.load(directory / POSTERIOR_FILE) as data:
+                self.posterior_ = {key: data[key] for key in data.files}
 
     # ---- introspection (tests, reports) -----------------------------------------
     @property
