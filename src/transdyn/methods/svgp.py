@@ -19,7 +19,8 @@ Prediction: the posterior mean is a fixed linear map of kernel values,
 mean_l(x) = k_l(x, Z) alpha_l with alpha_l = Lmm_l^-T q_mu_l, so after fitting
 it is kept as numpy arrays (Z, lengthscales, variances, alpha) and evaluated
 without TensorFlow: an evaluate job then imports neither TF nor GPflow
-(that import and the graph tracing took ~30 s of a 38 s job).
+(bench/bench_svgp_predict.py: one job's predictions at p = 10 took 10.8 s
+through TF, import and tracing included, and take 1.0 s in numpy).
 
 TensorFlow and GPflow are imported lazily (importing transdyn.methods must
 stay cheap); TF_USE_LEGACY_KERAS must be set before the first TF import so
