@@ -64,12 +64,5 @@ def support(name: str) -> Support:
     raise _unknown(name)
 
 
-def all_methods() -> dict[str, type[Method]]:
-    """Every method: the built-ins (imported now) and any registered so far."""
-    for module in sorted({b.module for b in BUILTIN.values()}):
-        importlib.import_module(module)
-    return dict(REGISTRY)
-
-
-__all__ = ["BUILTIN", "REGISTRY", "Builtin", "Method", "Support", "all_methods", "get", "names",
+__all__ = ["BUILTIN", "REGISTRY", "Builtin", "Method", "Support", "get", "names",
            "no_change_prediction", "register", "support"]
