@@ -3,12 +3,14 @@
 import base64
 import re
 
+import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 import pytest
 
-from transdyn.aggregate import (EMULATOR_WARNING, average_ranks, error_table, figure4, figure5, method_label,
-                                rank_correlation, summary_table, transfer_gap, write_report)
+from transdyn.aggregate import (EMULATOR_WARNING, ZERO_GID, ZERO_NOTE, average_ranks, draw_figure4, error_table,
+                                figure4, figure5, method_label, rank_correlation, summary_table, transfer_gap,
+                                write_report)
 from transdyn.evaluate import save_errors
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -206,6 +208,47 @@ def figures(table, tmp_path_factory):
     root = tmp_path_factory.mktemp("figures")
     return {"Figure 4": figure4(table, root / "figure4.png", "budget smoke, data: emulator"),
             "Figure 5": figure5(average_ranks(table), root / "figure5.png", "budget smoke, data: emulator")}
+
+
+def _zero_fit_table():
+    """Angle errors at p = 1: sysid-cad exactly 0 on sim (its own twin), every
+    other (variant, label, kind) between 1e-3 and 1e-2 rad; baseline 0.05."""
+    rows = []
+    for variant in ("real", "sim"):
+        for i, label in enumerate(("linear-his1", "nn-his1", "sysid-cad")):
+            for split in ("test_iid",) + TRANSFER:
+                values = np.array([1e-3, 1e-2]) * (1 + 0.1 * i)
+                if (variant, label) == ("sim", "sysid-cad"):
+                    values = np.zeros(2)
+                for r, value in enumerate(values):
+                    rows.append(dict(variant=variant, dataset="Sines", method=label.split("-his")[0], label=label,
+                                     p=1, h=1, averaging=False, split=split,
+                                     split_kind="iid" if split == "test_iid" else "transfer", rollout=r,
+                                     error_type="angle", error=value, baseline=0.05))
+    return pd.DataFrame(rows)
+
+
+def test_figure4_marks_exact_zeros_below_a_readable_axis():
+    fig = draw_figure4(_zero_fit_table(), "test")
+    real, sim = fig.axes[:2]
+    for ax in (real, sim):   # one range per row, from nonzero errors and baselines only
+        low, high = ax.get_ylim()
+        assert low == pytest.approx(1e-3 / 1.5) and high == pytest.approx(0.05 * 1.5)
+        assert low > 1e-6
+    zero_marks = [line for line in sim.lines if line.get_gid() == ZERO_GID]
+    assert sorted(x for line in zero_marks for x in line.get_xdata()) == pytest.approx([1.8, 2.2])  # label 2
+    assert [line for line in real.lines if line.get_gid() == ZERO_GID] == []
+    # boxes: 3 labels x 2 kinds on real, the zero label's 2 left out on sim
+    assert (len(real.patches), len(sim.patches)) == (6, 4)
+    assert ZERO_NOTE in fig._suptitle.get_text()
+    plt.close(fig)
+
+
+def test_figure4_without_zeros_has_no_zero_note(table):
+    fig = draw_figure4(table, "test")
+    assert ZERO_NOTE not in fig._suptitle.get_text()
+    assert not [line for ax in fig.axes for line in ax.lines if line.get_gid() == ZERO_GID]
+    plt.close(fig)
 
 
 def test_figures_are_png(figures):
