@@ -1,7 +1,11 @@
 """Linear methods: streamed closed form == lstsq; both beat "no change"."""
 
+import copy
+
 import numpy as np
 import pytest
+
+from transdyn import emulator, recordings, splits
 
 from transdyn.methods import Method
 from transdyn.methods.linear import LinearRidge, LinearSGD, _design
@@ -72,3 +76,82 @@ def test_same_seed_same_weights(small_splits):
     a = LinearSGD(seed=3, max_epochs=2).fit(train, val, stats)
     b = LinearSGD(seed=3, max_epochs=2).fit(train, val, stats)
     assert np.array_equal(a.weights_, b.weights_)
+
+
+def _channel_errors(predicted, test):
+    """Eq. (2) averaged over the split: mean |error| per channel (angle, velocity, torque)."""
+    error = np.abs(predicted - test.targets(np.arange(test.n)))
+    return np.array([error[:, k:k + 3].mean() for k in (0, 3, 6)])
+
+
+@pytest.fixture(scope="module")
+def medium_splits(default_config):
+    """Sines with 10 training rollouts x 3000 steps (~30k windows; 2 s to record).
+
+    The session's small fixture (3 x 2000) is too short for a 10-step history:
+    its raw design has singular values down to 1e-11 of the largest, where
+    least squares is decided by rounding, so lstsq itself is ill-posed there.
+    """
+    config = copy.deepcopy(default_config)
+    config["layout"] = dict(n_blocks=4, n_test=2, n_validation=1, n_training=10,
+                            n_steps_recorded=3200, n_prefix=200)
+    real, _ = emulator.record("Sines", config)
+    parts = splits.split_recording(real, config["layout"])
+    return {"real": {name: recordings.observations_actions(part) for name, part in parts.items()}}
+
+
+def _lstsq_errors(train, stats, test):
+    rows = np.arange(train.n)
+    x = _design(stats, train.inputs(rows))
+    weights, *_ = np.linalg.lstsq(x, stats.scale_change(train.targets(rows) - train.current(rows)), rcond=None)
+    inputs, current = test.inputs(np.arange(test.n)), test.current(np.arange(test.n))
+    return _channel_errors(current + stats.unscale_change(_design(stats, inputs) @ weights), test)
+
+
+@pytest.mark.parametrize("p,h,avg", [(10, 10, False), (1, 10, False), (10, 10, True)])
+def test_linear_is_least_squares_at_history_10(medium_splits, p, h, avg):
+    # `linear` must match lstsq (SVD) of every training window within 2 % of
+    # eq. (2) error on every channel, iid and transfer.
+    train = _windows(medium_splits, "training", p=p, h=h, avg=avg)
+    stats = compute_standardization(train)
+    model = LinearRidge().fit(train, _windows(medium_splits, "validation", p=p, h=h, avg=avg), stats)
+    for split in ("test_iid", "test_transfer_1", "test_transfer_3"):
+        test = _windows(medium_splits, split, p=p, h=h, avg=avg)
+        ours, exact = _channel_errors(model.predict_windows(test), test), _lstsq_errors(train, stats, test)
+        np.testing.assert_array_less(np.abs(ours / exact - 1.0), 0.02, err_msg=f"{split}: {ours} vs {exact}")
+
+
+def test_ridge_scaled_by_windows_is_what_failed(medium_splits):
+    # The former default, a ridge of 1e-6 per window, shrinks the directions
+    # that carry velocity in a 10-step history: measured +19 % angle error here.
+    train = _windows(medium_splits, "training", p=10, h=10)
+    stats = compute_standardization(train)
+    old = LinearRidge(ridge=1e-6 * train.n).fit(train, _windows(medium_splits, "validation", p=10, h=10), stats)
+    test = _windows(medium_splits, "test_iid", p=10, h=10)
+    angle = _channel_errors(old.predict_windows(test), test)[0] / _lstsq_errors(train, stats, test)[0]
+    assert angle > 1.1, angle
+
+
+def test_ridge_is_absolute_and_jitter_escalates(small_splits):
+    train = _windows(small_splits, "training", p=10, h=1)
+    stats = compute_standardization(train)
+    model = LinearRidge(ridge=5.0)
+    model.stats_ = stats
+    gram, cross = model.normal_equations(train, np.arange(train.n))
+    weights, jitter = model.solve(gram, cross)
+    penalty = np.full(gram.shape[0], 5.0)
+    penalty[-1] = 0.0
+    expected = np.linalg.solve(gram + np.diag(penalty + 1e-12 * np.mean(np.diag(gram))), cross)
+    np.testing.assert_allclose(weights, expected, rtol=1e-8, atol=1e-10)
+    assert jitter == 1e-12
+    # rounding can leave the Gram matrix slightly indefinite: give it an
+    # eigenvalue of -1e-9 of its mean diagonal; the jitter must rise past that
+    values, vectors = np.linalg.eigh(gram)
+    scale = np.mean(np.diag(gram))
+    values[0] = -1e-9 * scale
+    indefinite = (vectors * values) @ vectors.T
+    _, jitter = LinearRidge().solve(indefinite, cross)
+    assert 1e-9 < jitter <= 1e-8
+    values[0] = -1e-3 * scale
+    with pytest.raises(np.linalg.LinAlgError, match="not positive definite even with jitter"):
+        LinearRidge().solve((vectors * values) @ vectors.T, cross)

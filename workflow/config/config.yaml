@@ -108,7 +108,7 @@ methods:
     variants: [real, sim]
     # The Gram matrix costs windows x d^2 flops: at p = 1000 raw (d = 3118)
     # 100k windows (32x d) of the ~494k are about a minute on one core.
-    hyperparameters: {ridge: 1.0e-6, batch_size: 8192, max_windows: 100000}
+    hyperparameters: {ridge: 0.0, jitter: 1.0e-12, batch_size: 8192, max_windows: 100000}
   linear-sgd:
     variants: [real, sim]
     hyperparameters: {lr: 0.01, batch_size: 512, max_epochs: 10, patience: 3,

@@ -46,7 +46,7 @@ methods:
       noise_variance: 0.1
       predict_batch: 1024
   linear:
-    hyperparameters: {ridge: 1.0e-6, batch_size: 8192, max_windows: null}
+    hyperparameters: {ridge: 0.0, jitter: 1.0e-12, batch_size: 8192, max_windows: null}
   linear-sgd:
     hyperparameters: {lr: 0.001, batch_size: 512, max_epochs: 40, patience: 5,
                       max_batches_per_epoch: null, validation_windows: null}

@@ -1,8 +1,13 @@
 """Linear models of the standardized change y_{t+p} - y_t.
 
-- `linear`: ridge regression in closed form, from normal equations streamed
-  over minibatches, so even p = 1000, h = 10 (3012 inputs) needs only the
-  (d+1) x (d+1) Gram matrix (73 MB), never the window matrix.
+- `linear`: ordinary least squares in closed form, from normal equations
+  streamed over minibatches, so even p = 1000, h = 10 (3117 inputs) needs
+  only the (d+1) x (d+1) Gram matrix (78 MB), never the window matrix. The
+  Gram matrix is solved by Cholesky with a jitter relative to its mean
+  diagonal (1e-12 by default): a numerical safeguard, not a regularizer,
+  because the quantized, strongly correlated 10-step histories make the
+  Gram matrix nearly singular. An optional absolute ridge penalty stays
+  available (default 0: the least-squares solution).
 - `linear-sgd`: the paper's variant, least squares fitted by minibatch
   stochastic gradients (Adam steps; plain SGD diverges or crawls on the highly
   correlated future-action features unless its step is tiny), with early
@@ -15,9 +20,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.linalg import blas
+from scipy.linalg import blas, cho_factor, cho_solve
 
-from transdyn.methods.base import Method, register
+from transdyn.methods.base import Method, curve_convergence, register
 from transdyn.windows import Windows
 
 
@@ -55,11 +60,24 @@ class _LinearBase(Method):
 
 @register("linear")
 class LinearRidge(_LinearBase):
-    """Closed-form ridge. Hyper-parameters: ridge (penalty on the weights,
-    not the bias, in standardized units), batch_size, max_windows."""
+    """Closed-form least squares (optionally ridge). Hyper-parameters:
 
-    def __init__(self, seed=0, ridge=1e-6, batch_size=8192, max_windows=None, **kw):
-        super().__init__(seed=seed, ridge=ridge, batch_size=batch_size, max_windows=max_windows, **kw)
+    ridge        penalty lambda on the weights (not the bias) in standardized
+                 units, absolute: the objective is sum of squared errors +
+                 lambda ||w||^2, whatever the number of windows (default 0).
+    jitter       added to the diagonal as a fraction of the Gram matrix's mean
+                 diagonal before the Cholesky factorization; multiplied by 10
+                 (logged in training_log) until the factorization succeeds.
+    batch_size   windows per streamed chunk.
+    max_windows  a seeded random subset of the training windows (None: all).
+    """
+
+    #: the jitter is raised at most to this fraction of the mean diagonal
+    MAX_JITTER = 1e-6
+
+    def __init__(self, seed=0, ridge=0.0, jitter=1e-12, batch_size=8192, max_windows=None, **kw):
+        super().__init__(seed=seed, ridge=ridge, jitter=jitter, batch_size=batch_size,
+                         max_windows=max_windows, **kw)
 
     def normal_equations(self, train: Windows, rows: np.ndarray):
         """Streamed sums: gram = X^T X (d+1, d+1), cross = X^T Z (d+1, 9)."""
@@ -76,14 +94,31 @@ class LinearRidge(_LinearBase):
         upper = np.triu(gram)
         return upper + np.triu(upper, 1).T, cross
 
+    def solve(self, gram: np.ndarray, cross: np.ndarray) -> tuple[np.ndarray, float]:
+        """Weights (d+1, 9) of the normal equations, and the jitter used."""
+        penalty = np.full(gram.shape[0], float(self.hyperparameters["ridge"]))
+        penalty[-1] = 0.0  # the bias is not shrunk
+        scale = float(np.mean(np.diag(gram))) or 1.0
+        jitter = float(self.hyperparameters["jitter"])
+        while True:
+            try:
+                factor = cho_factor(gram + np.diag(penalty + jitter * scale), lower=False, check_finite=False)
+                return cho_solve(factor, cross, check_finite=False), jitter
+            except np.linalg.LinAlgError:
+                if jitter >= self.MAX_JITTER:
+                    raise np.linalg.LinAlgError(
+                        f"linear: Gram matrix not positive definite even with jitter {jitter:g} "
+                        f"of its mean diagonal (constant or duplicated inputs?)") from None
+                jitter = max(jitter * 10.0, 1e-15)
+
     def _fit(self, train, validation, rng):
         start = time.perf_counter()
         rows = _training_rows(train, self.hyperparameters["max_windows"], rng)
         gram, cross = self.normal_equations(train, rows)
-        penalty = np.full(gram.shape[0], float(self.hyperparameters["ridge"]) * rows.size)
-        penalty[-1] = 0.0  # the bias is not shrunk
-        self.weights_ = np.linalg.solve(gram + np.diag(penalty), cross)
-        self.training_log_.append(dict(windows=int(rows.size), seconds=time.perf_counter() - start))
+        self.weights_, jitter = self.solve(gram, cross)
+        self.training_log_.append(dict(windows=int(rows.size), jitter=jitter,
+                                       seconds=time.perf_counter() - start))
+        self.convergence_ = dict(converged=True, criterion="closed form", tail_improvement=None)
 
 
 @register("linear-sgd")
@@ -118,7 +153,7 @@ class LinearSGD(_LinearBase):
         self.weights_ = np.zeros((train.input_dim + 1, 9))
         val_rows = _training_rows(validation, hp["validation_windows"], rng)
         adam = _Adam(self.weights_.shape, float(hp["lr"]))
-        best, best_weights, stale = np.inf, self.weights_.copy(), 0
+        best, best_weights, stale, stopped = np.inf, self.weights_.copy(), 0, False
         for epoch in range(int(hp["max_epochs"])):
             start = time.perf_counter()
             train_loss = self._epoch(train, rng, adam)
@@ -130,8 +165,10 @@ class LinearSGD(_LinearBase):
             else:
                 stale += 1
                 if stale >= int(hp["patience"]):
+                    stopped = True
                     break
         self.weights_ = best_weights
+        self.convergence_ = curve_convergence([e["val_loss"] for e in self.training_log_], stopped)
 
 
 class _Adam:
