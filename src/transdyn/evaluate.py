@@ -142,6 +142,7 @@ def _run_metadata(model: Method, model_dir, stride: int, given: dict) -> dict:
     meta = dict(method=model.name, p=int(setting["horizon"]), h=int(setting["history"]),
                 averaging=bool(setting["averaging"]), stride=int(stride),
                 validation_score=model.validation_score_, fit_seconds=model.fit_seconds_,
+                convergence=model.convergence_,
                 seeds=dict(model=model.seed), git_commit=git_commit())
     for key in ("method", "p", "h", "averaging", "stride"):
         # A mislabelled errors file would put a model in the wrong figure cell.

@@ -80,6 +80,8 @@ class Method:
         self.validation_score_: float | None = None  # mean |error| per dim, physical units
         self.training_log_: list[dict] = []
         self.fit_seconds_: float | None = None
+        #: did training reach its optimum within the budget (curve_convergence)?
+        self.convergence_: dict = dict(converged=None, criterion="not reported", tail_improvement=None)
 
     # ---- public API ---------------------------------------------------------
     def fit(self, train: Windows, validation: Windows, stats: Standardization) -> "Method":
@@ -116,7 +118,7 @@ class Method:
         try:
             meta = dict(method=self.name, seed=self.seed, hyperparameters=self.hyperparameters,
                         setting=self.setting_, validation_score=self.validation_score_,
-                        fit_seconds=self.fit_seconds_)
+                        fit_seconds=self.fit_seconds_, convergence=self.convergence_)
             (tmp / "method.json").write_text(json.dumps(meta, indent=2, default=json_default))
             (tmp / "training_log.json").write_text(json.dumps(self.training_log_, indent=1, default=json_default))
             self.stats_.save(tmp / "standardization.npz")
@@ -140,6 +142,7 @@ class Method:
         model.setting_ = meta["setting"]
         model.validation_score_ = meta["validation_score"]
         model.fit_seconds_ = meta.get("fit_seconds")
+        model.convergence_ = meta.get("convergence", model.convergence_)
         model.stats_ = Standardization.load(directory / "standardization.npz")
         model.training_log_ = json.loads((directory / "training_log.json").read_text())
         model._load_state(directory)
@@ -157,6 +160,35 @@ class Method:
 
     def _load_state(self, directory: Path) -> None:
         raise NotImplementedError
+
+
+#: a learner whose validation loss still fell by more than this fraction over
+#: the last half of its budget is reported as not converged (the threshold the
+#: benchmark uses for "a 4x budget would change the score": 5 %)
+TAIL_TOLERANCE = 0.05
+
+
+def curve_convergence(losses, stopped_early: bool) -> dict:
+    """Convergence of an iterative fit from its validation-loss curve.
+
+    losses: validation losses at successive checks (epochs or steps), in
+    order; stopped_early: the fit ended because the loss stopped improving
+    (patience), not because the budget ran out. tail_improvement is the
+    relative drop of the best loss over the last half of the checks:
+    (best of the first half - best overall) / best overall.
+    """
+    losses = np.asarray(losses, dtype=np.float64)
+    if losses.size < 2 or not np.isfinite(losses).any():
+        return dict(converged=None, criterion="too few validation checks", tail_improvement=None)
+    best = float(np.nanmin(losses))
+    first_half = losses[: max(1, losses.size // 2)]
+    tail = float((np.nanmin(first_half) - best) / best) if best > 0 else 0.0
+    if stopped_early:
+        return dict(converged=True, criterion="early stopping: validation plateaued", tail_improvement=tail)
+    converged = tail <= TAIL_TOLERANCE
+    criterion = (f"budget exhausted; validation improved {100 * tail:.1f} % over the last half "
+                 f"({'<=' if converged else '>'} {100 * TAIL_TOLERANCE:.0f} %)")
+    return dict(converged=converged, criterion=criterion, tail_improvement=tail)
 
 
 def no_change_prediction(current: np.ndarray) -> np.ndarray:

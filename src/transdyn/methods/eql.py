@@ -44,7 +44,7 @@ import torch
 from torch import nn
 
 from transdyn.methods.base import Method, register
-from transdyn.methods.nn import (best_candidate, clone_state, epoch_rows, grid_candidates, load_torch_state,
+from transdyn.methods.nn import (best_candidate, candidate_convergence, clone_state, epoch_rows, grid_candidates, load_torch_state,
                                  predict_change, resolve_device, save_torch_state,
                                  standardized_batch, validation_mse, validation_rows)
 from transdyn.windows import Windows
@@ -230,6 +230,8 @@ class EquationLearner(Method):
                                   layers=int(params["layers"]), unit_groups=int(params["unit_groups"]),
                                   division_threshold=self.division_threshold,
                                   selected=dict(candidate=index, val_loss=val_loss, **params))
+        # both phases run to the end (no early stopping): the curve says whether it was enough
+        self.convergence_ = candidate_convergence(self.training_log_, index, stopped_early=False)
 
     def _train_candidate(self, index: int, params: dict, train: Windows, validation: Windows,
                          val_rows: np.ndarray) -> tuple[EQLNetwork, float]:

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from transdyn.methods.base import Method, register
+from transdyn.methods.base import Method, curve_convergence, register
 from transdyn.windows import Standardization, Windows
 
 # ---- training helpers shared with eql.py ---------------------------------------
@@ -115,6 +115,11 @@ def best_candidate(candidates: list[dict], train_candidate):
         if best is None or val_loss < best[1]:
             best = (net, val_loss, index, params)
     return best
+
+
+def candidate_convergence(training_log: list[dict], index: int, stopped_early: bool) -> dict:
+    """curve_convergence of the selected grid candidate's validation curve."""
+    return curve_convergence([e["val_loss"] for e in training_log if e["candidate"] == index], stopped_early)
 
 
 def clone_state(net: nn.Module) -> dict:
@@ -208,6 +213,7 @@ class NeuralNetwork(Method):
         self.net_: nn.Sequential | None = None
         self.architecture_: dict | None = None
         self.device_: torch.device | None = None
+        self._stopped_early: dict[int, bool] = {}   # candidate -> ended by patience
 
     # ---- fitting -----------------------------------------------------------
     def _fit(self, train: Windows, validation: Windows, rng: np.random.Generator) -> None:
@@ -220,6 +226,7 @@ class NeuralNetwork(Method):
         self.architecture_ = dict(input_dim=train.input_dim, output_dim=train.output_dim,
                                   layers=int(params["layers"]), units=int(params["units"]),
                                   selected=dict(candidate=index, val_loss=val_loss, **params))
+        self.convergence_ = candidate_convergence(self.training_log_, index, self._stopped_early[index])
 
     def _train_candidate(self, index: int, params: dict, train: Windows, validation: Windows,
                          val_rows: np.ndarray) -> tuple[nn.Sequential, float]:
@@ -231,6 +238,7 @@ class NeuralNetwork(Method):
         net = build_mlp(train.input_dim, params["layers"], params["units"], train.output_dim).to(self.device_)
         optimizer = torch.optim.Adam(net.parameters(), lr=float(params["lr"]))
         best_state, best_loss, since_best = clone_state(net), np.inf, 0
+        self._stopped_early[index] = False
         for epoch in range(self.max_epochs):
             started = time.perf_counter()
             train_loss = self._train_epoch(net, optimizer, float(params["l2"]), train, shuffle_rng)
@@ -242,6 +250,7 @@ class NeuralNetwork(Method):
             else:
                 since_best += 1
                 if since_best >= self.patience:
+                    self._stopped_early[index] = True
                     break
         net.load_state_dict(best_state)
         return net, float(best_loss)

@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from transdyn.methods.base import Method, register
+from transdyn.methods.base import Method, curve_convergence, register
 from transdyn.windows import Windows
 
 STATE_FILE = "svgp_parameters.npz"
@@ -318,6 +318,7 @@ class SparseVariationalGP(Method):
         patience = hp["patience"]
         step, rows = self._train_step(), row_stream(train.n, int(hp["batch_size"]), rng)
         best, best_mse, stale, losses, start = None, np.inf, 0, [], time.perf_counter()
+        stopped = False
         for k in range(1, n_steps + 1):
             batch = next(rows)
             x = self.stats_.scale_inputs(train.inputs(batch))
@@ -335,9 +336,11 @@ class SparseVariationalGP(Method):
             else:
                 stale += 1
                 if patience is not None and stale >= int(patience):
+                    stopped = True
                     break
         if best is not None:
             assign_unconstrained(self.model_, best)
+        self.convergence_ = curve_convergence([e["validation_mse"] for e in self.training_log_], stopped)
 
     def _validation_mse(self, validation: Windows, rows: np.ndarray) -> float:
         """Mean squared error of the standardized change on the given validation rows."""

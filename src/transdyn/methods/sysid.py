@@ -220,6 +220,8 @@ class _SystemIdentification(Method):
         start = time.perf_counter()
         self.theta_ = np.asarray(self._identify(train, rng), dtype=float)
         self.training_log_.append({"stage": "identified", "fit_s": time.perf_counter() - start})
+        # least squares / a convex program solved to optimality (a failed solve raises)
+        self.convergence_ = dict(converged=True, criterion="closed form or convex solve", tail_improvement=None)
 
     def _normal_equations(self, train: Windows, rng):
         """Identification data of the training rollouts -> (A, b, c, n)."""
