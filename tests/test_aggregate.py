@@ -8,9 +8,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from transdyn.aggregate import (EMULATOR_WARNING, ZERO_GID, ZERO_NOTE, average_ranks, draw_figure4, error_table,
-                                figure4, figure5, method_label, rank_correlation, summary_table, transfer_gap,
-                                write_report)
+from transdyn.aggregate import (EMULATOR_WARNING, ZERO_GID, ZERO_NOTE, average_ranks, convergence_table,
+                                draw_figure4, error_table, figure4, figure5, findings, method_label, model_table,
+                                rank_correlation, summary_table, transfer_gap, write_report)
 from transdyn.evaluate import save_errors
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -280,3 +280,210 @@ def test_report_is_self_contained(table, figures, tmp_path):
 def test_report_without_emulator_has_no_warning(table, figures, tmp_path):
     text, _ = _report(tmp_path, table, figures, "edmond")
     assert EMULATOR_WARNING not in text and "edmond" in text
+
+
+# ---- findings: the paper's statements --------------------------------------------------
+
+# {(variant, label): {p: (iid mean, transfer mean)}} of angle errors (velocity the
+# same), baseline 10 everywhere. Every statement holds:
+#   (a) best sysid on real iid is sysid-ls (rank 4 of 5 > 3); sim 5.5e-6 x
+#       baseline < 0.01, real 0.65 > 10 x sim;
+#   (b) 18 of 20 series grow (sysid-cad on sim is 0 at both p): 0.9 >= 0.9;
+#   (c) nn-his1 best iid; (d) linear-his10 best transfer;
+#   (e) transfer > iid in all 10 real cells; the orderings differ (tau < 1).
+PAPER_LIKE = {
+    ("real", "nn-his1"): {1: (1, 20), 10: (2, 40)},
+    ("real", "linear-his10"): {1: (2, 10), 10: (3, 20)},
+    ("real", "linear-his1"): {1: (3, 30), 10: (4, 50)},
+    ("real", "sysid-ls"): {1: (5, 12), 10: (8, 25)},
+    ("real", "sysid-cad"): {1: (6, 25), 10: (9, 45)},
+    ("sim", "nn-his1"): {1: (0.1, 0.5), 10: (0.2, 1.0)},
+    ("sim", "linear-his10"): {1: (0.2, 0.4), 10: (0.3, 0.8)},
+    ("sim", "linear-his1"): {1: (0.3, 0.6), 10: (0.4, 0.9)},
+    ("sim", "sysid-ls"): {1: (1e-5, 2e-5), 10: (1e-4, 2e-4)},
+    ("sim", "sysid-cad"): {1: (0.0, 0.0), 10: (0.0, 0.0)},
+}
+
+
+def _label_setting(label: str) -> tuple[str, int, bool]:
+    """"avg-nn-his10" -> ("nn", 10, True); "sysid-ls" -> ("sysid-ls", 1, False)."""
+    averaging = label.startswith("avg-")
+    base = label[4:] if averaging else label
+    match = re.fullmatch(r"(.+)-his(\d+)", base)
+    return (match.group(1), int(match.group(2)), averaging) if match else (base, 1, averaging)
+
+
+def _findings_table(cells: dict) -> pd.DataFrame:
+    """Long table of angle and velocity errors, 2 rollouts within 1 % of each mean per split."""
+    rows = []
+    for (variant, label), per_p in cells.items():
+        method, h, averaging = _label_setting(label)
+        for p, (iid, transfer) in per_p.items():
+            for split in ("test_iid",) + TRANSFER:
+                kind = "iid" if split == "test_iid" else "transfer"
+                for r, value in enumerate((iid if kind == "iid" else transfer) * np.array([0.99, 1.01])):
+                    rows += [dict(variant=variant, dataset="Sines", method=method, label=label, p=p, h=h,
+                                  averaging=averaging, split=split, split_kind=kind, rollout=r, error_type=t,
+                                  error=value, baseline=10.0) for t in ("angle", "velocity")]
+    return pd.DataFrame(rows)
+
+
+def _models(cells: dict, unconverged=()) -> pd.DataFrame:
+    """model_table-like rows; the (variant, label) pairs in `unconverged` did not converge."""
+    rows = []
+    for (variant, label), per_p in cells.items():
+        method, h, averaging = _label_setting(label)
+        rows += [dict(variant=variant, dataset="Sines", method=method, label=label, p=p, h=h, averaging=averaging,
+                      converged=(variant, label) not in unconverged, tail_improvement=0.1, criterion="test",
+                      validation_score=1.0, fit_seconds=1.0) for p in per_p]
+    return pd.DataFrame(rows)
+
+
+def _verdicts(cells: dict, unconverged=()) -> pd.DataFrame:
+    df = _findings_table(cells)
+    corr = rank_correlation(df, n_bootstrap=50, dataset="Sines")
+    return findings(df, _models(cells, unconverged), corr, "Sines").set_index("id")
+
+
+def _changed(**changes) -> dict:
+    """PAPER_LIKE with some (variant, label) entries replaced, the keyword
+    real__nn_his1 naming ("real", "nn-his1")."""
+    cells = dict(PAPER_LIKE)
+    for name, value in changes.items():
+        variant, label = name.split("__")
+        cells[(variant, label.replace("_", "-"))] = value
+    return cells
+
+
+def test_findings_all_hold_on_paper_like_errors():
+    found = _verdicts(PAPER_LIKE)
+    assert list(found.columns) == ["statement", "statistic", "value", "verdict", "note"]
+    assert list(found.index) == ["a", "b", "c", "d", "e"]
+    assert set(found["verdict"]) == {"holds"}
+    # (a) sysid-ls: sim mean(1e-5, 1e-4) / 10 = 5.5e-6, real mean(5, 8) / 10 = 0.65, rank 4 of 5
+    assert "sysid-ls: sim 5.5e-06, real 0.65 x baseline; real average iid rank 4.00 of 5" in found.loc["a", "value"]
+    # sysid-cad's zeros on sim do not grow, yet 0 -> 0 is non-decreasing
+    assert found.loc["b", "value"] == ("0.900 of 20 series grow from their smallest to their largest p "
+                                         "(horizons 1, 10); 1.000 non-decreasing")
+    assert "sim/sysid-cad" in found.loc["b", "note"]
+    assert found.loc["c", "value"] == "best: nn-his1 (rank 1.00 of 5 labels)"
+    assert found.loc["d", "value"] == "best: linear-his10 (rank 1.00 of 5 labels)"
+    # iid ranks nn 1, lin10 2, lin1 3, ls 4, cad 5; transfer 3, 1, 5, 2, 4: 6 of 10 pairs
+    # concordant, 4 discordant -> tau = 0.2, every resample the same
+    assert found.loc["e", "value"] == "1.000 of 10 cells; tau 0.200 [0.200, 0.200]"
+
+
+def test_finding_a_fails_when_sysid_is_poor_on_sim():
+    found = _verdicts(_changed(sim__sysid_ls={1: (0.5, 1.0), 10: (1.5, 2.0)},
+                               sim__sysid_cad={1: (0.6, 1.0), 10: (1.6, 2.0)}))
+    assert found.loc["a", "verdict"] == "does not hold"
+    assert "sysid-ls: sim 0.1, real 0.65 x baseline" in found.loc["a", "value"]   # (0.5 + 1.5) / 2 / 10
+
+
+def test_finding_a_fails_when_sysid_ranks_well_on_real():
+    found = _verdicts(_changed(real__sysid_ls={1: (0.5, 12), 10: (0.6, 25)}))
+    assert found.loc["a", "verdict"] == "does not hold"
+    assert "real average iid rank 1.00 of 5" in found.loc["a", "value"]
+
+
+def test_finding_b_fails_when_errors_shrink_with_the_horizon():
+    shrinking = {key: {1: cells[10], 10: cells[1]} for key, cells in PAPER_LIKE.items() if key[0] == "real"}
+    found = _verdicts({**PAPER_LIKE, **shrinking})
+    assert found.loc["b", "verdict"] == "does not hold"
+    # real: all 10 series shrink; sim: sysid-cad's two stay at 0 -> 8 of 20 grow
+    assert found.loc["b", "value"].startswith("0.400 of 20 series grow")
+
+
+def test_finding_b_fails_only_for_lack_of_training_when_offenders_did_not_converge():
+    shrinking = {key: {1: cells[10], 10: cells[1]} for key, cells in PAPER_LIKE.items() if key[0] == "real"}
+    found = _verdicts({**PAPER_LIKE, **shrinking}, unconverged={("real", "nn-his1")})
+    assert found.loc["b", "verdict"] == "not converged at this budget"
+    assert "nn-his1: 2 of 2 models not converged" in found.loc["b", "note"]
+
+
+def test_finding_c_fails_when_a_linear_model_is_best_on_iid():
+    cells = _changed(real__linear_his1={1: (0.5, 30), 10: (0.6, 50)})
+    found = _verdicts(cells)
+    assert found.loc["c", "verdict"] == "does not hold"
+    assert found.loc["c", "value"] == "best: linear-his1 (rank 1.00 of 5 labels)"
+    # the same errors, but the network stopped while still improving: not refuted
+    found = _verdicts(cells, unconverged={("real", "nn-his1")})
+    assert found.loc["c", "verdict"] == "not converged at this budget"
+    assert found.loc["c", "note"] == "nn-his1: 2 of 2 models not converged"
+
+
+def test_finding_c_holds_but_notes_an_unconverged_winner():
+    found = _verdicts(PAPER_LIKE, unconverged={("real", "nn-his1")})
+    assert found.loc["c", "verdict"] == "holds"
+    assert "the winner has unconverged models (nn-his1: 2 of 2 models not converged)" in found.loc["c", "note"]
+
+
+def test_finding_d_names_which_linear_his10_won_or_fails():
+    renamed = {(v, "linear-sgd-his10" if lab == "linear-his10" else lab): c for (v, lab), c in PAPER_LIKE.items()}
+    found = _verdicts(renamed)
+    assert found.loc["d", "verdict"] == "holds"
+    assert found.loc["d", "value"] == "best: linear-sgd-his10 (rank 1.00 of 5 labels)"
+    found = _verdicts(_changed(real__nn_his1={1: (1, 5), 10: (2, 8)}))
+    assert found.loc["d", "verdict"] == "does not hold"
+    assert found.loc["d", "value"] == "best: nn-his1 (rank 1.00 of 5 labels)"
+
+
+def test_finding_e_fails_when_one_cell_transfers_better_or_orderings_agree():
+    found = _verdicts(_changed(real__linear_his1={1: (3, 2.5), 10: (4, 50)}))
+    assert found.loc["e", "verdict"] == "does not hold"
+    assert found.loc["e", "value"].startswith("0.900 of 10 cells")
+    assert found.loc["e", "note"] == "transfer <= iid: linear-his1"
+    # transfer errors ten times the iid ones: the same ordering, tau = 1
+    same = {key: {p: (iid, 10 * iid + 1) for p, (iid, _) in cells.items()} for key, cells in PAPER_LIKE.items()}
+    found = _verdicts(same)
+    assert found.loc["e", "verdict"] == "does not hold"
+    assert found.loc["e", "value"] == "1.000 of 10 cells; tau 1.000 [1.000, 1.000]"
+
+
+def test_findings_not_testable_without_sim_or_the_named_labels():
+    real_only = {key: cells for key, cells in PAPER_LIKE.items() if key[0] == "real"
+                 and key[1] not in ("nn-his1", "linear-his10")}
+    found = _verdicts(real_only)
+    assert found.loc["a", "verdict"] == "not testable"            # no sim variant
+    assert found.loc["c", "verdict"] == found.loc["d", "verdict"] == "not testable"   # no nn, no linear-his10
+    assert found.loc["b", "verdict"] == "holds"            # real only: 3 labels x 2 kinds, all growing
+    assert found.loc["b", "value"].startswith("1.000 of 6 series")
+    assert found.loc["e", "verdict"] == "holds"   # every cell transfers worse; 3 labels, orderings differ
+
+
+def test_model_table_reads_convergence_and_tolerates_its_absence(tmp_path):
+    unconverged = _result("real", "B", 1, REAL[("B", 1)])
+    unconverged["metadata"].update(convergence=dict(converged=False, criterion="validation still improving",
+                                                   tail_improvement=0.25), validation_score=0.5, fit_seconds=3.0)
+    old = _result("real", "A", 1, REAL[("A", 1)])   # written before convergence was recorded
+    closed = _result("real", "C", 1, REAL[("C", 1)])
+    closed["metadata"]["convergence"] = dict(converged=True, criterion="closed form", tail_improvement=None)
+    paths = [save_errors(tmp_path / f"{name}.npz", result)
+             for name, result in (("B", unconverged), ("A", old), ("C", closed))]
+    models = model_table(paths)
+    assert list(models.columns) == ["variant", "dataset", "method", "label", "p", "h", "averaging", "converged",
+                                    "tail_improvement", "criterion", "validation_score", "fit_seconds"]
+    summary = convergence_table(models).set_index("method")
+    models = models.set_index("label")
+    assert models.loc["avg-nn-his10", "converged"] is False
+    assert models.loc["avg-nn-his10", "tail_improvement"] == pytest.approx(0.25)
+    assert models.loc["avg-nn-his10", "validation_score"] == pytest.approx(0.5)
+    assert models.loc["linear-his1", "converged"] is None and models.loc["linear-his1", "criterion"] is None
+    assert pd.isna(models.loc["linear-his1", "fit_seconds"])
+    assert models.loc["sysid-ls", "converged"] is True
+    assert summary.loc["nn"].tolist() == [1, 0, 1, 0, pytest.approx(0.25)]
+    assert summary.loc["linear", ["models", "converged", "not_converged", "unknown"]].tolist() == [1, 0, 0, 1]
+    assert summary.loc["sysid-ls", ["converged", "unknown"]].tolist() == [1, 0]
+
+
+def test_report_puts_colour_coded_findings_first(table, figures, tmp_path):
+    found = _verdicts(_changed(real__linear_his1={1: (0.5, 30), 10: (0.6, 50)}), unconverged={("real", "nn-his1")})
+    found.loc["a", "verdict"] = "not testable"
+    context = dict(budget="smoke", data_source="emulator", findings=found.reset_index().assign(dataset="Sines"),
+                   budget_notes={"nn": "20 epochs"}, rank_correlation=None)
+    text = write_report(tmp_path / "report.html", {}, figures, context).read_text(encoding="utf-8")
+    assert text.index("Findings") < text.index("What this budget trims") < text.index("<img")
+    assert text.count("<td class='verdict holds'>holds</td>") == 3                     # b, d, e
+    assert "<td class='verdict unconverged'>not converged at this budget</td>" in text   # c
+    assert "<td class='verdict untestable'>not testable</td>" in text                   # a
+    assert re.search(r"\.holds\{background:#d4edda", text) and ".unconverged{background:#fff3cd" in text

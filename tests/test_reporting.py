@@ -3,9 +3,10 @@
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from transdyn import reporting, tracking
+from transdyn import evaluate, reporting, tracking
 
 
 def _record(root: Path, key: str, angle: float) -> Path:
@@ -89,3 +90,100 @@ def test_a_record_naming_a_missing_artifact_is_refused(tracked, tmp_path):
     records[0].write_text(json.dumps(record))
     with pytest.raises(FileNotFoundError, match="nowhere"):
         reporting.track_models(records, runs_path, cfg, ["Sines"])
+
+
+# ---- the aggregate job: findings and convergence tables, verdicts in the report run ---------
+
+# {(variant, method, h): {p: (iid, transfer)}} mean angle errors (velocity the same)
+CELLS = {
+    ("real", "nn", 1): {1: (1, 20), 10: (2, 40)},
+    ("real", "linear", 1): {1: (2, 10), 10: (3, 20)},
+    ("real", "sysid-ls", 1): {1: (3, 30), 10: (4, 50)},
+    ("sim", "nn", 1): {1: (0.1, 0.2), 10: (0.2, 0.4)},
+    ("sim", "linear", 1): {1: (0.2, 0.3), 10: (0.3, 0.5)},
+    ("sim", "sysid-ls", 1): {1: (0.0, 0.0), 10: (0.0, 0.0)},   # an exact fit of its own twin
+}
+TRANSFER = ("test_transfer_1", "test_transfer_2", "test_transfer_3")
+
+
+def _errors(iid: float, transfer: float) -> dict:
+    errors = {}
+    for split in ("test_iid",) + TRANSFER:
+        values = (iid if split == "test_iid" else transfer) * np.array([0.99, 1.01])
+        errors[split] = {name: values for name in ("angle", "velocity", "torque")}
+        errors[split].update({f"baseline_{name}": np.full(2, 10.0) for name in ("angle", "velocity", "torque")})
+    return errors
+
+
+def _convergence(variant: str, method: str):
+    """nn on real stopped while improving; linear files predate the key."""
+    if method == "nn":
+        return dict(converged=variant != "real", criterion="validation curve", tail_improvement=0.2)
+    return None if method == "linear" else dict(converged=True, criterion="closed form", tail_improvement=None)
+
+
+def _errors_files(root: Path) -> list[Path]:
+    paths = []
+    for (variant, method, h), per_p in CELLS.items():
+        for p, (iid, transfer) in per_p.items():
+            meta = dict(variant=variant, dataset="Sines", method=method, p=p, h=h, averaging=False,
+                        validation_score=0.1, fit_seconds=2.0)
+            if _convergence(variant, method) is not None:
+                meta["convergence"] = _convergence(variant, method)
+            path = root / "errors" / variant / method / f"p{p}.npz"
+            paths.append(evaluate.save_errors(path, dict(errors=_errors(iid, transfer), metadata=meta)))
+    return paths
+
+
+def _outputs(root: Path) -> dict:
+    tables = {k: root / f"tables/{k}.csv" for k in ("summary", "transfer_gap", "ranks", "rank_correlation",
+                                                      "findings", "convergence")}
+    return {"figure4": {"Sines": root / "figures/figure4_Sines.png"},
+            "figure5": {"Sines": root / "figures/figure5_Sines.png"}, **tables,
+            "report": root / "report.html", "run": root / "mlflow/report_run.json"}
+
+
+def _config(uri: str) -> dict:
+    return {"budget": "smoke", "data": {"source": "emulator"},
+            "benchmark": {"datasets": ["Sines"], "horizons": [1, 10]},
+            "report": {"n_bootstrap": 20}, "training": {"seed": 0},
+            "tracking": {"uri": uri, "ui": "http://127.0.0.1:5000"}, "evaluation": {"stride": 1},
+            "layout": {"n_test": 2, "n_validation": 1, "n_training": 3, "n_steps_recorded": 2600, "n_prefix": 1000},
+            "methods": {m: {"hyperparameters": {}} for m in ("nn", "linear", "sysid-ls")}}
+
+
+def test_aggregate_all_writes_findings_and_logs_their_verdicts(tmp_path, monkeypatch):
+    import pandas as pd
+
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    monkeypatch.chdir(tmp_path)   # timings_table reads results/benchmarks here: none
+    uri = f"sqlite:///{tmp_path}/mlflow/mlflow.db"
+    runs_path = tmp_path / "mlflow" / "runs.json"
+    reporting.track_models([], runs_path, {"uri": uri}, ["Sines"])
+    outputs = _outputs(tmp_path / "results")
+    reporting.aggregate_all(_errors_files(tmp_path), runs_path, outputs, _config(uri))
+
+    found = pd.read_csv(outputs["findings"]).set_index("id")
+    assert list(found.columns) == ["dataset", "statement", "statistic", "value", "verdict", "note"]
+    # (a) sysid-ls: 0 on sim, (3 + 4) / 2 / 10 = 0.35 on real, iid rank 3 of 3;
+    # (b) its two zero series on sim do not grow: 10 of 12 < 0.9; (c) nn-his1 best iid;
+    # (d) no linear-his10 label; (e) every real cell transfers worse, tau 1/3
+    assert found["verdict"].to_dict() == {"a": "holds", "b": "does not hold", "c": "holds", "d": "not testable",
+                                          "e": "holds"}
+    assert "sysid-ls: sim 0, real 0.35 x baseline" in found.loc["a", "value"]
+    assert found.loc["b", "value"].startswith("0.833 of 12 series")
+    assert "nn-his1: 2 of 2 models not converged" in found.loc["c", "note"]
+    assert found.loc["e", "value"] == "1.000 of 6 cells; tau 0.333 [0.333, 0.333]"
+
+    convergence = pd.read_csv(outputs["convergence"]).set_index("method")
+    assert convergence.loc["nn", ["models", "converged", "not_converged", "unknown"]].tolist() == [4, 2, 2, 0]
+    assert convergence.loc["nn", "max_tail_improvement"] == pytest.approx(0.2)
+    assert convergence.loc["linear", ["models", "unknown"]].tolist() == [4, 4]
+
+    text = outputs["report"].read_text(encoding="utf-8")
+    assert text.index("Findings") < text.index("<img")
+    assert "<td class='verdict fails'>does not hold</td>" in text
+    report_run = _store_runs({"uri": uri})["report/Sines"]
+    assert {k: v for k, v in report_run.data.params.items() if k.startswith("finding.")} == {
+        "finding.a": "holds", "finding.b": "does not hold", "finding.c": "holds", "finding.d": "not testable",
+        "finding.e": "holds"}

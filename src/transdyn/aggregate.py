@@ -1,8 +1,10 @@
-"""Stage 7: tables, the paper's Figures 4 and 5, rank correlation, HTML report.
+"""Stage 7: tables, the paper's Figures 4 and 5, rank correlation, findings
+(the paper's statements tested on this run), HTML report.
 
 Everything here reads only errors files (transdyn.evaluate.save_errors),
 gathered into one long table by `error_table`: one row per (model, split,
-test rollout, error type). Split kinds: "iid" is test_iid, "transfer" pools
+test rollout, error type); `model_table` keeps one row per model (how its
+training ended). Split kinds: "iid" is test_iid, "transfer" pools
 the rollouts of test_transfer_1..3 (the paper's "transfer test set").
 """
 
@@ -10,6 +12,7 @@ from __future__ import annotations
 
 import base64
 import html
+import re
 from pathlib import Path
 
 import matplotlib
@@ -53,12 +56,16 @@ def split_kind(split: str) -> str:
     return "iid" if split == "test_iid" else "transfer"
 
 
-def _file_table(path) -> pd.DataFrame:
-    """The long-format rows of one errors file."""
-    errors, meta = load_errors(path)
+def _check_model_keys(path, meta: dict) -> None:
     for key in _MODEL_KEYS:
         if key not in meta:
             raise KeyError(f"{path}: metadata lacks {key!r} (need {', '.join(_MODEL_KEYS)})")
+
+
+def _file_table(path) -> pd.DataFrame:
+    """The long-format rows of one errors file."""
+    errors, meta = load_errors(path)
+    _check_model_keys(path, meta)
     fixed = {key: meta[key] for key in _MODEL_KEYS}
     fixed["label"] = method_label(meta["method"], meta["h"], meta["averaging"])
     frames = []
@@ -230,6 +237,244 @@ def rank_correlation(df: pd.DataFrame, n_bootstrap: int = 1000, seed: int = 0, v
     low, high = np.nanpercentile(taus, [2.5, 97.5]) if np.isfinite(taus).any() else (np.nan, np.nan)
     return dict(tau=float(tau), p_value=float(p_value), low=float(low), high=float(high),
                 n_bootstrap=int(n_bootstrap), n_labels=int(len(point)))
+
+
+# ---- models and their convergence ----------------------------------------------------
+
+MODEL_COLUMNS = ("variant", "dataset", "method", "label", "p", "h", "averaging", "converged", "tail_improvement",
+                 "criterion", "validation_score", "fit_seconds")
+
+
+def _model_row(path) -> dict:
+    """One errors file's model: its grid cell and how its training ended."""
+    _, meta = load_errors(path)
+    _check_model_keys(path, meta)
+    # Files written before convergence was recorded: unknown, never assumed converged.
+    convergence = meta.get("convergence") or {}
+    return dict({key: meta[key] for key in _MODEL_KEYS},
+                label=method_label(meta["method"], meta["h"], meta["averaging"]),
+                converged=convergence.get("converged"), tail_improvement=convergence.get("tail_improvement"),
+                criterion=convergence.get("criterion"), validation_score=meta.get("validation_score"),
+                fit_seconds=meta.get("fit_seconds"))
+
+
+def model_table(paths) -> pd.DataFrame:
+    """One row per errors file, columns MODEL_COLUMNS. converged is True,
+    False (the validation score was still improving when the budget ran out)
+    or None (not reported); tail_improvement: the relative improvement of the
+    validation loss over the last half of the budget (None if not reported)."""
+    frame = pd.DataFrame([_model_row(path) for path in paths], columns=list(MODEL_COLUMNS))
+    frame["converged"] = frame["converged"].astype(object).where(frame["converged"].notna(), None)
+    return frame
+
+
+def _is_known(value) -> bool:
+    return value is not None and not pd.isna(value)
+
+
+def _is_false(value) -> bool:
+    """converged == False, for Python and numpy booleans; None is unknown."""
+    return _is_known(value) and not bool(value)
+
+
+def convergence_table(models: pd.DataFrame) -> pd.DataFrame:
+    """Per method: models, converged, not_converged, unknown, max_tail_improvement."""
+    flags = models["converged"]
+    frame = models.assign(is_true=flags.map(lambda v: _is_known(v) and bool(v)), is_false=flags.map(_is_false),
+                          tail=pd.to_numeric(models["tail_improvement"], errors="coerce"))
+    out = frame.groupby("method").agg(models=("label", "size"), converged=("is_true", "sum"),
+                                      not_converged=("is_false", "sum"), max_tail_improvement=("tail", "max"))
+    out.insert(3, "unknown", out["models"] - out["converged"] - out["not_converged"])
+    return out.reset_index()
+
+
+def _unconverged(models, pairs) -> dict[str, str]:
+    """{label: "k of n models"} for the (variant, label) pairs with
+    unconverged models (converged == False); models None: none known."""
+    if models is None or models.empty:
+        return {}
+    wanted = set(pairs)
+    keep = [(v, lab) in wanted for v, lab in zip(models["variant"], models["label"])]
+    out = {}
+    for label, group in models[keep].groupby("label"):
+        n_false = int(group["converged"].map(_is_false).sum())
+        if n_false:
+            out[label] = f"{n_false} of {len(group)} models"
+    return out
+
+
+# ---- findings: the paper's statements, tested on this run -------------------------------
+# Each threshold is read off the statement's wording and fixed a priori; none
+# is tuned to make this run's results agree with the paper.
+
+#: (a) "near-perfect": under 1 % of the no-change baseline's error, i.e. 99 %
+#: of what there is to predict is predicted.
+SYSID_SIM_MAX = 0.01
+#: (a) "poor on real": at least an order of magnitude worse than on sim.
+SYSID_REAL_FACTOR = 10.0
+#: (b) a trend, not a law: one series in ten may break it (e.g. an exact fit
+#: whose error is round-off at every horizon).
+GROWTH_MIN_FRACTION = 0.9
+#: (e) "for every method": every (label, p) cell, no exception.
+TRANSFER_MIN_FRACTION = 1.0
+#: (e) a bootstrap bound at 1 within float round-off is a perfect agreement.
+_TAU_ONE = 1.0 - 1e-9
+
+HOLDS, FAILS, UNCONVERGED, UNTESTABLE = "holds", "does not hold", "not converged at this budget", "not testable"
+FINDING_COLUMNS = ("id", "statement", "statistic", "value", "verdict", "note")
+LINEAR_HIS10 = ("linear-his10", "linear-sgd-his10")
+
+STATEMENTS = {
+    "a": ("System identification is near-perfect on simulated data and poor on real data",
+          "for the system-identification label with the best real average iid rank: mean iid angle error / "
+          f"baseline's, averaged over p, on sim (holds: < {SYSID_SIM_MAX:g}) and real (holds: > "
+          f"{SYSID_REAL_FACTOR:g} x sim); its real average iid rank (holds: worse half, > (n_labels + 1) / 2)"),
+    "b": ("Errors grow with the horizon",
+          "fraction of (variant, label, split kind) series of mean angle errors whose error at the largest p "
+          f"exceeds the one at the smallest p (holds: >= {GROWTH_MIN_FRACTION:g}); fraction non-decreasing in p"),
+    "c": ("Neural networks are best on iid data",
+          "the label with the best average iid rank on real (angle and velocity, Figure 5); holds if nn-his* "
+          "or avg-nn-his*"),
+    "d": ("linear-his10 is best on transfer data",
+          "the label with the best average transfer rank on real (angle and velocity, Figure 5); holds if "
+          "linear-his10 or linear-sgd-his10"),
+    "e": ("Transfer error exceeds iid error for every method, and the iid and transfer orderings differ",
+          "fraction of (label, p) cells on real with transfer mean angle error > iid (holds: >= "
+          f"{TRANSFER_MIN_FRACTION:g}); Kendall tau of the average-rank orderings with its 95 % bootstrap "
+          "interval (holds: upper bound < 1)"),
+}
+
+
+def _finding(key: str, value: str, verdict: str, note: str = "") -> dict:
+    return dict(zip(FINDING_COLUMNS, (key, *STATEMENTS[key], value, verdict, note)))
+
+
+def _verdict(holds: bool, blamed: dict) -> str:
+    """A failed statement whose blamed labels did not finish training is not
+    refuted, only untested at this budget."""
+    return HOLDS if holds else (UNCONVERGED if blamed else FAILS)
+
+
+def _blame_note(blamed: dict) -> str:
+    return "; ".join(f"{label}: {what} not converged" for label, what in sorted(blamed.items()))
+
+
+def _normalized_iid(means: pd.DataFrame, variant: str, label: str) -> float:
+    """Mean iid angle error / the baseline's, averaged over the label's horizons."""
+    rows = means[(means["variant"] == variant) & (means["label"] == label) & (means["split_kind"] == "iid")]
+    return float((rows["mean"] / rows["baseline_mean"]).mean())
+
+
+def _finding_a(means, ranks, models) -> dict:
+    sysid = [lab for lab in sorted(means["label"].unique()) if lab.startswith("sysid-")
+             and {"real", "sim"} <= set(means.loc[means["label"] == lab, "variant"])]
+    if ranks is None or not sysid:
+        return _finding("a", "", UNTESTABLE, "needs a sysid-* label on both real and sim")
+    best = min(sysid, key=lambda lab: (ranks.loc[lab, "iid_rank"], lab))
+    sim, real = _normalized_iid(means, "sim", best), _normalized_iid(means, "real", best)
+    rank, half = float(ranks.loc[best, "iid_rank"]), (len(ranks) + 1) / 2
+    holds = sim < SYSID_SIM_MAX and real > SYSID_REAL_FACTOR * sim and rank > half
+    value = (f"{best}: sim {sim:.3g}, real {real:.3g} x baseline; real average iid rank {rank:.2f} "
+             f"of {len(ranks)} labels (median rank {half:g})")
+    blamed = _unconverged(models, [("real", best), ("sim", best)])
+    return _finding("a", value, _verdict(holds, blamed), _blame_note(blamed))
+
+
+def _horizon_series(means: pd.DataFrame) -> pd.DataFrame:
+    """Mean angle error per (variant, label, split_kind) x p; series with one p dropped."""
+    wide = means.pivot_table(index=["variant", "label", "split_kind"], columns="p", values="mean",
+                             aggfunc="first").sort_index(axis=1)
+    return wide[wide.notna().sum(axis=1) >= 2]
+
+
+def _finding_b(means, models) -> dict:
+    wide = _horizon_series(means)
+    if wide.empty:
+        return _finding("b", "", UNTESTABLE, "needs at least two horizons")
+    grows, monotone = [], []
+    for values in wide.to_numpy():
+        v = values[~np.isnan(values)]
+        grows.append(bool(v[-1] > v[0]))
+        monotone.append(bool(np.all(v[1:] >= v[:-1])))   # inf >= inf holds, unlike diff >= 0
+    grows = np.array(grows)
+    frac_grow, frac_monotone = float(grows.mean()), float(np.mean(monotone))
+    offenders = [(v, lab) for (v, lab, _), ok in zip(wide.index, grows) if not ok]
+    holds = frac_grow >= GROWTH_MIN_FRACTION
+    blamed = {} if holds else _unconverged(models, offenders)
+    value = (f"{frac_grow:.3f} of {len(wide)} series grow from their smallest to their largest p "
+             f"(horizons {', '.join(map(str, wide.columns))}); {frac_monotone:.3f} non-decreasing")
+    shown = ", ".join(f"{v}/{lab}" for v, lab in sorted(set(offenders))[:6])
+    note = "; ".join(n for n in (f"not growing: {shown}" if offenders else "", _blame_note(blamed)) if n)
+    return _finding("b", value, _verdict(holds, blamed), note)
+
+
+def _best(ranks: pd.DataFrame, kind: str) -> tuple[str, list[str]]:
+    """The best label by average `kind` rank (ties: the other rank, then the
+    name) and every label tied with it on the `kind` rank."""
+    other = "transfer_rank" if kind == "iid_rank" else "iid_rank"
+    ordered = ranks.assign(name=ranks.index).sort_values([kind, other, "name"])
+    tied = list(ordered.index[ordered[kind] == ordered[kind].iloc[0]])
+    return ordered.index[0], tied
+
+
+def _ranking_finding(key, ranks, models, kind, family) -> dict:
+    """(c) and (d): is the best label by `kind` rank on real in `family`?"""
+    if ranks is None or not family:
+        return _finding(key, "", UNTESTABLE, "needs real data and a label of the named family")
+    best, tied = _best(ranks, kind)
+    holds = best in family
+    blamed = {} if holds else _unconverged(models, [("real", lab) for lab in family])
+    value = f"best: {best} (rank {ranks.loc[best, kind]:.2f} of {len(ranks)} labels)"
+    winner = _unconverged(models, [("real", best)])
+    notes = [f"tied with {', '.join(t for t in tied if t != best)}" if len(tied) > 1 else "",
+             _blame_note(blamed), f"the winner has unconverged models ({_blame_note(winner)})" if winner else ""]
+    return _finding(key, value, _verdict(holds, blamed), "; ".join(n for n in notes if n))
+
+
+def _is_nn(label: str) -> bool:
+    return re.fullmatch(r"(avg-)?nn-his\d+", label) is not None
+
+
+def _finding_e(means, corr, models) -> dict:
+    real = means[means["variant"] == "real"]
+    wide = real.pivot_table(index=["label", "p"], columns="split_kind", values="mean", aggfunc="first")
+    if not corr or not np.isfinite(corr.get("high", np.nan)) or not {"iid", "transfer"} <= set(wide.columns):
+        return _finding("e", "", UNTESTABLE, "needs real iid and transfer errors and the rank correlation")
+    wide = wide.dropna(subset=["iid", "transfer"])
+    above = (wide["transfer"] > wide["iid"]).to_numpy()
+    fraction = float(above.mean())
+    holds = fraction >= TRANSFER_MIN_FRACTION and corr["high"] < _TAU_ONE
+    offenders = sorted({lab for (lab, _), ok in zip(wide.index, above) if not ok})
+    blamed = {} if holds else _unconverged(models, [("real", lab) for lab in offenders])
+    value = (f"{fraction:.3f} of {len(wide)} cells; tau {corr['tau']:.3f} "
+             f"[{corr['low']:.3f}, {corr['high']:.3f}]")
+    notes = [f"transfer <= iid: {', '.join(offenders[:6])}" if offenders else "", _blame_note(blamed)]
+    return _finding("e", value, _verdict(holds, blamed), "; ".join(n for n in notes if n))
+
+
+def _real_ranks(df: pd.DataFrame) -> pd.DataFrame | None:
+    """Figure 5's average ranks on real data, None where there is none."""
+    if not (df["variant"] == "real").any():
+        return None
+    return average_ranks(df, variant="real", error_types=("angle", "velocity"))
+
+
+def findings(df: pd.DataFrame, models: pd.DataFrame | None, corr: dict | None, dataset=None) -> pd.DataFrame:
+    """The paper's statements (a)-(e) tested on this run's errors of one
+    dataset: columns FINDING_COLUMNS, verdict one of HOLDS, FAILS,
+    UNCONVERGED, UNTESTABLE. models: model_table() (None: convergence
+    unknown); corr: rank_correlation() of the same dataset, or None."""
+    df = _select(df, dataset=dataset)
+    means = summary_table(df[df["error_type"] == "angle"])
+    if models is not None and dataset is not None:
+        models = models[models["dataset"] == dataset]
+    ranks = _real_ranks(df)
+    labels = [] if ranks is None else list(ranks.index)
+    return pd.DataFrame([
+        _finding_a(means, ranks, models), _finding_b(means, models),
+        _ranking_finding("c", ranks, models, "iid_rank", [lab for lab in labels if _is_nn(lab)]),
+        _ranking_finding("d", ranks, models, "transfer_rank", [lab for lab in labels if lab in LINEAR_HIS10]),
+        _finding_e(means, corr, models)], columns=list(FINDING_COLUMNS))
 
 
 # ---- figures ---------------------------------------------------------------------
@@ -406,7 +651,7 @@ def _tau_text(corr: dict | None) -> str:
 
 
 def _header(context: dict) -> list[str]:
-    """Title, budget, data source (with the emulator box), budget notes, tau."""
+    """Title, budget, data source (with the emulator box)."""
     esc = html.escape
     source = str(context.get("data_source", "unknown"))
     parts = [f"<h1>{esc(context.get('title', 'transdyn report'))}</h1>",
@@ -415,6 +660,35 @@ def _header(context: dict) -> list[str]:
              f"<b>Code commit:</b> {esc(str(context.get('git_commit') or git_commit()))}</p>"]
     if source == "emulator":
         parts.append(f"<div class='warning'>{EMULATOR_WARNING}.</div>")
+    return parts
+
+
+_VERDICT_CLASS = {HOLDS: "holds", FAILS: "fails", UNCONVERGED: "unconverged", UNTESTABLE: "untestable"}
+
+
+def _finding_cell(column: str, value) -> str:
+    css = f" class='verdict {_VERDICT_CLASS.get(value, '')}'" if column == "verdict" else ""
+    return f"<td{css}>{html.escape(str(value))}</td>"
+
+
+def _findings_html(found: pd.DataFrame | None) -> list[str]:
+    """findings() rows (any datasets) as a table, the verdict colour-coded:
+    the first thing a reader sees is what this run does and does not confirm."""
+    if found is None or found.empty:
+        return []
+    esc = html.escape
+    columns = [c for c in ("dataset", *FINDING_COLUMNS) if c in found.columns]
+    rows = ["<tr>" + "".join(f"<th>{esc(c)}</th>" for c in columns) + "</tr>"]
+    for record in found[columns].to_dict("records"):
+        rows.append("<tr>" + "".join(_finding_cell(c, v) for c, v in record.items()) + "</tr>")
+    return ["<h2>Findings: the paper's statements, tested on this run</h2>",
+            "<table class='findings'>", *rows, "</table>"]
+
+
+def _notes(context: dict) -> list[str]:
+    """Budget notes and the Kendall tau."""
+    esc = html.escape
+    parts = []
     notes = context.get("budget_notes") or {}
     if notes:
         parts.append("<h2>What this budget trims (compared with the paper)</h2><ul>")
@@ -447,22 +721,26 @@ def _body(tables: dict, figures: dict, context: dict) -> list[str]:
 _STYLE = ("body{font-family:sans-serif;max-width:1200px;margin:auto;padding:1em}"
           "table{border-collapse:collapse;font-size:0.85em}td,th{padding:2px 8px;border-bottom:1px solid #ddd}"
           ".warning{border:3px solid #c00;background:#fee;padding:0.8em;font-weight:bold;font-size:1.2em}"
-          "img{max-width:100%}")
+          "img{max-width:100%}.verdict{font-weight:bold;white-space:nowrap}"
+          ".holds{background:#d4edda;color:#155724}.fails{background:#f8d7da;color:#721c24}"
+          ".unconverged{background:#fff3cd;color:#856404}.untestable{color:#666}")
 
 
 def write_report(path, tables: dict, figures: dict, context: dict) -> Path:
     """A self-contained HTML report, written atomically.
 
     tables: {name: DataFrame}; figures: {name: PNG path} (embedded as base64);
-    context: budget, data_source ("emulator" adds a warning box),
-    budget_notes {setting: what is trimmed}, rank_correlation
-    (rank_correlation()'s dict), mlflow_links [(label, url)], timings
-    (DataFrame), optional title and git_commit.
+    context: budget, data_source ("emulator" adds a warning box), findings
+    (findings() rows, any datasets, shown first), budget_notes {setting:
+    what is trimmed}, rank_correlation (rank_correlation()'s dict),
+    mlflow_links [(label, url)], timings (DataFrame), optional title and
+    git_commit.
     """
     page = ["<!DOCTYPE html><html><head><meta charset='utf-8'>",
             f"<title>{html.escape(context.get('title', 'transdyn report'))}</title>",
             f"<style>{_STYLE}</style></head><body>",
-            *_header(context), *_body(tables, figures, context), "</body></html>"]
+            *_header(context), *_findings_html(context.get("findings")), *_notes(context),
+            *_body(tables, figures, context), "</body></html>"]
     text = "\n".join(page) + "\n"
     path = Path(path)
     write_atomically({path: lambda temp: temp.write_text(text, encoding="utf-8")})
@@ -477,4 +755,5 @@ def write_csv(df: pd.DataFrame, path, index: bool = False) -> Path:
 
 
 __all__ = ["method_label", "split_kind", "error_table", "summary_table", "transfer_gap", "average_ranks",
-           "rank_correlation", "draw_figure4", "figure4", "figure5", "write_report", "write_csv", "EMULATOR_WARNING"]
+           "rank_correlation", "model_table", "convergence_table", "findings",
+           "draw_figure4", "figure4", "figure5", "write_report", "write_csv", "EMULATOR_WARNING"]

@@ -154,55 +154,77 @@ def budget_notes(config: dict) -> dict:
     return notes
 
 
+#: report title of each table written to results/tables/ (key: its report_outputs() entry)
+TABLE_TITLES = {"summary": "Mean / median error per method, horizon and split",
+                "transfer_gap": "Transfer gap (transfer minus iid)",
+                "ranks": "Average rank (real data; angle and velocity; all horizons)",
+                "convergence": "Convergence of the iterative learners (per method)"}
+
+
+def _caption(config: dict) -> str:
+    source = config["data"]["source"]
+    return f"budget: {config['budget']}; data: {source}" + (
+        " (lab emulator, not the real robot)" if source == "emulator" else "")
+
+
+def _dataset_results(df, models, dataset: str, outputs: dict, config: dict) -> dict:
+    """One dataset's Figures 4 and 5, average ranks, Kendall tau and findings."""
+    from transdyn import aggregate
+
+    caption = f"{dataset}, {_caption(config)}"
+    ranks = aggregate.average_ranks(df, dataset=dataset)
+    tau = aggregate.rank_correlation(df, n_bootstrap=int(config["report"]["n_bootstrap"]),
+                                     seed=int(config["training"]["seed"]), dataset=dataset)
+    aggregate.figure4(df, outputs["figure4"][dataset], caption, dataset=dataset)
+    aggregate.figure5(ranks, outputs["figure5"][dataset], caption)
+    found = aggregate.findings(df, models, tau, dataset)
+    log.info("%s: Kendall tau(iid, transfer) = %.3f [%.3f, %.3f]; findings %s", dataset, tau["tau"],
+             tau["low"], tau["high"], dict(zip(found["id"], found["verdict"])))
+    found.insert(0, "dataset", dataset)
+    return {"ranks": ranks.assign(dataset=dataset).reset_index(), "corr": {"dataset": dataset, **tau},
+            "findings": found}
+
+
 def aggregate_all(errors_paths, runs_path, outputs: dict, config: dict) -> None:
-    """Figures 4 and 5, the tables and the report, and the report's MLflow run.
+    """Figures 4 and 5, the tables, the findings and the report, and the report's MLflow run.
 
     outputs: figure4, figure5 ({dataset: path}), summary, transfer_gap, ranks,
-    rank_correlation (CSV paths), report (HTML path), run (JSON path)."""
-    from transdyn import aggregate  # matplotlib, pandas, scipy: only this job needs them
-    df = aggregate.error_table(errors_paths)
-    source = config["data"]["source"]
-    caption = f"budget: {config['budget']}; data: {source}" + (
-        " (lab emulator, not the real robot)" if source == "emulator" else "")
-    tables = {"Mean / median error per method, horizon and split": aggregate.summary_table(df),
-              "Transfer gap (transfer minus iid)": aggregate.transfer_gap(df)}
-    figures, correlations, rank_tables = {}, [], []
-    for dataset in config["benchmark"]["datasets"]:
-        ranks = aggregate.average_ranks(df, dataset=dataset)
-        tau = aggregate.rank_correlation(df, n_bootstrap=int(config["report"]["n_bootstrap"]),
-                                         seed=int(config["training"]["seed"]), dataset=dataset)
-        aggregate.figure4(df, outputs["figure4"][dataset], f"{dataset}, {caption}", dataset=dataset)
-        aggregate.figure5(ranks, outputs["figure5"][dataset], f"{dataset}, {caption}")
-        figures[f"Figure 4 ({dataset})"] = outputs["figure4"][dataset]
-        figures[f"Figure 5 ({dataset})"] = outputs["figure5"][dataset]
-        rank_tables.append(ranks.assign(dataset=dataset).reset_index())
-        correlations.append({"dataset": dataset, **tau})
-        log.info("%s: Kendall tau(iid, transfer) = %.3f [%.3f, %.3f]",
-                 dataset, tau["tau"], tau["low"], tau["high"])
+    rank_correlation, findings, convergence (CSV paths), report (HTML path),
+    run (JSON path)."""
     import pandas as pd
 
-    ranks_df, tau_df = pd.concat(rank_tables), pd.DataFrame(correlations)
-    tables["Average rank (real data; angle and velocity; all horizons)"] = ranks_df
-    aggregate.write_csv(tables["Mean / median error per method, horizon and split"], outputs["summary"])
-    aggregate.write_csv(tables["Transfer gap (transfer minus iid)"], outputs["transfer_gap"])
-    aggregate.write_csv(ranks_df, outputs["ranks"])
-    aggregate.write_csv(tau_df, outputs["rank_correlation"])
-    context = {"budget": config["budget"], "data_source": source, "budget_notes": budget_notes(config),
-               "rank_correlation": correlations[0], "mlflow_links": _links(runs_path, config["tracking"]["ui"]),
+    from transdyn import aggregate  # matplotlib, pandas, scipy: only this job needs them
+    df, models = aggregate.error_table(errors_paths), aggregate.model_table(errors_paths)
+    datasets = config["benchmark"]["datasets"]
+    results = [_dataset_results(df, models, dataset, outputs, config) for dataset in datasets]
+    figures = {f"Figure {n} ({d})": outputs[f"figure{n}"][d] for d in datasets for n in (4, 5)}
+    correlations = [r["corr"] for r in results]
+    found = pd.concat([r["findings"] for r in results], ignore_index=True)
+    tables = {"summary": aggregate.summary_table(df), "transfer_gap": aggregate.transfer_gap(df),
+              "ranks": pd.concat([r["ranks"] for r in results]), "convergence": aggregate.convergence_table(models)}
+    for key, table in {**tables, "findings": found, "rank_correlation": pd.DataFrame(correlations)}.items():
+        aggregate.write_csv(table, outputs[key])
+    context = {"budget": config["budget"], "data_source": config["data"]["source"], "findings": found,
+               "budget_notes": budget_notes(config), "rank_correlation": correlations[0],
+               "mlflow_links": _links(runs_path, config["tracking"]["ui"]),
                "timings": timings_table(), "git_commit": evaluate.git_commit()}
-    aggregate.write_report(outputs["report"], tables, figures, context)
-    _track_report(outputs, config, correlations)
+    aggregate.write_report(outputs["report"], {TABLE_TITLES[k]: t for k, t in tables.items()}, figures, context)
+    _track_report(outputs, config, correlations, found)
 
 
-def _track_report(outputs: dict, config: dict, correlations: list[dict]) -> None:
+def _track_report(outputs: dict, config: dict, correlations: list[dict], found) -> None:
+    """One report run per dataset: the report, tables and figures as artifacts;
+    tau and each finding's verdict (finding.a, ...) as params."""
     uri = tracking.tracking_uri(config["tracking"].get("uri"))
     files = {"report": outputs["report"], "tables": Path(outputs["summary"]).parent}
     for dataset in config["benchmark"]["datasets"]:
         files[f"figures/{dataset}/figure4"] = outputs["figure4"][dataset]
         files[f"figures/{dataset}/figure5"] = outputs["figure5"][dataset]
     for corr in correlations:
+        verdicts = found[found["dataset"] == corr["dataset"]]
         params = {"budget": config["budget"], "data_source": config["data"]["source"],
-                  "kendall_tau": corr["tau"], "kendall_tau_low": corr["low"], "kendall_tau_high": corr["high"]}
+                  "kendall_tau": corr["tau"], "kendall_tau_low": corr["low"], "kendall_tau_high": corr["high"],
+                  **{f"finding.{key}": verdict for key, verdict in zip(verdicts["id"], verdicts["verdict"])}}
         run_id = tracking.log_report_run(uri, experiment_name(corr["dataset"]), f"report/{corr['dataset']}",
                                          files, params, {"data_source": config["data"]["source"],
                                                          "git_commit": evaluate.git_commit()})

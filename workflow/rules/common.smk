@@ -152,6 +152,8 @@ def report_outputs():
         "transfer_gap": "results/tables/transfer_gap.csv",
         "ranks": "results/tables/average_ranks.csv",
         "rank_correlation": "results/tables/rank_correlation.csv",
+        "findings": "results/tables/findings.csv",
+        "convergence": "results/tables/convergence.csv",
         "report": "results/report.html",
         "run": "results/mlflow/report_run.json",
     }
@@ -160,5 +162,15 @@ def report_outputs():
 def report_targets():
     out = report_outputs()
     return list(out["figure4"].values()) + list(out["figure5"].values()) + [
-        out[k] for k in ("summary", "transfer_gap", "ranks", "rank_correlation", "report", "run")
+        out[k]
+        for k in (
+            "summary",
+            "transfer_gap",
+            "ranks",
+            "rank_correlation",
+            "findings",
+            "convergence",
+            "report",
+            "run",
+        )
     ]
