@@ -6,7 +6,10 @@ memory of the whole process tree once a second, and prints the total wall
 time, the peak of the summed RSS (an upper bound: shared pages count once per
 process) and the per-rule times from Snakemake's benchmark: files.
 
-    .venv/bin/python bench/bench_reproduce.py --dir /tmp/repro [-- make reproduce JOBS=2]
+    .venv/bin/python bench/bench_reproduce.py --dir /tmp/repro [--rev COMMIT] [-- make reproduce JOBS=2]
+
+--rev checks out another commit in the clone, so a before/after pair runs
+on one machine in one session.
 
 The clone builds its own .venv first (`make venv`, timed separately), as a
 user's fresh clone does; a shared venv would not do, since its editable
@@ -60,6 +63,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dir", type=Path, default=Path("/tmp/transdyn-reproduce"),
                         help="scratch clone (removed first if it exists)")
+    parser.add_argument("--rev", default=None, help="commit to check out in the clone (default: HEAD)")
     parser.add_argument("command", nargs="*", default=["make", "reproduce"],
                         help="what to run in the clone (default: make reproduce)")
     args = parser.parse_args(argv)
@@ -67,6 +71,8 @@ def main(argv=None) -> int:
     if args.dir.exists():
         shutil.rmtree(args.dir)
     subprocess.run(["git", "clone", "--quiet", str(REPO), str(args.dir)], check=True)
+    if args.rev:
+        subprocess.run(["git", "checkout", "--quiet", args.rev], cwd=args.dir, check=True)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=args.dir, capture_output=True,
                             text=True, check=True).stdout.strip()
     start = time.perf_counter()
