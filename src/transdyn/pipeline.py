@@ -4,6 +4,7 @@ the CLI call these; each reads its inputs, validates them, writes atomically).""
 from __future__ import annotations
 
 import logging
+import os
 import time
 
 from transdyn import figures, recordings, twin, windows
@@ -52,10 +53,33 @@ def write_data_figures(real_path, sim_path, figure2_path, overlay_path,
     figures.twin_overlay(real, sim, rollout, overlay_path, label)
 
 
+#: what torch (OpenMP) and TensorFlow read, at import, for their CPU thread pools
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "TF_NUM_INTRAOP_THREADS", "TF_NUM_INTEROP_THREADS")
+
+
+def limit_threads(threads: int | None) -> None:
+    """Hold torch and TensorFlow to the CPUs the scheduler gave this job.
+
+    By default each takes every core: with -j2 on two cores, two jobs of two
+    spinning threads each. Must run before the method's module imports torch
+    or TensorFlow. Where the user set any of these variables, all are left
+    alone (torch reads MKL_NUM_THREADS before OMP_NUM_THREADS: a partial
+    override would contradict the user's choice).
+    """
+    if not threads or any(name in os.environ for name in THREAD_VARIABLES):
+        return
+    for name in THREAD_VARIABLES:
+        os.environ[name] = str(int(threads))
+
+
 def train_model(method: str, hyperparameters: dict, training: dict, training_path, validation_path,
-                normalization_path, out_dir, horizon: int, history: int, averaging: bool) -> None:
-    """Fit one registered method on one grid cell and save it to out_dir."""
+                normalization_path, out_dir, horizon: int, history: int, averaging: bool,
+                threads: int | None = None) -> None:
+    """Fit one registered method on one grid cell and save it to out_dir
+    (threads: CPU threads torch / TensorFlow may use; None = their default)."""
     from transdyn.methods import get
+
+    limit_threads(threads)
 
     train = windows.windows_from_split(training_path, horizon, history, averaging)
     validation = windows.windows_from_split(validation_path, horizon, history, averaging,

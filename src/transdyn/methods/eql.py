@@ -44,9 +44,10 @@ import torch
 from torch import nn
 
 from transdyn.methods.base import Method, register
-from transdyn.methods.nn import (best_candidate, candidate_convergence, clone_state, epoch_rows, grid_candidates, load_torch_state,
+from transdyn.methods.nn import (BatchSource, best_candidate, candidate_convergence, clone_state, epoch_rows,
+                                 grid_candidates, load_torch_state,
                                  predict_change, resolve_device, save_torch_state,
-                                 standardized_batch, validation_mse, validation_rows)
+                                 validation_mse, validation_rows)
 from transdyn.windows import Windows
 
 # Hard-concrete constants (Louizos et al. 2018).
@@ -193,20 +194,20 @@ class EquationLearner(Method):
         denominators could approach zero and small-data fits blew up (measured).
       log_alpha_init: initial log_alpha of every gate (default log(3/7)).
       batch_size, adam_beta1, max_batches_per_epoch, max_validation_windows,
-      device: as for nn (adam_beta1 0.4 in the reference settings).
+      device, cache_mb: as for nn (adam_beta1 0.4 in the reference settings).
     """
 
     def __init__(self, seed: int = 0, grid: dict | None = None, epochs_phase1: int = 20,
                  epochs_phase2: int = 20, division_threshold: float = 0.1, batch_size: int = 512,
                  adam_beta1: float = 0.9, log_alpha_init: float = LOG_ALPHA_INIT,
                  max_batches_per_epoch: int | None = None,
-                 max_validation_windows: int | None = None, device: str = "auto"):
+                 max_validation_windows: int | None = None, device: str = "auto", cache_mb: float = 1024):
         grid = dict(lr=[1e-3], layers=[2], unit_groups=[10], l0_lambda=[1e-3]) if grid is None else grid
         super().__init__(seed, grid=grid, epochs_phase1=epochs_phase1, epochs_phase2=epochs_phase2,
                          division_threshold=division_threshold, batch_size=batch_size,
                          adam_beta1=adam_beta1, log_alpha_init=log_alpha_init,
                          max_batches_per_epoch=max_batches_per_epoch,
-                         max_validation_windows=max_validation_windows, device=device)
+                         max_validation_windows=max_validation_windows, device=device, cache_mb=cache_mb)
         self.candidates = grid_candidates(grid, GRID_KEYS)
         self.epochs_phase1, self.epochs_phase2 = int(epochs_phase1), int(epochs_phase2)
         self.division_threshold, self.batch_size = float(division_threshold), int(batch_size)
@@ -223,8 +224,11 @@ class EquationLearner(Method):
         """Train every grid candidate through both phases, keep the lowest validation MSE."""
         self.device_ = resolve_device(self.device)
         val_rows = validation_rows(validation, self.max_validation_windows, rng)
+        cache_mb = float(self.hyperparameters["cache_mb"])
+        train_batches = BatchSource(train, self.stats_, self.device_, cache_mb)
+        val_batches = BatchSource(validation, self.stats_, self.device_, cache_mb)
         net, val_loss, index, params = best_candidate(
-            self.candidates, lambda i, cand: self._train_candidate(i, cand, train, validation, val_rows))
+            self.candidates, lambda i, cand: self._train_candidate(i, cand, train_batches, val_batches, val_rows))
         self.net_ = net
         self.architecture_ = dict(input_dim=train.input_dim, output_dim=train.output_dim,
                                   layers=int(params["layers"]), unit_groups=int(params["unit_groups"]),
@@ -233,14 +237,14 @@ class EquationLearner(Method):
         # both phases run to the end (no early stopping): the curve says whether it was enough
         self.convergence_ = candidate_convergence(self.training_log_, index, stopped_early=False)
 
-    def _train_candidate(self, index: int, params: dict, train: Windows, validation: Windows,
+    def _train_candidate(self, index: int, params: dict, train: BatchSource, validation: BatchSource,
                          val_rows: np.ndarray) -> tuple[EQLNetwork, float]:
         """Phase 1 then phase 2 -> (net at the end of phase 2, its validation MSE)."""
         # Re-seeded per candidate: its result does not depend on the grid order.
         torch.manual_seed(self.seed)
         shuffle_rng = np.random.default_rng(self.seed)
-        net = EQLNetwork(train.input_dim, params["layers"], params["unit_groups"],
-                         train.output_dim, self.division_threshold, self.log_alpha_init).to(self.device_)
+        net = EQLNetwork(train.windows.input_dim, params["layers"], params["unit_groups"],
+                         train.windows.output_dim, self.division_threshold, self.log_alpha_init).to(self.device_)
         optimizer = torch.optim.Adam(net.parameters(), lr=float(params["lr"]), betas=(self.adam_beta1, 0.999))
         phases = [(1, 0.0)] * self.epochs_phase1 + [(2, float(params["l0_lambda"]))] * self.epochs_phase2
         val_loss = np.inf if phases else validation_mse(net, validation, val_rows, self.stats_, self.device_)
@@ -254,13 +258,13 @@ class EquationLearner(Method):
             val_loss = np.inf             # a diverged candidate never wins the grid
         return net, float(val_loss)
 
-    def _train_epoch(self, net: EQLNetwork, optimizer, l0_lambda: float, train: Windows,
+    def _train_epoch(self, net: EQLNetwork, optimizer, l0_lambda: float, train: BatchSource,
                      rng: np.random.Generator) -> dict:
         """One (possibly capped) epoch -> mean train MSE, division penalty, final L0 fraction."""
         net.train()
         mses, penalties = [], []
-        for rows in epoch_rows(train, self.batch_size, self.max_batches_per_epoch, rng):
-            x, z = standardized_batch(train, rows, self.stats_, self.device_)
+        for rows in epoch_rows(train.windows, self.batch_size, self.max_batches_per_epoch, rng):
+            x, z = train.batch(rows)
             out, penalty = net.forward_with_penalty(x)
             mse = torch.mean(torch.square(out - z))
             loss = mse + penalty

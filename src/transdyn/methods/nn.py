@@ -85,25 +85,66 @@ def standardized_inputs(stats: Standardization, inputs: np.ndarray, device: torc
     return torch.as_tensor(stats.scale_inputs(inputs), dtype=torch.float32).to(device)
 
 
+class BatchSource:
+    """Standardized float32 minibatches (x (b, input_dim), z (b, 9)) of a window set.
+
+    When every window fits in `cache_mb` (x and z together) the whole set is
+    gathered and standardized once, as tensors on the device, and a batch is
+    one index into them: at p = 10 gathering and standardizing each batch in
+    float64 cost more than the network's forward and backward pass. Larger
+    sets (p = 1000 raw: 6.6 GB) are gathered per batch, in float32.
+    """
+
+    def __init__(self, windows: Windows, stats: Standardization, device: torch.device, cache_mb: float = 0):
+        self.windows, self.stats, self.device = windows, stats, device
+        self.mean = stats.input_mean.astype(np.float32)
+        self.std = stats.input_std.astype(np.float32)
+        self.cached: tuple[torch.Tensor, torch.Tensor] | None = None
+        if windows.n * (windows.input_dim + windows.output_dim) * 4 <= cache_mb * 2**20:
+            self.cached = self._gather_all()
+
+    def _arrays(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x = self.windows.inputs(rows, dtype=np.float32)
+        x -= self.mean
+        x /= self.std
+        z = self.stats.scale_change(self.windows.targets(rows) - self.windows.current(rows)).astype(np.float32)
+        return x, z
+
+    def _gather_all(self) -> tuple[torch.Tensor, torch.Tensor]:
+        n = self.windows.n
+        x = np.empty((n, self.windows.input_dim), dtype=np.float32)
+        z = np.empty((n, self.windows.output_dim), dtype=np.float32)
+        for lo in range(0, n, 65536):
+            rows = np.arange(lo, min(n, lo + 65536))
+            x[rows], z[rows] = self._arrays(rows)
+        return torch.from_numpy(x).to(self.device), torch.from_numpy(z).to(self.device)
+
+    def batch(self, rows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rows -> (x (b, input_dim), z (b, 9)) float32 tensors on the device."""
+        if self.cached is not None:
+            index = torch.from_numpy(np.asarray(rows, dtype=np.int64)).to(self.device)
+            return self.cached[0][index], self.cached[1][index]
+        x, z = self._arrays(np.asarray(rows))
+        return torch.from_numpy(x).to(self.device), torch.from_numpy(z).to(self.device)
+
+
 def standardized_batch(windows: Windows, rows: np.ndarray, stats: Standardization,
                        device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     """Rows -> (x (b, input_dim), z (b, 9)) standardized float32 tensors on device."""
-    x = standardized_inputs(stats, windows.inputs(rows), device)
-    change = windows.targets(rows) - windows.current(rows)
-    z = torch.as_tensor(stats.scale_change(change), dtype=torch.float32).to(device)
-    return x, z
+    return BatchSource(windows, stats, device).batch(rows)
 
 
 @torch.no_grad()
-def validation_mse(net, windows: Windows, rows: np.ndarray, stats: Standardization,
+def validation_mse(net, windows: "Windows | BatchSource", rows: np.ndarray, stats: Standardization,
                    device: torch.device, chunk: int = 8192) -> float:
     """Mean squared error of net (eval mode) on standardized targets, over rows x 9."""
+    source = windows if isinstance(windows, BatchSource) else BatchSource(windows, stats, device)
     net.eval()
     total = 0.0
     for lo in range(0, rows.size, chunk):
-        x, z = standardized_batch(windows, rows[lo:lo + chunk], stats, device)
+        x, z = source.batch(rows[lo:lo + chunk])
         total += float(torch.sum(torch.square(net(x) - z)))
-    return total / (rows.size * windows.output_dim)
+    return total / (rows.size * source.windows.output_dim)
 
 
 def best_candidate(candidates: list[dict], train_candidate):
@@ -177,6 +218,7 @@ def hidden_kernel_l2(net: nn.Sequential) -> torch.Tensor:
 
 
 GRID_KEYS = ("lr", "l2", "layers", "units")
+LR_SCHEDULES = ("constant", "cosine")
 
 
 @register("nn")
@@ -196,15 +238,22 @@ class NeuralNetwork(Method):
       max_validation_windows: null = score all validation windows each epoch,
         else a fixed random subset of that many.
       device: auto | cpu | cuda.
+      lr_schedule: constant | cosine (per step, from lr to 0 over max_epochs).
+      cache_mb: training / validation windows are gathered and standardized
+        once when they fit in this many MB (float32), else per batch.
     """
 
     def __init__(self, seed: int = 0, grid: dict | None = None, batch_size: int = 512,
                  max_epochs: int = 20, patience: int = 3, max_batches_per_epoch: int | None = None,
-                 max_validation_windows: int | None = None, device: str = "auto"):
+                 max_validation_windows: int | None = None, device: str = "auto",
+                 lr_schedule: str = "constant", cache_mb: float = 1024):
         grid = dict(lr=[1e-3], l2=[1e-4], layers=[2], units=[128]) if grid is None else grid
+        if lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"nn: lr_schedule must be one of {LR_SCHEDULES}, got {lr_schedule!r}")
         super().__init__(seed, grid=grid, batch_size=batch_size, max_epochs=max_epochs,
                          patience=patience, max_batches_per_epoch=max_batches_per_epoch,
-                         max_validation_windows=max_validation_windows, device=device)
+                         max_validation_windows=max_validation_windows, device=device,
+                         lr_schedule=lr_schedule, cache_mb=cache_mb)
         self.candidates = grid_candidates(grid, GRID_KEYS)
         self.batch_size, self.max_epochs, self.patience = int(batch_size), int(max_epochs), int(patience)
         self.max_batches_per_epoch = max_batches_per_epoch
@@ -220,23 +269,28 @@ class NeuralNetwork(Method):
         """Train every grid candidate, keep the lowest validation MSE."""
         self.device_ = resolve_device(self.device)
         val_rows = validation_rows(validation, self.max_validation_windows, rng)
+        cache_mb = float(self.hyperparameters["cache_mb"])
+        train_batches = BatchSource(train, self.stats_, self.device_, cache_mb)
+        val_batches = BatchSource(validation, self.stats_, self.device_, cache_mb)
         net, val_loss, index, params = best_candidate(
-            self.candidates, lambda i, cand: self._train_candidate(i, cand, train, validation, val_rows))
+            self.candidates, lambda i, cand: self._train_candidate(i, cand, train_batches, val_batches, val_rows))
         self.net_ = net
         self.architecture_ = dict(input_dim=train.input_dim, output_dim=train.output_dim,
                                   layers=int(params["layers"]), units=int(params["units"]),
                                   selected=dict(candidate=index, val_loss=val_loss, **params))
         self.convergence_ = candidate_convergence(self.training_log_, index, self._stopped_early[index])
 
-    def _train_candidate(self, index: int, params: dict, train: Windows, validation: Windows,
+    def _train_candidate(self, index: int, params: dict, train: BatchSource, validation: BatchSource,
                          val_rows: np.ndarray) -> tuple[nn.Sequential, float]:
         """One candidate with early stopping -> (net with its best weights, best val MSE)."""
         # Re-seeding per candidate makes a candidate's result independent of
         # its position in the grid (and equal to a one-candidate fit).
         torch.manual_seed(self.seed)
         shuffle_rng = np.random.default_rng(self.seed)
-        net = build_mlp(train.input_dim, params["layers"], params["units"], train.output_dim).to(self.device_)
+        dims = train.windows.input_dim, train.windows.output_dim
+        net = build_mlp(dims[0], params["layers"], params["units"], dims[1]).to(self.device_)
         optimizer = torch.optim.Adam(net.parameters(), lr=float(params["lr"]))
+        self._scheduler = self._lr_scheduler(optimizer, train)
         best_state, best_loss, since_best = clone_state(net), np.inf, 0
         self._stopped_early[index] = False
         for epoch in range(self.max_epochs):
@@ -255,20 +309,35 @@ class NeuralNetwork(Method):
         net.load_state_dict(best_state)
         return net, float(best_loss)
 
-    def _train_epoch(self, net: nn.Sequential, optimizer, l2: float, train: Windows,
+    def _train_epoch(self, net: nn.Sequential, optimizer, l2: float, train: BatchSource,
                      rng: np.random.Generator) -> float:
         """One (possibly capped) epoch of Adam steps -> mean minibatch MSE (standardized)."""
         net.train()
         losses = []
-        for rows in epoch_rows(train, self.batch_size, self.max_batches_per_epoch, rng):
-            x, z = standardized_batch(train, rows, self.stats_, self.device_)
+        for rows in epoch_rows(train.windows, self.batch_size, self.max_batches_per_epoch, rng):
+            x, z = train.batch(rows)
             mse = torch.mean(torch.square(net(x) - z))
             loss = mse + l2 * hidden_kernel_l2(net) if l2 > 0 else mse
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
+            if self._scheduler is not None:
+                self._scheduler.step()
             losses.append(float(mse.detach()))
         return float(np.mean(losses))
+
+    def _lr_scheduler(self, optimizer, train: BatchSource):
+        """None (constant lr), or a per-step cosine decay to 0 over the whole
+        budget (max_epochs epochs), so the last steps take small, averaging
+        steps whatever the budget (a 4x budget decays 4x more slowly)."""
+        if self.hyperparameters["lr_schedule"] == "constant":
+            return None
+        per_epoch = -(-train.windows.n // self.batch_size)
+        if self.max_batches_per_epoch is not None:
+            per_epoch = min(per_epoch, int(self.max_batches_per_epoch))
+        total = max(1, per_epoch * self.max_epochs)
+        return torch.optim.lr_scheduler.LambdaLR(
+            optimizer, lambda k: 0.5 * (1.0 + np.cos(np.pi * min(k, total) / total)))
 
     # ---- prediction and persistence ------------------------------------------
     def _predict(self, inputs: np.ndarray, current: np.ndarray) -> np.ndarray:
