@@ -158,7 +158,8 @@ def budget_notes(config: dict) -> dict:
 TABLE_TITLES = {"summary": "Mean / median error per method, horizon and split",
                 "transfer_gap": "Transfer gap (transfer minus iid)",
                 "ranks": "Average rank (real data; angle and velocity; all horizons)",
-                "convergence": "Convergence of the iterative learners (per method)"}
+                "convergence": "Training convergence per method "
+                               "(not converged: validation still improving when the budget ran out)"}
 
 
 def _caption(config: dict) -> str:
