@@ -8,7 +8,11 @@ by bench_training.py), one fresh subprocess per fit with one torch / TF
 thread, as a Snakemake job gets with -j2 on two cores. Prints, per learner
 and cell, the validation score (mean |error| over the 9 outputs, physical
 units, the `validation_score` of MLflow) and the fit time at both budgets, the
-relative gap (default - 4x) / 4x, and whether the default is within 5 %.
+relative gap (default - 4x) / 4x, and whether the default is within 5 %;
+also the gap of the standardized validation MSE over all validation windows
+(what the learners minimize; every output weighs the same, while the score is
+dominated by the velocities, the largest numbers in physical units) and the
+in-run tail improvement the model reported (transdyn.methods.base).
 
     .venv/bin/python bench/bench_convergence.py [--methods nn svgp] [--cells 10,1,raw ...]
         [--factor 4] [--config workflow/config/config.yaml] [--csv out.csv]
@@ -24,6 +28,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 #: the hyper-parameter that sets each learner's training budget
 BUDGET_KEYS = {"nn": "max_batches_per_epoch", "eql": "max_batches_per_epoch",
@@ -59,8 +65,13 @@ def _fit(cache: Path, method: str, hp: dict, p: int, h: int, avg: bool, stride: 
     validation = windows_from_split(cache / "Sines_validation.npz", p, h, avg, stride=stride)
     model = get(method)(seed=0, **hp)
     start = time.perf_counter()
-    model.fit(train, validation, compute_standardization(train))
-    return dict(score=model.validation_score_, fit_s=time.perf_counter() - start,
+    stats = compute_standardization(train)
+    model.fit(train, validation, stats)
+    fit_s = time.perf_counter() - start
+    rows = np.arange(validation.n)
+    change = stats.scale_change(model.predict_windows(validation) - validation.current(rows))
+    target = stats.scale_change(validation.targets(rows) - validation.current(rows))
+    return dict(score=model.validation_score_, mse=float(np.mean((change - target) ** 2)), fit_s=fit_s,
                 converged=model.convergence_["converged"], tail=model.convergence_["tail_improvement"])
 
 
@@ -104,8 +115,8 @@ def main() -> None:
     config = load_config(*(args.config or []))
     stride = int(config["training"]["validation_stride"])
     rows = []
-    print(f"{'method':11s} {'cell':12s} {'score 1x':>10s} {'score 4x':>10s} {'gap %':>7s} {'fit 1x s':>9s} "
-          f"{'fit 4x s':>9s}  within 5 %  in-run tail % (1x)", flush=True)
+    print(f"{'method':11s} {'cell':12s} {'score 1x':>10s} {'score 4x':>10s} {'gap %':>7s} {'MSE gap %':>9s} "
+          f"{'fit 1x s':>9s} {'fit 4x s':>9s}  within 5 %  in-run tail % (1x)", flush=True)
     for method in args.methods:
         for cell in args.cells:
             p, h, kind = cell.split(",")
@@ -117,11 +128,13 @@ def main() -> None:
             one = _run(args.cache, dict(spec, hp=base))
             big = _run(args.cache, dict(spec, hp=scaled(base, method, args.factor)))
             gap = (one["score"] - big["score"]) / big["score"]
+            mse_gap = (one["mse"] - big["mse"]) / big["mse"]
             tail = "n/a" if one["tail"] is None else f"{100 * one['tail']:.1f}"
             print(f"{method:11s} {cell:12s} {one['score']:10.5g} {big['score']:10.5g} {100 * gap:7.1f} "
-                  f"{one['fit_s']:9.1f} {big['fit_s']:9.1f}  {'yes' if gap <= TOLERANCE else 'NO':10s} {tail}",
-                  flush=True)
+                  f"{100 * mse_gap:9.1f} {one['fit_s']:9.1f} {big['fit_s']:9.1f}  "
+                  f"{'yes' if gap <= TOLERANCE else 'NO':10s} {tail}", flush=True)
             rows.append(dict(method=method, cell=cell, score_1x=one["score"], score_4x=big["score"], gap=gap,
+                             mse_1x=one["mse"], mse_4x=big["mse"], mse_gap=mse_gap,
                              fit_s_1x=one["fit_s"], fit_s_4x=big["fit_s"], tail_1x=one["tail"]))
     if args.csv:
         import pandas as pd

@@ -136,3 +136,33 @@ def test_same_seed_same_predictions(small_splits):
     test = _windows(small_splits, "test_iid", True)
     assert np.array_equal(a.predict_windows(test), b.predict_windows(test))
     assert a.training_log_[-1]["elbo"] == b.training_log_[-1]["elbo"]
+
+
+def test_natural_gradients_and_kmeans_beat_adam_alone_at_equal_steps(small_splits, fitted):
+    """Same 300 steps: natural-gradient steps on q(u) and k-means inducing
+    points reach a lower validation MSE than Adam on everything."""
+    natgrad = _fit(small_splits, False, natgrad_gamma=0.1, init="kmeans")
+    adam = fitted[False]
+    # best validation check of each: measured 3.46 vs 4.15 here (small data,
+    # 17 % lower); 0.016 vs 0.065 on the default-size data after 150 steps
+    best = lambda m: min(e["validation_mse"] for e in m.training_log_)
+    assert best(natgrad) < 0.9 * best(adam), (best(natgrad), best(adam))
+    # q(u) was moved by the natural gradient only: not in Adam's variables
+    import gpflow
+
+    assert not natgrad.model_.q_mu.trainable and not natgrad.model_.q_sqrt.trainable
+    assert isinstance(natgrad.model_.kernel, gpflow.kernels.SeparateIndependent)
+
+
+def test_kmeans_inducing_points_are_distinct_centroids(small_splits):
+    from transdyn.methods.svgp import initial_inducing
+
+    train = _windows(small_splits, "training", False)
+    stats = compute_standardization(train)
+    z = initial_inducing(train, stats, 40, "kmeans", np.random.default_rng(0))
+    assert z.shape == (40, train.input_dim)
+    assert np.unique(z, axis=0).shape[0] == 40
+    again = initial_inducing(train, stats, 40, "kmeans", np.random.default_rng(0))
+    assert np.array_equal(z, again)                       # seeded
+    with pytest.raises(ValueError, match="init must be one of"):
+        SparseVariationalGP(init="greedy")

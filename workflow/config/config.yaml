@@ -116,30 +116,37 @@ methods:
   nn:
     variants: [real, sim]
     hyperparameters:
-      grid: {lr: [0.001], l2: [0.0001], layers: [2], units: [128]}   # one point of the paper's grid
+      grid: {lr: [0.003], l2: [0.0001], layers: [2], units: [128]}   # one point; paper grid in paper.yaml
       batch_size: 512
       max_epochs: 10
       patience: 3
-      max_batches_per_epoch: 100      # 51,200 of ~494k training windows per epoch
+      max_batches_per_epoch: 200      # 102,400 of ~530k training windows per epoch
       max_validation_windows: null    # training.validation_stride already thins validation
+      lr_schedule: cosine             # lr -> 0 over the 10 epochs (bench_convergence: better at equal steps)
+      cache_mb: 1024                  # windows gathered once below 1 GB (all but p = 1000 raw)
       device: auto
   svgp:
     variants: [real, sim]
-    hyperparameters: {n_inducing: 50, batch_size: 256, n_steps: 150, learning_rate: 0.05,
-                      eval_every: 50, patience: null, n_eval: 1024, lengthscale: 1.0,
-                      noise_variance: 0.1, predict_batch: 1024}   # paper: 1000 inducing points, batch 1000
+    # natural-gradient steps on q(u) and k-means inducing points: at p = 10
+    # the validation MSE after 150 steps fell from 0.065 (Adam alone, random
+    # Z) to 0.016 at the same cost (bench_convergence, README "Convergence")
+    hyperparameters: {n_inducing: 50, batch_size: 256, n_steps: 600, learning_rate: 0.05,
+                      eval_every: 100, patience: null, n_eval: 1024, lengthscale: 1.0,
+                      noise_variance: 0.1, predict_batch: 1024, natgrad_gamma: 0.1,
+                      init: kmeans}   # paper: 1000 inducing points, batch 1000
   eql:
     variants: [real]                  # the paper ran EQL on real data only
     averaging: [true]
     hyperparameters:
       grid: {lr: [0.01], layers: [2], unit_groups: [10], l0_lambda: [0.001]}
-      epochs_phase1: 5
-      epochs_phase2: 5
+      epochs_phase1: 10
+      epochs_phase2: 10
       division_threshold: 0.1
       batch_size: 512
       adam_beta1: 0.9
       max_batches_per_epoch: 100
       max_validation_windows: null
+      cache_mb: 1024
       device: auto
   sysid-cad:
     variants: [real, sim]

@@ -203,6 +203,27 @@ def posterior_mean(arrays: dict, x: np.ndarray) -> np.ndarray:
     return np.einsum("nlm,lm->nl", k, alpha)
 
 
+INITS = ("random", "kmeans")
+
+
+def initial_inducing(train: Windows, stats, m: int, init: str, rng: np.random.Generator) -> np.ndarray:
+    """M initial inducing inputs (m, input_dim), standardized.
+
+    "random": a seeded random subset of the training inputs. "kmeans": the
+    centroids of k-means++ (scipy's kmeans2, seeded) on a random subset of
+    20 m training inputs, which spreads Z over the data rather than where a
+    random draw happens to fall (no duplicates from slow segments).
+    """
+    if init == "random":
+        return stats.scale_inputs(train.inputs(np.sort(rng.choice(train.n, size=m, replace=False))))
+    from scipy.cluster.vq import kmeans2
+
+    rows = np.sort(rng.choice(train.n, size=min(train.n, 20 * m), replace=False))
+    x = stats.scale_inputs(train.inputs(rows))
+    centroids, _ = kmeans2(x, m, iter=25, minit="++", seed=np.random.default_rng(rng.integers(2**32)))
+    return centroids
+
+
 def row_stream(n: int, batch_size: int, rng: np.random.Generator):
     """Endless row-index batches of exactly min(batch_size, n) rows.
 
@@ -239,16 +260,22 @@ class SparseVariationalGP(Method):
                      at exp(-input_dim) ~ 0 with vanishing gradients.
       noise_variance initial noise variance (targets are standardized).
       predict_batch  rows per prediction batch (memory ~ 3 * 9 * n_inducing * rows floats).
+      natgrad_gamma  None: Adam on q(u) as on everything else; a number: a
+                     natural-gradient step of that size on q(u) before each
+                     Adam step on the rest.
+      init           inducing points: "random" training inputs or "kmeans" centroids.
     """
 
     def __init__(self, seed: int = 0, n_inducing: int = 1000, batch_size: int = 1000, n_steps: int = 1000,
                  learning_rate: float = 0.01, eval_every: int = 100, patience: int | None = None,
                  n_eval: int = 4096, lengthscale: float = 1.0, noise_variance: float = 0.1,
-                 predict_batch: int = 1024):
+                 predict_batch: int = 1024, natgrad_gamma: float | None = None, init: str = "random"):
+        if init not in INITS:
+            raise ValueError(f"svgp: init must be one of {INITS}, got {init!r}")
         super().__init__(seed, n_inducing=n_inducing, batch_size=batch_size, n_steps=n_steps,
                          learning_rate=learning_rate, eval_every=eval_every, patience=patience,
                          n_eval=n_eval, lengthscale=lengthscale, noise_variance=noise_variance,
-                         predict_batch=predict_batch)
+                         predict_batch=predict_batch, natgrad_gamma=natgrad_gamma, init=init)
         self._model = None                 # the GPflow SVGP (rebuilt on demand after load)
         self._saved_values: dict | None = None   # its unconstrained values, after load
         self.shape_: dict | None = None    # input_dim, n_outputs, n_inducing, num_data
@@ -275,9 +302,8 @@ class SparseVariationalGP(Method):
         tf.random.set_seed(self.seed)           # nothing here draws from TF, but cheap insurance
         self.training_log_ = []                 # a refit starts a fresh log
         m = min(int(hp["n_inducing"]), train.n)
-        inducing_rows = np.sort(rng.choice(train.n, size=m, replace=False))
         self.shape_ = dict(input_dim=train.input_dim, n_outputs=train.output_dim, n_inducing=m, num_data=train.n)
-        self.model_ = self._new_model(self.stats_.scale_inputs(train.inputs(inducing_rows)))
+        self.model_ = self._new_model(initial_inducing(train, self.stats_, m, hp["init"], rng))
         eval_rows = np.sort(rng.choice(validation.n, size=min(int(hp["n_eval"]), validation.n), replace=False))
         self._optimize(train, validation, eval_rows, rng)
         self.posterior_ = posterior_mean_arrays(self.model_)
@@ -290,10 +316,22 @@ class SparseVariationalGP(Method):
                            float(hp["lengthscale"]) * np.sqrt(shape["input_dim"]), float(hp["noise_variance"]))
 
     def _train_step(self):
-        """A compiled Adam step on the negative minibatch ELBO: (x (b, D), z (b, 9)) -> loss."""
+        """A compiled step on the negative minibatch ELBO: (x (b, D), z (b, 9)) -> loss.
+
+        Adam on the hyper-parameters and Z; q(u) by Adam too, or, with
+        natgrad_gamma, by a natural-gradient step of that size first (Hensman
+        et al. 2013; Salimbeni et al. 2018): for a Gaussian likelihood one
+        step of size 1 on the full data would be the optimal q, so q tracks
+        the moving hyper-parameters instead of crawling after them.
+        """
+        import gpflow
         import tensorflow as tf
 
-        model = self.model_
+        model, gamma = self.model_, self.hyperparameters["natgrad_gamma"]
+        if gamma:
+            gpflow.set_trainable(model.q_mu, False)
+            gpflow.set_trainable(model.q_sqrt, False)
+            natgrad = gpflow.optimizers.NaturalGradient(gamma=float(gamma))
         variables = model.trainable_variables
         optimizer = tf.keras.optimizers.Adam(learning_rate=float(self.hyperparameters["learning_rate"]))
         optimizer.build(variables)              # slots made eagerly, not inside the traced step
@@ -303,6 +341,8 @@ class SparseVariationalGP(Method):
         # autograph off: nothing here branches on tensors, and converting costs ~1 s per trace
         @tf.function(input_signature=spec, autograph=False)
         def step(x, z):
+            if gamma:
+                natgrad.minimize(lambda: negative_elbo(model, x, z), var_list=[(model.q_mu, model.q_sqrt)])
             with tf.GradientTape() as tape:
                 loss = negative_elbo(model, x, z)
             optimizer.apply_gradients(zip(tape.gradient(loss, variables), variables))
