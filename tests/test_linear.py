@@ -155,3 +155,13 @@ def test_ridge_is_absolute_and_jitter_escalates(small_splits):
     values[0] = -1e-3 * scale
     with pytest.raises(np.linalg.LinAlgError, match="not positive definite even with jitter"):
         LinearRidge().solve((vectors * values) @ vectors.T, cross)
+
+
+def test_gram_budget_in_flops():
+    from transdyn.methods.linear import gram_windows
+
+    # p = 1000, h = 10 raw: d = 3117, (d+1)^2 = 9,721,924 flops per window; 1e12 / that = 102,860
+    assert gram_windows(3117, None, 1000) == 102860
+    assert gram_windows(420, None, 1000) == 5_642_035          # p = 100, h = 10: 1e12 / 421^2, every window
+    assert gram_windows(420, 50_000, 1000) == 50_000           # the explicit cap wins when smaller
+    assert gram_windows(420, None, None) is None

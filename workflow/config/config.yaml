@@ -106,9 +106,11 @@ training:
 methods:
   linear:
     variants: [real, sim]
-    # The Gram matrix costs windows x d^2 flops: at p = 1000 raw (d = 3118)
-    # 100k windows (32x d) of the ~494k are about a minute on one core.
-    hyperparameters: {ridge: 0.0, jitter: 1.0e-12, batch_size: 8192, max_windows: 100000}
+    # Least squares (ridge 0; the jitter only keeps Cholesky defined). The Gram
+    # matrix costs windows x (d+1)^2 flops: 1000 GFLOP buys every window at
+    # p <= 100 and ~100k of ~494k at p = 1000 raw (d = 3118), about a minute.
+    hyperparameters: {ridge: 0.0, jitter: 1.0e-12, batch_size: 8192, max_windows: null,
+                      gram_budget_gflop: 1000}
   linear-sgd:
     variants: [real, sim]
     hyperparameters: {lr: 0.01, batch_size: 512, max_epochs: 10, patience: 3,
@@ -120,17 +122,17 @@ methods:
       batch_size: 512
       max_epochs: 10
       patience: 3
-      max_batches_per_epoch: 200      # 102,400 of ~530k training windows per epoch
+      max_batches_per_epoch: 150      # 76,800 of ~530k training windows per epoch
       max_validation_windows: null    # training.validation_stride already thins validation
       lr_schedule: cosine             # lr -> 0 over the 10 epochs (bench_convergence: better at equal steps)
-      cache_mb: 1024                  # windows gathered once below 1 GB (all but p = 1000 raw)
+      cache_mb: 0                     # gathering every window once only pays at full epochs (paper.yaml)
       device: auto
   svgp:
     variants: [real, sim]
     # natural-gradient steps on q(u) and k-means inducing points: at p = 10
     # the validation MSE after 150 steps fell from 0.065 (Adam alone, random
     # Z) to 0.016 at the same cost (bench_convergence, README "Convergence")
-    hyperparameters: {n_inducing: 50, batch_size: 256, n_steps: 600, learning_rate: 0.05,
+    hyperparameters: {n_inducing: 50, batch_size: 256, n_steps: 300, learning_rate: 0.05,
                       eval_every: 100, patience: null, n_eval: 1024, lengthscale: 1.0,
                       noise_variance: 0.1, predict_batch: 1024, natgrad_gamma: 0.1,
                       init: kmeans}   # paper: 1000 inducing points, batch 1000
@@ -146,7 +148,7 @@ methods:
       adam_beta1: 0.9
       max_batches_per_epoch: 100
       max_validation_windows: null
-      cache_mb: 1024
+      cache_mb: 0
       device: auto
   sysid-cad:
     variants: [real, sim]

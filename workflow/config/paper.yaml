@@ -15,6 +15,8 @@ methods:
       patience: 40          # reference: no early stopping (the best epoch is still kept)
       max_batches_per_epoch: null
       max_validation_windows: null
+      lr_schedule: constant   # as the reference; the default budget's cosine decay is for short runs
+      cache_mb: 1024          # full epochs: every window gathered once pays (below 1 GB)
       device: auto
   eql:
     hyperparameters:
@@ -32,6 +34,7 @@ methods:
       adam_beta1: 0.4       # reference settings file
       max_batches_per_epoch: null
       max_validation_windows: null
+      cache_mb: 1024
       device: auto
   svgp:
     hyperparameters:
@@ -45,8 +48,11 @@ methods:
       lengthscale: 1.0
       noise_variance: 0.1
       predict_batch: 1024
+      natgrad_gamma: null   # Adam on everything and random Z, as the paper's GPflow SVGP
+      init: random
   linear:
-    hyperparameters: {ridge: 0.0, jitter: 1.0e-12, batch_size: 8192, max_windows: null}
+    hyperparameters: {ridge: 0.0, jitter: 1.0e-12, batch_size: 8192, max_windows: null,
+                      gram_budget_gflop: null}   # every window
   linear-sgd:
     hyperparameters: {lr: 0.001, batch_size: 512, max_epochs: 40, patience: 5,
                       max_batches_per_epoch: null, validation_windows: null}

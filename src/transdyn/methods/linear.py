@@ -39,6 +39,20 @@ def _training_rows(train: Windows, max_windows, rng) -> np.ndarray:
     return np.sort(rng.choice(train.n, size=int(max_windows), replace=False))
 
 
+def gram_windows(input_dim: int, max_windows, gram_budget_gflop) -> int | None:
+    """How many windows the Gram matrix may sum: max_windows, and at most
+    gram_budget_gflop * 1e9 / (d+1)^2 (its cost is windows x (d+1)^2 flops).
+
+    A flop budget, not a window count, because the cost grows with d^2: at
+    p = 1000 raw (d = 3118) 1000 GFLOP buys ~100k of the ~494k windows, while
+    at p <= 100 (d <= 421) it buys all of them. None: no limit.
+    """
+    limits = [int(max_windows)] if max_windows is not None else []
+    if gram_budget_gflop is not None:
+        limits.append(max(1, int(float(gram_budget_gflop) * 1e9 / (input_dim + 1) ** 2)))
+    return min(limits) if limits else None
+
+
 class _LinearBase(Method):
     """Shared state: weights_ (d+1, 9) mapping the design to the scaled change."""
 
@@ -70,14 +84,18 @@ class LinearRidge(_LinearBase):
                  (logged in training_log) until the factorization succeeds.
     batch_size   windows per streamed chunk.
     max_windows  a seeded random subset of the training windows (None: all).
+    gram_budget_gflop  at most this many GFLOP for the Gram matrix: a seeded
+                 random subset of windows where all would cost more (None:
+                 no limit; see gram_windows).
     """
 
     #: the jitter is raised at most to this fraction of the mean diagonal
     MAX_JITTER = 1e-6
 
-    def __init__(self, seed=0, ridge=0.0, jitter=1e-12, batch_size=8192, max_windows=None, **kw):
+    def __init__(self, seed=0, ridge=0.0, jitter=1e-12, batch_size=8192, max_windows=None,
+                 gram_budget_gflop=None, **kw):
         super().__init__(seed=seed, ridge=ridge, jitter=jitter, batch_size=batch_size,
-                         max_windows=max_windows, **kw)
+                         max_windows=max_windows, gram_budget_gflop=gram_budget_gflop, **kw)
 
     def normal_equations(self, train: Windows, rows: np.ndarray):
         """Streamed sums: gram = X^T X (d+1, d+1), cross = X^T Z (d+1, 9)."""
@@ -113,7 +131,8 @@ class LinearRidge(_LinearBase):
 
     def _fit(self, train, validation, rng):
         start = time.perf_counter()
-        rows = _training_rows(train, self.hyperparameters["max_windows"], rng)
+        hp = self.hyperparameters
+        rows = _training_rows(train, gram_windows(train.input_dim, hp["max_windows"], hp["gram_budget_gflop"]), rng)
         gram, cross = self.normal_equations(train, rows)
         self.weights_, jitter = self.solve(gram, cross)
         self.training_log_.append(dict(windows=int(rows.size), jitter=jitter,
