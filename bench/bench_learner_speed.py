@@ -1,0 +1,57 @@
+"""Fit time of nn and svgp at a fixed budget, to compare code versions.
+
+The budget is fixed here (not read from the config), so the same command run
+against another checkout measures only the code: nn 10 epochs x 100 batches
+of 512 (lr 1e-3, 2 x 128 units), svgp 150 Adam steps with 50 random inducing
+points (the default budget before natural gradients). One thread, on the
+cached default-size emulated Sines (bench_training.py records it).
+
+    .venv/bin/python bench/bench_learner_speed.py                    # this checkout
+    PYTHONPATH=/path/to/old/checkout/src .venv/bin/python bench/bench_learner_speed.py
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("TF_NUM_INTRAOP_THREADS", "1")
+os.environ.setdefault("TF_NUM_INTEROP_THREADS", "1")
+os.environ.setdefault("TF_USE_LEGACY_KERAS", "1")
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+import argparse  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+BUDGETS = {
+    "nn": dict(grid=dict(lr=[1e-3], l2=[1e-4], layers=[2], units=[128]), batch_size=512, max_epochs=10,
+               patience=3, max_batches_per_epoch=100, device="cpu"),
+    "svgp": dict(n_inducing=50, batch_size=256, n_steps=150, learning_rate=0.05, eval_every=50, n_eval=1024),
+}
+CELLS = [(10, 1, False), (1000, 10, False)]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--methods", nargs="*", default=list(BUDGETS))
+    parser.add_argument("--cache", type=Path, default=Path("/tmp/transdyn-bench-training"))
+    args = parser.parse_args()
+    import transdyn
+    from transdyn.methods import get
+    from transdyn.windows import compute_standardization, windows_from_split
+
+    print(f"transdyn from {Path(transdyn.__file__).parent}")
+    for method in args.methods:
+        for p, h, avg in CELLS:
+            train = windows_from_split(args.cache / "Sines_training.npz", p, h, avg)
+            validation = windows_from_split(args.cache / "Sines_validation.npz", p, h, avg, stride=5)
+            stats = compute_standardization(train)
+            start = time.perf_counter()
+            model = get(method)(seed=0, **BUDGETS[method]).fit(train, validation, stats)
+            print(f"{method:5s} p={p:4d} h={h:2d} {'avg' if avg else 'raw'}  fit {time.perf_counter() - start:6.1f} s"
+                  f"  validation score {model.validation_score_:.5g}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
