@@ -396,9 +396,14 @@ def test_finding_b_fails_when_errors_shrink_with_the_horizon():
 
 def test_finding_b_fails_only_for_lack_of_training_when_offenders_did_not_converge():
     shrinking = {key: {1: cells[10], 10: cells[1]} for key, cells in PAPER_LIKE.items() if key[0] == "real"}
-    found = _verdicts({**PAPER_LIKE, **shrinking}, unconverged={("real", "nn-his1")})
+    # every shrinking real label unconverged: excused, 8 + 10 of 20 = 0.9 would grow
+    untrained = {key for key in shrinking}
+    found = _verdicts({**PAPER_LIKE, **shrinking}, unconverged=untrained)
     assert found.loc["b", "verdict"] == "not converged at this budget"
     assert "nn-his1: 2 of 2 models not converged" in found.loc["b", "note"]
+    # only nn-his1 unconverged: the converged labels' 8 shrinking series refute it (10 of 20 < 0.9)
+    found = _verdicts({**PAPER_LIKE, **shrinking}, unconverged={("real", "nn-his1")})
+    assert found.loc["b", "verdict"] == "does not hold"
 
 
 def test_finding_c_fails_when_a_linear_model_is_best_on_iid():
@@ -433,6 +438,14 @@ def test_finding_e_fails_when_one_cell_transfers_better_or_orderings_agree():
     assert found.loc["e", "verdict"] == "does not hold"
     assert found.loc["e", "value"].startswith("0.900 of 10 cells")
     assert found.loc["e", "note"] == "transfer <= iid: linear-his1"
+    # the offender did not converge: not refuted, untrained
+    cells = _changed(real__linear_his1={1: (3, 2.5), 10: (4, 50)})
+    assert _verdicts(cells, unconverged={("real", "linear-his1")}).loc["e", "verdict"] == "not converged at this budget"
+    # a second, converged offender refutes it whatever the first one did
+    cells = _changed(real__linear_his1={1: (3, 2.5), 10: (4, 50)}, real__linear_his10={1: (2, 1.5), 10: (3, 40)})
+    found = _verdicts(cells, unconverged={("real", "linear-his1")})
+    assert found.loc["e", "verdict"] == "does not hold"
+    assert found.loc["e", "note"].startswith("transfer <= iid: linear-his1, linear-his10")
     # transfer errors ten times the iid ones: the same ordering, tau = 1
     same = {key: {p: (iid, 10 * iid + 1) for p, (iid, _) in cells.items()} for key, cells in PAPER_LIKE.items()}
     found = _verdicts(same)

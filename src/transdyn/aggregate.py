@@ -401,6 +401,12 @@ def _finding_b(means, models) -> dict:
     offenders = [(v, lab) for (v, lab, _), ok in zip(wide.index, grows) if not ok]
     holds = frac_grow >= GROWTH_MIN_FRACTION
     blamed = {} if holds else _unconverged(models, offenders)
+    # Lack of training is the verdict only if excusing every offender with
+    # unconverged models would make the statement hold; converged
+    # counterexamples refute it whatever the others do.
+    excused = sum(lab in blamed for _, lab in offenders)
+    if (grows.sum() + excused) / grows.size < GROWTH_MIN_FRACTION:
+        blamed = {}
     value = (f"{frac_grow:.3f} of {len(wide)} series grow from their smallest to their largest p "
              f"(horizons {', '.join(map(str, wide.columns))}); {frac_monotone:.3f} non-decreasing")
     shown = ", ".join(f"{v}/{lab}" for v, lab in sorted(set(offenders))[:6])
@@ -446,6 +452,8 @@ def _finding_e(means, corr, models) -> dict:
     holds = fraction >= TRANSFER_MIN_FRACTION and corr["high"] < _TAU_ONE
     offenders = sorted({lab for (lab, _), ok in zip(wide.index, above) if not ok})
     blamed = {} if holds else _unconverged(models, [("real", lab) for lab in offenders])
+    if corr["high"] >= _TAU_ONE or not set(offenders) <= set(blamed):
+        blamed = {}   # orderings that agree, or a converged counterexample: refuted, not untrained
     value = (f"{fraction:.3f} of {len(wide)} cells; tau {corr['tau']:.3f} "
              f"[{corr['low']:.3f}, {corr['high']:.3f}]")
     notes = [f"transfer <= iid: {', '.join(offenders[:6])}" if offenders else "", _blame_note(blamed)]

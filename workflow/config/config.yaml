@@ -131,9 +131,12 @@ methods:
     variants: [real, sim]
     # natural-gradient steps on q(u) and k-means inducing points: at p = 10
     # the validation MSE after 150 steps fell from 0.065 (Adam alone, random
-    # Z) to 0.016 at the same cost (bench_convergence, README "Convergence")
-    hyperparameters: {n_inducing: 50, batch_size: 256, n_steps: 300, learning_rate: 0.05,
-                      eval_every: 100, patience: null, n_eval: 1024, lengthscale: 1.0,
+    # Z) to 0.016 (README "Convergence at the default budget"). A natural-
+    # gradient step costs a second ELBO pass: 300 steps made the svgp jobs
+    # 1.5x the time of the former 150 Adam steps, more than the 45-minute
+    # budget has, so 150 steps it is.
+    hyperparameters: {n_inducing: 50, batch_size: 256, n_steps: 150, learning_rate: 0.05,
+                      eval_every: 50, patience: null, n_eval: 1024, lengthscale: 1.0,
                       noise_variance: 0.1, predict_batch: 1024, natgrad_gamma: 0.1,
                       init: kmeans}   # paper: 1000 inducing points, batch 1000
   eql:
