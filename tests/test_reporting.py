@@ -183,6 +183,9 @@ def test_aggregate_all_writes_findings_and_logs_their_verdicts(tmp_path, monkeyp
     text = outputs["report"].read_text(encoding="utf-8")
     assert text.index("Findings") < text.index("<img")
     assert "<td class='verdict fails'>does not hold</td>" in text
+    # the two unconverged nn models are listed by cell in the report
+    unconverged = text[text.index("Models not converged at this budget"):]
+    assert unconverged.count("<td>nn</td>") == 2
     report_run = _store_runs({"uri": uri})["report/Sines"]
     assert {k: v for k, v in report_run.data.params.items() if k.startswith("finding.")} == {
         "finding.a": "holds", "finding.b": "does not hold", "finding.c": "holds", "finding.d": "not testable",

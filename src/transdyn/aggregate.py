@@ -288,6 +288,15 @@ def convergence_table(models: pd.DataFrame) -> pd.DataFrame:
     return out.reset_index()
 
 
+def unconverged_models(models: pd.DataFrame) -> pd.DataFrame:
+    """The models whose training ended unconverged (converged == False), one
+    row per grid cell, the largest tail_improvement (how much the validation
+    loss still fell over the last half of the budget) first."""
+    keep = models[models["converged"].map(_is_false)]
+    columns = ["variant", "dataset", "method", "p", "h", "averaging", "tail_improvement", "criterion"]
+    return keep.sort_values("tail_improvement", ascending=False)[columns].reset_index(drop=True)
+
+
 def _unconverged(models, pairs) -> dict[str, str]:
     """{label: "k of n models"} for the (variant, label) pairs with
     unconverged models (converged == False); models None: none known."""

@@ -162,6 +162,10 @@ TABLE_TITLES = {"summary": "Mean / median error per method, horizon and split",
                                "(not converged: validation still improving when the budget ran out)"}
 
 
+UNCONVERGED_TITLE = ("Models not converged at this budget (tail_improvement: relative fall of the "
+                     "validation loss over the last half of the budget)")
+
+
 def _caption(config: dict) -> str:
     source = config["data"]["source"]
     return f"budget: {config['budget']}; data: {source}" + (
@@ -209,7 +213,9 @@ def aggregate_all(errors_paths, runs_path, outputs: dict, config: dict) -> None:
                "budget_notes": budget_notes(config), "rank_correlation": correlations[0],
                "mlflow_links": _links(runs_path, config["tracking"]["ui"]),
                "timings": timings_table(), "git_commit": evaluate.git_commit()}
-    aggregate.write_report(outputs["report"], {TABLE_TITLES[k]: t for k, t in tables.items()}, figures, context)
+    shown = {TABLE_TITLES[k]: t for k, t in tables.items()}
+    shown[UNCONVERGED_TITLE] = aggregate.unconverged_models(models)   # which cells, and by how much
+    aggregate.write_report(outputs["report"], shown, figures, context)
     _track_report(outputs, config, correlations, found)
 
 
