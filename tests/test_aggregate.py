@@ -9,8 +9,9 @@ import pandas as pd
 import pytest
 
 from transdyn.aggregate import (EMULATOR_WARNING, ZERO_GID, ZERO_NOTE, average_ranks, convergence_table,
-                                draw_figure4, error_table, figure4, figure5, findings, method_label, model_table,
-                                rank_correlation, summary_table, transfer_gap, unconverged_models, write_report)
+                                draw_figure4, error_and_model_tables, error_table, figure4, figure5, findings,
+                                method_label, model_table, rank_correlation, summary_table, transfer_gap,
+                                unconverged_models, write_report)
 from transdyn.evaluate import save_errors
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -487,6 +488,10 @@ def test_model_table_reads_convergence_and_tolerates_its_absence(tmp_path):
     assert summary.loc["nn"].tolist() == [1, 0, 1, 0, pytest.approx(0.25)]
     assert summary.loc["linear", ["models", "converged", "not_converged", "unknown"]].tolist() == [1, 0, 0, 1]
     assert summary.loc["sysid-ls", ["converged", "unknown"]].tolist() == [1, 0]
+    # the report's one-pass loader gives the same two tables
+    both = error_and_model_tables(paths)
+    pd.testing.assert_frame_equal(both[0], error_table(paths))
+    pd.testing.assert_frame_equal(both[1], model_table(paths))
     # only the unconverged model is listed (unknown and converged ones are not), with its cell and tail
     listed = unconverged_models(model_table(paths))
     assert listed[["method", "p", "h", "averaging"]].values.tolist() == [["nn", 1, 10, True]]

@@ -62,10 +62,16 @@ def _check_model_keys(path, meta: dict) -> None:
             raise KeyError(f"{path}: metadata lacks {key!r} (need {', '.join(_MODEL_KEYS)})")
 
 
-def _file_table(path) -> pd.DataFrame:
+def _loaded(paths):
+    """(path, errors, metadata) of each errors file, its model keys checked."""
+    for path in paths:
+        errors, meta = load_errors(path)
+        _check_model_keys(path, meta)
+        yield path, errors, meta
+
+
+def _file_table(errors: dict, meta: dict) -> pd.DataFrame:
     """The long-format rows of one errors file."""
-    errors, meta = load_errors(path)
-    _check_model_keys(path, meta)
     fixed = {key: meta[key] for key in _MODEL_KEYS}
     fixed["label"] = method_label(meta["method"], meta["h"], meta["averaging"])
     frames = []
@@ -85,9 +91,13 @@ def error_table(paths) -> pd.DataFrame:
     no-change prediction's error on the same windows. Two files for the same
     (variant, dataset, label, p) are refused: they would be averaged together.
     """
+    return _error_table(_loaded(paths))
+
+
+def _error_table(loaded) -> pd.DataFrame:
     frames, seen = [], {}
-    for path in paths:
-        frame = _file_table(path)
+    for path, errors, meta in loaded:
+        frame = _file_table(errors, meta)
         key = tuple(frame.loc[0, ["variant", "dataset", "label", "p"]])
         if key in seen:
             raise ValueError(f"{path} and {seen[key]} both hold (variant, dataset, label, p) = {key}")
@@ -245,10 +255,8 @@ MODEL_COLUMNS = ("variant", "dataset", "method", "label", "p", "h", "averaging",
                  "criterion", "validation_score", "fit_seconds")
 
 
-def _model_row(path) -> dict:
+def _model_row(meta: dict) -> dict:
     """One errors file's model: its grid cell and how its training ended."""
-    _, meta = load_errors(path)
-    _check_model_keys(path, meta)
     # Files written before convergence was recorded: unknown, never assumed converged.
     convergence = meta.get("convergence") or {}
     return dict({key: meta[key] for key in _MODEL_KEYS},
@@ -263,9 +271,19 @@ def model_table(paths) -> pd.DataFrame:
     False (the validation score was still improving when the budget ran out)
     or None (not reported); tail_improvement: the relative improvement of the
     validation loss over the last half of the budget (None if not reported)."""
-    frame = pd.DataFrame([_model_row(path) for path in paths], columns=list(MODEL_COLUMNS))
+    return _model_table(_loaded(paths))
+
+
+def _model_table(loaded) -> pd.DataFrame:
+    frame = pd.DataFrame([_model_row(meta) for _, _, meta in loaded], columns=list(MODEL_COLUMNS))
     frame["converged"] = frame["converged"].astype(object).where(frame["converged"].notna(), None)
     return frame
+
+
+def error_and_model_tables(paths) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """error_table and model_table of the same files, each file read once."""
+    loaded = list(_loaded(paths))
+    return _error_table(loaded), _model_table(loaded)
 
 
 def _is_known(value) -> bool:
@@ -772,5 +790,5 @@ def write_csv(df: pd.DataFrame, path, index: bool = False) -> Path:
 
 
 __all__ = ["method_label", "split_kind", "error_table", "summary_table", "transfer_gap", "average_ranks",
-           "rank_correlation", "model_table", "convergence_table", "findings",
+           "rank_correlation", "model_table", "error_and_model_tables", "convergence_table", "findings",
            "draw_figure4", "figure4", "figure5", "write_report", "write_csv", "EMULATOR_WARNING"]

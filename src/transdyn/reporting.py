@@ -199,7 +199,7 @@ def aggregate_all(errors_paths, runs_path, outputs: dict, config: dict) -> None:
     import pandas as pd
 
     from transdyn import aggregate  # matplotlib, pandas, scipy: only this job needs them
-    df, models = aggregate.error_table(errors_paths), aggregate.model_table(errors_paths)
+    df, models = aggregate.error_and_model_tables(errors_paths)
     datasets = config["benchmark"]["datasets"]
     results = [_dataset_results(df, models, dataset, outputs, config) for dataset in datasets]
     figures = {f"Figure {n} ({d})": outputs[f"figure{n}"][d] for d in datasets for n in (4, 5)}

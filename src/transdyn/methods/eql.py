@@ -44,7 +44,7 @@ import torch
 from torch import nn
 
 from transdyn.methods.base import Method, register
-from transdyn.methods.nn import (BatchSource, best_candidate, candidate_convergence, clone_state, epoch_rows,
+from transdyn.methods.nn import (BatchSource, batch_sources, best_candidate, candidate_convergence, clone_state, epoch_rows,
                                  grid_candidates, load_torch_state,
                                  predict_change, resolve_device, save_torch_state,
                                  validation_mse, validation_rows)
@@ -224,9 +224,8 @@ class EquationLearner(Method):
         """Train every grid candidate through both phases, keep the lowest validation MSE."""
         self.device_ = resolve_device(self.device)
         val_rows = validation_rows(validation, self.max_validation_windows, rng)
-        cache_mb = float(self.hyperparameters["cache_mb"])
-        train_batches = BatchSource(train, self.stats_, self.device_, cache_mb)
-        val_batches = BatchSource(validation, self.stats_, self.device_, cache_mb)
+        train_batches, val_batches = batch_sources(train, validation, self.stats_, self.device_,
+                                                   self.hyperparameters["cache_mb"])
         net, val_loss, index, params = best_candidate(
             self.candidates, lambda i, cand: self._train_candidate(i, cand, train_batches, val_batches, val_rows))
         self.net_ = net

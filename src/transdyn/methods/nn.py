@@ -68,9 +68,21 @@ def epoch_rows(windows: Windows, batch_size: int, max_batches: int | None,
     """
     if max_batches is None:
         return list(windows.batches(batch_size, rng))
-    size = min(windows.n, int(max_batches) * int(batch_size))
+    size = epoch_windows(windows.n, batch_size, max_batches)
     rows = rng.choice(windows.n, size=size, replace=False)
     return [rows[lo:lo + batch_size] for lo in range(0, size, batch_size)]
+
+
+def epoch_windows(n: int, batch_size: int, max_batches: int | None) -> int:
+    """How many of n windows one epoch of epoch_rows visits."""
+    return n if max_batches is None else min(n, int(max_batches) * int(batch_size))
+
+
+def batch_sources(train: Windows, validation: Windows, stats: Standardization, device: torch.device,
+                  cache_mb: float) -> tuple["BatchSource", "BatchSource"]:
+    """The training and validation BatchSource of one fit (nn, eql)."""
+    return (BatchSource(train, stats, device, float(cache_mb)),
+            BatchSource(validation, stats, device, float(cache_mb)))
 
 
 def validation_rows(windows: Windows, max_windows: int | None, rng: np.random.Generator) -> np.ndarray:
@@ -269,9 +281,8 @@ class NeuralNetwork(Method):
         """Train every grid candidate, keep the lowest validation MSE."""
         self.device_ = resolve_device(self.device)
         val_rows = validation_rows(validation, self.max_validation_windows, rng)
-        cache_mb = float(self.hyperparameters["cache_mb"])
-        train_batches = BatchSource(train, self.stats_, self.device_, cache_mb)
-        val_batches = BatchSource(validation, self.stats_, self.device_, cache_mb)
+        train_batches, val_batches = batch_sources(train, validation, self.stats_, self.device_,
+                                                   self.hyperparameters["cache_mb"])
         net, val_loss, index, params = best_candidate(
             self.candidates, lambda i, cand: self._train_candidate(i, cand, train_batches, val_batches, val_rows))
         self.net_ = net
@@ -290,12 +301,12 @@ class NeuralNetwork(Method):
         dims = train.windows.input_dim, train.windows.output_dim
         net = build_mlp(dims[0], params["layers"], params["units"], dims[1]).to(self.device_)
         optimizer = torch.optim.Adam(net.parameters(), lr=float(params["lr"]))
-        self._scheduler = self._lr_scheduler(optimizer, train)
+        scheduler = self._lr_scheduler(optimizer, train)
         best_state, best_loss, since_best = clone_state(net), np.inf, 0
         self._stopped_early[index] = False
         for epoch in range(self.max_epochs):
             started = time.perf_counter()
-            train_loss = self._train_epoch(net, optimizer, float(params["l2"]), train, shuffle_rng)
+            train_loss = self._train_epoch(net, optimizer, scheduler, float(params["l2"]), train, shuffle_rng)
             val_loss = validation_mse(net, validation, val_rows, self.stats_, self.device_)
             self.training_log_.append(dict(candidate=index, epoch=epoch, train_loss=train_loss,
                                            val_loss=val_loss, seconds=time.perf_counter() - started, **params))
@@ -309,7 +320,7 @@ class NeuralNetwork(Method):
         net.load_state_dict(best_state)
         return net, float(best_loss)
 
-    def _train_epoch(self, net: nn.Sequential, optimizer, l2: float, train: BatchSource,
+    def _train_epoch(self, net: nn.Sequential, optimizer, scheduler, l2: float, train: BatchSource,
                      rng: np.random.Generator) -> float:
         """One (possibly capped) epoch of Adam steps -> mean minibatch MSE (standardized)."""
         net.train()
@@ -321,8 +332,8 @@ class NeuralNetwork(Method):
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
-            if self._scheduler is not None:
-                self._scheduler.step()
+            if scheduler is not None:
+                scheduler.step()
             losses.append(float(mse.detach()))
         return float(np.mean(losses))
 
@@ -332,10 +343,8 @@ class NeuralNetwork(Method):
         steps whatever the budget (a 4x budget decays 4x more slowly)."""
         if self.hyperparameters["lr_schedule"] == "constant":
             return None
-        per_epoch = -(-train.windows.n // self.batch_size)
-        if self.max_batches_per_epoch is not None:
-            per_epoch = min(per_epoch, int(self.max_batches_per_epoch))
-        total = max(1, per_epoch * self.max_epochs)
+        size = epoch_windows(train.windows.n, self.batch_size, self.max_batches_per_epoch)
+        total = max(1, -(-size // self.batch_size) * self.max_epochs)   # optimizer steps in the budget
         return torch.optim.lr_scheduler.LambdaLR(
             optimizer, lambda k: 0.5 * (1.0 + np.cos(np.pi * min(k, total) / total)))
 
