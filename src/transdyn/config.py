@@ -66,6 +66,12 @@ def _check_interval(key: str, interval) -> None:
         raise ConfigError(f"config key '{key}': expected [low, high] with low < high, got {interval}")
 
 
+def results_label(config: dict) -> str:
+    """The results tree of this config's data: results/<label>/ (data.label,
+    else data.source), so that results of different data never mix."""
+    return config["data"].get("label") or config["data"]["source"]
+
+
 def check_consistency(config: dict) -> None:
     """Rules the schema cannot express, each naming its key."""
     layout = config["layout"]
@@ -90,10 +96,10 @@ def check_consistency(config: dict) -> None:
     data = config["data"]
     if data["source"] == "local" and not data["local_dir"]:
         raise ConfigError("config key 'data.local_dir': required when data.source is 'local'")
-    if data["source"] == "edmond":
-        missing = [d for d in data["datasets"] if d not in data["edmond"]["urls"]]
-        if missing:
-            raise ConfigError(f"config key 'data.edmond.urls': no URL for {missing}")
+    for key in ("splits", "twin"):
+        if data[key] == "release" and data["source"] == "emulator":
+            raise ConfigError(f"config key 'data.{key}': 'release' needs data.source edmond or local "
+                              f"(the emulator records _full files only)")
     absent = [d for d in config["benchmark"]["datasets"] if d not in data["datasets"]]
     if absent:
         raise ConfigError(f"config key 'benchmark.datasets': {absent} not in data.datasets")

@@ -6,20 +6,30 @@ data:
   # emulator (offline default: the lab emulator records both datasets) |
   # edmond (download the real release) | local (a directory in the release format)
   source: emulator
+  # Results go to results/<label>/; null: the source's name. Two sources (or
+  # two local directories with their own labels) never share a results tree.
+  label: null
   datasets: [Sines, GPs]
   local_dir: null
+  # derive: cut the _full recordings into the splits (the release's own rule) |
+  # release: use the published per-split files (edmond / local only)
+  splits: derive
+  # simulate: the CAD twin of the real recording | release: the published
+  # Sim_Sines_* files (the release has a twin of Sines only; GPs is simulated)
+  twin: simulate
   edmond:
     doi: "10.17617/3.ZT6K7P"
-    # Direct file URLs of the release on Edmond. They could not be fetched from
-    # the build machine (no network), so no checksum is pinned yet (null).
-    urls:
-      Sines: "https://edmond.mpg.de/api/access/datafile/:persistentId?persistentId=doi:10.17617/3.ZT6K7P/Sines_full.npz"
-      GPs: "https://edmond.mpg.de/api/access/datafile/:persistentId?persistentId=doi:10.17617/3.ZT6K7P/GPs_full.npz"
-    sha256:
-      Sines: null
-      GPs: null
+    # A Dataverse installation: the dataset's file list comes from
+    # <base_url>/api/datasets/:persistentId/?persistentId=doi:<doi>, each file
+    # from <base_url>/api/access/datafile/<id>, checked against its listed MD5.
+    base_url: "https://edmond.mpg.de"
+    # Pinned sha256 per release file name, e.g. Sines_full.npz: <64 hex digits>.
+    # None is pinned yet: the release publishes none and nobody here could
+    # reach Edmond; workflow/config/real.yaml has the place for them.
+    sha256: {}
     cache_dir: results/cache/edmond
-    timeout_s: 60
+    timeout_s: 60        # seconds to connect or to wait for the next bytes
+    retries: 3           # further tries after a 5xx answer or a dropped connection
 
 # Layout of a _full recording: n_blocks blocks of block_size rollouts,
 # one block per controller distribution; block 0 is the training distribution.

@@ -38,38 +38,48 @@ properties:
   data:
     type: object
     additionalProperties: false
-    required: [source, datasets, local_dir, edmond]
+    required: [source, label, datasets, local_dir, splits, twin, edmond]
     properties:
       source:
         description: where the real recordings come from
         type: string
         enum: [emulator, edmond, local]
+      label:
+        description: results go to results/<label>/ (null = the source's name)
+        type: [string, "null"]
+        pattern: "^[A-Za-z0-9][A-Za-z0-9_.-]*$"
       datasets:
         type: array
         items: {type: string, enum: [Sines, GPs]}
         minItems: 1
         uniqueItems: true
       local_dir: {type: [string, "null"]}
+      splits:
+        description: derive the splits from the _full files, or use the release's split files
+        type: string
+        enum: [derive, release]
+      twin:
+        description: simulate the CAD twin, or use the release's Sim_Sines_* files
+        type: string
+        enum: [simulate, release]
       edmond:
         type: object
         additionalProperties: false
-        required: [doi, urls, sha256, cache_dir, timeout_s]
+        required: [doi, base_url, sha256, cache_dir, timeout_s, retries]
         properties:
-          doi: {type: string}
-          urls:
-            type: object
-            additionalProperties: false
-            properties:
-              Sines: {type: string}
-              GPs: {type: string}
+          doi: {type: string, pattern: "^10\\.[0-9]+/\\S+$"}
+          base_url: {type: string, pattern: "^https?://"}
           sha256:
+            description: pinned sha256 per release file name
             type: object
             additionalProperties: false
-            properties:
-              Sines: {type: [string, "null"], pattern: "^[0-9a-f]{64}$"}
-              GPs: {type: [string, "null"], pattern: "^[0-9a-f]{64}$"}
+            patternProperties:
+              "^(Sim_)?(Sines|GPs)_(full|training|validation|test_iid|test_transfer_[1-3])\\.npz$":
+                type: [string, "null"]
+                pattern: "^[0-9a-f]{64}$"
           cache_dir: {type: string}
           timeout_s: {type: number, exclusiveMinimum: 0}
+          retries: {type: integer, minimum: 0}
 
   layout:
     type: object
