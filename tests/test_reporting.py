@@ -21,7 +21,7 @@ def _record(root: Path, key: str, angle: float) -> Path:
     errors.write_bytes(b"npz")
     path = errors.with_suffix(".record.json")
     path.write_text(json.dumps({
-        "key": key, "experiment": reporting.experiment_name(dataset),
+        "key": key, "experiment": reporting.experiment_name("emulator", dataset),
         "params": {"method": method, "variant": variant, "horizon": int(cell[1:].split("_")[0])},
         "metrics": {"test_iid.angle": angle, "validation_score": 0.5},
         "tags": {"data_source": "emulator"},
@@ -38,12 +38,12 @@ def tracked(tmp_path, monkeypatch):
     keys = ["real/Sines/linear/p1_h1_raw", "real/Sines/nn/p10_h1_avg", "sim/Sines/linear/p1_h1_raw"]
     records = [_record(tmp_path, key, 0.1 * (i + 1)) for i, key in enumerate(keys)]
     runs_path = tmp_path / "mlflow" / "runs.json"
-    reporting.track_models(records, runs_path, cfg, ["Sines"])
+    reporting.track_models(records, runs_path, cfg, "emulator", ["Sines"])
     return cfg, records, runs_path
 
 
 def _store_runs(cfg) -> dict:
-    return tracking.runs_by_key(tracking.tracking_uri(cfg["uri"]), "transdyn-Sines")
+    return tracking.runs_by_key(tracking.tracking_uri(cfg["uri"]), "transdyn-emulator-Sines")
 
 
 def test_one_finished_run_per_record(tracked):
@@ -56,18 +56,18 @@ def test_one_finished_run_per_record(tracked):
         assert run.info.status == "FINISHED"
         assert len(run.data.tags[reporting.RECORD_TAG]) == 64   # the record's sha256
     assert runs["real/Sines/nn/p10_h1_avg"].data.metrics["test_iid.angle"] == pytest.approx(0.2)
-    assert set(tracked_runs["experiments"]) == {"transdyn-Sines"}
+    assert set(tracked_runs["experiments"]) == {"transdyn-emulator-Sines"}
 
 
 def test_unchanged_records_keep_their_runs_and_a_changed_one_is_replaced(tracked):
     cfg, records, runs_path = tracked
     before = json.loads(runs_path.read_text())["runs"]
-    reporting.track_models(records, runs_path, cfg, ["Sines"])
+    reporting.track_models(records, runs_path, cfg, "emulator", ["Sines"])
     assert json.loads(runs_path.read_text())["runs"] == before   # nothing re-logged
     record = json.loads(records[1].read_text())
     record["evaluated_at"] = 2.0                                  # re-evaluated: a new record
     records[1].write_text(json.dumps(record))
-    reporting.track_models(records, runs_path, cfg, ["Sines"])
+    reporting.track_models(records, runs_path, cfg, "emulator", ["Sines"])
     after = json.loads(runs_path.read_text())["runs"]
     changed = sorted(k for k in before if before[k] != after[k])
     assert changed == ["real/Sines/nn/p10_h1_avg"]
@@ -78,7 +78,7 @@ def test_report_links_point_at_the_tracked_runs(tracked):
     _, _, runs_path = tracked
     tracked_runs = json.loads(runs_path.read_text())
     links = dict(reporting._links(runs_path, "http://127.0.0.1:5000"))
-    experiment = tracked_runs["experiments"]["transdyn-Sines"]
+    experiment = tracked_runs["experiments"]["transdyn-emulator-Sines"]
     run_id = tracked_runs["runs"]["sim/Sines/linear/p1_h1_raw"]
     assert links["sim/Sines/linear/p1_h1_raw"] == f"http://127.0.0.1:5000/#/experiments/{experiment}/runs/{run_id}"
 
@@ -89,7 +89,7 @@ def test_a_record_naming_a_missing_artifact_is_refused(tracked, tmp_path):
     record["artifacts"]["model"] = str(tmp_path / "nowhere")
     records[0].write_text(json.dumps(record))
     with pytest.raises(FileNotFoundError, match="nowhere"):
-        reporting.track_models(records, runs_path, cfg, ["Sines"])
+        reporting.track_models(records, runs_path, cfg, "emulator", ["Sines"])
 
 
 # ---- the aggregate job: findings and convergence tables, verdicts in the report run ---------
@@ -159,7 +159,7 @@ def test_aggregate_all_writes_findings_and_logs_their_verdicts(tmp_path, monkeyp
     monkeypatch.chdir(tmp_path)   # timings_table reads results/benchmarks here: none
     uri = f"sqlite:///{tmp_path}/mlflow/mlflow.db"
     runs_path = tmp_path / "mlflow" / "runs.json"
-    reporting.track_models([], runs_path, {"uri": uri}, ["Sines"])
+    reporting.track_models([], runs_path, {"uri": uri}, "emulator", ["Sines"])
     outputs = _outputs(tmp_path / "results")
     reporting.aggregate_all(_errors_files(tmp_path), runs_path, outputs, _config(uri))
 

@@ -259,18 +259,18 @@ def test_outputs_match_the_local_smoke_run(slurm_smoke):
     expected = _expected_models()
     assert len(expected) == 46
     for key in expected:
-        assert (workdir / "results/models" / key / "method.json").exists(), key
-        assert (workdir / "results/errors" / f"{key}.npz").exists(), key
+        assert (workdir / "results/emulator/models" / key / "method.json").exists(), key
+        assert (workdir / "results/emulator/errors" / f"{key}.npz").exists(), key
     for name in ("figure2_Sines.png", "twin_overlay_Sines.png", "figure4_Sines.png", "figure5_Sines.png"):
-        assert (workdir / "results/figures" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+        assert (workdir / "results/emulator/figures" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     for name in ("summary", "transfer_gap", "average_ranks", "rank_correlation"):
-        table = (workdir / "results/tables" / f"{name}.csv").read_text()
+        table = (workdir / "results/emulator/tables" / f"{name}.csv").read_text()
         assert len(table.splitlines()) > 1, name
-    html = (workdir / "results/report.html").read_text()
+    html = (workdir / "results/emulator/report.html").read_text()
     assert "lab emulator" in html and "data:image/png;base64," in html
     for rule in RULES:
-        assert any((workdir / "results/logs" / rule).iterdir()), rule
-        assert any((workdir / "results/benchmarks" / rule).iterdir()), rule
+        assert any((workdir / "results/emulator/logs" / rule).iterdir()), rule
+        assert any((workdir / "results/emulator/benchmarks" / rule).iterdir()), rule
 
 
 def test_mlflow_server_has_one_finished_run_per_model(slurm_smoke, mlflow_server):
@@ -279,10 +279,10 @@ def test_mlflow_server_has_one_finished_run_per_model(slurm_smoke, mlflow_server
     workdir, _, _ = slurm_smoke
     # MLFLOW_TRACKING_URI reached every Slurm job: nothing fell back to the local sqlite store
     assert not (workdir / "results/mlflow/mlflow.db").exists()
-    tracked = yaml.safe_load((workdir / "results/mlflow/runs.json").read_text())
+    tracked = yaml.safe_load((workdir / "results/emulator/mlflow/runs.json").read_text())
     assert tracked["uri"] == mlflow_server
     client = MlflowClient(mlflow_server)
-    experiment = client.get_experiment_by_name("transdyn-Sines")
+    experiment = client.get_experiment_by_name("transdyn-emulator-Sines")
     runs = client.search_runs([experiment.experiment_id], max_results=5000)
     model_runs = [r for r in runs if r.data.tags.get("transdyn.kind") == "model"]
     assert sorted(r.data.tags["transdyn.key"] for r in model_runs) == _expected_models()
@@ -298,7 +298,7 @@ def test_tracking_uri_from_config_reaches_slurm_jobs(slurm_smoke, mlflow_server)
     """Where a site strips the environment: tracking.uri on the command line
     travels with each job (here with MLFLOW_TRACKING_URI unset)."""
     workdir, _, _ = slurm_smoke
-    tracked = workdir / "results/mlflow/runs.json"
+    tracked = workdir / "results/emulator/mlflow/runs.json"
     before = yaml.safe_load(tracked.read_text())["runs"]
     tracked.unlink()
     overlay = f'tracking={{uri: "{mlflow_server}", ui: "{mlflow_server}"}}'

@@ -82,10 +82,10 @@ def test_smoke_data_stages_write_release_format(smoke_data):
     n_rollouts = 4 * (layout["n_test"] + layout["n_validation"] + layout["n_training"])
     for variant in ("real", "sim"):
         for dataset in ("Sines", "GPs"):
-            arrays = load_recording(smoke_data / f"results/data/{variant}/{dataset}_full.npz")
+            arrays = load_recording(smoke_data / f"results/emulator/data/{variant}/{dataset}_full.npz")
             assert arrays["measured_angles"].shape == (n_rollouts, layout["n_steps_recorded"], 3)
             for split in SPLITS:
-                part = load_recording(smoke_data / f"results/data/{variant}/splits/{dataset}_{split}.npz")
+                part = load_recording(smoke_data / f"results/emulator/data/{variant}/splits/{dataset}_{split}.npz")
                 steps = layout["n_steps_recorded"] - layout["n_prefix"]
                 expected = layout["n_training"] if split == "training" else (
                     layout["n_validation"] if split == "validation" else layout["n_test"])
@@ -93,15 +93,15 @@ def test_smoke_data_stages_write_release_format(smoke_data):
 
 
 def test_smoke_normalization_and_figures(smoke_data):
-    stats = Standardization.load(smoke_data / "results/data/real/normalization/Sines_p10_h1_raw.npz")
+    stats = Standardization.load(smoke_data / "results/emulator/data/real/normalization/Sines_p10_h1_raw.npz")
     assert stats.input_mean.shape == (1 * 12 + 9 * 3,)
     assert np.all(stats.input_std > 0)
     for name in ("figure2_Sines.png", "twin_overlay_Sines.png"):
-        png = smoke_data / "results/figures" / name
+        png = smoke_data / "results/emulator/figures" / name
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
     for rule in ("acquire", "twin", "split", "normalize", "data_figures"):
-        assert any((smoke_data / "results/logs" / rule).iterdir()), rule
-        assert any((smoke_data / "results/benchmarks" / rule).iterdir()), rule
+        assert any((smoke_data / "results/emulator/logs" / rule).iterdir()), rule
+        assert any((smoke_data / "results/emulator/benchmarks" / rule).iterdir()), rule
 
 
 def _expected_models() -> list[str]:
@@ -115,7 +115,7 @@ def _model_runs(workdir: Path) -> dict:
     from mlflow.tracking import MlflowClient
 
     client = MlflowClient(f"sqlite:///{workdir}/results/mlflow/mlflow.db")
-    experiment = client.get_experiment_by_name("transdyn-Sines")
+    experiment = client.get_experiment_by_name("transdyn-emulator-Sines")
     runs = client.search_runs([experiment.experiment_id], max_results=5000)
     return runs, client
 
@@ -124,14 +124,14 @@ def test_smoke_every_model_evaluated_and_reported(smoke_data):
     expected = _expected_models()
     assert len(expected) == 46  # 4 cells x 2 variants x 4 methods, 2 eql, 3 sysid x 2 variants x 2 horizons
     for key in expected:
-        assert (smoke_data / "results/models" / key / "method.json").exists(), key
-        assert (smoke_data / "results/errors" / f"{key}.npz").exists(), key
+        assert (smoke_data / "results/emulator/models" / key / "method.json").exists(), key
+        assert (smoke_data / "results/emulator/errors" / f"{key}.npz").exists(), key
     for name in ("figure4_Sines.png", "figure5_Sines.png"):
-        assert (smoke_data / "results/figures" / name).read_bytes()[:4] == b"\x89PNG"
+        assert (smoke_data / "results/emulator/figures" / name).read_bytes()[:4] == b"\x89PNG"
     for name in ("summary", "transfer_gap", "average_ranks", "rank_correlation"):
-        table = (smoke_data / "results/tables" / f"{name}.csv").read_text()
+        table = (smoke_data / "results/emulator/tables" / f"{name}.csv").read_text()
         assert len(table.splitlines()) > 1, name
-    html = (smoke_data / "results/report.html").read_text()
+    html = (smoke_data / "results/emulator/report.html").read_text()
     assert "lab emulator" in html and "data:image/png;base64," in html
 
 
@@ -169,7 +169,7 @@ def test_smoke_rerun_has_nothing_to_do(smoke_data):
 
 def test_cli_checks_a_recording(smoke_data, tmp_path):
     cli = str(Path(sys.executable).with_name("transdyn"))
-    good = smoke_data / "results/data/real/Sines_full.npz"
+    good = smoke_data / "results/emulator/data/real/Sines_full.npz"
     proc = subprocess.run([cli, "check", str(good), "--configfile", str(SMOKE)], capture_output=True, text=True)
     assert proc.returncode == 0 and "valid release-format recording, 24 rollouts x 2600 steps" in proc.stdout
     bad = tmp_path / "Sines_full.npz"

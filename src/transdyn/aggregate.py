@@ -62,11 +62,25 @@ def _check_model_keys(path, meta: dict) -> None:
             raise KeyError(f"{path}: metadata lacks {key!r} (need {', '.join(_MODEL_KEYS)})")
 
 
+def _data_of(meta: dict) -> str:
+    """Which data an errors file was evaluated on (its results tree's label)."""
+    return str(meta.get("data_label") or meta.get("data_source") or "unknown")
+
+
 def _loaded(paths):
-    """(path, errors, metadata) of each errors file, its model keys checked."""
+    """(path, errors, metadata) of each errors file, its model keys checked.
+
+    Files evaluated on different data (the emulator's, the real release...)
+    are refused: a table or ranking over both would compare nothing."""
+    first = None
     for path in paths:
         errors, meta = load_errors(path)
         _check_model_keys(path, meta)
+        if first is None:
+            first = (path, _data_of(meta))
+        elif _data_of(meta) != first[1]:
+            raise ValueError(f"{path} was evaluated on data {_data_of(meta)!r}, {first[0]} on {first[1]!r}: "
+                             f"results of different data are never combined")
         yield path, errors, meta
 
 

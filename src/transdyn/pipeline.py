@@ -25,6 +25,34 @@ def write_twin(real_path, out_path, twin_cfg: dict, dt: float) -> None:
     recordings.save_recording(out_path, sim, metadata)
 
 
+def write_sim_recording(real_path, out_path, dataset: str, data: dict, twin_cfg: dict, dt: float,
+                        layout: dict) -> None:
+    """The sim variant of dataset: the release's own twin where ``data.twin``
+    is release and the release has one (Sines), else our CAD twin of real_path."""
+    from transdyn import release
+
+    if release.uses_release_twin(data, dataset):
+        release.install_release_twin(data, dataset, out_path, layout)
+        return
+    if data["twin"] == "release":
+        log.warning("the release has no twin of %s (only of %s): simulating it (data.twin)",
+                    dataset, ", ".join(release.TWIN_DATASETS))
+    write_twin(real_path, out_path, twin_cfg, dt)
+
+
+def write_split_files(full_path, out_dir, dataset: str, variant: str, data: dict, layout: dict) -> None:
+    """The six splits of (dataset, variant): the release's own files where
+    ``data.splits`` is release (and, for sim, the twin is the release's too),
+    else cut from the ``_full`` recording at full_path."""
+    from transdyn import release, splits
+
+    published = variant == "real" or release.uses_release_twin(data, dataset)
+    if data["splits"] == "release" and published:
+        release.install_release_splits(data, dataset, variant, out_dir, layout)
+    else:
+        splits.write_splits(full_path, out_dir, dataset, layout)
+
+
 def write_normalization(training_path, out_paths, settings) -> None:
     """Standardization statistics of the training windows (never materialized),
     one file per (p, h, "avg" | "raw") in settings, from one load of the split."""

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 from transdyn import evaluate, tracking
+from transdyn.config import results_label
 from transdyn.recordings import write_atomically
 
 log = logging.getLogger(__name__)
@@ -22,8 +23,9 @@ log = logging.getLogger(__name__)
 RECORD_TAG = "transdyn.record"
 
 
-def experiment_name(dataset: str) -> str:
-    return f"transdyn-{dataset}"
+def experiment_name(label: str, dataset: str) -> str:
+    """One experiment per (data, dataset): runs on different data never share one."""
+    return f"transdyn-{label}-{dataset}"
 
 
 def model_key(variant: str, dataset: str, method: str, p: int, h: int, avg: str) -> str:
@@ -55,23 +57,23 @@ def evaluate_and_record(model_dir, split_paths: dict, errors_path, record_path, 
     No MLflow here: importing it costs seconds per job, and one tracking job
     logging every run is also the simplest way to serialize the writes.
     cell: variant, dataset, method, p, h, avg; context: budget, data_source,
-    stride, seeds."""
+    label (the results tree's), stride, seeds."""
     meta = {**cell, "budget": context["budget"], "data_source": context["data_source"],
-            "seeds": context["seeds"]}
+            "data_label": context["label"], "seeds": context["seeds"]}
     result = evaluate.evaluate_model(model_dir, split_paths, int(context["stride"]), meta)
     evaluate.save_errors(errors_path, result)
     model_meta = json.loads((Path(model_dir) / "method.json").read_text())
     params = {"method": cell["method"], "variant": cell["variant"], "dataset": cell["dataset"],
               "horizon": cell["p"], "history": cell["h"], "averaging": cell["avg"] == "avg",
               "budget": context["budget"], "data_source": context["data_source"],
-              "evaluation_stride": context["stride"],
+              "data_label": context["label"], "evaluation_stride": context["stride"],
               **{f"hp.{k}": v for k, v in model_meta["hyperparameters"].items()}}
-    tags = {"data_source": context["data_source"], "git_commit": evaluate.git_commit(),
+    tags = {"data_source": context["data_source"], "data_label": context["label"], "git_commit": evaluate.git_commit(),
             "budget": context["budget"], "method": cell["method"], "variant": cell["variant"]}
     if context["data_source"] == "emulator":
         tags["note"] = "lab emulator data, not the real robot"
     _write_json(record_path, {
-        "key": model_key(**cell), "experiment": experiment_name(cell["dataset"]),
+        "key": model_key(**cell), "experiment": experiment_name(context["label"], cell["dataset"]),
         "params": params, "metrics": _metrics(result, model_meta), "tags": tags,
         "artifacts": {"model": str(model_dir), "errors": str(errors_path),
                       "training_log": str(Path(model_dir) / "training_log.json")},
@@ -81,7 +83,7 @@ def evaluate_and_record(model_dir, split_paths: dict, errors_path, record_path, 
     })
 
 
-def track_models(record_paths, runs_path, tracking_cfg: dict, datasets: list[str]) -> None:
+def track_models(record_paths, runs_path, tracking_cfg: dict, label: str, datasets: list[str]) -> None:
     """The one job that writes model runs: create and migrate the store and
     its experiments (FACTS.md: never from racing processes), then log a run
     per record, replacing the run of the same key. A record already logged
@@ -89,7 +91,7 @@ def track_models(record_paths, runs_path, tracking_cfg: dict, datasets: list[str
     replaces only the runs of the models it re-evaluated. Writes
     {uri, experiments, runs: {key: run_id}} to `runs_path`."""
     uri = tracking.tracking_uri(tracking_cfg.get("uri"))
-    experiments = tracking.init_store(uri, tracking.artifact_root(uri), [experiment_name(d) for d in datasets])
+    experiments = tracking.init_store(uri, tracking.artifact_root(uri), [experiment_name(label, d) for d in datasets])
     log.info("MLflow store %s ready: %s", uri, experiments)
     existing = {name: tracking.runs_by_key(uri, name) for name in experiments}
     runs, logged = {}, 0
@@ -107,7 +109,7 @@ def track_models(record_paths, runs_path, tracking_cfg: dict, datasets: list[str
         if logged % 20 == 0:
             log.info("logged %d runs (%d of %d records read)", logged, i, len(record_paths))
     log.info("%d runs logged, %d unchanged", logged, len(runs) - logged)
-    _write_json(runs_path, {"uri": uri, "experiments": experiments, "runs": runs})
+    _write_json(runs_path, {"uri": uri, "label": label, "experiments": experiments, "runs": runs})
 
 
 def timings_table(benchmark_dir="results/benchmarks"):
@@ -133,7 +135,7 @@ def _links(runs_path, ui: str) -> list[tuple[str, str]]:
     tracked = json.loads(Path(runs_path).read_text())
     links = []
     for key, run_id in sorted(tracked["runs"].items()):
-        experiment_id = tracked["experiments"][experiment_name(key.split("/")[1])]
+        experiment_id = tracked["experiments"][experiment_name(tracked["label"], key.split("/")[1])]
         links.append((key, tracking.run_url(tracked["uri"], experiment_id, run_id, ui)))
     return links
 
@@ -212,7 +214,7 @@ def aggregate_all(errors_paths, runs_path, outputs: dict, config: dict) -> None:
     context = {"budget": config["budget"], "data_source": config["data"]["source"], "findings": found,
                "budget_notes": budget_notes(config), "rank_correlation": correlations[0],
                "mlflow_links": _links(runs_path, config["tracking"]["ui"]),
-               "timings": timings_table(), "git_commit": evaluate.git_commit()}
+               "timings": timings_table(Path(outputs["report"]).parent / "benchmarks"), "git_commit": evaluate.git_commit()}
     shown = {TABLE_TITLES[k]: t for k, t in tables.items()}
     shown[UNCONVERGED_TITLE] = aggregate.unconverged_models(models)   # which cells, and by how much
     aggregate.write_report(outputs["report"], shown, figures, context)
@@ -230,9 +232,10 @@ def _track_report(outputs: dict, config: dict, correlations: list[dict], found) 
     for corr in correlations:
         verdicts = found[found["dataset"] == corr["dataset"]]
         params = {"budget": config["budget"], "data_source": config["data"]["source"],
-                  "kendall_tau": corr["tau"], "kendall_tau_low": corr["low"], "kendall_tau_high": corr["high"],
+                  "data_label": results_label(config), "kendall_tau": corr["tau"], "kendall_tau_low": corr["low"], "kendall_tau_high": corr["high"],
                   **{f"finding.{key}": verdict for key, verdict in zip(verdicts["id"], verdicts["verdict"])}}
-        run_id = tracking.log_report_run(uri, experiment_name(corr["dataset"]), f"report/{corr['dataset']}",
+        run_id = tracking.log_report_run(uri, experiment_name(results_label(config), corr["dataset"]),
+                                         f"report/{corr['dataset']}",
                                          files, params, {"data_source": config["data"]["source"],
                                                          "git_commit": evaluate.git_commit()})
         log.info("report run for %s: %s", corr["dataset"], run_id)

@@ -1,9 +1,13 @@
 # Input functions, wildcard constraints and cross-key config checks.
-from transdyn.config import check_consistency, check_methods, model_keys
+from transdyn.config import check_consistency, check_methods, model_keys, results_label
 from transdyn.splits import SPLITS
 
 check_consistency(config)
 check_methods(config)
+
+# Every output lives under R: results of different data (emulator, the real
+# release, a local copy) never share a tree, so they can never mix.
+R = f"results/{results_label(config)}"
 
 
 wildcard_constraints:
@@ -27,7 +31,7 @@ def data_params(wildcards=None):
 
 def full_recordings():
     return expand(
-        "results/data/{variant}/{dataset}_full.npz",
+        f"{R}/data/{{variant}}/{{dataset}}_full.npz",
         variant=["real", "sim"],
         dataset=config["data"]["datasets"],
     )
@@ -35,7 +39,7 @@ def full_recordings():
 
 def split_files():
     return expand(
-        "results/data/{variant}/splits/{dataset}_{split}.npz",
+        f"{R}/data/{{variant}}/splits/{{dataset}}_{{split}}.npz",
         variant=["real", "sim"],
         dataset=config["data"]["datasets"],
         split=SPLITS,
@@ -59,7 +63,7 @@ def settings():
     ]
 
 
-NORMALIZATION = "results/data/{variant}/normalization/{dataset}_p{p}_h{h}_{avg}.npz"
+NORMALIZATION = f"{R}/data/{{variant}}/normalization/{{dataset}}_p{{p}}_h{{h}}_{{avg}}.npz"
 
 
 def normalization_files():
@@ -87,14 +91,14 @@ def normalization_grid():
 def data_figures():
     if "Sines" not in config["data"]["datasets"]:
         return []
-    return ["results/figures/figure2_Sines.png", "results/figures/twin_overlay_Sines.png"]
+    return [f"{R}/figures/figure2_Sines.png", f"{R}/figures/twin_overlay_Sines.png"]
 
 
 def data_targets():
     return full_recordings() + split_files() + normalization_files() + data_figures()
 
 
-MODEL = "results/models/{variant}/{dataset}/{method}/p{p}_h{h}_{avg}"
+MODEL = f"{R}/models/{{variant}}/{{dataset}}/{{method}}/p{{p}}_h{{h}}_{{avg}}"
 
 
 def rule_name(method):
@@ -104,11 +108,11 @@ def rule_name(method):
 
 def model_dirs(method=None):
     """Model directories of every (method, cell) the protocol allows."""
-    return [f"results/models/{key}" for key in model_keys(config, method)]
+    return [f"{R}/models/{key}" for key in model_keys(config, method)]
 
 
 def training_inputs(wildcards):
-    base = f"results/data/{wildcards.variant}"
+    base = f"{R}/data/{wildcards.variant}"
     return {
         "training": f"{base}/splits/{wildcards.dataset}_training.npz",
         "validation": f"{base}/splits/{wildcards.dataset}_validation.npz",
@@ -116,20 +120,20 @@ def training_inputs(wildcards):
     }
 
 
-ERRORS = "results/errors/{variant}/{dataset}/{method}/p{p}_h{h}_{avg}"
+ERRORS = f"{R}/errors/{{variant}}/{{dataset}}/{{method}}/p{{p}}_h{{h}}_{{avg}}"
 TEST_SPLITS = [s for s in SPLITS if s.startswith("test_")]
 
 
 def errors_files(suffix=".npz"):
     """Errors file (or its MLflow run record, suffix .record.json) of every model."""
     return [
-        d.replace("results/models/", "results/errors/", 1) + suffix for d in model_dirs()
+        d.replace(f"{R}/models/", f"{R}/errors/", 1) + suffix for d in model_dirs()
     ]
 
 
 def test_split_files(wildcards):
     return {
-        split: f"results/data/{wildcards.variant}/splits/{wildcards.dataset}_{split}.npz"
+        split: f"{R}/data/{wildcards.variant}/splits/{wildcards.dataset}_{split}.npz"
         for split in TEST_SPLITS
     }
 
@@ -138,6 +142,7 @@ def evaluation_context():
     return {
         "budget": config["budget"],
         "data_source": config["data"]["source"],
+        "label": results_label(config),
         "stride": config["evaluation"]["stride"],
         "seeds": {"training": config["training"]["seed"], "emulator": config["emulator"]["seed"]},
     }
@@ -146,16 +151,16 @@ def evaluation_context():
 def report_outputs():
     datasets = config["benchmark"]["datasets"]
     return {
-        "figure4": {d: f"results/figures/figure4_{d}.png" for d in datasets},
-        "figure5": {d: f"results/figures/figure5_{d}.png" for d in datasets},
-        "summary": "results/tables/summary.csv",
-        "transfer_gap": "results/tables/transfer_gap.csv",
-        "ranks": "results/tables/average_ranks.csv",
-        "rank_correlation": "results/tables/rank_correlation.csv",
-        "findings": "results/tables/findings.csv",
-        "convergence": "results/tables/convergence.csv",
-        "report": "results/report.html",
-        "run": "results/mlflow/report_run.json",
+        "figure4": {d: f"{R}/figures/figure4_{d}.png" for d in datasets},
+        "figure5": {d: f"{R}/figures/figure5_{d}.png" for d in datasets},
+        "summary": f"{R}/tables/summary.csv",
+        "transfer_gap": f"{R}/tables/transfer_gap.csv",
+        "ranks": f"{R}/tables/average_ranks.csv",
+        "rank_correlation": f"{R}/tables/rank_correlation.csv",
+        "findings": f"{R}/tables/findings.csv",
+        "convergence": f"{R}/tables/convergence.csv",
+        "report": f"{R}/report.html",
+        "run": f"{R}/mlflow/report_run.json",
     }
 
 

@@ -1,4 +1,4 @@
-# Stages 6-7 of DESIGN.md: evaluate every model per test split, log every
+# Stages 6-7: evaluate every model per test split, log every
 # model's MLflow run in one tracking job, then aggregate figures, tables, the
 # report and its run.
 
@@ -15,9 +15,9 @@ rule evaluate:
     conda:
         "../../envs/transdyn.yaml"
     log:
-        "results/logs/evaluate/{variant}_{dataset}_{method}_p{p}_h{h}_{avg}.log",
+        f"{R}/logs/evaluate/{{variant}}_{{dataset}}_{{method}}_p{{p}}_h{{h}}_{{avg}}.log",
     benchmark:
-        "results/benchmarks/evaluate/{variant}_{dataset}_{method}_p{p}_h{h}_{avg}.tsv"
+        f"{R}/benchmarks/evaluate/{{variant}}_{{dataset}}_{{method}}_p{{p}}_h{{h}}_{{avg}}.tsv"
     script:
         "../scripts/evaluate.py"
 
@@ -30,16 +30,17 @@ rule track:
     input:
         records=errors_files(".record.json"),
     output:
-        "results/mlflow/runs.json",
+        f"{R}/mlflow/runs.json",
     params:
         tracking=config["tracking"],
+        label=results_label(config),
         datasets=config["benchmark"]["datasets"],
     conda:
         "../../envs/transdyn.yaml"
     log:
-        "results/logs/track/track.log",
+        f"{R}/logs/track/track.log",
     benchmark:
-        "results/benchmarks/track/track.tsv"
+        f"{R}/benchmarks/track/track.tsv"
     script:
         "../scripts/track.py"
 
@@ -47,7 +48,7 @@ rule track:
 rule aggregate:
     input:
         errors=errors_files(),
-        runs="results/mlflow/runs.json",
+        runs=f"{R}/mlflow/runs.json",
     output:
         [
             report(f, caption="../report/figure4.rst", category="Results")
@@ -64,8 +65,8 @@ rule aggregate:
     conda:
         "../../envs/transdyn.yaml"
     log:
-        "results/logs/aggregate/aggregate.log",
+        f"{R}/logs/aggregate/aggregate.log",
     benchmark:
-        "results/benchmarks/aggregate/aggregate.tsv"
+        f"{R}/benchmarks/aggregate/aggregate.tsv"
     script:
         "../scripts/aggregate.py"

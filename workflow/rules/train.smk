@@ -1,4 +1,4 @@
-# Stage 5 of DESIGN.md: one rule per method (train_<method>), one job per
+# Stage 5: one rule per method (train_<method>), one job per
 # (variant, dataset, p, h, averaging) cell that the method supports.
 
 for _method in config["methods"]:
@@ -17,8 +17,8 @@ for _method in config["methods"]:
         conda:
             "../../envs/transdyn.yaml"
         log:
-            f"results/logs/{rule_name(_method)}/{{variant}}_{{dataset}}_p{{p}}_h{{h}}_{{avg}}.log",
+            f"{R}/logs/{rule_name(_method)}/{{variant}}_{{dataset}}_p{{p}}_h{{h}}_{{avg}}.log",
         benchmark:
-            f"results/benchmarks/{rule_name(_method)}/{{variant}}_{{dataset}}_p{{p}}_h{{h}}_{{avg}}.tsv"
+            f"{R}/benchmarks/{rule_name(_method)}/{{variant}}_{{dataset}}_p{{p}}_h{{h}}_{{avg}}.tsv"
         script:
             "../scripts/train.py"

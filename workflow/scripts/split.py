@@ -1,12 +1,12 @@
-"""rule split: training / validation / test_iid / test_transfer_{1,2,3}."""
+"""rule split: training / validation / test_iid / test_transfer_{1,2,3}, cut or as released."""
 from pathlib import Path
 
 from transdyn.logs import run_logged
-from transdyn.splits import write_splits
+from transdyn.pipeline import write_split_files
 
+w, p = snakemake.wildcards, snakemake.params
 run_logged(
-    lambda: write_splits(
-        snakemake.input[0], Path(snakemake.output[0]).parent, snakemake.wildcards.dataset, snakemake.params.layout
-    ),
+    lambda: write_split_files(snakemake.input[0], Path(snakemake.output[0]).parent, w.dataset, w.variant,
+                              p.data, p.layout),
     snakemake.log[0],
 )
