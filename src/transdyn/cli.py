@@ -1,9 +1,10 @@
 """`transdyn` command line: the workflow's steps without Snakemake.
 
-    transdyn acquire --dataset Sines --out results/data/real/Sines_full.npz
-    transdyn twin results/data/real/Sines_full.npz results/data/sim/Sines_full.npz
-    transdyn split results/data/real/Sines_full.npz --dataset Sines --out-dir results/data/real/splits
-    transdyn check results/data/real/Sines_full.npz
+    transdyn acquire --dataset Sines --out results/emulator/data/real/Sines_full.npz
+    transdyn twin results/emulator/data/real/Sines_full.npz results/emulator/data/sim/Sines_full.npz
+    transdyn split results/emulator/data/real/Sines_full.npz --dataset Sines --out-dir results/emulator/data/real/splits
+    transdyn check results/emulator/data/real/Sines_full.npz
+    transdyn verify results/emulator/manifest.json
     transdyn config --configfile workflow/config/smoke.yaml
 
 Every subcommand takes --configfile (repeatable overlays over config.yaml).
@@ -54,6 +55,27 @@ def _check(args) -> None:
     print(f"{args.recording}: valid release-format recording, {shape[0]} rollouts x {shape[1]} steps")
 
 
+def _verify(args) -> None:
+    from transdyn import provenance
+    from transdyn.config import results_label
+
+    manifest = args.manifest or str(Path("results") / results_label(_config(args)) / "manifest.json")
+    results = provenance.verify(manifest)
+    bad = [r for r in results if r["status"] != "ok"]
+    for r in bad:
+        if r["status"] == "missing":
+            print(f"missing: {r['path']}")
+        else:
+            print(f"changed: {r['path']} (sha256 {r['actual'][:12]}..., manifest {r['expected'][:12]}...)")
+    if not bad:
+        print(f"{len(results)} files ok ({manifest})")
+        return
+    statuses = sorted({r["status"] for r in bad})
+    names = ", ".join(r["path"] for r in bad)
+    print(f"{len(bad)} of {len(results)} files {' or '.join(statuses)}: {names}")
+    raise SystemExit(1)
+
+
 def _show_config(args) -> None:
     json.dump(_config(args), sys.stdout, indent=2)
     print()
@@ -84,6 +106,9 @@ def _parser() -> argparse.ArgumentParser:
     p = command("check", _check, "validate a recording against the release format")
     p.add_argument("recording")
     p.add_argument("--any-size", action="store_true", help="do not check the rollout count")
+    p = command("verify", _verify, "re-hash the data files against the provenance manifest")
+    p.add_argument("manifest", nargs="?", default=None,
+                   help="manifest JSON (default: results/<label>/manifest.json of the config)")
     command("config", _show_config, "print the merged, validated config as JSON")
     return parser
 
