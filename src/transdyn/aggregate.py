@@ -709,6 +709,8 @@ def _header(context: dict) -> list[str]:
              f"<b>Code commit:</b> {esc(str(context.get('git_commit') or git_commit()))}</p>"]
     if source == "emulator":
         parts.append(f"<div class='warning'>{EMULATOR_WARNING}.</div>")
+    if context.get("provenance_note"):
+        parts.append(f"<p class='note'><b>Data checksums:</b> {esc(str(context['provenance_note']))}</p>")
     return parts
 
 
@@ -783,7 +785,8 @@ def write_report(path, tables: dict, figures: dict, context: dict) -> Path:
     (findings() rows, any datasets, shown first), budget_notes {setting:
     what is trimmed}, rank_correlation (rank_correlation()'s dict),
     mlflow_links [(label, url)], timings (DataFrame), optional title and
-    git_commit.
+    git_commit, provenance_note (one line under the header, e.g. files with
+    no pinned checksum).
     """
     page = ["<!DOCTYPE html><html><head><meta charset='utf-8'>",
             f"<title>{html.escape(context.get('title', 'transdyn report'))}</title>",

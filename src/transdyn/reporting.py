@@ -50,14 +50,16 @@ def _metrics(result: dict, model_meta: dict) -> dict:
 
 
 def evaluate_and_record(model_dir, split_paths: dict, errors_path, record_path, cell: dict,
-                        context: dict) -> None:
+                        context: dict, data: dict | None = None) -> None:
     """Score one model on the test splits, save its errors, and write the
     record of its MLflow run (params, metrics, tags, artifacts) for `track_models`.
 
     No MLflow here: importing it costs seconds per job, and one tracking job
     logging every run is also the simplest way to serialize the writes.
     cell: variant, dataset, method, p, h, avg; context: budget, data_source,
-    label (the results tree's), stride, seeds."""
+    label (the results tree's), stride, seeds; data: {role: path} of every
+    data file the model saw (training, validation, normalization, test
+    splits), whose hashes the tracking job tags its run with."""
     meta = {**cell, "budget": context["budget"], "data_source": context["data_source"],
             "data_label": context["label"], "seeds": context["seeds"]}
     result = evaluate.evaluate_model(model_dir, split_paths, int(context["stride"]), meta)
@@ -77,19 +79,25 @@ def evaluate_and_record(model_dir, split_paths: dict, errors_path, record_path, 
         "params": params, "metrics": _metrics(result, model_meta), "tags": tags,
         "artifacts": {"model": str(model_dir), "errors": str(errors_path),
                       "training_log": str(Path(model_dir) / "training_log.json")},
+        "data": {role: str(path) for role, path in (data or {}).items()},
         # a re-evaluated model gets a new record, hence a new run, even when
         # its numbers are the same (seeded)
         "evaluated_at": time.time(),
     })
 
 
-def track_models(record_paths, runs_path, tracking_cfg: dict, label: str, datasets: list[str]) -> None:
+def track_models(record_paths, runs_path, tracking_cfg: dict, label: str, datasets: list[str],
+                 manifest_path=None) -> None:
     """The one job that writes model runs: create and migrate the store and
     its experiments (FACTS.md: never from racing processes), then log a run
     per record, replacing the run of the same key. A record already logged
     (same digest, tag transdyn.record) keeps its run, so a partial rerun
     replaces only the runs of the models it re-evaluated. Writes
-    {uri, experiments, runs: {key: run_id}} to `runs_path`."""
+    {uri, experiments, runs: {key: run_id}} to `runs_path`. With a manifest,
+    each run is tagged with the sha256 of every data file its record names."""
+    from transdyn import provenance
+
+    manifest = provenance.load_manifest(manifest_path) if manifest_path else None
     uri = tracking.tracking_uri(tracking_cfg.get("uri"))
     experiments = tracking.init_store(uri, tracking.artifact_root(uri), [experiment_name(label, d) for d in datasets])
     log.info("MLflow store %s ready: %s", uri, experiments)
@@ -102,9 +110,12 @@ def track_models(record_paths, runs_path, tracking_cfg: dict, label: str, datase
         if old is not None and old.data.tags.get(RECORD_TAG) == digest:
             runs[record["key"]] = old.info.run_id
             continue
+        tags = {**record["tags"], RECORD_TAG: digest}
+        if manifest is not None and record.get("data"):
+            tags.update(provenance.data_tags(manifest, record["data"]))
         runs[record["key"]] = tracking.log_model_run(
-            uri, record["experiment"], record["key"], record["params"], record["metrics"],
-            {**record["tags"], RECORD_TAG: digest}, record["artifacts"])
+            uri, record["experiment"], record["key"], record["params"], record["metrics"], tags,
+            record["artifacts"])
         logged += 1
         if logged % 20 == 0:
             log.info("logged %d runs (%d of %d records read)", logged, i, len(record_paths))
@@ -164,6 +175,7 @@ TABLE_TITLES = {"summary": "Mean / median error per method, horizon and split",
                                "(not converged: validation still improving when the budget ran out)"}
 
 
+INPUTS_TITLE = "Input data (sha256, size, origin; `transdyn verify` re-checks them)"
 UNCONVERGED_TITLE = ("Models not converged at this budget (tail_improvement: relative fall of the "
                      "validation loss over the last half of the budget)")
 
@@ -192,12 +204,15 @@ def _dataset_results(df, models, dataset: str, outputs: dict, config: dict) -> d
             "findings": found}
 
 
-def aggregate_all(errors_paths, runs_path, outputs: dict, config: dict) -> None:
+def aggregate_all(errors_paths, runs_path, outputs: dict, config: dict, manifest_path=None) -> None:
     """Figures 4 and 5, the tables, the findings and the report, and the report's MLflow run.
 
     outputs: figure4, figure5 ({dataset: path}), summary, transfer_gap, ranks,
     rank_correlation, findings, convergence (CSV paths), report (HTML path),
-    run (JSON path)."""
+    run (JSON path). manifest_path: the data manifest, whose input hashes
+    the report prints."""
+    from transdyn import provenance
+
     import pandas as pd
 
     from transdyn import aggregate  # matplotlib, pandas, scipy: only this job needs them
@@ -214,18 +229,28 @@ def aggregate_all(errors_paths, runs_path, outputs: dict, config: dict) -> None:
     context = {"budget": config["budget"], "data_source": config["data"]["source"], "findings": found,
                "budget_notes": budget_notes(config), "rank_correlation": correlations[0],
                "mlflow_links": _links(runs_path, config["tracking"]["ui"]),
-               "timings": timings_table(Path(outputs["report"]).parent / "benchmarks"), "git_commit": evaluate.git_commit()}
+               "timings": timings_table(Path(outputs["report"]).parent / "benchmarks"),
+               "git_commit": evaluate.git_commit()}
     shown = {TABLE_TITLES[k]: t for k, t in tables.items()}
     shown[UNCONVERGED_TITLE] = aggregate.unconverged_models(models)   # which cells, and by how much
+    if manifest_path:
+        manifest = provenance.load_manifest(manifest_path)
+        shown[INPUTS_TITLE] = provenance.input_hashes_table(manifest)
+        context["provenance_note"] = provenance.unpinned_note(manifest)
+        if context["provenance_note"]:
+            log.warning("%s", context["provenance_note"])
     aggregate.write_report(outputs["report"], shown, figures, context)
-    _track_report(outputs, config, correlations, found)
+    _track_report(outputs, config, correlations, found, manifest_path)
 
 
-def _track_report(outputs: dict, config: dict, correlations: list[dict], found) -> None:
-    """One report run per dataset: the report, tables and figures as artifacts;
-    tau and each finding's verdict (finding.a, ...) as params."""
+def _track_report(outputs: dict, config: dict, correlations: list[dict], found, manifest_path=None) -> None:
+    """One report run per dataset: the report, tables, figures and data
+    manifest as artifacts; tau and each finding's verdict (finding.a, ...)
+    as params."""
     uri = tracking.tracking_uri(config["tracking"].get("uri"))
     files = {"report": outputs["report"], "tables": Path(outputs["summary"]).parent}
+    if manifest_path:
+        files["manifest"] = manifest_path
     for dataset in config["benchmark"]["datasets"]:
         files[f"figures/{dataset}/figure4"] = outputs["figure4"][dataset]
         files[f"figures/{dataset}/figure5"] = outputs["figure5"][dataset]

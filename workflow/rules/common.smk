@@ -95,7 +95,7 @@ def data_figures():
 
 
 def data_targets():
-    return full_recordings() + split_files() + normalization_files() + data_figures()
+    return full_recordings() + split_files() + normalization_files() + data_figures() + [f"{R}/manifest.json"]
 
 
 MODEL = f"{R}/models/{{variant}}/{{dataset}}/{{method}}/p{{p}}_h{{h}}_{{avg}}"

@@ -107,3 +107,25 @@ rule data_figures:
         f"{R}/benchmarks/data_figures/{{dataset}}.tsv"
     script:
         "../scripts/data_figures.py"
+
+
+rule manifest:
+    # sha256, size, origin and producing config keys of every data file, for
+    # the report, the MLflow runs' tags and `transdyn verify`
+    input:
+        full_recordings(),
+        split_files(),
+        normalization_files(),
+    output:
+        f"{R}/manifest.json",
+    params:
+        # the sections data files depend on: a method's settings do not touch it
+        config={key: config[key] for key in DATA_CONFIG_SECTIONS + ("twin", "benchmark")},
+    conda:
+        "../../envs/transdyn.yaml"
+    log:
+        f"{R}/logs/manifest/manifest.log",
+    benchmark:
+        f"{R}/benchmarks/manifest/manifest.tsv"
+    script:
+        "../scripts/manifest.py"

@@ -6,6 +6,9 @@
 rule evaluate:
     input:
         unpack(test_split_files),
+        # the model's own training data: only named in its run record, so
+        # that its MLflow run carries their hashes
+        unpack(training_inputs),
         model=MODEL,
     output:
         errors=f"{ERRORS}.npz",
@@ -29,6 +32,7 @@ rule track:
     # never a rule input.
     input:
         records=errors_files(".record.json"),
+        manifest=f"{R}/manifest.json",
     output:
         f"{R}/mlflow/runs.json",
     params:
@@ -49,6 +53,7 @@ rule aggregate:
     input:
         errors=errors_files(),
         runs=f"{R}/mlflow/runs.json",
+        manifest=f"{R}/manifest.json",
     output:
         [
             report(f, caption="../report/figure4.rst", category="Results")

@@ -4,7 +4,8 @@ from transdyn.reporting import aggregate_all
 
 run_logged(
     lambda: aggregate_all(
-        snakemake.input.errors, snakemake.input.runs, snakemake.params.outputs, snakemake.params.config
+        snakemake.input.errors, snakemake.input.runs, snakemake.params.outputs, snakemake.params.config,
+        snakemake.input.manifest,
     ),
     snakemake.log[0],
 )

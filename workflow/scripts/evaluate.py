@@ -6,9 +6,11 @@ from transdyn.splits import SPLITS
 w, inp = snakemake.wildcards, snakemake.input
 cell = dict(variant=w.variant, dataset=w.dataset, method=w.method, p=int(w.p), h=int(w.h), avg=w.avg)
 splits = {name: inp[name] for name in SPLITS if name.startswith("test_")}
+data = {role: inp[role] for role in ("training", "validation", "normalization", *splits)}
 run_logged(
     lambda: evaluate_and_record(
         inp.model, splits, snakemake.output.errors, snakemake.output.record, cell, snakemake.params.context,
+        data,
     ),
     snakemake.log[0],
 )
