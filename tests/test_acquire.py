@@ -1,17 +1,17 @@
-"""Acquiring recordings: the Edmond path against a real local HTTP server, local copies, dispatch."""
+"""Acquiring recordings: Edmond through a local Dataverse server (tests/dataverse_server.py),
+local copies, release files by name, dispatch."""
 
 from __future__ import annotations
 
-import functools
 import hashlib
-import http.server
 import socket
-import threading
 
 import numpy as np
 import pytest
+from dataverse_server import FakeDataverse
 
 from transdyn import acquire as acq
+from transdyn import dataverse
 from transdyn import recordings as rec
 
 # 4 blocks x (1 test + 0 validation + 1 training) = 8 rollouts of 50 steps.
@@ -26,204 +26,139 @@ def write_release(path, n_rollouts=8, n_steps=50, seed=0):
     return path.read_bytes()
 
 
-class CountingHandler(http.server.SimpleHTTPRequestHandler):
-    """Serves a directory, records every requested path, answers /status/<code> with that code."""
-
-    def do_GET(self):  # noqa: N802 (the stdlib's name)
-        self.server.hits.append(self.path)
-        if self.path.startswith("/status/"):
-            self.send_error(int(self.path.split("/")[2]))
-            return
-        super().do_GET()
-
-    def log_message(self, format, *args):  # keep pytest output clean
-        pass
-
-
-class Server:
-    """A running local HTTP server: its served directory, base url and request log."""
-
-    def __init__(self, root):
-        self.root = root
-        handler = functools.partial(CountingHandler, directory=str(root))
-        self.httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
-        self.httpd.hits = []
-        self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}"
-        self.thread = threading.Thread(target=self.httpd.serve_forever, args=(0.05,), daemon=True)
-        self.thread.start()
-
-    @property
-    def hits(self):
-        return self.httpd.hits
-
-    def close(self):
-        self.httpd.shutdown()
-        self.httpd.server_close()
-        self.thread.join(timeout=5)
+DOI = "10.17617/3.ZT6K7P"
+PROXY_VARIABLES = ("HTTP_PROXY", "HTTPS_PROXY", "ALL_PROXY", "http_proxy", "https_proxy", "all_proxy")
 
 
 @pytest.fixture
 def server(tmp_path, monkeypatch):
-    for name in ("HTTP_PROXY", "HTTPS_PROXY", "ALL_PROXY", "http_proxy", "https_proxy", "all_proxy"):
+    """A local Dataverse installation serving tmp_path/served as dataset DOI."""
+    for name in PROXY_VARIABLES:
         monkeypatch.delenv(name, raising=False)  # 127.0.0.1 must be reached directly
+    monkeypatch.setattr(dataverse, "BACKOFF_S", 0.01)
     root = tmp_path / "served"
     root.mkdir()
-    running = Server(root)
-    yield running
-    running.close()
+    with FakeDataverse(root, doi=DOI) as running:
+        yield running
 
 
-def free_port():
-    """A port on 127.0.0.1 where, right after this returns, nothing listens."""
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
+def edmond_data(server, tmp_path, sha256=None, retries=3):
+    return {
+        "source": "edmond",
+        "local_dir": None,
+        "edmond": {
+            "doi": DOI,
+            "base_url": server.base_url,
+            "sha256": sha256 or {},
+            "cache_dir": str(tmp_path / "cache"),
+            "timeout_s": 5,
+            "retries": retries,
+        },
+    }
 
 
-def fetch(url, cache, sha256=None, timeout_s=5):
-    return acq.fetch_edmond("Sines", url, sha256, cache, timeout_s)
+def edmond_config(server, tmp_path, sha256=None):
+    return {"data": edmond_data(server, tmp_path, sha256), "layout": LAYOUT}
 
 
-# --- fetch_edmond ------------------------------------------------------------------------
+def release_files(cache):
+    """The cached release files (not the records beside them)."""
+    return sorted(p.name for p in cache.iterdir() if p.suffix == ".npz") if cache.exists() else []
 
 
-def test_fetch_downloads_and_checks(server, tmp_path):
-    data = write_release(server.root / "Sines_full.npz")
-    cache = tmp_path / "cache"
-    path = fetch(f"{server.url}/Sines_full.npz", cache)
-    assert path == (cache / "Sines_full.npz").resolve()
-    assert path.read_bytes() == data
-    assert server.hits == ["/Sines_full.npz"]
+# --- fetch_release_file -----------------------------------------------------------------
 
 
-@pytest.mark.parametrize("pinned", [False, True])
-def test_fetch_uses_cache(server, tmp_path, pinned):
-    data = write_release(server.root / "Sines_full.npz")
-    sha256 = hashlib.sha256(data).hexdigest() if pinned else None
-    cache = tmp_path / "cache"
-    first = fetch(f"{server.url}/Sines_full.npz", cache, sha256)
-    second = fetch(f"{server.url}/Sines_full.npz", cache, sha256)
-    assert first == second
-    assert len(server.hits) == 1  # the second call did not contact the server
+def test_fetch_release_file_edmond_any_listed_file(server, tmp_path):
+    names = ["Sines_full.npz", "Sines_training.npz", "Sines_test_transfer_1.npz", "Sim_Sines_full.npz",
+             "Sim_Sines_training.npz"]
+    served = {name: write_release(server.root / name, seed=seed) for seed, name in enumerate(names)}
+    data = edmond_data(server, tmp_path)
+    for name in ["Sines_test_transfer_1.npz", "Sim_Sines_training.npz"]:
+        path = acq.fetch_release_file(data, name)
+        assert path == (tmp_path / "cache" / name).resolve()
+        assert path.read_bytes() == served[name]
+    hits = len(server.hits)
+    assert acq.fetch_release_file(data, "Sim_Sines_training.npz").read_bytes() == served["Sim_Sines_training.npz"]
+    assert len(server.hits) == hits  # cached
+    assert release_files(tmp_path / "cache") == ["Sim_Sines_training.npz", "Sines_test_transfer_1.npz"]
 
 
-def test_fetch_refuses_checksum_mismatch(server, tmp_path):
+def test_fetch_release_file_edmond_failure_is_acquire_error(server, tmp_path):
     write_release(server.root / "Sines_full.npz")
-    cache = tmp_path / "cache"
     with pytest.raises(acq.AcquireError) as caught:
-        fetch(f"{server.url}/Sines_full.npz", cache, sha256="0" * 64)
+        acq.fetch_release_file(edmond_data(server, tmp_path), "Sines_validation.npz")
     message = str(caught.value)
-    assert "checksum mismatch" in message and "data.edmond.sha256.Sines" in message
-    assert not (cache / "Sines_full.npz").exists()
+    assert "Sines_validation.npz" in message and f"doi:{DOI}" in message and "its files: Sines_full.npz" in message
+    assert isinstance(caught.value.__cause__, dataverse.DataverseError)
 
 
-def test_fetch_refuses_truncated_download_and_clears_cache(server, tmp_path):
-    data = write_release(server.root / "Sines_full.npz")
-    (server.root / "Sines_full.npz").write_bytes(data[: len(data) // 2])
-    cache = tmp_path / "cache"
-    url = f"{server.url}/Sines_full.npz"
+def test_fetch_release_file_edmond_pinned_sha256_by_file_name(server, tmp_path):
+    write_release(server.root / "Sim_Sines_test_iid.npz")
+    data = edmond_data(server, tmp_path, sha256={"Sim_Sines_test_iid.npz": "a" * 64})
+    with pytest.raises(acq.AcquireError, match=r"data\.edmond\.sha256\.Sim_Sines_test_iid\.npz"):
+        acq.fetch_release_file(data, "Sim_Sines_test_iid.npz")
+    assert release_files(tmp_path / "cache") == []
+
+
+def test_fetch_release_file_local(tmp_path):
+    (tmp_path / "release").mkdir()
+    write_release(tmp_path / "release" / "Sines_training.npz")
+    data = {"source": "local", "local_dir": str(tmp_path / "release")}
+    assert acq.fetch_release_file(data, "Sines_training.npz") == tmp_path / "release" / "Sines_training.npz"
     with pytest.raises(acq.AcquireError) as caught:
-        fetch(url, cache)
-    message = str(caught.value)
-    assert f"downloaded Sines from {url} is not a valid recording" in message
-    assert "removed from the cache" in message and "truncated" in message
-    assert list(cache.iterdir()) == []
-    # Once the server has a good file, the next call downloads it again.
-    (server.root / "Sines_full.npz").write_bytes(data)
-    assert fetch(url, cache).read_bytes() == data
-    assert len(server.hits) == 2
+        acq.fetch_release_file(data, "Sim_Sines_training.npz")
+    assert str(tmp_path / "release" / "Sim_Sines_training.npz") in str(caught.value)
+    assert "data.local_dir" in str(caught.value)
+    with pytest.raises(acq.AcquireError, match="data.local_dir is not set"):
+        acq.fetch_release_file({"source": "local", "local_dir": None}, "Sines_training.npz")
 
 
-def test_fetch_refuses_corrupted_content(server, tmp_path):
-    write_release(server.root / "Sines_full.npz", n_steps=50)
-    arrays = dict(np.load(server.root / "Sines_full.npz"))
-    arrays["measured_torques"][0, 0, 0] = np.nan
-    with open(server.root / "Sines_full.npz", "wb") as handle:
-        np.savez(handle, **arrays)
-    cache = tmp_path / "cache"
-    with pytest.raises(acq.AcquireError, match="'measured_torques': 1 NaN"):
-        fetch(f"{server.url}/Sines_full.npz", cache)
-    assert list(cache.iterdir()) == []
-
-
-@pytest.mark.parametrize("status", [404, 500])
-def test_fetch_http_error_names_status(server, tmp_path, status):
-    url = f"{server.url}/status/{status}"
-    cache = tmp_path / "cache"
-    with pytest.raises(acq.AcquireError) as caught:
-        fetch(url, cache)
-    message = str(caught.value)
-    assert f"could not download Sines from {url}: HTTP {status}" in message
-    assert "data.edmond.urls" in message
-    assert not cache.exists() or list(cache.iterdir()) == []
-
-
-def test_fetch_missing_file_is_404(server, tmp_path):
-    with pytest.raises(acq.AcquireError, match="HTTP 404"):
-        fetch(f"{server.url}/GPs_full.npz", tmp_path / "cache")
-
-
-def test_fetch_unreachable_host(tmp_path, monkeypatch):
-    monkeypatch.delenv("HTTP_PROXY", raising=False)
-    monkeypatch.delenv("http_proxy", raising=False)
-    url = f"http://127.0.0.1:{free_port()}/Sines_full.npz"
-    with pytest.raises(acq.AcquireError) as caught:
-        fetch(url, tmp_path / "cache")
-    message = str(caught.value)
-    assert f"could not download Sines from {url}: " in message
-    assert "refused" in message.lower()
-    assert "use data.source: local/emulator" in message
-    assert "\n" not in message
-
-
-def test_fetch_timeout(tmp_path, monkeypatch):
-    monkeypatch.delenv("HTTP_PROXY", raising=False)
-    monkeypatch.delenv("http_proxy", raising=False)
-    # A socket that listens but never answers: the connection opens, no reply comes.
-    with socket.socket() as silent:
-        silent.bind(("127.0.0.1", 0))
-        silent.listen(1)
-        url = f"http://127.0.0.1:{silent.getsockname()[1]}/Sines_full.npz"
-        with pytest.raises(acq.AcquireError) as caught:
-            fetch(url, tmp_path / "cache", timeout_s=0.5)
-    assert "no answer within 0.5 s (data.edmond.timeout_s)" in str(caught.value)
-
-
-def test_fetch_without_url(tmp_path):
-    with pytest.raises(acq.AcquireError, match=r"set data\.edmond\.urls\.Sines"):
-        fetch(None, tmp_path / "cache")
+def test_fetch_release_file_emulator_and_unknown_source():
+    with pytest.raises(acq.AcquireError, match="data.source is 'emulator'"):
+        acq.fetch_release_file({"source": "emulator"}, "Sines_training.npz")
+    with pytest.raises(acq.AcquireError, match="unknown data.source 'ftp'"):
+        acq.fetch_release_file({"source": "ftp"}, "Sines_training.npz")
 
 
 # --- acquire(source=edmond) -------------------------------------------------------------
 
 
-def edmond_config(server, tmp_path, sha256=None):
-    return {
-        "data": {
-            "source": "edmond",
-            "edmond": {
-                "doi": "10.17617/3.ZT6K7P",
-                "urls": {"Sines": f"{server.url}/Sines_full.npz"},
-                "sha256": {"Sines": sha256},
-                "cache_dir": str(tmp_path / "cache"),
-                "timeout_s": 5,
-            },
-        },
-        "layout": LAYOUT,
-    }
-
-
 def test_acquire_edmond(server, tmp_path):
     data = write_release(server.root / "Sines_full.npz")
+    write_release(server.root / "GPs_full.npz", seed=1)
     dest = tmp_path / "results" / "data" / "real" / "Sines_full.npz"
     assert acq.acquire(edmond_config(server, tmp_path), "Sines", dest) == dest
     assert dest.read_bytes() == data
-    meta = rec.load_metadata(dest)
-    assert meta["source"] == "edmond"
-    assert meta["url"] == f"{server.url}/Sines_full.npz"
-    assert meta["sha256"] == hashlib.sha256(data).hexdigest()
-    assert meta["sha256_pinned"] is None
+    assert server.access_hits() == [f"/api/access/datafile/{server.file_id('Sines_full.npz')}"]
+    expected = {
+        "source": "edmond",
+        "dataset": "Sines",
+        "file": "Sines_full.npz",
+        "doi": DOI,
+        "base_url": server.base_url,
+        "url": server.datafile_url("Sines_full.npz"),
+        "file_id": server.file_id("Sines_full.npz"),
+        "md5": hashlib.md5(data).hexdigest(),
+        "sha256_pinned": None,
+        "sha256": hashlib.sha256(data).hexdigest(),
+    }
+    assert rec.load_metadata(dest) == expected
     assert sorted(p.name for p in dest.parent.iterdir()) == ["Sines_full.meta.json", "Sines_full.npz"]
+    # Again from the cache, without the server: the sidecar still says where the file came from.
+    server.close()
+    again = tmp_path / "again" / "Sines_full.npz"
+    acq.acquire(edmond_config(server, tmp_path), "Sines", again)
+    assert rec.load_metadata(again) == expected
+
+
+def test_acquire_edmond_pinned(server, tmp_path):
+    data = write_release(server.root / "GPs_full.npz")
+    sha256 = hashlib.sha256(data).hexdigest()
+    dest = tmp_path / "out" / "GPs_full.npz"
+    acq.acquire(edmond_config(server, tmp_path, sha256={"GPs_full.npz": sha256}), "GPs", dest)
+    meta = rec.load_metadata(dest)
+    assert meta["sha256_pinned"] == meta["sha256"] == sha256
 
 
 def test_acquire_edmond_wrong_layout_writes_nothing(server, tmp_path):
@@ -233,15 +168,65 @@ def test_acquire_edmond_wrong_layout_writes_nothing(server, tmp_path):
         acq.acquire(edmond_config(server, tmp_path), "Sines", out / "Sines_full.npz")
     assert not out.exists() or list(out.iterdir()) == []
     # A well-formed file stays cached: the layout in the config may be what is wrong.
-    assert (tmp_path / "cache" / "Sines_full.npz").exists()
+    assert release_files(tmp_path / "cache") == ["Sines_full.npz"]
 
 
-def test_acquire_edmond_download_failure_writes_nothing(server, tmp_path):
+def test_acquire_edmond_invalid_recording_is_removed_from_cache(server, tmp_path):
     write_release(server.root / "Sines_full.npz")
+    arrays = dict(np.load(server.root / "Sines_full.npz"))
+    arrays["measured_torques"][0, 0, 0] = np.nan
+    with open(server.root / "Sines_full.npz", "wb") as handle:
+        np.savez(handle, **arrays)
     out = tmp_path / "out"
-    with pytest.raises(acq.AcquireError, match="checksum mismatch"):
-        acq.acquire(edmond_config(server, tmp_path, sha256="f" * 64), "Sines", out / "Sines_full.npz")
+    with pytest.raises(acq.AcquireError) as caught:
+        acq.acquire(edmond_config(server, tmp_path), "Sines", out / "Sines_full.npz")
+    message = str(caught.value)
+    assert "'measured_torques': 1 NaN" in message and "removed from the cache" in message
+    assert list((tmp_path / "cache").iterdir()) == []  # neither the file nor its record
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("fault", ["sha256", "missing", "503", "unreachable"])
+def test_acquire_edmond_download_failure_writes_nothing(server, tmp_path, fault):
+    write_release(server.root / "Sines_full.npz")
+    config = edmond_config(server, tmp_path)
+    expected = {
+        "sha256": "data.edmond.sha256.Sines_full.npz",
+        "missing": "HTTP 404 Not Found",
+        "503": "HTTP 503",
+        "unreachable": "connection refused",
+    }[fault]
+    if fault == "sha256":
+        config["data"]["edmond"]["sha256"] = {"Sines_full.npz": "f" * 64}
+    elif fault == "missing":
+        server.missing("Sines_full.npz")
+    elif fault == "503":
+        server.fail("Sines_full.npz", 503, times=None)
+        config["data"]["edmond"]["retries"] = 1
+    else:
+        config["data"]["edmond"]["base_url"] = f"http://127.0.0.1:{free_port()}"
+    out = tmp_path / "out"
+    with pytest.raises(acq.AcquireError) as caught:
+        acq.acquire(config, "Sines", out / "Sines_full.npz")
+    assert expected in str(caught.value) and "Sines_full.npz" in str(caught.value)
+    assert "\n" not in str(caught.value)
     assert not out.exists() or list(out.iterdir()) == []
+    cache = tmp_path / "cache"
+    assert not cache.exists() or list(cache.iterdir()) == []
+
+
+def test_acquire_edmond_without_doi(tmp_path):
+    config = {"data": {"source": "edmond", "edmond": {"cache_dir": str(tmp_path / "c")}}, "layout": LAYOUT}
+    with pytest.raises(acq.AcquireError, match=r"data\.edmond\.doi is not set"):
+        acq.acquire(config, "Sines", tmp_path / "out" / "Sines_full.npz")
+    assert not (tmp_path / "out").exists()
+
+
+def free_port():
+    """A port on 127.0.0.1 where, right after this returns, nothing listens."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
 
 
 # --- copy_local and dispatch ------------------------------------------------------------

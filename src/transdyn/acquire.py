@@ -3,20 +3,22 @@
 ``data.source`` in the config picks one. Whatever the source, the output is a
 ``{dataset}_full.npz`` in the release format (transdyn.recordings) with a JSON
 sidecar saying where it came from, and a failure never leaves a partial output.
+``fetch_release_file`` gives any other file of the release (split files, the
+twin's ``Sim_*`` files) by its release name, for the edmond and local sources.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
-import re
 from pathlib import Path
 from typing import Mapping
 
-from transdyn import recordings
+from transdyn import dataverse, recordings
 from transdyn.recordings import RecordingError, expected_rollouts, load_recording
 
 SOURCES = ("emulator", "edmond", "local")
+DEFAULT_BASE_URL = "https://edmond.mpg.de"
 _CHUNK = 1 << 20  # bytes per read when copying and hashing
 
 
@@ -32,91 +34,51 @@ def _layout_limits(layout: Mapping) -> tuple[int, int]:
     return expected_rollouts(layout), int(layout["n_prefix"]) + 1
 
 
-def _short_reason(error: Exception, timeout_s: float) -> str:
-    """A readable reason for a requests failure, without urllib3's nested repr."""
-    import requests  # pooch already depends on it; imported late like pooch does
-
-    if isinstance(error, requests.exceptions.Timeout):
-        return f"no answer within {timeout_s} s (data.edmond.timeout_s)"
-    # urllib3 buries the OS reason, e.g. "[Errno 111] Connection refused", in its text.
-    found = re.findall(r"\[Errno -?\d+\] [^'\")]+", str(error))
-    if found:
-        return found[-1].strip()
-    return f"{type(error).__name__}: {error}"
-
-
-def _advice() -> str:
-    return "check data.edmond.urls or use data.source: local/emulator"
-
-
-def _retrieve(dataset: str, url: str, sha256: str | None, cache_dir: Path, timeout_s: float) -> Path:
-    """Download url into cache_dir/<dataset>_full.npz with pooch (cached); map its errors."""
-    import pooch
-    import requests
-
-    downloader = pooch.HTTPDownloader(timeout=timeout_s, progressbar=False)
+def _edmond_download(data: Mapping, filename: str) -> Path:
+    """Download filename of the release (``data.edmond``) into its cache; map the errors."""
+    edmond = data.get("edmond") or {}
+    doi = edmond.get("doi")
+    if not doi:
+        raise AcquireError(f"data.source is 'edmond' but data.edmond.doi is not set (needed for {filename})")
     try:
-        return Path(
-            pooch.retrieve(
-                url,
-                known_hash=f"sha256:{sha256}" if sha256 else None,
-                fname=f"{dataset}_full.npz",
-                path=cache_dir,
-                downloader=downloader,
-                progressbar=False,
-            )
+        return dataverse.download(
+            edmond.get("base_url", DEFAULT_BASE_URL),
+            doi,
+            filename,
+            Path(edmond.get("cache_dir", "results/cache/edmond")),
+            sha256=(edmond.get("sha256") or {}).get(filename),
+            timeout_s=edmond.get("timeout_s", 60),
+            retries=edmond.get("retries", 3),
         )
-    except requests.exceptions.HTTPError as error:
-        status = getattr(error.response, "status_code", None)
-        reason = getattr(error.response, "reason", "") or ""
-        raise AcquireError(
-            f"could not download {dataset} from {url}: HTTP {status} {reason}".rstrip()
-            + f"; {_advice()}"
-        ) from error
-    except requests.exceptions.RequestException as error:
-        raise AcquireError(
-            f"could not download {dataset} from {url}: {_short_reason(error, timeout_s)}; {_advice()}"
-        ) from error
-    except ValueError as error:
-        # pooch raises ValueError on a checksum mismatch, after deleting the download.
-        raise AcquireError(
-            f"download of {dataset} from {url} refused, checksum mismatch (data.edmond.sha256.{dataset}): "
-            f"{error}"
-        ) from error
-    except OSError as error:
-        raise AcquireError(f"could not store {dataset} in cache {cache_dir}: {error}") from error
+    except dataverse.DataverseError as error:
+        raise AcquireError(str(error)) from error
 
 
-def fetch_edmond(
-    dataset: str,
-    url: str | None,
-    sha256: str | None,
-    cache_dir: str | os.PathLike,
-    timeout_s: float,
-) -> Path:
-    """Download ``<dataset>_full.npz`` from url into cache_dir (once) and check its format.
+def fetch_release_file(data: Mapping, filename: str) -> Path:
+    """A local path of the release file named filename (e.g. ``Sines_training.npz``).
 
-    sha256: the expected hex digest, or None when none is pinned (then any
-    file is accepted, but it is still checked against the recording format).
-    timeout_s: seconds to wait for the server to connect or send data.
-    A file already in the cache is used without contacting the server (with a
-    hash, only when it matches). Returns the cached file's path.
-    Raises AcquireError for network, HTTP and checksum failures and for a file
-    that breaks the recording contract; such a file is removed from the cache
-    so that the next call downloads it again.
+    data: the config's ``data`` section. For source ``edmond`` the file is
+    downloaded into ``data.edmond.cache_dir`` (once; see transdyn.dataverse.download),
+    for ``local`` it is ``data.local_dir/filename``. The file's content is not checked
+    here. Raises AcquireError when it cannot be had, and for source ``emulator``.
     """
-    if not url:
-        raise AcquireError(f"no URL for {dataset}: set data.edmond.urls.{dataset}")
-    path = _retrieve(dataset, url, sha256, Path(cache_dir), timeout_s)
-    try:
-        load_recording(path)
-    except RecordingError as error:
-        path.unlink(missing_ok=True)
+    source = data.get("source")
+    if source == "edmond":
+        return _edmond_download(data, filename)
+    if source == "local":
+        local_dir = data.get("local_dir")
+        if local_dir is None:
+            raise AcquireError(f"data.source is 'local' but data.local_dir is not set (needed for {filename})")
+        path = Path(local_dir) / filename
+        if not path.is_file():
+            raise AcquireError(f"{path} not found: data.local_dir must hold {filename}")
+        return path
+    if source == "emulator":
         raise AcquireError(
-            f"downloaded {dataset} from {url} is not a valid recording and was removed "
-            f"from the cache: {error}"
-        ) from error
-    return path
+            f"release file {filename} asked for, but data.source is 'emulator' (no release): "
+            "use data.source: edmond or local"
+        )
+    raise AcquireError(f"unknown data.source {source!r}: allowed values are {', '.join(SOURCES)}")
 
 
 def _copy_hashing(src: Path, temp: Path) -> str:
@@ -176,19 +138,30 @@ def copy_local(
 def _acquire_edmond(data: Mapping, layout: Mapping, dataset: str, dest: Path) -> Path:
     """Fetch a dataset of the real release (cached), check it against layout, copy to dest."""
     edmond = data.get("edmond") or {}
-    url = (edmond.get("urls") or {}).get(dataset)
-    sha256 = (edmond.get("sha256") or {}).get(dataset)
-    cache_dir = edmond.get("cache_dir", "results/cache/edmond")
-    cached = fetch_edmond(dataset, url, sha256, cache_dir, edmond.get("timeout_s", 60))
+    filename = f"{dataset}_full.npz"
+    cached = _edmond_download(data, filename)
+    try:
+        load_recording(cached)
+    except RecordingError as error:
+        dataverse.evict(cached.parent, filename)
+        raise AcquireError(
+            f"downloaded {filename} (data.edmond.doi {edmond.get('doi')}) is not a valid recording "
+            f"and was removed from the cache: {error}"
+        ) from error
     n_rollouts, min_steps = _layout_limits(layout)
     # A well-formed file of the wrong size stays cached: the layout may be what is wrong.
     load_recording(cached, n_rollouts=n_rollouts, min_steps=min_steps)
+    record = dataverse.cached_record(cached.parent, filename) or {}
     metadata = {
         "source": "edmond",
         "dataset": dataset,
+        "file": filename,
         "doi": edmond.get("doi"),
-        "url": url,
-        "sha256_pinned": sha256,
+        "base_url": str(edmond.get("base_url", DEFAULT_BASE_URL)).rstrip("/"),
+        "url": record.get("url"),
+        "file_id": record.get("file_id"),
+        "md5": record.get("md5"),
+        "sha256_pinned": (edmond.get("sha256") or {}).get(filename),
     }
     return _install(cached, dest, metadata)
 
