@@ -86,7 +86,9 @@ def main(argv=None) -> int:
     sys.path.insert(0, str(REPO / "src"))
     from transdyn.reporting import timings_table
 
-    table = timings_table(str(args.dir / "results" / "benchmarks"))
+    # results/<label>/benchmarks since the results trees were split by data; results/benchmarks before
+    trees = sorted((args.dir / "results").glob("*/benchmarks")) or [args.dir / "results" / "benchmarks"]
+    table = timings_table(str(trees[0]))
     if len(table):
         print(table.to_string(index=False, float_format=lambda v: f"{v:.1f}"))
         print(f"sum of job wall times: {table['total_s'].sum():.0f} s")

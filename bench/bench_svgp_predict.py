@@ -6,8 +6,8 @@ every test window of an evaluate job (test_iid + test_transfer_{1,2,3}, every
 jobs do now: no TensorFlow import) and once through the compiled TF graph
 (what they did before, import and tracing included). Prints both wall times.
 
-    .venv/bin/python bench/bench_svgp_predict.py results/models/real/Sines/svgp/p1000_h10_raw \
-        --splits results/data/real/splits --stride 10
+    .venv/bin/python bench/bench_svgp_predict.py results/emulator/models/real/Sines/svgp/p1000_h10_raw \
+        --splits results/emulator/data/real/splits --stride 10
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ print(f"{n} windows in {time.perf_counter() - start:.1f} s "
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("model")
-    parser.add_argument("--splits", default="results/data/real/splits")
+    parser.add_argument("--splits", default="results/emulator/data/real/splits")
     parser.add_argument("--stride", type=int, default=10)
     args = parser.parse_args(argv)
     for path in ("numpy", "graph"):
