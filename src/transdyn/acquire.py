@@ -81,6 +81,25 @@ def fetch_release_file(data: Mapping, filename: str) -> Path:
     raise AcquireError(f"unknown data.source {source!r}: allowed values are {', '.join(SOURCES)}")
 
 
+def release_origin(data: Mapping, filename: str, path: Path) -> dict:
+    """Where the release file at path (from fetch_release_file) came from, for its sidecar:
+    the Dataverse file (doi, base_url, url, file_id, md5, pinned sha256) or the local file."""
+    if data.get("source") == "local":
+        return {"file": filename, "local_dir": str(Path(data["local_dir"]).resolve()),
+                "local_path": str(path.resolve())}
+    edmond = data.get("edmond") or {}
+    record = dataverse.cached_record(path.parent, filename) or {}
+    return {
+        "file": filename,
+        "doi": edmond.get("doi"),
+        "base_url": str(edmond.get("base_url", DEFAULT_BASE_URL)).rstrip("/"),
+        "url": record.get("url"),
+        "file_id": record.get("file_id"),
+        "md5": record.get("md5"),
+        "sha256_pinned": (edmond.get("sha256") or {}).get(filename),
+    }
+
+
 def _copy_hashing(src: Path, temp: Path) -> str:
     """Copy src to temp byte for byte; return the sha256 hex digest of what was copied."""
     digest = hashlib.sha256()
@@ -91,7 +110,7 @@ def _copy_hashing(src: Path, temp: Path) -> str:
     return digest.hexdigest()
 
 
-def _install(src: Path, dest: Path, metadata: dict) -> Path:
+def install(src: Path, dest: Path, metadata: dict) -> Path:
     """Copy a checked recording to dest with a sidecar of metadata + its sha256.
 
     The file is copied unchanged (the release's own bytes, extra keys and all);
@@ -132,7 +151,7 @@ def copy_local(
     n_rollouts, min_steps = _layout_limits(layout)
     load_recording(src, n_rollouts=n_rollouts, min_steps=min_steps)
     metadata = {"source": "local", "dataset": dataset, "local_dir": str(folder.resolve())}
-    return _install(src, Path(dest), metadata)
+    return install(src, Path(dest), metadata)
 
 
 def _acquire_edmond(data: Mapping, layout: Mapping, dataset: str, dest: Path) -> Path:
@@ -151,19 +170,8 @@ def _acquire_edmond(data: Mapping, layout: Mapping, dataset: str, dest: Path) ->
     n_rollouts, min_steps = _layout_limits(layout)
     # A well-formed file of the wrong size stays cached: the layout may be what is wrong.
     load_recording(cached, n_rollouts=n_rollouts, min_steps=min_steps)
-    record = dataverse.cached_record(cached.parent, filename) or {}
-    metadata = {
-        "source": "edmond",
-        "dataset": dataset,
-        "file": filename,
-        "doi": edmond.get("doi"),
-        "base_url": str(edmond.get("base_url", DEFAULT_BASE_URL)).rstrip("/"),
-        "url": record.get("url"),
-        "file_id": record.get("file_id"),
-        "md5": record.get("md5"),
-        "sha256_pinned": (edmond.get("sha256") or {}).get(filename),
-    }
-    return _install(cached, dest, metadata)
+    metadata = {"source": "edmond", "dataset": dataset, **release_origin(data, filename, cached)}
+    return install(cached, dest, metadata)
 
 
 def _acquire_emulator(config: Mapping, dataset: str, dest: Path) -> Path:

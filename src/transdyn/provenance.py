@@ -112,8 +112,9 @@ def _emulator_seed(metadata: Mapping):
 
 def _release_file(metadata: Mapping, path: Path, variant: str) -> str:
     """The release's name of an acquired file (Sim_Sines_training.npz ...)."""
-    if metadata.get("release_file"):
-        return str(metadata["release_file"])
+    name = metadata.get("release_file") or metadata.get("file")
+    if name:
+        return str(name)
     return ("Sim_" if variant == "sim" else "") + path.name
 
 

@@ -46,7 +46,7 @@ def split_rollouts(layout: Mapping) -> dict[str, int]:
 def _fetched(data: Mapping, name: str) -> tuple[Path, dict]:
     """(local path, where it came from) of one release file."""
     path = acquire.fetch_release_file(data, name)
-    return path, {"source": data["source"], "release_file": name, **acquire.release_origin(data, name, path)}
+    return path, {"source": data["source"], **acquire.release_origin(data, name, path)}
 
 
 def install_release_twin(data: Mapping, dataset: str, dest, layout: Mapping) -> Path:
