@@ -88,15 +88,21 @@ def _overlay(path: Path, server: FakeDataverse, cache: Path, **data) -> Path:
 
 
 @pytest.fixture(scope="module")
-def edmond_run(release, tmp_path_factory):
+def server(release):
+    """One server for the module: its URL is part of the data's config, so a
+    new port would (rightly) make Snakemake fetch everything again."""
+    with FakeDataverse(release) as running:
+        yield running
+
+
+@pytest.fixture(scope="module")
+def edmond_run(server, tmp_path_factory):
     """real.yaml end to end against the server, one transient 503 included."""
     workdir = tmp_path_factory.mktemp("edmond")
-    with FakeDataverse(release) as server:
-        server.fail("Sines_training.npz", 503, times=1)   # retried, then served
-        overlay = _overlay(workdir / "local.yaml", server, workdir / "cache")
-        proc = _run("-j2", "--configfile", str(SMOKE), str(REAL), str(overlay), cwd=workdir)
-        hits = list(server.hits)
-    return workdir, proc, hits
+    server.fail("Sines_training.npz", 503, times=1)   # retried, then served
+    overlay = _overlay(workdir / "local.yaml", server, workdir / "cache")
+    proc = _run("-j2", "--configfile", str(SMOKE), str(REAL), str(overlay), cwd=workdir)
+    return workdir, proc, list(server.hits)
 
 
 def test_release_files_are_downloaded_once_and_used_as_published(edmond_run, release):
@@ -117,12 +123,13 @@ def test_release_files_are_downloaded_once_and_used_as_published(edmond_run, rel
     assert len(accesses) == 22 and sum(h.startswith("/storage/") for h in hits) == 21
 
 
-def test_derived_splits_equal_the_release_files(edmond_run, release, tmp_path):
+def test_derived_splits_equal_the_release_files(edmond_run, server, release, tmp_path):
     """data.splits: derive cuts exactly what the release published."""
     workdir, _, _ = edmond_run
-    with FakeDataverse(release) as server:
-        overlay = _overlay(tmp_path / "derive.yaml", server, workdir / "cache", splits="derive", label="derived")
-        _run("-j2", "--configfile", str(SMOKE), str(REAL), str(overlay), "data", cwd=workdir)
+    before = len(server.hits)
+    overlay = _overlay(tmp_path / "derive.yaml", server, workdir / "cache", splits="derive", label="derived")
+    _run("data", "-j2", "--configfile", str(SMOKE), str(REAL), str(overlay), cwd=workdir)
+    assert len(server.hits) == before   # every file came from the cache
     for name in ("Sines", "GPs"):
         for split in SPLITS:
             derived = load_recording(workdir / f"results/derived/data/real/splits/{name}_{split}.npz")
@@ -152,16 +159,17 @@ def test_edmond_results_are_tracked_and_reported_apart(edmond_run):
     assert manifest["files"]["results/edmond/data/real/Sines_full.npz"]["sha256"][:12] in html
 
 
-def test_rerun_is_cached_and_verify_detects_a_changed_split(edmond_run, release):
+def test_rerun_is_cached_and_verify_detects_a_changed_split(edmond_run, server):
     workdir, _, _ = edmond_run
-    with FakeDataverse(release) as server:
-        overlay = _overlay(workdir / "local.yaml", server, workdir / "cache")
-        out = _run("-n", "--configfile", str(SMOKE), str(REAL), str(overlay), cwd=workdir).stdout
+    overlay = _overlay(workdir / "local.yaml", server, workdir / "cache")
+    out = _run("-n", "--configfile", str(SMOKE), str(REAL), str(overlay), cwd=workdir).stdout
     assert "Nothing to be done" in out
     manifest = workdir / "results/edmond/manifest.json"
     ok = subprocess.run([CLI, "verify", str(manifest)], cwd=workdir, capture_output=True, text=True)
     assert ok.returncode == 0, ok.stdout + ok.stderr
     target = workdir / "results/edmond/data/real/splits/Sines_test_iid.npz"
-    target.write_bytes(target.read_bytes()[:-1] + b"\0")
+    content = bytearray(target.read_bytes())
+    content[len(content) // 2] ^= 0xFF   # one byte of the data, flipped
+    target.write_bytes(bytes(content))
     bad = subprocess.run([CLI, "verify", str(manifest)], cwd=workdir, capture_output=True, text=True)
     assert bad.returncode == 1 and "Sines_test_iid.npz" in bad.stdout + bad.stderr

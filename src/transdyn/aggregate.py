@@ -699,13 +699,23 @@ def _tau_text(corr: dict | None) -> str:
             f"{corr['n_bootstrap']} resamples of the test rollouts, {corr['n_labels']} methods).</p>")
 
 
+def _described(source: str) -> str:
+    """The source's name with what it is, e.g. "edmond: real robot (Edmond release)"."""
+    from transdyn.config import source_label
+
+    try:
+        return f"{source}: {source_label(source)}"
+    except KeyError:
+        return source
+
+
 def _header(context: dict) -> list[str]:
     """Title, budget, data source (with the emulator box)."""
     esc = html.escape
     source = str(context.get("data_source", "unknown"))
     parts = [f"<h1>{esc(context.get('title', 'transdyn report'))}</h1>",
              f"<p><b>Budget:</b> {esc(str(context.get('budget', 'unknown')))} &nbsp; "
-             f"<b>Data source:</b> {esc(source)} &nbsp; "
+             f"<b>Data source:</b> {esc(_described(source))} &nbsp; "
              f"<b>Code commit:</b> {esc(str(context.get('git_commit') or git_commit()))}</p>"]
     if source == "emulator":
         parts.append(f"<div class='warning'>{EMULATOR_WARNING}.</div>")

@@ -72,6 +72,13 @@ def results_label(config: dict) -> str:
     return config["data"].get("label") or config["data"]["source"]
 
 
+def source_label(source: str) -> str:
+    """How figures and the report name the data, so emulated data is never taken for real."""
+    return {"emulator": "lab emulator, not the real robot",
+            "edmond": "real robot (Edmond release)",
+            "local": "local files in the release format"}[source]
+
+
 def check_consistency(config: dict) -> None:
     """Rules the schema cannot express, each naming its key."""
     layout = config["layout"]

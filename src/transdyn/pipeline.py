@@ -8,6 +8,7 @@ import os
 import time
 
 from transdyn import figures, recordings, twin, windows
+from transdyn.config import source_label
 
 log = logging.getLogger(__name__)
 
@@ -63,13 +64,6 @@ def write_normalization(training_path, out_paths, settings) -> None:
         windows.compute_standardization(train).save(out_path)
         log.info("p=%s h=%s %s: %d training windows, input dim %d -> %s",
                  horizon, history, avg, train.n, train.input_dim, out_path)
-
-
-def source_label(source: str) -> str:
-    """How figures name the data, so emulated data is never taken for real."""
-    return {"emulator": "lab emulator, not the real robot",
-            "edmond": "real robot (Edmond release)",
-            "local": "local files in the release format"}[source]
 
 
 def write_data_figures(real_path, sim_path, figure2_path, overlay_path,
