@@ -80,7 +80,8 @@ def _run(*args, cwd: Path, check=True) -> subprocess.CompletedProcess:
 
 def _overlay(path: Path, server: FakeDataverse, cache: Path, **data) -> Path:
     """Point real.yaml at the local server; one horizon keeps the run short."""
-    content = {"data": {"edmond": {"base_url": server.base_url, "doi": server.doi, "cache_dir": str(cache),
+    content = {"data": {"edmond": {"base_url": server.base_url, "allow_http": True, "doi": server.doi,
+                                   "cache_dir": str(cache),
                                    "retries": 1}, **data},
                "benchmark": {"horizons": [1]}}
     path.write_text(yaml.safe_dump(content))

@@ -11,6 +11,11 @@ data:
   label: null
   datasets: [Sines, GPs]
   local_dir: null
+  # Largest recording accepted, in bytes of array data (from the npz members'
+  # headers, before anything is read): the release's largest file holds
+  # 360 MB, so 4 GB refuses a zip bomb or a mislabelled file without
+  # allocating it.
+  max_bytes: 4000000000
   # derive: cut the _full recordings into the splits (the release's own rule) |
   # release: use the published per-split files (edmond / local only)
   splits: derive
@@ -30,6 +35,7 @@ data:
     cache_dir: results/cache/edmond
     timeout_s: 60        # seconds to connect or to wait for the next bytes
     retries: 3           # further tries after a 5xx answer or a dropped connection
+    allow_http: false    # refuse a plain-http base_url unless set (the tests' local server)
 
 # Layout of a _full recording: n_blocks blocks of block_size rollouts,
 # one block per controller distribution; block 0 is the training distribution.
@@ -188,7 +194,9 @@ evaluation:
   stride: 10
 
 tracking:
+  enabled: true      # false: the science without MLflow (no store, no runs)
   uri: null          # MLFLOW_TRACKING_URI wins; default sqlite:///<cwd>/results/mlflow/mlflow.db
+  max_wait_s: 30     # longest a job waits on an unreachable or failing store before giving up on it
   ui: "http://127.0.0.1:5000"   # where `mlflow ui` serves, for the report's links
 
 report:

@@ -38,7 +38,7 @@ properties:
   data:
     type: object
     additionalProperties: false
-    required: [source, label, datasets, local_dir, splits, twin, edmond]
+    required: [source, label, datasets, local_dir, max_bytes, splits, twin, edmond]
     properties:
       source:
         description: where the real recordings come from
@@ -54,6 +54,10 @@ properties:
         minItems: 1
         uniqueItems: true
       local_dir: {type: [string, "null"]}
+      max_bytes:
+        description: largest recording accepted (bytes of array data, from the member headers)
+        type: integer
+        minimum: 1
       splits:
         description: derive the splits from the _full files, or use the release's split files
         type: string
@@ -65,7 +69,7 @@ properties:
       edmond:
         type: object
         additionalProperties: false
-        required: [doi, base_url, sha256, cache_dir, timeout_s, retries]
+        required: [doi, base_url, sha256, cache_dir, timeout_s, retries, allow_http]
         properties:
           doi: {type: string, pattern: "^10\\.[0-9]+/\\S+$"}
           base_url: {type: string, pattern: "^https?://"}
@@ -80,6 +84,7 @@ properties:
           cache_dir: {type: string}
           timeout_s: {type: number, exclusiveMinimum: 0}
           retries: {type: integer, minimum: 0}
+          allow_http: {type: boolean, description: "accept a plain-http base_url"}
 
   layout:
     type: object
@@ -260,12 +265,15 @@ properties:
         horizons:
           type: array
           items: {type: integer, enum: [1, 10, 100, 1000]}
+          uniqueItems: true
         histories:
           type: array
           items: {type: integer, enum: [1, 10]}
+          uniqueItems: true
         averaging:
           type: array
           items: {type: boolean}
+          uniqueItems: true
         hyperparameters: {type: object}
 
   evaluation:
@@ -278,8 +286,10 @@ properties:
   tracking:
     type: object
     additionalProperties: false
-    required: [uri, ui]
+    required: [enabled, uri, ui, max_wait_s]
     properties:
+      enabled: {type: boolean, description: "false: run without MLflow"}
+      max_wait_s: {type: number, exclusiveMinimum: 0}
       uri: {type: [string, "null"]}
       ui: {type: string}
 
