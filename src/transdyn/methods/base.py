@@ -15,15 +15,14 @@ registered at run time, outside `BUILTIN`, declares `support` itself.
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
 
+from transdyn.directories import make_temp_dir, replace_directory
 from transdyn.recordings import json_default
 from transdyn.windows import Standardization, Windows
 
@@ -111,10 +110,10 @@ class Method:
         return out
 
     def save(self, directory) -> None:
-        """Write the model to `directory` atomically (a temp dir, then rename)."""
+        """Write the model to `directory` atomically: a temp dir beside it
+        (stale ones of a killed job removed first), then swapped into place."""
         directory = Path(directory)
-        directory.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(dir=directory.parent, prefix=f".{directory.name}."))
+        tmp = make_temp_dir(directory)
         try:
             meta = dict(method=self.name, seed=self.seed, hyperparameters=self.hyperparameters,
                         setting=self.setting_, validation_score=self.validation_score_,
@@ -123,9 +122,7 @@ class Method:
             (tmp / "training_log.json").write_text(json.dumps(self.training_log_, indent=1, default=json_default))
             self.stats_.save(tmp / "standardization.npz")
             self._save_state(tmp)
-            if directory.exists():
-                shutil.rmtree(directory)
-            os.replace(tmp, directory)
+            replace_directory(tmp, directory)   # the old model stays until the new one is whole
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise

@@ -1,0 +1,252 @@
+"""Real faults, end to end: `kill -9` of the whole snakemake process tree at
+three points of a run, then what Snakemake tells the user to do (`--unlock`,
+then the same command with `--rerun-incomplete`); a model write killed
+half-way; and the same config run twice giving the same bits.
+
+The workflow runs use the smoke data on one grid cell (p = 1, h = 1, raw), so
+that every stage exists and a run takes about a minute.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from transdyn.evaluate import load_errors
+from transdyn.methods import Method, get
+from transdyn.windows import Windows, compute_standardization
+
+REPO = Path(__file__).resolve().parents[1]
+SNAKEMAKE = str(Path(sys.executable).with_name("snakemake"))
+SMOKE = REPO / "workflow" / "config" / "smoke.yaml"
+ONE_CELL = {"benchmark": {"horizons": [1], "histories": [1], "averaging": [False]}}
+
+
+# ----------------------------------------------------------------- a model write killed half-way
+
+
+def _linear_model(seed: int = 0) -> Method:
+    rng = np.random.default_rng(seed)
+    observations, actions = rng.normal(size=(3, 200, 9)), rng.normal(size=(3, 200, 3))
+    train = Windows(observations, actions, 1, 1, False)
+    model = get("linear")(seed=seed)
+    return model.fit(train, train, compute_standardization(train))
+
+
+def test_save_never_leaves_the_destination_without_a_model(tmp_path):
+    """A reader polling the model directory while it is rewritten 30 times
+    always finds a complete model (the old one or the new one)."""
+    target = tmp_path / "p1_h1_raw"
+    model = _linear_model()
+    model.save(target)
+    missing, stop = [], threading.Event()
+
+    def watch():
+        while not stop.is_set():
+            if not (target / "method.json").exists():
+                missing.append(time.perf_counter())
+
+    watcher = threading.Thread(target=watch)
+    watcher.start()
+    try:
+        for _ in range(30):
+            model.save(target)
+    finally:
+        stop.set()
+        watcher.join()
+    assert missing == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p1_h1_raw"]   # no temp left
+
+
+KILLED_SAVE = textwrap.dedent("""
+    import sys, time
+    from transdyn.methods import Method
+
+    model = Method.load(sys.argv[1])
+    cls = type(model)
+    original = cls._save_state
+
+    def slow(self, directory):
+        original(self, directory)
+        (directory / "written").touch()
+        time.sleep(60)          # killed here, with the new model half-placed
+
+    cls._save_state = slow
+    model.save(sys.argv[1])
+""")
+
+
+def test_save_killed_midway_keeps_the_old_model_and_the_next_save_cleans_up(tmp_path):
+    target = tmp_path / "p1_h1_raw"
+    _linear_model(seed=0).save(target)
+    before = (target / "weights.npz").read_bytes() if (target / "weights.npz").exists() else None
+    old_meta = (target / "method.json").read_text()
+    proc = subprocess.Popen([sys.executable, "-c", KILLED_SAVE, str(target)])
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".p1_h1_raw.tmp-*/written")):
+        assert proc.poll() is None and time.monotonic() < deadline, "the writer never reached its sleep"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert (target / "method.json").read_text() == old_meta
+    if before is not None:
+        assert (target / "weights.npz").read_bytes() == before
+    Method.load(target)                      # the old model is whole
+    assert len(list(tmp_path.glob(".p1_h1_raw.tmp-*"))) == 1
+    _linear_model(seed=1).save(target)       # the next write removes the debris
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p1_h1_raw"]
+    assert json.loads((target / "method.json").read_text())["seed"] == 1
+
+
+# ------------------------------------------------------------------------ kill -9 of snakemake
+
+
+def _command(workdir: Path) -> list[str]:
+    overlay = workdir / "one_cell.yaml"
+    overlay.write_text(yaml.safe_dump(ONE_CELL))
+    return [SNAKEMAKE, "-s", str(REPO / "Snakefile"), "-j2", "--configfile", str(SMOKE), str(overlay),
+            "--directory", str(workdir)]
+
+
+def _run(args, check=True) -> subprocess.CompletedProcess:
+    proc = subprocess.run(args, capture_output=True, text=True, timeout=1200)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{' '.join(args)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    return proc
+
+
+def _run_killed(workdir: Path, started: Path) -> str:
+    """Start the run in its own process group; SIGKILL the whole group once
+    `started` (a log file of the stage to interrupt) exists. Returns its output."""
+    log = open(workdir / "killed.log", "w")
+    proc = subprocess.Popen(_command(workdir), stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    deadline = time.monotonic() + 900
+    while not (started.exists() and started.stat().st_size > 0):
+        if proc.poll() is not None:
+            raise AssertionError(f"the run ended (code {proc.returncode}) before {started} appeared")
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    time.sleep(1.0)                                   # let the stage get under way
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    log.close()
+    return (workdir / "killed.log").read_text()
+
+
+def _resume(workdir: Path) -> None:
+    """What Snakemake tells the user after a kill: unlock, then rerun incomplete jobs."""
+    refused = _run(_command(workdir), check=False)
+    assert refused.returncode != 0 and "--unlock" in refused.stdout + refused.stderr
+    _run(_command(workdir) + ["--unlock"])
+    _run(_command(workdir) + ["--rerun-incomplete"])
+
+
+def _runs(workdir: Path) -> list:
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(f"sqlite:///{workdir}/results/mlflow/mlflow.db")
+    experiment = client.get_experiment_by_name("transdyn-emulator-Sines")
+    return client.search_runs([experiment.experiment_id], run_view_type=3, max_results=5000)   # ALL
+
+
+def _outcome(workdir: Path) -> dict:
+    """What must not depend on interruptions: error arrays, tables, runs."""
+    root = workdir / "results/emulator"
+    errors = {str(p.relative_to(root)): load_errors(p)[0] for p in sorted((root / "errors").rglob("*.npz"))}
+    tables = {p.name: p.read_text() for p in sorted((root / "tables").glob("*.csv"))}
+    runs = _runs(workdir)
+    return {"errors": errors, "tables": tables, "runs": runs, "report": (root / "report.html").exists(),
+            "root": root}
+
+
+def _model_files(root: Path) -> dict[str, bytes]:
+    """Every file of every saved model but those holding wall-clock timings."""
+    timed = {"method.json", "training_log.json"}
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted((root / "models").rglob("*"))
+            if p.is_file() and p.name not in timed}
+
+
+def _untimed_meta(root: Path) -> dict:
+    out = {}
+    for path in sorted((root / "models").rglob("method.json")):
+        meta = json.loads(path.read_text())
+        meta.pop("fit_seconds", None)
+        out[str(path.relative_to(root))] = meta
+    return out
+
+
+def _same_errors(a: dict, b: dict) -> None:
+    assert sorted(a) == sorted(b)
+    for key in a:
+        for split in a[key]:
+            for name, values in a[key][split].items():
+                np.testing.assert_array_equal(values, b[key][split][name], err_msg=f"{key} {split} {name}")
+
+
+def _check_runs(runs: list, expected_keys: list[str]) -> None:
+    """One FINISHED active run per model key, nothing RUNNING, no duplicates."""
+    models = [r for r in runs if r.data.tags.get("transdyn.kind") == "model"]
+    active = [r for r in models if r.info.lifecycle_stage == "active"]
+    assert sorted(r.data.tags["transdyn.key"] for r in active) == expected_keys
+    assert all(r.info.status == "FINISHED" for r in active), [(r.data.tags["transdyn.key"], r.info.status)
+                                                               for r in active]
+    assert not [r for r in runs if r.info.status == "RUNNING"]
+    reports = [r for r in runs if r.data.tags.get("transdyn.kind") == "report" and r.info.lifecycle_stage == "active"]
+    assert len(reports) == 1 and reports[0].info.status == "FINISHED"
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> dict:
+    """The uninterrupted run."""
+    workdir = tmp_path_factory.mktemp("reference")
+    _run(_command(workdir))
+    return _outcome(workdir)
+
+
+def _expected_keys(reference: dict) -> list[str]:
+    return sorted(r.data.tags["transdyn.key"] for r in reference["runs"]
+                  if r.data.tags.get("transdyn.kind") == "model")
+
+
+@pytest.mark.workflow
+@pytest.mark.parametrize("stage,started", [
+    ("training", "results/emulator/logs/train_svgp/real_Sines_p1_h1_raw.log"),
+    ("track", "results/emulator/logs/track/track.log"),
+    ("aggregate", "results/emulator/logs/aggregate/aggregate.log"),
+])
+def test_kill_9_then_unlock_and_rerun_incomplete_equals_an_uninterrupted_run(tmp_path, reference, stage, started):
+    _run_killed(tmp_path, tmp_path / started)
+    assert not (tmp_path / "results/emulator/report.html").exists()
+    _resume(tmp_path)
+    outcome = _outcome(tmp_path)
+    _same_errors(outcome["errors"], reference["errors"])
+    assert outcome["tables"] == reference["tables"]
+    assert outcome["report"]
+    _check_runs(outcome["runs"], _expected_keys(reference))
+    assert not list((tmp_path / "results/emulator/models").rglob(".*.tmp-*"))
+
+
+@pytest.mark.workflow
+def test_same_config_twice_gives_the_same_bits(tmp_path, reference):
+    """A second run in fresh processes: identical error arrays, model files and figures."""
+    _run(_command(tmp_path))
+    again = _outcome(tmp_path)
+    _same_errors(again["errors"], reference["errors"])
+    assert again["tables"] == reference["tables"]
+    ours, theirs = _model_files(again["root"]), _model_files(reference["root"])
+    assert sorted(ours) == sorted(theirs) and len(ours) > 20
+    assert [name for name in ours if ours[name] != theirs[name]] == []
+    assert _untimed_meta(again["root"]) == _untimed_meta(reference["root"])
+    for figure in sorted((reference["root"] / "figures").glob("*.png")):
+        assert (again["root"] / "figures" / figure.name).read_bytes() == figure.read_bytes(), figure.name
