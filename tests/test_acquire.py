@@ -42,7 +42,8 @@ def server(tmp_path, monkeypatch):
         yield running
 
 
-def edmond_data(server, tmp_path, sha256=None, retries=3):
+def edmond_data(server, tmp_path, sha256=None, retries=3, allow_http=True):
+    """data.edmond of the local server, which is plain http: allowed unless allow_http=False."""
     return {
         "source": "edmond",
         "local_dir": None,
@@ -53,6 +54,7 @@ def edmond_data(server, tmp_path, sha256=None, retries=3):
             "cache_dir": str(tmp_path / "cache"),
             "timeout_s": 5,
             "retries": retries,
+            "allow_http": allow_http,
         },
     }
 
@@ -213,6 +215,24 @@ def test_acquire_edmond_download_failure_writes_nothing(server, tmp_path, fault)
     assert not out.exists() or list(out.iterdir()) == []
     cache = tmp_path / "cache"
     assert not cache.exists() or list(cache.iterdir()) == []
+
+
+def test_acquire_edmond_plain_http_refused_before_any_request(server, tmp_path):
+    write_release(server.root / "Sines_full.npz")
+    for allow_http in (False, None):  # false, and absent (the default: refused)
+        data = edmond_data(server, tmp_path, allow_http=allow_http)
+        if allow_http is None:
+            del data["edmond"]["allow_http"]
+        out = tmp_path / "out"
+        with pytest.raises(acq.AcquireError) as caught:
+            acq.acquire({"data": data, "layout": LAYOUT}, "Sines", out / "Sines_full.npz")
+        message = str(caught.value)
+        assert "data.edmond.base_url" in message and "data.edmond.allow_http" in message
+        assert server.base_url in message and "\n" not in message
+        with pytest.raises(acq.AcquireError, match=r"data\.edmond\.allow_http"):
+            acq.fetch_release_file(data, "Sines_training.npz")
+        assert server.hits == []  # no request reached the server
+        assert not out.exists() and not (tmp_path / "cache").exists()
 
 
 def test_acquire_edmond_without_doi(tmp_path):

@@ -57,7 +57,9 @@ def release(server):
 
 
 def get(server, cache, name=NAME, **kwargs):
+    """download from the local server, which is plain http (allowed here)."""
     kwargs.setdefault("timeout_s", 5)
+    kwargs.setdefault("allow_http", True)
     return dv.download(server.base_url, DOI, name, cache, **kwargs)
 
 
@@ -74,7 +76,7 @@ def storage_hits(server):
 
 
 def test_list_files(server, release):
-    files = dv.list_files(server.base_url, DOI, timeout_s=5, retries=0)
+    files = dv.list_files(server.base_url, DOI, timeout_s=5, retries=0, allow_http=True)
     assert sorted(files) == sorted(release)
     for name, data in release.items():
         entry = files[name]
@@ -101,7 +103,7 @@ def test_listing_accepts_checksum_or_md5():
 
 def test_unknown_doi(server, release, tmp_path):
     with pytest.raises(dv.DataverseError) as caught:
-        dv.download(server.base_url, "10.1234/NOPE", NAME, tmp_path / "cache", timeout_s=5)
+        dv.download(server.base_url, "10.1234/NOPE", NAME, tmp_path / "cache", timeout_s=5, allow_http=True)
     message = str(caught.value)
     assert f"DOI not found on {server.base_url}" in message
     assert "doi:10.1234/NOPE" in message and NAME in message and "data.edmond.doi" in message
@@ -186,7 +188,7 @@ def test_cache_from_another_installation_is_not_used(server, release, tmp_path, 
     cache = tmp_path / "cache"
     get(server, cache)
     with FakeDataverse(server.root, doi=DOI) as other:
-        path = dv.download(other.base_url, DOI, NAME, cache, timeout_s=5)
+        path = dv.download(other.base_url, DOI, NAME, cache, timeout_s=5, allow_http=True)
         assert len(other.access_hits(NAME)) == 1
     assert dv.cached_record(cache, NAME)["base_url"] == other.base_url
     assert path.read_bytes() == release[NAME]
@@ -310,7 +312,7 @@ def test_unreachable_port_fails_fast(tmp_path, monkeypatch):
     base_url = f"http://127.0.0.1:{free_port()}"
     started = time.monotonic()
     with pytest.raises(dv.DataverseError) as caught:
-        dv.download(base_url, DOI, NAME, tmp_path / "cache", timeout_s=5, retries=3)
+        dv.download(base_url, DOI, NAME, tmp_path / "cache", timeout_s=5, retries=3, allow_http=True)
     assert time.monotonic() - started < 2
     message = str(caught.value)
     assert "connection refused" in message and dv.dataset_url(base_url, DOI) in message
@@ -325,7 +327,8 @@ def test_timeout_names_the_setting(tmp_path):
         silent.listen(1)
         base_url = f"http://127.0.0.1:{silent.getsockname()[1]}"
         with pytest.raises(dv.DataverseError) as caught:
-            dv.download(base_url, DOI, NAME, tmp_path / "cache", timeout_s=0.3, retries=3)
+            dv.download(base_url, DOI, NAME, tmp_path / "cache", timeout_s=0.3, retries=3,
+                        allow_http=True)
     message = str(caught.value)
     assert "no answer within 0.3 s (data.edmond.timeout_s)" in message and NAME in message
 
@@ -361,7 +364,7 @@ def test_server_serves_another_process(server, release, tmp_path):
     """A subprocess (like snakemake's jobs) downloads while the server runs in this process."""
     code = (
         "import sys; from transdyn import dataverse as dv; "
-        "print(dv.download(sys.argv[1], sys.argv[2], 'Sim_Sines_full.npz', sys.argv[3], timeout_s=5))"
+        "print(dv.download(sys.argv[1], sys.argv[2], 'Sim_Sines_full.npz', sys.argv[3], timeout_s=5, allow_http=True))"
     )
     args = [sys.executable, "-c", code, server.base_url, DOI, str(tmp_path / "cache")]
     proc = subprocess.run(args, capture_output=True, text=True, timeout=60, check=True)
@@ -369,3 +372,41 @@ def test_server_serves_another_process(server, release, tmp_path):
     assert (tmp_path / "cache" / "Sim_Sines_full.npz").read_bytes() == release["Sim_Sines_full.npz"]
     assert "no sha256 pinned for Sim_Sines_full.npz" in proc.stderr
     assert server.access_hits() == [f"/api/access/datafile/{server.file_id('Sim_Sines_full.npz')}"]
+
+
+# --- plain http -----------------------------------------------------------------------------
+
+
+def test_plain_http_is_refused_before_any_request(server, release, tmp_path):
+    assert server.base_url.startswith("http://")
+    for call in (lambda: dv.download(server.base_url, DOI, NAME, tmp_path / "cache", timeout_s=5),
+                 lambda: dv.list_files(server.base_url, DOI, timeout_s=5)):
+        with pytest.raises(dv.DataverseError) as caught:
+            call()
+        message = str(caught.value)
+        assert "data.edmond.base_url" in message and "data.edmond.allow_http" in message
+        assert server.base_url in message and "plain http" in message and "\n" not in message
+    assert server.hits == []
+    assert clean(tmp_path / "cache")
+
+
+def test_plain_http_refused_even_with_the_file_cached(server, release, tmp_path):
+    """The config asks for http: refused whatever the cache holds (no silent use)."""
+    cache = tmp_path / "cache"
+    get(server, cache)
+    hits = list(server.hits)
+    with pytest.raises(dv.DataverseError, match="data.edmond.allow_http"):
+        dv.download(server.base_url, DOI, NAME, cache, timeout_s=5)
+    assert server.hits == hits
+
+
+@pytest.mark.parametrize("base_url", ["ftp://edmond.mpg.de", "edmond.mpg.de", "file:///tmp/x"])
+def test_a_base_url_that_is_not_https_is_refused(base_url, tmp_path):
+    with pytest.raises(dv.DataverseError, match=r"data\.edmond\.base_url .* not an https:// URL"):
+        dv.download(base_url, DOI, NAME, tmp_path / "cache", allow_http=True)
+
+
+def test_https_and_allowed_http_pass_the_check():
+    dv.check_base_url("https://edmond.mpg.de")
+    dv.check_base_url("HTTPS://edmond.mpg.de/")
+    dv.check_base_url("http://127.0.0.1:8000", allow_http=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 
 import numpy as np
@@ -227,8 +228,16 @@ def test_metadata_sidecar(tmp_path):
     path = rec.save_recording(tmp_path / "Sines_full.npz", make_arrays(), meta)
     sidecar = tmp_path / "Sines_full.meta.json"
     assert rec.metadata_path(path) == sidecar
-    assert json.loads(sidecar.read_text()) == {"source": "emulator", "seed": 20200601, "scale": [1.0, 2.0]}
-    assert rec.load_metadata(path) == {"source": "emulator", "seed": 20200601, "scale": [1.0, 2.0]}
+    expected = {"source": "emulator", "seed": 20200601, "scale": [1.0, 2.0],
+                "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+    assert json.loads(sidecar.read_text()) == expected
+    assert rec.load_metadata(path) == expected
+
+
+def test_sidecar_sha256_is_of_the_written_file_and_replaces_a_given_one(tmp_path):
+    path = rec.save_recording(tmp_path / "Sines_full.npz", make_arrays(), {"sha256": "forged", "run": 1})
+    assert rec.load_metadata(path) == {"run": 1, "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+    assert rec.load_metadata(path)["sha256"] == rec.sha256_of(path)
 
 
 def test_load_metadata_without_sidecar(tmp_path):
@@ -274,7 +283,7 @@ def test_save_keeps_old_file_when_refusing(tmp_path):
     with pytest.raises(rec.RecordingError):
         rec.save_recording(path, bad, {"run": 2})
     assert path.read_bytes() == before
-    assert rec.load_metadata(path) == {"run": 1}
+    assert rec.load_metadata(path) == {"run": 1, "sha256": hashlib.sha256(before).hexdigest()}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["Sines_full.meta.json", "Sines_full.npz"]
 
 

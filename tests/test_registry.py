@@ -1,11 +1,13 @@
 """The method registry: declared support, lazy imports, refusals."""
 
+import copy
 import subprocess
 import sys
 
 import pytest
 
 from transdyn import methods
+from transdyn.config import WORKFLOW_DIR, ConfigError, check_methods, load_config, validate
 from transdyn.methods import BUILTIN, Method, Support, register
 
 
@@ -40,7 +42,7 @@ def test_declared_support_matches_the_paper():
 
 
 def test_a_builtin_class_contradicting_its_declaration_is_refused(monkeypatch):
-    monkeypatch.setitem(BUILTIN, "test-contradiction", methods.Builtin("nowhere", Support(histories=(1,))))
+    monkeypatch.setitem(BUILTIN, "test-contradiction", methods.Builtin("nowhere", Support(histories=(1,)), frozenset()))
     with pytest.raises(ValueError, match="test-contradiction"):
         @register("test-contradiction")
         class Contradicting(Method):
@@ -68,3 +70,103 @@ def test_unknown_method_names_the_known_ones():
         methods.support("no-such")
     with pytest.raises(KeyError, match="no-such.*sysid-lmi"):
         methods.get("no-such")
+
+
+# --- hyper-parameters -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", sorted(BUILTIN))
+def test_declared_hyperparameters_are_the_constructor_parameters(name):
+    """The registry's declaration (read at workflow start, no import) matches the
+    class: every constructor parameter but seed, and no **kwargs that would
+    swallow a misspelled key."""
+    cls = methods.get(name)
+    assert methods.constructor_hyperparameters(cls) is not None, f"{cls.__name__}.__init__ takes **kwargs"
+    assert BUILTIN[name].hyperparameters == methods.constructor_hyperparameters(cls)
+    assert methods.hyperparameters(name) == BUILTIN[name].hyperparameters
+    assert "seed" not in BUILTIN[name].hyperparameters
+
+
+@pytest.mark.parametrize("overlay", [None, "smoke.yaml", "paper.yaml", "real.yaml"])
+def test_every_configured_hyperparameter_is_accepted(overlay):
+    config = load_config(*([WORKFLOW_DIR / "config" / overlay] if overlay else []))
+    for name, block in config["methods"].items():
+        given = set(block["hyperparameters"])
+        assert given <= methods.hyperparameters(name), (overlay, name, given - methods.hyperparameters(name))
+
+
+def test_a_misspelled_hyperparameter_is_refused_at_start(default_config):
+    config = copy.deepcopy(default_config)
+    config["methods"]["linear"]["hyperparameters"]["max_windws"] = 1000
+    with pytest.raises(ConfigError) as caught:
+        check_methods(config)
+    message = str(caught.value)
+    assert "'methods.linear.hyperparameters.max_windws'" in message and "\n" not in message
+    assert str(sorted(BUILTIN["linear"].hyperparameters)) in message  # the accepted keys
+    with pytest.raises(ConfigError, match=r"methods\.linear\.hyperparameters\.max_windws"):
+        validate(config)
+
+
+def test_seed_is_not_a_hyperparameter(default_config):
+    """training.seed seeds every method; a seed among the hyper-parameters is refused."""
+    config = copy.deepcopy(default_config)
+    config["methods"]["sysid-cad"]["hyperparameters"]["seed"] = 1
+    with pytest.raises(ConfigError, match=r"'methods\.sysid-cad\.hyperparameters\.seed'.*accepted: \['dt'"):
+        check_methods(config)
+
+
+def test_misspelled_hyperparameter_refused_without_importing_heavy_libraries():
+    code = ("import sys\n"
+            "from transdyn.config import ConfigError, load_config, check_methods\n"
+            "config = load_config()\n"
+            "config['methods']['nn']['hyperparameters']['max_epoch'] = 3\n"
+            "try:\n"
+            "    check_methods(config)\n"
+            "except ConfigError as error:\n"
+            "    print(error)\n"
+            "print([m for m in ('torch', 'tensorflow', 'gpflow', 'cvxpy') if m in sys.modules])\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert "'methods.nn.hyperparameters.max_epoch'" in out and out.endswith("[]\n"), out
+
+
+def test_a_runtime_method_takes_its_constructor_parameters(monkeypatch):
+    monkeypatch.delitem(methods.REGISTRY, "test-runtime-hp", raising=False)
+    monkeypatch.delitem(methods.REGISTRY, "test-runtime-any", raising=False)
+
+    @register("test-runtime-hp")
+    class Explicit(Method):
+        def __init__(self, seed=0, alpha=1.0, *, beta=2):
+            super().__init__(seed, alpha=alpha, beta=beta)
+
+    @register("test-runtime-any")
+    class Anything(Method):  # Method's own constructor: **hyperparameters
+        pass
+
+    try:
+        assert methods.hyperparameters("test-runtime-hp") == {"alpha", "beta"}
+        assert methods.hyperparameters("test-runtime-any") is None
+        config = {"methods": {"test-runtime-hp": {"hyperparameters": {"alpha": 1, "gamma": 2}}}}
+        unknown = r"'methods\.test-runtime-hp\.hyperparameters\.gamma'.*\['alpha', 'beta'\]"
+        with pytest.raises(ConfigError, match=unknown):
+            check_methods(config)
+        check_methods({"methods": {"test-runtime-any": {"hyperparameters": {"whatever": 1}}}})
+    finally:
+        methods.REGISTRY.pop("test-runtime-hp")
+        methods.REGISTRY.pop("test-runtime-any")
+
+
+# --- duplicate grid values --------------------------------------------------------------
+
+
+@pytest.mark.parametrize("path, value", [("benchmark.horizons", [1, 1]), ("methods.nn.histories", [1, 1])])
+def test_duplicate_grid_values_are_refused_by_the_schema(default_config, path, value):
+    config = copy.deepcopy(default_config)
+    *parents, leaf = path.split(".")
+    section = config
+    for part in parents:
+        section = section[part]
+    section[leaf] = value
+    with pytest.raises(ConfigError) as caught:
+        validate(config)
+    message = str(caught.value)
+    assert f"config key '{path}'" in message and "non-unique" in message and "\n" not in message

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Mapping
 
 from transdyn import dataverse, recordings
-from transdyn.recordings import RecordingError, expected_rollouts, load_recording
+from transdyn.recordings import RecordingError, RecordingTooLarge, check_arrays, expected_rollouts, load_recording
 
 SOURCES = ("emulator", "edmond", "local")
 DEFAULT_BASE_URL = "https://edmond.mpg.de"
@@ -49,6 +49,7 @@ def _edmond_download(data: Mapping, filename: str) -> Path:
             sha256=(edmond.get("sha256") or {}).get(filename),
             timeout_s=edmond.get("timeout_s", 60),
             retries=edmond.get("retries", 3),
+            allow_http=bool(edmond.get("allow_http", False)),
         )
     except dataverse.DataverseError as error:
         raise AcquireError(str(error)) from error
@@ -133,10 +134,12 @@ def copy_local(
     dataset: str,
     dest: str | os.PathLike,
     layout: Mapping,
+    max_bytes: int | None = None,
 ) -> Path:
     """Check ``<local_dir>/<dataset>_full.npz`` against the contract and layout, copy it to dest.
 
     layout: the config's ``layout`` (n_blocks, n_test, n_validation, n_training, n_prefix).
+    max_bytes: the config's ``data.max_bytes`` (None: recordings.DEFAULT_MAX_BYTES).
     Raises AcquireError when the directory or file is missing and
     RecordingError when the file breaks the contract; dest is then not written.
     """
@@ -149,7 +152,7 @@ def copy_local(
     if not src.is_file():
         raise AcquireError(f"{src} not found: data.local_dir must hold {dataset}_full.npz")
     n_rollouts, min_steps = _layout_limits(layout)
-    load_recording(src, n_rollouts=n_rollouts, min_steps=min_steps)
+    load_recording(src, n_rollouts=n_rollouts, min_steps=min_steps, max_bytes=max_bytes)
     metadata = {"source": "local", "dataset": dataset, "local_dir": str(folder.resolve())}
     return install(src, Path(dest), metadata)
 
@@ -160,7 +163,9 @@ def _acquire_edmond(data: Mapping, layout: Mapping, dataset: str, dest: Path) ->
     filename = f"{dataset}_full.npz"
     cached = _edmond_download(data, filename)
     try:
-        load_recording(cached)
+        arrays = load_recording(cached, max_bytes=data.get("max_bytes"))
+    except RecordingTooLarge:
+        raise  # stays cached: data.max_bytes may be what is wrong (the message names it)
     except RecordingError as error:
         dataverse.evict(cached.parent, filename)
         raise AcquireError(
@@ -169,7 +174,8 @@ def _acquire_edmond(data: Mapping, layout: Mapping, dataset: str, dest: Path) ->
         ) from error
     n_rollouts, min_steps = _layout_limits(layout)
     # A well-formed file of the wrong size stays cached: the layout may be what is wrong.
-    load_recording(cached, n_rollouts=n_rollouts, min_steps=min_steps)
+    check_arrays(arrays, cached.name, n_rollouts=n_rollouts, min_steps=min_steps)
+    del arrays
     metadata = {"source": "edmond", "dataset": dataset, **release_origin(data, filename, cached)}
     return install(cached, dest, metadata)
 
@@ -187,7 +193,9 @@ def _acquire_emulator(config: Mapping, dataset: str, dest: Path) -> Path:
 def acquire(config: Mapping, dataset: str, dest: str | os.PathLike) -> Path:
     """Produce dest = ``<dataset>_full.npz`` from the source named by ``data.source``.
 
-    config: the workflow config (``data`` and ``layout`` sections are used).
+    config: the workflow config (``data`` and ``layout`` sections are used;
+    ``data.max_bytes`` bounds the size of an edmond or local recording,
+    ``data.edmond.allow_http`` must be true for a plain-http ``data.edmond.base_url``).
     Returns dest. On any failure dest is not written (an older dest is untouched).
     """
     dest = Path(dest)
@@ -198,5 +206,5 @@ def acquire(config: Mapping, dataset: str, dest: str | os.PathLike) -> Path:
     if source == "edmond":
         return _acquire_edmond(data, config["layout"], dataset, dest)
     if source == "local":
-        return copy_local(data.get("local_dir"), dataset, dest, config["layout"])
+        return copy_local(data.get("local_dir"), dataset, dest, config["layout"], max_bytes=data.get("max_bytes"))
     raise AcquireError(f"unknown data.source {source!r}: allowed values are {', '.join(SOURCES)}")

@@ -113,12 +113,14 @@ def check_consistency(config: dict) -> None:
 
 
 def check_methods(config: dict) -> None:
-    """Every configured method is registered and asked only for settings it supports."""
+    """Every configured method is registered, given only hyper-parameters its
+    constructor accepts, and asked only for settings it supports."""
     from transdyn import methods  # declarations only: no torch/TensorFlow import here
 
     for name, block in config["methods"].items():
         if name not in methods.names():
             raise ConfigError(f"config key 'methods.{name}': no such method; registered: {methods.names()}")
+        _check_hyperparameters(name, block.get("hyperparameters") or {}, methods.hyperparameters(name))
         support = methods.support(name)
         allowed = {"horizons": support.horizons, "histories": support.histories,
                    "averaging": support.averaging}
@@ -132,6 +134,19 @@ def check_methods(config: dict) -> None:
                     f"config key 'methods.{name}.{key}': {name} does not support {bad} "
                     f"(supported: {list(supported)})"
                 )
+
+
+def _check_hyperparameters(name: str, given: dict, accepted: frozenset[str] | None) -> None:
+    """Refuse a hyper-parameter the method's constructor does not take (a typo
+    would otherwise fail only when its training job starts, or be ignored)."""
+    if accepted is None:  # a run-time method whose constructor takes **kwargs
+        return
+    unknown = sorted(set(given) - accepted)
+    if unknown:
+        raise ConfigError(
+            f"config key 'methods.{name}.hyperparameters.{unknown[0]}': not a hyper-parameter of {name}; "
+            f"accepted: {sorted(accepted)}"
+        )
 
 
 def method_settings(config: dict, name: str) -> list[dict]:

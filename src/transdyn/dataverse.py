@@ -12,7 +12,10 @@ the installation lists (and a pinned sha256 when there is one), retries a few
 times after transient failures (HTTP 5xx, a dropped connection, a body that
 arrives truncated or corrupted) and never leaves a partial file in the cache.
 Its errors are DataverseError with a one-line message naming the file, the
-URL, the config key to look at and the problem.
+URL, the config key to look at and the problem. A plain-http base_url is
+refused before any request unless the caller allows it (``allow_http``,
+config ``data.edmond.allow_http``): the listing that names the checksums
+would travel unprotected.
 """
 
 from __future__ import annotations
@@ -67,6 +70,20 @@ def dataset_url(base_url: str, doi: str) -> str:
 def datafile_url(base_url: str, file_id: int) -> str:
     """The native API URL that answers a file's bytes (possibly by a redirect)."""
     return f"{base_url.rstrip('/')}/api/access/datafile/{file_id}"
+
+
+def check_base_url(base_url: str, allow_http: bool = False) -> None:
+    """Refuse a base_url that is not https (plain http only when allow_http), before any request."""
+    scheme = str(base_url).split("://", 1)[0].lower() if "://" in str(base_url) else ""
+    if scheme == "https" or (scheme == "http" and allow_http):
+        return
+    if scheme == "http":
+        raise DataverseError(
+            f"data.edmond.base_url {base_url} is plain http, refused before any request "
+            "(files and checksums would travel unprotected): use https, or set data.edmond.allow_http: true "
+            "for a trusted local server"
+        )
+    raise DataverseError(f"data.edmond.base_url {base_url!r} is not an https:// URL, refused before any request")
 
 
 # --- errors and retries ---------------------------------------------------------------------
@@ -241,12 +258,16 @@ def _server_message(response) -> str:
     return f": {str(message).splitlines()[0][:200]}" if message else ""
 
 
-def list_files(base_url: str, doi: str, timeout_s: float = 60, retries: int = 3) -> dict[str, ReleaseFile]:
+def list_files(
+    base_url: str, doi: str, timeout_s: float = 60, retries: int = 3, allow_http: bool = False
+) -> dict[str, ReleaseFile]:
     """The files of the latest version of dataset ``doi`` on a Dataverse installation.
 
     base_url: the installation, e.g. "https://edmond.mpg.de"; doi: without "doi:".
+    allow_http: accept a plain-http base_url (else refused, see check_base_url).
     Returns file name -> ReleaseFile (id, size, MD5). Raises DataverseError.
     """
+    check_base_url(base_url, allow_http)
     return _list(base_url, doi, timeout_s, retries, "")
 
 
@@ -353,6 +374,7 @@ def download(
     sha256: str | None = None,
     timeout_s: float = 60,
     retries: int = 3,
+    allow_http: bool = False,
 ) -> Path:
     """Return the path of ``cache_dir/filename``, downloading it from dataset ``doi`` if needed.
 
@@ -363,8 +385,11 @@ def download(
     against the listed MD5 and, when given, the pinned sha256 (hex), and moved
     into the cache with a record of where it came from (see cached_record).
     retries: further tries after HTTP 5xx, a dropped connection or a bad body.
+    allow_http: accept a plain-http base_url; else it is refused before any
+    request and before the cache is looked at (see check_base_url).
     Raises DataverseError (one line); on failure no partial file is left in the cache.
     """
+    check_base_url(base_url, allow_http)
     if not filename or Path(filename).name != filename or filename in (".", ".."):
         raise DataverseError(f"{filename!r} is not a plain file name (a release file of doi:{doi})")
     base_url = base_url.rstrip("/")

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Mapping
 
 from transdyn import acquire, recordings
-from transdyn.recordings import RecordingError, load_recording
+from transdyn.recordings import DEFAULT_MAX_BYTES, RecordingError, load_recording
 from transdyn.splits import split_names
 
 log = logging.getLogger(__name__)
@@ -50,10 +50,12 @@ def _fetched(data: Mapping, name: str) -> tuple[Path, dict]:
 
 
 def install_release_twin(data: Mapping, dataset: str, dest, layout: Mapping) -> Path:
-    """Copy the release's ``Sim_{dataset}_full.npz`` to dest after the format and layout checks."""
+    """Copy the release's ``Sim_{dataset}_full.npz`` to dest after the format and layout checks
+    (and the size bound ``data.max_bytes``)."""
     name = release_name(dataset, "full", "sim")
     path, origin = _fetched(data, name)
-    load_recording(path, n_rollouts=recordings.expected_rollouts(layout), min_steps=int(layout["n_prefix"]) + 1)
+    load_recording(path, n_rollouts=recordings.expected_rollouts(layout), min_steps=int(layout["n_prefix"]) + 1,
+                   max_bytes=data.get("max_bytes", DEFAULT_MAX_BYTES))
     log.info("sim variant of %s: the release's own twin %s", dataset, name)
     return acquire.install(path, Path(dest), {**origin, "variant": "sim", "dataset": dataset})
 
@@ -61,14 +63,17 @@ def install_release_twin(data: Mapping, dataset: str, dest, layout: Mapping) -> 
 def install_release_splits(data: Mapping, dataset: str, variant: str, out_dir, layout: Mapping) -> dict[str, Path]:
     """Copy the release's six split files of (dataset, variant) into out_dir, unchanged.
 
-    Each must pass the recording contract with the layout's rollout count,
-    and all must have the same number of steps (one recording cut six ways).
+    Each must pass the recording contract with the layout's rollout count
+    (and the size bound ``data.max_bytes``), and all must have the same
+    number of steps (one recording cut six ways).
     Nothing is written unless every file passed."""
     checked, steps = {}, {}
     for split, n_rollouts in split_rollouts(layout).items():
         path, origin = _fetched(data, release_name(dataset, split, variant))
-        arrays = load_recording(path, n_rollouts=n_rollouts, min_steps=1)
+        arrays = load_recording(path, n_rollouts=n_rollouts, min_steps=1,
+                                max_bytes=data.get("max_bytes", DEFAULT_MAX_BYTES))
         steps[split] = arrays["measured_angles"].shape[1]
+        del arrays  # checked; only the shape is kept (the files are copied as they are)
         checked[split] = (path, origin)
     if len(set(steps.values())) != 1:
         raise RecordingError(f"{dataset} ({variant}) release split files differ in length: {steps} steps")

@@ -2,12 +2,16 @@
 
 Built-in methods are imported on first use (`get`), so a job that trains or
 evaluates the linear model never pays for importing torch or TensorFlow. The
-settings each built-in supports are declared here, next to its module, so the
-config validation (run at every Snakemake start) reads them without importing
-torch, TensorFlow or cvxpy; `register` hands the declaration to the class.
+settings each built-in supports and the hyper-parameters its constructor
+accepts are declared here, next to its module, so the config validation (run
+at every Snakemake start) reads them without importing torch, TensorFlow or
+cvxpy; `register` hands the support declaration to the class, and
+tests/test_registry.py checks the hyper-parameter names against each
+constructor's signature.
 """
 
 import importlib
+import inspect
 from typing import NamedTuple
 
 from transdyn.methods.base import REGISTRY, Method, Support, no_change_prediction, register
@@ -16,6 +20,7 @@ from transdyn.methods.base import REGISTRY, Method, Support, no_change_predictio
 class Builtin(NamedTuple):
     module: str        # imported by `get` on first use; it registers the class
     support: Support   # the (p, h, averaging) settings the method can run at
+    hyperparameters: frozenset[str]  # the constructor's keyword arguments, seed aside
 
 
 #: system identification: history 1 only (the model takes one state), no
@@ -23,16 +28,31 @@ class Builtin(NamedTuple):
 #: costly, as in the paper)
 SYSID = Support(horizons=(1, 10, 100), histories=(1,), averaging=(False,))
 
-#: registry name -> where it lives and what it supports
+#: hyper-parameters of each constructor (the config's methods.<name>.hyperparameters)
+LINEAR = frozenset({"ridge", "jitter", "batch_size", "max_windows", "gram_budget_gflop"})
+LINEAR_SGD = frozenset({"lr", "batch_size", "max_epochs", "patience", "max_batches_per_epoch",
+                        "validation_windows"})
+NN = frozenset({"grid", "batch_size", "max_epochs", "patience", "max_batches_per_epoch",
+                "max_validation_windows", "device", "lr_schedule", "cache_mb"})
+SVGP = frozenset({"n_inducing", "batch_size", "n_steps", "learning_rate", "eval_every", "patience",
+                  "n_eval", "lengthscale", "noise_variance", "predict_batch", "natgrad_gamma", "init"})
+EQL = frozenset({"grid", "epochs_phase1", "epochs_phase2", "division_threshold", "batch_size",
+                 "adam_beta1", "log_alpha_init", "max_batches_per_epoch", "max_validation_windows",
+                 "device", "cache_mb"})
+SYSID_CAD = frozenset({"dt", "viscous_friction"})
+SYSID_LS = frozenset({"dt", "smoothing_sigma", "cut_fraction", "n_samples", "regularization"})
+SYSID_LMI = SYSID_LS | {"solver", "mass_bounds"}
+
+#: registry name -> where it lives, what it supports, which hyper-parameters it takes
 BUILTIN = {
-    "linear": Builtin("transdyn.methods.linear", Support()),
-    "linear-sgd": Builtin("transdyn.methods.linear", Support()),
-    "nn": Builtin("transdyn.methods.nn", Support()),
-    "svgp": Builtin("transdyn.methods.svgp", Support()),
-    "eql": Builtin("transdyn.methods.eql", Support(averaging=(True,))),   # the paper's EQL averages
-    "sysid-cad": Builtin("transdyn.methods.sysid", SYSID),
-    "sysid-ls": Builtin("transdyn.methods.sysid", SYSID),
-    "sysid-lmi": Builtin("transdyn.methods.sysid", SYSID),
+    "linear": Builtin("transdyn.methods.linear", Support(), LINEAR),
+    "linear-sgd": Builtin("transdyn.methods.linear", Support(), LINEAR_SGD),
+    "nn": Builtin("transdyn.methods.nn", Support(), NN),
+    "svgp": Builtin("transdyn.methods.svgp", Support(), SVGP),
+    "eql": Builtin("transdyn.methods.eql", Support(averaging=(True,)), EQL),   # the paper's EQL averages
+    "sysid-cad": Builtin("transdyn.methods.sysid", SYSID, SYSID_CAD),
+    "sysid-ls": Builtin("transdyn.methods.sysid", SYSID, SYSID_LS),
+    "sysid-lmi": Builtin("transdyn.methods.sysid", SYSID, SYSID_LMI),
 }
 
 
@@ -64,5 +84,26 @@ def support(name: str) -> Support:
     raise _unknown(name)
 
 
-__all__ = ["BUILTIN", "REGISTRY", "Builtin", "Method", "Support", "get", "names",
-           "no_change_prediction", "register", "support"]
+def constructor_hyperparameters(cls: type) -> frozenset[str] | None:
+    """The keyword arguments cls's constructor accepts, seed aside; None when it
+    takes any (**kwargs, as Method's own constructor does)."""
+    parameters = list(inspect.signature(cls.__init__).parameters.values())[1:]  # drop self
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters):
+        return None
+    kinds = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    return frozenset(p.name for p in parameters if p.kind in kinds and p.name != "seed")
+
+
+def hyperparameters(name: str) -> frozenset[str] | None:
+    """The hyper-parameter names method `name` accepts, without importing a
+    built-in's module: a built-in's declaration, else (a method registered at
+    run time) its constructor's signature; None when it accepts any."""
+    if name in BUILTIN:
+        return BUILTIN[name].hyperparameters
+    if name in REGISTRY:
+        return constructor_hyperparameters(REGISTRY[name])
+    raise _unknown(name)
+
+
+__all__ = ["BUILTIN", "REGISTRY", "Builtin", "Method", "Support", "constructor_hyperparameters", "get",
+           "hyperparameters", "names", "no_change_prediction", "register", "support"]

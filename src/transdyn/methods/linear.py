@@ -93,9 +93,9 @@ class LinearRidge(_LinearBase):
     MAX_JITTER = 1e-6
 
     def __init__(self, seed=0, ridge=0.0, jitter=1e-12, batch_size=8192, max_windows=None,
-                 gram_budget_gflop=None, **kw):
+                 gram_budget_gflop=None):
         super().__init__(seed=seed, ridge=ridge, jitter=jitter, batch_size=batch_size,
-                         max_windows=max_windows, gram_budget_gflop=gram_budget_gflop, **kw)
+                         max_windows=max_windows, gram_budget_gflop=gram_budget_gflop)
 
     def normal_equations(self, train: Windows, rows: np.ndarray):
         """Streamed sums: gram = X^T X (d+1, d+1), cross = X^T Z (d+1, 9)."""
@@ -147,10 +147,10 @@ class LinearSGD(_LinearBase):
     max_batches_per_epoch (None = a full pass), validation_windows."""
 
     def __init__(self, seed=0, lr=1e-3, batch_size=512, max_epochs=20, patience=3,
-                 max_batches_per_epoch=None, validation_windows=20000, **kw):
+                 max_batches_per_epoch=None, validation_windows=20000):
         super().__init__(seed=seed, lr=lr, batch_size=batch_size, max_epochs=max_epochs,
                          patience=patience, max_batches_per_epoch=max_batches_per_epoch,
-                         validation_windows=validation_windows, **kw)
+                         validation_windows=validation_windows)
 
     def _validation_loss(self, validation: Windows, rows) -> float:
         x = _design(self.stats_, validation.inputs(rows))
