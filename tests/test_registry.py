@@ -170,3 +170,16 @@ def test_duplicate_grid_values_are_refused_by_the_schema(default_config, path, v
         validate(config)
     message = str(caught.value)
     assert f"config key '{path}'" in message and "non-unique" in message and "\n" not in message
+
+
+def test_method_cells_stay_inside_the_benchmark_grid(default_config):
+    """eql asks for averaging [true]; with benchmark.averaging [false] it gets no
+    cell (it once got p1_h1_avg, whose normalization nothing produced)."""
+    from transdyn.config import method_settings, model_keys
+
+    config = copy.deepcopy(default_config)
+    config["benchmark"].update(horizons=[1], histories=[1], averaging=[False])
+    assert method_settings(config, "eql") == []
+    keys = model_keys(config)
+    assert keys and all(key.endswith("p1_h1_raw") for key in keys)
+    assert len(keys) == sum(len(config["methods"][m]["variants"]) for m in config["methods"] if m != "eql")

@@ -164,7 +164,8 @@ def method_settings(config: dict, name: str) -> list[dict]:
             for p in block.get("horizons", bench["horizons"]):
                 for h in block.get("histories", bench["histories"]):
                     for avg in block.get("averaging", bench["averaging"]):
-                        if p in bench["horizons"] and h in bench["histories"] and support.allows(p, h, avg):
+                        in_grid = p in bench["horizons"] and h in bench["histories"] and avg in bench["averaging"]
+                        if in_grid and support.allows(p, h, avg):
                             cells.append(dict(variant=variant, dataset=dataset, p=p, h=h, averaging=avg))
     return cells
 
