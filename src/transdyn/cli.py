@@ -48,9 +48,11 @@ def _split(args) -> None:
 def _check(args) -> None:
     from transdyn.recordings import expected_rollouts, load_recording
 
-    layout = _config(args)["layout"]
+    config = _config(args)
+    layout = config["layout"]
     n_rollouts = None if args.any_size else expected_rollouts(layout)
-    arrays = load_recording(args.recording, n_rollouts=n_rollouts, min_steps=layout["n_prefix"] + 1)
+    arrays = load_recording(args.recording, n_rollouts=n_rollouts, min_steps=layout["n_prefix"] + 1,
+                            max_bytes=config["data"]["max_bytes"])
     shape = arrays["measured_angles"].shape
     print(f"{args.recording}: valid release-format recording, {shape[0]} rollouts x {shape[1]} steps")
 
