@@ -147,7 +147,9 @@ def _run_killed(workdir: Path, started: Path) -> str:
 def _resume(workdir: Path) -> None:
     """What Snakemake tells the user after a kill: unlock, then rerun incomplete jobs."""
     refused = _run(_command(workdir), check=False)
-    assert refused.returncode != 0 and "--unlock" in refused.stdout + refused.stderr
+    said = refused.stdout + refused.stderr
+    # Snakemake names the incomplete outputs first (and the stale lock after)
+    assert refused.returncode != 0 and "--rerun-incomplete" in said and "Incomplete files" in said
     _run(_command(workdir) + ["--unlock"])
     _run(_command(workdir) + ["--rerun-incomplete"])
 
