@@ -148,8 +148,8 @@ def _resume(workdir: Path) -> None:
     """What Snakemake tells the user after a kill: unlock, then rerun incomplete jobs."""
     refused = _run(_command(workdir), check=False)
     said = refused.stdout + refused.stderr
-    # Snakemake names the incomplete outputs first (and the stale lock after)
-    assert refused.returncode != 0 and "--rerun-incomplete" in said and "Incomplete files" in said
+    # Snakemake names the stale lock or the incomplete outputs, whichever it meets first
+    assert refused.returncode != 0 and ("--unlock" in said or "--rerun-incomplete" in said), said[-2000:]
     _run(_command(workdir) + ["--unlock"])
     _run(_command(workdir) + ["--rerun-incomplete"])
 
@@ -228,8 +228,8 @@ def _expected_keys(reference: dict) -> list[str]:
     ("aggregate", "results/emulator/logs/aggregate/aggregate.log"),
 ])
 def test_kill_9_then_unlock_and_rerun_incomplete_equals_an_uninterrupted_run(tmp_path, reference, stage, started):
-    _run_killed(tmp_path, tmp_path / started)
-    assert not (tmp_path / "results/emulator/report.html").exists()
+    killed = _run_killed(tmp_path, tmp_path / started)
+    assert "(100%) done" not in killed and not (tmp_path / "results/emulator/mlflow/report_run.json").exists()
     _resume(tmp_path)
     outcome = _outcome(tmp_path)
     _same_errors(outcome["errors"], reference["errors"])
