@@ -1,6 +1,10 @@
 """The tracking job: records -> one MLflow run per model, unchanged records keep their runs."""
 
 import json
+import logging
+import socket
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -190,3 +194,88 @@ def test_aggregate_all_writes_findings_and_logs_their_verdicts(tmp_path, monkeyp
     assert {k: v for k, v in report_run.data.params.items() if k.startswith("finding.")} == {
         "finding.a": "holds", "finding.b": "does not hold", "finding.c": "holds", "finding.d": "not testable",
         "finding.e": "holds"}
+
+
+# ---- outages: the science never depends on the tracking store ------------------------------
+
+
+def _closed_port_uri(userinfo: str = "") -> str:
+    """An http URI where nothing listens (the port was free a moment ago)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"http://{userinfo}127.0.0.1:{s.getsockname()[1]}"
+
+
+def _block_mlflow(monkeypatch) -> None:
+    """Make every import of mlflow (or of a submodule already loaded) fail."""
+    for name in [n for n in sys.modules if n == "mlflow" or n.startswith("mlflow.")] + ["mlflow"]:
+        monkeypatch.setitem(sys.modules, name, None)
+
+
+def test_a_run_left_running_by_a_killed_job_is_replaced(tracked):
+    from mlflow.entities import ViewType
+    from mlflow.tracking import MlflowClient
+
+    cfg, records, runs_path = tracked
+    uri = tracking.tracking_uri(cfg["uri"])
+    key = "real/Sines/nn/p10_h1_avg"
+    finished = _store_runs(cfg)[key]
+    client = MlflowClient(uri)
+    # Exactly what a track job killed during the artifact upload leaves: the
+    # key's only run RUNNING, already tagged with its record's digest.
+    tracking._purge(client, finished.info.run_id)
+    half = client.create_run(finished.info.experiment_id, tags={
+        tracking.KEY_TAG: key, tracking.KIND_TAG: "model",
+        reporting.RECORD_TAG: finished.data.tags[reporting.RECORD_TAG]}).info.run_id
+    reporting.track_models(records, runs_path, cfg, "emulator", ["Sines"])
+    runs = client.search_runs([finished.info.experiment_id], tracking._key_filter(key), run_view_type=ViewType.ALL)
+    assert [r.info.status for r in runs] == ["FINISHED"] and runs[0].info.run_id != half
+    assert json.loads(runs_path.read_text())["runs"][key] == runs[0].info.run_id
+    assert [a.path for a in client.list_artifacts(runs[0].info.run_id)] == ["errors", "model", "training_log"]
+
+
+def test_aggregate_all_writes_everything_when_tracking_fails(tmp_path, monkeypatch, caplog):
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    monkeypatch.chdir(tmp_path)
+    config = _config(_closed_port_uri())
+    config["tracking"]["max_wait_s"] = 5
+    runs_path = tmp_path / "mlflow" / "runs.json"
+    outputs = _outputs(tmp_path / "results")
+    start = time.monotonic()
+    with caplog.at_level(logging.INFO):
+        reporting.track_models([_record(tmp_path, "real/Sines/nn/p1_h1_raw", 0.1)], runs_path, config["tracking"],
+                               "emulator", ["Sines"])
+        reporting.aggregate_all(_errors_files(tmp_path), runs_path, outputs, config)
+    elapsed = time.monotonic() - start
+
+    assert json.loads(runs_path.read_text())["failed"].startswith("TrackingUnavailable")
+    for key, path in outputs.items():   # every figure, table, the report and its run file
+        for one in (path.values() if isinstance(path, dict) else [path]):
+            assert Path(one).exists(), key
+    text = outputs["report"].read_text(encoding="utf-8")
+    assert "MLflow tracking failed" in text and "--forcerun track" in text and "/#/experiments/" not in text
+    assert "Findings" in text and "<img" in text
+    report_run = json.loads(outputs["run"].read_text())
+    assert report_run["runs"] == {} and "no MLflow server answers" in report_run["failed"]
+    warnings = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+    assert len(warnings) == 2, warnings   # one line per job: the model runs, the report run
+    assert all("MLflow tracking failed" in w and "--forcerun track" in w for w in warnings)
+    print(f"track + aggregate against a closed port: {elapsed:.1f} s")
+
+
+def test_tracking_off_imports_no_mlflow_and_the_report_says_so(tmp_path, monkeypatch):
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    monkeypatch.chdir(tmp_path)
+    _block_mlflow(monkeypatch)
+    config = _config(f"sqlite:///{tmp_path}/mlflow/mlflow.db")
+    config["tracking"]["enabled"] = False
+    runs_path = tmp_path / "mlflow" / "runs.json"
+    outputs = _outputs(tmp_path / "results")
+    reporting.track_models([_record(tmp_path, "real/Sines/nn/p1_h1_raw", 0.1)], runs_path, config["tracking"],
+                           "emulator", ["Sines"])
+    reporting.aggregate_all(_errors_files(tmp_path), runs_path, outputs, config)
+    assert json.loads(runs_path.read_text()) == {"uri": None, "label": "emulator", "disabled": True,
+                                                 "experiments": {}, "runs": {}}
+    assert json.loads(outputs["run"].read_text())["disabled"] is True
+    assert "MLflow tracking was off (tracking.enabled: false)" in outputs["report"].read_text(encoding="utf-8")
+    assert not (tmp_path / "mlflow" / "mlflow.db").exists()

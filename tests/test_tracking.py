@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+import os
 import shutil
+import socket
 import subprocess
 import sys
 import textwrap
@@ -288,3 +290,67 @@ def test_parallel_jobs_lose_nothing(store, tmp_path):
     # 32 rows in all: the re-logged runs were purged, none duplicated.
     assert len(_all_runs(uri, experiment_id)) == 32
     print(f"4 processes x 10 logs: {elapsed:.1f} s")
+
+
+# ------------------------------------------------- credentials, bounded waits
+
+
+def test_redact_masks_every_userinfo_and_links_drop_it():
+    assert tracking.redact("http://user:secret@127.0.0.1:5000") == "http://***@127.0.0.1:5000"
+    assert tracking.redact("https://token@h/x?y=1") == "https://***@h/x?y=1"
+    message = "API request to http://u:p@ss@h:1/api/2.0 failed; see https://a:b@c"
+    assert tracking.redact(message) == "API request to http://***@h:1/api/2.0 failed; see https://***@c"
+    assert tracking.redact("sqlite:////data/a@b/mlflow.db") == "sqlite:////data/a@b/mlflow.db"   # a path, no userinfo
+    assert tracking.redact(None) is None
+    assert tracking.has_userinfo("http://u:p@h") and not tracking.has_userinfo("http://h:5000")
+    assert tracking.run_url("http://user:secret@srv:5000", "3", "abc") == "http://srv:5000/#/experiments/3/runs/abc"
+    assert "secret" not in tracking.describe_failure(RuntimeError("http://user:secret@h:1 down\nmore lines"))
+    assert tracking.describe_failure(RuntimeError("first\nsecond")) == "RuntimeError: first"
+
+
+@pytest.mark.parametrize("max_wait_s", [1, 3, 5, 10, 20, 30, 120])
+def test_http_limits_keep_one_request_within_max_wait(max_wait_s):
+    limits = tracking.http_limits(max_wait_s)
+    worst = tracking.request_worst_case_s(limits)
+    assert worst <= max(max_wait_s, 2)   # 1 s is the shortest timeout MLflow takes (an int)
+    assert limits["MLFLOW_HTTP_RESPECT_RETRY_AFTER_HEADER"] == "false"
+    # MLflow's own defaults: minutes per request (unbounded with Retry-After obeyed)
+    assert tracking.request_worst_case_s({}) == math.inf
+    assert tracking.request_worst_case_s({"MLFLOW_HTTP_RESPECT_RETRY_AFTER_HEADER": "false"}) > 600
+
+
+def test_bounded_waits_keeps_the_users_settings_and_restores_the_rest(monkeypatch):
+    for name in tracking.HTTP_DEFAULTS:
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_TIMEOUT", "7")
+    with tracking.bounded_waits(5) as worst:
+        assert os.environ["MLFLOW_HTTP_REQUEST_TIMEOUT"] == "7"            # the user's, kept
+        assert os.environ["MLFLOW_HTTP_REQUEST_MAX_RETRIES"] == "1"
+        assert worst == tracking.request_worst_case_s() == 2 * 2 * 7
+    assert os.environ["MLFLOW_HTTP_REQUEST_TIMEOUT"] == "7"
+    assert "MLFLOW_HTTP_REQUEST_MAX_RETRIES" not in os.environ
+
+
+def test_preflight_fails_in_seconds_on_a_closed_port():
+    with socket.socket() as s:   # a port that nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    start = time.monotonic()
+    with pytest.raises(tracking.TrackingUnavailable, match="no MLflow server answers"):
+        tracking.preflight(f"http://user:secret@127.0.0.1:{port}", timeout_s=2)
+    assert time.monotonic() - start < 2
+    tracking.preflight("sqlite:////nowhere/mlflow.db")   # not a server: nothing to check
+
+
+def test_runs_by_key_prefers_the_finished_run(store):
+    uri, experiment_id = store
+    finished = _log(uri, "k", 1.0)
+    client = MlflowClient(uri)
+    time.sleep(0.01)
+    # what a process killed while logging leaves: a newer RUNNING run with the key
+    left = client.create_run(experiment_id, tags={tracking.KEY_TAG: "k"}).info.run_id
+    assert client.get_run(left).info.status == "RUNNING"
+    assert tracking.runs_by_key(uri, EXPERIMENT)["k"].info.run_id == finished
+    # logging the key again replaces both, the RUNNING one included
+    again = _log(uri, "k", 2.0)
+    assert [r.info.run_id for r in _all_runs(uri, experiment_id, "k")] == [again]

@@ -769,7 +769,10 @@ def _body(tables: dict, figures: dict, context: dict) -> list[str]:
     for name, table in tables.items():
         parts.append(f"<h2>{esc(name)}</h2>" + table.to_html(float_format=lambda v: f"{v:.4g}", border=0))
     links = context.get("mlflow_links") or []
-    if links:
+    note = context.get("tracking_note")
+    if note:   # tracking failed or was off: one line instead of the links
+        parts.append(f"<h2>MLflow runs</h2><p class='note tracking'>{esc(str(note))}</p>")
+    elif links:
         parts.append("<h2>MLflow runs</h2><ul>")
         parts += [f"<li><a href=\"{esc(str(url))}\">{esc(str(label))}</a></li>" for label, url in links]
         parts.append("</ul>")
@@ -794,7 +797,8 @@ def write_report(path, tables: dict, figures: dict, context: dict) -> Path:
     context: budget, data_source ("emulator" adds a warning box), findings
     (findings() rows, any datasets, shown first), budget_notes {setting:
     what is trimmed}, rank_correlation (rank_correlation()'s dict),
-    mlflow_links [(label, url)], timings (DataFrame), optional title and
+    mlflow_links [(label, url)], tracking_note (one line shown instead of
+    the links when tracking failed or was off), timings (DataFrame), optional title and
     git_commit, provenance_note (one line under the header, e.g. files with
     no pinned checksum).
     """

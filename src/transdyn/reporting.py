@@ -10,6 +10,8 @@ import glob
 import hashlib
 import json
 import logging
+import math
+import re
 import time
 from pathlib import Path
 
@@ -86,41 +88,123 @@ def evaluate_and_record(model_dir, split_paths: dict, errors_path, record_path, 
     })
 
 
-def track_models(record_paths, runs_path, tracking_cfg: dict, label: str, datasets: list[str],
-                 manifest_path=None) -> None:
-    """The one job that writes model runs: create and migrate the store and
-    its experiments (FACTS.md: never from racing processes), then log a run
-    per record, replacing the run of the same key. A record already logged
-    (same digest, tag transdyn.record) keeps its run, so a partial rerun
-    replaces only the runs of the models it re-evaluated. Writes
-    {uri, experiments, runs: {key: run_id}} to `runs_path`. With a manifest,
-    each run is tagged with the sha256 of every data file its record names."""
+#: how to log what an outage left unlogged (the records stay on disk)
+RELOG_ADVICE = ("rerun `snakemake --forcerun track` (or `-R track`) once the store is back: "
+                "every record is logged, nothing is lost")
+
+
+def _tracking_enabled(tracking_cfg: dict) -> bool:
+    return bool(tracking_cfg.get("enabled", True))
+
+
+def _max_wait_s(tracking_cfg: dict) -> float:
+    return float(tracking_cfg.get("max_wait_s", 30))
+
+
+def _read_records(record_paths, manifest) -> list[dict]:
+    """Every record with its sha256 and its run's tags, checked before any
+    MLflow call: a record naming a missing artifact or an unusable key is a
+    workflow bug and fails the job (unlike a tracking outage)."""
     from transdyn import provenance
 
-    manifest = provenance.load_manifest(manifest_path) if manifest_path else None
-    uri = tracking.tracking_uri(tracking_cfg.get("uri"))
-    experiments = tracking.init_store(uri, tracking.artifact_root(uri), [experiment_name(label, d) for d in datasets])
-    log.info("MLflow store %s ready: %s", uri, experiments)
-    existing = {name: tracking.runs_by_key(uri, name) for name in experiments}
-    runs, logged = {}, 0
-    for i, path in enumerate(sorted(map(str, record_paths)), 1):
+    out = []
+    for path in sorted(map(str, record_paths)):
         text = Path(path).read_text()
         record, digest = json.loads(text), hashlib.sha256(text.encode()).hexdigest()
-        old = existing.get(record["experiment"], {}).get(record["key"])
-        if old is not None and old.data.tags.get(RECORD_TAG) == digest:
-            runs[record["key"]] = old.info.run_id
-            continue
+        tracking.validate_key(record["key"])
+        tracking.check_artifacts(record["artifacts"])
         tags = {**record["tags"], RECORD_TAG: digest}
         if manifest is not None and record.get("data"):
             tags.update(provenance.data_tags(manifest, record["data"]))
+        out.append({**record, "digest": digest, "run_tags": tags})
+    return out
+
+
+def _log_records(uri: str, records: list[dict], names: list[str]) -> tuple[dict, dict]:
+    """Create the store and experiments, then log every record whose run is
+    not already there: ({experiment: id}, {key: run_id})."""
+    experiments = tracking.init_store(uri, tracking.artifact_root(uri), names)
+    log.info("MLflow store %s ready: %s", tracking.redact(uri), experiments)
+    existing = {name: tracking.runs_by_key(uri, name) for name in experiments}
+    runs, logged = {}, 0
+    for i, record in enumerate(records, 1):
+        old = existing.get(record["experiment"], {}).get(record["key"])
+        # only a FINISHED run of this very record counts: a run left RUNNING
+        # by a killed job (or FAILED) is replaced, and deleted with the others
+        if old is not None and tracking.is_finished(old) and old.data.tags.get(RECORD_TAG) == record["digest"]:
+            runs[record["key"]] = old.info.run_id
+            continue
         runs[record["key"]] = tracking.log_model_run(
-            uri, record["experiment"], record["key"], record["params"], record["metrics"], tags,
+            uri, record["experiment"], record["key"], record["params"], record["metrics"], record["run_tags"],
             record["artifacts"])
         logged += 1
         if logged % 20 == 0:
-            log.info("logged %d runs (%d of %d records read)", logged, i, len(record_paths))
+            log.info("logged %d runs (%d of %d records read)", logged, i, len(records))
     log.info("%d runs logged, %d unchanged", logged, len(runs) - logged)
-    _write_json(runs_path, {"uri": uri, "label": label, "experiments": experiments, "runs": runs})
+    return experiments, runs
+
+
+def _warn_credentials(uri: str) -> None:
+    if tracking.has_userinfo(uri):
+        log.warning("the tracking URI %s carries credentials: they are never written here, but give them "
+                    "as MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD instead", tracking.redact(uri))
+
+
+def _tracked(uri: str, tracking_cfg: dict, what: str, action):
+    """``action()`` with MLflow's waits bounded by tracking.max_wait_s and a
+    pre-flight of an http(s) store: its result, or (None, one-line reason)
+    after logging one warning line if anything at all failed."""
+    started = time.monotonic()
+    per_request = math.nan
+    try:
+        with tracking.bounded_waits(_max_wait_s(tracking_cfg)) as per_request:
+            tracking.preflight(uri, min(5.0, max(1.0, _max_wait_s(tracking_cfg) / 2)))
+            return action(), None
+    except Exception as err:  # an outage must never fail the science
+        failed = tracking.describe_failure(err)
+        hint = (" (check MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD)"
+                if re.search(r"error code 40[13]\b", failed) else "")
+        log.warning("MLflow tracking failed (%s) after %.1f s (store %s, at most %.0f s per request): %s%s; %s",
+                    what, time.monotonic() - started, tracking.redact(uri), per_request, failed, hint, RELOG_ADVICE)
+        return None, failed
+
+
+def track_models(record_paths, runs_path, tracking_cfg: dict, label: str, datasets: list[str],
+                 manifest_path=None) -> None:
+    """The one job that writes model runs: create and migrate the store and
+    its experiments (never from racing processes: see tracking.init_store), then log a run
+    per record, replacing the run of the same key. A record already logged
+    (a FINISHED run with its digest, tag transdyn.record) keeps its run, so
+    a partial rerun replaces only the runs of the models it re-evaluated.
+    Writes {uri (redacted), label, experiments, runs: {key: run_id}} to
+    `runs_path`. With a manifest, each run is tagged with the sha256 of
+    every data file its record names.
+
+    The records are checked first (a bad one fails the job). After that no
+    tracking error fails it: unreachable server, corrupt store, HTTP 401,
+    anything MLflow raises -- runs.json then says {"failed": "<one line>"}
+    with no runs, and one warning line says how to re-log
+    (``RELOG_ADVICE``). With tracking.enabled false, MLflow is not even
+    imported and runs.json says {"disabled": true}."""
+    from transdyn import provenance
+
+    manifest = provenance.load_manifest(manifest_path) if manifest_path else None
+    records = _read_records(record_paths, manifest)
+    if not _tracking_enabled(tracking_cfg):
+        log.info("tracking is off (tracking.enabled: false): %d records not logged to MLflow", len(records))
+        _write_json(runs_path, {"uri": None, "label": label, "disabled": True, "experiments": {}, "runs": {}})
+        return
+    uri = tracking.tracking_uri(tracking_cfg.get("uri"))
+    _warn_credentials(uri)
+    names = [experiment_name(label, d) for d in datasets]
+    result, failed = _tracked(uri, tracking_cfg, f"{len(records)} model records",
+                              lambda: _log_records(uri, records, names))
+    content = {"uri": tracking.redact(uri), "label": label}
+    if failed is not None:
+        content.update(failed=failed, experiments={}, runs={})
+    else:
+        content.update(experiments=result[0], runs=result[1])
+    _write_json(runs_path, content)
 
 
 def timings_table(benchmark_dir="results/benchmarks"):
@@ -142,13 +226,26 @@ def timings_table(benchmark_dir="results/benchmarks"):
 
 
 def _links(runs_path, ui: str) -> list[tuple[str, str]]:
-    """(key, MLflow UI url) of every model run, for the report."""
+    """(key, MLflow UI url) of every model run, for the report (none when
+    tracking failed or was off); the urls carry no credentials."""
     tracked = json.loads(Path(runs_path).read_text())
     links = []
-    for key, run_id in sorted(tracked["runs"].items()):
+    for key, run_id in sorted(tracked.get("runs", {}).items()):
         experiment_id = tracked["experiments"][experiment_name(tracked["label"], key.split("/")[1])]
-        links.append((key, tracking.run_url(tracked["uri"], experiment_id, run_id, ui)))
+        links.append((key, tracking.run_url(tracked["uri"] or ui, experiment_id, run_id, ui)))
     return links
+
+
+def tracking_note(runs_path) -> str | None:
+    """The report's one line when the model runs are not tracked (tracking
+    failed or was off), else None."""
+    tracked = json.loads(Path(runs_path).read_text())
+    if tracked.get("disabled"):
+        return "MLflow tracking was off (tracking.enabled: false): no runs were logged."
+    if tracked.get("failed"):
+        return (f"MLflow tracking failed, so this report has no run links ({tracked['failed']}); "
+                f"{RELOG_ADVICE}.")
+    return None
 
 
 def budget_notes(config: dict) -> dict:
@@ -229,6 +326,7 @@ def aggregate_all(errors_paths, runs_path, outputs: dict, config: dict, manifest
     context = {"budget": config["budget"], "data_source": config["data"]["source"], "findings": found,
                "budget_notes": budget_notes(config), "rank_correlation": correlations[0],
                "mlflow_links": _links(runs_path, config["tracking"]["ui"]),
+               "tracking_note": tracking_note(runs_path),
                "timings": timings_table(Path(outputs["report"]).parent / "benchmarks"),
                "git_commit": evaluate.git_commit()}
     shown = {TABLE_TITLES[k]: t for k, t in tables.items()}
@@ -246,22 +344,40 @@ def aggregate_all(errors_paths, runs_path, outputs: dict, config: dict, manifest
 def _track_report(outputs: dict, config: dict, correlations: list[dict], found, manifest_path=None) -> None:
     """One report run per dataset: the report, tables, figures and data
     manifest as artifacts; tau and each finding's verdict (finding.a, ...)
-    as params."""
-    uri = tracking.tracking_uri(config["tracking"].get("uri"))
+    as params. Writes outputs["run"] ({uri (redacted), datasets, runs}) in
+    any case: a tracking failure adds {"failed": "<one line>"} and logs one
+    warning line; tracking.enabled false writes {"disabled": true} and
+    imports no MLflow."""
+    tracking_cfg = config["tracking"]
+    datasets = [c["dataset"] for c in correlations]
+    if not _tracking_enabled(tracking_cfg):
+        log.info("tracking is off (tracking.enabled: false): no report run logged")
+        _write_json(outputs["run"], {"uri": None, "disabled": True, "datasets": datasets, "runs": {}})
+        return
+    uri = tracking.tracking_uri(tracking_cfg.get("uri"))
     files = {"report": outputs["report"], "tables": Path(outputs["summary"]).parent}
     if manifest_path:
         files["manifest"] = manifest_path
     for dataset in config["benchmark"]["datasets"]:
         files[f"figures/{dataset}/figure4"] = outputs["figure4"][dataset]
         files[f"figures/{dataset}/figure5"] = outputs["figure5"][dataset]
-    for corr in correlations:
-        verdicts = found[found["dataset"] == corr["dataset"]]
-        params = {"budget": config["budget"], "data_source": config["data"]["source"],
-                  "data_label": results_label(config), "kendall_tau": corr["tau"], "kendall_tau_low": corr["low"], "kendall_tau_high": corr["high"],
-                  **{f"finding.{key}": verdict for key, verdict in zip(verdicts["id"], verdicts["verdict"])}}
-        run_id = tracking.log_report_run(uri, experiment_name(results_label(config), corr["dataset"]),
-                                         f"report/{corr['dataset']}",
-                                         files, params, {"data_source": config["data"]["source"],
-                                                         "git_commit": evaluate.git_commit()})
-        log.info("report run for %s: %s", corr["dataset"], run_id)
-    _write_json(outputs["run"], {"uri": uri, "datasets": [c["dataset"] for c in correlations]})
+
+    def log_runs() -> dict:
+        runs = {}
+        for corr in correlations:
+            verdicts = found[found["dataset"] == corr["dataset"]]
+            params = {"budget": config["budget"], "data_source": config["data"]["source"],
+                      "data_label": results_label(config), "kendall_tau": corr["tau"],
+                      "kendall_tau_low": corr["low"], "kendall_tau_high": corr["high"],
+                      **{f"finding.{key}": verdict for key, verdict in zip(verdicts["id"], verdicts["verdict"])}}
+            runs[corr["dataset"]] = tracking.log_report_run(
+                uri, experiment_name(results_label(config), corr["dataset"]), f"report/{corr['dataset']}",
+                files, params, {"data_source": config["data"]["source"], "git_commit": evaluate.git_commit()})
+            log.info("report run for %s: %s", corr["dataset"], runs[corr["dataset"]])
+        return runs
+
+    runs, failed = _tracked(uri, tracking_cfg, "the report run", log_runs)
+    content = {"uri": tracking.redact(uri), "datasets": datasets, "runs": runs or {}}
+    if failed is not None:
+        content["failed"] = failed
+    _write_json(outputs["run"], content)

@@ -24,6 +24,17 @@ Contract (DESIGN.md, "Tracking"):
   where the store supports hard deletion, i.e. the sqlite store; against a
   server they are only soft-deleted (lifecycle stage ``deleted``, hidden from
   the UI and from default searches) until someone runs ``mlflow gc`` there.
+* Only a FINISHED run counts as a key's run (``runs_by_key`` prefers it): a
+  process killed while logging leaves a RUNNING run, which the next logging
+  of that key replaces and deletes like any older run.
+* Waits are bounded: ``bounded_waits`` caps MLflow's HTTP retries, backoff
+  and timeouts (where the user has not set them) so that one request gives
+  up within ``tracking.max_wait_s``, and ``preflight`` fails in seconds when
+  no server answers at an ``http(s)://`` URI.
+* Credentials never leave this process: ``redact`` masks the userinfo of a
+  URI (and of every URI in a message) wherever one is written or logged;
+  links drop it. Give a server's credentials by ``MLFLOW_TRACKING_USERNAME``
+  / ``MLFLOW_TRACKING_PASSWORD``, not in the URI.
 """
 
 from __future__ import annotations
@@ -33,6 +44,7 @@ import fcntl
 import logging
 import math
 import os
+import re
 import time
 from pathlib import Path
 from typing import Iterator, Mapping
@@ -52,6 +64,134 @@ MAX_TAG_VALUE = 8000
 BATCH = 100  # params/tags per log_batch call (MLflow's per-batch limit)
 RETRIES = 5
 BACKOFF_S = 0.5
+
+
+class TrackingUnavailable(RuntimeError):
+    """No tracking server answers (raised by ``preflight``)."""
+
+
+# -------------------------------------------------------------- credentials
+
+# scheme://userinfo@ -- the userinfo may hold a password (RFC 3986: no "/",
+# "?" or "#" before the "@" of the authority)
+_USERINFO = re.compile(r"(?P<scheme>\b[A-Za-z][A-Za-z0-9+.-]*://)[^/\s?#]+@")
+
+
+def redact(text: str | None) -> str | None:
+    """``text`` (a URI, or a message naming URIs) with every URI's userinfo
+    (``user:password@``) replaced by ``***@``; None stays None."""
+    if text is None:
+        return None
+    return _USERINFO.sub(r"\g<scheme>***@", str(text))
+
+
+def without_userinfo(uri: str) -> str:
+    """``uri`` with no userinfo at all (for links: a browser asks itself)."""
+    return _USERINFO.sub(r"\g<scheme>", uri)
+
+
+def has_userinfo(uri: str | None) -> bool:
+    """True when a URI carries ``user[:password]@``."""
+    return bool(uri) and _USERINFO.search(uri) is not None
+
+
+def describe_failure(err: BaseException, limit: int = 400) -> str:
+    """One redacted line naming what failed: ``Type: first line of message``."""
+    lines = str(err).strip().splitlines()
+    text = f"{type(err).__name__}: {lines[0].strip()}" if lines else type(err).__name__
+    return _truncate(redact(text), limit)
+
+
+# ------------------------------------------------------------ bounded waits
+
+#: MLflow's HTTP client settings (mlflow.environment_variables) and their
+#: defaults in MLflow 3.18: 7 retries, backoff factor 2, jitter 1 s, 120 s per
+#: attempt -- minutes per request against a server that is down.
+HTTP_DEFAULTS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "7", "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "2",
+                 "MLFLOW_HTTP_REQUEST_BACKOFF_JITTER": "1.0", "MLFLOW_HTTP_REQUEST_TIMEOUT": "120",
+                 "MLFLOW_HTTP_RESPECT_RETRY_AFTER_HEADER": "true"}
+BACKOFF_MAX_S = 120.0  # urllib3's cap on one backoff sleep
+#: set too within ``bounded_waits``: MLflow's client prints every run's URL,
+#: built from the raw tracking URI (credentials included) to stdout, and
+#: fetches the run once more to do so
+QUIET_ENV = {"MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT": "true"}
+
+
+def _backoff_s(retries: int, factor: float, jitter: float) -> float:
+    """urllib3 2's sleeps before retries 1..n: 0, then factor * 2**(k-1) plus
+    up to ``jitter``, each capped at 120 s."""
+    return sum(min(BACKOFF_MAX_S, factor * 2 ** (k - 1) + jitter) for k in range(2, retries + 1))
+
+
+def http_limits(max_wait_s: float) -> dict[str, str]:
+    """MLflow HTTP settings whose worst case per request (every attempt timing
+    out on connect and on read, plus the backoff sleeps) is within
+    ``max_wait_s``: up to 2 retries, backoff factor 1, no jitter, the
+    timeout what is left (at least 1 s), Retry-After headers ignored."""
+    wait = max(1, int(max_wait_s))
+    retries = 2 if wait >= 20 else 1 if wait >= 4 else 0
+    timeout = max(1, int((wait - _backoff_s(retries, 1, 0.0)) // (2 * (retries + 1))))
+    return {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": str(retries), "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1",
+            "MLFLOW_HTTP_REQUEST_BACKOFF_JITTER": "0.0", "MLFLOW_HTTP_REQUEST_TIMEOUT": str(timeout),
+            "MLFLOW_HTTP_RESPECT_RETRY_AFTER_HEADER": "false"}
+
+
+def request_worst_case_s(env: Mapping[str, str] | None = None) -> float:
+    """Worst-case seconds of one MLflow HTTP request under ``env`` (default:
+    os.environ; unset variables take MLflow's defaults). Infinite when
+    Retry-After headers are obeyed, since a server may ask for any wait."""
+    env = os.environ if env is None else env
+    value = {name: env.get(name, default) for name, default in HTTP_DEFAULTS.items()}
+    retries = int(value["MLFLOW_HTTP_REQUEST_MAX_RETRIES"])
+    backoff = _backoff_s(retries, float(value["MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR"]),
+                         float(value["MLFLOW_HTTP_REQUEST_BACKOFF_JITTER"]))
+    total = (retries + 1) * 2 * float(value["MLFLOW_HTTP_REQUEST_TIMEOUT"]) + backoff
+    obeys = value["MLFLOW_HTTP_RESPECT_RETRY_AFTER_HEADER"].strip().lower() in ("true", "1")
+    return math.inf if obeys and retries > 0 else total
+
+
+@contextlib.contextmanager
+def bounded_waits(max_wait_s: float) -> Iterator[float]:
+    """Within the block, MLflow's HTTP settings that the user has not set are
+    those of ``http_limits(max_wait_s)`` (and ``QUIET_ENV``); yields the
+    worst case per request (``request_worst_case_s``). MLflow reads them per
+    request, so enter this before the first client call. urllib3's per-retry
+    warnings are held back in the block (the caller logs one line if it all
+    fails); both are restored on exit."""
+    wanted = {**http_limits(max_wait_s), **QUIET_ENV}
+    added = {name: value for name, value in wanted.items() if name not in os.environ}
+    os.environ.update(added)
+    retry_log = logging.getLogger("urllib3.connectionpool")
+    level = retry_log.level
+    retry_log.setLevel(logging.ERROR)
+    try:
+        yield request_worst_case_s()
+    finally:
+        retry_log.setLevel(level)
+        for name in added:
+            os.environ.pop(name, None)
+
+
+def preflight(uri: str, timeout_s: float = 5.0) -> None:
+    """For an ``http(s)://`` URI, GET ``<uri>/health`` (unauthenticated in
+    MLflow, basic-auth app included); raise TrackingUnavailable when nothing
+    answers within ``timeout_s`` or the server answers 5xx. Any other answer
+    (even 401/404, e.g. a proxy) lets MLflow's own requests decide. No-op for
+    other stores."""
+    if urlparse(uri).scheme not in ("http", "https"):
+        return
+    import requests
+
+    url = without_userinfo(uri).rstrip("/") + "/health"
+    insecure = os.environ.get("MLFLOW_TRACKING_INSECURE_TLS", "").strip().lower() in ("true", "1")
+    verify = False if insecure else os.environ.get("MLFLOW_TRACKING_SERVER_CERT_PATH") or True
+    try:
+        response = requests.get(url, timeout=timeout_s, verify=verify, allow_redirects=False)
+    except requests.RequestException as err:
+        raise TrackingUnavailable(
+            f"no MLflow server answers at {url} within {timeout_s:g} s ({type(err).__name__})") from None
+    if response.status_code >= 500:
+        raise TrackingUnavailable(f"MLflow server at {url} answers HTTP {response.status_code}")
 
 
 # --------------------------------------------------------------------- URIs
@@ -99,9 +239,10 @@ def artifact_root(uri: str) -> str | None:
 
 def run_url(uri: str, experiment_id: str, run_id: str, ui: str = "http://127.0.0.1:5000") -> str:
     """Link to a run in the MLflow UI. ``uri`` is unused for a sqlite store
-    (the UI serves it); for a server URI the server itself is the UI."""
+    (the UI serves it); for a server URI the server itself is the UI. Any
+    credentials in either URI are dropped (the browser asks for them)."""
     base = uri if urlparse(uri).scheme in ("http", "https") else ui
-    return f"{base.rstrip('/')}/#/experiments/{experiment_id}/runs/{run_id}"
+    return f"{without_userinfo(base).rstrip('/')}/#/experiments/{experiment_id}/runs/{run_id}"
 
 
 # ------------------------------------------------------------ lock, retries
@@ -214,7 +355,7 @@ def _key_filter(key: str) -> str:
     return f"tags.\"{KEY_TAG}\" = '{key}'"
 
 
-def _validate_key(key: str) -> None:
+def validate_key(key: str) -> None:
     """Keys go into a filter string, so quotes would break the search."""
     if not key or "'" in key or '"' in key:
         raise ValueError(f"run key must be non-empty and free of quotes: {key!r}")
@@ -234,17 +375,24 @@ def _search_all(client, experiment_id: str, filter_string: str = "") -> list:
 
 
 def runs_by_key(uri: str, experiment_name: str) -> dict:
-    """``{key: Run}`` for the active keyed runs of an experiment (newest run
-    per key if, transiently, a key has two). Empty if it does not exist."""
+    """``{key: Run}`` for the active keyed runs of an experiment. Where a key
+    has several (a process killed mid-way leaves a RUNNING one beside the
+    FINISHED one), the newest FINISHED run wins, else the newest run. Empty
+    if the experiment does not exist."""
     client = _client(uri)
     experiment = client.get_experiment_by_name(experiment_name)
     if experiment is None:
         return {}
     runs = _search_all(client, experiment.experiment_id, f"tags.\"{KEY_TAG}\" != ''")
     out: dict = {}
-    for run in sorted(runs, key=lambda r: r.info.start_time or 0):
+    for run in sorted(runs, key=lambda r: (is_finished(r), r.info.start_time or 0)):
         out[run.data.tags[KEY_TAG]] = run
     return out
+
+
+def is_finished(run) -> bool:
+    """True for a run logged completely (status FINISHED)."""
+    return run.info.status == "FINISHED"
 
 
 # ----------------------------------------------------------------- logging
@@ -273,7 +421,7 @@ def _metrics(metrics: Mapping) -> tuple[dict[str, float], list[str]]:
     return finite, sorted(skipped)
 
 
-def _check_artifacts(artifacts: Mapping) -> dict[str, Path]:
+def check_artifacts(artifacts: Mapping) -> dict[str, Path]:
     """Artifact paths, checked before any run exists (no half-logged runs)."""
     out = {}
     for name, path in artifacts.items():
@@ -359,14 +507,14 @@ def _replace_run(client, uri, experiment_name, key, kind, params, metrics, tags,
 
 def _log_keyed_run(uri, experiment_name, key, kind, params, metrics, tags, artifacts) -> str:
     """Validate, then replace the run for ``key`` under the store lock."""
-    _validate_key(key)
+    validate_key(key)
     _require_store(uri)
     finite, skipped = _metrics(metrics)
     all_tags = {str(k): _truncate(str(v), MAX_TAG_VALUE) for k, v in tags.items()}
     if skipped:
         all_tags[NONFINITE_TAG] = ",".join(skipped)
     all_tags.pop(KEY_TAG, None)  # the key is set by create_run, never overridden
-    files = _check_artifacts(artifacts)
+    files = check_artifacts(artifacts)
     # Build the client (which imports MLflow's store, seconds of work) before
     # taking the lock, so that parallel jobs do not queue behind imports.
     client = _client(uri)

@@ -28,18 +28,37 @@
 # methods pick the GPU up themselves (hyperparameters.device: auto).
 #
 # Tracking: on several nodes the default sqlite store under results/mlflow
-# is unsafe (its lock is an fcntl lock, unreliable across NFS clients). Start
-#   mlflow server --backend-store-uri sqlite:///$PWD/mlflow.db \
-#       --default-artifact-root file://$PWD/mlartifacts --host 0.0.0.0 --port 5000 \
-#       --allowed-hosts "<host>,<host>:5000"
-# on a host every node reaches, with the artifact root on the shared file system
-# (MLflow 3.18 answers 403 to a Host header other than localhost or a private IP
-# unless --allowed-hosts names it), and
-# export MLFLOW_TRACKING_URI=http://<host>:5000 before snakemake: sbatch
-# is called with --export=ALL, so the variable reaches every job (the plugin's
-# job steps drop SLURM_* variables only). Where a site strips the environment,
-# pass it as config instead, which travels on each job's command line:
+# is unsafe (its lock is an fcntl lock, unreliable across NFS clients): use an
+# `mlflow server`. Only the track and aggregate jobs talk to it. Never run an
+# unauthenticated server on 0.0.0.0 (whoever reaches the port can read, change
+# and delete every run). Either
+#   - your own server, bound to 127.0.0.1 on the head node:
+#       mlflow server --host 127.0.0.1 --port 5000 --workers 1 \
+#           --backend-store-uri sqlite:///$PWD/results/mlflow/server.db \
+#           --artifacts-destination $PWD/results/mlflow/server-artifacts
+#     pin track and aggregate to one node (add  slurm_extra: "'--nodelist=<node>'"
+#     under both below) and open a tunnel there once:
+#       ssh -fN -o ExitOnForwardFailure=yes -L 5000:127.0.0.1:5000 <head>
+#     (the same from a laptop shows the UI at http://127.0.0.1:5000); every
+#     user of a shared login node still reaches 127.0.0.1, so there too use
+#   - a shared server with MLflow's basic-auth app (needs Flask-WTF, mlflow[auth]):
+#       MLFLOW_AUTH_CONFIG_PATH=<auth.ini with admin_password, mode 600> \
+#       MLFLOW_FLASK_SERVER_SECRET_KEY=<random> \
+#       mlflow server --app-name basic-auth --host <internal ip> --port 5000 ... \
+#           --allowed-hosts "<host>,<host>:5000"
+#     (MLflow 3.18 answers 403 to a Host header other than localhost or a
+#     private IP unless --allowed-hosts names it), with the credentials in
+#     MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD or ~/.mlflow/credentials
+#     (mode 600), never in the URI.
+# Then export MLFLOW_TRACKING_URI=http://127.0.0.1:5000 (or http://<host>:5000)
+# before snakemake: sbatch is called with --export=ALL, so the variable reaches
+# every job (the plugin's job steps drop SLURM_* variables only). Where a site
+# strips the environment, pass the URI as config instead, which travels on each
+# job's command line (visible in ps and Slurm's records: no credentials there):
 #   --config 'tracking={uri: "http://<host>:5000", ui: "http://<host>:5000"}'
+# A store that is down or refuses the login never fails the run: track and
+# aggregate give up within tracking.max_wait_s, the report says tracking failed,
+# and `snakemake ... --forcerun track` logs every record once it is back.
 #
 # Resources are sized for the default and paper budgets (DESIGN.md: default
 # peaks below 8 GB; the data are the release's size in both). mem_mb doubles on
