@@ -109,6 +109,38 @@ def test_save_killed_midway_keeps_the_old_model_and_the_next_save_cleans_up(tmp_
     assert json.loads((target / "method.json").read_text())["seed"] == 1
 
 
+KILLED_WRITE = textwrap.dedent("""
+    import sys, time
+    from pathlib import Path
+    from transdyn.recordings import write_atomically
+
+    def slow(temp):
+        temp.write_text("half")
+        time.sleep(60)          # killed here, the temp file half-written
+
+    write_atomically({Path(sys.argv[1]): slow})
+""")
+
+
+def test_a_write_killed_midway_leaves_the_old_file_and_its_temp_is_swept_next_time(tmp_path):
+    """A killed aggregate's half-written table must neither replace the old
+    one nor be uploaded later with the tables/ folder."""
+    from transdyn.recordings import write_atomically
+
+    target = tmp_path / "tables" / "summary.csv"
+    write_atomically({target: lambda temp: temp.write_text("old")})
+    proc = subprocess.Popen([sys.executable, "-c", KILLED_WRITE, str(target)])
+    deadline = time.monotonic() + 60
+    while not [p for p in target.parent.glob(".summary.csv.*.tmp") if p.read_text() == "half"]:
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert target.read_text() == "old"
+    write_atomically({target: lambda temp: temp.write_text("new")})
+    assert target.read_text() == "new" and sorted(p.name for p in target.parent.iterdir()) == ["summary.csv"]
+
+
 # ------------------------------------------------------------------------ kill -9 of snakemake
 
 

@@ -14,6 +14,7 @@ with a one-line RecordingError without allocating its arrays.
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import json
 import math
@@ -320,8 +321,15 @@ def json_default(value):
 
 def temp_beside(path: Path) -> Path:
     """Create an empty hidden temp file in path's directory (same file system, so
-    os.replace is atomic) and return its path."""
+    os.replace is atomic) and return its path.
+
+    Temp files of this path that a killed writer left behind are removed
+    first: one job writes a given output at a time, so they are stale, and
+    left in place they would be swept up with the folder (the report's run
+    uploads the whole tables/ folder)."""
     path.parent.mkdir(parents=True, exist_ok=True)
+    for stale in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
+        stale.unlink(missing_ok=True)
     handle, temp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(handle)
     os.chmod(temp, 0o644)  # mkstemp makes it owner-only; outputs are meant to be shared

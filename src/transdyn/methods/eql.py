@@ -46,7 +46,7 @@ from torch import nn
 from transdyn.methods.base import Method, register
 from transdyn.methods.nn import (BatchSource, batch_sources, best_candidate, candidate_convergence, clone_state, epoch_rows,
                                  grid_candidates, load_torch_state,
-                                 predict_change, resolve_device, save_torch_state,
+                                 predict_change, resolve_device, save_torch_state, seed_torch,
                                  validation_mse, validation_rows)
 from transdyn.windows import Windows
 
@@ -240,7 +240,7 @@ class EquationLearner(Method):
                          val_rows: np.ndarray) -> tuple[EQLNetwork, float]:
         """Phase 1 then phase 2 -> (net at the end of phase 2, its validation MSE)."""
         # Re-seeded per candidate: its result does not depend on the grid order.
-        torch.manual_seed(self.seed)
+        seed_torch(self.seed)
         shuffle_rng = np.random.default_rng(self.seed)
         net = EQLNetwork(train.windows.input_dim, params["layers"], params["unit_groups"],
                          train.windows.output_dim, self.division_threshold, self.log_alpha_init).to(self.device_)

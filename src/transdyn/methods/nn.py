@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 import time
 from pathlib import Path
 
@@ -206,6 +207,16 @@ def load_torch_state(directory: Path) -> tuple[dict, dict]:
 # ---- the network ---------------------------------------------------------------
 
 
+def seed_torch(seed: int) -> None:
+    """Seed torch and ask for its deterministic kernels, so that the same
+    config gives the same weights (on CUDA too: cuBLAS needs a fixed
+    workspace for that, set before CUDA starts; warn_only, because a few
+    ops have no deterministic kernel and should not stop training)."""
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    torch.manual_seed(seed)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+
+
 def build_mlp(input_dim: int, layers: int, units: int, output_dim: int) -> nn.Sequential:
     """`layers` hidden ReLU layers of `units` each, then a linear output layer."""
     if int(layers) < 1 or int(units) < 1:
@@ -296,7 +307,7 @@ class NeuralNetwork(Method):
         """One candidate with early stopping -> (net with its best weights, best val MSE)."""
         # Re-seeding per candidate makes a candidate's result independent of
         # its position in the grid (and equal to a one-candidate fit).
-        torch.manual_seed(self.seed)
+        seed_torch(self.seed)
         shuffle_rng = np.random.default_rng(self.seed)
         dims = train.windows.input_dim, train.windows.output_dim
         net = build_mlp(dims[0], params["layers"], params["units"], dims[1]).to(self.device_)

@@ -300,6 +300,8 @@ class SparseVariationalGP(Method):
 
         hp = self.hyperparameters
         tf.random.set_seed(self.seed)           # nothing here draws from TF, but cheap insurance
+        # the same config gives the same bits, on a GPU too (reductions in a fixed order)
+        tf.config.experimental.enable_op_determinism()
         self.training_log_ = []                 # a refit starts a fresh log
         m = min(int(hp["n_inducing"]), train.n)
         self.shape_ = dict(input_dim=train.input_dim, n_outputs=train.output_dim, n_inducing=m, num_data=train.n)
