@@ -28,9 +28,8 @@ from collections.abc import Iterable, Mapping
 from datetime import UTC, datetime
 from pathlib import Path
 
-from transdyn.recordings import json_default, load_metadata, write_atomically
+from transdyn.recordings import json_default, load_metadata, sha256_of, write_atomically
 
-_CHUNK = 1 << 20  # bytes per read when hashing
 
 KINDS = ("recording", "split", "normalization")
 
@@ -61,13 +60,8 @@ _CONFIG_KEYS = {
 }
 
 
-def sha256_file(path: str | os.PathLike) -> str:
-    """Hex sha256 of a file's bytes, read in 1 MiB chunks."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        while chunk := handle.read(_CHUNK):
-            digest.update(chunk)
-    return digest.hexdigest()
+#: hex sha256 of a file's bytes (the sidecars' own hash function)
+sha256_file = sha256_of
 
 
 def classify(path: str | os.PathLike) -> tuple[str, dict]:

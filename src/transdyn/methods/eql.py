@@ -44,7 +44,7 @@ import torch
 from torch import nn
 
 from transdyn.methods.base import Method, register
-from transdyn.methods.nn import (BatchSource, batch_sources, best_candidate, candidate_convergence, clone_state, epoch_rows,
+from transdyn.methods.nn import (BatchSource, batch_sources, best_candidate, candidate_convergence, epoch_rows,
                                  grid_candidates, load_torch_state,
                                  predict_change, resolve_device, save_torch_state, seed_torch,
                                  validation_mse, validation_rows)
