@@ -3,8 +3,8 @@ three points of a run, then what Snakemake tells the user to do (`--unlock`,
 then the same command with `--rerun-incomplete`); a model write killed
 half-way; and the same config run twice giving the same bits.
 
-The workflow runs use the smoke data on one grid cell (p = 1, h = 1, raw), so
-that every stage exists and a run takes about a minute.
+The workflow runs use the smoke data of Sines on one grid cell (real, p = 1,
+h = 1, raw), so that every stage exists and a run takes well under a minute.
 """
 
 from __future__ import annotations
@@ -30,7 +30,8 @@ from transdyn.windows import Windows, compute_standardization
 REPO = Path(__file__).resolve().parents[1]
 SNAKEMAKE = str(Path(sys.executable).with_name("snakemake"))
 SMOKE = REPO / "workflow" / "config" / "smoke.yaml"
-ONE_CELL = {"benchmark": {"horizons": [1], "histories": [1], "averaging": [False]}}
+ONE_CELL = {"data": {"datasets": ["Sines"]},
+            "benchmark": {"variants": ["real"], "horizons": [1], "histories": [1], "averaging": [False]}}
 
 
 # ----------------------------------------------------------------- a model write killed half-way
@@ -144,11 +145,13 @@ def test_a_write_killed_midway_leaves_the_old_file_and_its_temp_is_swept_next_ti
 # ------------------------------------------------------------------------ kill -9 of snakemake
 
 
-def _command(workdir: Path) -> list[str]:
+def _command(workdir: Path, *overlays: Path) -> list[str]:
+    """The run's command line; overlays go into the one --configfile list (a
+    second --configfile option would replace the first list, not extend it)."""
     overlay = workdir / "one_cell.yaml"
     overlay.write_text(yaml.safe_dump(ONE_CELL))
     return [SNAKEMAKE, "-s", str(REPO / "Snakefile"), "-j2", "--configfile", str(SMOKE), str(overlay),
-            "--directory", str(workdir)]
+            *map(str, overlays), "--directory", str(workdir)]
 
 
 def _run(args, check=True) -> subprocess.CompletedProcess:
@@ -194,10 +197,14 @@ def _runs(workdir: Path) -> list:
     return client.search_runs([experiment.experiment_id], run_view_type=3, max_results=5000)   # ALL
 
 
+def _outcome_errors(root: Path) -> dict:
+    return {str(p.relative_to(root)): load_errors(p)[0] for p in sorted((root / "errors").rglob("*.npz"))}
+
+
 def _outcome(workdir: Path) -> dict:
     """What must not depend on interruptions: error arrays, tables, runs."""
     root = workdir / "results/emulator"
-    errors = {str(p.relative_to(root)): load_errors(p)[0] for p in sorted((root / "errors").rglob("*.npz"))}
+    errors = _outcome_errors(root)
     tables = {p.name: p.read_text() for p in sorted((root / "tables").glob("*.csv"))}
     runs = _runs(workdir)
     return {"errors": errors, "tables": tables, "runs": runs, "report": (root / "report.html").exists(),
@@ -284,3 +291,30 @@ def test_same_config_twice_gives_the_same_bits(tmp_path, reference):
     assert _untimed_meta(again["root"]) == _untimed_meta(reference["root"])
     for figure in sorted((reference["root"] / "figures").glob("*.png")):
         assert (again["root"] / "figures" / figure.name).read_bytes() == figure.read_bytes(), figure.name
+
+
+@pytest.mark.workflow
+def test_a_tracking_outage_costs_no_result_and_the_next_run_logs_everything(tmp_path, reference):
+    """The whole run against an MLflow URI where nothing listens: every result
+    is produced and the report says tracking failed; pointing the config back
+    at a store reruns `track` (its params changed), which logs every model."""
+    import socket
+
+    with socket.socket() as probe:          # a port that was free a moment ago: nothing listens
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    down = tmp_path / "down.yaml"
+    down.write_text(yaml.safe_dump({"tracking": {"uri": f"http://127.0.0.1:{port}", "max_wait_s": 5}}))
+    started = time.monotonic()
+    _run(_command(tmp_path, down))
+    root = tmp_path / "results/emulator"
+    assert "failed" in json.loads((root / "mlflow/runs.json").read_text())
+    html = (root / "report.html").read_text()
+    assert "MLflow tracking failed" in html and "--forcerun track" in html
+    _same_errors(_outcome_errors(root), reference["errors"])
+    assert {p.name: p.read_text() for p in sorted((root / "tables").glob("*.csv"))} == reference["tables"]
+    assert time.monotonic() - started < 600
+    _run(_command(tmp_path))                 # the default store again: track and aggregate rerun
+    assert "failed" not in json.loads((root / "mlflow/runs.json").read_text())
+    _check_runs(_runs(tmp_path), _expected_keys(reference))
+    assert "MLflow tracking failed" not in (root / "report.html").read_text()
