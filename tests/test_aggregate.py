@@ -199,7 +199,19 @@ def test_bootstrap_is_seeded():
     c = rank_correlation(noisy, n_bootstrap=300, seed=6, error_types=("angle",))
     assert a == b
     assert a["low"] < a["high"]          # noisy rollouts: a real interval
-    assert (a["low"], a["high"]) != (c["low"], c["high"]) or a["tau"] == c["tau"]
+    # the seed drives only the bootstrap: the point estimate stays
+    assert c["tau"] == a["tau"]
+
+
+def test_bootstrap_seed_changes_the_interval_only():
+    # 8 noisy labels: a fine grid of tau values, so the percentile interval
+    # moves with the resamples (with 4 labels both seeds land on the same grid points)
+    noisy = _simple_table((1, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2, 2.4), (2, 1.5, 1.8, 1.7, 2.6, 2.1, 2.3, 2.0),
+                          spread=0.3, rng=np.random.default_rng(1))
+    a = rank_correlation(noisy, n_bootstrap=300, seed=5, error_types=("angle",))
+    c = rank_correlation(noisy, n_bootstrap=300, seed=6, error_types=("angle",))
+    assert a["tau"] == c["tau"] and a["p_value"] == c["p_value"]
+    assert (a["low"], a["high"]) != (c["low"], c["high"])
 
 
 # ---- figures and report ----------------------------------------------------------------
