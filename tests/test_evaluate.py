@@ -1,5 +1,8 @@
 """Stage 6: eq. (2) per rollout, shared start indices, errors files."""
 
+import subprocess
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -139,12 +142,36 @@ def test_evaluate_model_shapes_and_baseline(evaluated, split_files):
         for name in ("angle", "velocity", "torque"):
             assert errors[name].shape == (n,) and errors[f"baseline_{name}"].shape == (n,)
             assert np.all(np.isfinite(errors[name])) and np.all(errors[f"baseline_{name}"] > 0)
-        # the same numbers as eq. (2) applied by hand to the model's predictions
-        windows = windows_from_split(split_files[split], 10, 1, False, starts="shared", stride=3)
-        rows = np.arange(windows.n)
-        direct = rollout_errors(model.predict_windows(windows), windows.targets(rows), windows.index[:, 0], n)
-        np.testing.assert_allclose(errors["angle"], direct["angle"], rtol=1e-12)
-    assert result["seconds"] > 0
+    # the time reported is the one recorded in the errors file's metadata
+    assert result["metadata"]["evaluate_seconds"] == result["seconds"]
+
+
+class _OffsetModel:
+    """Predicts y_t + OFFSET: a model whose eq. (2) error is known by hand."""
+    OFFSET = np.array([0.1, -0.2, 0.3, 1.0, 0.0, -1.0, 2.0, 2.0, -2.0])
+
+    def predict_windows(self, windows, batch_size=4096):
+        return windows.current(np.arange(windows.n)) + self.OFFSET
+
+
+def test_evaluate_split_hand_computed():
+    # one rollout of T = 1012 steps: shared starts t = 9, 10, 11; horizon p = 3
+    n_steps, p = 1012, 3
+    rng = np.random.default_rng(3)
+    obs, act = rng.normal(size=(1, n_steps, 9)), rng.normal(size=(1, n_steps, 3))
+    out = evaluate_split(_OffsetModel(), Windows(obs, act, p, 1, False, starts="shared"))
+    assert out["starts"].tolist() == [9, 10, 11]
+    y = obs[0]
+    for name, joints in (("angle", (0, 1, 2)), ("velocity", (3, 4, 5)), ("torque", (6, 7, 8))):
+        model_sum = baseline_sum = 0.0
+        for t in (9, 10, 11):
+            for j in joints:
+                model_sum += abs(y[t + p, j] - (y[t, j] + _OffsetModel.OFFSET[j]))
+                baseline_sum += abs(y[t + p, j] - y[t, j])      # no change: y_{t+p} predicted as y_t
+        assert out[name].shape == (1,) and out[f"baseline_{name}"].shape == (1,)
+        assert out[name][0] == pytest.approx(model_sum / 9, rel=1e-12)
+        assert out[f"baseline_{name}"][0] == pytest.approx(baseline_sum / 9, rel=1e-12)
+        assert out[f"nonfinite_{name}"].tolist() == [0]
 
 
 def test_linear_beats_no_change_on_iid(evaluated):
@@ -186,10 +213,18 @@ def test_evaluate_split_reports_divergence(split_files, tmp_path):
     windows = windows_from_split(split_files["test_iid"], 1, 1, False, starts="shared", stride=10)
     out = evaluate_split(loaded, windows)
     assert np.all(np.isinf(out["angle"])) and np.all(out["nonfinite_angle"] > 0)
-    assert np.all(np.isfinite(out["baseline_angle"]))
-    assert model.validation_score_ is not None
+    # the no-change baseline does not depend on the model: the same as the healthy model's
+    healthy = evaluate_split(model, windows)
+    for name in ("angle", "velocity", "torque"):
+        np.testing.assert_array_equal(out[f"baseline_{name}"], healthy[f"baseline_{name}"])
+        assert np.all(np.isfinite(healthy[name]))
 
 
-def test_git_commit_is_a_string():
+def test_git_commit_is_the_checkout_head():
+    # the library runs from this checkout (tests run from the repository root)
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent,
+                          capture_output=True, text=True, check=True).stdout.strip()
+    full = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent,
+                          capture_output=True, text=True, check=True).stdout.strip()
     commit = git_commit()
-    assert isinstance(commit, str) and commit
+    assert commit == head and full.startswith(commit)
