@@ -68,13 +68,25 @@ def test_twin_release_format(twinned, config):
     assert twin_arrays["measured_torques"] is not arrays["measured_torques"]
 
 
-def test_twin_of_twin_reproduces_it(twinned, config):
-    _, _, twin_arrays, _ = twinned
-    again, _ = twin.make_twin(twin_arrays, config["twin"]["viscous_friction"], DT)
-    np.testing.assert_allclose(again["measured_angles"], twin_arrays["measured_angles"],
-                               rtol=0, atol=1e-9)
-    np.testing.assert_allclose(again["measured_velocities"], twin_arrays["measured_velocities"],
-                               rtol=0, atol=1e-9)
+def test_twin_recording_matches_a_hand_integrated_aba_replay(twinned, config):
+    """make_twin end to end against an independent reference: rollouts 0 and
+    the last, their first 100 steps integrated here by symplectic Euler with
+    Pinocchio's ABA from the recording's first state, replaying its measured
+    torques minus the configured viscous friction."""
+    _, arrays, twin_arrays, _ = twinned
+    viscous = np.asarray(config["twin"]["viscous_friction"], dtype=float)
+    model = robot.pinocchio_model()
+    data = model.createData()
+    n_rollouts = arrays["measured_angles"].shape[0]
+    for s in (0, n_rollouts - 1):
+        q = arrays["measured_angles"][s, 0].copy()
+        qd = arrays["measured_velocities"][s, 0].copy()
+        for t in range(100):
+            np.testing.assert_allclose(twin_arrays["measured_angles"][s, t], q, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(twin_arrays["measured_velocities"][s, t], qd, rtol=0, atol=1e-7)
+            qdd = pin.aba(model, data, q, qd, arrays["measured_torques"][s, t] - viscous * qd)
+            qd = qd + DT * qdd
+            q = q + DT * qd
 
 
 def test_twin_diverges_from_the_emulated_recording(twinned):
