@@ -82,11 +82,32 @@ def test_final_clamp_bounds_pull():
     np.testing.assert_allclose(_one([0.0, 0.0, 0.0], q=[2.0, 0.0, 0.0])[0], -0.36)
 
 
-def test_keyword_api_matches_config_api():
-    rng = np.random.default_rng(0)
-    desired, q, qdot = (rng.normal(size=(5, 3)) for _ in range(3))
-    np.testing.assert_array_equal(constrain_torques(desired, q, qdot, **CFG),
-                                  constrain_torques_from_config(desired, q, qdot, CFG))
+# Distinct values for every key, so a wrapper passing one key as another shows.
+CFG2 = {"max_torque": 0.5, "kd": [0.1, 0.2, 0.3], "soft_lower": [-1.0, -1.0, -1.0],
+        "soft_upper": [1.0, 1.0, 1.0], "limit_kp": 3.0, "limit_kd": 0.05}
+DESIRED2 = [[0.7, -0.2, 0.1], [0.3, 0.0, -0.4], [0.1, 0.9, 0.0]]
+Q2 = [[0.0, 0.0, 0.0], [1.1, 0.0, -1.1], [-1.05, 0.5, 1.0]]
+QDOT2 = [[1.0, -1.0, 0.5], [0.2, 0.0, -0.4], [0.0, -2.0, 0.0]]
+EXPECTED2 = [
+    # inside the limits: clamp 0.7 -> 0.5, - 0.1 * 1 = 0.4; -0.2 + 0.2 * 1 = 0; 0.1 - 0.3 * 0.5 = -0.05
+    [0.4, 0.0, -0.05],
+    # joint 0 above: 0.3 - 0.02 = 0.28 outward, dropped; pull 3 * (1 - 1.1) - 0.05 * 0.2 = -0.31
+    # joint 2 below: -0.4 + 0.12 = -0.28 outward, dropped; pull 3 * (-1 + 1.1) - 0.05 * (-0.4) = 0.32
+    [-0.31, 0.0, 0.32],
+    # joint 0 below, 0.1 inward kept: 0.1 + 3 * (-1 + 1.05) = 0.25;
+    # joint 1: 0.9 -> 0.5, + 0.2 * 2 = 0.9 -> 0.5; joint 2 exactly at the limit: untouched, 0
+    [0.25, 0.5, 0.0],
+]
+
+
+@pytest.mark.parametrize("api", ["keywords", "config"])
+def test_both_apis_against_hand_computed_batch(api):
+    desired, q, qdot = (np.array(x, float) for x in (DESIRED2, Q2, QDOT2))
+    if api == "keywords":
+        tau = constrain_torques(desired, q, qdot, **CFG2)
+    else:
+        tau = constrain_torques_from_config(desired, q, qdot, dict(CFG2, unrelated_key=1.0))
+    np.testing.assert_allclose(tau, EXPECTED2, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
