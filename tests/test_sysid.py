@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from transdyn.methods import Method
-from transdyn.methods.sysid import SysIdCAD, SysIdLMI, SysIdLS, pseudo_inertias, split_inputs
+from transdyn.methods.sysid import SysIdCAD, SysIdLMI, SysIdLS, pseudo_inertias
 from transdyn.windows import Windows, compute_standardization
 
 # Strided evaluation windows keep the file fast: forward integration costs
@@ -80,7 +80,13 @@ def test_real_is_much_harder_than_sim(fitted, small_splits, record_property):
             record_property(f"angle_mae_p10_{variant}_{name}", errors[variant, name])
         record_property(f"angle_mae_p10_{variant}_no_change", float(baseline.mean()))
     print({f"{v}/{n}": f"{e:.3g}" for (v, n), e in errors.items()})
-    assert errors["real", "ls"] > errors["sim", "ls"]
+    # Measured (small_splits, p = 10, test_iid, stride 5): angle MAE 4.3e-7 (ls) and
+    # 5.0e-7 (lmi) rad on sim, 1.17e-3 rad for both on real: ~2300-2700x. The
+    # bound asks for 100x, a >20x margin for data or solver changes; the twin's
+    # own CAD model is exact on sim (0) and worst on real (2.2e-2, above ls).
+    for name in ("ls", "lmi"):
+        assert errors["real", name] > 100 * errors["sim", name], errors
+    assert errors["sim", "cad"] < 1e-9 and errors["real", "cad"] > errors["real", "ls"], errors
 
 
 @pytest.mark.parametrize("name", ["cad", "ls", "lmi"])
@@ -103,7 +109,10 @@ def test_vectorized_prediction_equals_per_window_loop(fitted, small_splits):
     loop = np.concatenate([model.predict(inputs[i:i + 1], current[i:i + 1]) for i in range(rows.size)])
     np.testing.assert_allclose(batch, loop, rtol=1e-12, atol=1e-12)
     # the torque channel is the last applied torque u_{t+p-1}
-    np.testing.assert_array_equal(batch[:, 6:], split_inputs(inputs, current)[2][:, -1])
+    # the torque channel is the last applied torque u_{t+p-1}, read here straight from the actions
+    rollout, t = test.index[rows, 0], test.index[rows, 1]
+    last_torque = np.stack([test.actions[r, s + test.horizon - 1] for r, s in zip(rollout, t)])
+    np.testing.assert_array_equal(batch[:, 6:], last_torque)
 
 
 @pytest.mark.parametrize("p,h,avg", [(10, 10, False), (10, 1, True), (1000, 1, False)])
