@@ -65,7 +65,7 @@ def test_release_format(recorded, config):
 
 
 def test_unknown_dataset_refused(config):
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"dataset 'Steps': the emulator records \['GPs', 'Sines'\]"):
         emulator.record("Steps", copy.deepcopy(config))
 
 
@@ -120,11 +120,16 @@ def test_measured_torque_lags_constrained_by_one_step(recorded, config):
     _, arrays, _ = recorded
     measured, constrained = arrays["measured_torques"], arrays["constrained_torques"]
     lag = {k: _mean_abs_lagged(measured, constrained, k) for k in (0, 1, 2)}
-    # Sines: lag 0: 7.4e-3, lag 1: 1.9e-3, lag 2: 5.9e-3 Nm;
-    # GPs: 2.5e-3, 1.6e-3, 2.2e-3 Nm (noise floor 0.8 * 0.002 Nm = 1.6e-3 Nm)
-    assert lag[0] > config["emulator"]["torque_noise_std"] * 0.5
-    assert lag[1] < 0.85 * lag[0]
-    assert lag[1] < 0.85 * lag[2]
+    # Measured: Sines lag 0: 7.4e-3, lag 1: 1.9e-3, lag 2: 5.9e-3 Nm; GPs 2.5e-3,
+    # 1.6e-3, 2.2e-3 Nm. The bounds are derived, not set at these values: the
+    # torque sensor adds i.i.d. N(0, std^2) noise, whose mean absolute value
+    # sqrt(2 / pi) * std = 1.6e-3 Nm no alignment can beat (GPs' lag 1 sits on it);
+    # lag 1 is the best alignment (strictly below lags 0 and 2), with no margin
+    # factor: the smooth GP torques change little per step, so their lags differ
+    # by less than the Sines' (ratio 0.64 / 0.71 against 0.25 / 0.32).
+    noise_floor = np.sqrt(2 / np.pi) * config["emulator"]["torque_noise_std"]
+    assert lag[1] > 0.95 * noise_floor        # 5 %: the sampling error of a mean over ~29k samples is < 1 %
+    assert lag[1] < lag[0] and lag[1] < lag[2]
     # The first torque measured is that of the resting motor: the current starts at 0.
     np.testing.assert_allclose(
         measured[:, 0], 0.0, atol=6 * config["emulator"]["torque_noise_std"]
@@ -174,10 +179,22 @@ def test_same_seed_same_bytes_other_seed_other_data(dataset):
         assert not np.array_equal(other[key], first[key]), key
 
 
-def test_datasets_use_different_streams():
-    sines, _ = emulator.record("Sines", small_config(50))
-    gps, _ = emulator.record("GPs", small_config(50))
-    assert not np.array_equal(sines["measured_velocities"], gps["measured_velocities"])
+def test_seed_drives_the_robot_and_the_dataset_streams():
+    """The robot (true parameters) is drawn from the seed alone, shared by both
+    datasets; each dataset's controller parameters from (seed, dataset): the
+    same seed gives the same draws, another seed other ones."""
+    n_steps = 50
+    runs = {(d, seed): emulator.record(d, small_config(n_steps, seed=seed))[1]
+            for d in ("Sines", "GPs") for seed in (3, 4)}
+    again = emulator.record("GPs", small_config(n_steps, seed=3))[1]
+    assert again["rollout_controller_parameters"] == runs["GPs", 3]["rollout_controller_parameters"]
+    for seed in (3, 4):
+        assert runs["Sines", seed]["true_parameters"] == runs["GPs", seed]["true_parameters"]
+        assert runs["Sines", seed]["seed"] != runs["GPs", seed]["seed"]
+    for d in ("Sines", "GPs"):
+        assert runs[d, 3]["true_parameters"] != runs[d, 4]["true_parameters"]
+        # (the sine centres are configured, not drawn: compare all parameters at once)
+        assert runs[d, 3]["rollout_controller_parameters"] != runs[d, 4]["rollout_controller_parameters"], d
 
 
 # ---------------------------------------------------------------- metadata
