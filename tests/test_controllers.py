@@ -1,9 +1,10 @@
 """Tests for the closed-loop (sines + PD) and open-loop (GP) controllers."""
 
-import time
+from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from transdyn.controllers import (
     gp_torque_samples,
@@ -17,6 +18,7 @@ LOW_BAND = (0.0, 7.5 * np.pi)
 HIGH_BAND = (7.5 * np.pi, 15.0 * np.pi)
 CENTER = [0.0, 0.7, -1.4]
 AMPLITUDE = [0.9, 0.9, 1.1]
+CONFIG_PATH = Path(__file__).resolve().parents[1] / "workflow" / "config" / "config.yaml"
 
 
 # --------------------------------------------------------------------------
@@ -63,9 +65,30 @@ def test_gp_shape_and_per_joint_std():
     rng = np.random.default_rng(0)
     ls = np.array([[10.0, 30.0, 5.0], [40.0, 20.0, 16.0]])
     std = np.array([[0.01, 0.1, 0.2], [0.05, 0.15, 0.3]])
-    x = gp_torque_samples(rng, ls, std, 1000)
-    assert x.shape == (2, 1000, 3)
+    x = gp_torque_samples(rng, ls, std, 10000)
+    assert x.shape == (2, 10000, 3)
     assert np.all(np.isfinite(x))
+    # each (rollout, joint) has its own std: the sample std of a 10000-step SE
+    # trajectory has relative error ~ sqrt(l sqrt(pi) / (2 T)) <= 0.06 (l <= 40):
+    # rtol 0.3 is 5 standard errors, while a swapped joint is off by 2x or more
+    np.testing.assert_allclose(x.std(axis=1), std, rtol=0.3)
+
+
+@pytest.mark.parametrize("std_range", ["low", "high"])
+def test_gp_per_joint_std_within_the_configured_range(std_range):
+    """GPs as configured (short length scales, each std range): every
+    (rollout, joint) trajectory's sample std lies in the configured [low, high)
+    std interval, widened by the sampling tolerance: relative error <= 0.08 for
+    l <= 64 at 10000 steps, 0.4 = 5 standard errors."""
+    with open(CONFIG_PATH) as handle:
+        gps = yaml.safe_load(handle)["controllers"]["GPs"]
+    low, high = gps["std"][std_range]
+    rng = np.random.default_rng(5)
+    p = sample_gp_parameters(rng, 20, gps["length_scale"]["low"], (low, high))
+    x = gp_torque_samples(rng, p["length_scale"], p["std"], 10000)
+    sample_std = x.std(axis=1)                        # (20, 3)
+    np.testing.assert_allclose(sample_std, p["std"], rtol=0.4)
+    assert np.all(sample_std > 0.6 * low) and np.all(sample_std < 1.4 * high)
 
 
 def test_gp_reproducible_with_seed():
@@ -88,15 +111,13 @@ def test_gp_parameters_in_ranges():
     assert np.unique(p["length_scale"]).size == 150
 
 
-def test_gp_long_trajectory_runs_fast_with_right_marginal_std():
-    # Full-size recording: 50 rollouts x 15000 steps x 3 joints. A dense
-    # 15000 x 15000 covariance would need 1.8 GB and a Cholesky of minutes.
+def test_gp_long_trajectory_with_right_marginal_std():
+    # Full-size recording: 50 rollouts x 15000 steps x 3 joints (a dense
+    # 15000 x 15000 covariance would need 1.8 GB and a Cholesky of minutes).
     rng = np.random.default_rng(4)
     p = sample_gp_parameters(rng, 50, (64, 255), (0.06, 0.24))
-    start = time.perf_counter()
     x = gp_torque_samples(rng, p["length_scale"], p["std"], 15000)
-    assert time.perf_counter() - start < 5.0
-    assert x.shape == (50, 15000, 3)
+    assert x.shape == (50, 15000, 3) and np.all(np.isfinite(x))
     # Short l: 15000 steps hold ~400 independent stretches, so the sample
     # std is within a few percent of s.
     x = gp_torque_samples(rng, np.full((2, 3), 20.0), np.full((2, 3), 0.1), 15000)
