@@ -70,12 +70,29 @@ def test_save_load_identical(small_splits, tmp_path, cls):
     assert loaded.validation_score_ == model.validation_score_
 
 
-def test_same_seed_same_weights(small_splits):
+def test_sgd_seed_drives_the_weights(small_splits):
+    # SGD shuffles the windows with the seed: the same seed, the same weights; another, others
     train, val = _windows(small_splits, "training"), _windows(small_splits, "validation")
     stats = compute_standardization(train)
     a = LinearSGD(seed=3, max_epochs=2).fit(train, val, stats)
     b = LinearSGD(seed=3, max_epochs=2).fit(train, val, stats)
+    c = LinearSGD(seed=4, max_epochs=2).fit(train, val, stats)
     assert np.array_equal(a.weights_, b.weights_)
+    assert not np.allclose(a.weights_, c.weights_)
+
+
+def test_exact_least_squares_any_seed_gives_the_same_weights(small_splits):
+    # the closed form on all training windows draws nothing: the seed cannot matter;
+    # only a max_windows subset is drawn with it
+    train, val = _windows(small_splits, "training"), _windows(small_splits, "validation")
+    stats = compute_standardization(train)
+    a, b = (LinearRidge(seed=seed, ridge=1e-3).fit(train, val, stats) for seed in (3, 4))
+    assert np.array_equal(a.weights_, b.weights_)
+    subset = {seed: LinearRidge(seed=seed, ridge=1e-3, max_windows=train.n // 2).fit(train, val, stats)
+              for seed in (3, 4)}
+    again = LinearRidge(seed=3, ridge=1e-3, max_windows=train.n // 2).fit(train, val, stats)
+    assert np.array_equal(again.weights_, subset[3].weights_)
+    assert not np.allclose(subset[3].weights_, subset[4].weights_)
 
 
 def _channel_errors(predicted, test):
