@@ -112,10 +112,14 @@ def test_save_load_reproduces_predictions_exactly(fitted, name, tmp_path):
 
 
 @pytest.mark.parametrize("name", METHODS)
-def test_same_seed_gives_identical_predictions(fitted, small_splits, name):
+def test_seed_drives_the_predictions(fitted, small_splits, name):
+    # the same seed: identical predictions; another seed (initial weights,
+    # shuffling, gates): other ones, so an ignored seed fails
     model, (_, _, test) = fitted[name]
     again, _ = fit(name, small_splits["real"], seed=0)
     assert np.array_equal(again.predict_windows(test), model.predict_windows(test))
+    other, _ = fit(name, small_splits["real"], seed=1)
+    assert not np.allclose(other.predict_windows(test), model.predict_windows(test))
 
 
 # ---- grid search ---------------------------------------------------------------------
