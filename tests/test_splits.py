@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from transdyn import recordings
 from transdyn.splits import SPLITS, split_indices, split_names, split_recording, write_splits
 
 CHANNELS = ("measured_angles", "measured_velocities", "measured_torques",
@@ -79,7 +80,6 @@ def test_split_recording_refuses_wrong_sizes():
 
 
 def test_write_splits_round_trip(tmp_path):
-    recordings = pytest.importorskip("transdyn.recordings")
     full = labelled_recording(21, 12)
     full_path = tmp_path / "Toy_full.npz"
     np.savez(full_path, **full)
@@ -96,7 +96,6 @@ def test_write_splits_round_trip(tmp_path):
 
 
 def test_write_splits_refuses_layout_mismatch(tmp_path):
-    recordings = pytest.importorskip("transdyn.recordings")
     full_path = tmp_path / "Toy_full.npz"
     np.savez(full_path, **labelled_recording(20, 12))
     with pytest.raises(recordings.RecordingError):

@@ -5,6 +5,7 @@ import itertools
 import numpy as np
 import pytest
 
+from transdyn import recordings
 from transdyn.windows import (Standardization, Windows, compute_standardization, start_indices,
                               windows_from_split)
 
@@ -160,7 +161,6 @@ def test_minibatches_cover_every_window_once(data, averaging):
 
 
 def test_windows_from_split_file(tmp_path, data):
-    recordings = pytest.importorskip("transdyn.recordings")
     obs, act = data
     arrays = {"measured_angles": obs[..., 0:3], "measured_velocities": obs[..., 3:6],
               "measured_torques": obs[..., 6:9], "constrained_torques": act,
