@@ -21,7 +21,40 @@ def test_config_validation_imports_no_heavy_library():
             "heavy = [m for m in ('torch', 'tensorflow', 'gpflow', 'cvxpy', 'mlflow', 'pinocchio') if m in sys.modules]\n"
             "print(cells, heavy)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert out.split(None, 1) == ["154", "[]\n"], out   # the default grid's 154 models, nothing heavy
+    # every model of the default grid, nothing heavy
+    assert out.split(None, 1) == [str(_expected_model_count(load_config())), "[]\n"], out
+
+
+def _allowed(bench_values, block_values, supported):
+    """The grid values a method trains at: the benchmark's, narrowed by its block and support."""
+    return [v for v in bench_values
+            if (block_values is None or v in block_values) and (supported is None or v in supported)]
+
+
+def _expected_model_count(config) -> int:
+    """Models of the protocol, counted from the config: per method, variants x
+    datasets x horizons x histories x averaging, each the benchmark grid's
+    values narrowed by the method's block and declared support."""
+    bench, total = config["benchmark"], 0
+    for name, block in config["methods"].items():
+        support = methods.support(name)
+        variants = [v for v in bench["variants"] if v in block["variants"]]
+        total += (len(variants) * len(bench["datasets"])
+                  * len(_allowed(bench["horizons"], block.get("horizons"), support.horizons))
+                  * len(_allowed(bench["histories"], block.get("histories"), support.histories))
+                  * len(_allowed(bench["averaging"], block.get("averaging"), support.averaging)))
+    return total
+
+
+def test_model_keys_count_follows_the_config():
+    from transdyn.config import model_keys
+
+    config = load_config()
+    keys = model_keys(config)
+    assert len(keys) == len(set(keys)) == _expected_model_count(config) > 0
+    # an edit of the grid changes the count as the formula says: one horizon fewer
+    config["benchmark"]["horizons"] = config["benchmark"]["horizons"][:-1]
+    assert len(model_keys(config)) == _expected_model_count(config) < len(keys)
 
 
 @pytest.mark.parametrize("name", sorted(BUILTIN))
