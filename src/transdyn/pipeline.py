@@ -107,6 +107,7 @@ def train_model(method: str, hyperparameters: dict, training: dict, training_pat
     validation = windows.windows_from_split(validation_path, horizon, history, averaging,
                                             stride=int(training["validation_stride"]))
     stats = windows.Standardization.load(normalization_path)
+    stats.check_cell(horizon, history, averaging, train.input_dim, path=normalization_path)
     model = get(method)(seed=int(training["seed"]), **hyperparameters)
     log.info("%s at p=%d h=%d averaging=%s: %d training / %d validation windows, input dim %d",
              method, horizon, history, averaging, train.n, validation.n, train.input_dim)

@@ -255,15 +255,36 @@ class Standardization:
 
     input_mean, input_std (input_dim,); target_mean, target_std (9,), in the
     units of the features (rad, rad/s, Nm). Constant features have std 1.
+    horizon, history, averaging: the grid cell the statistics were computed
+    for (None in files written before the cell was stored).
     """
 
     input_mean: np.ndarray
     input_std: np.ndarray
     target_mean: np.ndarray
     target_std: np.ndarray
-    horizon: int
-    history: int
-    averaging: bool
+    horizon: int | None = None
+    history: int | None = None
+    averaging: bool | None = None
+
+    _ARRAYS = ("input_mean", "input_std", "target_mean", "target_std")
+    _CELL = ("horizon", "history", "averaging")
+
+    def check_cell(self, horizon: int, history: int, averaging: bool, input_dim: int | None = None,
+                   path=None) -> None:
+        """Refuse statistics computed for another (p, h, averaging) cell, or of
+        another input width. A file without a stored cell (older format) is
+        checked on the width only."""
+        where = f"{path}: " if path is not None else ""
+        asked = (int(horizon), int(history), bool(averaging))
+        if self.horizon is not None:
+            stored = (self.horizon, self.history, self.averaging)
+            if stored != asked:
+                raise ValueError(f"{where}normalization computed for p={stored[0]}, h={stored[1]}, "
+                                 f"averaging={stored[2]}, asked for p={asked[0]}, h={asked[1]}, averaging={asked[2]}")
+        if input_dim is not None and self.input_mean.shape[-1] != int(input_dim):
+            raise ValueError(f"{where}normalization has input width {self.input_mean.shape[-1]}, "
+                             f"windows for p={asked[0]}, h={asked[1]}, averaging={asked[2]} have {int(input_dim)}")
 
     def scale_inputs(self, x: np.ndarray) -> np.ndarray:
         """(b, input_dim) physical -> standardized."""
@@ -283,10 +304,10 @@ class Standardization:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
         try:
+            cell = {k: getattr(self, k) for k in self._CELL if getattr(self, k) is not None}
             with os.fdopen(fd, "wb") as handle:
                 np.savez(handle, input_mean=self.input_mean, input_std=self.input_std,
-                         target_mean=self.target_mean, target_std=self.target_std,
-                         horizon=self.horizon, history=self.history, averaging=self.averaging)
+                         target_mean=self.target_mean, target_std=self.target_std, **cell)
             os.replace(tmp, path)
         except BaseException:
             if os.path.exists(tmp):
@@ -295,15 +316,20 @@ class Standardization:
 
     @classmethod
     def load(cls, path) -> "Standardization":
-        """Read a file written by save(); names the file and key if one is missing."""
+        """Read a file written by save(); names the file and key if one is missing.
+        Files written before the cell was stored load with horizon, history and
+        averaging None; a file with only part of the cell is refused."""
         with np.load(path) as data:
-            missing = [k for k in cls.__dataclass_fields__ if k not in data.files]
+            missing = [k for k in cls._ARRAYS if k not in data.files]
             if missing:
                 raise KeyError(f"{path}: not a standardization file, missing {missing}")
+            present = [k for k in cls._CELL if k in data.files]
+            if present and len(present) != len(cls._CELL):
+                raise KeyError(f"{path}: partial grid cell, has {present} of {list(cls._CELL)}")
+            cell = (dict(horizon=int(data["horizon"]), history=int(data["history"]),
+                         averaging=bool(data["averaging"])) if present else {})
             return cls(input_mean=data["input_mean"], input_std=data["input_std"],
-                       target_mean=data["target_mean"], target_std=data["target_std"],
-                       horizon=int(data["horizon"]), history=int(data["history"]),
-                       averaging=bool(data["averaging"]))
+                       target_mean=data["target_mean"], target_std=data["target_std"], **cell)
 
 
 def _safe_std(mean: np.ndarray, var: np.ndarray) -> np.ndarray:

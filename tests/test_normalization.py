@@ -1,0 +1,97 @@
+"""A normalization file is tied to its (p, h, averaging) cell: train_model
+refuses one computed for another cell; files without a stored cell still load."""
+
+import numpy as np
+import pytest
+
+from transdyn import pipeline, recordings, splits
+from transdyn.windows import Standardization, Windows, compute_standardization
+
+
+@pytest.fixture(scope="module")
+def split_files(small_recordings, small_config, tmp_path_factory):
+    """training and validation split files of the small real recording."""
+    folder = tmp_path_factory.mktemp("splits")
+    parts = splits.split_recording(small_recordings["real"], small_config["layout"])
+    return {name: recordings.save_recording(folder / f"{name}.npz", parts[name])
+            for name in ("training", "validation")}
+
+
+def _stats_file(split_files, tmp_path, p, h, avg, name="norm.npz"):
+    obs, act = recordings.observations_actions(recordings.load_recording(split_files["training"]))
+    path = tmp_path / name
+    compute_standardization(Windows(obs, act, p, h, avg)).save(path)
+    return path
+
+
+def _train(split_files, norm, tmp_path, p, h, avg):
+    out = tmp_path / "model"
+    pipeline.train_model("linear", {"max_windows": 2000}, {"seed": 0, "validation_stride": 50},
+                         split_files["training"], split_files["validation"], norm, out, p, h, avg)
+    return out
+
+
+def test_the_cell_is_stored_and_the_right_cell_trains(split_files, tmp_path):
+    norm = _stats_file(split_files, tmp_path, 10, 2, True)
+    stats = Standardization.load(norm)
+    assert (stats.horizon, stats.history, stats.averaging) == (10, 2, True)
+    out = _train(split_files, norm, tmp_path, 10, 2, True)
+    assert any(out.iterdir())
+
+
+@pytest.mark.parametrize("asked", [(100, 2, True), (10, 5, True), (10, 2, False)],
+                         ids=["wrong-p", "wrong-h", "wrong-averaging"])
+def test_a_file_of_another_cell_is_refused(split_files, tmp_path, asked):
+    norm = _stats_file(split_files, tmp_path, 10, 2, True)
+    p, h, avg = asked
+    with pytest.raises(ValueError) as info:
+        _train(split_files, norm, tmp_path, p, h, avg)
+    message = str(info.value)
+    assert "\n" not in message and str(norm) in message
+    assert "computed for p=10, h=2, averaging=True" in message
+    assert f"asked for p={p}, h={h}, averaging={avg}" in message
+    assert not (tmp_path / "model").exists()
+
+
+def test_averaged_files_of_different_p_have_the_same_width_but_are_told_apart(split_files, tmp_path):
+    """The case the stored cell exists for: the width alone cannot tell them apart."""
+    a = Standardization.load(_stats_file(split_files, tmp_path, 10, 2, True, "a.npz"))
+    b = Standardization.load(_stats_file(split_files, tmp_path, 100, 2, True, "b.npz"))
+    assert a.input_mean.shape == b.input_mean.shape
+    a.check_cell(10, 2, True, a.input_mean.size)
+    with pytest.raises(ValueError, match="asked for p=100"):
+        a.check_cell(100, 2, True, b.input_mean.size)
+
+
+def _old_format(split_files, tmp_path, p, h, avg):
+    """A file as written before the cell was stored: the four arrays only."""
+    stats = Standardization.load(_stats_file(split_files, tmp_path, p, h, avg, "new.npz"))
+    path = tmp_path / "old.npz"
+    np.savez(path, input_mean=stats.input_mean, input_std=stats.input_std,
+             target_mean=stats.target_mean, target_std=stats.target_std)
+    return path, stats
+
+
+def test_an_old_format_file_still_loads_and_trains(split_files, tmp_path):
+    path, new = _old_format(split_files, tmp_path, 10, 2, True)
+    old = Standardization.load(path)
+    assert (old.horizon, old.history, old.averaging) == (None, None, None)
+    for key in ("input_mean", "input_std", "target_mean", "target_std"):
+        np.testing.assert_array_equal(getattr(old, key), getattr(new, key))
+    # no cell stored: any cell of the same width is accepted (as before) ...
+    old.check_cell(100, 2, True, old.input_mean.size)
+    assert any(_train(split_files, path, tmp_path, 10, 2, True).iterdir())
+
+
+def test_an_old_format_file_of_another_width_is_refused(split_files, tmp_path):
+    path, _ = _old_format(split_files, tmp_path, 10, 2, True)
+    with pytest.raises(ValueError, match="input width") as info:
+        _train(split_files, path, tmp_path, 10, 5, False)
+    assert str(path) in str(info.value)
+
+
+def test_a_file_without_the_arrays_is_not_a_standardization_file(tmp_path):
+    path = tmp_path / "bad.npz"
+    np.savez(path, input_mean=np.zeros(3), horizon=1, history=1, averaging=False)
+    with pytest.raises(KeyError, match="not a standardization file"):
+        Standardization.load(path)
