@@ -1,0 +1,160 @@
+"""average_ranks and rank_correlation on constructed error tables: shared
+resampling of rollouts, resampling within each split, the percentile
+interval, ties (all labels equal, diverged labels), missing rollouts and too
+few labels."""
+
+import warnings
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats
+
+from transdyn.aggregate import COLUMNS, average_ranks, rank_correlation
+
+TRANSFER = ("test_transfer_1", "test_transfer_2", "test_transfer_3")
+
+
+def table(errors: dict, p=1, error_type="angle") -> pd.DataFrame:
+    """errors: {label: {split: per-rollout errors}} -> the long table (COLUMNS)."""
+    rows = []
+    for label, per_split in errors.items():
+        for split, values in per_split.items():
+            for rollout, value in enumerate(np.asarray(values, dtype=float)):
+                rows.append(dict(variant="real", dataset="Sines", method=label, label=label, p=p, h=1,
+                                 averaging=False, split=split,
+                                 split_kind="iid" if split == "test_iid" else "transfer",
+                                 rollout=rollout, error_type=error_type, error=value, baseline=1.0))
+    return pd.DataFrame(rows, columns=list(COLUMNS))
+
+
+def correlation(df, **kwargs):
+    return rank_correlation(df, error_types=("angle",), **kwargs)
+
+
+def test_every_label_is_resampled_on_the_same_rollouts():
+    """A and B have perfectly correlated per-rollout errors, A always below B
+    on iid and above on transfer, with a spread across rollouts far larger
+    than the offset: resampled on the same rollouts their order never flips
+    (tau = -1 in every resample); resampled independently it would flip."""
+    spread = np.random.default_rng(1).uniform(0, 10, size=(4, 20))
+    a = {"test_iid": spread[0], **{s: spread[k + 1] + 0.01 for k, s in enumerate(TRANSFER)}}
+    b = {"test_iid": spread[0] + 0.01, **{s: spread[k + 1] for k, s in enumerate(TRANSFER)}}
+    result = correlation(table({"A": a, "B": b}), n_bootstrap=300)
+    assert result["tau"] == -1.0
+    assert result["low"] == result["high"] == -1.0
+
+
+def test_the_transfer_rollouts_are_resampled_within_each_split():
+    """Errors constant within each transfer split: resampled within the
+    splits, every resample has the point means (tau = 1 throughout); pooled
+    across splits, draws rich in test_transfer_2 would put B ahead of A."""
+    a = {"test_iid": np.full(6, 1.0), "test_transfer_1": np.full(6, 0.0),
+         "test_transfer_2": np.full(6, 10.0), "test_transfer_3": np.full(6, 5.0)}
+    b = {"test_iid": np.full(6, 2.0), "test_transfer_1": np.full(6, 10.0),
+         "test_transfer_2": np.full(6, 0.5), "test_transfer_3": np.full(6, 5.0)}
+    result = correlation(table({"A": a, "B": b}), n_bootstrap=300)
+    assert result["tau"] == 1.0
+    assert result["low"] == result["high"] == 1.0
+
+
+def _random_errors(n_labels=4, n_rollouts=8, seed=3):
+    rng = np.random.default_rng(seed)
+    return {f"m{i}": {s: rng.gamma(2.0, 1.0 + 0.2 * i, size=n_rollouts) for s in ("test_iid",) + TRANSFER}
+            for i in range(n_labels)}
+
+
+def test_the_interval_is_the_2_5_and_97_5_percentiles_of_the_bootstrap_taus():
+    """A plain reimplementation with the same generator calls: one draw per
+    split (iid, then transfer_1..3), shared by every label; one p and one
+    error type, so a label's average rank is its rank."""
+    errors, n_boot, seed = _random_errors(), 200, 7
+    result = correlation(table(errors), n_bootstrap=n_boot, seed=seed)
+
+    labels = sorted(errors)
+    rng = np.random.default_rng(seed)
+    means = {}
+    for kind, names in (("iid", ("test_iid",)), ("transfer", TRANSFER)):
+        values = np.hstack([np.vstack([errors[lab][s] for lab in labels]) for s in names])
+        draws, offset = [], 0
+        for s in names:
+            n = errors[labels[0]][s].size
+            draws.append(rng.choice(np.arange(offset, offset + n), size=(n_boot, n)))
+            offset += n
+        columns = np.concatenate(draws, axis=1)                 # (B, n_columns)
+        means[kind] = values[:, columns].mean(axis=2)           # (n_labels, B)
+    taus = [stats.kendalltau(stats.rankdata(means["iid"][:, b]), stats.rankdata(means["transfer"][:, b]))[0]
+            for b in range(n_boot)]
+    low, high = np.percentile(taus, [2.5, 97.5])
+    assert result["low"] == pytest.approx(low, abs=1e-12)
+    assert result["high"] == pytest.approx(high, abs=1e-12)
+    assert result["n_bootstrap"] == n_boot and result["n_labels"] == len(labels)
+    point = stats.kendalltau(
+        stats.rankdata([np.mean(errors[lab]["test_iid"]) for lab in labels]),
+        stats.rankdata([np.mean(np.concatenate([errors[lab][s] for s in TRANSFER])) for lab in labels]))[0]
+    assert result["tau"] == pytest.approx(point)
+    assert low < high      # a real spread, not a degenerate case
+
+
+def test_the_bootstrap_is_seeded():
+    df = table(_random_errors())
+    assert correlation(df, n_bootstrap=100, seed=5) == correlation(df, n_bootstrap=100, seed=5)
+
+
+def test_all_labels_tied_give_nan_tau_and_interval():
+    """Every label with identical errors: all ranks tie, Kendall tau-b is
+    undefined (0/0), and rank_correlation reports NaN for the point estimate
+    and for both ends of the interval (the comment beside the percentile
+    line: tau is NaN where every label ties)."""
+    same = {s: np.arange(1.0, 6.0) for s in ("test_iid",) + TRANSFER}
+    df = table({"A": same, "B": same, "C": same})
+    ranks = average_ranks(df, error_types=("angle",))
+    assert (ranks["iid_rank"] == 2.0).all() and (ranks["transfer_rank"] == 2.0).all()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")    # scipy may warn about constant input
+        result = correlation(df, n_bootstrap=50)
+    assert np.isnan(result["tau"]) and np.isnan(result["low"]) and np.isnan(result["high"])
+
+
+def test_diverged_labels_tie_with_the_average_rank():
+    finite = {s: np.full(4, 1.0) for s in ("test_iid",) + TRANSFER}
+    diverged = {s: np.full(4, np.inf) for s in ("test_iid",) + TRANSFER}
+    partly = dict(finite, test_iid=np.array([1.0, np.inf, 1.0, 1.0]))   # one diverged rollout: mean inf
+    ranks = average_ranks(table({"A": finite, "B": diverged, "C": partly}), error_types=("angle",))
+    assert ranks.loc["A", "iid_rank"] == 1.0
+    assert ranks.loc["B", "iid_rank"] == ranks.loc["C", "iid_rank"] == 2.5
+    assert ranks.loc["A", "transfer_rank"] == 1.5 == ranks.loc["C", "transfer_rank"]
+    assert ranks.loc["B", "transfer_rank"] == 3.0
+
+
+def test_ranks_average_over_p_and_a_label_only_over_the_groups_it_has():
+    at1 = table({"A": {"test_iid": [1.0], "test_transfer_1": [1.0]},
+                 "B": {"test_iid": [2.0], "test_transfer_1": [2.0]}}, p=1)
+    at10 = table({"A": {"test_iid": [3.0], "test_transfer_1": [3.0]},
+                  "B": {"test_iid": [2.0], "test_transfer_1": [2.0]},
+                  "C": {"test_iid": [9.0], "test_transfer_1": [0.0]}}, p=10)
+    ranks = average_ranks(pd.concat([at1, at10], ignore_index=True), error_types=("angle",))
+    assert ranks.loc["A", "iid_rank"] == 1.5 and ranks.loc["B", "iid_rank"] == 1.5
+    assert ranks.loc["C", "iid_rank"] == 3.0 and ranks.loc["C", "n_groups"] == 1
+    assert ranks.loc["C", "transfer_rank"] == 1.0
+
+
+def test_a_label_lacking_rollouts_is_refused():
+    errors = _random_errors(n_labels=3)
+    errors["m1"]["test_iid"] = errors["m1"]["test_iid"][:-1]
+    with pytest.raises(ValueError, match="iid: some models lack test rollouts"):
+        correlation(table(errors), n_bootstrap=10)
+
+
+def test_a_label_lacking_a_split_is_refused():
+    errors = _random_errors(n_labels=3)
+    del errors["m2"]["test_transfer_2"]
+    with pytest.raises(ValueError, match="transfer: some models lack test rollouts") as info:
+        correlation(table(errors), n_bootstrap=10)
+    assert "m2" in str(info.value)
+
+
+def test_fewer_than_two_labels_is_refused():
+    errors = _random_errors(n_labels=1)
+    with pytest.raises(ValueError, match="at least 2 method labels"):
+        correlation(table(errors), n_bootstrap=10)
