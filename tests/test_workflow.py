@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import yaml
 
-from transdyn.recordings import load_recording
+from transdyn.recordings import load_recording, observations_actions
 from transdyn.splits import SPLITS
 from transdyn.windows import Standardization
 
@@ -50,10 +50,10 @@ def test_dry_run_lists_every_data_stage(tmp_path):
 @pytest.mark.parametrize(
     "overlay,message",
     [
-        ({"emulatr": {"seed": 1}}, "emulatr"),
-        ({"data": {"source": "ftp"}}, "ftp"),
-        ({"layout": {"n_test": 0}}, "n_test"),
-        ({"benchmark": {"horizons": [1, 7]}}, "7"),
+        ({"emulatr": {"seed": 1}}, "'emulatr' was unexpected"),
+        ({"data": {"source": "ftp"}}, "'ftp' is not one of ['emulator', 'edmond', 'local']"),
+        ({"layout": {"n_test": 0}}, "0 is less than the minimum of 1"),
+        ({"benchmark": {"horizons": [1, 7]}}, "7 is not one of [1, 10, 100, 1000]"),
         # a method asked for a setting it does not support
         ({"methods": {"sysid-ls": {"histories": [1, 10]}}}, "methods.sysid-ls.histories"),
         ({"methods": {"eql": {"averaging": [False]}}}, "methods.eql.averaging"),
@@ -63,10 +63,11 @@ def test_dry_run_lists_every_data_stage(tmp_path):
 def test_bad_config_is_refused_before_any_job(tmp_path, overlay, message):
     bad = tmp_path / "bad.yaml"
     bad.write_text(yaml.safe_dump(overlay))
-    proc = snakemake("-n", "--configfile", str(bad), "--directory", str(tmp_path), check=False)
+    # a real run (not -n): refused at start, so no job ran and no output exists
+    proc = snakemake("-j1", "--configfile", str(bad), "--directory", str(tmp_path), check=False)
     assert proc.returncode != 0
     assert message in proc.stdout + proc.stderr
-    assert not (tmp_path / "results").exists()
+    assert not (tmp_path / "results").exists() and "Building DAG" not in proc.stdout + proc.stderr
 
 
 @pytest.fixture(scope="module")
@@ -93,9 +94,16 @@ def test_smoke_data_stages_write_release_format(smoke_data):
 
 
 def test_smoke_normalization_and_figures(smoke_data):
-    stats = Standardization.load(smoke_data / "results/emulator/data/real/normalization/Sines_p10_h1_raw.npz")
+    data = smoke_data / "results/emulator/data/real"
+    stats = Standardization.load(data / "normalization/Sines_p10_h1_raw.npz")
     assert stats.input_mean.shape == (1 * 12 + 9 * 3,)
-    assert np.all(stats.input_std > 0)
+    # inputs at (p, h) = (10, 1): [u_t (3), y_t (9), u_{t+1} .. u_{t+9} (27)], so each block's
+    # statistics are the training split's channel statistics, up to the windows' edges
+    observations, actions = observations_actions(load_recording(data / "splits/Sines_training.npz"))
+    expected_mean = np.concatenate([actions.mean((0, 1)), observations.mean((0, 1)), np.tile(actions.mean((0, 1)), 9)])
+    expected_std = np.concatenate([actions.std((0, 1)), observations.std((0, 1)), np.tile(actions.std((0, 1)), 9)])
+    np.testing.assert_allclose(stats.input_mean, expected_mean, atol=0.02 * expected_std.max())
+    np.testing.assert_allclose(stats.input_std, expected_std, rtol=0.05)
     for name in ("figure2_Sines.png", "twin_overlay_Sines.png"):
         png = smoke_data / "results/emulator/figures" / name
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
