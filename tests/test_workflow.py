@@ -175,6 +175,33 @@ def test_smoke_rerun_has_nothing_to_do(smoke_data):
     assert "Nothing to be done" in out
 
 
+def _planned_jobs(smoke_data: Path, tmp_path: Path, overlay: dict) -> dict[str, int]:
+    """{rule: job count} a dry run plans after editing the config by overlay."""
+    edit = tmp_path / "edit.yaml"
+    edit.write_text(yaml.safe_dump(overlay))
+    out = snakemake("-n", "--configfile", str(SMOKE), str(edit), "--directory", str(smoke_data)).stdout
+    counts = {rule: int(n) for rule, n in re.findall(r"^(\w+)\s+(\d+)$", out, flags=re.M)}
+    counts.pop("total", None)
+    return counts
+
+
+def test_editing_one_methods_hyperparameters_reruns_only_that_method(smoke_data, tmp_path):
+    counts = _planned_jobs(smoke_data, tmp_path, {"methods": {"nn": {"hyperparameters": {"max_epochs": 9}}}})
+    n_nn = sum(key.split("/")[2] == "nn" for key in _expected_models())
+    assert counts == {"train_nn": n_nn, "evaluate": n_nn, "track": 1, "aggregate": 1, "all": 1}
+
+
+def test_editing_the_data_config_reruns_the_data_stages_and_everything_downstream(smoke_data, tmp_path):
+    counts = _planned_jobs(smoke_data, tmp_path, {"emulator": {"seed": 7}})
+    models = _expected_models()
+    assert counts["acquire"] == 2 and counts["twin"] == 2 and counts["split"] == 4 and counts["manifest"] == 1
+    assert counts["normalize"] == 2 and counts["data_figures"] == 1
+    for method in {key.split("/")[2] for key in models}:
+        rule = "train_" + method.replace("-", "_")
+        assert counts[rule] == sum(key.split("/")[2] == method for key in models), rule
+    assert counts["evaluate"] == len(models) and counts["track"] == 1 and counts["aggregate"] == 1
+
+
 def test_cli_checks_a_recording(smoke_data, tmp_path):
     cli = str(Path(sys.executable).with_name("transdyn"))
     good = smoke_data / "results/emulator/data/real/Sines_full.npz"
