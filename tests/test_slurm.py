@@ -27,6 +27,10 @@ import pytest
 import yaml
 import yte
 
+from test_registry import _expected_model_count  # tests/ is on pytest's sys.path
+
+from transdyn.config import load_config
+
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 SNAKEMAKE = str(BIN / "snakemake")
@@ -257,7 +261,7 @@ def test_profile_resources_reach_sbatch(slurm_smoke):
 def test_outputs_match_the_local_smoke_run(slurm_smoke):
     workdir, _, _ = slurm_smoke
     expected = _expected_models()
-    assert len(expected) == 46
+    assert len(expected) == _expected_model_count(load_config(SMOKE))   # from the grid, not a number
     for key in expected:
         assert (workdir / "results/emulator/models" / key / "method.json").exists(), key
         assert (workdir / "results/emulator/errors" / f"{key}.npz").exists(), key

@@ -13,6 +13,9 @@ import numpy as np
 import pytest
 import yaml
 
+from test_registry import _expected_model_count  # tests/ is on pytest's sys.path
+
+from transdyn.config import load_config
 from transdyn.recordings import load_recording, observations_actions
 from transdyn.splits import SPLITS
 from transdyn.windows import Standardization
@@ -130,7 +133,9 @@ def _model_runs(workdir: Path) -> dict:
 
 def test_smoke_every_model_evaluated_and_reported(smoke_data):
     expected = _expected_models()
-    assert len(expected) == 46  # 4 cells x 2 variants x 4 methods, 2 eql, 3 sysid x 2 variants x 2 horizons
+    # counted from the smoke config's grid, each method's block and support (not a number that
+    # breaks on any config edit): 4 cells x 2 variants x 4 learners, 2 eql, 3 sysid x 2 x 2 today
+    assert len(expected) == _expected_model_count(load_config(SMOKE))
     for key in expected:
         assert (smoke_data / "results/emulator/models" / key / "method.json").exists(), key
         assert (smoke_data / "results/emulator/errors" / f"{key}.npz").exists(), key
