@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 JOBS ?= 2
 
-.PHONY: venv reproduce data test test-slurm lint clean
+.PHONY: venv reproduce data test test-slurm mutation lint clean
 
 $(BIN)/snakemake: envs/requirements.lock pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (transdyn needs Python 3.11; set PYTHON=...)"; exit 1; }
@@ -30,8 +30,14 @@ test: venv
 test-slurm: venv
 	$(BIN)/python -m pytest -ra -m slurm tests/test_slurm.py
 
+# Mutation testing of evaluate, windows, aggregate and config ([tool.mutmut] in
+# pyproject.toml; resumable), then the share of mutants killed per module.
+mutation: venv
+	$(BIN)/mutmut run --max-children $(JOBS) || true
+	$(BIN)/python tests/mutation_scores.py mutants
+
 lint: venv
 	$(BIN)/snakemake --lint
 
 clean:
-	rm -rf results .snakemake
+	rm -rf results .snakemake mutants
