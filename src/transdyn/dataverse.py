@@ -20,7 +20,6 @@ would travel unprotected.
 
 from __future__ import annotations
 
-import hashlib
 import importlib.util
 import json
 import logging
@@ -32,12 +31,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, TypeVar
 
+from transdyn.recordings import sha256_of
+
 log = logging.getLogger(__name__)
 
 BACKOFF_S = 0.5  # wait before the first retry; doubles for each further one
 MAX_BACKOFF_S = 8.0  # longest single wait
 MAX_TOTAL_WAIT_S = 30.0  # longest total wait over the retries of one request
-_CHUNK = 1 << 20
 _RECORD_SUFFIX = ".dataverse.json"  # beside a cached file: where it came from
 _ADVICE = "or use data.source: local/emulator"  # ends every error about the server
 
@@ -274,14 +274,6 @@ def list_files(
 # --- the cache ------------------------------------------------------------------------------
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        while chunk := handle.read(_CHUNK):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 def _record_path(cache_dir: Path, filename: str) -> Path:
     return cache_dir / f"{filename}{_RECORD_SUFFIX}"
 
@@ -326,7 +318,7 @@ def _cache_hit(target: Path, base_url: str, doi: str, sha256: str | None) -> boo
             "cached %s came from doi:%s on %s: downloading it again", target, record.get("doi"), record.get("base_url")
         )
         return False
-    if sha256 is not None and _sha256(target) != sha256.lower():
+    if sha256 is not None and sha256_of(target) != sha256.lower():
         log.info("cached %s does not match its pinned sha256: downloading it again", target)
         return False
     return True
@@ -423,7 +415,7 @@ def download(
     )
     seconds = time.monotonic() - started
     if sha256 is not None:
-        actual = _sha256(path)
+        actual = sha256_of(path)
         if actual != sha256.lower():  # the server's file is not the pinned one: no retry
             evict(cache_dir, filename)
             raise DataverseError(
