@@ -59,7 +59,7 @@ def _fit(cache: Path, method: str, hp: dict, p: int, h: int, avg: bool, stride: 
 
     torch.set_num_threads(1)
     from transdyn.methods import get
-    from transdyn.windows import compute_standardization, windows_from_split
+    from transdyn.data.windows import compute_standardization, windows_from_split
 
     train = windows_from_split(cache / "Sines_training.npz", p, h, avg)
     validation = windows_from_split(cache / "Sines_validation.npz", p, h, avg, stride=stride)

@@ -39,7 +39,7 @@ def main() -> None:
     args = parser.parse_args()
     import transdyn
     from transdyn.methods import get
-    from transdyn.windows import compute_standardization, windows_from_split
+    from transdyn.data.windows import compute_standardization, windows_from_split
 
     print(f"transdyn from {Path(transdyn.__file__).parent}")
     for method in args.methods:

@@ -28,7 +28,7 @@ SPLITS = {"iid": ["test_iid"], "transfer": ["test_transfer_1", "test_transfer_2"
 
 def _errors(predict, cache: Path, p: int, h: int, avg: bool, stride: int) -> dict:
     """Eq. (2) mean |error| per channel (angle, velocity, torque), per split kind."""
-    from transdyn.windows import windows_from_split
+    from transdyn.data.windows import windows_from_split
 
     out = {}
     for kind, splits in SPLITS.items():
@@ -46,7 +46,7 @@ def _errors(predict, cache: Path, p: int, h: int, avg: bool, stride: int) -> dic
 def _cell(cache: Path, config: dict, p: int, h: int, avg: bool) -> None:
     from transdyn.methods import get
     from transdyn.methods.linear import _design, _training_rows
-    from transdyn.windows import compute_standardization, windows_from_split
+    from transdyn.data.windows import compute_standardization, windows_from_split
 
     train = windows_from_split(cache / "Sines_training.npz", p, h, avg)
     validation = windows_from_split(cache / "Sines_validation.npz", p, h, avg,

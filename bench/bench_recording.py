@@ -71,7 +71,7 @@ def _rss_now_mb() -> float:
 def worker_emulator(dataset: str, layout_name: str, out: str | None) -> dict:
     import numpy as np
 
-    from transdyn import emulator
+    from transdyn.data import emulator
 
     config = _config(layout_name)
     base = _rss_now_mb()
@@ -90,7 +90,7 @@ def worker_emulator(dataset: str, layout_name: str, out: str | None) -> dict:
 def worker_twin(path: str) -> dict:
     import numpy as np
 
-    from transdyn import twin
+    from transdyn.data import twin
 
     config = _config("default")
     base = _rss_now_mb()
@@ -104,7 +104,7 @@ def worker_twin(path: str) -> dict:
 
 
 def worker_profile(dataset: str) -> dict:
-    from transdyn import emulator
+    from transdyn.data import emulator
 
     config = _config("profile")
     emulator.record(dataset, copy.deepcopy(config))  # warm-up: imports, caches, CAD model

@@ -1,4 +1,4 @@
-"""Benchmark: the batched dynamics of `transdyn.robot`.
+"""Benchmark: the batched dynamics of `transdyn.data.robot`.
 
 Not a test: prints a table of `forward_dynamics` (with rotor inertia and a
 smoothed Coulomb term, as the emulator calls it) at the batch sizes of the
@@ -30,7 +30,7 @@ try:
 except ImportError:        # run from a checkout without `pip install -e .`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from transdyn import robot
+from transdyn.data import robot
 
 FORWARD_BATCHES = (24, 200, 2000, 8000)
 REGRESSOR_BATCH = 10000

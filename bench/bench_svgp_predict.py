@@ -20,7 +20,7 @@ CODE = r"""
 import time, sys
 start = time.perf_counter()
 import numpy as np
-from transdyn.windows import windows_from_split
+from transdyn.data.windows import windows_from_split
 from transdyn.methods import Method
 model = Method.load(sys.argv[1])
 setting = model.setting_

@@ -38,12 +38,12 @@ try:
 except ImportError:        # run from a checkout without `pip install -e .`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from transdyn import robot, twin
+from transdyn.data import robot, twin
 from transdyn.methods.sysid import (
     SysIdLMI, SysIdLS, identification_data, integrate, normal_equations, pseudo_inertias,
     sample_steps, solve_lmi, solve_ls, torque_rmse,
 )
-from transdyn.windows import Windows, compute_standardization
+from transdyn.data.windows import Windows, compute_standardization
 
 DT = 0.001
 HORIZON = 100

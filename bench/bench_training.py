@@ -28,7 +28,7 @@ METHODS = ["linear", "linear-sgd", "nn", "svgp", "eql", "sysid-ls", "sysid-lmi"]
 
 def _record_split(cache: Path) -> None:
     """Record the default layout's Sines once and write its training/validation splits."""
-    from transdyn import emulator, recordings, splits
+    from transdyn.data import emulator, recordings, splits
     from transdyn.config import load_config
 
     config = load_config()
@@ -44,7 +44,7 @@ def _fit_one(cache: Path, method: str, p: int, h: int) -> dict:
     """Runs in the child: load, standardize, fit; report seconds and RSS."""
     from transdyn.config import load_config
     from transdyn.methods import get
-    from transdyn.windows import compute_standardization, windows_from_split
+    from transdyn.data.windows import compute_standardization, windows_from_split
 
     config = load_config()
     averaging = method == "eql"  # EQL runs with averaged inputs only

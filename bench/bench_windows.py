@@ -29,7 +29,7 @@ try:
 except ImportError:        # run from a checkout without `pip install -e .`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from transdyn.windows import Windows, compute_standardization
+from transdyn.data.windows import Windows, compute_standardization
 
 N_ROLLOUTS, N_STEPS = 38, 14000
 BATCH = 512

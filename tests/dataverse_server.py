@@ -1,6 +1,6 @@
 """A small Dataverse installation on 127.0.0.1 for tests: one dataset, served from a directory.
 
-It speaks the part of the Dataverse native API that transdyn.dataverse uses:
+It speaks the part of the Dataverse native API that transdyn.data.dataverse uses:
 
 * ``GET /api/datasets/:persistentId/?persistentId=doi:<doi>`` answers the dataset's
   latest version with its file list (ids, sizes, MD5s computed from the files);

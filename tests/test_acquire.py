@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from dataverse_server import FakeDataverse
 
-from transdyn import acquire as acq
-from transdyn import dataverse
-from transdyn import recordings as rec
+from transdyn.data import acquire as acq
+from transdyn.data import dataverse
+from transdyn.data import recordings as rec
 
 # 4 blocks x (1 test + 0 validation + 1 training) = 8 rollouts of 50 steps.
 LAYOUT = {"n_blocks": 4, "n_test": 1, "n_validation": 0, "n_training": 1, "n_prefix": 10}

@@ -8,11 +8,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from transdyn.aggregate import (EMULATOR_WARNING, ZERO_GID, ZERO_NOTE, average_ranks, convergence_table,
+from transdyn.evaluation.aggregate import (EMULATOR_WARNING, ZERO_GID, ZERO_NOTE, average_ranks, convergence_table,
                                 draw_figure4, error_and_model_tables, error_table, figure4, figure5, findings,
                                 method_label, model_table, rank_correlation, summary_table, transfer_gap,
                                 unconverged_models, write_report)
-from transdyn.evaluate import save_errors
+from transdyn.evaluation.evaluate import save_errors
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 TRANSFER = ("test_transfer_1", "test_transfer_2", "test_transfer_3")

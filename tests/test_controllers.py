@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import yaml
 
-from transdyn.controllers import (
+from transdyn.data.controllers import (
     gp_torque_samples,
     pd_torque,
     sample_gp_parameters,

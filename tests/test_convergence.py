@@ -6,7 +6,7 @@ import pytest
 from transdyn.methods import Method
 from transdyn.methods.base import TAIL_TOLERANCE, curve_convergence
 from transdyn.methods.linear import LinearRidge, LinearSGD
-from transdyn.windows import Windows, compute_standardization
+from transdyn.data.windows import Windows, compute_standardization
 
 
 def test_tail_improvement_hand_computed():

@@ -1,4 +1,4 @@
-"""transdyn.dataverse against a real local HTTP server that speaks the Dataverse native API."""
+"""transdyn.data.dataverse against a real local HTTP server that speaks the Dataverse native API."""
 
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from dataverse_server import FakeDataverse
 
-from transdyn import dataverse as dv
-from transdyn import recordings as rec
+from transdyn.data import dataverse as dv
+from transdyn.data import recordings as rec
 
 DOI = "10.17617/3.ZT6K7P"
 NAME = "Sines_full.npz"
@@ -135,7 +135,7 @@ def test_listing_invalid_json(server, release, tmp_path):
 
 def test_download_follows_redirect_and_checks_md5(server, release, tmp_path, caplog):
     cache = tmp_path / "cache"
-    with caplog.at_level(logging.INFO, logger="transdyn.dataverse"):
+    with caplog.at_level(logging.INFO, logger="transdyn.data.dataverse"):
         path = get(server, cache)
     assert path == (cache / NAME).resolve()
     assert path.read_bytes() == release[NAME]
@@ -196,7 +196,7 @@ def test_cache_from_another_installation_is_not_used(server, release, tmp_path, 
 
 def test_pinned_sha256_match(server, release, tmp_path, caplog):
     sha256 = hashlib.sha256(release[NAME]).hexdigest()
-    with caplog.at_level(logging.WARNING, logger="transdyn.dataverse"):
+    with caplog.at_level(logging.WARNING, logger="transdyn.data.dataverse"):
         path = get(server, tmp_path / "cache", sha256=sha256)
     assert path.read_bytes() == release[NAME]
     assert dv.cached_record(tmp_path / "cache", NAME)["sha256_pinned"] == sha256
@@ -239,7 +239,7 @@ def test_file_not_in_dataset_lists_the_available_names(server, release, tmp_path
 
 def test_5xx_twice_then_success(server, release, tmp_path, caplog):
     server.fail(NAME, 503, times=2)
-    with caplog.at_level(logging.INFO, logger="transdyn.dataverse"):
+    with caplog.at_level(logging.INFO, logger="transdyn.data.dataverse"):
         path = get(server, tmp_path / "cache", retries=3)
     assert path.read_bytes() == release[NAME]
     assert len(server.access_hits(NAME)) == 3

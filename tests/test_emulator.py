@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import yaml
 
-from transdyn import emulator, recordings, robot, safety
+from transdyn.data import emulator, recordings, robot, safety
 
 CONFIG_PATH = Path(__file__).resolve().parents[1] / "workflow" / "config" / "config.yaml"
 # 4 blocks x (2 + 1 + 1) = 16 rollouts of 600 steps: about 1 s per recording.

@@ -6,12 +6,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from transdyn.evaluate import (evaluate_model, evaluate_split, git_commit, load_errors, rollout_errors,
+from transdyn.evaluation.evaluate import (evaluate_model, evaluate_split, git_commit, load_errors, rollout_errors,
                                save_errors)
 from transdyn.methods import Method
 from transdyn.methods.linear import LinearRidge
-from transdyn.recordings import save_recording
-from transdyn.windows import Windows, compute_standardization, windows_from_split
+from transdyn.data.recordings import save_recording
+from transdyn.data.windows import Windows, compute_standardization, windows_from_split
 
 T = 1200  # shared starts t = 9 .. T-1001 = 199: 191 per rollout
 N_STARTS = 191

@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from transdyn import acquire as acq
-from transdyn import recordings as rec
-from transdyn import release
+from transdyn.data import acquire as acq
+from transdyn.data import recordings as rec
+from transdyn.data import release
 
 LAYOUT = {"n_blocks": 4, "n_test": 1, "n_validation": 0, "n_training": 1, "n_prefix": 10}
 S, T = 8, 50

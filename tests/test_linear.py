@@ -5,11 +5,11 @@ import copy
 import numpy as np
 import pytest
 
-from transdyn import emulator, recordings, splits
+from transdyn.data import emulator, recordings, splits
 
 from transdyn.methods import Method
 from transdyn.methods.linear import LinearRidge, LinearSGD, _design
-from transdyn.windows import Windows, compute_standardization
+from transdyn.data.windows import Windows, compute_standardization
 
 
 def _windows(small_splits, split, p=10, h=1, avg=False, variant="real"):

@@ -16,7 +16,7 @@ from transdyn.methods.base import Method, no_change_prediction
 from transdyn.methods.eql import (BETA, GAMMA, LOG_ALPHA_INIT, ZETA, EquationLearner, deterministic_gate,
                                   division, expected_l0, sampled_gate)
 from transdyn.methods.nn import NeuralNetwork, epoch_rows, grid_candidates, validation_mse
-from transdyn.windows import Windows, compute_standardization
+from transdyn.data.windows import Windows, compute_standardization
 
 HORIZON, HISTORY = 10, 1
 # Measured on the small real split at these budgets (3 seeds): the NN's mean

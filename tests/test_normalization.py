@@ -4,8 +4,10 @@ refuses one computed for another cell; files without a stored cell still load.""
 import numpy as np
 import pytest
 
-from transdyn import pipeline, recordings, splits
-from transdyn.windows import Standardization, Windows, compute_standardization
+from transdyn import pipeline
+
+from transdyn.data import recordings, splits
+from transdyn.data.windows import Standardization, Windows, compute_standardization
 
 
 @pytest.fixture(scope="module")

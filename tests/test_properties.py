@@ -1,4 +1,4 @@
-"""Property-based checks of eq. (1) (transdyn.windows) and eq. (2) (transdyn.evaluate).
+"""Property-based checks of eq. (1) (transdyn.data.windows) and eq. (2) (transdyn.evaluation.evaluate).
 
 Every property compares the library's vectorised code with a plain per-window
 loop written here from the definitions:
@@ -19,8 +19,8 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from transdyn import evaluate
-from transdyn.windows import Windows
+from transdyn.evaluation import evaluate
+from transdyn.data.windows import Windows
 
 N_OBS, N_ACT = 9, 3
 HORIZONS = st.sampled_from([1, 2, 3, 5])

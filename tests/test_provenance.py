@@ -15,10 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from transdyn import provenance, recordings
+from transdyn import provenance
+
+from transdyn.data import recordings
 from transdyn.config import load_config
 from transdyn.pipeline import write_normalization, write_twin
-from transdyn.splits import split_names, write_splits
+from transdyn.data.splits import split_names, write_splits
 
 LAYOUT = {"n_blocks": 2, "n_test": 1, "n_validation": 1, "n_training": 2,
           "n_steps_recorded": 40, "n_prefix": 5}

@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from transdyn.aggregate import COLUMNS, average_ranks, rank_correlation
+from transdyn.evaluation.aggregate import COLUMNS, average_ranks, rank_correlation
 
 TRANSFER = ("test_transfer_1", "test_transfer_2", "test_transfer_3")
 

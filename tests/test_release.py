@@ -10,11 +10,15 @@ import json
 import numpy as np
 import pytest
 
-from transdyn import aggregate, evaluate, pipeline, release
-from transdyn.acquire import AcquireError
+from transdyn.evaluation import aggregate, evaluate
+
+from transdyn import pipeline
+
+from transdyn.data import release
+from transdyn.data.acquire import AcquireError
 from transdyn.config import ConfigError, check_consistency, results_label
-from transdyn.recordings import CHANNELS, RecordingError, load_metadata, load_recording
-from transdyn.splits import SPLITS
+from transdyn.data.recordings import CHANNELS, RecordingError, load_metadata, load_recording
+from transdyn.data.splits import SPLITS
 
 # 4 blocks x (2 test + 1 validation + 3 training) rollouts of 60 steps; 10 discarded
 LAYOUT = {"n_blocks": 4, "n_test": 2, "n_validation": 1, "n_training": 3, "n_steps_recorded": 60, "n_prefix": 10}

@@ -10,7 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from transdyn import evaluate, reporting, tracking
+from transdyn.evaluation import evaluate
+
+from transdyn import reporting, tracking
 
 
 def _record(root: Path, key: str, angle: float) -> Path:

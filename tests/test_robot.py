@@ -1,4 +1,4 @@
-"""The batched numpy dynamics of `transdyn.robot` against Pinocchio, sample by sample."""
+"""The batched numpy dynamics of `transdyn.data.robot` against Pinocchio, sample by sample."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from transdyn import robot
+from transdyn.data import robot
 
 N = 40  # random states per check
 TOL = 1e-10

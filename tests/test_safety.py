@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from transdyn.safety import constrain_torques, constrain_torques_from_config
+from transdyn.data.safety import constrain_torques, constrain_torques_from_config
 
 # Same values as workflow/config/config.yaml `safety:`.
 CFG = {

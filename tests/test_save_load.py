@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from transdyn.methods import BUILTIN, Method, get
-from transdyn.windows import Windows, compute_standardization
+from transdyn.data.windows import Windows, compute_standardization
 
 # Tiny budgets: each fit takes a second or two on 2 cores; quality is not the point.
 TINY = {

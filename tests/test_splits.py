@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from transdyn import recordings
-from transdyn.splits import SPLITS, split_indices, split_names, split_recording, write_splits
+from transdyn.data import recordings
+from transdyn.data.splits import SPLITS, split_indices, split_names, split_recording, write_splits
 
 CHANNELS = ("measured_angles", "measured_velocities", "measured_torques",
             "constrained_torques", "desired_torques")

@@ -12,7 +12,7 @@ import pytest
 
 from transdyn.methods import Method
 from transdyn.methods.svgp import SparseVariationalGP, negative_elbo, posterior_marginals
-from transdyn.windows import Windows, compute_standardization
+from transdyn.data.windows import Windows, compute_standardization
 
 # Tiny budget: a few seconds per fit on 2 cores, still a clear win at p = 10.
 BUDGET = dict(n_inducing=50, n_steps=300, batch_size=256, learning_rate=0.05, eval_every=100, n_eval=1024)

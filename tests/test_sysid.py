@@ -5,7 +5,7 @@ import pytest
 
 from transdyn.methods import Method
 from transdyn.methods.sysid import SysIdCAD, SysIdLMI, SysIdLS, pseudo_inertias
-from transdyn.windows import Windows, compute_standardization
+from transdyn.data.windows import Windows, compute_standardization
 
 # Strided evaluation windows keep the file fast: forward integration costs
 # one batched dynamics call per step, and the windows overlap heavily anyway.

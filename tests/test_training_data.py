@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from transdyn.methods.nn import BatchSource
-from transdyn.windows import Windows, compute_standardization
+from transdyn.data.windows import Windows, compute_standardization
 
 
 def test_cached_batches_equal_per_batch_gathering_and_the_float64_path(small_splits):

@@ -10,7 +10,7 @@ import pinocchio as pin
 import pytest
 import yaml
 
-from transdyn import emulator, recordings, robot, twin
+from transdyn.data import emulator, recordings, robot, twin
 
 CONFIG_PATH = Path(__file__).resolve().parents[1] / "workflow" / "config" / "config.yaml"
 ENCODER_RESOLUTION = 3.5e-5  # rad per count at the joint (FACTS.md)

@@ -5,8 +5,8 @@ import itertools
 import numpy as np
 import pytest
 
-from transdyn import recordings
-from transdyn.windows import (Standardization, Windows, compute_standardization, start_indices,
+from transdyn.data import recordings
+from transdyn.data.windows import (Standardization, Windows, compute_standardization, start_indices,
                               windows_from_split)
 
 SETTINGS = list(itertools.product((1, 10), (1, 10), (True, False)))     # (p, h, averaging)

@@ -16,9 +16,9 @@ import yaml
 from test_registry import _expected_model_count  # tests/ is on pytest's sys.path
 
 from transdyn.config import load_config
-from transdyn.recordings import load_recording, observations_actions
-from transdyn.splits import SPLITS
-from transdyn.windows import Standardization
+from transdyn.data.recordings import load_recording, observations_actions
+from transdyn.data.splits import SPLITS
+from transdyn.data.windows import Standardization
 
 REPO = Path(__file__).resolve().parents[1]
 SNAKEMAKE = str(Path(sys.executable).with_name("snakemake"))

@@ -17,10 +17,10 @@ import pytest
 import yaml
 from dataverse_server import FakeDataverse
 
-from transdyn import emulator, twin
+from transdyn.data import emulator, twin
 from transdyn.config import load_config
-from transdyn.recordings import CHANNELS, load_recording
-from transdyn.splits import SPLITS
+from transdyn.data.recordings import CHANNELS, load_recording
+from transdyn.data.splits import SPLITS
 
 REPO = Path(__file__).resolve().parents[1]
 SNAKEMAKE = str(Path(sys.executable).with_name("snakemake"))
@@ -32,7 +32,7 @@ pytestmark = pytest.mark.workflow
 
 
 def reference_splits(arrays: dict, layout: dict) -> dict[str, dict]:
-    """The release's extraction rule, written out plainly (not transdyn.splits):
+    """The release's extraction rule, written out plainly (not transdyn.data.splits):
     drop the prefix; in block 0 the first n_test rollouts are test_iid, the next
     n_validation validation, the rest training; block k's first n_test are
     test_transfer_k."""

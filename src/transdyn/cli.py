@@ -27,7 +27,7 @@ def _config(args) -> dict:
 
 
 def _acquire(args) -> None:
-    from transdyn.acquire import acquire
+    from transdyn.data.acquire import acquire
 
     acquire(_config(args), args.dataset, Path(args.out))
 
@@ -40,13 +40,13 @@ def _twin(args) -> None:
 
 
 def _split(args) -> None:
-    from transdyn.splits import write_splits
+    from transdyn.data.splits import write_splits
 
     write_splits(args.recording, Path(args.out_dir), args.dataset, _config(args)["layout"])
 
 
 def _check(args) -> None:
-    from transdyn.recordings import expected_rollouts, load_recording
+    from transdyn.data.recordings import expected_rollouts, load_recording
 
     config = _config(args)
     layout = config["layout"]

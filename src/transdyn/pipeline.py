@@ -7,7 +7,9 @@ import logging
 import os
 import time
 
-from transdyn import figures, recordings, twin, windows
+from transdyn.evaluation import figures
+
+from transdyn.data import recordings, twin, windows
 from transdyn.config import source_label
 
 log = logging.getLogger(__name__)
@@ -30,7 +32,7 @@ def write_sim_recording(real_path, out_path, dataset: str, data: dict, twin_cfg:
                         layout: dict) -> None:
     """The sim variant of dataset: the release's own twin where ``data.twin``
     is release and the release has one (Sines), else our CAD twin of real_path."""
-    from transdyn import release
+    from transdyn.data import release
 
     if release.uses_release_twin(data, dataset):
         release.install_release_twin(data, dataset, out_path, layout)
@@ -45,7 +47,7 @@ def write_split_files(full_path, out_dir, dataset: str, variant: str, data: dict
     """The six splits of (dataset, variant): the release's own files where
     ``data.splits`` is release (and, for sim, the twin is the release's too),
     else cut from the ``_full`` recording at full_path."""
-    from transdyn import release, splits
+    from transdyn.data import release, splits
 
     published = variant == "real" or release.uses_release_twin(data, dataset)
     if data["splits"] == "release" and published:

@@ -28,7 +28,7 @@ from collections.abc import Iterable, Mapping
 from datetime import UTC, datetime
 from pathlib import Path
 
-from transdyn.recordings import json_default, load_metadata, sha256_of, write_atomically
+from transdyn.data.recordings import json_default, load_metadata, sha256_of, write_atomically
 
 
 KINDS = ("recording", "split", "normalization")

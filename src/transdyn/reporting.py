@@ -15,9 +15,11 @@ import re
 import time
 from pathlib import Path
 
-from transdyn import evaluate, tracking
+from transdyn.evaluation import evaluate
+
+from transdyn import tracking
 from transdyn.config import results_label
-from transdyn.recordings import write_atomically
+from transdyn.data.recordings import write_atomically
 
 log = logging.getLogger(__name__)
 
@@ -285,7 +287,7 @@ def _caption(config: dict) -> str:
 
 def _dataset_results(df, models, dataset: str, outputs: dict, config: dict) -> dict:
     """One dataset's Figures 4 and 5, average ranks, Kendall tau and findings."""
-    from transdyn import aggregate
+    from transdyn.evaluation import aggregate
 
     caption = f"{dataset}, {_caption(config)}"
     ranks = aggregate.average_ranks(df, dataset=dataset)
@@ -312,7 +314,7 @@ def aggregate_all(errors_paths, runs_path, outputs: dict, config: dict, manifest
 
     import pandas as pd
 
-    from transdyn import aggregate  # matplotlib, pandas, scipy: only this job needs them
+    from transdyn.evaluation import aggregate  # matplotlib, pandas, scipy: only this job needs them
     df, models = aggregate.error_and_model_tables(errors_paths)
     datasets = config["benchmark"]["datasets"]
     results = [_dataset_results(df, models, dataset, outputs, config) for dataset in datasets]

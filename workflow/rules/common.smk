@@ -1,6 +1,6 @@
 # Input functions, wildcard constraints and cross-key config checks.
 from transdyn.config import check_consistency, check_methods, model_keys, results_label
-from transdyn.splits import SPLITS
+from transdyn.data.splits import SPLITS
 
 check_consistency(config)
 check_methods(config)

@@ -1,7 +1,7 @@
 """rule acquire: the real recording from the emulator, Edmond or a local dir."""
 from pathlib import Path
 
-from transdyn.acquire import acquire
+from transdyn.data.acquire import acquire
 from transdyn.logs import run_logged
 
 run_logged(

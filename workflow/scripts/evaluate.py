@@ -1,7 +1,7 @@
 """rule evaluate: errors of one model per test split, and the record of its MLflow run."""
 from transdyn.logs import run_logged
 from transdyn.reporting import evaluate_and_record
-from transdyn.splits import SPLITS
+from transdyn.data.splits import SPLITS
 
 w, inp = snakemake.wildcards, snakemake.input
 cell = dict(variant=w.variant, dataset=w.dataset, method=w.method, p=int(w.p), h=int(w.h), avg=w.avg)

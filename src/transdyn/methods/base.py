@@ -2,7 +2,7 @@
 
 In the spirit of scikit-learn: hyper-parameters go to the constructor, `fit`
 learns state kept in attributes ending in `_`, `predict` maps a batch of
-windows to y_{t+p}. A method sees windows (transdyn.windows.Windows), never
+windows to y_{t+p}. A method sees windows (transdyn.data.windows.Windows), never
 the full window matrix, so it must train from minibatches or streamed sums.
 
 Adding a method: subclass `Method`, implement `_fit`, `_predict`,
@@ -23,8 +23,8 @@ from typing import ClassVar
 import numpy as np
 
 from transdyn.directories import make_temp_dir, replace_directory
-from transdyn.recordings import json_default
-from transdyn.windows import Standardization, Windows
+from transdyn.data.recordings import json_default
+from transdyn.data.windows import Standardization, Windows
 
 REGISTRY: dict[str, type["Method"]] = {}
 

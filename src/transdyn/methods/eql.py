@@ -48,7 +48,7 @@ from transdyn.methods.nn import (BatchSource, batch_sources, best_candidate, can
                                  grid_candidates, load_torch_state,
                                  predict_change, resolve_device, save_torch_state, seed_torch,
                                  validation_mse, validation_rows)
-from transdyn.windows import Windows
+from transdyn.data.windows import Windows
 
 # Hard-concrete constants (Louizos et al. 2018).
 BETA = 2.0 / 3.0

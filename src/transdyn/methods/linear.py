@@ -23,7 +23,7 @@ import numpy as np
 from scipy.linalg import blas, cho_factor, cho_solve
 
 from transdyn.methods.base import Method, curve_convergence, register
-from transdyn.windows import Windows
+from transdyn.data.windows import Windows
 
 
 def _design(stats, inputs: np.ndarray) -> np.ndarray:

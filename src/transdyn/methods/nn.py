@@ -26,7 +26,7 @@ import torch
 from torch import nn
 
 from transdyn.methods.base import Method, curve_convergence, register
-from transdyn.windows import Standardization, Windows
+from transdyn.data.windows import Standardization, Windows
 
 # ---- training helpers shared with eql.py ---------------------------------------
 

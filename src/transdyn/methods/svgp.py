@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from transdyn.methods.base import Method, curve_convergence, register
-from transdyn.windows import Windows
+from transdyn.data.windows import Windows
 
 STATE_FILE = "svgp_parameters.npz"
 SHAPE_FILE = "svgp.json"

@@ -9,7 +9,7 @@ forward to predict p steps ahead.
   link masses bounded and frictions non-negative (Wensing et al.), solved
   with cvxpy (Clarabel by default, SCS allowed).
 
-Parameters theta (36,) follow `transdyn.robot`: 3 x 10 inertial parameters
+Parameters theta (36,) follow `transdyn.data.robot`: 3 x 10 inertial parameters
 (about each joint frame's origin), 3 viscous, 3 Coulomb.
 
 Identification data (FACTS.md, the reference protocol): every training
@@ -48,9 +48,9 @@ from pathlib import Path
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
-from transdyn import robot
+from transdyn.data import robot
 from transdyn.methods.base import Method, register
-from transdyn.windows import N_ACT, N_OBS, Windows
+from transdyn.data.windows import N_ACT, N_OBS, Windows
 
 #: Time steps per regressor chunk: (CHUNK, 3, 36) float64 is 8.6 MB.
 CHUNK = 10_000

@@ -22,7 +22,7 @@ Open loop (paper eq. (3), FACTS "Recordings", open loop)
     need a dense 15000 x 15000 covariance.
 
 Both families produce *desired* torques; the driver's safety layer
-(`transdyn.safety`) turns them into the constrained torques the motors apply.
+(`transdyn.data.safety`) turns them into the constrained torques the motors apply.
 """
 
 from __future__ import annotations

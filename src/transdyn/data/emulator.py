@@ -30,8 +30,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from transdyn import controllers, robot, safety
-from transdyn.recordings import CHANNELS as _CHANNELS
+from transdyn.data import controllers, robot, safety
+from transdyn.data.recordings import CHANNELS as _CHANNELS
 
 log = logging.getLogger(__name__)
 

@@ -16,9 +16,9 @@ import logging
 from pathlib import Path
 from typing import Mapping
 
-from transdyn import acquire, recordings
-from transdyn.recordings import DEFAULT_MAX_BYTES, RecordingError, load_recording
-from transdyn.splits import split_names
+from transdyn.data import acquire, recordings
+from transdyn.data.recordings import DEFAULT_MAX_BYTES, RecordingError, load_recording
+from transdyn.data.splits import split_names
 
 log = logging.getLogger(__name__)
 

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, TypeVar
 
-from transdyn.recordings import sha256_of
+from transdyn.data.recordings import sha256_of
 
 log = logging.getLogger(__name__)
 

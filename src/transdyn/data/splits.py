@@ -114,7 +114,7 @@ def write_splits(full_path, out_dir, dataset: str, layout: dict) -> dict[str, Pa
     metadata (e.g. the emulator's seeds). Returns {split: path}.
     """
     # Imported here so the index logic above works without the recordings module.
-    from transdyn.recordings import load_metadata, load_recording, save_recording
+    from transdyn.data.recordings import load_metadata, load_recording, save_recording
 
     _check_layout(layout)
     n_rollouts = int(layout["n_blocks"]) * block_size(layout)

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from transdyn import robot
+from transdyn.data import robot
 
 
 def twin_parameters(viscous_friction) -> np.ndarray:

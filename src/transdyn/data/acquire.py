@@ -1,7 +1,7 @@
 """Where the recordings come from: the lab emulator, the Edmond release, or a local copy.
 
 ``data.source`` in the config picks one. Whatever the source, the output is a
-``{dataset}_full.npz`` in the release format (transdyn.recordings) with a JSON
+``{dataset}_full.npz`` in the release format (transdyn.data.recordings) with a JSON
 sidecar saying where it came from, and a failure never leaves a partial output.
 ``fetch_release_file`` gives any other file of the release (split files, the
 twin's ``Sim_*`` files) by its release name, for the edmond and local sources.
@@ -14,8 +14,8 @@ import os
 from pathlib import Path
 from typing import Mapping
 
-from transdyn import dataverse, recordings
-from transdyn.recordings import RecordingError, RecordingTooLarge, check_arrays, expected_rollouts, load_recording
+from transdyn.data import dataverse, recordings
+from transdyn.data.recordings import RecordingError, RecordingTooLarge, check_arrays, expected_rollouts, load_recording
 
 SOURCES = ("emulator", "edmond", "local")
 DEFAULT_BASE_URL = "https://edmond.mpg.de"
@@ -59,7 +59,7 @@ def fetch_release_file(data: Mapping, filename: str) -> Path:
     """A local path of the release file named filename (e.g. ``Sines_training.npz``).
 
     data: the config's ``data`` section. For source ``edmond`` the file is
-    downloaded into ``data.edmond.cache_dir`` (once; see transdyn.dataverse.download),
+    downloaded into ``data.edmond.cache_dir`` (once; see transdyn.data.dataverse.download),
     for ``local`` it is ``data.local_dir/filename``. The file's content is not checked
     here. Raises AcquireError when it cannot be had, and for source ``emulator``.
     """
@@ -182,7 +182,7 @@ def _acquire_edmond(data: Mapping, layout: Mapping, dataset: str, dest: Path) ->
 
 def _acquire_emulator(config: Mapping, dataset: str, dest: Path) -> Path:
     """Record a dataset with the lab emulator and save it in the release format."""
-    from transdyn import emulator  # heavy (robot model); only this source needs it
+    from transdyn.data import emulator  # heavy (robot model); only this source needs it
 
     arrays, metadata = emulator.record(dataset, config)
     n_rollouts, min_steps = _layout_limits(config["layout"])

@@ -4,11 +4,11 @@ For every test split (test_iid, test_transfer_1..3) and every rollout in it,
 the error of a channel (angle, velocity, torque) is the mean over that
 rollout's windows and over the channel's 3 joints of |y_{t+p} - yhat_{t+p}|,
 in physical units (rad, rad/s, Nm). Windows start at the shared indices
-t = 9 .. T-1001 (transdyn.windows, starts="shared"), so errors at different
+t = 9 .. T-1001 (transdyn.data.windows, starts="shared"), so errors at different
 horizons p and histories h are computed on the same (rollout, t) pairs.
 
 The result of one model is written as an npz "errors file" (DESIGN.md,
-"Errors" contract); everything downstream (transdyn.aggregate) reads only
+"Errors" contract); everything downstream (transdyn.evaluation.aggregate) reads only
 these files.
 """
 
@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from transdyn.methods import Method, no_change_prediction
-from transdyn.recordings import json_default, write_atomically
-from transdyn.windows import Windows, windows_from_split
+from transdyn.data.recordings import json_default, write_atomically
+from transdyn.data.windows import Windows, windows_from_split
 
 #: Error types and the observation columns they average over (FACTS.md order).
 CHANNELS = {"angle": slice(0, 3), "velocity": slice(3, 6), "torque": slice(6, 9)}

@@ -241,7 +241,7 @@ def windows_from_split(path, horizon: int, history: int, averaging: bool,
                        starts="all", stride: int = 1, dtype=np.float64) -> Windows:
     """Windows of one split file (`{dataset}_{split}.npz`)."""
     # Imported here so windows work on in-memory arrays without the I/O module.
-    from transdyn.recordings import load_recording, observations_actions
+    from transdyn.data.recordings import load_recording, observations_actions
 
     observations, actions = observations_actions(load_recording(path))
     return Windows(observations, actions, horizon, history, averaging, starts, stride, dtype)

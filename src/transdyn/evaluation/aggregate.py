@@ -1,7 +1,7 @@
 """Stage 7: tables, the paper's Figures 4 and 5, rank correlation, findings
 (the paper's statements tested on this run), HTML report.
 
-Everything here reads only errors files (transdyn.evaluate.save_errors),
+Everything here reads only errors files (transdyn.evaluation.evaluate.save_errors),
 gathered into one long table by `error_table`: one row per (model, split,
 test rollout, error type); `model_table` keeps one row per model (how its
 training ended). Split kinds: "iid" is test_iid, "transfer" pools
@@ -25,8 +25,8 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from scipy import stats  # noqa: E402
 
-from transdyn.evaluate import ERROR_TYPES, check_test_split, git_commit, load_errors  # noqa: E402
-from transdyn.recordings import write_atomically  # noqa: E402
+from transdyn.evaluation.evaluate import ERROR_TYPES, check_test_split, git_commit, load_errors  # noqa: E402
+from transdyn.data.recordings import write_atomically  # noqa: E402
 
 COLUMNS = ("variant", "dataset", "method", "label", "p", "h", "averaging", "split", "split_kind",
            "rollout", "error_type", "error", "baseline")
