@@ -130,7 +130,7 @@ def test_acquire_edmond(server, tmp_path):
     data = write_release(server.root / "Sines_full.npz")
     write_release(server.root / "GPs_full.npz", seed=1)
     dest = tmp_path / "results" / "data" / "real" / "Sines_full.npz"
-    assert acq.acquire(edmond_config(server, tmp_path), "Sines", dest) == dest
+    assert acq.acquire_recording(edmond_config(server, tmp_path), "Sines", dest) == dest
     assert dest.read_bytes() == data
     assert server.access_hits() == [f"/api/access/datafile/{server.file_id('Sines_full.npz')}"]
     expected = {
@@ -150,7 +150,7 @@ def test_acquire_edmond(server, tmp_path):
     # Again from the cache, without the server: the sidecar still says where the file came from.
     server.close()
     again = tmp_path / "again" / "Sines_full.npz"
-    acq.acquire(edmond_config(server, tmp_path), "Sines", again)
+    acq.acquire_recording(edmond_config(server, tmp_path), "Sines", again)
     assert rec.load_metadata(again) == expected
 
 
@@ -158,7 +158,7 @@ def test_acquire_edmond_pinned(server, tmp_path):
     data = write_release(server.root / "GPs_full.npz")
     sha256 = hashlib.sha256(data).hexdigest()
     dest = tmp_path / "out" / "GPs_full.npz"
-    acq.acquire(edmond_config(server, tmp_path, sha256={"GPs_full.npz": sha256}), "GPs", dest)
+    acq.acquire_recording(edmond_config(server, tmp_path, sha256={"GPs_full.npz": sha256}), "GPs", dest)
     meta = rec.load_metadata(dest)
     assert meta["sha256_pinned"] == meta["sha256"] == sha256
 
@@ -167,7 +167,7 @@ def test_acquire_edmond_wrong_layout_writes_nothing(server, tmp_path):
     write_release(server.root / "Sines_full.npz", n_rollouts=6)
     out = tmp_path / "out"
     with pytest.raises(rec.RecordingError, match="expected S = 8 rollouts"):
-        acq.acquire(edmond_config(server, tmp_path), "Sines", out / "Sines_full.npz")
+        acq.acquire_recording(edmond_config(server, tmp_path), "Sines", out / "Sines_full.npz")
     assert not out.exists() or list(out.iterdir()) == []
     # A well-formed file stays cached: the layout in the config may be what is wrong.
     assert release_files(tmp_path / "cache") == ["Sines_full.npz"]
@@ -181,7 +181,7 @@ def test_acquire_edmond_invalid_recording_is_removed_from_cache(server, tmp_path
         np.savez(handle, **arrays)
     out = tmp_path / "out"
     with pytest.raises(acq.AcquireError) as caught:
-        acq.acquire(edmond_config(server, tmp_path), "Sines", out / "Sines_full.npz")
+        acq.acquire_recording(edmond_config(server, tmp_path), "Sines", out / "Sines_full.npz")
     message = str(caught.value)
     assert "'measured_torques': 1 NaN" in message and "removed from the cache" in message
     assert list((tmp_path / "cache").iterdir()) == []  # neither the file nor its record
@@ -209,7 +209,7 @@ def test_acquire_edmond_download_failure_writes_nothing(server, tmp_path, fault)
         config["data"]["edmond"]["base_url"] = f"http://127.0.0.1:{free_port()}"
     out = tmp_path / "out"
     with pytest.raises(acq.AcquireError) as caught:
-        acq.acquire(config, "Sines", out / "Sines_full.npz")
+        acq.acquire_recording(config, "Sines", out / "Sines_full.npz")
     assert expected in str(caught.value) and "Sines_full.npz" in str(caught.value)
     assert "\n" not in str(caught.value)
     assert not out.exists() or list(out.iterdir()) == []
@@ -225,7 +225,7 @@ def test_acquire_edmond_plain_http_refused_before_any_request(server, tmp_path):
             del data["edmond"]["allow_http"]
         out = tmp_path / "out"
         with pytest.raises(acq.AcquireError) as caught:
-            acq.acquire({"data": data, "layout": LAYOUT}, "Sines", out / "Sines_full.npz")
+            acq.acquire_recording({"data": data, "layout": LAYOUT}, "Sines", out / "Sines_full.npz")
         message = str(caught.value)
         assert "data.edmond.base_url" in message and "data.edmond.allow_http" in message
         assert server.base_url in message and "\n" not in message
@@ -238,7 +238,7 @@ def test_acquire_edmond_plain_http_refused_before_any_request(server, tmp_path):
 def test_acquire_edmond_without_doi(tmp_path):
     config = {"data": {"source": "edmond", "edmond": {"cache_dir": str(tmp_path / "c")}}, "layout": LAYOUT}
     with pytest.raises(acq.AcquireError, match=r"data\.edmond\.doi is not set"):
-        acq.acquire(config, "Sines", tmp_path / "out" / "Sines_full.npz")
+        acq.acquire_recording(config, "Sines", tmp_path / "out" / "Sines_full.npz")
     assert not (tmp_path / "out").exists()
 
 
@@ -273,7 +273,7 @@ def test_acquire_local(tmp_path):
     source.mkdir()
     data = write_release(source / "Sines_full.npz")
     config = {"data": {"source": "local", "local_dir": str(source)}, "layout": LAYOUT}
-    dest = acq.acquire(config, "Sines", tmp_path / "out" / "Sines_full.npz")
+    dest = acq.acquire_recording(config, "Sines", tmp_path / "out" / "Sines_full.npz")
     assert dest.read_bytes() == data
 
 
@@ -301,7 +301,7 @@ def test_copy_local_unset_dir(tmp_path):
 def test_acquire_unknown_source(tmp_path):
     config = {"data": {"source": "ftp"}, "layout": LAYOUT}
     with pytest.raises(acq.AcquireError) as caught:
-        acq.acquire(config, "Sines", tmp_path / "Sines_full.npz")
+        acq.acquire_recording(config, "Sines", tmp_path / "Sines_full.npz")
     message = str(caught.value)
     assert "data.source" in message and "'ftp'" in message
     assert "emulator, edmond, local" in message

@@ -8,10 +8,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from transdyn.evaluation.aggregate import (EMULATOR_WARNING, ZERO_GID, ZERO_NOTE, average_ranks, convergence_table,
-                                draw_figure4, error_and_model_tables, error_table, figure4, figure5, findings,
-                                method_label, model_table, rank_correlation, summary_table, transfer_gap,
-                                unconverged_models, write_report)
+from transdyn.evaluation.figures import ZERO_GID, ZERO_NOTE, draw_figure4, figure4, figure5
+from transdyn.evaluation.findings import findings
+from transdyn.evaluation.rankings import average_ranks, rank_correlation
+from transdyn.evaluation.report import EMULATOR_WARNING, write_report
+from transdyn.evaluation.tables import (convergence_table, error_and_model_tables, error_table, model_table,
+                                        summary_table, transfer_gap, unconverged_models)
+from transdyn.grid import method_label
 from transdyn.evaluation.evaluate import save_errors
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -363,7 +363,7 @@ def test_no_progress_bar_off_a_terminal(monkeypatch):
 def test_server_serves_another_process(server, release, tmp_path):
     """A subprocess (like snakemake's jobs) downloads while the server runs in this process."""
     code = (
-        "import sys; from transdyn import dataverse as dv; "
+        "import sys; from transdyn.data import dataverse as dv; "
         "print(dv.download(sys.argv[1], sys.argv[2], 'Sim_Sines_full.npz', sys.argv[3], timeout_s=5, allow_http=True))"
     )
     args = [sys.executable, "-c", code, server.base_url, DOI, str(tmp_path / "cache")]

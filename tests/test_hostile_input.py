@@ -344,9 +344,9 @@ def test_acquire_local_applies_data_max_bytes(tmp_path):
     out = tmp_path / "out"
     too_large = r"Sines_full\.npz: arrays of 48000 bytes .*data\.max_bytes = 40000"
     with pytest.raises(rec.RecordingTooLarge, match=too_large):
-        acq.acquire(_local_config(source, 40_000), "Sines", out / NAME)
+        acq.acquire_recording(_local_config(source, 40_000), "Sines", out / NAME)
     assert not out.exists()
-    assert acq.acquire(_local_config(source, None), "Sines", out / NAME).is_file()  # None: the default bound
+    assert acq.acquire_recording(_local_config(source, None), "Sines", out / NAME).is_file()  # None: the default bound
 
 
 def test_acquire_edmond_applies_data_max_bytes_and_keeps_the_download(tmp_path, monkeypatch):
@@ -357,7 +357,7 @@ def test_acquire_edmond_applies_data_max_bytes_and_keeps_the_download(tmp_path, 
     monkeypatch.setattr(acq, "_edmond_download", lambda data, filename: cached)
     config = {"data": {"source": "edmond", "max_bytes": 1000, "edmond": {"doi": "10.1/x"}}, "layout": LAYOUT}
     with pytest.raises(rec.RecordingTooLarge, match=r"data\.max_bytes = 1000"):
-        acq.acquire(config, "Sines", tmp_path / "out" / NAME)
+        acq.acquire_recording(config, "Sines", tmp_path / "out" / NAME)
     assert cached.is_file() and not (tmp_path / "out").exists()
 
 

@@ -4,7 +4,7 @@ refuses one computed for another cell; files without a stored cell still load.""
 import numpy as np
 import pytest
 
-from transdyn import pipeline
+from transdyn import stages
 
 from transdyn.data import recordings, splits
 from transdyn.data.windows import Standardization, Windows, compute_standardization
@@ -28,7 +28,7 @@ def _stats_file(split_files, tmp_path, p, h, avg, name="norm.npz"):
 
 def _train(split_files, norm, tmp_path, p, h, avg):
     out = tmp_path / "model"
-    pipeline.train_model("linear", {"max_windows": 2000}, {"seed": 0, "validation_stride": 50},
+    stages.train("linear", {"max_windows": 2000}, {"seed": 0, "validation_stride": 50},
                          split_files["training"], split_files["validation"], norm, out, p, h, avg)
     return out
 

@@ -19,7 +19,8 @@ from transdyn import provenance
 
 from transdyn.data import recordings
 from transdyn.config import load_config
-from transdyn.pipeline import write_normalization, write_twin
+from transdyn.data.twin import write_twin
+from transdyn.stages import normalize as write_normalization
 from transdyn.data.splits import split_names, write_splits
 
 LAYOUT = {"n_blocks": 2, "n_test": 1, "n_validation": 1, "n_training": 2,

@@ -10,7 +10,8 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from transdyn.evaluation.aggregate import COLUMNS, average_ranks, rank_correlation
+from transdyn.evaluation.rankings import average_ranks, rank_correlation
+from transdyn.evaluation.tables import COLUMNS
 
 TRANSFER = ("test_transfer_1", "test_transfer_2", "test_transfer_3")
 

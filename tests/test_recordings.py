@@ -177,7 +177,7 @@ def test_acquire_local_refuses_bad_file_and_writes_nothing(tmp_path, case):
     config = {"data": {"source": "local", "local_dir": str(source)}, "layout": LAYOUT}
     out = tmp_path / "results" / "data" / "real"
     with pytest.raises(rec.RecordingError) as caught:
-        acq.acquire(config, "GPs", out / "GPs_full.npz")
+        acq.acquire_recording(config, "GPs", out / "GPs_full.npz")
     assert "GPs_full.npz" in str(caught.value)
     for part in expected:
         assert part in str(caught.value)

@@ -10,9 +10,9 @@ import json
 import numpy as np
 import pytest
 
-from transdyn.evaluation import aggregate, evaluate
+from transdyn.evaluation import evaluate, tables
 
-from transdyn import pipeline
+from transdyn import stages
 
 from transdyn.data import release
 from transdyn.data.acquire import AcquireError
@@ -74,7 +74,7 @@ def test_release_splits_are_copied_unchanged_with_their_origin(release_dir, tmp_
 def test_derived_splits_equal_the_published_ones(release_dir, tmp_path):
     """derive (cut the _full file) and release (the published files) give the same arrays."""
     data = _data(release_dir, splits="derive")
-    pipeline.write_split_files(release_dir / "Sines_full.npz", tmp_path / "derived", "Sines", "real", data, LAYOUT)
+    stages.split(release_dir / "Sines_full.npz", tmp_path / "derived", "Sines", "real", data, LAYOUT)
     for split in SPLITS:
         derived = load_recording(tmp_path / "derived" / f"Sines_{split}.npz")
         with np.load(release_dir / f"Sines_{split}.npz") as published:
@@ -106,7 +106,7 @@ def test_missing_release_file_names_it_and_local_dir(release_dir, tmp_path):
 
 def test_release_twin_for_sines_and_simulated_twin_for_gps(release_dir, tmp_path, caplog):
     dest = tmp_path / "sim" / "Sines_full.npz"
-    pipeline.write_sim_recording(None, dest, "Sines", _data(release_dir), {"viscous_friction": [0.01] * 3},
+    stages.twin(None, dest, "Sines", _data(release_dir), {"viscous_friction": [0.01] * 3},
                                  0.001, LAYOUT)
     assert dest.read_bytes() == (release_dir / "Sim_Sines_full.npz").read_bytes()
     assert load_metadata(dest)["variant"] == "sim" and load_metadata(dest)["file"] == "Sim_Sines_full.npz"
@@ -118,7 +118,7 @@ def test_release_twin_for_sines_and_simulated_twin_for_gps(release_dir, tmp_path
 def test_sim_splits_are_derived_when_the_twin_is_ours(release_dir, tmp_path):
     """splits: release with twin: simulate cuts our twin; the published Sim_ splits are not used."""
     data = _data(release_dir, twin="simulate")
-    pipeline.write_split_files(release_dir / "Sim_Sines_full.npz", tmp_path / "sim", "Sines", "sim", data, LAYOUT)
+    stages.split(release_dir / "Sim_Sines_full.npz", tmp_path / "sim", "Sines", "sim", data, LAYOUT)
     meta = load_metadata(tmp_path / "sim" / "Sines_training.npz")
     assert meta["source"] == str(release_dir / "Sim_Sines_full.npz") and meta["rollouts"] == [3, 4, 5]
 
@@ -152,7 +152,7 @@ def _errors_file(path, label):
 def test_errors_of_different_data_are_never_combined(tmp_path):
     emulated = _errors_file(tmp_path / "a.npz", "emulator")
     real = _errors_file(tmp_path / "b.npz", "edmond")
-    assert len(aggregate.error_table([emulated])) == 4 * 3 * 2
+    assert len(tables.error_table([emulated])) == 4 * 3 * 2
     with pytest.raises(ValueError, match=r"b.npz was evaluated on data 'edmond', .*a.npz on 'emulator'"):
-        aggregate.error_table([emulated, real])
+        tables.error_table([emulated, real])
     assert json.loads(json.dumps(evaluate.load_errors(real)[1]))["data_label"] == "edmond"

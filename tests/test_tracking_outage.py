@@ -25,14 +25,15 @@ from pathlib import Path
 
 import pytest
 
-from transdyn import reporting, tracking
+from transdyn import grid, tracking
+from transdyn import records as run_records
 
 mlflow = pytest.importorskip("mlflow")
 from mlflow.entities import ViewType  # noqa: E402
 from mlflow.tracking import MlflowClient  # noqa: E402
 
 LABEL = "emulator"
-EXPERIMENT = reporting.experiment_name(LABEL, "Sines")
+EXPERIMENT = grid.experiment_name(LABEL, "Sines")
 MAX_WAIT_S = 5
 MLFLOW = str(Path(sys.executable).with_name("mlflow"))
 SERVER_START_S = 180   # ~8 s idle on 2 cores, much more on a loaded machine
@@ -62,7 +63,7 @@ def _record(root: Path, key: str, angle: float, n_files: int = 0) -> Path:
     errors.write_bytes(b"npz")
     path = errors.with_suffix(".record.json")
     path.write_text(json.dumps({
-        "key": key, "experiment": reporting.experiment_name(LABEL, dataset),
+        "key": key, "experiment": grid.experiment_name(LABEL, dataset),
         "params": {"method": method, "variant": variant},
         "metrics": {"test_iid.angle": angle}, "tags": {"data_source": LABEL},
         "artifacts": {"model": str(model), "errors": str(errors), "training_log": str(model / "training_log.json")},
@@ -78,7 +79,7 @@ def _records(root: Path, n: int) -> list[Path]:
 def _track(records, runs_path: Path, uri: str, **cfg) -> tuple[dict, float]:
     """track_models on ``uri``: (runs.json, seconds it took)."""
     start = time.monotonic()
-    reporting.track_models(records, runs_path, {"uri": uri, "max_wait_s": MAX_WAIT_S, **cfg}, LABEL, ["Sines"])
+    run_records.track_models(records, runs_path, {"uri": uri, "max_wait_s": MAX_WAIT_S, **cfg}, LABEL, ["Sines"])
     return json.loads(runs_path.read_text()), time.monotonic() - start
 
 
@@ -198,9 +199,9 @@ def test_a_corrupt_store_fails_nothing_and_a_repaired_one_logs_every_record(tmp_
 KILLED_TRACK = textwrap.dedent(
     """
     import sys
-    from transdyn import reporting
+    from transdyn import records as run_records
     uri, runs_path, records = sys.argv[1], sys.argv[2], sys.argv[3:]
-    reporting.track_models(records, runs_path, {"uri": uri}, "emulator", ["Sines"])
+    run_records.track_models(records, runs_path, {"uri": uri}, "emulator", ["Sines"])
     """
 )
 
@@ -211,7 +212,7 @@ def _half_logged(db: Path) -> list[str]:
     try:
         with contextlib.closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=1)) as con:
             rows = con.execute("SELECT r.run_uuid FROM runs r JOIN tags t ON t.run_uuid = r.run_uuid "
-                               "WHERE r.status = 'RUNNING' AND t.key = ?", (reporting.RECORD_TAG,)).fetchall()
+                               "WHERE r.status = 'RUNNING' AND t.key = ?", (run_records.RECORD_TAG,)).fetchall()
     except sqlite3.OperationalError:   # the writer holds the database a moment: ask again
         return []
     return [row[0] for row in rows]
@@ -275,12 +276,12 @@ def test_credentials_never_reach_runs_json_the_report_or_the_log(tmp_path, caplo
     config = {"tracking": {"uri": uri, "max_wait_s": MAX_WAIT_S}, "benchmark": {"datasets": ["Sines"]},
               "budget": "smoke", "data": {"source": LABEL}}
     found = pd.DataFrame({"dataset": ["Sines"], "id": ["a"], "verdict": ["holds"]})
-    reporting._track_report(outputs, config, [{"dataset": "Sines", "tau": 1.0, "low": 1.0, "high": 1.0}], found)
+    run_records.track_report(outputs, config, [{"dataset": "Sines", "tau": 1.0, "low": 1.0, "high": 1.0}], found)
     # links, even from a runs.json written with the raw URI
     raw = tmp_path / "raw_runs.json"
     raw.write_text(json.dumps({"uri": uri, "label": LABEL, "experiments": {EXPERIMENT: "1"},
                                "runs": {"real/Sines/nn/p1_h1_raw": "abc"}}))
-    [(_, link)] = reporting._links(raw, "http://127.0.0.1:5000")
+    [(_, link)] = run_records.links(raw, "http://127.0.0.1:5000")
     assert link.startswith("http://127.0.0.1:") and "@" not in link
     written = (tmp_path / "runs.json").read_text() + outputs["run"].read_text() + link + caplog.text
     assert "secret" not in written and "user:" not in written

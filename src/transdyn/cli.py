@@ -27,13 +27,13 @@ def _config(args) -> dict:
 
 
 def _acquire(args) -> None:
-    from transdyn.data.acquire import acquire
+    from transdyn.data.acquire import acquire_recording
 
-    acquire(_config(args), args.dataset, Path(args.out))
+    acquire_recording(_config(args), args.dataset, Path(args.out))
 
 
 def _twin(args) -> None:
-    from transdyn.pipeline import write_twin
+    from transdyn.data.twin import write_twin
 
     config = _config(args)
     write_twin(args.recording, args.out, config["twin"], config["emulator"]["dt"])

@@ -171,14 +171,13 @@ def method_settings(config: dict, name: str) -> list[dict]:
 
 
 def model_keys(config: dict, method: str | None = None) -> list[str]:
-    """Stable key `{variant}/{dataset}/{method}/p{p}_h{h}_{avg|raw}` of every
-    model the protocol trains (of one method, if given): paths and MLflow runs use it."""
+    """transdyn.grid.model_key of every model the protocol trains (of one
+    method, if given): paths and MLflow runs use it."""
+    from transdyn.grid import model_key
+
     names = [method] if method else list(config["methods"])
-    return [
-        f"{c['variant']}/{c['dataset']}/{m}/p{c['p']}_h{c['h']}_{'avg' if c['averaging'] else 'raw'}"
-        for m in names
-        for c in method_settings(config, m)
-    ]
+    return [model_key(c["variant"], c["dataset"], m, c["p"], c["h"], c["averaging"])
+            for m in names for c in method_settings(config, m)]
 
 
 def load_config(*overlays: str | Path) -> dict:

@@ -24,11 +24,13 @@ import hashlib
 import json
 import os
 import re
+import subprocess
 from collections.abc import Iterable, Mapping
 from datetime import UTC, datetime
 from pathlib import Path
 
-from transdyn.data.recordings import json_default, load_metadata, sha256_of, write_atomically
+from transdyn.data.recordings import load_metadata, sha256_of
+from transdyn.files import json_default, write_json
 
 
 KINDS = ("recording", "split", "normalization")
@@ -209,8 +211,7 @@ def write_manifest(paths: Iterable[str | os.PathLike], out_path: str | os.PathLi
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
         "files": {entry["path"]: entry for entry in sorted(entries, key=lambda e: e["path"])},
     }
-    text = json.dumps(manifest, indent=2, default=json_default) + "\n"
-    write_atomically({Path(out_path): lambda temp: temp.write_text(text)})
+    write_json(out_path, manifest)
     return manifest
 
 
@@ -326,3 +327,15 @@ def unpinned_note(manifest: Mapping) -> str | None:
     if not parts:
         return None
     return "; ".join(parts) + " (pin them in data.edmond.sha256)"
+
+
+def git_commit() -> str:
+    """Short hash of the checkout this library runs from, or "unknown"
+    (no git, not a repository, e.g. an installed wheel)."""
+    try:
+        done = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent,
+                              capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    commit = done.stdout.strip()
+    return commit if done.returncode == 0 and commit else "unknown"

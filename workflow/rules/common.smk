@@ -1,5 +1,6 @@
 # Input functions, wildcard constraints and cross-key config checks.
 from transdyn.config import check_consistency, check_methods, model_keys, results_label
+from transdyn.grid import averaging_tag
 from transdyn.data.splits import SPLITS
 
 check_consistency(config)
@@ -44,10 +45,6 @@ def split_files():
         dataset=config["data"]["datasets"],
         split=SPLITS,
     )
-
-
-def averaging_tag(averaging):
-    return "avg" if averaging else "raw"
 
 
 def settings():

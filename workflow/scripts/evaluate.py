@@ -1,6 +1,6 @@
 """rule evaluate: errors of one model per test split, and the record of its MLflow run."""
 from transdyn.logs import run_logged
-from transdyn.reporting import evaluate_and_record
+from transdyn import stages
 from transdyn.data.splits import SPLITS
 
 w, inp = snakemake.wildcards, snakemake.input
@@ -8,7 +8,7 @@ cell = dict(variant=w.variant, dataset=w.dataset, method=w.method, p=int(w.p), h
 splits = {name: inp[name] for name in SPLITS if name.startswith("test_")}
 data = {role: inp[role] for role in ("training", "validation", "normalization", *splits)}
 run_logged(
-    lambda: evaluate_and_record(
+    lambda: stages.evaluate(
         inp.model, splits, snakemake.output.errors, snakemake.output.record, cell, snakemake.params.context,
         data,
     ),

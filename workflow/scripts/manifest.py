@@ -1,8 +1,8 @@
 """rule manifest: hashes and origins of every data file (results/<label>/manifest.json)."""
 from transdyn.logs import run_logged
-from transdyn.provenance import write_manifest
+from transdyn import stages
 
 run_logged(
-    lambda: write_manifest(list(snakemake.input), snakemake.output[0], snakemake.params.config),
+    lambda: stages.manifest(snakemake.input, snakemake.output[0], snakemake.params.config),
     snakemake.log[0],
 )

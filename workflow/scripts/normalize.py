@@ -1,8 +1,8 @@
 """rule normalize: standardization statistics of every (p, h, averaging)."""
 from transdyn.logs import run_logged
-from transdyn.pipeline import write_normalization
+from transdyn import stages
 
 run_logged(
-    lambda: write_normalization(snakemake.input[0], snakemake.output, snakemake.params.settings),
+    lambda: stages.normalize(snakemake.input[0], snakemake.output, snakemake.params.settings),
     snakemake.log[0],
 )

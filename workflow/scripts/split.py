@@ -2,11 +2,11 @@
 from pathlib import Path
 
 from transdyn.logs import run_logged
-from transdyn.pipeline import write_split_files
+from transdyn import stages
 
 w, p = snakemake.wildcards, snakemake.params
 run_logged(
-    lambda: write_split_files(snakemake.input[0], Path(snakemake.output[0]).parent, w.dataset, w.variant,
+    lambda: stages.split(snakemake.input[0], Path(snakemake.output[0]).parent, w.dataset, w.variant,
                               p.data, p.layout),
     snakemake.log[0],
 )

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Mapping
 
 from transdyn.data import dataverse, recordings
+from transdyn.files import write_atomically
 from transdyn.data.recordings import RecordingError, RecordingTooLarge, check_arrays, expected_rollouts, load_recording
 
 SOURCES = ("emulator", "edmond", "local")
@@ -125,7 +126,7 @@ def install(src: Path, dest: Path, metadata: dict) -> Path:
     def describe(temp: Path) -> None:  # runs after copy: the dict keeps insertion order
         temp.write_text(recordings.metadata_text({**metadata, **facts}))
 
-    recordings.write_atomically({dest: copy, recordings.metadata_path(dest): describe})
+    write_atomically({dest: copy, recordings.metadata_path(dest): describe})
     return dest
 
 
@@ -190,7 +191,7 @@ def _acquire_emulator(config: Mapping, dataset: str, dest: Path) -> Path:
     return recordings.save_recording(dest, arrays, metadata)
 
 
-def acquire(config: Mapping, dataset: str, dest: str | os.PathLike) -> Path:
+def acquire_recording(config: Mapping, dataset: str, dest: str | os.PathLike) -> Path:
     """Produce dest = ``<dataset>_full.npz`` from the source named by ``data.source``.
 
     config: the workflow config (``data`` and ``layout`` sections are used;

@@ -25,13 +25,13 @@ import json
 import logging
 import os
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, TypeVar
 
 from transdyn.data.recordings import sha256_of
+from transdyn.files import write_json
 
 log = logging.getLogger(__name__)
 
@@ -296,16 +296,7 @@ def evict(cache_dir: str | os.PathLike, filename: str) -> None:
 
 
 def _write_record(cache_dir: Path, filename: str, record: dict) -> None:
-    target = _record_path(cache_dir, filename)
-    handle, temp = tempfile.mkstemp(dir=cache_dir, prefix=f".{filename}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "w") as out:
-            json.dump(record, out, indent=2, sort_keys=True)
-            out.write("\n")
-        os.replace(temp, target)
-    except BaseException:
-        Path(temp).unlink(missing_ok=True)
-        raise
+    write_json(_record_path(cache_dir, filename), record, indent=2, sort_keys=True)
 
 
 def _cache_hit(target: Path, base_url: str, doi: str, sha256: str | None) -> bool:

@@ -1,7 +1,7 @@
 """The release format of the recordings: load, check and save ``*_full.npz`` files.
 
 A recording is an npz archive with five channels, each float64 of shape
-(S, T, 3): S rollouts, T time steps at 1 kHz, 3 joints (FACTS.md, "Recordings").
+(S, T, 3): S rollouts, T time steps at 1 kHz, 3 joints (docs/protocol.md, "Recordings").
 Files from the real release, from a local directory and from the lab emulator
 all pass through the same checks here, so everything downstream can rely on
 the contract without checking again.
@@ -14,18 +14,18 @@ with a one-line RecordingError without allocating its arrays.
 
 from __future__ import annotations
 
-import glob
 import hashlib
 import json
 import math
 import os
-import tempfile
 import zipfile
 import zlib
 from pathlib import Path
-from typing import Callable, Mapping
+from typing import Mapping
 
 import numpy as np
+
+from transdyn.files import json_text, write_atomically
 
 CHANNELS = (
     "measured_angles",  # rad
@@ -308,56 +308,9 @@ def metadata_path(path: str | os.PathLike) -> Path:
     return path.with_name(f"{path.stem}.meta.json")
 
 
-def json_default(value):
-    """Let numpy scalars and arrays (seeds, parameters) go into the sidecar."""
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"metadata value of type {type(value).__name__} is not JSON serializable")
-
-
-def temp_beside(path: Path) -> Path:
-    """Create an empty hidden temp file in path's directory (same file system, so
-    os.replace is atomic) and return its path.
-
-    Temp files of this path that a killed writer left behind are removed
-    first: one job writes a given output at a time, so they are stale, and
-    left in place they would be swept up with the folder (the report's run
-    uploads the whole tables/ folder)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    for stale in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
-        stale.unlink(missing_ok=True)
-    handle, temp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(handle)
-    os.chmod(temp, 0o644)  # mkstemp makes it owner-only; outputs are meant to be shared
-    return Path(temp)
-
-
-def write_atomically(writers: Mapping[Path, Callable[[Path], object]]) -> None:
-    """Write every target through a temp file beside it, then move them all into place.
-
-    writers: target path -> function writing the content to the given temp path.
-    Nothing is moved until every temp file is complete, and on any failure the
-    temp files are removed, so targets are either old, new, or absent, never partial.
-    """
-    temps: dict[Path, Path] = {}
-    try:
-        for target, write in writers.items():
-            temps[target] = temp_beside(target)
-            write(temps[target])
-        for target, temp in temps.items():
-            os.replace(temp, target)
-    finally:
-        for temp in temps.values():
-            temp.unlink(missing_ok=True)  # no-op for those already moved
-
-
 def metadata_text(metadata: Mapping) -> str:
     """Sorted, indented JSON so the same metadata always give the same bytes."""
-    return json.dumps(dict(metadata), indent=2, sort_keys=True, default=json_default) + "\n"
+    return json_text(dict(metadata), indent=2, sort_keys=True)
 
 
 def save_metadata(path: str | os.PathLike, metadata: Mapping) -> Path:

@@ -17,9 +17,14 @@ Output channels, in the release format:
 
 from __future__ import annotations
 
+import logging
+import time
+
 import numpy as np
 
-from transdyn.data import robot
+from transdyn.data import recordings, robot
+
+log = logging.getLogger(__name__)
 
 
 def twin_parameters(viscous_friction) -> np.ndarray:
@@ -65,3 +70,16 @@ def make_twin(arrays: dict, viscous_friction, dt: float = 0.001):
         "replayed": "measured_torques",
     }
     return twin, metadata
+
+
+def write_twin(real_path, out_path, twin_cfg: dict, dt: float) -> None:
+    """The CAD twin of the recording at real_path, in the release format."""
+    arrays = recordings.load_recording(real_path)
+    start = time.perf_counter()
+    sim, metadata = make_twin(arrays, twin_cfg["viscous_friction"], dt)
+    n_rollouts, n_steps, _ = sim["measured_angles"].shape
+    elapsed = time.perf_counter() - start
+    log.info("twin of %s: %d rollouts x %d steps in %.1f s", real_path, n_rollouts, n_steps, elapsed)
+    metadata["recording"] = str(real_path)
+    metadata["recording_metadata"] = recordings.load_metadata(real_path)
+    recordings.save_recording(out_path, sim, metadata)

@@ -17,14 +17,14 @@ raw channels, without building windows either.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
+
+from transdyn.files import write_atomically
 
 N_OBS = 9
 N_ACT = 3
@@ -299,20 +299,15 @@ class Standardization:
         return z * self.target_std + self.target_mean
 
     def save(self, path) -> None:
-        """Write an npz atomically (temp file in the same folder + os.replace)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            cell = {k: getattr(self, k) for k in self._CELL if getattr(self, k) is not None}
-            with os.fdopen(fd, "wb") as handle:
+        """Write an npz atomically (transdyn.files.write_atomically)."""
+        cell = {k: getattr(self, k) for k in self._CELL if getattr(self, k) is not None}
+
+        def write(temp: Path) -> None:
+            with open(temp, "wb") as handle:   # a file object stops numpy appending ".npz"
                 np.savez(handle, input_mean=self.input_mean, input_std=self.input_std,
                          target_mean=self.target_mean, target_std=self.target_std, **cell)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+
+        write_atomically({Path(path): write})
 
     @classmethod
     def load(cls, path) -> "Standardization":

@@ -16,15 +16,15 @@ from __future__ import annotations
 
 import json
 import re
-import subprocess
 import time
 from pathlib import Path
 
 import numpy as np
 
 from transdyn.methods import Method, no_change_prediction
-from transdyn.data.recordings import json_default, write_atomically
+from transdyn.files import json_default, write_atomically
 from transdyn.data.windows import Windows, windows_from_split
+from transdyn.provenance import git_commit
 
 #: Error types and the observation columns they average over (FACTS.md order).
 CHANNELS = {"angle": slice(0, 3), "velocity": slice(3, 6), "torque": slice(6, 9)}
@@ -150,18 +150,6 @@ def _run_metadata(model: Method, model_dir, stride: int, given: dict) -> dict:
             raise ValueError(f"metadata {key}={given[key]!r}, but the model in {model_dir} has {meta[key]!r}")
     meta.update(given)
     return meta
-
-
-def git_commit() -> str:
-    """Short hash of the checkout this library runs from, or "unknown"
-    (no git, not a repository, e.g. an installed wheel)."""
-    try:
-        done = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent,
-                              capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    commit = done.stdout.strip()
-    return commit if done.returncode == 0 and commit else "unknown"
 
 
 # ---- errors files ------------------------------------------------------------------

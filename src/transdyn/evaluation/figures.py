@@ -1,28 +1,39 @@
-"""Figures of the recordings: the paper's Figure 2 and a twin-vs-recording overlay."""
+"""Every figure of the benchmark: the recordings (the paper's Figure 2 and a
+twin-vs-recording overlay) and the results (Figures 4 and 5). Each is written
+atomically, so an interrupted job leaves no half-written PNG."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import matplotlib
 
 matplotlib.use("Agg")  # files only; no display on CI or a cluster node
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.patches import Patch  # noqa: E402
 import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from transdyn.data.splits import block_size  # noqa: E402
+from transdyn.evaluation.tables import select  # noqa: E402
+from transdyn.files import write_atomically  # noqa: E402
 
 JOINT_COLORS = ("tab:blue", "tab:orange", "tab:green")
+KIND_COLORS = {"iid": "tab:blue", "transfer": "tab:orange"}
 
 
-def _save(fig, path) -> None:
-    """Write atomically so an interrupted job leaves no half-written figure."""
+def _save_figure(fig, path, dpi: int = 110) -> Path:
+    """PNG written atomically; the figure is closed whatever happens."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fig.savefig(tmp, dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, path)
+    try:
+        write_atomically({path: lambda temp: fig.savefig(temp, format="png", dpi=dpi, bbox_inches="tight")})
+    finally:
+        plt.close(fig)
+    return path
 
+
+# ---- the recordings ----------------------------------------------------------------
 
 def _plot_joints(ax, time_s, values, ylabel):
     for j in range(values.shape[1]):
@@ -36,7 +47,7 @@ def figure2(arrays: dict, layout: dict, distributions, rollout: int, path, label
 
     arrays: the five channels (S, T, 3) of a closed-loop `_full` recording;
     distributions: (range, frequency) of each block, as in the config."""
-    block = layout["n_test"] + layout["n_validation"] + layout["n_training"]
+    block = block_size(layout)
     prefix = layout["n_prefix"]
     fig, axes = plt.subplots(len(distributions), 2, figsize=(11, 2.2 * len(distributions)),
                              sharex=True, squeeze=False)
@@ -51,7 +62,7 @@ def figure2(arrays: dict, layout: dict, distributions, rollout: int, path, label
     axes[-1, 0].set_xlabel("time [s]")
     axes[-1, 1].set_xlabel("time [s]")
     fig.suptitle(f"Figure 2: closed-loop recordings, rollout {rollout} of each block ({label})")
-    _save(fig, path)
+    _save_figure(fig, path, dpi=120)
 
 
 def twin_overlay(real: dict, sim: dict, rollout: int, path, label: str, dt=0.001, seconds=2.0):
@@ -71,4 +82,151 @@ def twin_overlay(real: dict, sim: dict, rollout: int, path, label: str, dt=0.001
     gap = np.abs(real["measured_angles"][rollout, :n] - sim["measured_angles"][rollout, :n])
     fig.suptitle(f"Recording vs twin, rollout {rollout}: mean |angle gap| over {seconds:g} s "
                  f"= {gap.mean():.3g} rad")
-    _save(fig, path)
+    _save_figure(fig, path, dpi=120)
+
+
+# ---- the results: Figures 4 and 5 ---------------------------------------------------
+
+#: An error below this fraction of its row's median nonzero error is an exact
+#: fit (the CAD model on its own simulated twin: round-off of the same
+#: integration), not a model's accuracy. Angles are recorded at a 3.5e-5 rad
+#: encoder resolution, so no honest error sits nine orders of magnitude below
+#: the typical one; on a log axis such a value would stretch the range.
+ZERO_RELATIVE = 1e-9
+#: Log-axis margin, a factor each side of a row's drawn errors and baseline
+#: medians, so that the outermost whiskers stay off the frame.
+Y_MARGIN = 1.5
+ZERO_LABEL = "exact zero (below axis)"
+ZERO_NOTE = f"\u25bc {ZERO_LABEL}"
+ZERO_GID = "exact_zero"   # lets tests and readers of the Figure find the markers
+
+
+def _zero_level(row: pd.DataFrame) -> float:
+    """Errors at or below this are exact zeros (ZERO_RELATIVE of the row's
+    median positive finite error; inf when nothing is positive)."""
+    error = row["error"].to_numpy()
+    positive = error[np.isfinite(error) & (error > 0)]
+    return ZERO_RELATIVE * float(np.median(positive)) if positive.size else np.inf
+
+
+def _row_ylim(row: pd.DataFrame, zero_level: float) -> tuple[float, float] | None:
+    """One y-range for a row of panels (real and sim compare at a glance):
+    its drawn errors and baseline medians, widened by Y_MARGIN."""
+    error = row["error"].to_numpy()
+    drawn = error[np.isfinite(error) & (error > zero_level)]
+    medians = row.groupby(["variant", "split_kind"])["baseline"].median().to_numpy()
+    values = np.concatenate([drawn, medians[np.isfinite(medians) & (medians > 0)]])
+    if not values.size:
+        return None
+    return float(values.min()) / Y_MARGIN, float(values.max()) * Y_MARGIN
+
+
+def _mark_zeros(ax, positions: list[float], kind: str) -> None:
+    """Downward triangles on the axis floor: a log axis has no 0 to put them at."""
+    ax.plot(positions, np.full(len(positions), 0.03), "v", transform=ax.get_xaxis_transform(),
+            color=KIND_COLORS[kind], markeredgecolor="black", clip_on=False, gid=ZERO_GID)
+
+
+def _box_panel(ax, panel: pd.DataFrame, labels: list[str], zero_level: float) -> int:
+    """iid and transfer box plots of per-rollout angle errors per label;
+    exact zeros (<= zero_level) are marked, not boxed. Returns the markers drawn."""
+    n_zero = 0
+    for kind, shift in (("iid", -0.2), ("transfer", 0.2)):
+        values, positions, zeros = [], [], []
+        for i, label in enumerate(labels):
+            error = panel.loc[(panel["label"] == label) & (panel["split_kind"] == kind), "error"].to_numpy()
+            finite = error[np.isfinite(error)]   # diverged rollouts are flagged in the tick label
+            drawn = finite[finite > zero_level]
+            if drawn.size:
+                values.append(drawn)
+                positions.append(i + shift)
+            if drawn.size < finite.size:
+                zeros.append(i + shift)
+        if values:
+            ax.boxplot(values, positions=positions, widths=0.35, patch_artist=True, manage_ticks=False,
+                       boxprops=dict(facecolor=KIND_COLORS[kind], alpha=0.6),
+                       medianprops=dict(color="black"), flierprops=dict(markersize=3))
+        if zeros:
+            _mark_zeros(ax, zeros, kind)
+            n_zero += len(zeros)
+        baseline = panel.loc[panel["split_kind"] == kind, "baseline"]
+        if baseline.size:  # the same windows for every label: one line per kind
+            ax.axhline(baseline.median(), color=KIND_COLORS[kind], ls="--", lw=0.8)
+    if panel.empty:
+        ax.text(0.5, 0.5, "no models at this setting", transform=ax.transAxes, ha="center", color="gray")
+    diverged = set(panel.loc[~np.isfinite(panel["error"]), "label"])
+    ax.set_xlim(-0.6, len(labels) - 0.4)   # room for the outer boxes and ticks
+    ax.set_xticks(range(len(labels)))
+    ax.set_xticklabels([f"{lab} \u2020" if lab in diverged else lab for lab in labels], rotation=60, ha="right")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3, axis="y")
+    return n_zero
+
+
+def draw_figure4(df: pd.DataFrame, caption: str, dataset=None):
+    """figure4's matplotlib Figure, not saved (tests inspect its axes)."""
+    df = select(df, dataset=dataset, error_types=("angle",))
+    variants = [v for v in ("real", "sim") if v in set(df["variant"])] or sorted(df["variant"].unique())
+    horizons = sorted(df["p"].unique())
+    labels = sorted(df["label"].unique())
+    fig, axes = plt.subplots(len(horizons), len(variants), squeeze=False, sharey="row",
+                             figsize=(max(6.0, 0.45 * len(labels)) * len(variants), 3.2 * len(horizons)))
+    n_zero = 0
+    for r, p in enumerate(horizons):
+        row = df[df["p"] == p]
+        zero_level = _zero_level(row)
+        ylim = _row_ylim(row, zero_level)
+        for c, variant in enumerate(variants):
+            ax = axes[r, c]
+            n_zero += _box_panel(ax, row[row["variant"] == variant], labels, zero_level)
+            if ylim is not None:
+                ax.set_ylim(*ylim)
+            ax.set_title(f"{variant}, p = {p}")
+            if c == 0:
+                ax.set_ylabel("angle error per rollout [rad]")
+    handles = [Patch(color=color, alpha=0.6, label=kind) for kind, color in KIND_COLORS.items()]
+    note = "dashed: no-change baseline median; \u2020: diverged on some rollouts"
+    if n_zero:
+        handles.append(Line2D([], [], marker="v", ls="", color="gray", markeredgecolor="black", label=ZERO_LABEL))
+        note += f"; {ZERO_NOTE}"
+    fig.legend(handles=handles, loc="upper right")
+    fig.suptitle(f"Figure 4 - {caption}\n({note})")
+    fig.tight_layout()
+    return fig
+
+
+def figure4(df: pd.DataFrame, path, caption: str, dataset=None) -> Path:
+    """The paper's Figure 4: per-rollout angle errors (rad, log scale).
+
+    Rows: horizons p; columns: variants (real, sim); per label an iid (blue)
+    and a transfer (orange) box, the no-change baseline's median as dashed
+    lines. Labels marked with a dagger diverged on some rollouts (not drawn).
+    Each row's y-range spans its nonzero errors and baseline medians, the
+    same for real and sim; exact zeros (ZERO_RELATIVE) are downward
+    triangles on the axis floor instead of boxes.
+    caption: the budget and data source, shown as the title.
+    """
+    return _save_figure(draw_figure4(df, caption, dataset), path)
+
+
+def figure5(ranks: pd.DataFrame, path, caption: str) -> Path:
+    """The paper's Figure 5: average ranks (lower is better), methods on the
+    x axis ordered by iid rank (top panel) and by transfer rank (bottom);
+    blue dot = iid rank, orange dot = transfer rank. ranks: average_ranks()."""
+    fig, axes = plt.subplots(2, 1, figsize=(max(6.0, 0.5 * len(ranks)), 7.5))
+    for ax, order in zip(axes, ("iid_rank", "transfer_rank")):
+        ordered = ranks.sort_values([order, "iid_rank" if order == "transfer_rank" else "transfer_rank"])
+        x = np.arange(len(ordered))
+        for kind, color in KIND_COLORS.items():
+            ax.plot(x, ordered[f"{kind}_rank"], "o", color=color, label=f"{kind} rank")
+        ax.set_xticks(x)
+        ax.set_xticklabels(ordered.index, rotation=60, ha="right")
+        ax.set_ylabel("average rank (lower is better)")
+        ax.set_title(f"ordered by {order.replace('_', ' ')}")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle(f"Figure 5 - {caption}")
+    fig.tight_layout()
+    return _save_figure(fig, path)
+
+

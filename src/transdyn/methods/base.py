@@ -22,8 +22,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from transdyn.directories import make_temp_dir, replace_directory
-from transdyn.data.recordings import json_default
+from transdyn.files import json_text, make_temp_dir, replace_directory
 from transdyn.data.windows import Standardization, Windows
 
 REGISTRY: dict[str, type["Method"]] = {}
@@ -118,8 +117,8 @@ class Method:
             meta = dict(method=self.name, seed=self.seed, hyperparameters=self.hyperparameters,
                         setting=self.setting_, validation_score=self.validation_score_,
                         fit_seconds=self.fit_seconds_, convergence=self.convergence_)
-            (tmp / "method.json").write_text(json.dumps(meta, indent=2, default=json_default))
-            (tmp / "training_log.json").write_text(json.dumps(self.training_log_, indent=1, default=json_default))
+            (tmp / "method.json").write_text(json_text(meta, indent=2).rstrip("\n"))
+            (tmp / "training_log.json").write_text(json_text(self.training_log_, indent=1).rstrip("\n"))
             self.stats_.save(tmp / "standardization.npz")
             self._save_state(tmp)
             replace_directory(tmp, directory)   # the old model stays until the new one is whole

@@ -1,12 +1,15 @@
-"""Stages 6-7 over files: evaluate one model (errors + the record of its run);
-log every record to MLflow in one tracking job; aggregate every errors file
-into the paper's figures, tables and the HTML report.
+"""The record of each model's MLflow run, and the one job that logs them.
 
-Snakemake's scripts call these; they work without Snakemake too."""
+Each evaluate job writes a JSON record (params, metrics, tags, artifact
+paths, the data files it saw) instead of talking to MLflow: importing MLflow
+costs seconds per job, and one tracking job logging every record is also the
+simplest way to serialize the writes. ``track_models`` logs them; the
+aggregate job logs one report run per dataset (``track_report``). A tracking
+outage never fails the science: the records stay on disk to be logged later.
+"""
 
 from __future__ import annotations
 
-import glob
 import hashlib
 import json
 import logging
@@ -15,11 +18,11 @@ import re
 import time
 from pathlib import Path
 
-from transdyn.evaluation import evaluate
-
-from transdyn import tracking
+from transdyn import provenance, tracking
 from transdyn.config import results_label
-from transdyn.data.recordings import write_atomically
+from transdyn.evaluation.evaluate import ERROR_TYPES
+from transdyn.files import write_json
+from transdyn.grid import experiment_name, is_averaging, model_key
 
 log = logging.getLogger(__name__)
 
@@ -27,59 +30,40 @@ log = logging.getLogger(__name__)
 RECORD_TAG = "transdyn.record"
 
 
-def experiment_name(label: str, dataset: str) -> str:
-    """One experiment per (data, dataset): runs on different data never share one."""
-    return f"transdyn-{label}-{dataset}"
-
-
-def model_key(variant: str, dataset: str, method: str, p: int, h: int, avg: str) -> str:
-    """The stable key of one trained model: its place in the grid."""
-    return f"{variant}/{dataset}/{method}/p{p}_h{h}_{avg}"
-
-
-def _write_json(path, content: dict) -> None:
-    text = json.dumps(content, indent=2, default=str)
-    write_atomically({Path(path): lambda temp: temp.write_text(text)})
-
-
 def _metrics(result: dict, model_meta: dict) -> dict:
     metrics = {"validation_score": model_meta.get("validation_score"),
                "fit_seconds": model_meta.get("fit_seconds"),
                "evaluate_seconds": result["seconds"]}
     for split, errors in result["errors"].items():
-        for kind in evaluate.ERROR_TYPES:
+        for kind in ERROR_TYPES:
             metrics[f"{split}.{kind}"] = float(errors[kind].mean())
             metrics[f"{split}.baseline_{kind}"] = float(errors[f"baseline_{kind}"].mean())
     return {k: v for k, v in metrics.items() if v is not None}
 
 
-def evaluate_and_record(model_dir, split_paths: dict, errors_path, record_path, cell: dict,
-                        context: dict, data: dict | None = None) -> None:
-    """Score one model on the test splits, save its errors, and write the
-    record of its MLflow run (params, metrics, tags, artifacts) for `track_models`.
+def write_model_record(record_path, cell: dict, context: dict, result: dict, model_dir, errors_path,
+                       data: dict | None = None) -> Path:
+    """The record of one evaluated model's run, for `track_models`.
 
-    No MLflow here: importing it costs seconds per job, and one tracking job
-    logging every run is also the simplest way to serialize the writes.
-    cell: variant, dataset, method, p, h, avg; context: budget, data_source,
-    label (the results tree's), stride, seeds; data: {role: path} of every
-    data file the model saw (training, validation, normalization, test
-    splits), whose hashes the tracking job tags its run with."""
-    meta = {**cell, "budget": context["budget"], "data_source": context["data_source"],
-            "data_label": context["label"], "seeds": context["seeds"]}
-    result = evaluate.evaluate_model(model_dir, split_paths, int(context["stride"]), meta)
-    evaluate.save_errors(errors_path, result)
+    cell: variant, dataset, method, p, h, avg ("avg" | "raw"); context:
+    budget, data_source, label (the results tree's), stride; result:
+    evaluate_model's; data: {role: path} of every data file the model saw
+    (training, validation, normalization, test splits), whose hashes the
+    tracking job tags its run with."""
+    averaging = is_averaging(cell["avg"])
     model_meta = json.loads((Path(model_dir) / "method.json").read_text())
     params = {"method": cell["method"], "variant": cell["variant"], "dataset": cell["dataset"],
-              "horizon": cell["p"], "history": cell["h"], "averaging": cell["avg"] == "avg",
+              "horizon": cell["p"], "history": cell["h"], "averaging": averaging,
               "budget": context["budget"], "data_source": context["data_source"],
               "data_label": context["label"], "evaluation_stride": context["stride"],
               **{f"hp.{k}": v for k, v in model_meta["hyperparameters"].items()}}
-    tags = {"data_source": context["data_source"], "data_label": context["label"], "git_commit": evaluate.git_commit(),
+    tags = {"data_source": context["data_source"], "data_label": context["label"], "git_commit": provenance.git_commit(),
             "budget": context["budget"], "method": cell["method"], "variant": cell["variant"]}
     if context["data_source"] == "emulator":
         tags["note"] = "lab emulator data, not the real robot"
-    _write_json(record_path, {
-        "key": model_key(**cell), "experiment": experiment_name(context["label"], cell["dataset"]),
+    return write_json(record_path, {
+        "key": model_key(cell["variant"], cell["dataset"], cell["method"], cell["p"], cell["h"], averaging),
+        "experiment": experiment_name(context["label"], cell["dataset"]),
         "params": params, "metrics": _metrics(result, model_meta), "tags": tags,
         "artifacts": {"model": str(model_dir), "errors": str(errors_path),
                       "training_log": str(Path(model_dir) / "training_log.json")},
@@ -107,8 +91,6 @@ def _read_records(record_paths, manifest) -> list[dict]:
     """Every record with its sha256 and its run's tags, checked before any
     MLflow call: a record naming a missing artifact or an unusable key is a
     workflow bug and fails the job (unlike a tracking outage)."""
-    from transdyn import provenance
-
     out = []
     for path in sorted(map(str, record_paths)):
         text = Path(path).read_text()
@@ -188,13 +170,11 @@ def track_models(record_paths, runs_path, tracking_cfg: dict, label: str, datase
     with no runs, and one warning line says how to re-log
     (``RELOG_ADVICE``). With tracking.enabled false, MLflow is not even
     imported and runs.json says {"disabled": true}."""
-    from transdyn import provenance
-
     manifest = provenance.load_manifest(manifest_path) if manifest_path else None
     records = _read_records(record_paths, manifest)
     if not _tracking_enabled(tracking_cfg):
         log.info("tracking is off (tracking.enabled: false): %d records not logged to MLflow", len(records))
-        _write_json(runs_path, {"uri": None, "label": label, "disabled": True, "experiments": {}, "runs": {}})
+        write_json(runs_path, {"uri": None, "label": label, "disabled": True, "experiments": {}, "runs": {}})
         return
     uri = tracking.tracking_uri(tracking_cfg.get("uri"))
     _warn_credentials(uri)
@@ -206,28 +186,10 @@ def track_models(record_paths, runs_path, tracking_cfg: dict, label: str, datase
         content.update(failed=failed, experiments={}, runs={})
     else:
         content.update(experiments=result[0], runs=result[1])
-    _write_json(runs_path, content)
+    write_json(runs_path, content)
 
 
-def timings_table(benchmark_dir="results/benchmarks"):
-    """Per-rule wall time from Snakemake's benchmark: files (sum and max)."""
-    import pandas as pd
-
-    rows = []
-    for path in sorted(glob.glob(f"{benchmark_dir}/*/*.tsv")):
-        frame = pd.read_csv(path, sep="\t")
-        if len(frame):
-            rows.append({"rule": Path(path).parent.name, "s": float(frame["s"].iloc[-1]),
-                         "max_rss_mb": float(pd.to_numeric(frame["max_rss"], errors="coerce").iloc[-1])})
-    if not rows:
-        return pd.DataFrame(columns=["rule", "jobs", "total_s", "max_job_s", "max_rss_mb"])
-    df = pd.DataFrame(rows)
-    return (df.groupby("rule").agg(jobs=("s", "size"), total_s=("s", "sum"), max_job_s=("s", "max"),
-                                   max_rss_mb=("max_rss_mb", "max"))
-            .reset_index().sort_values("total_s", ascending=False))
-
-
-def _links(runs_path, ui: str) -> list[tuple[str, str]]:
+def links(runs_path, ui: str) -> list[tuple[str, str]]:
     """(key, MLflow UI url) of every model run, for the report (none when
     tracking failed or was off); the urls carry no credentials."""
     tracked = json.loads(Path(runs_path).read_text())
@@ -250,100 +212,7 @@ def tracking_note(runs_path) -> str | None:
     return None
 
 
-def budget_notes(config: dict) -> dict:
-    """What this budget trims, printed next to the figures."""
-    methods = config["methods"]
-    notes = {
-        "budget": config["budget"],
-        "rollouts per block (test/validation/training)":
-            f"{config['layout']['n_test']}/{config['layout']['n_validation']}/{config['layout']['n_training']}",
-        "steps per rollout": config["layout"]["n_steps_recorded"] - config["layout"]["n_prefix"],
-        "horizons": config["benchmark"]["horizons"],
-        "evaluation stride (every k-th shared start index; paper: 1)": config["evaluation"]["stride"],
-    }
-    for name, block in methods.items():
-        notes[f"{name} hyper-parameters"] = json.dumps(block["hyperparameters"], sort_keys=True)
-    return notes
-
-
-#: report title of each table written to results/tables/ (key: its report_outputs() entry)
-TABLE_TITLES = {"summary": "Mean / median error per method, horizon and split",
-                "transfer_gap": "Transfer gap (transfer minus iid)",
-                "ranks": "Average rank (real data; angle and velocity; all horizons)",
-                "convergence": "Training convergence per method "
-                               "(not converged: validation still improving when the budget ran out)"}
-
-
-INPUTS_TITLE = "Input data (sha256, size, origin; `transdyn verify` re-checks them)"
-UNCONVERGED_TITLE = ("Models not converged at this budget (tail_improvement: relative fall of the "
-                     "validation loss over the last half of the budget)")
-
-
-def _caption(config: dict) -> str:
-    source = config["data"]["source"]
-    return f"budget: {config['budget']}; data: {source}" + (
-        " (lab emulator, not the real robot)" if source == "emulator" else "")
-
-
-def _dataset_results(df, models, dataset: str, outputs: dict, config: dict) -> dict:
-    """One dataset's Figures 4 and 5, average ranks, Kendall tau and findings."""
-    from transdyn.evaluation import aggregate
-
-    caption = f"{dataset}, {_caption(config)}"
-    ranks = aggregate.average_ranks(df, dataset=dataset)
-    tau = aggregate.rank_correlation(df, n_bootstrap=int(config["report"]["n_bootstrap"]),
-                                     seed=int(config["training"]["seed"]), dataset=dataset)
-    aggregate.figure4(df, outputs["figure4"][dataset], caption, dataset=dataset)
-    aggregate.figure5(ranks, outputs["figure5"][dataset], caption)
-    found = aggregate.findings(df, models, tau, dataset)
-    log.info("%s: Kendall tau(iid, transfer) = %.3f [%.3f, %.3f]; findings %s", dataset, tau["tau"],
-             tau["low"], tau["high"], dict(zip(found["id"], found["verdict"])))
-    found.insert(0, "dataset", dataset)
-    return {"ranks": ranks.assign(dataset=dataset).reset_index(), "corr": {"dataset": dataset, **tau},
-            "findings": found}
-
-
-def aggregate_all(errors_paths, runs_path, outputs: dict, config: dict, manifest_path=None) -> None:
-    """Figures 4 and 5, the tables, the findings and the report, and the report's MLflow run.
-
-    outputs: figure4, figure5 ({dataset: path}), summary, transfer_gap, ranks,
-    rank_correlation, findings, convergence (CSV paths), report (HTML path),
-    run (JSON path). manifest_path: the data manifest, whose input hashes
-    the report prints."""
-    from transdyn import provenance
-
-    import pandas as pd
-
-    from transdyn.evaluation import aggregate  # matplotlib, pandas, scipy: only this job needs them
-    df, models = aggregate.error_and_model_tables(errors_paths)
-    datasets = config["benchmark"]["datasets"]
-    results = [_dataset_results(df, models, dataset, outputs, config) for dataset in datasets]
-    figures = {f"Figure {n} ({d})": outputs[f"figure{n}"][d] for d in datasets for n in (4, 5)}
-    correlations = [r["corr"] for r in results]
-    found = pd.concat([r["findings"] for r in results], ignore_index=True)
-    tables = {"summary": aggregate.summary_table(df), "transfer_gap": aggregate.transfer_gap(df),
-              "ranks": pd.concat([r["ranks"] for r in results]), "convergence": aggregate.convergence_table(models)}
-    for key, table in {**tables, "findings": found, "rank_correlation": pd.DataFrame(correlations)}.items():
-        aggregate.write_csv(table, outputs[key])
-    context = {"budget": config["budget"], "data_source": config["data"]["source"], "findings": found,
-               "budget_notes": budget_notes(config), "rank_correlation": correlations[0],
-               "mlflow_links": _links(runs_path, config["tracking"]["ui"]),
-               "tracking_note": tracking_note(runs_path),
-               "timings": timings_table(Path(outputs["report"]).parent / "benchmarks"),
-               "git_commit": evaluate.git_commit()}
-    shown = {TABLE_TITLES[k]: t for k, t in tables.items()}
-    shown[UNCONVERGED_TITLE] = aggregate.unconverged_models(models)   # which cells, and by how much
-    if manifest_path:
-        manifest = provenance.load_manifest(manifest_path)
-        shown[INPUTS_TITLE] = provenance.input_hashes_table(manifest)
-        context["provenance_note"] = provenance.unpinned_note(manifest)
-        if context["provenance_note"]:
-            log.warning("%s", context["provenance_note"])
-    aggregate.write_report(outputs["report"], shown, figures, context)
-    _track_report(outputs, config, correlations, found, manifest_path)
-
-
-def _track_report(outputs: dict, config: dict, correlations: list[dict], found, manifest_path=None) -> None:
+def track_report(outputs: dict, config: dict, correlations: list[dict], found, manifest_path=None) -> None:
     """One report run per dataset: the report, tables, figures and data
     manifest as artifacts; tau and each finding's verdict (finding.a, ...)
     as params. Writes outputs["run"] ({uri (redacted), datasets, runs}) in
@@ -354,7 +223,7 @@ def _track_report(outputs: dict, config: dict, correlations: list[dict], found, 
     datasets = [c["dataset"] for c in correlations]
     if not _tracking_enabled(tracking_cfg):
         log.info("tracking is off (tracking.enabled: false): no report run logged")
-        _write_json(outputs["run"], {"uri": None, "disabled": True, "datasets": datasets, "runs": {}})
+        write_json(outputs["run"], {"uri": None, "disabled": True, "datasets": datasets, "runs": {}})
         return
     uri = tracking.tracking_uri(tracking_cfg.get("uri"))
     files = {"report": outputs["report"], "tables": Path(outputs["summary"]).parent}
@@ -374,7 +243,7 @@ def _track_report(outputs: dict, config: dict, correlations: list[dict], found, 
                       **{f"finding.{key}": verdict for key, verdict in zip(verdicts["id"], verdicts["verdict"])}}
             runs[corr["dataset"]] = tracking.log_report_run(
                 uri, experiment_name(results_label(config), corr["dataset"]), f"report/{corr['dataset']}",
-                files, params, {"data_source": config["data"]["source"], "git_commit": evaluate.git_commit()})
+                files, params, {"data_source": config["data"]["source"], "git_commit": provenance.git_commit()})
             log.info("report run for %s: %s", corr["dataset"], runs[corr["dataset"]])
         return runs
 
@@ -382,4 +251,4 @@ def _track_report(outputs: dict, config: dict, correlations: list[dict], found, 
     content = {"uri": tracking.redact(uri), "datasets": datasets, "runs": runs or {}}
     if failed is not None:
         content["failed"] = failed
-    _write_json(outputs["run"], content)
+    write_json(outputs["run"], content)

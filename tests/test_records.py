@@ -12,7 +12,8 @@ import pytest
 
 from transdyn.evaluation import evaluate
 
-from transdyn import reporting, tracking
+from transdyn import grid, stages, tracking
+from transdyn import records as run_records
 
 
 def _record(root: Path, key: str, angle: float) -> Path:
@@ -27,7 +28,7 @@ def _record(root: Path, key: str, angle: float) -> Path:
     errors.write_bytes(b"npz")
     path = errors.with_suffix(".record.json")
     path.write_text(json.dumps({
-        "key": key, "experiment": reporting.experiment_name("emulator", dataset),
+        "key": key, "experiment": grid.experiment_name("emulator", dataset),
         "params": {"method": method, "variant": variant, "horizon": int(cell[1:].split("_")[0])},
         "metrics": {"test_iid.angle": angle, "validation_score": 0.5},
         "tags": {"data_source": "emulator"},
@@ -44,7 +45,7 @@ def tracked(tmp_path, monkeypatch):
     keys = ["real/Sines/linear/p1_h1_raw", "real/Sines/nn/p10_h1_avg", "sim/Sines/linear/p1_h1_raw"]
     records = [_record(tmp_path, key, 0.1 * (i + 1)) for i, key in enumerate(keys)]
     runs_path = tmp_path / "mlflow" / "runs.json"
-    reporting.track_models(records, runs_path, cfg, "emulator", ["Sines"])
+    run_records.track_models(records, runs_path, cfg, "emulator", ["Sines"])
     return cfg, records, runs_path
 
 
@@ -60,7 +61,7 @@ def test_one_finished_run_per_record(tracked):
     for key, run in runs.items():
         assert run.info.run_id == tracked_runs["runs"][key]
         assert run.info.status == "FINISHED"
-        assert len(run.data.tags[reporting.RECORD_TAG]) == 64   # the record's sha256
+        assert len(run.data.tags[run_records.RECORD_TAG]) == 64   # the record's sha256
     assert runs["real/Sines/nn/p10_h1_avg"].data.metrics["test_iid.angle"] == pytest.approx(0.2)
     assert set(tracked_runs["experiments"]) == {"transdyn-emulator-Sines"}
 
@@ -68,12 +69,12 @@ def test_one_finished_run_per_record(tracked):
 def test_unchanged_records_keep_their_runs_and_a_changed_one_is_replaced(tracked):
     cfg, records, runs_path = tracked
     before = json.loads(runs_path.read_text())["runs"]
-    reporting.track_models(records, runs_path, cfg, "emulator", ["Sines"])
+    run_records.track_models(records, runs_path, cfg, "emulator", ["Sines"])
     assert json.loads(runs_path.read_text())["runs"] == before   # nothing re-logged
     record = json.loads(records[1].read_text())
     record["evaluated_at"] = 2.0                                  # re-evaluated: a new record
     records[1].write_text(json.dumps(record))
-    reporting.track_models(records, runs_path, cfg, "emulator", ["Sines"])
+    run_records.track_models(records, runs_path, cfg, "emulator", ["Sines"])
     after = json.loads(runs_path.read_text())["runs"]
     changed = sorted(k for k in before if before[k] != after[k])
     assert changed == ["real/Sines/nn/p10_h1_avg"]
@@ -83,7 +84,7 @@ def test_unchanged_records_keep_their_runs_and_a_changed_one_is_replaced(tracked
 def test_report_links_point_at_the_tracked_runs(tracked):
     _, _, runs_path = tracked
     tracked_runs = json.loads(runs_path.read_text())
-    links = dict(reporting._links(runs_path, "http://127.0.0.1:5000"))
+    links = dict(run_records.links(runs_path, "http://127.0.0.1:5000"))
     experiment = tracked_runs["experiments"]["transdyn-emulator-Sines"]
     run_id = tracked_runs["runs"]["sim/Sines/linear/p1_h1_raw"]
     assert links["sim/Sines/linear/p1_h1_raw"] == f"http://127.0.0.1:5000/#/experiments/{experiment}/runs/{run_id}"
@@ -95,7 +96,7 @@ def test_a_record_naming_a_missing_artifact_is_refused(tracked, tmp_path):
     record["artifacts"]["model"] = str(tmp_path / "nowhere")
     records[0].write_text(json.dumps(record))
     with pytest.raises(FileNotFoundError, match="nowhere"):
-        reporting.track_models(records, runs_path, cfg, "emulator", ["Sines"])
+        run_records.track_models(records, runs_path, cfg, "emulator", ["Sines"])
 
 
 # ---- the aggregate job: findings and convergence tables, verdicts in the report run ---------
@@ -165,9 +166,9 @@ def test_aggregate_all_writes_findings_and_logs_their_verdicts(tmp_path, monkeyp
     monkeypatch.chdir(tmp_path)   # timings_table reads results/benchmarks here: none
     uri = f"sqlite:///{tmp_path}/mlflow/mlflow.db"
     runs_path = tmp_path / "mlflow" / "runs.json"
-    reporting.track_models([], runs_path, {"uri": uri}, "emulator", ["Sines"])
+    run_records.track_models([], runs_path, {"uri": uri}, "emulator", ["Sines"])
     outputs = _outputs(tmp_path / "results")
-    reporting.aggregate_all(_errors_files(tmp_path), runs_path, outputs, _config(uri))
+    stages.aggregate(_errors_files(tmp_path), runs_path, outputs, _config(uri))
 
     found = pd.read_csv(outputs["findings"]).set_index("id")
     assert list(found.columns) == ["dataset", "statement", "statistic", "value", "verdict", "note"]
@@ -228,8 +229,8 @@ def test_a_run_left_running_by_a_killed_job_is_replaced(tracked):
     tracking._purge(client, finished.info.run_id)
     half = client.create_run(finished.info.experiment_id, tags={
         tracking.KEY_TAG: key, tracking.KIND_TAG: "model",
-        reporting.RECORD_TAG: finished.data.tags[reporting.RECORD_TAG]}).info.run_id
-    reporting.track_models(records, runs_path, cfg, "emulator", ["Sines"])
+        run_records.RECORD_TAG: finished.data.tags[run_records.RECORD_TAG]}).info.run_id
+    run_records.track_models(records, runs_path, cfg, "emulator", ["Sines"])
     runs = client.search_runs([finished.info.experiment_id], tracking._key_filter(key), run_view_type=ViewType.ALL)
     assert [r.info.status for r in runs] == ["FINISHED"] and runs[0].info.run_id != half
     assert json.loads(runs_path.read_text())["runs"][key] == runs[0].info.run_id
@@ -245,9 +246,9 @@ def test_aggregate_all_writes_everything_when_tracking_fails(tmp_path, monkeypat
     outputs = _outputs(tmp_path / "results")
     start = time.monotonic()
     with caplog.at_level(logging.INFO):
-        reporting.track_models([_record(tmp_path, "real/Sines/nn/p1_h1_raw", 0.1)], runs_path, config["tracking"],
+        run_records.track_models([_record(tmp_path, "real/Sines/nn/p1_h1_raw", 0.1)], runs_path, config["tracking"],
                                "emulator", ["Sines"])
-        reporting.aggregate_all(_errors_files(tmp_path), runs_path, outputs, config)
+        stages.aggregate(_errors_files(tmp_path), runs_path, outputs, config)
     elapsed = time.monotonic() - start
 
     assert json.loads(runs_path.read_text())["failed"].startswith("TrackingUnavailable")
@@ -273,9 +274,9 @@ def test_tracking_off_imports_no_mlflow_and_the_report_says_so(tmp_path, monkeyp
     config["tracking"]["enabled"] = False
     runs_path = tmp_path / "mlflow" / "runs.json"
     outputs = _outputs(tmp_path / "results")
-    reporting.track_models([_record(tmp_path, "real/Sines/nn/p1_h1_raw", 0.1)], runs_path, config["tracking"],
+    run_records.track_models([_record(tmp_path, "real/Sines/nn/p1_h1_raw", 0.1)], runs_path, config["tracking"],
                            "emulator", ["Sines"])
-    reporting.aggregate_all(_errors_files(tmp_path), runs_path, outputs, config)
+    stages.aggregate(_errors_files(tmp_path), runs_path, outputs, config)
     assert json.loads(runs_path.read_text()) == {"uri": None, "label": "emulator", "disabled": True,
                                                  "experiments": {}, "runs": {}}
     assert json.loads(outputs["run"].read_text())["disabled"] is True

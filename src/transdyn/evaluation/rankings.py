@@ -1,0 +1,109 @@
+"""Rankings: the paper's Figure 5 average ranks and the Kendall tau between
+the iid and transfer orderings, with a bootstrap interval over test rollouts.
+
+Both read the long error table (transdyn.evaluation.tables.error_table).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+from scipy import stats
+
+from transdyn.evaluation.tables import select
+
+
+def _kind_matrix(df: pd.DataFrame, kind: str) -> tuple[pd.MultiIndex, np.ndarray, list[np.ndarray]]:
+    """Errors of one split kind as a matrix, for exact and bootstrapped means.
+
+    Returns cells: MultiIndex (label, p, error_type) of the rows; values
+    (n_cells, n_columns), the columns being the kind's test rollouts, split by
+    split (transfer: the three splits' rollouts side by side, so a row mean
+    pools them); blocks: the column positions of each split, for resampling
+    within a split.
+    """
+    part = df[df["split_kind"] == kind]
+    wide = part.pivot_table(index=["label", "p", "error_type"], columns=["split", "rollout"],
+                            values="error", aggfunc="first").sort_index(axis=1)
+    if wide.isna().to_numpy().any():
+        # A model evaluated on fewer rollouts than the others would be
+        # compared on different test data.
+        missing = wide.index[wide.isna().any(axis=1)].tolist()
+        raise ValueError(f"{kind}: some models lack test rollouts the others have, e.g. {missing[:3]}")
+    splits = wide.columns.get_level_values("split")
+    blocks = [np.flatnonzero(splits == s) for s in pd.unique(splits)]
+    return wide.index, wide.to_numpy(dtype=np.float64), blocks
+
+
+def _average_ranks(cells: pd.MultiIndex, means: np.ndarray) -> pd.DataFrame:
+    """Rank labels within each (p, error_type) group, then average per label.
+
+    cells (n_cells,) (label, p, error_type); means (n_cells, B), B resamples.
+    Returns (n_labels, B) average ranks, index label. A label is averaged
+    over the groups it appears in only.
+    """
+    labels = cells.get_level_values("label")
+    groups = pd.MultiIndex.from_arrays([cells.get_level_values("p"), cells.get_level_values("error_type")])
+    ranks = np.empty_like(means)
+    for group in groups.unique():
+        rows = np.flatnonzero(groups == group)
+        # "average" gives tied labels the mean of the ranks they span; inf
+        # (diverged) sorts last like any large error.
+        ranks[rows] = stats.rankdata(means[rows], axis=0, method="average")
+    return pd.DataFrame(ranks, index=labels).groupby(level=0).mean()
+
+
+def average_ranks(df: pd.DataFrame, variant="real", error_types=("angle", "velocity"),
+                  dataset=None) -> pd.DataFrame:
+    """The paper's Figure 5 ranks: per label, iid_rank and transfer_rank.
+
+    Labels are ranked by mean error (rank 1 = best, ties averaged) within
+    each (p, error_type, split_kind) group, then the ranks are averaged over
+    p and error types. Choice (what Figure 5 needs): a label is averaged only
+    over the groups where it exists, and is ranked only against the labels
+    present at that p, so system identification (no p = 1000) gets the mean
+    of its ranks at p <= 100. Index label; columns iid_rank, transfer_rank,
+    n_groups (groups averaged), sorted by iid_rank.
+    """
+    df = select(df, variant, dataset, error_types)
+    out = {}
+    for kind in ("iid", "transfer"):
+        cells, values, _ = _kind_matrix(df, kind)
+        out[f"{kind}_rank"] = _average_ranks(cells, values.mean(axis=1, keepdims=True))[0]
+        if kind == "iid":
+            out["n_groups"] = pd.Series(cells.get_level_values("label")).value_counts()
+    ranks = pd.DataFrame(out)[["iid_rank", "transfer_rank", "n_groups"]]
+    ranks.index.name = "label"
+    return ranks.sort_values(["iid_rank", "transfer_rank"])
+
+
+def rank_correlation(df: pd.DataFrame, n_bootstrap: int = 1000, seed: int = 0, variant="real",
+                     error_types=("angle", "velocity"), dataset=None) -> dict:
+    """Kendall tau between the iid and transfer average-rank orderings.
+
+    Point estimate: scipy.stats.kendalltau (tau-b, ties allowed) of
+    average_ranks' two columns. Interval: percentile bootstrap (2.5, 97.5):
+    each resample draws the test rollouts of every split with replacement,
+    the same draw for every model (they are scored on the same rollouts), and
+    recomputes the means, ranks and tau. Seeded by `seed`.
+    Returns tau, p_value, low, high, n_bootstrap, n_labels.
+    """
+    df = select(df, variant, dataset, error_types)
+    rng = np.random.default_rng(seed)
+    point = average_ranks(df, variant=None, error_types=None)
+    if len(point) < 2:
+        raise ValueError(f"rank correlation needs at least 2 method labels, got {list(point.index)}")
+    tau, p_value = stats.kendalltau(point["iid_rank"], point["transfer_rank"])
+    resampled = {}
+    for kind in ("iid", "transfer"):
+        cells, values, blocks = _kind_matrix(df, kind)
+        columns = np.concatenate([rng.choice(block, size=(n_bootstrap, block.size)) for block in blocks], axis=1)
+        means = values[:, columns].mean(axis=2)                         # (n_cells, B)
+        resampled[kind] = _average_ranks(cells, means).reindex(point.index)
+    taus = np.array([stats.kendalltau(resampled["iid"][b], resampled["transfer"][b])[0]
+                     for b in range(n_bootstrap)])
+    # tau is undefined (NaN) for a resample where every label ties.
+    low, high = np.nanpercentile(taus, [2.5, 97.5]) if np.isfinite(taus).any() else (np.nan, np.nan)
+    return dict(tau=float(tau), p_value=float(p_value), low=float(low), high=float(high),
+                n_bootstrap=int(n_bootstrap), n_labels=int(len(point)))
+

@@ -1,0 +1,202 @@
+"""The long error table: every errors file's per-rollout eq. (2) errors in one
+DataFrame (one row per model, split, test rollout and error type), the model
+table (how each model's training ended) and the summaries built on them.
+
+Split kinds: "iid" is test_iid, "transfer" pools the rollouts of
+test_transfer_1..3 (the paper's "transfer test set").
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from transdyn.grid import method_label
+from transdyn.evaluation.evaluate import ERROR_TYPES, check_test_split, load_errors
+
+COLUMNS = ("variant", "dataset", "method", "label", "p", "h", "averaging", "split", "split_kind",
+           "rollout", "error_type", "error", "baseline")
+_MODEL_KEYS = ("variant", "dataset", "method", "p", "h", "averaging")
+
+
+def split_kind(split: str) -> str:
+    """"iid" for test_iid, "transfer" for test_transfer_k."""
+    check_test_split(split)
+    return "iid" if split == "test_iid" else "transfer"
+
+
+def _check_model_keys(path, meta: dict) -> None:
+    for key in _MODEL_KEYS:
+        if key not in meta:
+            raise KeyError(f"{path}: metadata lacks {key!r} (need {', '.join(_MODEL_KEYS)})")
+
+
+def _data_of(meta: dict) -> str:
+    """Which data an errors file was evaluated on (its results tree's label)."""
+    return str(meta.get("data_label") or meta.get("data_source") or "unknown")
+
+
+def _loaded(paths):
+    """(path, errors, metadata) of each errors file, its model keys checked.
+
+    Files evaluated on different data (the emulator's, the real release...)
+    are refused: a table or ranking over both would compare nothing."""
+    first = None
+    for path in paths:
+        errors, meta = load_errors(path)
+        _check_model_keys(path, meta)
+        if first is None:
+            first = (path, _data_of(meta))
+        elif _data_of(meta) != first[1]:
+            raise ValueError(f"{path} was evaluated on data {_data_of(meta)!r}, {first[0]} on {first[1]!r}: "
+                             f"results of different data are never combined")
+        yield path, errors, meta
+
+
+def _file_table(errors: dict, meta: dict) -> pd.DataFrame:
+    """The long-format rows of one errors file."""
+    fixed = {key: meta[key] for key in _MODEL_KEYS}
+    fixed["label"] = method_label(meta["method"], meta["h"], meta["averaging"])
+    frames = []
+    for split in sorted(errors):
+        for error_type in ERROR_TYPES:
+            error = errors[split][error_type]
+            frames.append(pd.DataFrame(dict(
+                fixed, split=split, split_kind=split_kind(split), rollout=np.arange(error.size),
+                error_type=error_type, error=error, baseline=errors[split][f"baseline_{error_type}"])))
+    return pd.concat(frames, ignore_index=True)
+
+
+def error_table(paths) -> pd.DataFrame:
+    """Long table of per-rollout errors from errors files, columns COLUMNS.
+
+    error: eq. (2) of the model (inf where it diverged); baseline: the
+    no-change prediction's error on the same windows. Two files for the same
+    (variant, dataset, label, p) are refused: they would be averaged together.
+    """
+    return _error_table(_loaded(paths))
+
+
+def _error_table(loaded) -> pd.DataFrame:
+    frames, seen = [], {}
+    for path, errors, meta in loaded:
+        frame = _file_table(errors, meta)
+        key = tuple(frame.loc[0, ["variant", "dataset", "label", "p"]])
+        if key in seen:
+            raise ValueError(f"{path} and {seen[key]} both hold (variant, dataset, label, p) = {key}")
+        seen[key] = path
+        frames.append(frame)
+    if not frames:
+        raise ValueError("error_table: no errors files given")
+    df = pd.concat(frames, ignore_index=True)[list(COLUMNS)]
+    return df.astype(dict(p="int64", h="int64", averaging="bool", rollout="int64",
+                          error="float64", baseline="float64"))
+
+
+def select(df: pd.DataFrame, variant=None, dataset=None, error_types=None) -> pd.DataFrame:
+    """Rows of one variant / dataset / some error types; dataset None means
+    "the only one": mixing Sines and GPs in one ranking would be meaningless."""
+    if variant is not None:
+        df = df[df["variant"] == variant]
+    if error_types is not None:
+        df = df[df["error_type"].isin(error_types)]
+    if dataset is not None:
+        df = df[df["dataset"] == dataset]
+    elif df["dataset"].nunique() > 1:
+        raise ValueError(f"several datasets {sorted(df['dataset'].unique())}: pass dataset=")
+    if df.empty:
+        raise ValueError(f"no rows for variant={variant!r}, dataset={dataset!r}, error_types={error_types}")
+    return df
+
+
+# ---- summaries -------------------------------------------------------------------
+
+_SUMMARY_KEYS = ["variant", "dataset", "label", "p", "split_kind", "error_type"]
+
+
+def summary_table(df: pd.DataFrame) -> pd.DataFrame:
+    """Mean and median per-rollout error per (variant, dataset, label, p,
+    split_kind, error_type); transfer pools the three transfer splits' rollouts.
+    Columns: the keys, mean, median, baseline_mean, n_rollouts."""
+    grouped = df.groupby(_SUMMARY_KEYS, sort=True)
+    return grouped.agg(mean=("error", "mean"), median=("error", "median"),
+                       baseline_mean=("baseline", "mean"), n_rollouts=("error", "size")).reset_index()
+
+
+def transfer_gap(df: pd.DataFrame) -> pd.DataFrame:
+    """Per (variant, dataset, label, p, error_type): iid_mean, transfer_mean,
+    gap = transfer_mean - iid_mean (physical units) and ratio = transfer / iid."""
+    summary = summary_table(df)
+    keys = [k for k in _SUMMARY_KEYS if k != "split_kind"]
+    wide = summary.pivot_table(index=keys, columns="split_kind", values="mean", aggfunc="first")
+    out = pd.DataFrame({"iid_mean": wide.get("iid"), "transfer_mean": wide.get("transfer")})
+    out["gap"] = out["transfer_mean"] - out["iid_mean"]
+    out["ratio"] = out["transfer_mean"] / out["iid_mean"]
+    return out.reset_index()
+
+# ---- models and their convergence ----------------------------------------------------
+
+MODEL_COLUMNS = ("variant", "dataset", "method", "label", "p", "h", "averaging", "converged", "tail_improvement",
+                 "criterion", "validation_score", "fit_seconds")
+
+
+def _model_row(meta: dict) -> dict:
+    """One errors file's model: its grid cell and how its training ended."""
+    # Files written before convergence was recorded: unknown, never assumed converged.
+    convergence = meta.get("convergence") or {}
+    return dict({key: meta[key] for key in _MODEL_KEYS},
+                label=method_label(meta["method"], meta["h"], meta["averaging"]),
+                converged=convergence.get("converged"), tail_improvement=convergence.get("tail_improvement"),
+                criterion=convergence.get("criterion"), validation_score=meta.get("validation_score"),
+                fit_seconds=meta.get("fit_seconds"))
+
+
+def model_table(paths) -> pd.DataFrame:
+    """One row per errors file, columns MODEL_COLUMNS. converged is True,
+    False (the validation score was still improving when the budget ran out)
+    or None (not reported); tail_improvement: the relative improvement of the
+    validation loss over the last half of the budget (None if not reported)."""
+    return _model_table(_loaded(paths))
+
+
+def _model_table(loaded) -> pd.DataFrame:
+    frame = pd.DataFrame([_model_row(meta) for _, _, meta in loaded], columns=list(MODEL_COLUMNS))
+    frame["converged"] = frame["converged"].astype(object).where(frame["converged"].notna(), None)
+    return frame
+
+
+def error_and_model_tables(paths) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """error_table and model_table of the same files, each file read once."""
+    loaded = list(_loaded(paths))
+    return _error_table(loaded), _model_table(loaded)
+
+
+def _is_known(value) -> bool:
+    return value is not None and not pd.isna(value)
+
+
+def is_unconverged(value) -> bool:
+    """converged == False, for Python and numpy booleans; None is unknown."""
+    return _is_known(value) and not bool(value)
+
+
+def convergence_table(models: pd.DataFrame) -> pd.DataFrame:
+    """Per method: models, converged, not_converged, unknown, max_tail_improvement."""
+    flags = models["converged"]
+    frame = models.assign(is_true=flags.map(lambda v: _is_known(v) and bool(v)), is_false=flags.map(is_unconverged),
+                          tail=pd.to_numeric(models["tail_improvement"], errors="coerce"))
+    out = frame.groupby("method").agg(models=("label", "size"), converged=("is_true", "sum"),
+                                      not_converged=("is_false", "sum"), max_tail_improvement=("tail", "max"))
+    out.insert(3, "unknown", out["models"] - out["converged"] - out["not_converged"])
+    return out.reset_index()
+
+
+def unconverged_models(models: pd.DataFrame) -> pd.DataFrame:
+    """The models whose training ended unconverged (converged == False), one
+    row per grid cell, the largest tail_improvement (how much the validation
+    loss still fell over the last half of the budget) first."""
+    keep = models[models["converged"].map(is_unconverged)]
+    columns = ["variant", "dataset", "method", "p", "h", "averaging", "tail_improvement", "criterion"]
+    return keep.sort_values("tail_improvement", ascending=False)[columns].reset_index(drop=True)
+
+

@@ -1,0 +1,228 @@
+"""The workflow's stages, one function per Snakemake rule and named after it
+(rule ``train_<method>`` calls ``train``). The rule scripts in
+workflow/scripts/ call only these; each works without Snakemake too: it reads
+its input files, validates them, and writes its outputs atomically.
+
+    acquire -> twin -> split -> normalize -> train -> evaluate -> track -> aggregate
+                                data_figures, manifest (beside them)
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+
+# ---- data --------------------------------------------------------------------------
+
+def acquire(config: dict, dataset: str, dest) -> Path:
+    """rule acquire: ``<dataset>_full.npz`` from the emulator, Edmond or a local
+    directory (``data.source``); see transdyn.data.acquire."""
+    from transdyn.data.acquire import acquire_recording
+
+    return acquire_recording(config, dataset, Path(dest))
+
+
+def twin(real_path, out_path, dataset: str, data: dict, twin_cfg: dict, dt: float, layout: dict) -> None:
+    """rule twin: the sim variant of dataset: the release's own twin where
+    ``data.twin`` is release and the release has one (Sines), else our CAD
+    twin of real_path (transdyn.data.twin.write_twin)."""
+    from transdyn.data import release
+    from transdyn.data.twin import write_twin
+
+    if release.uses_release_twin(data, dataset):
+        release.install_release_twin(data, dataset, out_path, layout)
+        return
+    if data["twin"] == "release":
+        log.warning("the release has no twin of %s (only of %s): simulating it (data.twin)",
+                    dataset, ", ".join(release.TWIN_DATASETS))
+    write_twin(real_path, out_path, twin_cfg, dt)
+
+
+def split(full_path, out_dir, dataset: str, variant: str, data: dict, layout: dict) -> None:
+    """rule split: the six splits of (dataset, variant): the release's own files
+    where ``data.splits`` is release (and, for sim, the twin is the release's
+    too), else cut from the ``_full`` recording at full_path."""
+    from transdyn.data import release, splits
+
+    published = variant == "real" or release.uses_release_twin(data, dataset)
+    if data["splits"] == "release" and published:
+        release.install_release_splits(data, dataset, variant, out_dir, layout)
+    else:
+        splits.write_splits(full_path, out_dir, dataset, layout)
+
+
+def normalize(training_path, out_paths, settings) -> None:
+    """rule normalize: standardization statistics of the training windows
+    (never materialized), one file per (horizon, history, "avg" | "raw") in
+    settings, from one load of the split."""
+    from transdyn.data import recordings, windows
+    from transdyn.grid import is_averaging
+
+    arrays = recordings.load_recording(training_path)
+    observations, actions = recordings.observations_actions(arrays)
+    for out_path, (horizon, history, avg) in zip(out_paths, settings):
+        train = windows.Windows(observations, actions, int(horizon), int(history), is_averaging(avg))
+        windows.compute_standardization(train).save(out_path)
+        log.info("p=%s h=%s %s: %d training windows, input dim %d -> %s",
+                 horizon, history, avg, train.n, train.input_dim, out_path)
+
+
+def data_figures(real_path, sim_path, figure2_path, overlay_path,
+                 layout, distributions, rollout: int, source: str) -> None:
+    """rule data_figures: the paper's Figure 2 and the twin-vs-recording overlay."""
+    from transdyn.config import source_label
+    from transdyn.data import recordings
+    from transdyn.evaluation import figures
+
+    real = recordings.load_recording(real_path)
+    sim = recordings.load_recording(sim_path)
+    label = source_label(source)
+    figures.figure2(real, layout, distributions, rollout, figure2_path, label)
+    figures.twin_overlay(real, sim, rollout, overlay_path, label)
+
+
+def manifest(paths, out_path, config: dict) -> dict:
+    """rule manifest: sha256, size and origin of every data file."""
+    from transdyn.provenance import write_manifest
+
+    return write_manifest(list(paths), out_path, config)
+
+
+# ---- models --------------------------------------------------------------------------
+
+#: what torch (OpenMP) and TensorFlow read, at import, for their CPU thread pools
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "TF_NUM_INTRAOP_THREADS", "TF_NUM_INTEROP_THREADS")
+
+
+def limit_threads(threads: int | None) -> None:
+    """Hold torch and TensorFlow to the CPUs the scheduler gave this job.
+
+    By default each takes every core: with -j2 on two cores, two jobs of two
+    spinning threads each. Must run before the method's module imports torch
+    or TensorFlow. Where the user set any of these variables, all are left
+    alone (torch reads MKL_NUM_THREADS before OMP_NUM_THREADS: a partial
+    override would contradict the user's choice).
+    """
+    if not threads or any(name in os.environ for name in THREAD_VARIABLES):
+        return
+    for name in THREAD_VARIABLES:
+        os.environ[name] = str(int(threads))
+
+
+def train(method: str, hyperparameters: dict, training: dict, training_path, validation_path,
+          normalization_path, out_dir, horizon: int, history: int, averaging: bool,
+          threads: int | None = None) -> None:
+    """rule train_<method>: fit one registered method on one grid cell and save
+    it to out_dir (threads: CPU threads torch / TensorFlow may use; None = their default)."""
+    from transdyn.data.windows import Standardization, windows_from_split
+    from transdyn.methods import get
+
+    limit_threads(threads)
+
+    train = windows_from_split(training_path, horizon, history, averaging)
+    validation = windows_from_split(validation_path, horizon, history, averaging,
+                                            stride=int(training["validation_stride"]))
+    stats = Standardization.load(normalization_path)
+    stats.check_cell(horizon, history, averaging, train.input_dim, path=normalization_path)
+    model = get(method)(seed=int(training["seed"]), **hyperparameters)
+    log.info("%s at p=%d h=%d averaging=%s: %d training / %d validation windows, input dim %d",
+             method, horizon, history, averaging, train.n, validation.n, train.input_dim)
+    start = time.perf_counter()
+    model.fit(train, validation, stats)
+    model.fit_seconds_ = time.perf_counter() - start
+    log.info("fitted in %.1f s; validation mean |error| %.4g", model.fit_seconds_, model.validation_score_)
+    model.save(out_dir)
+
+
+def evaluate(model_dir, split_paths: dict, errors_path, record_path, cell: dict,
+             context: dict, data: dict | None = None) -> None:
+    """rule evaluate: score one model on the test splits, save its errors file,
+    and write the record of its MLflow run (transdyn.records).
+
+    cell: variant, dataset, method, p, h, avg; context: budget, data_source,
+    label (the results tree's), stride, seeds; data: {role: path} of every
+    data file the model saw."""
+    from transdyn import records
+    from transdyn.evaluation import evaluate as scoring
+
+    meta = {**cell, "budget": context["budget"], "data_source": context["data_source"],
+            "data_label": context["label"], "seeds": context["seeds"]}
+    result = scoring.evaluate_model(model_dir, split_paths, int(context["stride"]), meta)
+    scoring.save_errors(errors_path, result)
+    records.write_model_record(record_path, cell, context, result, model_dir, errors_path, data)
+
+
+def track(record_paths, runs_path, tracking_cfg: dict, label: str, datasets: list[str],
+          manifest_path=None) -> None:
+    """rule track: create the MLflow store once and log every model's run
+    (transdyn.records.track_models)."""
+    from transdyn import records
+
+    records.track_models(record_paths, runs_path, tracking_cfg, label, datasets, manifest_path)
+
+
+# ---- results ---------------------------------------------------------------------------
+
+def _dataset_results(df, models, dataset: str, outputs: dict, config: dict) -> dict:
+    """One dataset's Figures 4 and 5, average ranks, Kendall tau and findings."""
+    from transdyn.evaluation import figures, findings, rankings, report
+
+    caption = f"{dataset}, {report.caption(config)}"
+    ranks = rankings.average_ranks(df, dataset=dataset)
+    tau = rankings.rank_correlation(df, n_bootstrap=int(config["report"]["n_bootstrap"]),
+                                    seed=int(config["training"]["seed"]), dataset=dataset)
+    figures.figure4(df, outputs["figure4"][dataset], caption, dataset=dataset)
+    figures.figure5(ranks, outputs["figure5"][dataset], caption)
+    found = findings.findings(df, models, tau, dataset)
+    log.info("%s: Kendall tau(iid, transfer) = %.3f [%.3f, %.3f]; findings %s", dataset, tau["tau"],
+             tau["low"], tau["high"], dict(zip(found["id"], found["verdict"])))
+    found.insert(0, "dataset", dataset)
+    return {"ranks": ranks.assign(dataset=dataset).reset_index(), "corr": {"dataset": dataset, **tau},
+            "findings": found}
+
+
+def aggregate(errors_paths, runs_path, outputs: dict, config: dict, manifest_path=None) -> None:
+    """rule aggregate: Figures 4 and 5, the tables, the findings and the
+    report, and the report's MLflow run.
+
+    outputs: figure4, figure5 ({dataset: path}), summary, transfer_gap, ranks,
+    rank_correlation, findings, convergence (CSV paths), report (HTML path),
+    run (JSON path). manifest_path: the data manifest, whose input hashes
+    the report prints."""
+    import pandas as pd   # pandas, matplotlib, scipy: only this job needs them
+
+    from transdyn import provenance, records
+    from transdyn.evaluation import report, tables as long_tables
+
+    df, models = long_tables.error_and_model_tables(errors_paths)
+    datasets = config["benchmark"]["datasets"]
+    results = [_dataset_results(df, models, dataset, outputs, config) for dataset in datasets]
+    figures = {f"Figure {n} ({d})": outputs[f"figure{n}"][d] for d in datasets for n in (4, 5)}
+    correlations = [r["corr"] for r in results]
+    found = pd.concat([r["findings"] for r in results], ignore_index=True)
+    tables = {"summary": long_tables.summary_table(df), "transfer_gap": long_tables.transfer_gap(df),
+              "ranks": pd.concat([r["ranks"] for r in results]),
+              "convergence": long_tables.convergence_table(models)}
+    for key, table in {**tables, "findings": found, "rank_correlation": pd.DataFrame(correlations)}.items():
+        report.write_csv(table, outputs[key])
+    context = {"budget": config["budget"], "data_source": config["data"]["source"], "findings": found,
+               "budget_notes": report.budget_notes(config), "rank_correlation": correlations[0],
+               "mlflow_links": records.links(runs_path, config["tracking"]["ui"]),
+               "tracking_note": records.tracking_note(runs_path),
+               "timings": report.timings_table(Path(outputs["report"]).parent / "benchmarks"),
+               "git_commit": provenance.git_commit()}
+    shown = {report.TABLE_TITLES[k]: t for k, t in tables.items()}
+    shown[report.UNCONVERGED_TITLE] = long_tables.unconverged_models(models)   # which cells, and by how much
+    if manifest_path:
+        data_manifest = provenance.load_manifest(manifest_path)
+        shown[report.INPUTS_TITLE] = provenance.input_hashes_table(data_manifest)
+        context["provenance_note"] = provenance.unpinned_note(data_manifest)
+        if context["provenance_note"]:
+            log.warning("%s", context["provenance_note"])
+    report.write_report(outputs["report"], shown, figures, context)
+    records.track_report(outputs, config, correlations, found, manifest_path)
