@@ -15,7 +15,8 @@ import torch
 from transdyn.methods.base import Method, no_change_prediction
 from transdyn.methods.eql import (BETA, GAMMA, LOG_ALPHA_INIT, ZETA, EquationLearner, deterministic_gate,
                                   division, expected_l0, sampled_gate)
-from transdyn.methods.nn import NeuralNetwork, epoch_rows, grid_candidates, validation_mse
+from transdyn.methods._torch import epoch_rows, grid_candidates, validation_mse
+from transdyn.methods.nn import NeuralNetwork
 from transdyn.data.windows import Windows, compute_standardization
 
 HORIZON, HISTORY = 10, 1

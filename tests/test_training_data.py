@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import torch
 
-from transdyn.methods.nn import BatchSource
+from transdyn.methods._torch import BatchSource
 from transdyn.data.windows import Windows, compute_standardization
 
 

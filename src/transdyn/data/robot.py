@@ -29,6 +29,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from transdyn.data.tape import Program, ZERO, add, add_all, cross, dot, mtv, mul, mv, recorded, scale, sub, vsum
+
 N_JOINTS = 3
 N_INERTIAL = 10  # per link
 N_PARAMETERS = N_JOINTS * N_INERTIAL + 2 * N_JOINTS  # + viscous + Coulomb
@@ -110,17 +112,9 @@ def inertia_matrix(inertial_link: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------- batched algebra
 #
-# Vectors are 3-tuples and rotations 3x3 nested tuples of *entries*. An entry
-# is either a Python float, a constant (a kinematic or inertial parameter, or
-# an exact 0 or 1), or a batched value: a (B,) array, or a `_Symbol` standing
-# for one while a program is recorded. Per-component (B,) arrays keep numpy's
-# inner loop over B contiguous values rather than over 3 components, and
-# constant zeros and ones are folded away here, before numpy sees them, so an
-# axis along +-x/y/z, an identity placement rotation, a zero offset or a zero
-# inertial parameter costs nothing, while arbitrary axes and rotations go
-# through the same code. Batched values are never modified in place.
-
-
+# The dynamics below are written in transdyn.data.tape's entry algebra
+# (vectors as 3-tuples of per-component (B,) arrays, constants folded away)
+# and recorded once per parameter set as a tape Program, then replayed.
 
 def pseudo_inertia(inertial_link) -> np.ndarray:
     """10 inertial parameters -> (4, 4) pseudo-inertia J = [[0.5 tr(I) 1 - I, h], [h^T, m]].
@@ -142,310 +136,9 @@ def inertial_from_pseudo_inertia(j) -> list:
     return [j[3, 3], j[0, 3], j[1, 3], j[2, 3],
             j[1, 1] + j[2, 2], -j[0, 1], j[0, 0] + j[2, 2], -j[0, 2], -j[1, 2], j[0, 0] + j[1, 1]]
 
-def _is_const(x) -> bool:
-    return isinstance(x, float)
-
-
-def _mul(a, b):
-    for x, y in ((a, b), (b, a)):
-        if _is_const(x):
-            if x == 0.0:
-                return 0.0
-            if x == 1.0:
-                return y
-            if x == -1.0:
-                return -y
-    return a * b
-
-
-def _add(a, b):
-    if _is_const(b) and b == 0.0:
-        return a
-    if _is_const(a) and a == 0.0:
-        return b
-    return a + b
-
-
-def _sub(a, b):
-    if _is_const(b) and b == 0.0:
-        return a
-    if _is_const(a) and a == 0.0:
-        return -b
-    return a - b
-
-
-def _sum(terms):
-    """Sum of entries: the constants first (no numpy call), then the rest."""
-    const, total = 0.0, None
-    for t in terms:
-        if _is_const(t):
-            const += t
-        else:
-            total = t if total is None else total + t
-    return const if total is None else _add(total, const)
-
-
-def _dot(a, b):
-    return _sum([_mul(x, y) for x, y in zip(a, b)])
-
-
-def _scale(v, s):
-    return tuple(_mul(x, s) for x in v)
-
-
-def _vsum(*vectors):
-    return tuple(_sum(parts) for parts in zip(*vectors))
-
-
-def _cross(a, b):
-    return (
-        _sub(_mul(a[1], b[2]), _mul(a[2], b[1])),
-        _sub(_mul(a[2], b[0]), _mul(a[0], b[2])),
-        _sub(_mul(a[0], b[1]), _mul(a[1], b[0])),
-    )
-
-
-def _mv(r, v):
-    """Matrix entries @ vector."""
-    return tuple(_dot(row, v) for row in r)
-
-
-def _mtv(r, v):
-    """transpose(matrix entries) @ vector."""
-    return tuple(_dot(col, v) for col in zip(*r))
-
-
-_ZERO = (0.0, 0.0, 0.0)
-
-
-# ---------------------------------------------------------------- recorded programs
-#
-# Walking the entry algebra above costs thousands of Python calls per
-# evaluation, more than the numpy calls it issues when B is in the tens or
-# hundreds. But which calls it issues depends only on the constants (the chain
-# and the parameters), so it runs once on `_Symbol`s, recording a `_Program`:
-# the flat list of numpy calls, which each later evaluation just replays.
-
-
-class _Symbol:
-    """Stands for a (B,) array while a `_Tape` records; arithmetic records."""
-
-    __slots__ = ("tape", "index")
-    __array_ufunc__ = None  # a numpy scalar operand defers to the methods below
-
-    def __init__(self, tape: "_Tape", index: int):
-        self.tape, self.index = tape, index
-
-    def __add__(self, other):
-        return self.tape.record(np.add, self, other)
-
-    def __radd__(self, other):
-        return self.tape.record(np.add, other, self)
-
-    def __sub__(self, other):
-        return self.tape.record(np.subtract, self, other)
-
-    def __rsub__(self, other):
-        return self.tape.record(np.subtract, other, self)
-
-    def __mul__(self, other):
-        return self.tape.record(np.multiply, self, other)
-
-    def __rmul__(self, other):
-        return self.tape.record(np.multiply, other, self)
-
-    def __truediv__(self, other):
-        return self.tape.record(np.divide, self, other)
-
-    def __rtruediv__(self, other):
-        return self.tape.record(np.divide, other, self)
-
-    def __neg__(self):
-        return self.tape.record(np.multiply, -1.0, self)  # exact, like negation
-
-
-class _Tape:
-    """Records binary numpy calls on values numbered in order of creation.
-
-    While recording it reuses a call already recorded (common
-    subexpressions) and removes negations where an identity allows; both are
-    exact in IEEE arithmetic (+ and * commute, rounding is symmetric under
-    negation), so the program computes bit for bit what the algebra asks."""
-
-    def __init__(self):
-        self.n_values = 0
-        self.inputs: list = []  # value numbers, in argument order
-        self.constants: dict = {}  # float.hex -> value number
-        self.constant_value: dict = {}  # value number -> float
-        self.ops: list = []  # (out, ufunc, a, b), in value numbers
-        self.seen: dict = {}  # (ufunc, a, b) -> out
-        self.defs: dict = {}  # out -> (ufunc, a, b)
-
-    def _new(self) -> int:
-        self.n_values += 1
-        return self.n_values - 1
-
-    def input(self, n: int) -> tuple:
-        """n new inputs, to be passed to the program in this order."""
-        numbers = [self._new() for _ in range(n)]
-        self.inputs += numbers
-        return tuple(_Symbol(self, i) for i in numbers)
-
-    def _number(self, x) -> int:
-        if isinstance(x, _Symbol):
-            return x.index
-        x = float(x)
-        if x.hex() not in self.constants:
-            number = self._new()
-            self.constants[x.hex()], self.constant_value[number] = number, x
-        return self.constants[x.hex()]
-
-    def _negated(self, number):
-        """y when value `number` was recorded as -1.0 * y, else None."""
-        op = self.defs.get(number)
-        if op and op[0] is np.multiply and self.constant_value.get(op[1]) == -1.0:
-            return op[2]
-        return None
-
-    def _simplify(self, ufunc, a, b):
-        """An equivalent, cheaper call, or the value number it reduces to."""
-        neg_a, neg_b = self._negated(a), self._negated(b)
-        if ufunc is np.add and neg_b is not None:
-            return np.subtract, a, neg_b  # a + (-y) = a - y
-        if ufunc is np.add and neg_a is not None:
-            return np.subtract, b, neg_a
-        if ufunc is np.subtract and neg_b is not None:
-            return np.add, a, neg_b  # a - (-y) = a + y
-        if ufunc is np.multiply and a in self.constant_value:
-            c, inner = self.constant_value[a], self.defs.get(b)
-            if neg_b is not None:  # c (-y) = (-c) y
-                return neg_b if c == -1.0 else (np.multiply, self._number(-c), neg_b)
-            if c == -1.0 and inner and inner[0] is np.subtract:
-                return np.subtract, inner[2], inner[1]  # -(x - y) = y - x
-            if c == -1.0 and inner and inner[0] is np.multiply and inner[1] in self.constant_value:
-                return np.multiply, self._number(-self.constant_value[inner[1]]), inner[2]
-        if ufunc is np.multiply and (neg_a is not None or neg_b is not None):
-            # x (-y) = -(x y): the negation then usually merges into a sum
-            x, y = (neg_a, b) if neg_a is not None else (a, neg_b)
-            return (-self.record(np.multiply, _Symbol(self, x), _Symbol(self, y))).index
-        return ufunc, a, b
-
-    def _ordered(self, ufunc, a, b):
-        """One order for commuting operands (constants first): finds repeats."""
-        if ufunc in (np.add, np.multiply):
-            key = lambda x: (x not in self.constant_value, x)  # noqa: E731
-            if key(b) < key(a):
-                a, b = b, a
-        return ufunc, a, b
-
-    def record(self, ufunc, a, b) -> _Symbol:
-        call = self._ordered(ufunc, self._number(a), self._number(b))
-        while (simpler := self._simplify(*call)) != call:
-            if not isinstance(simpler, tuple):
-                return _Symbol(self, simpler)  # reduced to an existing value
-            call = self._ordered(*simpler)
-        if call not in self.seen:
-            out = self._new()
-            self.ops.append((out,) + call)
-            self.seen[call], self.defs[out] = out, call
-        return _Symbol(self, self.seen[call])
-
-    def program(self, outputs) -> "_Program":
-        return _Program(self, outputs)
-
-
-class _Program:
-    """A recorded tape, ready to replay into caller-given output arrays.
-
-    Calls no output needs are dropped; the call computing an output writes
-    straight into its output array (no copy afterwards); and registers are
-    reused, so that an array is released (overwritten) after its last use,
-    which keeps the working set small at large B.
-
-    Register layout: inputs, outputs, one None (the `out` argument of calls
-    that allocate), constants, then temporaries."""
-
-    def __init__(self, tape: _Tape, outputs):
-        self.n_inputs, self.n_outputs = len(tape.inputs), len(outputs)
-        ops = self._live_ops(tape.ops, outputs)
-        computed = {op[0] for op in ops}
-        self.direct = {}  # value number -> the output it is written into
-        for k, o in enumerate(outputs):
-            if isinstance(o, _Symbol) and o.index in computed and o.index not in self.direct:
-                self.direct[o.index] = k
-        self.no_out = self.n_inputs + self.n_outputs
-        # constants as 0-d arrays: numpy takes those faster than Python floats
-        constants = [np.array(v) for v in tape.constant_value.values()]
-        self.template = [None] * (self.no_out + 1) + constants
-        fixed = tape.inputs + [None] * (self.n_outputs + 1) + list(tape.constant_value)
-        register = {number: r for r, number in enumerate(fixed) if number is not None}
-        self.ops = self._allocate(ops, register, keep=set(self.direct))
-        # outputs not written by a call: inputs, constants, repeated values
-        self.copies = [
-            (k, (True, register[o.index]) if isinstance(o, _Symbol) else (False, o))
-            for k, o in enumerate(outputs)
-            if not (isinstance(o, _Symbol) and self.direct.get(o.index) == k)
-        ]
-
-    @staticmethod
-    def _live_ops(ops, outputs) -> list:
-        """The recorded calls that some output needs, in order."""
-        wanted = {o.index for o in outputs if isinstance(o, _Symbol)}
-        live = []
-        for op in reversed(ops):
-            if op[0] in wanted:
-                wanted.update(op[2:])
-                live.append(op)
-        return live[::-1]
-
-    def _allocate(self, ops, register: dict, keep: set) -> list:
-        """Give each computed value a register, reusing those of temporaries
-        past their last use: -> (register, ufunc, a, b, out) per call."""
-        last_use = {}
-        for step, (_, _, a, b) in enumerate(ops):
-            last_use[a] = last_use[b] = step
-        first_temp = len(self.template)
-        free, program = [], []
-        for step, (out, ufunc, a, b) in enumerate(ops):
-            args = register[a], register[b]
-            for v in {a, b}:
-                if last_use[v] == step and v not in keep and register[v] >= first_temp:
-                    free.append(register[v])
-            if free:
-                register[out] = free.pop()
-            else:
-                register[out] = len(self.template)
-                self.template.append(None)
-            target = self.n_inputs + self.direct[out] if out in self.direct else self.no_out
-            program.append((register[out], ufunc) + args + (target,))
-        return program
-
-    def __call__(self, inputs, outputs, zeroed: bool = False) -> None:
-        """Evaluate on `inputs` (B,) arrays, writing into `outputs` (B,) arrays
-        (already zero where the program's output is a constant 0 if `zeroed`)."""
-        assert len(inputs) == self.n_inputs and len(outputs) == self.n_outputs
-        regs = self.template.copy()
-        regs[: self.n_inputs] = inputs
-        regs[self.n_inputs: self.no_out] = outputs
-        for r, ufunc, a, b, out in self.ops:
-            regs[r] = ufunc(regs[a], regs[b], regs[out])
-        for k, (is_register, v) in self.copies:
-            if is_register or not (zeroed and v == 0.0):
-                outputs[k][...] = regs[v] if is_register else v
-
-
-@lru_cache(maxsize=32)
-def _program(build, *constants) -> _Program:
-    """The program `build(tape, *constants)` records, once per distinct
-    (hashable) constants: the callers reuse one parameter set for thousands of
-    steps, so recording is paid once."""
-    tape = _Tape()
-    return tape.program(build(tape, *constants))
-
-
 def _inertial_key(inertial) -> tuple:
     """(3, 10) inertial parameters as nested tuples of floats: constants for
-    the algebra, and a cache key for `_program`."""
+    the algebra, and a cache key for `recorded`."""
     rows = np.asarray(inertial, dtype=float).reshape(N_JOINTS, N_INERTIAL).tolist()
     return tuple(map(tuple, rows))
 
@@ -501,7 +194,7 @@ def _axis_rotation(joint: _Joint, s, c):
     one_minus_c = 1.0 - c
     return tuple(
         tuple(
-            _sum([c if i == j else 0.0, _mul(s, skew[i][j]), _mul(one_minus_c, a[i] * a[j])])
+            add_all([c if i == j else 0.0, mul(s, skew[i][j]), mul(one_minus_c, a[i] * a[j])])
             for j in range(3)
         )
         for i in range(3)
@@ -515,7 +208,7 @@ def _rotations(sin, cos) -> list:
         axis_rot = _axis_rotation(joint, s, c)
         p = joint.placement  # placement @ axis_rot, free when p is the identity
         rotations.append(tuple(
-            tuple(_sum([_mul(p[i][k], axis_rot[k][j]) for k in range(3)]) for j in range(3))
+            tuple(add_all([mul(p[i][k], axis_rot[k][j]) for k in range(3)]) for j in range(3))
             for i in range(3)
         ))
     return rotations
@@ -535,15 +228,15 @@ class _Link:
 def _forward_pass(rotations, qd, qdd, base_accel) -> list:
     """Newton-Euler outward pass; qd, qdd: one entry per joint (0.0 allowed)."""
     links = []
-    omega_p, alpha_p, accel_p = _ZERO, _ZERO, base_accel
+    omega_p, alpha_p, accel_p = ZERO, ZERO, base_accel
     for joint, r, qd_i, qdd_i in zip(_joints(), rotations, qd, qdd):
         p = joint.translation
-        z_qd = _scale(joint.axis, qd_i)
-        omega_in = _mtv(r, omega_p)
-        omega = _vsum(omega_in, z_qd)
-        alpha = _vsum(_mtv(r, alpha_p), _cross(omega_in, z_qd), _scale(joint.axis, qdd_i))
-        lin = _vsum(accel_p, _cross(alpha_p, p), _cross(omega_p, _cross(omega_p, p)))
-        link = _Link(omega, alpha, _mtv(r, lin))
+        z_qd = scale(joint.axis, qd_i)
+        omega_in = mtv(r, omega_p)
+        omega = vsum(omega_in, z_qd)
+        alpha = vsum(mtv(r, alpha_p), cross(omega_in, z_qd), scale(joint.axis, qdd_i))
+        lin = vsum(accel_p, cross(alpha_p, p), cross(omega_p, cross(omega_p, p)))
+        link = _Link(omega, alpha, mtv(r, lin))
         links.append(link)
         omega_p, alpha_p, accel_p = link.omega, link.alpha, link.accel
     return links
@@ -559,8 +252,8 @@ def _link_wrench(link: _Link, inertial_link):
     """Net force and moment (about the origin) on a link, in its frame."""
     m, h, inertia = _inertial_entries(inertial_link)
     w, a, acc = link.omega, link.alpha, link.accel
-    force = _vsum(_scale(acc, m), _cross(a, h), _cross(w, _cross(w, h)))
-    moment = _vsum(_mv(inertia, a), _cross(w, _mv(inertia, w)), _cross(h, acc))
+    force = vsum(scale(acc, m), cross(a, h), cross(w, cross(w, h)))
+    moment = vsum(mv(inertia, a), cross(w, mv(inertia, w)), cross(h, acc))
     return force, moment
 
 
@@ -568,20 +261,20 @@ def _backward_pass(rotations, wrenches) -> list:
     """Propagate link wrenches to the root; one torque entry per joint."""
     joints = _joints()
     tau = [0.0] * N_JOINTS
-    f_child, n_child = _ZERO, _ZERO
+    f_child, n_child = ZERO, ZERO
     for i in reversed(range(N_JOINTS)):
         force, moment = wrenches[i]
-        f, n = _vsum(force, f_child), _vsum(moment, n_child)
-        tau[i] = _dot(n, joints[i].axis)
+        f, n = vsum(force, f_child), vsum(moment, n_child)
+        tau[i] = dot(n, joints[i].axis)
         if i > 0:  # express in the parent's frame for the next link up
-            f_child = _mv(rotations[i], f)
-            n_child = _vsum(_mv(rotations[i], n), _cross(joints[i].translation, f_child))
+            f_child = mv(rotations[i], f)
+            n_child = vsum(mv(rotations[i], n), cross(joints[i].translation, f_child))
     return tau
 
 
 def _gravity_base(gravity: bool = True) -> tuple:
     """Gravity as the base's upward acceleration."""
-    return tuple((-GRAVITY).tolist()) if gravity else _ZERO
+    return tuple((-GRAVITY).tolist()) if gravity else ZERO
 
 
 def _rnea(rotations, qd, qdd, inertial, base) -> list:
@@ -599,11 +292,11 @@ def _jacobians(rotations) -> list:
     joints = _joints()
     jac = []
     for j in range(N_JOINTS):
-        u, v = joints[j].axis, _ZERO
+        u, v = joints[j].axis, ZERO
         row = {j: (u, v)}
         for i in range(j + 1, N_JOINTS):
             r = rotations[i]
-            u, v = _mtv(r, u), _mtv(r, _vsum(v, _cross(u, joints[i].translation)))
+            u, v = mtv(r, u), mtv(r, vsum(v, cross(u, joints[i].translation)))
             row[i] = (u, v)
         jac.append(row)
     return jac
@@ -619,11 +312,11 @@ def _mass_matrix(rotations, inertial) -> list:
         for k in range(i + 1):
             u, v = jac[k][i]
             # the wrench link i needs for a unit acceleration of joint k at rest
-            n = _vsum(_mv(inertia, u), _cross(h, v))
-            f = _vsum(_scale(v, m), _cross(u, h))
+            n = vsum(mv(inertia, u), cross(h, v))
+            f = vsum(scale(v, m), cross(u, h))
             for j in range(k + 1):
                 uj, vj = jac[j][i]
-                mass[j][k] = _sum([mass[j][k], _dot(uj, n), _dot(vj, f)])
+                mass[j][k] = add_all([mass[j][k], dot(uj, n), dot(vj, f)])
     for j in range(N_JOINTS):
         for k in range(j):
             mass[j][k] = mass[k][j]
@@ -636,16 +329,16 @@ def _solve_spd(m, r) -> list:
     calls instead of a batched LAPACK solve. M's condition number is ~1e2."""
     (a, b, c), (_, d, e), (_, _, f) = m
     cof = {
-        (0, 0): _sub(_mul(d, f), _mul(e, e)),
-        (0, 1): _sub(_mul(c, e), _mul(b, f)),
-        (0, 2): _sub(_mul(b, e), _mul(c, d)),
-        (1, 1): _sub(_mul(a, f), _mul(c, c)),
-        (1, 2): _sub(_mul(b, c), _mul(a, e)),
-        (2, 2): _sub(_mul(a, d), _mul(b, b)),
+        (0, 0): sub(mul(d, f), mul(e, e)),
+        (0, 1): sub(mul(c, e), mul(b, f)),
+        (0, 2): sub(mul(b, e), mul(c, d)),
+        (1, 1): sub(mul(a, f), mul(c, c)),
+        (1, 2): sub(mul(b, c), mul(a, e)),
+        (2, 2): sub(mul(a, d), mul(b, b)),
     }
     adj = [[cof[min(i, j), max(i, j)] for j in range(3)] for i in range(3)]
-    inv_det = 1.0 / _dot((a, b, c), adj[0])
-    return [_mul(_dot(row, r), inv_det) for row in adj]
+    inv_det = 1.0 / dot((a, b, c), adj[0])
+    return [mul(dot(row, r), inv_det) for row in adj]
 
 
 # ---------------------------------------------------------------- programs
@@ -660,7 +353,7 @@ def _mass_and_bias_tape(tape, inertial):
     """Outputs: M's 9 entries row by row, then the bias (RNEA at qdd = 0)."""
     sin, cos, qd = (tape.input(N_JOINTS) for _ in range(3))
     rotations = _rotations(sin, cos)
-    bias = _rnea(rotations, qd, _ZERO, inertial, _gravity_base())
+    bias = _rnea(rotations, qd, ZERO, inertial, _gravity_base())
     return [x for row in _mass_matrix(rotations, inertial) for x in row] + bias
 
 
@@ -668,20 +361,20 @@ def _forward_dynamics_tape(tape, inertial, rotor):
     """qdd from sin q, cos q, qd and the net torque tau - friction."""
     sin, cos, qd, net = (tape.input(N_JOINTS) for _ in range(4))
     rotations = _rotations(sin, cos)
-    bias = _rnea(rotations, qd, _ZERO, inertial, _gravity_base())
+    bias = _rnea(rotations, qd, ZERO, inertial, _gravity_base())
     mass = _mass_matrix(rotations, inertial)
     for j in range(N_JOINTS):
-        mass[j][j] = _add(mass[j][j], rotor[j])
-    return _solve_spd(mass, [_sub(x, y) for x, y in zip(net, bias)])
+        mass[j][j] = add(mass[j][j], rotor[j])
+    return _solve_spd(mass, [sub(x, y) for x, y in zip(net, bias)])
 
 
 def _symmetric_outer(x, y):
     """The coefficients of [I_xx, I_xy, I_yy, I_xz, I_yz, I_zz] in x^T I y."""
     def pair(i, j):
-        return _add(_mul(x[i], y[j]), _mul(x[j], y[i]))
+        return add(mul(x[i], y[j]), mul(x[j], y[i]))
 
-    return (_mul(x[0], y[0]), pair(0, 1), _mul(x[1], y[1]), pair(0, 2), pair(1, 2),
-            _mul(x[2], y[2]))
+    return (mul(x[0], y[0]), pair(0, 1), mul(x[1], y[1]), pair(0, 2), pair(1, 2),
+            mul(x[2], y[2]))
 
 
 def _regressor_tape(tape):
@@ -699,10 +392,10 @@ def _regressor_tape(tape):
             # i at a time: the mass multiplies v . acc; the first moment h the
             # vector h_coef in v . (alpha x h + w x (w x h)) + u . (h x acc);
             # the inertia I the terms of u^T I alpha + (u x w)^T I w.
-            h_coef = _vsum(_cross(v, alpha), _cross(_cross(v, w), w), _cross(acc, u))
-            i_coef = tuple(map(_add, _symmetric_outer(u, alpha),
-                               _symmetric_outer(_cross(u, w), w)))
-            cols[j][N_INERTIAL * i: N_INERTIAL * (i + 1)] = (_dot(v, acc),) + h_coef + i_coef
+            h_coef = vsum(cross(v, alpha), cross(cross(v, w), w), cross(acc, u))
+            i_coef = tuple(map(add, _symmetric_outer(u, alpha),
+                               _symmetric_outer(cross(u, w), w)))
+            cols[j][N_INERTIAL * i: N_INERTIAL * (i + 1)] = (dot(v, acc),) + h_coef + i_coef
     return [x for row in cols for x in row]
 
 
@@ -721,7 +414,7 @@ def _component_major(*arrays):
     return shape[0], [a.T.copy() for a in arrays]
 
 
-def _run(program: _Program, inputs, b: int, shapes=((N_JOINTS,),)) -> list:
+def _run(program: Program, inputs, b: int, shapes=((N_JOINTS,),)) -> list:
     """Evaluate a program on component-major (3, B) inputs: its outputs, in
     order and row-major, fill one (B, *shape) array per shape."""
     outs = [np.empty((b, math.prod(shape))) for shape in shapes]
@@ -749,7 +442,7 @@ def friction_torque(qd, viscous, coulomb, velocity_scale: float = 0.0) -> np.nda
 def rigid_body_torque(q, qd, qdd, inertial: np.ndarray, gravity: bool = True) -> np.ndarray:
     """Batched RNEA without friction: (B,3) x3, inertial (3,10) -> (B,3) Nm."""
     b, (q, qd, qdd) = _component_major(q, qd, qdd)
-    program = _program(_rigid_body_tape, _inertial_key(inertial), bool(gravity))
+    program = recorded(_rigid_body_tape, _inertial_key(inertial), bool(gravity))
     return _run(program, (np.sin(q), np.cos(q), qd, qdd), b)[0]
 
 
@@ -757,7 +450,7 @@ def inverse_dynamics(q, qd, qdd, theta: np.ndarray) -> np.ndarray:
     """Joint torque (B,3) Nm that produces qdd: rigid body + friction."""
     inertial, viscous, coulomb = split_parameters(theta)
     b, (q, qd, qdd) = _component_major(q, qd, qdd)
-    program = _program(_rigid_body_tape, _inertial_key(inertial), True)
+    program = recorded(_rigid_body_tape, _inertial_key(inertial), True)
     rigid = _run(program, (np.sin(q), np.cos(q), qd, qdd), b)[0]
     return rigid + friction_torque(qd, viscous[:, None], coulomb[:, None]).T
 
@@ -766,7 +459,7 @@ def mass_matrix_and_bias(q, qd, inertial: np.ndarray):
     """M(q) (B,3,3) and bias c(q,qd) + g(q) (B,3): M from each link's joint
     Jacobians (exactly symmetric), the bias from one RNEA pass at qdd = 0."""
     b, (q, qd) = _component_major(q, qd)
-    program = _program(_mass_and_bias_tape, _inertial_key(inertial))
+    program = recorded(_mass_and_bias_tape, _inertial_key(inertial))
     mass, bias = _run(program, (np.sin(q), np.cos(q), qd), b, ((N_JOINTS, N_JOINTS), (N_JOINTS,)))
     return mass, bias
 
@@ -779,7 +472,7 @@ def forward_dynamics(q, qd, tau, theta, rotor_inertia=0.0, velocity_scale: float
     inertial, viscous, coulomb = split_parameters(theta)
     b, (q, qd, tau) = _component_major(q, qd, tau)
     rotor = _per_joint(rotor_inertia)
-    program = _program(_forward_dynamics_tape, _inertial_key(inertial), rotor)
+    program = recorded(_forward_dynamics_tape, _inertial_key(inertial), rotor)
     net = tau - friction_torque(qd, viscous[:, None], coulomb[:, None], velocity_scale)
     return _run(program, (np.sin(q), np.cos(q), qd, net), b)[0]
 
@@ -793,7 +486,7 @@ def regressor(q, qd, qdd) -> np.ndarray:
     n = N_INERTIAL * N_JOINTS
     inputs = [x for arr in (np.sin(q), np.cos(q), qd, qdd) for x in arr]
     outputs = [cols[:, j, k] for j in range(N_JOINTS) for k in range(n)]
-    _program(_regressor_tape)(inputs, outputs, zeroed=True)
+    recorded(_regressor_tape)(inputs, outputs, zeroed=True)
     for j in range(N_JOINTS):
         cols[:, j, n + j] = qd[j]
         cols[:, j, n + N_JOINTS + j] = np.sign(qd[j])

@@ -37,18 +37,13 @@ from __future__ import annotations
 
 import math
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
-from transdyn.methods.base import Method, register
-from transdyn.methods.nn import (BatchSource, batch_sources, best_candidate, candidate_convergence, epoch_rows,
-                                 grid_candidates, load_torch_state,
-                                 predict_change, resolve_device, save_torch_state, seed_torch,
-                                 validation_mse, validation_rows)
-from transdyn.data.windows import Windows
+from transdyn.methods._torch import BatchSource, TorchGridMethod, epoch_rows, grid_candidates, seed_torch, validation_mse
+from transdyn.methods.base import register
 
 # Hard-concrete constants (Louizos et al. 2018).
 BETA = 2.0 / 3.0
@@ -180,7 +175,7 @@ GRID_KEYS = ("lr", "layers", "unit_groups", "l0_lambda")
 
 
 @register("eql")
-class EquationLearner(Method):
+class EquationLearner(TorchGridMethod):
     """EQL with division output and L0 gates; averaged inputs only.
 
     Hyper-parameters (config block `methods: eql:`):
@@ -220,21 +215,12 @@ class EquationLearner(Method):
         self.device_: torch.device | None = None
 
     # ---- fitting -----------------------------------------------------------
-    def _fit(self, train: Windows, validation: Windows, rng: np.random.Generator) -> None:
-        """Train every grid candidate through both phases, keep the lowest validation MSE."""
-        self.device_ = resolve_device(self.device)
-        val_rows = validation_rows(validation, self.max_validation_windows, rng)
-        train_batches, val_batches = batch_sources(train, validation, self.stats_, self.device_,
-                                                   self.hyperparameters["cache_mb"])
-        net, val_loss, index, params = best_candidate(
-            self.candidates, lambda i, cand: self._train_candidate(i, cand, train_batches, val_batches, val_rows))
-        self.net_ = net
-        self.architecture_ = dict(input_dim=train.input_dim, output_dim=train.output_dim,
-                                  layers=int(params["layers"]), unit_groups=int(params["unit_groups"]),
-                                  division_threshold=self.division_threshold,
-                                  selected=dict(candidate=index, val_loss=val_loss, **params))
-        # both phases run to the end (no early stopping): the curve says whether it was enough
-        self.convergence_ = candidate_convergence(self.training_log_, index, stopped_early=False)
+    def _architecture(self, params: dict) -> dict:
+        return dict(layers=int(params["layers"]), unit_groups=int(params["unit_groups"]),
+                    division_threshold=self.division_threshold)
+
+    def _stopped_early(self, index: int) -> bool:
+        return False   # both phases run to the end (no early stopping): the curve says whether it was enough
 
     def _train_candidate(self, index: int, params: dict, train: BatchSource, validation: BatchSource,
                          val_rows: np.ndarray) -> tuple[EQLNetwork, float]:
@@ -278,18 +264,7 @@ class EquationLearner(Method):
             l0 = float(net.l0_fraction())
         return dict(train_loss=float(np.mean(mses)), division_penalty=float(np.mean(penalties)), l0_fraction=l0)
 
-    # ---- prediction and persistence ------------------------------------------
-    def _predict(self, inputs: np.ndarray, current: np.ndarray) -> np.ndarray:
-        return predict_change(self.net_, self.stats_, inputs, current, self.device_)
-
-    def _save_state(self, directory: Path) -> None:
-        save_torch_state(directory, self.net_, self.architecture_)
-
-    def _load_state(self, directory: Path) -> None:
-        state, self.architecture_ = load_torch_state(directory)
-        arch = self.architecture_
-        self.device_ = resolve_device(self.device)
-        self.net_ = EQLNetwork(arch["input_dim"], arch["layers"], arch["unit_groups"],
-                               arch["output_dim"], arch["division_threshold"])
-        self.net_.load_state_dict(state)
-        self.net_.to(self.device_).eval()
+    # ---- persistence -------------------------------------------------------------
+    def _build_net(self, architecture: dict) -> EQLNetwork:
+        return EQLNetwork(architecture["input_dim"], architecture["layers"], architecture["unit_groups"],
+                          architecture["output_dim"], architecture["division_threshold"])

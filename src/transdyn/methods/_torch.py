@@ -1,0 +1,257 @@
+"""What the torch methods (nn, eql) share: device choice, the grid of
+candidates, epoch rows, standardized batches (cached on the device when they
+fit), validation MSE, seeding, saving and loading weights, and the grid-search
+fit of TorchGridMethod."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from transdyn.data.windows import Standardization, Windows
+from transdyn.methods.base import Method, curve_convergence
+
+
+
+def resolve_device(name: str) -> torch.device:
+    """"auto" -> cuda when available else cpu; "cpu" / "cuda" as given."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name not in ("cpu", "cuda"):
+        raise ValueError(f"device must be 'auto', 'cpu' or 'cuda', got {name!r}")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device 'cuda' requested but torch.cuda.is_available() is False")
+    return torch.device(name)
+
+
+def grid_candidates(grid: dict, keys: tuple[str, ...]) -> list[dict]:
+    """The full product of the grid's value lists, in `keys` order.
+
+    grid {key: value or [values]} -> [{key: value}, ...]; a scalar counts as a
+    one-value list. Unknown or missing keys are refused, so a typo in the
+    config does not silently train the defaults.
+    """
+    unknown = sorted(set(grid) - set(keys))
+    missing = [key for key in keys if key not in grid]
+    if unknown or missing:
+        raise ValueError(f"grid keys must be exactly {list(keys)}; unknown {unknown}, missing {missing}")
+    values = [grid[key] if isinstance(grid[key], (list, tuple)) else [grid[key]] for key in keys]
+    if any(len(v) == 0 for v in values):
+        raise ValueError(f"every grid entry needs at least one value, got {grid}")
+    return [dict(zip(keys, combo)) for combo in itertools.product(*values)]
+
+
+def epoch_rows(windows: Windows, batch_size: int, max_batches: int | None,
+               rng: np.random.Generator) -> list[np.ndarray]:
+    """Row batches of one epoch: a shuffled pass, or a random subset of windows.
+
+    max_batches None -> every window once; else at most max_batches * batch_size
+    windows drawn without replacement, so one epoch costs a bounded budget
+    however large the training split is.
+    """
+    if max_batches is None:
+        return list(windows.batches(batch_size, rng))
+    size = epoch_windows(windows.n, batch_size, max_batches)
+    rows = rng.choice(windows.n, size=size, replace=False)
+    return [rows[lo:lo + batch_size] for lo in range(0, size, batch_size)]
+
+
+def epoch_windows(n: int, batch_size: int, max_batches: int | None) -> int:
+    """How many of n windows one epoch of epoch_rows visits."""
+    return n if max_batches is None else min(n, int(max_batches) * int(batch_size))
+
+
+def batch_sources(train: Windows, validation: Windows, stats: Standardization, device: torch.device,
+                  cache_mb: float) -> tuple["BatchSource", "BatchSource"]:
+    """The training and validation BatchSource of one fit (nn, eql)."""
+    return (BatchSource(train, stats, device, float(cache_mb)),
+            BatchSource(validation, stats, device, float(cache_mb)))
+
+
+def validation_rows(windows: Windows, max_windows: int | None, rng: np.random.Generator) -> np.ndarray:
+    """Validation rows scored every epoch: all, or a fixed random subset (sorted)."""
+    if max_windows is None or max_windows >= windows.n:
+        return np.arange(windows.n)
+    return np.sort(rng.choice(windows.n, size=int(max_windows), replace=False))
+
+
+def standardized_inputs(stats: Standardization, inputs: np.ndarray, device: torch.device) -> torch.Tensor:
+    """inputs (b, input_dim) physical float64 -> standardized float32 tensor on device."""
+    return torch.as_tensor(stats.scale_inputs(inputs), dtype=torch.float32).to(device)
+
+
+class BatchSource:
+    """Standardized float32 minibatches (x (b, input_dim), z (b, 9)) of a window set.
+
+    When every window fits in `cache_mb` (x and z together) the whole set is
+    gathered and standardized once, as tensors on the device, and a batch is
+    one index into them: at p = 10 gathering and standardizing each batch in
+    float64 cost more than the network's forward and backward pass. Larger
+    sets (p = 1000 raw: 6.6 GB) are gathered per batch, in float32.
+    """
+
+    def __init__(self, windows: Windows, stats: Standardization, device: torch.device, cache_mb: float = 0):
+        self.windows, self.stats, self.device = windows, stats, device
+        self.mean = stats.input_mean.astype(np.float32)
+        self.std = stats.input_std.astype(np.float32)
+        self.cached: tuple[torch.Tensor, torch.Tensor] | None = None
+        if windows.n * (windows.input_dim + windows.output_dim) * 4 <= cache_mb * 2**20:
+            self.cached = self._gather_all()
+
+    def _arrays(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x = self.windows.inputs(rows, dtype=np.float32)
+        x -= self.mean
+        x /= self.std
+        z = self.stats.scale_change(self.windows.targets(rows) - self.windows.current(rows)).astype(np.float32)
+        return x, z
+
+    def _gather_all(self) -> tuple[torch.Tensor, torch.Tensor]:
+        n = self.windows.n
+        x = np.empty((n, self.windows.input_dim), dtype=np.float32)
+        z = np.empty((n, self.windows.output_dim), dtype=np.float32)
+        for lo in range(0, n, 65536):
+            rows = np.arange(lo, min(n, lo + 65536))
+            x[rows], z[rows] = self._arrays(rows)
+        return torch.from_numpy(x).to(self.device), torch.from_numpy(z).to(self.device)
+
+    def batch(self, rows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rows -> (x (b, input_dim), z (b, 9)) float32 tensors on the device."""
+        if self.cached is not None:
+            index = torch.from_numpy(np.asarray(rows, dtype=np.int64)).to(self.device)
+            return self.cached[0][index], self.cached[1][index]
+        x, z = self._arrays(np.asarray(rows))
+        return torch.from_numpy(x).to(self.device), torch.from_numpy(z).to(self.device)
+
+
+def standardized_batch(windows: Windows, rows: np.ndarray, stats: Standardization,
+                       device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows -> (x (b, input_dim), z (b, 9)) standardized float32 tensors on device."""
+    return BatchSource(windows, stats, device).batch(rows)
+
+
+@torch.no_grad()
+def validation_mse(net, windows: "Windows | BatchSource", rows: np.ndarray, stats: Standardization,
+                   device: torch.device, chunk: int = 8192) -> float:
+    """Mean squared error of net (eval mode) on standardized targets, over rows x 9."""
+    source = windows if isinstance(windows, BatchSource) else BatchSource(windows, stats, device)
+    net.eval()
+    total = 0.0
+    for lo in range(0, rows.size, chunk):
+        x, z = source.batch(rows[lo:lo + chunk])
+        total += float(torch.sum(torch.square(net(x) - z)))
+    return total / (rows.size * source.windows.output_dim)
+
+
+def best_candidate(candidates: list[dict], train_candidate):
+    """Train each grid candidate (train_candidate(index, params) -> (net, val_loss))
+    and return (net, val_loss, index, params) of the lowest validation loss."""
+    best = None
+    for index, params in enumerate(candidates):
+        net, val_loss = train_candidate(index, params)
+        if best is None or val_loss < best[1]:
+            best = (net, val_loss, index, params)
+    return best
+
+
+def candidate_convergence(training_log: list[dict], index: int, stopped_early: bool) -> dict:
+    """curve_convergence of the selected grid candidate's validation curve."""
+    return curve_convergence([e["val_loss"] for e in training_log if e["candidate"] == index], stopped_early)
+
+
+def clone_state(net: nn.Module) -> dict:
+    """A detached copy of the state dict (the best weights so far)."""
+    return {key: value.detach().clone() for key, value in net.state_dict().items()}
+
+
+@torch.no_grad()
+def predict_change(net: nn.Module, stats: Standardization, inputs: np.ndarray,
+                   current: np.ndarray, device: torch.device) -> np.ndarray:
+    """inputs (n, input_dim), current (n, 9) physical -> y_{t+p} (n, 9) float64."""
+    net.eval()
+    z = net(standardized_inputs(stats, inputs, device)).cpu().numpy().astype(np.float64)
+    return current + stats.unscale_change(z)
+
+
+def save_torch_state(directory: Path, net: nn.Module, architecture: dict) -> None:
+    """state_dict.pt (CPU tensors) + architecture.json, enough to rebuild net."""
+    state = {key: value.detach().cpu() for key, value in net.state_dict().items()}
+    torch.save(state, directory / "state_dict.pt")
+    (directory / "architecture.json").write_text(json.dumps(architecture, indent=2))
+
+
+def load_torch_state(directory: Path) -> tuple[dict, dict]:
+    """-> (state_dict, architecture) written by save_torch_state."""
+    state = torch.load(directory / "state_dict.pt", map_location="cpu", weights_only=True)
+    architecture = json.loads((directory / "architecture.json").read_text())
+    return state, architecture
+
+
+# ---- the network ---------------------------------------------------------------
+
+
+def seed_torch(seed: int) -> None:
+    """Seed torch and ask for its deterministic kernels, so that the same
+    config gives the same weights (on CUDA too: cuBLAS needs a fixed
+    workspace for that, set before CUDA starts; warn_only, because a few
+    ops have no deterministic kernel and should not stop training)."""
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    torch.manual_seed(seed)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+
+
+class TorchGridMethod(Method):
+    """A torch network fitted by grid search: every candidate is trained, the
+    one with the lowest validation MSE is kept. Subclasses give
+    _train_candidate (one candidate -> (net, validation MSE)), _architecture
+    (the selected net's facts, saved beside its weights), _build_net (a net
+    from those facts, for loading) and _stopped_early (whether a candidate's
+    training ended before its budget)."""
+
+    net_: nn.Module | None
+    architecture_: dict | None
+    device_: torch.device | None
+
+    def _fit(self, train: Windows, validation: Windows, rng: np.random.Generator) -> None:
+        self.device_ = resolve_device(self.device)
+        val_rows = validation_rows(validation, self.max_validation_windows, rng)
+        train_batches, val_batches = batch_sources(train, validation, self.stats_, self.device_,
+                                                   self.hyperparameters["cache_mb"])
+        net, val_loss, index, params = best_candidate(
+            self.candidates, lambda i, cand: self._train_candidate(i, cand, train_batches, val_batches, val_rows))
+        self.net_ = net
+        self.architecture_ = dict(input_dim=train.input_dim, output_dim=train.output_dim,
+                                  **self._architecture(params),
+                                  selected=dict(candidate=index, val_loss=val_loss, **params))
+        self.convergence_ = candidate_convergence(self.training_log_, index, self._stopped_early(index))
+
+    def _train_candidate(self, index: int, params: dict, train: BatchSource, validation: BatchSource,
+                         val_rows: np.ndarray) -> tuple[nn.Module, float]:
+        raise NotImplementedError
+
+    def _architecture(self, params: dict) -> dict:
+        raise NotImplementedError
+
+    def _build_net(self, architecture: dict) -> nn.Module:
+        raise NotImplementedError
+
+    def _stopped_early(self, index: int) -> bool:
+        raise NotImplementedError
+
+    def _predict(self, inputs: np.ndarray, current: np.ndarray) -> np.ndarray:
+        return predict_change(self.net_, self.stats_, inputs, current, self.device_)
+
+    def _save_state(self, directory: Path) -> None:
+        save_torch_state(directory, self.net_, self.architecture_)
+
+    def _load_state(self, directory: Path) -> None:
+        state, self.architecture_ = load_torch_state(directory)
+        self.device_ = resolve_device(self.device)
+        self.net_ = self._build_net(self.architecture_)
+        self.net_.load_state_dict(state)
+        self.net_.to(self.device_).eval()
