@@ -125,7 +125,9 @@ def worker_profile(dataset: str) -> dict:
     stats.stream = text_cum
     stats.sort_stats("cumulative").print_stats(12)
     layout = config["layout"]
-    n_rollouts = layout["n_blocks"] * (layout["n_test"] + layout["n_validation"] + layout["n_training"])
+    from transdyn.data.recordings import expected_rollouts
+
+    n_rollouts = expected_rollouts(layout)
     return {
         "S": n_rollouts, "T": layout["n_steps_recorded"], "total_s": total,
         "forward_dynamics_cum_s": fd_cum, "np_cross_cum_s": cross_cum,

@@ -72,6 +72,24 @@ def results_label(config: dict) -> str:
     return config["data"].get("label") or config["data"]["source"]
 
 
+def report_config(config: dict) -> dict:
+    """The part of the config the aggregate job reads (the report, its tables
+    and its MLflow run), and nothing else: the rule takes this as its params,
+    so that editing a key it never reads (an emulator constant, a download
+    timeout) does not rerun it by itself."""
+    return {
+        "budget": config["budget"],
+        "data": {"source": config["data"]["source"], "label": config["data"].get("label")},
+        "layout": config["layout"],
+        "benchmark": {key: config["benchmark"][key] for key in ("datasets", "horizons")},
+        "evaluation": {"stride": config["evaluation"]["stride"]},
+        "training": {"seed": config["training"]["seed"]},
+        "methods": {name: {"hyperparameters": block["hyperparameters"]} for name, block in config["methods"].items()},
+        "report": config["report"],
+        "tracking": config["tracking"],
+    }
+
+
 def source_label(source: str) -> str:
     """How figures and the report name the data, so emulated data is never taken for real."""
     return {"emulator": "lab emulator, not the real robot",
@@ -81,6 +99,8 @@ def source_label(source: str) -> str:
 
 def check_consistency(config: dict) -> None:
     """Rules the schema cannot express, each naming its key."""
+    from transdyn.data.splits import block_size
+
     layout = config["layout"]
     steps = layout["n_steps_recorded"] - layout["n_prefix"]
     longest = max(config["benchmark"]["horizons"]) + max(config["benchmark"]["histories"])
@@ -89,7 +109,7 @@ def check_consistency(config: dict) -> None:
             f"config key 'layout': n_steps_recorded - n_prefix = {steps} steps per rollout, "
             f"too short for horizon + history = {longest} (need at least {longest + 10})"
         )
-    block = layout["n_test"] + layout["n_validation"] + layout["n_training"]
+    block = block_size(layout)
     if config["figures"]["rollout"] >= block:
         raise ConfigError(f"config key 'figures.rollout': {config['figures']['rollout']} >= block size {block}")
     for name, section in (("Sines.frequency", config["controllers"]["Sines"]["frequency"]),

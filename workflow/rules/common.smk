@@ -1,5 +1,5 @@
 # Input functions, wildcard constraints and cross-key config checks.
-from transdyn.config import check_consistency, check_methods, model_keys, results_label
+from transdyn.config import check_consistency, check_methods, model_keys, report_config, results_label
 from transdyn.grid import averaging_tag
 from transdyn.data.splits import SPLITS
 

@@ -66,7 +66,7 @@ rule aggregate:
         report_targets()[2 * len(config["benchmark"]["datasets"]) :],
     params:
         outputs=report_outputs(),
-        config=config,
+        config=report_config(config),
     conda:
         "../../envs/transdyn.yaml"
     log:

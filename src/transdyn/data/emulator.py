@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from transdyn.data import controllers, robot, safety
+from transdyn.data import controllers, robot, safety, splits
 from transdyn.data.recordings import CHANNELS as _CHANNELS
 
 log = logging.getLogger(__name__)
@@ -207,7 +207,7 @@ def record(dataset: str, config: dict):
         raise ValueError(f"dataset {dataset!r}: the emulator records {sorted(CONTROLLERS)}")
     em, layout = config["emulator"], config["layout"]
     ctrl_cfg = config["controllers"][dataset]
-    block_size = layout["n_test"] + layout["n_validation"] + layout["n_training"]
+    block_size = splits.block_size(layout)
     n_steps = layout["n_steps_recorded"]
     rob = EmulatedRobot.from_config(em)
     rng = _dataset_rng(em, dataset)

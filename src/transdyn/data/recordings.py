@@ -396,6 +396,7 @@ def observations_actions(arrays: Mapping[str, np.ndarray]) -> tuple[np.ndarray, 
 
 
 def expected_rollouts(layout: Mapping) -> int:
-    """Rollouts S in a ``_full`` file: n_blocks x (n_test + n_validation + n_training)."""
-    block = int(layout["n_test"]) + int(layout["n_validation"]) + int(layout["n_training"])
-    return int(layout["n_blocks"]) * block
+    """Rollouts S in a ``_full`` file: n_blocks x the block size (transdyn.data.splits.block_size)."""
+    from transdyn.data.splits import block_size
+
+    return int(layout["n_blocks"]) * block_size(layout)
