@@ -102,7 +102,9 @@ def test_method_label(args, label):
 
 def test_error_table_long_format(table):
     assert list(table.columns) == ["variant", "dataset", "method", "label", "p", "h", "averaging", "split",
-                                   "split_kind", "rollout", "error_type", "error", "baseline"]
+                                   "split_kind", "rollout", "metric", "error_type", "error", "baseline"]
+    # these files name eq. (2)'s arrays as files did before metrics had names ("angle"): read as mae
+    assert set(table["metric"]) == {"mae"}
     # 7 models x 4 splits x 2 rollouts x 3 error types
     assert len(table) == 7 * 4 * 2 * 3
     assert set(table["split_kind"]) == {"iid", "transfer"}
@@ -172,7 +174,7 @@ def _simple_table(iid_means, transfer_means, spread=0.01, rng=None):
             for r, value in enumerate(values):
                 rows.append(dict(variant="real", dataset="Sines", method=f"m{i}", label=f"m{i}-his1", p=1, h=1,
                                  averaging=False, split=split, split_kind="iid" if split == "test_iid" else "transfer",
-                                 rollout=r, error_type="angle", error=value, baseline=10.0))
+                                 rollout=r, metric="mae", error_type="angle", error=value, baseline=10.0))
     return pd.DataFrame(rows)
 
 
@@ -240,7 +242,7 @@ def _zero_fit_table():
                     rows.append(dict(variant=variant, dataset="Sines", method=label.split("-his")[0], label=label,
                                      p=1, h=1, averaging=False, split=split,
                                      split_kind="iid" if split == "test_iid" else "transfer", rollout=r,
-                                     error_type="angle", error=value, baseline=0.05))
+                                     metric="mae", error_type="angle", error=value, baseline=0.05))
     return pd.DataFrame(rows)
 
 
@@ -339,7 +341,7 @@ def _findings_table(cells: dict) -> pd.DataFrame:
                 kind = "iid" if split == "test_iid" else "transfer"
                 for r, value in enumerate((iid if kind == "iid" else transfer) * np.array([0.99, 1.01])):
                     rows += [dict(variant=variant, dataset="Sines", method=method, label=label, p=p, h=h,
-                                  averaging=averaging, split=split, split_kind=kind, rollout=r, error_type=t,
+                                  averaging=averaging, split=split, split_kind=kind, rollout=r, metric="mae", error_type=t,
                                   error=value, baseline=10.0) for t in ("angle", "velocity")]
     return pd.DataFrame(rows)
 

@@ -66,9 +66,9 @@ def _hand_example():
 def test_rollout_errors_hand_computed():
     predicted, target, rollout = _hand_example()
     out = rollout_errors(predicted, target, rollout, n_rollouts=2)
-    np.testing.assert_allclose(out["angle"], [1.5, 0.3])
-    np.testing.assert_allclose(out["velocity"], [1.0, 3.0])
-    np.testing.assert_allclose(out["torque"], [3.0, 0.0])
+    np.testing.assert_allclose(out["mae/angle"], [1.5, 0.3])
+    np.testing.assert_allclose(out["mae/velocity"], [1.0, 3.0])
+    np.testing.assert_allclose(out["mae/torque"], [3.0, 0.0])
     assert out["nonfinite_angle"].tolist() == [0, 0]
 
 
@@ -77,9 +77,9 @@ def test_nonfinite_prediction_makes_that_rollout_inf():
     predicted[1, 4] = np.nan      # velocity of rollout 0
     predicted[2, 0] = np.inf      # angle of rollout 1
     out = rollout_errors(predicted, target, rollout, n_rollouts=2)
-    assert out["velocity"].tolist() == [np.inf, 3.0]
-    assert out["angle"].tolist() == [1.5, np.inf]
-    np.testing.assert_allclose(out["torque"], [3.0, 0.0])   # other channels untouched
+    assert out["mae/velocity"].tolist() == [np.inf, 3.0]
+    assert out["mae/angle"].tolist() == [1.5, np.inf]
+    np.testing.assert_allclose(out["mae/torque"], [3.0, 0.0])   # other channels untouched
     assert out["nonfinite_velocity"].tolist() == [1, 0]
     assert out["nonfinite_angle"].tolist() == [0, 1]
 
@@ -140,8 +140,8 @@ def test_evaluate_model_shapes_and_baseline(evaluated, split_files):
         n = ROLLOUTS[split]
         assert result["n_windows"][split] == n * n_starts
         for name in ("angle", "velocity", "torque"):
-            assert errors[name].shape == (n,) and errors[f"baseline_{name}"].shape == (n,)
-            assert np.all(np.isfinite(errors[name])) and np.all(errors[f"baseline_{name}"] > 0)
+            assert errors[f"mae/{name}"].shape == (n,) and errors[f"mae/baseline_{name}"].shape == (n,)
+            assert np.all(np.isfinite(errors[f"mae/{name}"])) and np.all(errors[f"mae/baseline_{name}"] > 0)
     # the time reported is the one recorded in the errors file's metadata
     assert result["metadata"]["evaluate_seconds"] == result["seconds"]
 
@@ -168,16 +168,16 @@ def test_evaluate_split_hand_computed():
             for j in joints:
                 model_sum += abs(y[t + p, j] - (y[t, j] + _OffsetModel.OFFSET[j]))
                 baseline_sum += abs(y[t + p, j] - y[t, j])      # no change: y_{t+p} predicted as y_t
-        assert out[name].shape == (1,) and out[f"baseline_{name}"].shape == (1,)
-        assert out[name][0] == pytest.approx(model_sum / 9, rel=1e-12)
-        assert out[f"baseline_{name}"][0] == pytest.approx(baseline_sum / 9, rel=1e-12)
+        assert out[f"mae/{name}"].shape == (1,) and out[f"mae/baseline_{name}"].shape == (1,)
+        assert out[f"mae/{name}"][0] == pytest.approx(model_sum / 9, rel=1e-12)
+        assert out[f"mae/baseline_{name}"][0] == pytest.approx(baseline_sum / 9, rel=1e-12)
         assert out[f"nonfinite_{name}"].tolist() == [0]
 
 
 def test_linear_beats_no_change_on_iid(evaluated):
     # the walk is driven linearly by the actions: a working pipeline must see it
     errors = evaluated[2]["errors"]["test_iid"]
-    assert np.all(errors["angle"] < 0.5 * errors["baseline_angle"])
+    assert np.all(errors["mae/angle"] < 0.5 * errors["mae/baseline_angle"])
 
 
 def test_errors_file_round_trip(evaluated, tmp_path):
@@ -212,12 +212,12 @@ def test_evaluate_split_reports_divergence(split_files, tmp_path):
     loaded.weights_ = loaded.weights_ * np.inf   # a diverged model
     windows = windows_from_split(split_files["test_iid"], 1, 1, False, starts="shared", stride=10)
     out = evaluate_split(loaded, windows)
-    assert np.all(np.isinf(out["angle"])) and np.all(out["nonfinite_angle"] > 0)
+    assert np.all(np.isinf(out["mae/angle"])) and np.all(out["nonfinite_angle"] > 0)
     # the no-change baseline does not depend on the model: the same as the healthy model's
     healthy = evaluate_split(model, windows)
     for name in ("angle", "velocity", "torque"):
-        np.testing.assert_array_equal(out[f"baseline_{name}"], healthy[f"baseline_{name}"])
-        assert np.all(np.isfinite(healthy[name]))
+        np.testing.assert_array_equal(out[f"mae/baseline_{name}"], healthy[f"mae/baseline_{name}"])
+        assert np.all(np.isfinite(healthy[f"mae/{name}"]))
 
 
 def test_git_commit_is_the_checkout_head():

@@ -178,8 +178,8 @@ def test_rollout_errors_match_naive_formula(n_rollouts, n, seed):
     got = evaluate.rollout_errors(predicted, target, rollout, n_rollouts)
     want = _naive_errors(predicted.tolist(), target.tolist(), rollout.tolist(), n_rollouts)
     for name in CHANNEL_COLUMNS:
-        assert got[name].shape == (n_rollouts,)
-        np.testing.assert_allclose(got[name], want[name], rtol=1e-12, atol=1e-14)
+        assert got[f"mae/{name}"].shape == (n_rollouts,)
+        np.testing.assert_allclose(got[f"mae/{name}"], want[name], rtol=1e-12, atol=1e-14)
         assert got[f"nonfinite_{name}"].tolist() == [0] * n_rollouts
 
 
@@ -219,8 +219,8 @@ def test_evaluate_split_matches_naive_formula(n_rollouts, p, h, averaging, extra
                 b_total += b_w / 3
             model_err.append(m_total / len(ts))
             base_err.append(b_total / len(ts))
-        np.testing.assert_allclose(got[name], model_err, rtol=1e-12, atol=1e-14)
-        np.testing.assert_allclose(got[f"baseline_{name}"], base_err, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(got[f"mae/{name}"], model_err, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(got[f"mae/baseline_{name}"], base_err, rtol=1e-12, atol=1e-14)
         assert got[f"nonfinite_{name}"].tolist() == [0] * n_rollouts
 
 
@@ -243,6 +243,6 @@ def test_rollout_errors_nonfinite_predictions_rank_last(n_rollouts, n, seed, bad
                         if rollout[i] == s and any(bad[i, c] for c in columns))
             assert got[f"nonfinite_{name}"][s] == n_bad
             if n_bad:
-                assert got[name][s] == np.inf
+                assert got[f"mae/{name}"][s] == np.inf
             else:
-                np.testing.assert_allclose(got[name][s], want[name][s], rtol=1e-12, atol=1e-14)
+                np.testing.assert_allclose(got[f"mae/{name}"][s], want[name][s], rtol=1e-12, atol=1e-14)

@@ -25,7 +25,7 @@ def table(errors: dict, p=1, error_type="angle") -> pd.DataFrame:
                 rows.append(dict(variant="real", dataset="Sines", method=label, label=label, p=p, h=1,
                                  averaging=False, split=split,
                                  split_kind="iid" if split == "test_iid" else "transfer",
-                                 rollout=rollout, error_type=error_type, error=value, baseline=1.0))
+                                 rollout=rollout, metric="mae", error_type=error_type, error=value, baseline=1.0))
     return pd.DataFrame(rows, columns=list(COLUMNS))
 
 

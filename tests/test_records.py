@@ -153,8 +153,8 @@ def _outputs(root: Path) -> dict:
 def _config(uri: str) -> dict:
     return {"budget": "smoke", "data": {"source": "emulator"},
             "benchmark": {"datasets": ["Sines"], "horizons": [1, 10]},
-            "report": {"n_bootstrap": 20}, "training": {"seed": 0},
-            "tracking": {"uri": uri, "ui": "http://127.0.0.1:5000"}, "evaluation": {"stride": 1},
+            "report": {"n_bootstrap": 20, "rank_metric": "mae"}, "training": {"seed": 0},
+            "tracking": {"uri": uri, "ui": "http://127.0.0.1:5000"}, "evaluation": {"stride": 1, "metrics": ["mae"]},
             "layout": {"n_test": 2, "n_validation": 1, "n_training": 3, "n_steps_recorded": 2600, "n_prefix": 1000},
             "methods": {m: {"hyperparameters": {}} for m in ("nn", "linear", "sysid-ls")}}
 

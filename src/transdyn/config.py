@@ -82,7 +82,7 @@ def report_config(config: dict) -> dict:
         "data": {"source": config["data"]["source"], "label": config["data"].get("label")},
         "layout": config["layout"],
         "benchmark": {key: config["benchmark"][key] for key in ("datasets", "horizons")},
-        "evaluation": {"stride": config["evaluation"]["stride"]},
+        "evaluation": {key: config["evaluation"][key] for key in ("stride", "metrics")},
         "training": {"seed": config["training"]["seed"]},
         "methods": {name: {"hyperparameters": block["hyperparameters"]} for name, block in config["methods"].items()},
         "report": config["report"],
@@ -130,6 +130,20 @@ def check_consistency(config: dict) -> None:
     absent = [d for d in config["benchmark"]["datasets"] if d not in data["datasets"]]
     if absent:
         raise ConfigError(f"config key 'benchmark.datasets': {absent} not in data.datasets")
+    _check_metrics(config)
+
+
+def _check_metrics(config: dict) -> None:
+    """evaluation.metrics are registered; report.rank_metric is one of them."""
+    from transdyn.evaluation import metrics
+
+    chosen = config["evaluation"]["metrics"]
+    unknown = [name for name in chosen if name not in metrics.names()]
+    if unknown:
+        raise ConfigError(f"config key 'evaluation.metrics': {unknown} not registered; known: {metrics.names()}")
+    if config["report"]["rank_metric"] not in chosen:
+        raise ConfigError(f"config key 'report.rank_metric': {config['report']['rank_metric']!r} is not in "
+                          f"evaluation.metrics {chosen}")
 
 
 def check_methods(config: dict) -> None:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from transdyn import provenance, tracking
 from transdyn.config import results_label
-from transdyn.evaluation.evaluate import ERROR_TYPES
+from transdyn.evaluation.evaluate import errors_by_metric
 from transdyn.files import write_json
 from transdyn.grid import experiment_name, is_averaging, model_key
 
@@ -31,13 +31,17 @@ RECORD_TAG = "transdyn.record"
 
 
 def _metrics(result: dict, model_meta: dict) -> dict:
+    """The run's MLflow metrics: fit and evaluation cost, and the mean over
+    test rollouts of every metric per split and channel ("test_iid.mae.angle",
+    "test_iid.mae.baseline_angle")."""
     metrics = {"validation_score": model_meta.get("validation_score"),
                "fit_seconds": model_meta.get("fit_seconds"),
                "evaluate_seconds": result["seconds"]}
     for split, errors in result["errors"].items():
-        for kind in ERROR_TYPES:
-            metrics[f"{split}.{kind}"] = float(errors[kind].mean())
-            metrics[f"{split}.baseline_{kind}"] = float(errors[f"baseline_{kind}"].mean())
+        for metric, channels in errors_by_metric(errors).items():
+            for kind, (error, baseline) in channels.items():
+                metrics[f"{split}.{metric}.{kind}"] = float(error.mean())
+                metrics[f"{split}.{metric}.baseline_{kind}"] = float(baseline.mean())
     return {k: v for k, v in metrics.items() if v is not None}
 
 

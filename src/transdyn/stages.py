@@ -145,14 +145,17 @@ def evaluate(model_dir, split_paths: dict, errors_path, record_path, cell: dict,
     and write the record of its MLflow run (transdyn.records).
 
     cell: variant, dataset, method, p, h, avg; context: budget, data_source,
-    label (the results tree's), stride, seeds; data: {role: path} of every
+    label (the results tree's), stride, metrics (registered names, default
+    eq. (2) only), seeds; data: {role: path} of every
     data file the model saw."""
     from transdyn import records
     from transdyn.evaluation import evaluate as scoring
+    from transdyn.evaluation.metrics import DEFAULT_METRIC
 
     meta = {**cell, "budget": context["budget"], "data_source": context["data_source"],
             "data_label": context["label"], "seeds": context["seeds"]}
-    result = scoring.evaluate_model(model_dir, split_paths, int(context["stride"]), meta)
+    result = scoring.evaluate_model(model_dir, split_paths, int(context["stride"]), meta,
+                                    metrics=context.get("metrics", (DEFAULT_METRIC,)))
     scoring.save_errors(errors_path, result)
     records.write_model_record(record_path, cell, context, result, model_dir, errors_path, data)
 
@@ -169,16 +172,18 @@ def track(record_paths, runs_path, tracking_cfg: dict, label: str, datasets: lis
 # ---- results ---------------------------------------------------------------------------
 
 def _dataset_results(df, models, dataset: str, outputs: dict, config: dict) -> dict:
-    """One dataset's Figures 4 and 5, average ranks, Kendall tau and findings."""
+    """One dataset's Figures 4 and 5, average ranks, Kendall tau and findings,
+    all by the metric report.rank_metric."""
     from transdyn.evaluation import figures, findings, rankings, report
 
     caption = f"{dataset}, {report.caption(config)}"
-    ranks = rankings.average_ranks(df, dataset=dataset)
+    metric = config["report"]["rank_metric"]
+    ranks = rankings.average_ranks(df, dataset=dataset, metric=metric)
     tau = rankings.rank_correlation(df, n_bootstrap=int(config["report"]["n_bootstrap"]),
-                                    seed=int(config["training"]["seed"]), dataset=dataset)
-    figures.figure4(df, outputs["figure4"][dataset], caption, dataset=dataset)
+                                    seed=int(config["training"]["seed"]), dataset=dataset, metric=metric)
+    figures.figure4(df, outputs["figure4"][dataset], caption, dataset=dataset, metric=metric)
     figures.figure5(ranks, outputs["figure5"][dataset], caption)
-    found = findings.findings(df, models, tau, dataset)
+    found = findings.findings(df, models, tau, dataset, metric=metric)
     log.info("%s: Kendall tau(iid, transfer) = %.3f [%.3f, %.3f]; findings %s", dataset, tau["tau"],
              tau["low"], tau["high"], dict(zip(found["id"], found["verdict"])))
     found.insert(0, "dataset", dataset)

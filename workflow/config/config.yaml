@@ -192,6 +192,10 @@ evaluation:
   # Every k-th shared start index t = 9 .. T-1001 (the same k for every method,
   # recorded with the results). Paper: 1. Trimmed here for time.
   stride: 10
+  # Registered metrics (transdyn.evaluation.metrics) computed per test rollout;
+  # "mae" is the paper's eq. (2). Every one goes into the errors files, the
+  # tables, the report and MLflow.
+  metrics: [mae, rmse]
 
 tracking:
   enabled: true      # false: the science without MLflow (no store, no runs)
@@ -201,6 +205,7 @@ tracking:
 
 report:
   n_bootstrap: 1000  # bootstrap resamples of test rollouts for the Kendall tau interval
+  rank_metric: mae   # what Figures 4 and 5, the Kendall tau and the findings use (the paper: eq. (2), mae)
 
 figures:
   rollout: 0                                 # which rollout of each block is plotted

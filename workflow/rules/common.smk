@@ -141,6 +141,7 @@ def evaluation_context():
         "data_source": config["data"]["source"],
         "label": results_label(config),
         "stride": config["evaluation"]["stride"],
+        "metrics": config["evaluation"]["metrics"],
         "seeds": {"training": config["training"]["seed"], "emulator": config["emulator"]["seed"]},
     }
 

@@ -279,9 +279,15 @@ properties:
   evaluation:
     type: object
     additionalProperties: false
-    required: [stride]
+    required: [stride, metrics]
     properties:
       stride: {$ref: "#/$defs/positive_int"}
+      metrics:
+        type: array
+        minItems: 1
+        uniqueItems: true
+        items: {type: string}
+        description: registered metric names (transdyn.evaluation.metrics), e.g. [mae, rmse]
 
   tracking:
     type: object
@@ -296,9 +302,10 @@ properties:
   report:
     type: object
     additionalProperties: false
-    required: [n_bootstrap]
+    required: [n_bootstrap, rank_metric]
     properties:
       n_bootstrap: {type: integer, minimum: 0}
+      rank_metric: {type: string, description: "one of evaluation.metrics: what Figures 4-5, tau and the findings use"}
 
   figures:
     type: object

@@ -1,15 +1,20 @@
-"""Stage 6: the paper's eq. (2) per test rollout, for one trained model.
+"""Stage 6: the errors of one trained model on every test split.
 
-For every test split (test_iid, test_transfer_1..3) and every rollout in it,
-the error of a channel (angle, velocity, torque) is the mean over that
-rollout's windows and over the channel's 3 joints of |y_{t+p} - yhat_{t+p}|,
-in physical units (rad, rad/s, Nm). Windows start at the shared indices
-t = 9 .. T-1001 (transdyn.data.windows, starts="shared"), so errors at different
-horizons p and histories h are computed on the same (rollout, t) pairs.
+For every test split (test_iid, test_transfer_1..3), every rollout in it and
+every channel (angle, velocity, torque), each registered metric
+(transdyn.evaluation.metrics) of the residuals y_{t+p} - yhat_{t+p} over
+that rollout's windows and the channel's 3 joints, in physical units (rad,
+rad/s, Nm); "mae" is the paper's eq. (2). Windows start at the shared indices
+t = 9 .. T-1001 (transdyn.data.windows, starts="shared"), so errors at
+different horizons p and histories h are computed on the same (rollout, t)
+pairs. The no-change baseline is scored on the very same windows.
 
-The result of one model is written as an npz "errors file" (DESIGN.md,
-"Errors" contract); everything downstream (transdyn.evaluation.aggregate) reads only
-these files.
+The result of one model is written as an npz "errors file" (save_errors);
+everything downstream (transdyn.evaluation.tables) reads only these files.
+Inside a split its arrays are named ``{metric}/{error_type}``,
+``{metric}/baseline_{error_type}``, ``nonfinite_{error_type}`` and
+``starts``; error_name and parse_error_name are the only code that writes or
+reads that convention (see docs/protocol.md, "Errors (eq. 2)").
 """
 
 from __future__ import annotations
@@ -24,9 +29,11 @@ import numpy as np
 from transdyn.methods import Method, no_change_prediction
 from transdyn.files import json_default, write_atomically
 from transdyn.data.windows import Windows, windows_from_split
+from transdyn.evaluation import metrics as metric_registry
+from transdyn.evaluation.metrics import DEFAULT_METRIC
 from transdyn.provenance import git_commit
 
-#: Error types and the observation columns they average over (FACTS.md order).
+#: Error types and the observation columns they average over (the order of the 9 observations).
 CHANNELS = {"angle": slice(0, 3), "velocity": slice(3, 6), "torque": slice(6, 9)}
 ERROR_TYPES = tuple(CHANNELS)
 #: Split names an errors file may hold: the iid test set and any transfer set.
@@ -34,36 +41,76 @@ _TEST_SPLIT = re.compile(r"^test_(iid|transfer_\d+)$")
 _METADATA_KEY = "metadata"
 
 
-# ---- eq. (2) ---------------------------------------------------------------------
+# ---- names inside an errors file ------------------------------------------------------
 
-def rollout_errors(predicted, target, rollout, n_rollouts: int) -> dict[str, np.ndarray]:
-    """Eq. (2) per rollout and channel.
+_BASELINE = "baseline_"
+
+
+def error_name(metric: str, error_type: str, baseline: bool = False) -> str:
+    """The array name of one metric's errors (or the baseline's) of one channel
+    inside a split, e.g. "mae/angle", "rmse/baseline_velocity"."""
+    return f"{metric}/{_BASELINE if baseline else ''}{error_type}"
+
+
+def parse_error_name(name: str) -> tuple[str, str, bool] | None:
+    """(metric, error_type, baseline) of an error array's name, None for the
+    other arrays (nonfinite counts, starts). Files written before metrics had
+    names hold eq. (2) only, as "angle" / "baseline_angle": read as "mae"."""
+    metric, _, rest = name.rpartition("/")
+    baseline = rest.startswith(_BASELINE)
+    error_type = rest[len(_BASELINE):] if baseline else rest
+    if error_type not in CHANNELS:
+        return None
+    return metric or DEFAULT_METRIC, error_type, baseline
+
+
+def errors_by_metric(per_split: dict) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
+    """One split's arrays as {metric: {error_type: (error, baseline)}}."""
+    out: dict = {}
+    for name, values in per_split.items():
+        parsed = parse_error_name(name)
+        if parsed is not None and not parsed[2]:
+            metric, error_type, _ = parsed
+            baseline = per_split[error_name(metric, error_type, True) if "/" in name else _BASELINE + error_type]
+            out.setdefault(metric, {})[error_type] = (values, baseline)
+    return out
+
+
+# ---- the metrics per rollout ----------------------------------------------------------
+
+def rollout_errors(predicted, target, rollout, n_rollouts: int,
+                   metrics=(DEFAULT_METRIC,)) -> dict[str, np.ndarray]:
+    """Each metric per rollout and channel.
 
     predicted, target: (n, 9) y_{t+p} in physical units; rollout: (n,) int,
-    the rollout of each window, in [0, n_rollouts).
-    Returns {"angle", "velocity", "torque"}: (n_rollouts,) float64 mean
-    absolute errors, and {"nonfinite_angle", ...}: (n_rollouts,) int64 counts
-    of windows whose prediction of that channel holds NaN or inf. A rollout
-    with any such window gets error +inf for the channel, so a diverged model
-    ranks last instead of its bad windows silently dropping out of the mean.
+    the rollout of each window, in [0, n_rollouts); metrics: registered names.
+    Returns {error_name(metric, channel): (n_rollouts,) float64}, e.g.
+    "mae/angle" (eq. 2), and {"nonfinite_angle", ...}: (n_rollouts,) int64
+    counts of windows whose prediction of that channel holds NaN or inf. A
+    rollout with any such window gets +inf for the channel in every metric,
+    so a diverged model ranks last instead of its bad windows silently
+    dropping out of the mean.
     """
     predicted = np.asarray(predicted, dtype=np.float64)
     target = np.asarray(target, dtype=np.float64)
     rollout = np.asarray(rollout, dtype=np.int64).ravel()
     _check_error_inputs(predicted, target, rollout, n_rollouts)
+    chosen = [metric_registry.get(name) for name in metrics]
     counts = np.bincount(rollout, minlength=n_rollouts)
     if np.any(counts == 0):
         raise ValueError(f"rollouts {np.flatnonzero(counts == 0).tolist()} have no windows")
     out = {}
-    for name, columns in CHANNELS.items():
+    for channel, columns in CHANNELS.items():
         bad = ~np.all(np.isfinite(predicted[:, columns]), axis=1)               # (n,)
-        per_window = np.abs(target[:, columns] - predicted[:, columns]).mean(axis=1)
-        # Zero the bad windows before summing: inf - inf or NaN would otherwise
-        # leak NaN into the sum; the rollout is set to inf just below anyway.
-        sums = np.bincount(rollout, weights=np.where(bad, 0.0, per_window), minlength=n_rollouts)
         n_bad = np.bincount(rollout, weights=bad, minlength=n_rollouts).astype(np.int64)
-        out[name] = np.where(n_bad > 0, np.inf, sums / counts)
-        out[f"nonfinite_{name}"] = n_bad
+        residual = target[:, columns] - predicted[:, columns]
+        for metric in chosen:
+            per_window = metric.window_value(residual)
+            # Zero the bad windows before summing: inf - inf or NaN would otherwise
+            # leak NaN into the sum; the rollout is set to inf just below anyway.
+            sums = np.bincount(rollout, weights=np.where(bad, 0.0, per_window), minlength=n_rollouts)
+            out[error_name(metric.name, channel)] = np.where(n_bad > 0, np.inf, metric.per_rollout(sums / counts))
+        out[f"nonfinite_{channel}"] = n_bad
     return out
 
 
@@ -81,21 +128,24 @@ def _check_error_inputs(predicted, target, rollout, n_rollouts) -> None:
 
 # ---- one model ---------------------------------------------------------------------
 
-def evaluate_split(model: Method, windows: Windows, batch_size: int = 4096) -> dict[str, np.ndarray]:
+def evaluate_split(model: Method, windows: Windows, batch_size: int = 4096,
+                   metrics=(DEFAULT_METRIC,)) -> dict[str, np.ndarray]:
     """Errors of `model` and of the no-change baseline on one split's windows.
 
-    Returns rollout_errors' keys, plus "baseline_angle", "baseline_velocity",
-    "baseline_torque" (n_rollouts,) on the very same windows, and "starts"
-    (n_starts,) int64, the evaluated start indices t (same for every rollout).
+    Returns rollout_errors' keys, plus error_name(metric, channel,
+    baseline=True) (n_rollouts,) of the baseline on the very same windows,
+    and "starts" (n_starts,) int64, the evaluated start indices t (same for
+    every rollout).
     """
     rows = np.arange(windows.n)
     rollout = windows.index[:, 0]
     target, current = windows.targets(rows), windows.current(rows)
     with np.errstate(over="ignore", invalid="ignore"):   # a diverging model is reported, not warned about
         predicted = model.predict_windows(windows, batch_size=batch_size)
-    out = rollout_errors(predicted, target, rollout, windows.n_rollouts)
-    baseline = rollout_errors(no_change_prediction(current), target, rollout, windows.n_rollouts)
-    out.update({f"baseline_{name}": baseline[name] for name in ERROR_TYPES})
+    out = rollout_errors(predicted, target, rollout, windows.n_rollouts, metrics)
+    baseline = rollout_errors(no_change_prediction(current), target, rollout, windows.n_rollouts, metrics)
+    out.update({error_name(metric, channel, baseline=True): baseline[error_name(metric, channel)]
+                for metric in metrics for channel in ERROR_TYPES})
     out["starts"] = windows.starts.copy()
     return out
 
@@ -108,8 +158,8 @@ def check_test_split(split: str) -> None:
 
 
 def evaluate_model(model_dir, split_paths: dict, stride: int, metadata: dict | None = None,
-                   batch_size: int = 4096) -> dict:
-    """Eq. (2) errors of the model saved in `model_dir` on every given test split.
+                   batch_size: int = 4096, metrics=(DEFAULT_METRIC,)) -> dict:
+    """Errors (each of `metrics`) of the model saved in `model_dir` on every given test split.
 
     split_paths: {split: path to `{dataset}_{split}.npz`}, splits from SPLITS
     minus training/validation. stride k keeps every k-th shared start index.
@@ -128,11 +178,11 @@ def evaluate_model(model_dir, split_paths: dict, stride: int, metadata: dict | N
         check_test_split(split)
         windows = windows_from_split(path, setting["horizon"], setting["history"],
                                      setting["averaging"], starts="shared", stride=stride)
-        errors[split] = evaluate_split(model, windows, batch_size)
+        errors[split] = evaluate_split(model, windows, batch_size, tuple(metrics))
         n_windows[split] = int(windows.n)
     seconds = time.perf_counter() - start
     meta = _run_metadata(model, model_dir, stride, metadata or {})
-    meta.update(n_windows=n_windows, evaluate_seconds=seconds)
+    meta.update(n_windows=n_windows, evaluate_seconds=seconds, metrics=list(metrics))
     return dict(errors=errors, n_windows=n_windows, seconds=seconds, metadata=meta)
 
 

@@ -16,6 +16,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from transdyn.data.splits import block_size  # noqa: E402
+from transdyn.evaluation.metrics import DEFAULT_METRIC  # noqa: E402
 from transdyn.evaluation.tables import select  # noqa: E402
 from transdyn.files import write_atomically  # noqa: E402
 
@@ -163,9 +164,9 @@ def _box_panel(ax, panel: pd.DataFrame, labels: list[str], zero_level: float) ->
     return n_zero
 
 
-def draw_figure4(df: pd.DataFrame, caption: str, dataset=None):
+def draw_figure4(df: pd.DataFrame, caption: str, dataset=None, metric=DEFAULT_METRIC):
     """figure4's matplotlib Figure, not saved (tests inspect its axes)."""
-    df = select(df, dataset=dataset, error_types=("angle",))
+    df = select(df, dataset=dataset, error_types=("angle",), metric=metric)
     variants = [v for v in ("real", "sim") if v in set(df["variant"])] or sorted(df["variant"].unique())
     horizons = sorted(df["p"].unique())
     labels = sorted(df["label"].unique())
@@ -183,7 +184,7 @@ def draw_figure4(df: pd.DataFrame, caption: str, dataset=None):
                 ax.set_ylim(*ylim)
             ax.set_title(f"{variant}, p = {p}")
             if c == 0:
-                ax.set_ylabel("angle error per rollout [rad]")
+                ax.set_ylabel(f"angle {'error' if metric == DEFAULT_METRIC else metric} per rollout [rad]")
     handles = [Patch(color=color, alpha=0.6, label=kind) for kind, color in KIND_COLORS.items()]
     note = "dashed: no-change baseline median; \u2020: diverged on some rollouts"
     if n_zero:
@@ -195,7 +196,7 @@ def draw_figure4(df: pd.DataFrame, caption: str, dataset=None):
     return fig
 
 
-def figure4(df: pd.DataFrame, path, caption: str, dataset=None) -> Path:
+def figure4(df: pd.DataFrame, path, caption: str, dataset=None, metric=DEFAULT_METRIC) -> Path:
     """The paper's Figure 4: per-rollout angle errors (rad, log scale).
 
     Rows: horizons p; columns: variants (real, sim); per label an iid (blue)
@@ -206,7 +207,7 @@ def figure4(df: pd.DataFrame, path, caption: str, dataset=None) -> Path:
     triangles on the axis floor instead of boxes.
     caption: the budget and data source, shown as the title.
     """
-    return _save_figure(draw_figure4(df, caption, dataset), path)
+    return _save_figure(draw_figure4(df, caption, dataset, metric), path)
 
 
 def figure5(ranks: pd.DataFrame, path, caption: str) -> Path:

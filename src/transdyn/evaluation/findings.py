@@ -9,6 +9,7 @@ import re
 import numpy as np
 import pandas as pd
 
+from transdyn.evaluation.metrics import DEFAULT_METRIC
 from transdyn.evaluation.rankings import average_ranks
 from transdyn.evaluation.tables import is_unconverged, select, summary_table
 
@@ -187,18 +188,20 @@ def _finding_e(means, corr, models) -> dict:
 
 
 def _real_ranks(df: pd.DataFrame) -> pd.DataFrame | None:
-    """Figure 5's average ranks on real data, None where there is none."""
+    """Figure 5's average ranks on real data (df: one metric), None where there is none."""
     if not (df["variant"] == "real").any():
         return None
-    return average_ranks(df, variant="real", error_types=("angle", "velocity"))
+    return average_ranks(df, variant="real", error_types=("angle", "velocity"), metric=None)
 
 
-def findings(df: pd.DataFrame, models: pd.DataFrame | None, corr: dict | None, dataset=None) -> pd.DataFrame:
+def findings(df: pd.DataFrame, models: pd.DataFrame | None, corr: dict | None, dataset=None,
+             metric=DEFAULT_METRIC) -> pd.DataFrame:
     """The paper's statements (a)-(e) tested on this run's errors of one
     dataset: columns FINDING_COLUMNS, verdict one of HOLDS, FAILS,
     UNCONVERGED, UNTESTABLE. models: model_table() (None: convergence
-    unknown); corr: rank_correlation() of the same dataset, or None."""
-    df = select(df, dataset=dataset)
+    unknown); corr: rank_correlation() of the same dataset and metric, or
+    None; metric: the errors the statements are judged on (default eq. (2))."""
+    df = select(df, dataset=dataset, metric=metric)
     means = summary_table(df[df["error_type"] == "angle"])
     if models is not None and dataset is not None:
         models = models[models["dataset"] == dataset]

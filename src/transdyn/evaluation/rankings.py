@@ -10,6 +10,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
+from transdyn.evaluation.metrics import DEFAULT_METRIC
 from transdyn.evaluation.tables import select
 
 
@@ -54,7 +55,7 @@ def _average_ranks(cells: pd.MultiIndex, means: np.ndarray) -> pd.DataFrame:
 
 
 def average_ranks(df: pd.DataFrame, variant="real", error_types=("angle", "velocity"),
-                  dataset=None) -> pd.DataFrame:
+                  dataset=None, metric=DEFAULT_METRIC) -> pd.DataFrame:
     """The paper's Figure 5 ranks: per label, iid_rank and transfer_rank.
 
     Labels are ranked by mean error (rank 1 = best, ties averaged) within
@@ -63,9 +64,10 @@ def average_ranks(df: pd.DataFrame, variant="real", error_types=("angle", "veloc
     over the groups where it exists, and is ranked only against the labels
     present at that p, so system identification (no p = 1000) gets the mean
     of its ranks at p <= 100. Index label; columns iid_rank, transfer_rank,
-    n_groups (groups averaged), sorted by iid_rank.
+    n_groups (groups averaged), sorted by iid_rank. metric: the registered
+    metric ranked by (default eq. (2); the config's report.rank_metric).
     """
-    df = select(df, variant, dataset, error_types)
+    df = select(df, variant, dataset, error_types, metric)
     out = {}
     for kind in ("iid", "transfer"):
         cells, values, _ = _kind_matrix(df, kind)
@@ -78,7 +80,7 @@ def average_ranks(df: pd.DataFrame, variant="real", error_types=("angle", "veloc
 
 
 def rank_correlation(df: pd.DataFrame, n_bootstrap: int = 1000, seed: int = 0, variant="real",
-                     error_types=("angle", "velocity"), dataset=None) -> dict:
+                     error_types=("angle", "velocity"), dataset=None, metric=DEFAULT_METRIC) -> dict:
     """Kendall tau between the iid and transfer average-rank orderings.
 
     Point estimate: scipy.stats.kendalltau (tau-b, ties allowed) of
@@ -88,9 +90,9 @@ def rank_correlation(df: pd.DataFrame, n_bootstrap: int = 1000, seed: int = 0, v
     recomputes the means, ranks and tau. Seeded by `seed`.
     Returns tau, p_value, low, high, n_bootstrap, n_labels.
     """
-    df = select(df, variant, dataset, error_types)
+    df = select(df, variant, dataset, error_types, metric)
     rng = np.random.default_rng(seed)
-    point = average_ranks(df, variant=None, error_types=None)
+    point = average_ranks(df, variant=None, error_types=None, metric=None)
     if len(point) < 2:
         raise ValueError(f"rank correlation needs at least 2 method labels, got {list(point.index)}")
     tau, p_value = stats.kendalltau(point["iid_rank"], point["transfer_rank"])

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from transdyn.evaluation import metrics
 from transdyn.evaluation.findings import FAILS, FINDING_COLUMNS, HOLDS, UNCONVERGED, UNTESTABLE
 from transdyn.files import write_atomically
 from transdyn.provenance import git_commit
@@ -174,6 +175,10 @@ def timings_table(benchmark_dir="results/benchmarks"):
             .reset_index().sort_values("total_s", ascending=False))
 
 
+def _metric_text(name: str) -> str:
+    return f"{name}: {metrics.get(name).summary}"
+
+
 def budget_notes(config: dict) -> dict:
     """What this budget trims, printed next to the figures."""
     methods = config["methods"]
@@ -184,6 +189,8 @@ def budget_notes(config: dict) -> dict:
         "steps per rollout": config["layout"]["n_steps_recorded"] - config["layout"]["n_prefix"],
         "horizons": config["benchmark"]["horizons"],
         "evaluation stride (every k-th shared start index; paper: 1)": config["evaluation"]["stride"],
+        "metrics (tables)": ", ".join(config["evaluation"]["metrics"]),
+        "ranked by (Figures 4-5, tau, findings)": _metric_text(config["report"]["rank_metric"]),
     }
     for name, block in methods.items():
         notes[f"{name} hyper-parameters"] = json.dumps(block["hyperparameters"], sort_keys=True)

@@ -1,5 +1,5 @@
-"""The long error table: every errors file's per-rollout eq. (2) errors in one
-DataFrame (one row per model, split, test rollout and error type), the model
+"""The long error table: every errors file's per-rollout errors in one
+DataFrame (one row per model, split, test rollout, metric and error type), the model
 table (how each model's training ended) and the summaries built on them.
 
 Split kinds: "iid" is test_iid, "transfer" pools the rollouts of
@@ -12,10 +12,10 @@ import numpy as np
 import pandas as pd
 
 from transdyn.grid import method_label
-from transdyn.evaluation.evaluate import ERROR_TYPES, check_test_split, load_errors
+from transdyn.evaluation.evaluate import check_test_split, errors_by_metric, load_errors
 
 COLUMNS = ("variant", "dataset", "method", "label", "p", "h", "averaging", "split", "split_kind",
-           "rollout", "error_type", "error", "baseline")
+           "rollout", "metric", "error_type", "error", "baseline")
 _MODEL_KEYS = ("variant", "dataset", "method", "p", "h", "averaging")
 
 
@@ -59,19 +59,20 @@ def _file_table(errors: dict, meta: dict) -> pd.DataFrame:
     fixed["label"] = method_label(meta["method"], meta["h"], meta["averaging"])
     frames = []
     for split in sorted(errors):
-        for error_type in ERROR_TYPES:
-            error = errors[split][error_type]
-            frames.append(pd.DataFrame(dict(
-                fixed, split=split, split_kind=split_kind(split), rollout=np.arange(error.size),
-                error_type=error_type, error=error, baseline=errors[split][f"baseline_{error_type}"])))
+        for metric, channels in errors_by_metric(errors[split]).items():
+            for error_type, (error, baseline) in channels.items():
+                frames.append(pd.DataFrame(dict(
+                    fixed, split=split, split_kind=split_kind(split), rollout=np.arange(error.size),
+                    metric=metric, error_type=error_type, error=error, baseline=baseline)))
     return pd.concat(frames, ignore_index=True)
 
 
 def error_table(paths) -> pd.DataFrame:
     """Long table of per-rollout errors from errors files, columns COLUMNS.
 
-    error: eq. (2) of the model (inf where it diverged); baseline: the
-    no-change prediction's error on the same windows. Two files for the same
+    metric: a registered metric (transdyn.evaluation.metrics; "mae" is
+    eq. (2)); error: the model's (inf where it diverged); baseline: the
+    no-change prediction's on the same windows. Two files for the same
     (variant, dataset, label, p) are refused: they would be averaged together.
     """
     return _error_table(_loaded(paths))
@@ -93,9 +94,14 @@ def _error_table(loaded) -> pd.DataFrame:
                           error="float64", baseline="float64"))
 
 
-def select(df: pd.DataFrame, variant=None, dataset=None, error_types=None) -> pd.DataFrame:
-    """Rows of one variant / dataset / some error types; dataset None means
-    "the only one": mixing Sines and GPs in one ranking would be meaningless."""
+def select(df: pd.DataFrame, variant=None, dataset=None, error_types=None, metric=None) -> pd.DataFrame:
+    """Rows of one variant / dataset / metric / some error types; dataset or
+    metric None means "the only one": mixing Sines and GPs, or two metrics,
+    in one ranking would be meaningless."""
+    if metric is not None:
+        df = df[df["metric"] == metric]
+    elif df["metric"].nunique() > 1:
+        raise ValueError(f"several metrics {sorted(df['metric'].unique())}: pass metric=")
     if variant is not None:
         df = df[df["variant"] == variant]
     if error_types is not None:
@@ -105,13 +111,14 @@ def select(df: pd.DataFrame, variant=None, dataset=None, error_types=None) -> pd
     elif df["dataset"].nunique() > 1:
         raise ValueError(f"several datasets {sorted(df['dataset'].unique())}: pass dataset=")
     if df.empty:
-        raise ValueError(f"no rows for variant={variant!r}, dataset={dataset!r}, error_types={error_types}")
+        raise ValueError(f"no rows for variant={variant!r}, dataset={dataset!r}, metric={metric!r}, "
+                         f"error_types={error_types}")
     return df
 
 
 # ---- summaries -------------------------------------------------------------------
 
-_SUMMARY_KEYS = ["variant", "dataset", "label", "p", "split_kind", "error_type"]
+_SUMMARY_KEYS = ["variant", "dataset", "label", "p", "split_kind", "metric", "error_type"]
 
 
 def summary_table(df: pd.DataFrame) -> pd.DataFrame:
