@@ -1,4 +1,5 @@
-# transdyn: the benchmark of PAPER.md as one workflow. Thin by design: the
+# transdyn: the benchmark of "A Real-Robot Dataset for Assessing Transferability of
+# Learned Dynamics Models" (ICRA 2020) as one workflow. Thin by design: the
 # logic lives in src/transdyn; rules only call it. See README.md.
 import os
 

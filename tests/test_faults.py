@@ -237,13 +237,13 @@ def _same_errors(a: dict, b: dict) -> None:
 
 def _check_runs(runs: list, expected_keys: list[str]) -> None:
     """One FINISHED active run per model key, nothing RUNNING, no duplicates."""
-    models = [r for r in runs if r.data.tags.get("transdyn.kind") == "model"]
+    models = [r for r in runs if r.data.tags.get("transdyn.run_type") == "model"]
     active = [r for r in models if r.info.lifecycle_stage == "active"]
     assert sorted(r.data.tags["transdyn.key"] for r in active) == expected_keys
     assert all(r.info.status == "FINISHED" for r in active), [(r.data.tags["transdyn.key"], r.info.status)
                                                                for r in active]
     assert not [r for r in runs if r.info.status == "RUNNING"]
-    reports = [r for r in runs if r.data.tags.get("transdyn.kind") == "report" and r.info.lifecycle_stage == "active"]
+    reports = [r for r in runs if r.data.tags.get("transdyn.run_type") == "report" and r.info.lifecycle_stage == "active"]
     assert len(reports) == 1 and reports[0].info.status == "FINISHED"
 
 
@@ -257,7 +257,7 @@ def reference(tmp_path_factory) -> dict:
 
 def _expected_keys(reference: dict) -> list[str]:
     return sorted(r.data.tags["transdyn.key"] for r in reference["runs"]
-                  if r.data.tags.get("transdyn.kind") == "model")
+                  if r.data.tags.get("transdyn.run_type") == "model")
 
 
 @pytest.mark.workflow

@@ -54,9 +54,9 @@ def test_error_names_round_trip_and_old_files_read_as_eq2():
     assert error_name("rmse", "velocity") == "rmse/velocity"
     assert error_name("mae", "angle", baseline=True) == "mae/baseline_angle"
     for metric in ("mae", "rmse", "my_metric2"):
-        for channel in ("angle", "velocity", "torque"):
+        for error_type in ("angle", "velocity", "torque"):
             for baseline in (False, True):
-                assert parse_error_name(error_name(metric, channel, baseline)) == (metric, channel, baseline)
+                assert parse_error_name(error_name(metric, error_type, baseline)) == (metric, error_type, baseline)
     assert parse_error_name("angle") == ("mae", "angle", False)
     assert parse_error_name("baseline_torque") == ("mae", "torque", True)
     assert parse_error_name("nonfinite_angle") is None and parse_error_name("starts") is None
@@ -85,7 +85,7 @@ def max_error_metric():
 
 def _errors_file(path, label_scale: float, metric_names):
     """Errors of a model whose prediction is the target plus label_scale on
-    joint 0 of every channel (the other joints exact), on 2 rollouts per split."""
+    joint 0 of every error_type (the other joints exact), on 2 rollouts per split."""
     errors = {}
     for split in SPLITS:
         target = np.zeros((4, 9))

@@ -101,7 +101,7 @@ def test_entries_hash_size_kind_and_source(tree, config):
         assert entry["size"] == len(content)
     files = manifest["files"]
     real, sim = str(DATA / "real" / "Sines_full.npz"), str(DATA / "sim" / "Sines_full.npz")
-    assert files[real]["kind"] == files[sim]["kind"] == "recording"
+    assert files[real]["file_type"] == files[sim]["file_type"] == "recording"
     assert files[real]["source"] == {"type": "emulator", "seed": config["emulator"]["seed"]}
     assert files[real]["config_keys"] == ["data.source", "data.datasets", "layout", "emulator",
                                           "safety", "controllers"]
@@ -109,11 +109,11 @@ def test_entries_hash_size_kind_and_source(tree, config):
     assert files[sim]["config_keys"] == ["twin", "emulator.dt", "data.twin"]
     for variant, full in (("real", real), ("sim", sim)):
         entry = files[_split(variant, "test_transfer_1")]
-        assert entry["kind"] == "split"
+        assert entry["file_type"] == "split"
         assert entry["source"] == {"type": "derived", "from": [full]}
         assert entry["config_keys"] == ["layout", "data.splits"]
     norm = files[str(DATA / "real" / "normalization" / "Sines_p1_h1_avg.npz")]
-    assert norm["kind"] == "normalization"
+    assert norm["file_type"] == "normalization"
     assert norm["source"] == {"type": "derived", "from": [_split("real", "training")]}
     assert norm["config_keys"] == ["benchmark.horizons", "benchmark.histories", "benchmark.averaging"]
 
@@ -227,11 +227,11 @@ def test_data_tags(tree):
 def test_input_hashes_table(tree):
     _, manifest = tree
     table = provenance.input_hashes_table(manifest)
-    assert list(table.columns) == ["path", "kind", "sha256", "size_mb", "source"]
+    assert list(table.columns) == ["path", "file_type", "sha256", "size_mb", "source"]
     assert len(table) == len(manifest["files"])
     row = table.set_index("path").loc[str(DATA / "real" / "Sines_full.npz")]
     assert row["sha256"] == manifest["files"][str(DATA / "real" / "Sines_full.npz")]["sha256"][:12]
-    assert row["source"] == "emulator seed 20200601" and row["kind"] == "recording"
+    assert row["source"] == "emulator seed 20200601" and row["file_type"] == "recording"
 
 
 def _acquired(path: Path, metadata: dict) -> str:
@@ -273,7 +273,7 @@ def test_edmond_and_local_sources_and_unpinned_note(tmp_path, monkeypatch, confi
     split = provenance.describe(_acquired(Path("results/edmond/data/sim/splits/Sines_training.npz"),
                                           {**origin, "release_file": "Sim_Sines_training.npz",
                                            "sha256_pinned": None, "split": "training"}), edmond)
-    assert split["kind"] == "split" and split["source"]["file"] == "Sim_Sines_training.npz"
+    assert split["file_type"] == "split" and split["source"]["file"] == "Sim_Sines_training.npz"
     assert "data.splits" in split["config_keys"]
     note = provenance.unpinned_note({"files": {e["path"]: e for e in (twin, split)}})
     assert "Sim_Sines_full.npz, Sim_Sines_training.npz" in note

@@ -228,7 +228,7 @@ def test_a_run_left_running_by_a_killed_job_is_replaced(tracked):
     # key's only run RUNNING, already tagged with its record's digest.
     tracking._purge(client, finished.info.run_id)
     half = client.create_run(finished.info.experiment_id, tags={
-        tracking.KEY_TAG: key, tracking.KIND_TAG: "model",
+        tracking.KEY_TAG: key, tracking.RUN_TYPE_TAG: "model",
         run_records.RECORD_TAG: finished.data.tags[run_records.RECORD_TAG]}).info.run_id
     run_records.track_models(records, runs_path, cfg, "emulator", ["Sines"])
     runs = client.search_runs([finished.info.experiment_id], tracking._key_filter(key), run_view_type=ViewType.ALL)

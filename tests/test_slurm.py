@@ -288,14 +288,14 @@ def test_mlflow_server_has_one_finished_run_per_model(slurm_smoke, mlflow_server
     client = MlflowClient(mlflow_server)
     experiment = client.get_experiment_by_name("transdyn-emulator-Sines")
     runs = client.search_runs([experiment.experiment_id], max_results=5000)
-    model_runs = [r for r in runs if r.data.tags.get("transdyn.kind") == "model"]
+    model_runs = [r for r in runs if r.data.tags.get("transdyn.run_type") == "model"]
     assert sorted(r.data.tags["transdyn.key"] for r in model_runs) == _expected_models()
     for run in model_runs:
         assert run.info.status == "FINISHED", run.data.tags["transdyn.key"]
         assert "test_iid.angle" in run.data.metrics and "validation_score" in run.data.metrics
         names = {a.path for a in client.list_artifacts(run.info.run_id)}
         assert {"model", "errors", "training_log"} <= names, names
-    assert sum(r.data.tags.get("transdyn.kind") == "report" for r in runs) == 1
+    assert sum(r.data.tags.get("transdyn.run_type") == "report" for r in runs) == 1
 
 
 def test_tracking_uri_from_config_reaches_slurm_jobs(slurm_smoke, mlflow_server):

@@ -1,4 +1,4 @@
-"""Splits select exactly FACTS.md's rollouts and drop the start-up prefix."""
+"""Splits select exactly the protocol's rollouts (docs/protocol.md, "Splits") and drop the start-up prefix."""
 
 import numpy as np
 import pytest

@@ -158,7 +158,7 @@ def test_log_model_run_records_everything(store, files):
     assert len(run.data.params["long"]) == tracking.MAX_PARAM_VALUE
     tags = run.data.tags
     assert tags["transdyn.key"] == "real/Sines/nn/p10_h1_raw"
-    assert tags["transdyn.kind"] == "model" and tags["method"] == "nn"
+    assert tags["transdyn.run_type"] == "model" and tags["method"] == "nn"
     assert tracking.NONFINITE_TAG not in tags
     assert sorted(a.path for a in client.list_artifacts(run_id)) == ["model", "predictions"]
     assert [a.path for a in client.list_artifacts(run_id, "model")] == ["model/model.pt"]
@@ -216,7 +216,7 @@ def test_report_run_is_replaced_by_key(store, files, tmp_path):
     second = tracking.log_report_run(uri, EXPERIMENT, "report", {"report": page, "figures": files["predictions"]}, {}, {})
     client = MlflowClient(uri)
     run = client.get_run(second)
-    assert run.data.tags["transdyn.kind"] == "report" and run.info.status == "FINISHED"
+    assert run.data.tags["transdyn.run_type"] == "report" and run.info.status == "FINISHED"
     assert [a.path for a in client.list_artifacts(second, "report")] == ["report/report.html"]
     assert second != first
     assert [r.info.run_id for r in _all_runs(uri, experiment_id)] == [second]

@@ -13,7 +13,7 @@ import yaml
 from transdyn.data import emulator, recordings, robot, twin
 
 CONFIG_PATH = Path(__file__).resolve().parents[1] / "workflow" / "config" / "config.yaml"
-ENCODER_RESOLUTION = 3.5e-5  # rad per count at the joint (FACTS.md)
+ENCODER_RESOLUTION = 3.5e-5  # rad per count at the joint (docs/robot-and-emulator.md)
 DT = 0.001
 
 

@@ -150,7 +150,7 @@ def test_smoke_every_model_evaluated_and_reported(smoke_data):
 
 def test_smoke_mlflow_has_one_run_per_model(smoke_data):
     runs, client = _model_runs(smoke_data)
-    model_runs = [r for r in runs if r.data.tags.get("transdyn.kind") == "model"]
+    model_runs = [r for r in runs if r.data.tags.get("transdyn.run_type") == "model"]
     keys = sorted(r.data.tags["transdyn.key"] for r in model_runs)
     assert keys == _expected_models()  # none lost, none duplicated, after -j4
     for run in model_runs:
@@ -159,16 +159,16 @@ def test_smoke_mlflow_has_one_run_per_model(smoke_data):
         assert run.data.params["data_source"] == "emulator"
         names = {a.path for a in client.list_artifacts(run.info.run_id)}
         assert {"model", "errors", "training_log"} <= names, names
-    assert sum(r.data.tags.get("transdyn.kind") == "report" for r in runs) == 1
+    assert sum(r.data.tags.get("transdyn.run_type") == "report" for r in runs) == 1
 
 
 def test_smoke_rerun_of_one_method_replaces_only_its_runs(smoke_data):
     before = {r.data.tags["transdyn.key"]: r.info.run_id for r in _model_runs(smoke_data)[0]
-              if r.data.tags.get("transdyn.kind") == "model"}
+              if r.data.tags.get("transdyn.run_type") == "model"}
     proc = snakemake("-j2", "--configfile", str(SMOKE), "--directory", str(smoke_data), "-R", "train_linear")
     assert "rule train_nn:" not in proc.stdout + proc.stderr
     after = {r.data.tags["transdyn.key"]: r.info.run_id for r in _model_runs(smoke_data)[0]
-             if r.data.tags.get("transdyn.kind") == "model"}
+             if r.data.tags.get("transdyn.run_type") == "model"}
     assert sorted(after) == sorted(before)
     for key in before:
         changed = before[key] != after[key]

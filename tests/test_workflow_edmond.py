@@ -148,7 +148,7 @@ def test_edmond_results_are_tracked_and_reported_apart(edmond_run):
     assert client.get_experiment_by_name("transdyn-emulator-Sines") is None
     experiment = client.get_experiment_by_name("transdyn-edmond-Sines")
     runs = [r for r in client.search_runs([experiment.experiment_id], max_results=1000)
-            if r.data.tags.get("transdyn.kind") == "model"]
+            if r.data.tags.get("transdyn.run_type") == "model"]
     assert runs and all(r.data.tags["data_source"] == "edmond" for r in runs)
     for run in runs:
         variant = run.data.params["variant"]

@@ -33,7 +33,7 @@ from transdyn.data.recordings import load_metadata, sha256_of
 from transdyn.files import json_default, write_json
 
 
-KINDS = ("recording", "split", "normalization")
+FILE_TYPES = ("recording", "split", "normalization")
 
 _VARIANT = r"(?P<variant>real|sim)"
 _DATASET = r"(?P<dataset>Sines|GPs)"
@@ -67,14 +67,14 @@ sha256_file = sha256_of
 
 
 def classify(path: str | os.PathLike) -> tuple[str, dict]:
-    """(kind, fields of the path pattern: variant, dataset, ...) of a data file.
+    """(file_type, fields of the path pattern: variant, dataset, ...) of a data file.
 
     Raises ValueError naming a path that matches none of the data-file patterns."""
     text = Path(path).as_posix()
-    for kind, pattern in _PATTERNS.items():
+    for file_type, pattern in _PATTERNS.items():
         match = pattern.search(text)
         if match:
-            return kind, match.groupdict()
+            return file_type, match.groupdict()
     raise ValueError(
         f"{os.fspath(path)}: not a data file of the workflow (expected <root>/data/{{real,sim}}/"
         f"{{dataset}}_full.npz, .../splits/{{dataset}}_{{split}}.npz or "
@@ -137,8 +137,8 @@ def _sidecar(path: Path) -> dict:
     return metadata
 
 
-def _source_and_keys(path: Path, kind: str, fields: Mapping) -> tuple[dict, tuple[str, ...]]:
-    if kind == "normalization":
+def _source_and_keys(path: Path, file_type: str, fields: Mapping) -> tuple[dict, tuple[str, ...]]:
+    if file_type == "normalization":
         training = path.parent.parent / "splits" / f"{fields['dataset']}_training.npz"
         return {"type": "derived", "from": [str(training)]}, _CONFIG_KEYS["normalization"]
     metadata = _sidecar(path)
@@ -146,12 +146,12 @@ def _source_and_keys(path: Path, kind: str, fields: Mapping) -> tuple[dict, tupl
     if origin in _ACQUIRED:
         source = _acquired_source(metadata, path, fields["variant"])
         keys = _CONFIG_KEYS[origin]
-        if kind == "split" and origin != "emulator":  # the release's own split files
+        if file_type == "split" and origin != "emulator":  # the release's own split files
             keys = keys + ("data.splits",)
         elif fields["variant"] == "sim" and origin != "emulator":  # the release's own twin
             keys = keys + ("data.twin",)
         return source, keys
-    if kind == "split":
+    if file_type == "split":
         if not origin:
             raise ValueError(f"{path}: its sidecar names no source (the _full file it was cut from)")
         return {"type": "derived", "from": [str(origin)]}, _CONFIG_KEYS["split"]
@@ -166,7 +166,7 @@ def _source_and_keys(path: Path, kind: str, fields: Mapping) -> tuple[dict, tupl
 def describe(path: str | os.PathLike, config: Mapping) -> dict:
     """The manifest entry of one data file.
 
-    Returns {path, kind, sha256, size, source, config_keys, config_digest}:
+    Returns {path, file_type, sha256, size, source, config_keys, config_digest}:
     source is {"type": "emulator", "seed"}, {"type": "edmond", "file", "doi",
     "url", "file_id", "md5", "sha256_pinned"}, {"type": "local", "path"} or
     {"type": "derived", "from": [input paths]}; config_keys are the dotted
@@ -175,20 +175,20 @@ def describe(path: str | os.PathLike, config: Mapping) -> dict:
     recording or split without a sidecar, or an acquired file whose bytes no
     longer match the sha256 its sidecar recorded; FileNotFoundError if absent.
     """
-    kind, fields = classify(path)
+    file_type, fields = classify(path)
     file = Path(path)
     if not file.is_file():
         raise FileNotFoundError(f"{os.fspath(path)}: no such file")
-    source, keys = _source_and_keys(file, kind, fields)
+    source, keys = _source_and_keys(file, file_type, fields)
     sha256 = sha256_file(file)
-    if kind != "normalization":
+    if file_type != "normalization":
         recorded = load_metadata(file).get("sha256")
         if recorded and recorded != sha256:
             raise ValueError(f"{os.fspath(path)}: sha256 {sha256[:12]}... differs from the "
                              f"{recorded[:12]}... its sidecar recorded when it was acquired")
     return {
         "path": os.fspath(path),
-        "kind": kind,
+        "file_type": file_type,
         "sha256": sha256,
         "size": file.stat().st_size,
         "source": source,
@@ -255,31 +255,31 @@ def verify(manifest_path: str | os.PathLike, root: str | os.PathLike | None = No
 
 def source_summary(source: Mapping) -> str:
     """One short line for a source dict, e.g. 'emulator seed 20200601'."""
-    kind = source.get("type")
-    if kind == "emulator":
+    file_type = source.get("type")
+    if file_type == "emulator":
         return f"emulator seed {source.get('seed')}"
-    if kind == "edmond":
+    if file_type == "edmond":
         pinned = ("sha256 pinned" if source.get("sha256_pinned")
                   else "MD5 only" if source.get("md5") else "no checksum")
         where = f"doi:{source.get('doi')}" + (f", file id {source['file_id']}" if source.get("file_id") else "")
         head = f"edmond {source['file']}" if source.get("file") else "edmond"
         return f"{head} ({where}; {pinned})"
-    if kind == "local":
+    if file_type == "local":
         return f"local {source.get('path')}"
-    if kind == "derived":
+    if file_type == "derived":
         return "derived from " + ", ".join(str(p) for p in source.get("from", []))
-    return str(kind)
+    return str(file_type)
 
 
 def input_hashes_table(manifest: Mapping):
-    """pandas DataFrame of the manifest's files for the report: path, kind,
+    """pandas DataFrame of the manifest's files for the report: path, file_type,
     sha256 (first 12 hex digits), size_mb, source (one-line summary)."""
     import pandas as pd
 
-    rows = [{"path": entry["path"], "kind": entry["kind"], "sha256": entry["sha256"][:12],
+    rows = [{"path": entry["path"], "file_type": entry["file_type"], "sha256": entry["sha256"][:12],
              "size_mb": round(entry["size"] / 1e6, 3), "source": source_summary(entry["source"])}
             for entry in manifest["files"].values()]
-    return pd.DataFrame(rows, columns=["path", "kind", "sha256", "size_mb", "source"])
+    return pd.DataFrame(rows, columns=["path", "file_type", "sha256", "size_mb", "source"])
 
 
 def _entry(manifest: Mapping, path: str | os.PathLike) -> dict:

@@ -32,16 +32,16 @@ RECORD_TAG = "transdyn.record"
 
 def _metrics(result: dict, model_meta: dict) -> dict:
     """The run's MLflow metrics: fit and evaluation cost, and the mean over
-    test rollouts of every metric per split and channel ("test_iid.mae.angle",
+    test rollouts of every metric per split and error type ("test_iid.mae.angle",
     "test_iid.mae.baseline_angle")."""
     metrics = {"validation_score": model_meta.get("validation_score"),
                "fit_seconds": model_meta.get("fit_seconds"),
                "evaluate_seconds": result["seconds"]}
     for split, errors in result["errors"].items():
-        for metric, channels in errors_by_metric(errors).items():
-            for kind, (error, baseline) in channels.items():
-                metrics[f"{split}.{metric}.{kind}"] = float(error.mean())
-                metrics[f"{split}.{metric}.baseline_{kind}"] = float(baseline.mean())
+        for metric, per_type in errors_by_metric(errors).items():
+            for error_type, (error, baseline) in per_type.items():
+                metrics[f"{split}.{metric}.{error_type}"] = float(error.mean())
+                metrics[f"{split}.{metric}.baseline_{error_type}"] = float(baseline.mean())
     return {k: v for k, v in metrics.items() if v is not None}
 
 

@@ -1,6 +1,6 @@
 """MLflow tracking: one run per trained model (and per report), keyed by a stable tag.
 
-Contract (DESIGN.md, "Tracking"):
+Contract (docs/architecture.md, "Tracking"):
 
 * The tracking URI comes from ``MLFLOW_TRACKING_URI``, else the config, else a
   sqlite store at ``results/mlflow/mlflow.db``; artifacts of a sqlite store
@@ -53,7 +53,7 @@ from urllib.parse import urlparse
 log = logging.getLogger(__name__)
 
 KEY_TAG = "transdyn.key"
-KIND_TAG = "transdyn.kind"
+RUN_TYPE_TAG = "transdyn.run_type"   # "model" or "report"
 NONFINITE_TAG = "transdyn.nonfinite_metrics"
 DEFAULT_DB = Path("results") / "mlflow" / "mlflow.db"
 HTTP_LOCK = Path("results") / "mlflow" / "tracking.lock"
@@ -484,13 +484,13 @@ def _remove_empty_run_dir(artifact_uri: str) -> None:
         Path(parsed.path).parent.rmdir()
 
 
-def _replace_run(client, uri, experiment_name, key, kind, params, metrics, tags, artifacts) -> str:
+def _replace_run(client, uri, experiment_name, key, run_type, params, metrics, tags, artifacts) -> str:
     """Log a complete new run for ``key``, then delete its older runs."""
     from mlflow.entities import RunStatus
 
     experiment_id = _experiment_id(client, uri, experiment_name)
     old = [r.info.run_id for r in _search_all(client, experiment_id, _key_filter(key))]
-    run = client.create_run(experiment_id, tags={KEY_TAG: key, KIND_TAG: kind}, run_name=key)
+    run = client.create_run(experiment_id, tags={KEY_TAG: key, RUN_TYPE_TAG: run_type}, run_name=key)
     run_id = run.info.run_id
     try:
         _log_contents(client, run_id, params, metrics, tags, artifacts)
@@ -505,7 +505,7 @@ def _replace_run(client, uri, experiment_name, key, kind, params, metrics, tags,
     return run_id
 
 
-def _log_keyed_run(uri, experiment_name, key, kind, params, metrics, tags, artifacts) -> str:
+def _log_keyed_run(uri, experiment_name, key, run_type, params, metrics, tags, artifacts) -> str:
     """Validate, then replace the run for ``key`` under the store lock."""
     validate_key(key)
     _require_store(uri)
@@ -520,7 +520,7 @@ def _log_keyed_run(uri, experiment_name, key, kind, params, metrics, tags, artif
     client = _client(uri)
     with store_lock(uri):
         return _with_retries(
-            lambda: _replace_run(client, uri, experiment_name, key, kind, _params(params), finite, all_tags, files),
+            lambda: _replace_run(client, uri, experiment_name, key, run_type, _params(params), finite, all_tags, files),
             f"logging {key}",
         )
 

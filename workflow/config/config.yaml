@@ -1,4 +1,4 @@
-# Default budget: the full protocol with reduced training budgets (DESIGN.md).
+# Default budget: the full protocol with reduced training budgets (docs/protocol.md, "Budgets").
 # smoke.yaml and paper.yaml overlay this file (snakemake --configfile ...).
 budget: default
 
@@ -51,7 +51,7 @@ emulator:
   seed: 20200601
   dt: 0.001
   initial_position: [0.0, 0.9, -1.7]         # rad, every rollout starts here
-  # How the emulated robot differs from its CAD model (FACTS.md; estimates).
+  # How the emulated robot differs from its CAD model (docs/robot-and-emulator.md, "Emulator effects"; estimates).
   link_param_scale_std: 0.04      # multiplicative error of each inertial parameter
   rotor_inertia: [0.002, 0.002, 0.002]      # kg m^2, reflected at the joint
   viscous_friction: [0.0016, 0.0016, 0.0016]  # Nms/rad

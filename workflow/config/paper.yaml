@@ -1,4 +1,4 @@
-# The paper's budgets (PAPER.md section V), meant for a GPU or a cluster.
+# The paper's budgets (the paper, Sec. V; docs/protocol.md, "Budgets"), meant for a GPU or a cluster.
 # Overlays config.yaml: data stages and layout are the release's already.
 budget: paper
 

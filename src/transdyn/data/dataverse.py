@@ -234,9 +234,9 @@ def _list(base_url: str, doi: str, timeout_s: float, retries: int, subject: str)
         try:
             payload = response.json()
         except ValueError as error:
-            kind = response.headers.get("Content-Type", "?")
+            content_type = response.headers.get("Content-Type", "?")
             raise DataverseError(
-                f"invalid JSON ({kind}, {len(response.content)} bytes): "
+                f"invalid JSON ({content_type}, {len(response.content)} bytes): "
                 "is data.edmond.base_url a Dataverse installation?"
             ) from error
         return _parse_files(payload, url)

@@ -2,7 +2,7 @@
 recordings cannot be downloaded (the default, offline).
 
 This is NOT the real robot. It is the CAD model made deliberately unlike its
-CAD twin in the ways FACTS.md lists, because the paper's main finding (system
+CAD twin in the ways docs/robot-and-emulator.md ("Emulator effects") lists, because the paper's main finding (system
 identification on the rigid-body model fails on real data) depends on the
 real robot differing from its CAD model:
 

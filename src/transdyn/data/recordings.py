@@ -61,10 +61,10 @@ class RecordingTooLarge(RecordingError):
     """
 
 
-def _fail(name: str, problem: str, key: str | None = None, kind: type = RecordingError) -> RecordingError:
+def _fail(name: str, problem: str, key: str | None = None, error: type = RecordingError) -> RecordingError:
     """Build the one-line error for file ``name`` (and ``key``, if any)."""
     where = f"{name}: key '{key}'" if key is not None else name
-    return kind(f"{where}: {problem}")
+    return error(f"{where}: {problem}")
 
 
 def _first_line(error: BaseException) -> str:
@@ -237,7 +237,7 @@ def _headers(archive: zipfile.ZipFile, name: str, max_bytes: int) -> dict[str, t
             name,
             f"arrays of {total} bytes ({total / 1e9:.3g} GB, from the member headers) exceed "
             f"data.max_bytes = {max_bytes}; refused unread",
-            kind=RecordingTooLarge,
+            error=RecordingTooLarge,
         )
     for key, (info, shape, _, dtype, offset) in members.items():
         if info.file_size != offset + sizes[key]:
@@ -383,7 +383,7 @@ def save_recording(
 
 
 def observations_actions(arrays: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Split a recording into what learners see and what they control (FACTS.md).
+    """Split a recording into what learners see and what they control (docs/protocol.md, "Model inputs (eq. 1)").
 
     Returns obs (S, T, 9) = [angles rad, velocities rad/s, measured torques Nm]
     and act (S, T, 3) = constrained torques Nm (a view, not a copy).

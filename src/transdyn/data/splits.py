@@ -1,8 +1,8 @@
 """Cut a `_full` recording into the paper's training / validation / test splits.
 
 A `_full` file holds ``n_blocks`` blocks of ``B = n_test + n_validation +
-n_training`` rollouts, one block per controller distribution (FACTS.md,
-"Recordings"). Block 0 is the training distribution: its first ``n_test``
+n_training`` rollouts, one block per controller distribution (docs/protocol.md,
+"Splits"). Block 0 is the training distribution: its first ``n_test``
 rollouts are the iid test set, the next ``n_validation`` the validation set
 and the last ``n_training`` the training set. Block k >= 1 contributes only
 its first ``n_test`` rollouts, as the transfer test set k. The first

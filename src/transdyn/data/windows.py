@@ -3,14 +3,14 @@
 For start index t (0-based, into a split's T steps) and horizon p, history h:
 
 * raw input      [U_{t-h+1..t} (h*3), Y_{t-h+1..t} (h*9), U_{t+1..t+p-1} ((p-1)*3)],
-  history in time order, each step's values contiguous (FACTS.md);
+  history in time order, each step's values contiguous (docs/protocol.md, "Model inputs (eq. 1)");
 * averaged input [mean U_{t-h+1..t} (3), mean Y_{t-h+1..t} (9),
   mean U_{t+1..t+p-1} (3, only when p > 1)];
 * target y_{t+p} (9); y_t (9) is exposed so learners can predict the change.
 
 Y = [angles rad, velocities rad/s, measured torques Nm] (9), U = constrained
 torques Nm (3). The full (n x input_dim) matrix is never built: at p = 1000,
-h = 10 it is about 12 GB for the training split (DESIGN.md, "Windows").
+h = 10 it is about 12 GB for the training split (bench/bench_windows.py measures it).
 Standardization statistics are computed exactly from per-time sums of the
 raw channels, without building windows either.
 """
@@ -28,7 +28,7 @@ from transdyn.files import write_atomically
 
 N_OBS = 9
 N_ACT = 3
-#: Shared evaluation start indices t = 9 .. T-1001 (FACTS.md) are valid for
+#: Shared evaluation start indices t = 9 .. T-1001 (docs/protocol.md, "Errors (eq. 2)") are valid for
 #: every p <= SHARED_MAX_HORIZON and h <= SHARED_MAX_HISTORY.
 SHARED_MAX_HISTORY = 10
 SHARED_MAX_HORIZON = 1000

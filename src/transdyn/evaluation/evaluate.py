@@ -1,9 +1,9 @@
 """Stage 6: the errors of one trained model on every test split.
 
 For every test split (test_iid, test_transfer_1..3), every rollout in it and
-every channel (angle, velocity, torque), each registered metric
+every error type (angle, velocity, torque), each registered metric
 (transdyn.evaluation.metrics) of the residuals y_{t+p} - yhat_{t+p} over
-that rollout's windows and the channel's 3 joints, in physical units (rad,
+that rollout's windows and the error type's 3 joints, in physical units (rad,
 rad/s, Nm); "mae" is the paper's eq. (2). Windows start at the shared indices
 t = 9 .. T-1001 (transdyn.data.windows, starts="shared"), so errors at
 different horizons p and histories h are computed on the same (rollout, t)
@@ -34,8 +34,8 @@ from transdyn.evaluation.metrics import DEFAULT_METRIC
 from transdyn.provenance import git_commit
 
 #: Error types and the observation columns they average over (the order of the 9 observations).
-CHANNELS = {"angle": slice(0, 3), "velocity": slice(3, 6), "torque": slice(6, 9)}
-ERROR_TYPES = tuple(CHANNELS)
+ERROR_TYPE_COLUMNS = {"angle": slice(0, 3), "velocity": slice(3, 6), "torque": slice(6, 9)}
+ERROR_TYPES = tuple(ERROR_TYPE_COLUMNS)
 #: Split names an errors file may hold: the iid test set and any transfer set.
 _TEST_SPLIT = re.compile(r"^test_(iid|transfer_\d+)$")
 _METADATA_KEY = "metadata"
@@ -47,7 +47,7 @@ _BASELINE = "baseline_"
 
 
 def error_name(metric: str, error_type: str, baseline: bool = False) -> str:
-    """The array name of one metric's errors (or the baseline's) of one channel
+    """The array name of one metric's errors (or the baseline's) of one error type
     inside a split, e.g. "mae/angle", "rmse/baseline_velocity"."""
     return f"{metric}/{_BASELINE if baseline else ''}{error_type}"
 
@@ -59,7 +59,7 @@ def parse_error_name(name: str) -> tuple[str, str, bool] | None:
     metric, _, rest = name.rpartition("/")
     baseline = rest.startswith(_BASELINE)
     error_type = rest[len(_BASELINE):] if baseline else rest
-    if error_type not in CHANNELS:
+    if error_type not in ERROR_TYPE_COLUMNS:
         return None
     return metric or DEFAULT_METRIC, error_type, baseline
 
@@ -80,14 +80,14 @@ def errors_by_metric(per_split: dict) -> dict[str, dict[str, tuple[np.ndarray, n
 
 def rollout_errors(predicted, target, rollout, n_rollouts: int,
                    metrics=(DEFAULT_METRIC,)) -> dict[str, np.ndarray]:
-    """Each metric per rollout and channel.
+    """Each metric per rollout and error type.
 
     predicted, target: (n, 9) y_{t+p} in physical units; rollout: (n,) int,
     the rollout of each window, in [0, n_rollouts); metrics: registered names.
-    Returns {error_name(metric, channel): (n_rollouts,) float64}, e.g.
+    Returns {error_name(metric, error_type): (n_rollouts,) float64}, e.g.
     "mae/angle" (eq. 2), and {"nonfinite_angle", ...}: (n_rollouts,) int64
-    counts of windows whose prediction of that channel holds NaN or inf. A
-    rollout with any such window gets +inf for the channel in every metric,
+    counts of windows whose prediction of that error type holds NaN or inf. A
+    rollout with any such window gets +inf for that error type in every metric,
     so a diverged model ranks last instead of its bad windows silently
     dropping out of the mean.
     """
@@ -100,7 +100,7 @@ def rollout_errors(predicted, target, rollout, n_rollouts: int,
     if np.any(counts == 0):
         raise ValueError(f"rollouts {np.flatnonzero(counts == 0).tolist()} have no windows")
     out = {}
-    for channel, columns in CHANNELS.items():
+    for error_type, columns in ERROR_TYPE_COLUMNS.items():
         bad = ~np.all(np.isfinite(predicted[:, columns]), axis=1)               # (n,)
         n_bad = np.bincount(rollout, weights=bad, minlength=n_rollouts).astype(np.int64)
         residual = target[:, columns] - predicted[:, columns]
@@ -109,8 +109,8 @@ def rollout_errors(predicted, target, rollout, n_rollouts: int,
             # Zero the bad windows before summing: inf - inf or NaN would otherwise
             # leak NaN into the sum; the rollout is set to inf just below anyway.
             sums = np.bincount(rollout, weights=np.where(bad, 0.0, per_window), minlength=n_rollouts)
-            out[error_name(metric.name, channel)] = np.where(n_bad > 0, np.inf, metric.per_rollout(sums / counts))
-        out[f"nonfinite_{channel}"] = n_bad
+            out[error_name(metric.name, error_type)] = np.where(n_bad > 0, np.inf, metric.per_rollout(sums / counts))
+        out[f"nonfinite_{error_type}"] = n_bad
     return out
 
 
@@ -132,7 +132,7 @@ def evaluate_split(model: Method, windows: Windows, batch_size: int = 4096,
                    metrics=(DEFAULT_METRIC,)) -> dict[str, np.ndarray]:
     """Errors of `model` and of the no-change baseline on one split's windows.
 
-    Returns rollout_errors' keys, plus error_name(metric, channel,
+    Returns rollout_errors' keys, plus error_name(metric, error_type,
     baseline=True) (n_rollouts,) of the baseline on the very same windows,
     and "starts" (n_starts,) int64, the evaluated start indices t (same for
     every rollout).
@@ -144,8 +144,8 @@ def evaluate_split(model: Method, windows: Windows, batch_size: int = 4096,
         predicted = model.predict_windows(windows, batch_size=batch_size)
     out = rollout_errors(predicted, target, rollout, windows.n_rollouts, metrics)
     baseline = rollout_errors(no_change_prediction(current), target, rollout, windows.n_rollouts, metrics)
-    out.update({error_name(metric, channel, baseline=True): baseline[error_name(metric, channel)]
-                for metric in metrics for channel in ERROR_TYPES})
+    out.update({error_name(metric, error_type, baseline=True): baseline[error_name(metric, error_type)]
+                for metric in metrics for error_type in ERROR_TYPES})
     out["starts"] = windows.starts.copy()
     return out
 

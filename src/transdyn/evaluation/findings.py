@@ -141,23 +141,23 @@ def _finding_b(means, models) -> dict:
     return _finding("b", value, _verdict(holds, blamed), note)
 
 
-def _best(ranks: pd.DataFrame, kind: str) -> tuple[str, list[str]]:
-    """The best label by average `kind` rank (ties: the other rank, then the
-    name) and every label tied with it on the `kind` rank."""
-    other = "transfer_rank" if kind == "iid_rank" else "iid_rank"
-    ordered = ranks.assign(name=ranks.index).sort_values([kind, other, "name"])
-    tied = list(ordered.index[ordered[kind] == ordered[kind].iloc[0]])
+def _best(ranks: pd.DataFrame, rank_column: str) -> tuple[str, list[str]]:
+    """The best label by rank_column (ties: the other rank, then the name)
+    and every label tied with it on rank_column."""
+    other = "transfer_rank" if rank_column == "iid_rank" else "iid_rank"
+    ordered = ranks.assign(name=ranks.index).sort_values([rank_column, other, "name"])
+    tied = list(ordered.index[ordered[rank_column] == ordered[rank_column].iloc[0]])
     return ordered.index[0], tied
 
 
-def _ranking_finding(key, ranks, models, kind, family) -> dict:
-    """(c) and (d): is the best label by `kind` rank on real in `family`?"""
+def _ranking_finding(key, ranks, models, rank_column, family) -> dict:
+    """(c) and (d): is the best label by rank_column on real in `family`?"""
     if ranks is None or not family:
         return _finding(key, "", UNTESTABLE, "needs real data and a label of the named family")
-    best, tied = _best(ranks, kind)
+    best, tied = _best(ranks, rank_column)
     holds = best in family
     blamed = {} if holds else _unconverged(models, [("real", lab) for lab in family])
-    value = f"best: {best} (rank {ranks.loc[best, kind]:.2f} of {len(ranks)} labels)"
+    value = f"best: {best} (rank {ranks.loc[best, rank_column]:.2f} of {len(ranks)} labels)"
     winner = _unconverged(models, [("real", best)])
     notes = [f"tied with {', '.join(t for t in tied if t != best)}" if len(tied) > 1 else "",
              _blame_note(blamed), f"the winner has unconverged models ({_blame_note(winner)})" if winner else ""]

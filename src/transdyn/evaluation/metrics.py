@@ -1,6 +1,6 @@
 """The error measures of the benchmark, one registry like the methods'.
 
-A metric turns the residuals r = y_{t+p} - yhat_{t+p} of one channel (angle,
+A metric turns the residuals r = y_{t+p} - yhat_{t+p} of one error type (angle,
 velocity or torque: 3 joints, physical units) into one number per test
 rollout: ``window_value`` maps the (n, 3) residuals to (n,) values per
 window, the evaluation averages those over each rollout's windows, and
@@ -64,7 +64,7 @@ def names() -> list[str]:
     return list(METRICS)
 
 
-register(Metric("mae", "mean absolute error over the rollout's windows and the channel's joints (eq. 2)",
+register(Metric("mae", "mean absolute error over the rollout's windows and the error type's joints (eq. 2)",
                 lambda residual: np.abs(residual).mean(axis=1)))
-register(Metric("rmse", "root mean square error over the rollout's windows and the channel's joints",
+register(Metric("rmse", "root mean square error over the rollout's windows and the error type's joints",
                 lambda residual: np.square(residual).mean(axis=1), finish=np.sqrt))

@@ -59,8 +59,8 @@ def _file_table(errors: dict, meta: dict) -> pd.DataFrame:
     fixed["label"] = method_label(meta["method"], meta["h"], meta["averaging"])
     frames = []
     for split in sorted(errors):
-        for metric, channels in errors_by_metric(errors[split]).items():
-            for error_type, (error, baseline) in channels.items():
+        for metric, per_type in errors_by_metric(errors[split]).items():
+            for error_type, (error, baseline) in per_type.items():
                 frames.append(pd.DataFrame(dict(
                     fixed, split=split, split_kind=split_kind(split), rollout=np.arange(error.size),
                     metric=metric, error_type=error_type, error=error, baseline=baseline)))

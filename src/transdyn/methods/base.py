@@ -93,7 +93,7 @@ class Method:
         return self
 
     def predict(self, inputs: np.ndarray, current: np.ndarray) -> np.ndarray:
-        """inputs (n, input_dim) physical units, FACTS.md order; current y_t (n, 9)
+        """inputs (n, input_dim) physical units, eq. (1) order (docs/protocol.md); current y_t (n, 9)
         -> predicted y_{t+p} (n, 9) in physical units."""
         if self.stats_ is None:
             raise RuntimeError(f"method {self.name!r}: predict called before fit/load")

@@ -1,4 +1,4 @@
-"""Equation learner (PAPER.md V.B c): EQL with division output and L0 gates.
+"""Equation learner (the paper, Sec. V.B c; docs/protocol.md, "Methods"): EQL with division output and L0 gates.
 
 Architecture (Sahoo, Lampert, Martius, "Learning equations for extrapolation
 and control", ICML 2018), written from the paper's description:
@@ -30,7 +30,7 @@ end of phase 2 is the candidate; the grid (lr, layers, unit_groups, l0_lambda)
 is searched and the lowest validation MSE (standardized) kept.
 
 The network predicts the standardized change, as every learner here does.
-Averaged inputs only (FACTS.md, DESIGN.md: "EQL: averaging only").
+Averaged inputs only, as in the paper (docs/protocol.md, "Methods").
 """
 
 from __future__ import annotations

@@ -1,10 +1,10 @@
-"""Neural network (PAPER.md V.B a): a ReLU MLP trained with Adam, l2 and grid search.
+"""Neural network (the paper, Sec. V.B a; docs/protocol.md, "Methods"): a ReLU MLP trained with Adam, l2 and grid search.
 
 The network maps standardized inputs x = stats.scale_inputs(inputs) to the
 standardized change z = stats.scale_change(y_{t+p} - y_t); a prediction is
 y_t + stats.unscale_change(net(x)).
 
-Protocol (FACTS.md, "NN"): minibatch Adam (paper batch 512); l2 penalty on the
+Protocol (the paper, Sec. V.B a, and its reference code): minibatch Adam (paper batch 512); l2 penalty on the
 hidden layers' kernels; grid search over learning rate, l2, number of hidden
 layers and units per layer, each candidate early-stopped on the validation
 split, the one with the lowest validation MSE kept.

@@ -1,4 +1,4 @@
-"""System identification (PAPER.md V.B.e): the finger's rigid-body model with
+"""System identification (the paper, Sec. V.B e; docs/protocol.md, "Methods"): the finger's rigid-body model with
 CAD, least-squares or physically consistent (LMI) parameters, integrated
 forward to predict p steps ahead.
 
@@ -12,7 +12,7 @@ forward to predict p steps ahead.
 Parameters theta (36,) follow `transdyn.data.robot`: 3 x 10 inertial parameters
 (about each joint frame's origin), 3 viscous, 3 Coulomb.
 
-Identification data (FACTS.md, the reference protocol): every training
+Identification data (the paper's reference code): every training
 rollout's angles, velocities and applied torques u (the constrained torques,
 the model inputs) are smoothed in time (Gaussian, sigma 1 step), the
 accelerations are forward differences of the smoothed velocity, 10 % of each

@@ -60,7 +60,7 @@
 # aggregate give up within tracking.max_wait_s, the report says tracking failed,
 # and `snakemake ... --forcerun track` logs every record once it is back.
 #
-# Resources are sized for the default and paper budgets (DESIGN.md: default
+# Resources are sized for the default and paper budgets (bench/bench_training.py: default
 # peaks below 8 GB; the data are the release's size in both). mem_mb doubles on
 # the retry of a job that failed (e.g. killed for memory). Tune them here, or
 # per run: --set-resources train_nn:runtime=2880 -- but a command-line
