@@ -30,7 +30,7 @@ test: venv
 test-slurm: venv
 	$(BIN)/python -m pytest -ra -m slurm tests/test_slurm.py
 
-# Mutation testing of evaluate, windows, aggregate and config ([tool.mutmut] in
+# Mutation testing of the modules that decide the numbers ([tool.mutmut] in
 # pyproject.toml; resumable), then the share of mutants killed per module.
 mutation: venv
 	$(BIN)/mutmut run --max-children $(JOBS) || true

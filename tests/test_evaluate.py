@@ -228,3 +228,65 @@ def test_git_commit_is_the_checkout_head():
                           capture_output=True, text=True, check=True).stdout.strip()
     commit = git_commit()
     assert commit == head and full.startswith(commit)
+
+
+# ---- what each check and each metadata field says ------------------------------------
+
+def test_metadata_comes_from_the_model_when_nothing_is_given(split_files, tmp_path):
+    _fit_and_save(split_files, tmp_path / "m", p=10, h=1, avg=True)
+    model = Method.load(tmp_path / "m")
+    result = evaluate_model(tmp_path / "m", {"test_iid": split_files["test_iid"]}, stride=4, metrics=("mae", "rmse"))
+    meta = result["metadata"]
+    assert set(meta) == {"method", "p", "h", "averaging", "stride", "validation_score", "fit_seconds", "convergence",
+                         "seeds", "git_commit", "n_windows", "evaluate_seconds", "metrics"}
+    assert (meta["method"], meta["p"], meta["h"], meta["averaging"], meta["stride"]) == ("linear", 10, 1, True, 4)
+    assert meta["validation_score"] == model.validation_score_ and meta["fit_seconds"] == model.fit_seconds_
+    assert meta["convergence"] == model.convergence_ and meta["seeds"] == {"model": model.seed}
+    assert meta["git_commit"] == git_commit()
+    assert meta["n_windows"] == result["n_windows"] == {"test_iid": ROLLOUTS["test_iid"] * -(-N_STARTS // 4)}
+    assert meta["evaluate_seconds"] == result["seconds"] > 0
+    assert meta["metrics"] == ["mae", "rmse"]
+    assert {"mae/angle", "rmse/angle", "mae/baseline_torque", "rmse/baseline_torque"} <= set(result["errors"]["test_iid"])
+
+
+@pytest.mark.parametrize("key, value", [("method", "nn"), ("p", 100), ("h", 10), ("averaging", True), ("stride", 5)])
+def test_evaluate_model_refuses_each_contradicting_field(evaluated, split_files, key, value):
+    _, directory, _ = evaluated     # linear, p = 10, h = 1, raw; evaluated here with stride 1
+    with pytest.raises(ValueError, match=rf"metadata {key}={value!r}, but the model in .* has"):
+        evaluate_model(directory, {"test_iid": split_files["test_iid"]}, stride=1, metadata={key: value})
+
+
+@pytest.mark.parametrize("shape, target_shape, rollout, n_rollouts, message", [
+    ((3, 8), (3, 8), [0, 0, 1], 2, r"predicted: expected \(n, 9\), got \(3, 8\)"),
+    ((3, 9, 1), (3, 9, 1), [0, 0, 1], 2, r"predicted: expected \(n, 9\), got \(3, 9, 1\)"),
+    ((3, 9), (2, 9), [0, 0, 1], 2, r"target \(2, 9\) and predicted \(3, 9\) differ"),
+    ((3, 9), (3, 9), [0, 1], 2, r"rollout: expected \(3,\), got \(2,\)"),
+    ((3, 9), (3, 9), [0, 0, 2], 2, r"rollout ids must lie in \[0, 2\), got 0\.\.2"),
+    ((3, 9), (3, 9), [-1, 0, 1], 2, r"rollout ids must lie in \[0, 2\), got -1\.\.1"),
+    ((3, 9), (3, 9), [0, 0, 2], 3, r"rollouts \[1\] have no windows"),
+])
+def test_rollout_errors_refuses_bad_inputs_saying_which(shape, target_shape, rollout, n_rollouts, message):
+    with pytest.raises(ValueError, match=message):
+        rollout_errors(np.zeros(shape), np.zeros(target_shape), np.array(rollout), n_rollouts)
+
+
+def test_nonfinite_counts_are_integers_and_errors_float64():
+    predicted = np.zeros((3, 9), dtype=np.float32)
+    predicted[0, 4] = np.inf
+    out = rollout_errors(predicted, np.ones((3, 9), dtype=np.float32), [0, 0, 1], 2)
+    assert out["nonfinite_velocity"].dtype == np.int64 and out["nonfinite_velocity"].tolist() == [1, 0]
+    assert out["mae/angle"].dtype == np.float64 and out["mae/angle"].tolist() == [1.0, 1.0]
+    assert out["mae/velocity"].tolist() == [np.inf, 1.0]
+
+
+def test_load_errors_refuses_a_file_that_is_not_an_errors_file(tmp_path):
+    np.savez(tmp_path / "other.npz", angle=np.ones(2))
+    with pytest.raises(KeyError, match=r"other\.npz: not an errors file, no key 'metadata'"):
+        load_errors(tmp_path / "other.npz")
+
+
+def test_bad_metadata_leaves_no_errors_file(evaluated, tmp_path):
+    _, _, result = evaluated
+    with pytest.raises(TypeError, match="not JSON serializable"):
+        save_errors(tmp_path / "e.npz", dict(result, metadata={"bad": object()}))
+    assert list(tmp_path.iterdir()) == []

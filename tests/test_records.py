@@ -30,7 +30,7 @@ def _record(root: Path, key: str, angle: float) -> Path:
     path.write_text(json.dumps({
         "key": key, "experiment": grid.experiment_name("emulator", dataset),
         "params": {"method": method, "variant": variant, "horizon": int(cell[1:].split("_")[0])},
-        "metrics": {"test_iid.angle": angle, "validation_score": 0.5},
+        "metrics": {"test_iid.mae.angle": angle, "validation_score": 0.5},
         "tags": {"data_source": "emulator"},
         "artifacts": {"model": str(model), "errors": str(errors), "training_log": str(model / "training_log.json")},
         "evaluated_at": 1.0,
@@ -62,7 +62,7 @@ def test_one_finished_run_per_record(tracked):
         assert run.info.run_id == tracked_runs["runs"][key]
         assert run.info.status == "FINISHED"
         assert len(run.data.tags[run_records.RECORD_TAG]) == 64   # the record's sha256
-    assert runs["real/Sines/nn/p10_h1_avg"].data.metrics["test_iid.angle"] == pytest.approx(0.2)
+    assert runs["real/Sines/nn/p10_h1_avg"].data.metrics["test_iid.mae.angle"] == pytest.approx(0.2)
     assert set(tracked_runs["experiments"]) == {"transdyn-emulator-Sines"}
 
 

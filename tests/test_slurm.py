@@ -292,7 +292,7 @@ def test_mlflow_server_has_one_finished_run_per_model(slurm_smoke, mlflow_server
     assert sorted(r.data.tags["transdyn.key"] for r in model_runs) == _expected_models()
     for run in model_runs:
         assert run.info.status == "FINISHED", run.data.tags["transdyn.key"]
-        assert "test_iid.angle" in run.data.metrics and "validation_score" in run.data.metrics
+        assert "test_iid.mae.angle" in run.data.metrics and "validation_score" in run.data.metrics
         names = {a.path for a in client.list_artifacts(run.info.run_id)}
         assert {"model", "errors", "training_log"} <= names, names
     assert sum(r.data.tags.get("transdyn.run_type") == "report" for r in runs) == 1

@@ -65,7 +65,7 @@ def _record(root: Path, key: str, angle: float, n_files: int = 0) -> Path:
     path.write_text(json.dumps({
         "key": key, "experiment": grid.experiment_name(LABEL, dataset),
         "params": {"method": method, "variant": variant},
-        "metrics": {"test_iid.angle": angle}, "tags": {"data_source": LABEL},
+        "metrics": {"test_iid.mae.angle": angle}, "tags": {"data_source": LABEL},
         "artifacts": {"model": str(model), "errors": str(errors), "training_log": str(model / "training_log.json")},
         "evaluated_at": 1.0,
     }))

@@ -155,7 +155,7 @@ def test_smoke_mlflow_has_one_run_per_model(smoke_data):
     assert keys == _expected_models()  # none lost, none duplicated, after -j4
     for run in model_runs:
         assert run.info.status == "FINISHED"
-        assert "test_iid.angle" in run.data.metrics and "validation_score" in run.data.metrics
+        assert "test_iid.mae.angle" in run.data.metrics and "validation_score" in run.data.metrics
         assert run.data.params["data_source"] == "emulator"
         names = {a.path for a in client.list_artifacts(run.info.run_id)}
         assert {"model", "errors", "training_log"} <= names, names

@@ -7,6 +7,8 @@ paper's figures do ("avg-nn-his10")."""
 from __future__ import annotations
 
 AVERAGING_TAGS = {True: "avg", False: "raw"}
+#: a cell's short form, with Snakemake's wildcard names: p = horizon, h = history, avg = averaging tag
+CELL = "p{p}_h{h}_{avg}"
 
 
 def averaging_tag(averaging: bool) -> str:
@@ -24,7 +26,7 @@ def is_averaging(tag: str) -> bool:
 
 def cell_name(horizon: int, history: int, averaging: bool) -> str:
     """"p{horizon}_h{history}_{avg|raw}", the last part of a model's key."""
-    return f"p{int(horizon)}_h{int(history)}_{averaging_tag(averaging)}"
+    return CELL.format(p=int(horizon), h=int(history), avg=averaging_tag(averaging))
 
 
 def model_key(variant: str, dataset: str, method: str, horizon: int, history: int, averaging: bool) -> str:

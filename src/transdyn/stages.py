@@ -115,18 +115,21 @@ def limit_threads(threads: int | None) -> None:
 
 
 def train(method: str, hyperparameters: dict, training: dict, training_path, validation_path,
-          normalization_path, out_dir, horizon: int, history: int, averaging: bool,
+          normalization_path, out_dir, horizon: int, history: int, averaging: bool | str,
           threads: int | None = None) -> None:
     """rule train_<method>: fit one registered method on one grid cell and save
-    it to out_dir (threads: CPU threads torch / TensorFlow may use; None = their default)."""
+    it to out_dir (averaging: a bool or the path's "avg" | "raw"; threads:
+    CPU threads torch / TensorFlow may use; None = their default)."""
     from transdyn.data.windows import Standardization, windows_from_split
+    from transdyn.grid import is_averaging
     from transdyn.methods import get
 
     limit_threads(threads)
+    averaging = is_averaging(averaging) if isinstance(averaging, str) else bool(averaging)
 
     train = windows_from_split(training_path, horizon, history, averaging)
     validation = windows_from_split(validation_path, horizon, history, averaging,
-                                            stride=int(training["validation_stride"]))
+                                    stride=int(training["validation_stride"]))
     stats = Standardization.load(normalization_path)
     stats.check_cell(horizon, history, averaging, train.input_dim, path=normalization_path)
     model = get(method)(seed=int(training["seed"]), **hyperparameters)

@@ -1,6 +1,6 @@
 # Input functions, wildcard constraints and cross-key config checks.
 from transdyn.config import check_consistency, check_methods, model_keys, report_config, results_label
-from transdyn.grid import averaging_tag
+from transdyn.grid import CELL, averaging_tag
 from transdyn.data.splits import SPLITS
 
 check_consistency(config)
@@ -60,7 +60,7 @@ def settings():
     ]
 
 
-NORMALIZATION = f"{R}/data/{{variant}}/normalization/{{dataset}}_p{{p}}_h{{h}}_{{avg}}.npz"
+NORMALIZATION = f"{R}/data/{{variant}}/normalization/{{dataset}}_{CELL}.npz"
 
 
 def normalization_files():
@@ -95,7 +95,7 @@ def data_targets():
     return full_recordings() + split_files() + normalization_files() + data_figures() + [f"{R}/manifest.json"]
 
 
-MODEL = f"{R}/models/{{variant}}/{{dataset}}/{{method}}/p{{p}}_h{{h}}_{{avg}}"
+MODEL = f"{R}/models/{{variant}}/{{dataset}}/{{method}}/{CELL}"
 
 
 def rule_name(method):
@@ -113,11 +113,11 @@ def training_inputs(wildcards):
     return {
         "training": f"{base}/splits/{wildcards.dataset}_training.npz",
         "validation": f"{base}/splits/{wildcards.dataset}_validation.npz",
-        "normalization": f"{base}/normalization/{wildcards.dataset}_p{wildcards.p}_h{wildcards.h}_{wildcards.avg}.npz",
+        "normalization": f"{base}/normalization/{wildcards.dataset}_{CELL.format(p=wildcards.p, h=wildcards.h, avg=wildcards.avg)}.npz",
     }
 
 
-ERRORS = f"{R}/errors/{{variant}}/{{dataset}}/{{method}}/p{{p}}_h{{h}}_{{avg}}"
+ERRORS = f"{R}/errors/{{variant}}/{{dataset}}/{{method}}/{CELL}"
 TEST_SPLITS = [s for s in SPLITS if s.startswith("test_")]
 
 

@@ -61,7 +61,7 @@ rule normalize:
         f"{R}/data/{{variant}}/splits/{{dataset}}_training.npz",
     output:
         expand(
-            f"{R}/data/{{{{variant}}}}/normalization/{{{{dataset}}}}_p{{p}}_h{{h}}_{{avg}}.npz",
+            f"{R}/data/{{{{variant}}}}/normalization/{{{{dataset}}}}_{CELL}.npz",
             zip,
             **normalization_grid(),
         ),

@@ -18,9 +18,9 @@ rule evaluate:
     conda:
         "../../envs/transdyn.yaml"
     log:
-        f"{R}/logs/evaluate/{{variant}}_{{dataset}}_{{method}}_p{{p}}_h{{h}}_{{avg}}.log",
+        f"{R}/logs/evaluate/{{variant}}_{{dataset}}_{{method}}_{CELL}.log",
     benchmark:
-        f"{R}/benchmarks/evaluate/{{variant}}_{{dataset}}_{{method}}_p{{p}}_h{{h}}_{{avg}}.tsv"
+        f"{R}/benchmarks/evaluate/{{variant}}_{{dataset}}_{{method}}_{CELL}.tsv"
     script:
         "../scripts/evaluate.py"
 

@@ -17,8 +17,8 @@ for _method in config["methods"]:
         conda:
             "../../envs/transdyn.yaml"
         log:
-            f"{R}/logs/{rule_name(_method)}/{{variant}}_{{dataset}}_p{{p}}_h{{h}}_{{avg}}.log",
+            f"{R}/logs/{rule_name(_method)}/{{variant}}_{{dataset}}_{CELL}.log",
         benchmark:
-            f"{R}/benchmarks/{rule_name(_method)}/{{variant}}_{{dataset}}_p{{p}}_h{{h}}_{{avg}}.tsv"
+            f"{R}/benchmarks/{rule_name(_method)}/{{variant}}_{{dataset}}_{CELL}.tsv"
         script:
             "../scripts/train.py"

@@ -1,11 +1,10 @@
 """rule evaluate: errors of one model per test split, and the record of its MLflow run."""
 from transdyn.logs import run_logged
 from transdyn import stages
-from transdyn.data.splits import SPLITS
 
 w, inp = snakemake.wildcards, snakemake.input
 cell = dict(variant=w.variant, dataset=w.dataset, method=w.method, p=int(w.p), h=int(w.h), avg=w.avg)
-splits = {name: inp[name] for name in SPLITS if name.startswith("test_")}
+splits = {name: path for name, path in inp.items() if name.startswith("test_")}
 data = {role: inp[role] for role in ("training", "validation", "normalization", *splits)}
 run_logged(
     lambda: stages.evaluate(

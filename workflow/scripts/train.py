@@ -8,7 +8,7 @@ threads = int(snakemake.resources.get("cpus_per_task", 0) or snakemake.threads)
 run_logged(
     lambda: stages.train(
         p.method, p.hyperparameters, p.training, snakemake.input.training, snakemake.input.validation,
-        snakemake.input.normalization, snakemake.output[0], int(w.p), int(w.h), w.avg == "avg", threads,
+        snakemake.input.normalization, snakemake.output[0], int(w.p), int(w.h), w.avg, threads,
     ),
     snakemake.log[0],
 )
