@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 JOBS ?= 2
 
-.PHONY: venv reproduce data test test-slurm mutation lint clean
+.PHONY: venv reproduce data test test-slurm mutation lint ui clean
 
 $(BIN)/snakemake: envs/requirements.lock pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (transdyn needs Python 3.11; set PYTHON=...)"; exit 1; }
@@ -35,6 +35,13 @@ test-slurm: venv
 mutation: venv
 	$(BIN)/mutmut run --max-children $(JOBS) || true
 	$(BIN)/python tests/mutation_scores.py mutants
+
+# The MLflow UI on the default store, on this machine only, without MLflow 3's
+# job runner (its GenAI scorer workers hold ~2.5 GB this project never uses).
+UI_PORT ?= 5000
+ui: venv
+	MLFLOW_SERVER_ENABLE_JOB_EXECUTION=false $(BIN)/mlflow ui --backend-store-uri sqlite:///results/mlflow/mlflow.db \
+		--host 127.0.0.1 --port $(UI_PORT) --workers 1
 
 lint: venv
 	$(BIN)/snakemake --lint

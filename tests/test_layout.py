@@ -64,7 +64,7 @@ def test_layers_import_downwards_only(package, forbidden):
 
 def test_nothing_points_outside_the_repository():
     tracked = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
-    pattern = re.compile(r"\b(DESIGN|FACTS|PAPER|STYLE)\.md\b|\.\./shared")
+    pattern = re.compile(r"\b(DESIGN|FACTS|PAPER|STYLE)(\.md)?\b(?! of)|\.\./shared")
     hits = []
     for name in tracked:
         path = ROOT / name

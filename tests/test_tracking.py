@@ -108,6 +108,17 @@ def test_init_store_creates_a_fresh_store(template):
     experiment = MlflowClient(uri).get_experiment(ids["transdyn-Template"])
     assert experiment.name == "transdyn-Template"
     assert experiment.artifact_location == tracking.artifact_root(uri) + "/transdyn-Template"
+    # MLflow 3's UI opens a model-training experiment on its runs, not on the GenAI traces page
+    assert experiment.tags["mlflow.experimentKind"] == "custom_model_development"
+
+
+def test_init_store_tags_an_experiment_made_before_the_tag(store):
+    uri, experiment_id = store
+    client = MlflowClient(uri)
+    client.delete_experiment_tag(experiment_id, "mlflow.experimentKind")
+    assert "mlflow.experimentKind" not in client.get_experiment(experiment_id).tags
+    tracking.init_store(uri, tracking.artifact_root(uri), [EXPERIMENT])
+    assert client.get_experiment(experiment_id).tags["mlflow.experimentKind"] == "custom_model_development"
 
 
 def test_init_store_is_idempotent(store):

@@ -320,14 +320,23 @@ def init_store(uri: str, artifact_root_uri: str | None, experiment_names: list[s
         return {name: _ensure_experiment(client, name, artifact_root_uri) for name in experiment_names}
 
 
+#: MLflow 3's experiment kind for classic model training: its UI then opens
+#: an experiment on the runs table, not on the GenAI traces page
+EXPERIMENT_KIND_TAG, EXPERIMENT_KIND = "mlflow.experimentKind", "custom_model_development"
+
+
 def _ensure_experiment(client, name: str, root: str | None) -> str:
-    """The id of experiment ``name``, created (or restored) if need be."""
+    """The id of experiment ``name``, created (or restored) if need be, and
+    tagged as a model-training experiment."""
     experiment = client.get_experiment_by_name(name)
     if experiment is None:
         location = f"{root.rstrip('/')}/{name}" if root else None
-        return client.create_experiment(name, artifact_location=location)
+        return client.create_experiment(name, artifact_location=location,
+                                        tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND})
     if experiment.lifecycle_stage == "deleted":
         client.restore_experiment(experiment.experiment_id)
+    if experiment.tags.get(EXPERIMENT_KIND_TAG) != EXPERIMENT_KIND:   # a store made before the tag
+        client.set_experiment_tag(experiment.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
     return experiment.experiment_id
 
 

@@ -3,7 +3,7 @@
 S rollouts advance in lockstep, so every per-step quantity is an array of shape
 (S, 3): one row per rollout, one column per joint of the finger.
 
-Closed loop (paper eq. (4), FACTS "Recordings", closed loop)
+Closed loop (paper eq. (4); docs/robot-and-emulator.md, "Controllers")
     A PD controller tracks a sum of k sines in joint space,
         X_t = C + A * sum_i B_i * sin(omega_i t + phi_i)     (element-wise),
     where for each rollout and joint [B_1..B_k] is a probability vector, the
@@ -12,7 +12,7 @@ Closed loop (paper eq. (4), FACTS "Recordings", closed loop)
     Because the weights sum to one, X_t never leaves [C - A, C + A].
     `sample_sine_parameters`, `sine_reference` and `pd_torque` implement it.
 
-Open loop (paper eq. (3), FACTS "Recordings", open loop)
+Open loop (paper eq. (3); docs/robot-and-emulator.md, "Controllers")
     Desired torques are drawn directly from a zero-mean Gaussian process over
     the integer time index with the squared-exponential kernel
         K_mn = s^2 exp(-(m - n)^2 / (2 l^2)),

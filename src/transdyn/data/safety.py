@@ -1,7 +1,7 @@
 """The robot driver's safety layer: desired torque -> constrained torque.
 
-Implements the rules listed in FACTS "Safety layer" (the paper only says a
-safety feature "overrides the desired torques when necessary", Sec. III-A.a):
+Implements the rules listed in docs/robot-and-emulator.md, "Safety layer" (the paper only says a
+safety feature "overrides the desired torques when necessary", Sec. IV-A a):
 
 1. clamp to +-max_torque;
 2. subtract velocity damping kd * qdot (kd per joint);
