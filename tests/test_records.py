@@ -16,6 +16,9 @@ from transdyn import grid, stages, tracking
 from transdyn import records as run_records
 
 
+STARTED = 1_765_000_000.0   # a unix time in December 2025
+
+
 def _record(root: Path, key: str, angle: float) -> Path:
     """A model run record as the evaluate job writes it, with real artifact files."""
     variant, dataset, method, cell = key.split("/")
@@ -33,7 +36,8 @@ def _record(root: Path, key: str, angle: float) -> Path:
         "metrics": {"test_iid.mae.angle": angle, "validation_score": 0.5},
         "tags": {"data_source": "emulator"},
         "artifacts": {"model": str(model), "errors": str(errors), "training_log": str(model / "training_log.json")},
-        "evaluated_at": 1.0,
+        # training began at STARTED, evaluation ended 12.5 s later (+ angle, to tell runs apart)
+        "started_at": STARTED, "evaluated_at": STARTED + 12.5 + angle,
     }))
     return path
 
@@ -62,6 +66,9 @@ def test_one_finished_run_per_record(tracked):
         assert run.info.run_id == tracked_runs["runs"][key]
         assert run.info.status == "FINISHED"
         assert len(run.data.tags[run_records.RECORD_TAG]) == 64   # the record's sha256
+        # the run spans the model's training start to its evaluation's end: MLflow's Duration is its cost
+        assert run.info.start_time == STARTED * 1000
+        assert run.info.end_time - run.info.start_time == pytest.approx(1000 * (12.5 + run.data.metrics["test_iid.mae.angle"]), abs=1)
     assert runs["real/Sines/nn/p10_h1_avg"].data.metrics["test_iid.mae.angle"] == pytest.approx(0.2)
     assert set(tracked_runs["experiments"]) == {"transdyn-emulator-Sines"}
 

@@ -157,6 +157,10 @@ def test_smoke_mlflow_has_one_run_per_model(smoke_data):
         assert run.info.status == "FINISHED"
         assert "test_iid.mae.angle" in run.data.metrics and "validation_score" in run.data.metrics
         assert run.data.params["data_source"] == "emulator"
+        # Duration spans training and evaluation: at least the fit, plus the evaluation
+        duration_s = (run.info.end_time - run.info.start_time) / 1000
+        metrics = run.data.metrics
+        assert duration_s >= metrics["fit_seconds"] + metrics["evaluate_seconds"] - 0.002, (duration_s, metrics)
         names = {a.path for a in client.list_artifacts(run.info.run_id)}
         assert {"model", "errors", "training_log"} <= names, names
     assert sum(r.data.tags.get("transdyn.run_type") == "report" for r in runs) == 1

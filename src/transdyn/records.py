@@ -72,8 +72,10 @@ def write_model_record(record_path, cell: dict, context: dict, result: dict, mod
         "artifacts": {"model": str(model_dir), "errors": str(errors_path),
                       "training_log": str(Path(model_dir) / "training_log.json")},
         "data": {role: str(path) for role, path in (data or {}).items()},
-        # a re-evaluated model gets a new record, hence a new run, even when
-        # its numbers are the same (seeded)
+        # the run spans the model's training start to the end of its
+        # evaluation (MLflow's Duration); a re-evaluated model gets a new
+        # record, hence a new run, even when its numbers are the same (seeded)
+        "started_at": model_meta.get("fit_started_at"),
         "evaluated_at": time.time(),
     })
 
@@ -124,7 +126,7 @@ def _log_records(uri: str, records: list[dict], names: list[str]) -> tuple[dict,
             continue
         runs[record["key"]] = tracking.log_model_run(
             uri, record["experiment"], record["key"], record["params"], record["metrics"], record["run_tags"],
-            record["artifacts"])
+            record["artifacts"], start_time=record.get("started_at"), end_time=record.get("evaluated_at"))
         logged += 1
         if logged % 20 == 0:
             log.info("logged %d runs (%d of %d records read)", logged, i, len(records))

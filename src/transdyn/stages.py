@@ -135,6 +135,7 @@ def train(method: str, hyperparameters: dict, training: dict, training_path, val
     model = get(method)(seed=int(training["seed"]), **hyperparameters)
     log.info("%s at p=%d h=%d averaging=%s: %d training / %d validation windows, input dim %d",
              method, horizon, history, averaging, train.n, validation.n, train.input_dim)
+    model.fit_started_at_ = time.time()   # the MLflow run starts here
     start = time.perf_counter()
     model.fit(train, validation, stats)
     model.fit_seconds_ = time.perf_counter() - start

@@ -386,15 +386,16 @@ def _search_all(client, experiment_id: str, filter_string: str = "") -> list:
 def runs_by_key(uri: str, experiment_name: str) -> dict:
     """``{key: Run}`` for the active keyed runs of an experiment. Where a key
     has several (a process killed mid-way leaves a RUNNING one beside the
-    FINISHED one), the newest FINISHED run wins, else the newest run. Empty
-    if the experiment does not exist."""
+    FINISHED one), the newest FINISHED run wins, else the newest run; newest
+    by end time, since a model run's start is its training's start, the same
+    for a re-evaluated model. Empty if the experiment does not exist."""
     client = _client(uri)
     experiment = client.get_experiment_by_name(experiment_name)
     if experiment is None:
         return {}
     runs = _search_all(client, experiment.experiment_id, f"tags.\"{KEY_TAG}\" != ''")
     out: dict = {}
-    for run in sorted(runs, key=lambda r: (is_finished(r), r.info.start_time or 0)):
+    for run in sorted(runs, key=lambda r: (is_finished(r), r.info.end_time or r.info.start_time or 0)):
         out[run.data.tags[KEY_TAG]] = run
     return out
 
@@ -493,17 +494,24 @@ def _remove_empty_run_dir(artifact_uri: str) -> None:
         Path(parsed.path).parent.rmdir()
 
 
-def _replace_run(client, uri, experiment_name, key, run_type, params, metrics, tags, artifacts) -> str:
-    """Log a complete new run for ``key``, then delete its older runs."""
+def _ms(seconds: float | None) -> int | None:
+    return None if seconds is None else int(round(float(seconds) * 1000))
+
+
+def _replace_run(client, uri, experiment_name, key, run_type, params, metrics, tags, artifacts,
+                 start_time=None, end_time=None) -> str:
+    """Log a complete new run for ``key``, then delete its older runs.
+    start_time, end_time: unix seconds the run stands for (None: now)."""
     from mlflow.entities import RunStatus
 
     experiment_id = _experiment_id(client, uri, experiment_name)
     old = [r.info.run_id for r in _search_all(client, experiment_id, _key_filter(key))]
-    run = client.create_run(experiment_id, tags={KEY_TAG: key, RUN_TYPE_TAG: run_type}, run_name=key)
+    run = client.create_run(experiment_id, start_time=_ms(start_time), tags={KEY_TAG: key, RUN_TYPE_TAG: run_type},
+                            run_name=key)
     run_id = run.info.run_id
     try:
         _log_contents(client, run_id, params, metrics, tags, artifacts)
-        client.set_terminated(run_id, RunStatus.to_string(RunStatus.FINISHED))
+        client.set_terminated(run_id, RunStatus.to_string(RunStatus.FINISHED), end_time=_ms(end_time))
     except BaseException:
         # Keep the previous result: drop the half-logged run, not the old one.
         with contextlib.suppress(Exception):
@@ -514,7 +522,8 @@ def _replace_run(client, uri, experiment_name, key, run_type, params, metrics, t
     return run_id
 
 
-def _log_keyed_run(uri, experiment_name, key, run_type, params, metrics, tags, artifacts) -> str:
+def _log_keyed_run(uri, experiment_name, key, run_type, params, metrics, tags, artifacts,
+                   start_time=None, end_time=None) -> str:
     """Validate, then replace the run for ``key`` under the store lock."""
     validate_key(key)
     _require_store(uri)
@@ -529,7 +538,8 @@ def _log_keyed_run(uri, experiment_name, key, run_type, params, metrics, tags, a
     client = _client(uri)
     with store_lock(uri):
         return _with_retries(
-            lambda: _replace_run(client, uri, experiment_name, key, run_type, _params(params), finite, all_tags, files),
+            lambda: _replace_run(client, uri, experiment_name, key, run_type, _params(params), finite, all_tags, files,
+                                 start_time, end_time),
             f"logging {key}",
         )
 
@@ -542,12 +552,18 @@ def log_model_run(
     metrics: Mapping,
     tags: Mapping,
     artifacts: Mapping[str, str | os.PathLike],
+    start_time: float | None = None,
+    end_time: float | None = None,
 ) -> str:
     """Log one trained model's run (replacing any earlier run with ``key``);
     return its run id. ``artifacts`` maps an artifact directory name to a
     file or directory. Non-finite metrics are skipped and named in the tag
-    ``transdyn.nonfinite_metrics``."""
-    return _log_keyed_run(uri, experiment_name, key, "model", params, metrics, tags, artifacts)
+    ``transdyn.nonfinite_metrics``. start_time / end_time (unix seconds):
+    what the run stands for, the model's training start and its
+    evaluation's end, so that MLflow's Duration is the model's cost (None:
+    the moment of logging)."""
+    return _log_keyed_run(uri, experiment_name, key, "model", params, metrics, tags, artifacts,
+                          start_time, end_time)
 
 
 def log_report_run(

@@ -78,6 +78,7 @@ class Method:
         self.validation_score_: float | None = None  # mean |error| per dim, physical units
         self.training_log_: list[dict] = []
         self.fit_seconds_: float | None = None
+        self.fit_started_at_: float | None = None   # unix time the fit began (the train job sets it)
         #: did training reach its optimum within the budget (curve_convergence)?
         self.convergence_: dict = dict(converged=None, criterion="not reported", tail_improvement=None)
 
@@ -116,7 +117,8 @@ class Method:
         try:
             meta = dict(method=self.name, seed=self.seed, hyperparameters=self.hyperparameters,
                         setting=self.setting_, validation_score=self.validation_score_,
-                        fit_seconds=self.fit_seconds_, convergence=self.convergence_)
+                        fit_seconds=self.fit_seconds_, fit_started_at=self.fit_started_at_,
+                        convergence=self.convergence_)
             (tmp / "method.json").write_text(json_text(meta, indent=2).rstrip("\n"))
             (tmp / "training_log.json").write_text(json_text(self.training_log_, indent=1).rstrip("\n"))
             self.stats_.save(tmp / "standardization.npz")
@@ -138,6 +140,7 @@ class Method:
         model.setting_ = meta["setting"]
         model.validation_score_ = meta["validation_score"]
         model.fit_seconds_ = meta.get("fit_seconds")
+        model.fit_started_at_ = meta.get("fit_started_at")
         model.convergence_ = meta.get("convergence", model.convergence_)
         model.stats_ = Standardization.load(directory / "standardization.npz")
         model.training_log_ = json.loads((directory / "training_log.json").read_text())
