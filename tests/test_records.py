@@ -289,3 +289,30 @@ def test_tracking_off_imports_no_mlflow_and_the_report_says_so(tmp_path, monkeyp
     assert json.loads(outputs["run"].read_text())["disabled"] is True
     assert "MLflow tracking was off (tracking.enabled: false)" in outputs["report"].read_text(encoding="utf-8")
     assert not (tmp_path / "mlflow" / "mlflow.db").exists()
+
+
+def test_training_curves_from_a_grid_search_log():
+    log = [dict(candidate=c, epoch=e, train_loss=1.0 / (e + 1 + c), val_loss=2.0 / (e + 1), seconds=0.5, lr=1e-3 * (c + 1))
+           for c in (0, 1) for e in range(3)]
+    curves = run_records.training_curves(log)
+    # lr is constant within a candidate: a hyper-parameter, not a curve
+    assert sorted(curves) == ["training.train_loss.candidate0", "training.train_loss.candidate1",
+                              "training.val_loss.candidate0", "training.val_loss.candidate1"]
+    assert curves["training.val_loss.candidate1"] == [(0, 2.0, 0.5), (1, 1.0, 1.0), (2, 2.0 / 3, 1.5)]
+    single = run_records.training_curves([dict(step=50, elbo=1.0), dict(step=100, elbo=3.0), dict(stage="done")])
+    assert single == {"training.elbo": [(50, 1.0, 0.0), (100, 3.0, 0.0)]}
+    assert run_records.training_curves([dict(windows=10, seconds=0.1)]) == {}   # a closed-form fit has no curve
+
+
+def test_a_record_s_training_curve_becomes_a_metric_history(tmp_path, monkeypatch):
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    path = _record(tmp_path, "real/Sines/nn/p1_h1_raw", 0.1)
+    record = json.loads(path.read_text())
+    record["histories"] = {"training.val_loss": [[0, 3.0, 0.25], [1, 2.0, 0.5], [2, float("nan"), 0.75], [3, 1.5, 1.0]]}
+    path.write_text(json.dumps(record))
+    cfg = {"uri": f"sqlite:///{tmp_path}/mlflow/mlflow.db"}
+    run_records.track_models([path], tmp_path / "runs.json", cfg, "emulator", ["Sines"])
+    run = _store_runs(cfg)["real/Sines/nn/p1_h1_raw"]
+    history = tracking._client(tracking.tracking_uri(cfg["uri"])).get_metric_history(run.info.run_id, "training.val_loss")
+    points = sorted((m.step, m.value, m.timestamp - run.info.start_time) for m in history)
+    assert points == [(0, 3.0, 250), (1, 2.0, 500), (3, 1.5, 1000)]   # the NaN epoch left out

@@ -18,6 +18,8 @@ import re
 import time
 from pathlib import Path
 
+import numpy as np
+
 from transdyn import provenance, tracking
 from transdyn.config import results_label
 from transdyn.evaluation.evaluate import errors_by_metric
@@ -43,6 +45,38 @@ def _metrics(result: dict, model_meta: dict) -> dict:
                 metrics[f"{split}.{metric}.{error_type}"] = float(error.mean())
                 metrics[f"{split}.{metric}.baseline_{error_type}"] = float(baseline.mean())
     return {k: v for k, v in metrics.items() if v is not None}
+
+
+#: training-log fields that index an entry rather than measure it
+_CURVE_INDEX = ("candidate", "epoch", "step", "phase", "seconds")
+
+
+def training_curves(training_log: list) -> dict[str, list[tuple[int, float, float]]]:
+    """A method's training log as metric histories for MLflow's charts:
+    {"training.<field>": [(step, value, seconds since the fit began), ...]}.
+
+    Entries with an "epoch" or "step" are points; a numeric field that
+    changes along the curve is a curve (one that stays constant is a
+    hyper-parameter of the candidate); with several grid candidates each
+    gets its own curves, "training.<field>.candidate<k>". Seconds are the
+    running sum of the entries' "seconds" where they have one."""
+    groups: dict = {}
+    for entry in training_log:
+        step = entry.get("epoch", entry.get("step"))
+        if isinstance(step, int):
+            groups.setdefault(entry.get("candidate"), []).append(entry)
+    curves = {}
+    for candidate, entries in groups.items():
+        suffix = "" if len(groups) == 1 else f".candidate{candidate}"
+        elapsed = np.cumsum([float(e.get("seconds", 0.0)) for e in entries])
+        for field in entries[0]:
+            values = [e.get(field) for e in entries]
+            numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+            if field in _CURVE_INDEX or not numeric or len(set(values)) < 2:
+                continue
+            curves[f"training.{field}{suffix}"] = [(int(e.get("epoch", e.get("step"))), float(v), float(s))
+                                                   for e, v, s in zip(entries, values, elapsed)]
+    return curves
 
 
 def write_model_record(record_path, cell: dict, context: dict, result: dict, model_dir, errors_path,
@@ -76,6 +110,7 @@ def write_model_record(record_path, cell: dict, context: dict, result: dict, mod
         # evaluation (MLflow's Duration); a re-evaluated model gets a new
         # record, hence a new run, even when its numbers are the same (seeded)
         "started_at": model_meta.get("fit_started_at"),
+        "histories": training_curves(json.loads((Path(model_dir) / "training_log.json").read_text())),
         "evaluated_at": time.time(),
     })
 
@@ -126,7 +161,8 @@ def _log_records(uri: str, records: list[dict], names: list[str]) -> tuple[dict,
             continue
         runs[record["key"]] = tracking.log_model_run(
             uri, record["experiment"], record["key"], record["params"], record["metrics"], record["run_tags"],
-            record["artifacts"], start_time=record.get("started_at"), end_time=record.get("evaluated_at"))
+            record["artifacts"], start_time=record.get("started_at"), end_time=record.get("evaluated_at"),
+            histories=record.get("histories"))
         logged += 1
         if logged % 20 == 0:
             log.info("logged %d runs (%d of %d records read)", logged, i, len(records))

@@ -62,6 +62,7 @@ HTTP_LOCK = Path("results") / "mlflow" / "tracking.lock"
 MAX_PARAM_VALUE = 6000
 MAX_TAG_VALUE = 8000
 BATCH = 100  # params/tags per log_batch call (MLflow's per-batch limit)
+HISTORY_BATCH = 1000  # metric values per log_batch call (MLflow's limit)
 RETRIES = 5
 BACKOFF_S = 0.5
 
@@ -442,11 +443,24 @@ def check_artifacts(artifacts: Mapping) -> dict[str, Path]:
     return out
 
 
-def _log_contents(client, run_id: str, params, metrics, tags, artifacts) -> None:
-    """Log params, metrics, tags and artifacts into an open run."""
+def _history_metrics(histories: Mapping | None, start_ms: int) -> list:
+    """MLflow Metric objects of metric histories {key: [(step, value,
+    seconds since the start), ...]}; non-finite values are left out."""
+    from mlflow.entities import Metric
+
+    return [Metric(str(key), float(value), start_ms + int(round(1000 * elapsed)), int(step))
+            for key, points in (histories or {}).items() for step, value, elapsed in points
+            if math.isfinite(float(value))]
+
+
+def _log_contents(client, run_id: str, params, metrics, tags, artifacts, histories=None, start_ms=None) -> None:
+    """Log params, metrics, tags, metric histories and artifacts into an open run."""
     from mlflow.entities import Metric, Param, RunTag
 
     now = int(time.time() * 1000)
+    history = _history_metrics(histories, now if start_ms is None else start_ms)
+    for start in range(0, len(history), HISTORY_BATCH):
+        client.log_batch(run_id, metrics=history[start : start + HISTORY_BATCH])
     param_list = [Param(k, v) for k, v in params.items()]
     tag_list = [RunTag(k, v) for k, v in tags.items()]
     metric_list = [Metric(k, v, now, 0) for k, v in metrics.items()]
@@ -499,7 +513,7 @@ def _ms(seconds: float | None) -> int | None:
 
 
 def _replace_run(client, uri, experiment_name, key, run_type, params, metrics, tags, artifacts,
-                 start_time=None, end_time=None) -> str:
+                 start_time=None, end_time=None, histories=None) -> str:
     """Log a complete new run for ``key``, then delete its older runs.
     start_time, end_time: unix seconds the run stands for (None: now)."""
     from mlflow.entities import RunStatus
@@ -510,7 +524,7 @@ def _replace_run(client, uri, experiment_name, key, run_type, params, metrics, t
                             run_name=key)
     run_id = run.info.run_id
     try:
-        _log_contents(client, run_id, params, metrics, tags, artifacts)
+        _log_contents(client, run_id, params, metrics, tags, artifacts, histories, run.info.start_time)
         client.set_terminated(run_id, RunStatus.to_string(RunStatus.FINISHED), end_time=_ms(end_time))
     except BaseException:
         # Keep the previous result: drop the half-logged run, not the old one.
@@ -523,7 +537,7 @@ def _replace_run(client, uri, experiment_name, key, run_type, params, metrics, t
 
 
 def _log_keyed_run(uri, experiment_name, key, run_type, params, metrics, tags, artifacts,
-                   start_time=None, end_time=None) -> str:
+                   start_time=None, end_time=None, histories=None) -> str:
     """Validate, then replace the run for ``key`` under the store lock."""
     validate_key(key)
     _require_store(uri)
@@ -539,7 +553,7 @@ def _log_keyed_run(uri, experiment_name, key, run_type, params, metrics, tags, a
     with store_lock(uri):
         return _with_retries(
             lambda: _replace_run(client, uri, experiment_name, key, run_type, _params(params), finite, all_tags, files,
-                                 start_time, end_time),
+                                 start_time, end_time, histories),
             f"logging {key}",
         )
 
@@ -554,6 +568,7 @@ def log_model_run(
     artifacts: Mapping[str, str | os.PathLike],
     start_time: float | None = None,
     end_time: float | None = None,
+    histories: Mapping | None = None,
 ) -> str:
     """Log one trained model's run (replacing any earlier run with ``key``);
     return its run id. ``artifacts`` maps an artifact directory name to a
@@ -561,9 +576,10 @@ def log_model_run(
     ``transdyn.nonfinite_metrics``. start_time / end_time (unix seconds):
     what the run stands for, the model's training start and its
     evaluation's end, so that MLflow's Duration is the model's cost (None:
-    the moment of logging)."""
+    the moment of logging). histories: metric histories {key: [(step,
+    value, seconds since start_time), ...]}, e.g. a training curve."""
     return _log_keyed_run(uri, experiment_name, key, "model", params, metrics, tags, artifacts,
-                          start_time, end_time)
+                          start_time, end_time, histories)
 
 
 def log_report_run(
