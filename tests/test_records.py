@@ -316,3 +316,31 @@ def test_a_record_s_training_curve_becomes_a_metric_history(tmp_path, monkeypatc
     history = tracking._client(tracking.tracking_uri(cfg["uri"])).get_metric_history(run.info.run_id, "training.val_loss")
     points = sorted((m.step, m.value, m.timestamp - run.info.start_time) for m in history)
     assert points == [(0, 3.0, 250), (1, 2.0, 500), (3, 1.5, 1000)]   # the NaN epoch left out
+
+
+def test_a_run_lists_the_splits_it_saw_as_datasets(tmp_path, monkeypatch):
+    from transdyn.data.recordings import sha256_of
+
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    path = _record(tmp_path, "real/Sines/nn/p1_h1_raw", 0.1)
+    data = {}
+    for role in ("training", "validation", "normalization", "test_iid", "test_transfer_2"):
+        data[role] = tmp_path / "splits" / f"Sines_{role}.npz"
+        data[role].parent.mkdir(exist_ok=True)
+        data[role].write_bytes(role.encode())
+    record = json.loads(path.read_text())
+    record["data"] = {role: str(p) for role, p in data.items()}
+    path.write_text(json.dumps(record))
+    cfg = {"uri": f"sqlite:///{tmp_path}/mlflow/mlflow.db"}
+    run_records.track_models([path], tmp_path / "runs.json", cfg, "emulator", ["Sines"])
+    run = _store_runs(cfg)["real/Sines/nn/p1_h1_raw"]
+    inputs = {i.tags[0].value if i.tags[0].key == "mlflow.data.context" else None: i
+              for i in run.inputs.dataset_inputs}
+    # the normalization file is not a dataset; each split is, with its role as context
+    assert sorted(inputs) == ["test_iid", "test_transfer_2", "training", "validation"]
+    for role, given in inputs.items():
+        tags = {t.key: t.value for t in given.tags}
+        assert given.dataset.name == f"Sines_{role}"
+        assert tags["transdyn.sha256"] == sha256_of(data[role])
+        assert given.dataset.digest == tags["transdyn.sha256"][:12]
+        assert json.loads(given.dataset.source)["uri"] == str(data[role].resolve())

@@ -161,6 +161,9 @@ def test_smoke_mlflow_has_one_run_per_model(smoke_data):
         duration_s = (run.info.end_time - run.info.start_time) / 1000
         metrics = run.data.metrics
         assert duration_s >= metrics["fit_seconds"] + metrics["evaluate_seconds"] - 0.002, (duration_s, metrics)
+        contexts = {t.value for i in run.inputs.dataset_inputs for t in i.tags if t.key == "mlflow.data.context"}
+        assert contexts == {"training", "validation", "test_iid", "test_transfer_1", "test_transfer_2",
+                            "test_transfer_3"}, run.info.run_name
         if run.data.params["method"] in ("nn", "linear-sgd"):   # one grid candidate: one curve, a step per epoch
             curve = client.get_metric_history(run.info.run_id, "training.val_loss")
             assert len(curve) >= 2 and sorted(m.step for m in curve) == list(range(len(curve))), run.info.run_name

@@ -141,7 +141,26 @@ def _read_records(record_paths, manifest) -> list[dict]:
         tags = {**record["tags"], RECORD_TAG: digest}
         if manifest is not None and record.get("data"):
             tags.update(provenance.data_tags(manifest, record["data"]))
-        out.append({**record, "digest": digest, "run_tags": tags})
+        out.append({**record, "digest": digest, "run_tags": tags, "datasets": _datasets(record, tags)})
+    return out
+
+
+#: the data roles that are datasets in MLflow's sense (the normalization file is not)
+DATASET_ROLES = re.compile(r"^(training|validation|test_iid|test_transfer_\d+)$")
+
+
+def _datasets(record: dict, tags: dict) -> list[dict]:
+    """The record's split files as MLflow datasets: name (the file's stem),
+    sha256 (the manifest's, else hashed here), source (the file) and
+    context (its role: training, validation, test_iid, test_transfer_k)."""
+    from transdyn.data.recordings import sha256_of
+
+    out = []
+    for role, path in sorted((record.get("data") or {}).items()):
+        if DATASET_ROLES.match(role):
+            sha256 = tags.get(f"data.{role}.sha256") or sha256_of(path)
+            out.append({"name": Path(path).stem, "sha256": sha256, "source": str(Path(path).resolve()),
+                        "context": role})
     return out
 
 
@@ -162,7 +181,7 @@ def _log_records(uri: str, records: list[dict], names: list[str]) -> tuple[dict,
         runs[record["key"]] = tracking.log_model_run(
             uri, record["experiment"], record["key"], record["params"], record["metrics"], record["run_tags"],
             record["artifacts"], start_time=record.get("started_at"), end_time=record.get("evaluated_at"),
-            histories=record.get("histories"))
+            histories=record.get("histories"), datasets=record["datasets"])
         logged += 1
         if logged % 20 == 0:
             log.info("logged %d runs (%d of %d records read)", logged, i, len(records))

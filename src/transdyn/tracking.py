@@ -46,6 +46,7 @@ import math
 import os
 import re
 import time
+import warnings
 from pathlib import Path
 from typing import Iterator, Mapping
 from urllib.parse import urlparse
@@ -453,8 +454,32 @@ def _history_metrics(histories: Mapping | None, start_ms: int) -> list:
             if math.isfinite(float(value))]
 
 
-def _log_contents(client, run_id: str, params, metrics, tags, artifacts, histories=None, start_ms=None) -> None:
-    """Log params, metrics, tags, metric histories and artifacts into an open run."""
+#: characters of a file's sha256 kept as an MLflow dataset's digest (the
+#: store's column holds 36); the whole hash is the input's tag transdyn.sha256
+DIGEST_CHARS = 12
+
+
+def _dataset_inputs(datasets) -> list:
+    """MLflow dataset inputs of [{name, sha256, source (a path or URL), context}, ...]."""
+    from mlflow.data.dataset_source_registry import resolve_dataset_source
+    from mlflow.data.meta_dataset import MetaDataset
+    from mlflow.entities import DatasetInput, InputTag
+
+    out = []
+    for d in datasets or ():
+        with warnings.catch_warnings():   # a local path matches two registered file sources: either is right
+            warnings.simplefilter("ignore", UserWarning)
+            source = resolve_dataset_source(str(d["source"]))
+        dataset = MetaDataset(source=source, name=str(d["name"]), digest=str(d["sha256"])[:DIGEST_CHARS])
+        out.append(DatasetInput(dataset._to_mlflow_entity(),
+                                tags=[InputTag("mlflow.data.context", str(d["context"])),
+                                      InputTag("transdyn.sha256", str(d["sha256"]))]))
+    return out
+
+
+def _log_contents(client, run_id: str, params, metrics, tags, artifacts, histories=None, start_ms=None,
+                  datasets=None) -> None:
+    """Log params, metrics, tags, metric histories, dataset inputs and artifacts into an open run."""
     from mlflow.entities import Metric, Param, RunTag
 
     now = int(time.time() * 1000)
@@ -471,6 +496,9 @@ def _log_contents(client, run_id: str, params, metrics, tags, artifacts, histori
             params=param_list[start : start + BATCH],
             tags=tag_list[start : start + BATCH],
         )
+    inputs = _dataset_inputs(datasets)
+    if inputs:
+        client.log_inputs(run_id, datasets=inputs)
     for name, path in artifacts.items():
         if path.is_dir():
             client.log_artifacts(run_id, str(path), artifact_path=name)
@@ -513,7 +541,7 @@ def _ms(seconds: float | None) -> int | None:
 
 
 def _replace_run(client, uri, experiment_name, key, run_type, params, metrics, tags, artifacts,
-                 start_time=None, end_time=None, histories=None) -> str:
+                 start_time=None, end_time=None, histories=None, datasets=None) -> str:
     """Log a complete new run for ``key``, then delete its older runs.
     start_time, end_time: unix seconds the run stands for (None: now)."""
     from mlflow.entities import RunStatus
@@ -524,7 +552,7 @@ def _replace_run(client, uri, experiment_name, key, run_type, params, metrics, t
                             run_name=key)
     run_id = run.info.run_id
     try:
-        _log_contents(client, run_id, params, metrics, tags, artifacts, histories, run.info.start_time)
+        _log_contents(client, run_id, params, metrics, tags, artifacts, histories, run.info.start_time, datasets)
         client.set_terminated(run_id, RunStatus.to_string(RunStatus.FINISHED), end_time=_ms(end_time))
     except BaseException:
         # Keep the previous result: drop the half-logged run, not the old one.
@@ -537,7 +565,7 @@ def _replace_run(client, uri, experiment_name, key, run_type, params, metrics, t
 
 
 def _log_keyed_run(uri, experiment_name, key, run_type, params, metrics, tags, artifacts,
-                   start_time=None, end_time=None, histories=None) -> str:
+                   start_time=None, end_time=None, histories=None, datasets=None) -> str:
     """Validate, then replace the run for ``key`` under the store lock."""
     validate_key(key)
     _require_store(uri)
@@ -553,7 +581,7 @@ def _log_keyed_run(uri, experiment_name, key, run_type, params, metrics, tags, a
     with store_lock(uri):
         return _with_retries(
             lambda: _replace_run(client, uri, experiment_name, key, run_type, _params(params), finite, all_tags, files,
-                                 start_time, end_time, histories),
+                                 start_time, end_time, histories, datasets),
             f"logging {key}",
         )
 
@@ -569,6 +597,7 @@ def log_model_run(
     start_time: float | None = None,
     end_time: float | None = None,
     histories: Mapping | None = None,
+    datasets: list | None = None,
 ) -> str:
     """Log one trained model's run (replacing any earlier run with ``key``);
     return its run id. ``artifacts`` maps an artifact directory name to a
@@ -577,9 +606,11 @@ def log_model_run(
     what the run stands for, the model's training start and its
     evaluation's end, so that MLflow's Duration is the model's cost (None:
     the moment of logging). histories: metric histories {key: [(step,
-    value, seconds since start_time), ...]}, e.g. a training curve."""
+    value, seconds since start_time), ...]}, e.g. a training curve.
+    datasets: the data the model saw, [{name, sha256, source, context}, ...]
+    (context: training, validation, test_iid, test_transfer_k)."""
     return _log_keyed_run(uri, experiment_name, key, "model", params, metrics, tags, artifacts,
-                          start_time, end_time, histories)
+                          start_time, end_time, histories, datasets)
 
 
 def log_report_run(
