@@ -168,7 +168,7 @@ def test_smoke_mlflow_has_one_run_per_model(smoke_data):
             curve = client.get_metric_history(run.info.run_id, "training.val_loss")
             assert len(curve) >= 2 and sorted(m.step for m in curve) == list(range(len(curve))), run.info.run_name
         names = {a.path for a in client.list_artifacts(run.info.run_id)}
-        assert {"model", "errors", "training_log"} <= names, names
+        assert {"model", "errors", "training_log", "mlflow_model"} <= names, names   # mlflow_model: the pyfunc
     assert sum(r.data.tags.get("transdyn.run_type") == "report" for r in runs) == 1
 
 

@@ -164,6 +164,16 @@ def _datasets(record: dict, tags: dict) -> list[dict]:
     return out
 
 
+def _saved_model(record: dict) -> str | None:
+    """The record's model directory where it is one Method.save wrote (it
+    becomes the run's MLflow pyfunc model), else None."""
+    model = Path(record["artifacts"]["model"])
+    if (model / "method.json").is_file() and (model / "standardization.npz").is_file():
+        return str(model)
+    log.warning("%s: %s is not a saved model; the run gets no MLflow model", record["key"], model)
+    return None
+
+
 def _log_records(uri: str, records: list[dict], names: list[str]) -> tuple[dict, dict]:
     """Create the store and experiments, then log every record whose run is
     not already there: ({experiment: id}, {key: run_id})."""
@@ -181,7 +191,7 @@ def _log_records(uri: str, records: list[dict], names: list[str]) -> tuple[dict,
         runs[record["key"]] = tracking.log_model_run(
             uri, record["experiment"], record["key"], record["params"], record["metrics"], record["run_tags"],
             record["artifacts"], start_time=record.get("started_at"), end_time=record.get("evaluated_at"),
-            histories=record.get("histories"), datasets=record["datasets"])
+            histories=record.get("histories"), datasets=record["datasets"], pyfunc_model=_saved_model(record))
         logged += 1
         if logged % 20 == 0:
             log.info("logged %d runs (%d of %d records read)", logged, i, len(records))

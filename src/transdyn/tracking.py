@@ -478,7 +478,7 @@ def _dataset_inputs(datasets) -> list:
 
 
 def _log_contents(client, run_id: str, params, metrics, tags, artifacts, histories=None, start_ms=None,
-                  datasets=None) -> None:
+                  datasets=None, pyfunc_model=None) -> None:
     """Log params, metrics, tags, metric histories, dataset inputs and artifacts into an open run."""
     from mlflow.entities import Metric, Param, RunTag
 
@@ -499,6 +499,10 @@ def _log_contents(client, run_id: str, params, metrics, tags, artifacts, histori
     inputs = _dataset_inputs(datasets)
     if inputs:
         client.log_inputs(run_id, datasets=inputs)
+    if pyfunc_model is not None:
+        from transdyn import serving
+
+        serving.log_pyfunc(client, run_id, pyfunc_model)
     for name, path in artifacts.items():
         if path.is_dir():
             client.log_artifacts(run_id, str(path), artifact_path=name)
@@ -541,7 +545,7 @@ def _ms(seconds: float | None) -> int | None:
 
 
 def _replace_run(client, uri, experiment_name, key, run_type, params, metrics, tags, artifacts,
-                 start_time=None, end_time=None, histories=None, datasets=None) -> str:
+                 start_time=None, end_time=None, histories=None, datasets=None, pyfunc_model=None) -> str:
     """Log a complete new run for ``key``, then delete its older runs.
     start_time, end_time: unix seconds the run stands for (None: now)."""
     from mlflow.entities import RunStatus
@@ -552,7 +556,8 @@ def _replace_run(client, uri, experiment_name, key, run_type, params, metrics, t
                             run_name=key)
     run_id = run.info.run_id
     try:
-        _log_contents(client, run_id, params, metrics, tags, artifacts, histories, run.info.start_time, datasets)
+        _log_contents(client, run_id, params, metrics, tags, artifacts, histories, run.info.start_time, datasets,
+                      pyfunc_model)
         client.set_terminated(run_id, RunStatus.to_string(RunStatus.FINISHED), end_time=_ms(end_time))
     except BaseException:
         # Keep the previous result: drop the half-logged run, not the old one.
@@ -565,7 +570,7 @@ def _replace_run(client, uri, experiment_name, key, run_type, params, metrics, t
 
 
 def _log_keyed_run(uri, experiment_name, key, run_type, params, metrics, tags, artifacts,
-                   start_time=None, end_time=None, histories=None, datasets=None) -> str:
+                   start_time=None, end_time=None, histories=None, datasets=None, pyfunc_model=None) -> str:
     """Validate, then replace the run for ``key`` under the store lock."""
     validate_key(key)
     _require_store(uri)
@@ -581,7 +586,7 @@ def _log_keyed_run(uri, experiment_name, key, run_type, params, metrics, tags, a
     with store_lock(uri):
         return _with_retries(
             lambda: _replace_run(client, uri, experiment_name, key, run_type, _params(params), finite, all_tags, files,
-                                 start_time, end_time, histories, datasets),
+                                 start_time, end_time, histories, datasets, pyfunc_model),
             f"logging {key}",
         )
 
@@ -598,6 +603,7 @@ def log_model_run(
     end_time: float | None = None,
     histories: Mapping | None = None,
     datasets: list | None = None,
+    pyfunc_model: str | os.PathLike | None = None,
 ) -> str:
     """Log one trained model's run (replacing any earlier run with ``key``);
     return its run id. ``artifacts`` maps an artifact directory name to a
@@ -608,9 +614,11 @@ def log_model_run(
     the moment of logging). histories: metric histories {key: [(step,
     value, seconds since start_time), ...]}, e.g. a training curve.
     datasets: the data the model saw, [{name, sha256, source, context}, ...]
-    (context: training, validation, test_iid, test_transfer_k)."""
+    (context: training, validation, test_iid, test_transfer_k).
+    pyfunc_model: a directory written by Method.save, also logged as an
+    MLflow pyfunc model under ``mlflow_model`` (transdyn.serving)."""
     return _log_keyed_run(uri, experiment_name, key, "model", params, metrics, tags, artifacts,
-                          start_time, end_time, histories, datasets)
+                          start_time, end_time, histories, datasets, pyfunc_model)
 
 
 def log_report_run(
