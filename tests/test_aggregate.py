@@ -526,3 +526,38 @@ def test_report_puts_colour_coded_findings_first(table, figures, tmp_path):
     assert "<td class='verdict unconverged'>not converged at this budget</td>" in text   # c
     assert "<td class='verdict untestable'>not testable</td>" in text                   # a
     assert re.search(r"\.holds\{background:#d4edda", text) and ".unconverged{background:#fff3cd" in text
+
+
+def _row(found: pd.DataFrame, key: str) -> dict:
+    return found.set_index("id").loc[key].to_dict()
+
+
+def test_findings_b_and_e_untestable_rows_say_why():
+    one_horizon = {key: {1: cells[1]} for key, cells in PAPER_LIKE.items()}
+    found = findings(_findings_table(one_horizon), None, None, "Sines")
+    assert _row(found, "b") | {"statement": None, "statistic": None} == {
+        "statement": None, "statistic": None, "value": "", "verdict": "not testable",
+        "note": "needs at least two horizons"}
+    untestable_e = {"value": "", "verdict": "not testable",
+                    "note": "needs real iid and transfer errors and the rank correlation"}
+    for corr in (None, {}, {"tau": 0.5, "low": 0.1, "high": float("nan")}):
+        row = _row(findings(_findings_table(PAPER_LIKE), None, corr, "Sines"), "e")
+        assert {k: row[k] for k in untestable_e} == untestable_e, corr
+    assert list(found.columns) == ["id", "statement", "statistic", "value", "verdict", "note"]
+    assert found["id"].tolist() == ["a", "b", "c", "d", "e"]
+
+
+def test_finding_b_counts_growth_and_monotony_separately():
+    cells = {("real", "nn-his1"): {1: (1, 2), 10: (3, 4), 100: (2, 6)},    # iid grows overall, not monotone
+             ("real", "linear-his10"): {1: (2, 3), 10: (4, 5), 100: (5, 9)}}
+    found = _row(findings(_findings_table(cells), None, None, "Sines"), "b")
+    assert found["value"] == ("1.000 of 4 series grow from their smallest to their largest p "
+                              "(horizons 1, 10, 100); 0.750 non-decreasing")
+    assert found["verdict"] == "holds" and found["note"] == ""
+
+
+def test_finding_e_an_equal_transfer_error_is_not_worse():
+    cells = _changed(real__linear_his1={1: (3, 3), 10: (4, 50)})   # transfer == iid at p = 1
+    found = _verdicts(cells).loc["e"]
+    assert found["verdict"] == "does not hold" and found["note"] == "transfer <= iid: linear-his1"
+    assert found["value"].startswith("0.900 of 10 cells")

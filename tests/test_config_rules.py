@@ -91,3 +91,83 @@ def test_benchmark_datasets_must_be_recorded(default):
     config["data"]["datasets"] = ["GPs"]
     config["benchmark"]["datasets"] = ["Sines", "GPs"]
     _refused(config, re.escape("config key 'benchmark.datasets': ['Sines'] not in data.datasets"))
+
+
+# ---- labels, the aggregate rule's view, reading files, the method checks ----------------
+
+from transdyn.config import _read_yaml, check_methods, report_config, results_label, source_label  # noqa: E402
+
+
+def test_results_label_is_the_data_label_else_the_source():
+    assert results_label({"data": {"label": "lab-copy", "source": "local"}}) == "lab-copy"
+    assert results_label({"data": {"label": None, "source": "edmond"}}) == "edmond"
+    assert results_label({"data": {"source": "emulator"}}) == "emulator"
+
+
+def test_source_label_says_what_the_data_are():
+    assert source_label("emulator") == "lab emulator, not the real robot"
+    assert source_label("edmond") == "real robot (Edmond release)"
+    assert source_label("local") == "local files in the release format"
+    with pytest.raises(KeyError):
+        source_label("Edmond")
+
+
+def test_report_config_is_exactly_the_sections_aggregate_reads(default):
+    config = copy.deepcopy(default)
+    config["data"]["label"] = "mine"
+    expected = {
+        "budget": config["budget"],
+        "data": {"source": config["data"]["source"], "label": "mine"},
+        "layout": config["layout"],
+        "benchmark": {"datasets": config["benchmark"]["datasets"], "horizons": config["benchmark"]["horizons"]},
+        "evaluation": {"stride": config["evaluation"]["stride"], "metrics": config["evaluation"]["metrics"]},
+        "training": {"seed": config["training"]["seed"]},
+        "methods": {name: {"hyperparameters": block["hyperparameters"]} for name, block in config["methods"].items()},
+        "report": config["report"],
+        "tracking": config["tracking"],
+    }
+    assert report_config(config) == expected
+    assert sorted(expected["methods"]) == sorted(default["methods"]) and expected["methods"]
+
+
+def test_read_yaml_names_the_file_and_the_problem(tmp_path):
+    with pytest.raises(ConfigError, match=rf"config file {re.escape(str(tmp_path))}/none.yaml does not exist"):
+        _read_yaml(tmp_path / "none.yaml")
+    (tmp_path / "bad.yaml").write_text("a: [1, 2\n")
+    with pytest.raises(ConfigError, match=r"bad\.yaml: not valid YAML"):
+        _read_yaml(tmp_path / "bad.yaml")
+    (tmp_path / "list.yaml").write_text("- 1\n- 2\n")
+    with pytest.raises(ConfigError, match=r"list\.yaml: expected a mapping at the top level"):
+        _read_yaml(tmp_path / "list.yaml")
+    (tmp_path / "empty.yaml").write_text("")
+    assert _read_yaml(tmp_path / "empty.yaml") == {}
+
+
+def test_validate_reports_the_first_bad_key_in_key_order(default):
+    config = copy.deepcopy(default)
+    config["evaluation"]["stride"] = 0
+    config["budget"] = 3
+    # two errors: the one whose key sorts first is named
+    with pytest.raises(ConfigError, match=r"^config key 'budget': 3 is not of type 'string'$"):
+        validate(config)
+    with pytest.raises(ConfigError, match=r"^config key '<top level>': 'budget' is a required property$"):
+        validate({k: v for k, v in default.items() if k != "budget"})
+
+
+def test_check_methods_names_an_unknown_method(default):
+    config = copy.deepcopy(default)
+    config["methods"]["gp-exact"] = {"variants": ["real"], "hyperparameters": {}}
+    with pytest.raises(ConfigError, match=r"^config key 'methods.gp-exact': no such method; registered: \["):
+        check_methods(config)
+
+
+@pytest.mark.parametrize("method, key, value, supported", [
+    ("sysid-ls", "horizons", [10, 1000], r"\[1000\] \(supported: \[1, 10, 100\]\)"),
+    ("sysid-ls", "histories", [1, 10], r"\[10\] \(supported: \[1\]\)"),
+    ("eql", "averaging", [False, True], r"\[False\] \(supported: \[True\]\)"),
+])
+def test_check_methods_refuses_each_unsupported_setting(default, method, key, value, supported):
+    config = copy.deepcopy(default)
+    config["methods"][method][key] = value
+    with pytest.raises(ConfigError, match=rf"^config key 'methods.{method}.{key}': {method} does not support {supported}$"):
+        check_methods(config)

@@ -145,3 +145,15 @@ def test_the_aggregate_rule_sees_only_the_sections_it_reads():
     assert report_config(edited) == base
     edited["report"]["n_bootstrap"] += 1
     assert report_config(edited) != base
+
+
+def test_registry_names_lower_case_letters_digits_and_underscores():
+    metric = metrics.register(metrics.Metric("p95_abs2", "x", lambda r: np.abs(r).max(axis=1)))
+    try:
+        assert metrics.get("p95_abs2") is metric and "p95_abs2" in metrics.names()
+    finally:
+        del metrics.METRICS["p95_abs2"]
+    for bad in ("Mae", "rmse-2", "a b", ""):
+        with pytest.raises(ValueError, match="lower-case letters, digits and _ only"):
+            metrics.register(metrics.Metric(bad, "x", lambda r: r.mean(axis=1)))
+    assert "Mae" not in metrics.names()
