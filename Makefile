@@ -24,7 +24,7 @@ data: venv
 	$(BIN)/snakemake -j$(JOBS) data
 
 test: venv
-	$(BIN)/python -m pytest -ra -m "not slurm"
+	$(BIN)/python -m pytest -ra --durations=25 -m "not slurm"
 
 # Needs root: installs slurm-wlm + munge (apt) and starts a one-node cluster.
 test-slurm: venv

@@ -222,7 +222,9 @@ def _untimed_meta(root: Path) -> dict:
     out = {}
     for path in sorted((root / "models").rglob("method.json")):
         meta = json.loads(path.read_text())
-        meta.pop("fit_seconds", None)
+        for clock in ("fit_seconds", "fit_started_at"):   # when and how long: not part of the result
+            assert clock in meta, path
+            meta.pop(clock)
         out[str(path.relative_to(root))] = meta
     return out
 
