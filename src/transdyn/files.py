@@ -85,8 +85,6 @@ def write_atomically(writers: Mapping[Path, Callable[[Path], object]]) -> None:
             temp.unlink(missing_ok=True)  # no-op for those already moved
 
 
-
-
 # ---- directories -----------------------------------------------------------------
 
 _AT_FDCWD = -100

@@ -47,6 +47,7 @@ import os
 import re
 import time
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Mapping
 from urllib.parse import urlparse
@@ -477,13 +478,28 @@ def _dataset_inputs(datasets) -> list:
     return out
 
 
-def _log_contents(client, run_id: str, params, metrics, tags, artifacts, histories=None, start_ms=None,
-                  datasets=None, pyfunc_model=None) -> None:
+@dataclass(frozen=True)
+class RunExtras:
+    """What a model run holds beyond params, metrics, tags and artifacts.
+    start_time / end_time: unix seconds the run stands for (None: the moment
+    of logging); histories: {key: [(step, value, seconds since the run's
+    start), ...]}; datasets: [{name, sha256, source, context}, ...];
+    pyfunc_model: a directory written by Method.save, logged as a pyfunc."""
+
+    start_time: float | None = None
+    end_time: float | None = None
+    histories: Mapping | None = None
+    datasets: list | None = None
+    pyfunc_model: str | os.PathLike | None = None
+
+
+def _log_contents(client, run_id: str, start_ms: int, params, metrics, tags, artifacts,
+                  extras: RunExtras) -> None:
     """Log params, metrics, tags, metric histories, dataset inputs and artifacts into an open run."""
     from mlflow.entities import Metric, Param, RunTag
 
     now = int(time.time() * 1000)
-    history = _history_metrics(histories, now if start_ms is None else start_ms)
+    history = _history_metrics(extras.histories, start_ms)
     for start in range(0, len(history), HISTORY_BATCH):
         client.log_batch(run_id, metrics=history[start : start + HISTORY_BATCH])
     param_list = [Param(k, v) for k, v in params.items()]
@@ -496,13 +512,13 @@ def _log_contents(client, run_id: str, params, metrics, tags, artifacts, histori
             params=param_list[start : start + BATCH],
             tags=tag_list[start : start + BATCH],
         )
-    inputs = _dataset_inputs(datasets)
+    inputs = _dataset_inputs(extras.datasets)
     if inputs:
         client.log_inputs(run_id, datasets=inputs)
-    if pyfunc_model is not None:
+    if extras.pyfunc_model is not None:
         from transdyn import serving
 
-        serving.log_pyfunc(client, run_id, pyfunc_model)
+        serving.log_pyfunc(client, run_id, extras.pyfunc_model)
     for name, path in artifacts.items():
         if path.is_dir():
             client.log_artifacts(run_id, str(path), artifact_path=name)
@@ -545,20 +561,18 @@ def _ms(seconds: float | None) -> int | None:
 
 
 def _replace_run(client, uri, experiment_name, key, run_type, params, metrics, tags, artifacts,
-                 start_time=None, end_time=None, histories=None, datasets=None, pyfunc_model=None) -> str:
-    """Log a complete new run for ``key``, then delete its older runs.
-    start_time, end_time: unix seconds the run stands for (None: now)."""
+                 extras: RunExtras) -> str:
+    """Log a complete new run for ``key``, then delete its older runs."""
     from mlflow.entities import RunStatus
 
     experiment_id = _experiment_id(client, uri, experiment_name)
     old = [r.info.run_id for r in _search_all(client, experiment_id, _key_filter(key))]
-    run = client.create_run(experiment_id, start_time=_ms(start_time), tags={KEY_TAG: key, RUN_TYPE_TAG: run_type},
-                            run_name=key)
+    run = client.create_run(experiment_id, start_time=_ms(extras.start_time),
+                            tags={KEY_TAG: key, RUN_TYPE_TAG: run_type}, run_name=key)
     run_id = run.info.run_id
     try:
-        _log_contents(client, run_id, params, metrics, tags, artifacts, histories, run.info.start_time, datasets,
-                      pyfunc_model)
-        client.set_terminated(run_id, RunStatus.to_string(RunStatus.FINISHED), end_time=_ms(end_time))
+        _log_contents(client, run_id, run.info.start_time, params, metrics, tags, artifacts, extras)
+        client.set_terminated(run_id, RunStatus.to_string(RunStatus.FINISHED), end_time=_ms(extras.end_time))
     except BaseException:
         # Keep the previous result: drop the half-logged run, not the old one.
         with contextlib.suppress(Exception):
@@ -570,7 +584,7 @@ def _replace_run(client, uri, experiment_name, key, run_type, params, metrics, t
 
 
 def _log_keyed_run(uri, experiment_name, key, run_type, params, metrics, tags, artifacts,
-                   start_time=None, end_time=None, histories=None, datasets=None, pyfunc_model=None) -> str:
+                   extras: RunExtras = RunExtras()) -> str:
     """Validate, then replace the run for ``key`` under the store lock."""
     validate_key(key)
     _require_store(uri)
@@ -586,7 +600,7 @@ def _log_keyed_run(uri, experiment_name, key, run_type, params, metrics, tags, a
     with store_lock(uri):
         return _with_retries(
             lambda: _replace_run(client, uri, experiment_name, key, run_type, _params(params), finite, all_tags, files,
-                                 start_time, end_time, histories, datasets, pyfunc_model),
+                                 extras),
             f"logging {key}",
         )
 
@@ -617,8 +631,8 @@ def log_model_run(
     (context: training, validation, test_iid, test_transfer_k).
     pyfunc_model: a directory written by Method.save, also logged as an
     MLflow pyfunc model under ``mlflow_model`` (transdyn.serving)."""
-    return _log_keyed_run(uri, experiment_name, key, "model", params, metrics, tags, artifacts,
-                          start_time, end_time, histories, datasets, pyfunc_model)
+    extras = RunExtras(start_time, end_time, histories, datasets, pyfunc_model)
+    return _log_keyed_run(uri, experiment_name, key, "model", params, metrics, tags, artifacts, extras)
 
 
 def log_report_run(

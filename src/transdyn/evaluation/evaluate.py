@@ -66,13 +66,12 @@ def parse_error_name(name: str) -> tuple[str, str, bool] | None:
 
 def errors_by_metric(per_split: dict) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
     """One split's arrays as {metric: {error_type: (error, baseline)}}."""
+    arrays = {parsed: values for parsed, values in
+              ((parse_error_name(name), values) for name, values in per_split.items()) if parsed is not None}
     out: dict = {}
-    for name, values in per_split.items():
-        parsed = parse_error_name(name)
-        if parsed is not None and not parsed[2]:
-            metric, error_type, _ = parsed
-            baseline = per_split[error_name(metric, error_type, True) if "/" in name else _BASELINE + error_type]
-            out.setdefault(metric, {})[error_type] = (values, baseline)
+    for (metric, error_type, baseline), values in arrays.items():
+        if not baseline:
+            out.setdefault(metric, {})[error_type] = (values, arrays[metric, error_type, True])
     return out
 
 
@@ -207,7 +206,7 @@ def _run_metadata(model: Method, model_dir, stride: int, given: dict) -> dict:
 def save_errors(path, result: dict) -> Path:
     """Write evaluate_model's result as an npz, atomically; return the path.
 
-    Keys "{split}/{name}" (e.g. "test_iid/angle", "test_iid/baseline_angle",
+    Keys "{split}/{name}" (e.g. "test_iid/mae/angle", "test_iid/mae/baseline_angle",
     "test_iid/nonfinite_angle", "test_iid/starts"), each a 1-d array, and
     "metadata", the run's metadata as a JSON string (no pickles, so the file
     loads with allow_pickle=False).
