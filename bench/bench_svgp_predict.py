@@ -6,7 +6,7 @@ every test window of an evaluate job (test_iid + test_transfer_{1,2,3}, every
 jobs do now: no TensorFlow import) and once through the compiled TF graph
 (what they did before, import and tracing included). Prints both wall times.
 
-    .venv/bin/python bench/bench_svgp_predict.py results/emulator/models/real/Sines/svgp/p1000_h10_raw \
+    .venv/bin/python bench/bench_svgp_predict.py results/emulator/models/real/Sines/b0/svgp/p1000_h10_raw \
         --splits results/emulator/data/real/splits --stride 10
 """
 

@@ -40,6 +40,11 @@ REAL = {
 EXPECTED_RANKS = {"linear-his1": (1.375, 2.25), "avg-nn-his10": (1.625, 1.5), "sysid-ls": (3.0, 1.5)}
 
 
+def _test_block(split: str) -> int:
+    """The block of a test split for a model of block 0 (the paper's roles)."""
+    return 0 if split == "test_iid" else int(split.rsplit("_", 1)[1])
+
+
 def _rollouts(kind: str, mean: float) -> dict:
     """Per-split rollout errors with the given pooled mean (2 rollouts per split)."""
     if kind == "iid":
@@ -101,8 +106,12 @@ def test_method_label(args, label):
 
 
 def test_error_table_long_format(table):
-    assert list(table.columns) == ["variant", "dataset", "method", "label", "p", "h", "averaging", "split",
-                                   "split_kind", "rollout", "metric", "error_type", "error", "baseline"]
+    assert list(table.columns) == ["variant", "dataset", "block", "method", "label", "p", "h", "averaging", "split",
+                                   "split_kind", "test_block", "rollout", "metric", "error_type", "error", "baseline"]
+    # files written before the rotation: block 0, the paper's test blocks
+    assert set(table["block"]) == {0}
+    assert dict(table[["split", "test_block"]].drop_duplicates().to_numpy()) == {
+        "test_iid": 0, "test_transfer_1": 1, "test_transfer_2": 2, "test_transfer_3": 3}
     # these files name eq. (2)'s arrays as files did before metrics had names ("angle"): read as mae
     assert set(table["metric"]) == {"mae"}
     # 7 models x 4 splits x 2 rollouts x 3 error types
@@ -172,9 +181,9 @@ def _simple_table(iid_means, transfer_means, spread=0.01, rng=None):
             if rng is not None:
                 values = mean * rng.lognormal(sigma=spread, size=3)
             for r, value in enumerate(values):
-                rows.append(dict(variant="real", dataset="Sines", method=f"m{i}", label=f"m{i}-his1", p=1, h=1,
+                rows.append(dict(variant="real", dataset="Sines", block=0, method=f"m{i}", label=f"m{i}-his1", p=1, h=1,
                                  averaging=False, split=split, split_kind="iid" if split == "test_iid" else "transfer",
-                                 rollout=r, metric="mae", error_type="angle", error=value, baseline=10.0))
+                                 test_block=_test_block(split), rollout=r, metric="mae", error_type="angle", error=value, baseline=10.0))
     return pd.DataFrame(rows)
 
 
@@ -239,10 +248,10 @@ def _zero_fit_table():
                 if (variant, label) == ("sim", "sysid-cad"):
                     values = np.zeros(2)
                 for r, value in enumerate(values):
-                    rows.append(dict(variant=variant, dataset="Sines", method=label.split("-his")[0], label=label,
+                    rows.append(dict(variant=variant, dataset="Sines", block=0, method=label.split("-his")[0], label=label,
                                      p=1, h=1, averaging=False, split=split,
                                      split_kind="iid" if split == "test_iid" else "transfer", rollout=r,
-                                     metric="mae", error_type="angle", error=value, baseline=0.05))
+                                     test_block=_test_block(split), metric="mae", error_type="angle", error=value, baseline=0.05))
     return pd.DataFrame(rows)
 
 
@@ -369,8 +378,8 @@ def _findings_table(cells: dict) -> pd.DataFrame:
             for split in ("test_iid",) + TRANSFER:
                 kind = "iid" if split == "test_iid" else "transfer"
                 for r, value in enumerate((iid if kind == "iid" else transfer) * np.array([0.99, 1.01])):
-                    rows += [dict(variant=variant, dataset="Sines", method=method, label=label, p=p, h=h,
-                                  averaging=averaging, split=split, split_kind=kind, rollout=r, metric="mae", error_type=t,
+                    rows += [dict(variant=variant, dataset="Sines", block=0, method=method, label=label, p=p, h=h,
+                                  averaging=averaging, split=split, split_kind=kind, test_block=_test_block(split), rollout=r, metric="mae", error_type=t,
                                   error=value, baseline=10.0) for t in ("angle", "velocity")]
     return pd.DataFrame(rows)
 
@@ -380,7 +389,7 @@ def _models(cells: dict, unconverged=()) -> pd.DataFrame:
     rows = []
     for (variant, label), per_p in cells.items():
         method, h, averaging = _label_setting(label)
-        rows += [dict(variant=variant, dataset="Sines", method=method, label=label, p=p, h=h, averaging=averaging,
+        rows += [dict(variant=variant, dataset="Sines", block=0, method=method, label=label, p=p, h=h, averaging=averaging,
                       converged=(variant, label) not in unconverged, tail_improvement=0.1, criterion="test",
                       validation_score=1.0, fit_seconds=1.0) for p in per_p]
     return pd.DataFrame(rows)
@@ -521,7 +530,7 @@ def test_model_table_reads_convergence_and_tolerates_its_absence(tmp_path):
     paths = [save_errors(tmp_path / f"{name}.npz", result)
              for name, result in (("B", unconverged), ("A", old), ("C", closed))]
     models = model_table(paths)
-    assert list(models.columns) == ["variant", "dataset", "method", "label", "p", "h", "averaging", "converged",
+    assert list(models.columns) == ["variant", "dataset", "block", "method", "label", "p", "h", "averaging", "converged",
                                     "tail_improvement", "criterion", "validation_score", "fit_seconds",
                                     "predict_us_per_window", "n_parameters", "model_bytes", "train_peak_rss_mb"]
     summary = convergence_table(models).set_index("method")

@@ -27,7 +27,7 @@ from transdyn.evaluation.report import caption_text
 
 CHROMIUM = shutil.which("chromium")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-KEY = re.compile(r"(?:real|sim)/Sines/[a-z-]+/p\d+_h\d+_(?:avg|raw)")   # a model run's name
+KEY = re.compile(r"(?:real|sim)/Sines/b\d+/[a-z-]+/p\d+_h\d+_(?:avg|raw)")   # a model run's name
 # the UI's model-training mode; bare #/experiments/<id> opens the GenAI overview (tracking.UI_MODE_QUERY)
 MODE = "?workflowType=machine_learning"
 
@@ -140,10 +140,10 @@ def test_mlflow_ui_lists_the_runs_of_the_store(mlflow_ui, store, smoke_data):
 
 def test_mlflow_run_page_shows_datasets_and_training_curve(mlflow_ui, store):
     experiment_id, runs = store
-    run = runs["real/Sines/nn/p1_h1_raw"]
+    run = runs["real/Sines/b0/nn/p1_h1_raw"]
     text = _visible_text(_chromium(f"{mlflow_ui}/#/experiments/{experiment_id}/runs/{run.info.run_id}{MODE}",
                                    "--dump-dom"))
-    assert "real/Sines/nn/p1_h1_raw" in text and "Finished" in text, text[:2000]
+    assert "real/Sines/b0/nn/p1_h1_raw" in text and "Finished" in text, text[:2000]
     test_iid = next(i.dataset for i in run.inputs.dataset_inputs if i.dataset.name == "Sines_test_iid")
     assert f"Sines_test_iid ({test_iid.digest})" in text, text[:3000]     # the dataset, with its digest
     assert "training.val_loss" in text and "test_iid.mae.angle" in text   # the curve's metric, a score

@@ -19,7 +19,7 @@ def test_pareto_front_by_hand():
 
 
 def test_cost_table_joins_each_models_cost_and_errors():
-    cell = dict(variant="real", dataset="Sines", method="linear", label="linear-his1", p=1, h=1, averaging=False)
+    cell = dict(variant="real", dataset="Sines", block=0, method="linear", label="linear-his1", p=1, h=1, averaging=False)
     df = pd.DataFrame([dict(cell, split=split, split_kind=kind, rollout=r, metric="mae", error_type="angle",
                             error=value, baseline=1.0)
                        for split, kind, value in (("test_iid", "iid", 1.0), ("test_transfer_1", "transfer", 3.0),

@@ -279,7 +279,7 @@ def _expected_keys(reference: dict) -> list[str]:
 
 @pytest.mark.workflow
 @pytest.mark.parametrize("stage,started", [
-    ("training", "results/emulator/logs/train_svgp/real_Sines_p1_h1_raw.log"),
+    ("training", "results/emulator/logs/train_svgp/real_Sines_b0_p1_h1_raw.log"),
     ("track", "results/emulator/logs/track/track.log"),
     ("aggregate", "results/emulator/logs/aggregate/aggregate.log"),
 ])

@@ -14,7 +14,7 @@ def _df(errors: dict) -> pd.DataFrame:
     rows = []
     for (label, split), values in errors.items():
         for rollout, value in enumerate(values):
-            rows.append(dict(variant="real", dataset="Sines", method=label.split("-")[0], label=label, p=1, h=1,
+            rows.append(dict(variant="real", dataset="Sines", block=0, method=label.split("-")[0], label=label, p=1, h=1,
                              averaging=False, split=split, split_kind="iid" if split == "test_iid" else "transfer",
                              rollout=rollout, metric="mae", error_type="angle", error=value, baseline=1.0))
     return pd.DataFrame(rows)

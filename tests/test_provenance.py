@@ -68,7 +68,7 @@ def built(tmp_path_factory, config) -> tuple[Path, list[str]]:
             out_dir = DATA / variant / "splits"
             write_splits(str(full), out_dir, "Sines", LAYOUT)
             paths += [str(out_dir / f"Sines_{split}.npz") for split in split_names(LAYOUT)]
-        norm = [str(DATA / "real" / "normalization" / f"Sines_p{p}_h{h}_{avg}.npz") for p, h, avg in NORMALIZATION]
+        norm = [str(DATA / "real" / "normalization" / f"Sines_b0_p{p}_h{h}_{avg}.npz") for p, h, avg in NORMALIZATION]
         write_normalization(str(DATA / "real" / "splits" / "Sines_training.npz"), norm, NORMALIZATION)
         paths += norm
     return base, paths
@@ -112,7 +112,7 @@ def test_entries_hash_size_kind_and_source(tree, config):
         assert entry["file_type"] == "split"
         assert entry["source"] == {"type": "derived", "from": [full]}
         assert entry["config_keys"] == ["layout", "data.splits"]
-    norm = files[str(DATA / "real" / "normalization" / "Sines_p1_h1_avg.npz")]
+    norm = files[str(DATA / "real" / "normalization" / "Sines_b0_p1_h1_avg.npz")]
     assert norm["file_type"] == "normalization"
     assert norm["source"] == {"type": "derived", "from": [_split("real", "training")]}
     assert norm["config_keys"] == ["benchmark.horizons", "benchmark.histories", "benchmark.averaging"]
@@ -122,7 +122,7 @@ def test_config_digest_follows_only_the_keys_that_made_the_file(tree, config):
     _, manifest = tree
     real = str(DATA / "real" / "Sines_full.npz")
     sim, split = str(DATA / "sim" / "Sines_full.npz"), _split()
-    norm = str(DATA / "real" / "normalization" / "Sines_p1_h1_raw.npz")
+    norm = str(DATA / "real" / "normalization" / "Sines_b0_p1_h1_raw.npz")
     before = {path: manifest["files"][path]["config_digest"] for path in (real, sim, split, norm)}
 
     def digests(edit):
@@ -212,7 +212,7 @@ def test_cli_verify(tree):
 def test_data_tags(tree):
     _, manifest = tree
     roles = {"training": _split(split="training"), "validation": _split(),
-             "normalization": str(DATA / "real" / "normalization" / "Sines_p1_h1_avg.npz")}
+             "normalization": str(DATA / "real" / "normalization" / "Sines_b0_p1_h1_avg.npz")}
     tags = provenance.data_tags(manifest, roles)
     assert set(tags) == {f"data.{role}.{field}" for role in roles for field in ("path", "sha256")}
     for role, path in roles.items():

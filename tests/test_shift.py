@@ -107,8 +107,8 @@ def _long_table():
     for method, scale in (("linear", 1.0), ("nn", 2.0)):
         for split, factor in (("test_iid", 1.0), ("test_transfer_1", 3.0), ("test_transfer_2", 5.0)):
             for rollout, wiggle in ((0, 0.9), (1, 1.1)):
-                rows.append(dict(variant="real", dataset="Sines", method=method, label=f"{method}-his1", p=1, h=1,
-                                 averaging=False, split=split, split_kind="iid" if split == "test_iid" else "transfer",
+                rows.append(dict(variant="real", dataset="Sines", block=0, method=method, label=f"{method}-his1", p=1, h=1,
+                                 averaging=False, split=split, test_block=0 if split == "test_iid" else int(split[-1]), split_kind="iid" if split == "test_iid" else "transfer",
                                  rollout=rollout, metric="mae", error_type="angle", error=scale * factor * wiggle,
                                  baseline=10.0))
     return pd.DataFrame(rows)
@@ -117,7 +117,7 @@ def _long_table():
 def _measured():
     import pandas as pd
 
-    return pd.DataFrame([dict(variant="real", dataset="Sines", p=1, h=1, averaging=False, split=split, mmd2=mmd,
+    return pd.DataFrame([dict(variant="real", dataset="Sines", block=0, p=1, h=1, averaging=False, split=split, mmd2=mmd,
                               p_value=0.01, outside_box=0.1) for split, mmd in
                          (("test_iid", 0.0), ("test_transfer_1", 0.2), ("test_transfer_2", 0.5))])
 

@@ -81,7 +81,7 @@ def test_smoke_data_stages_write_release_format(smoke_data):
 
 def test_smoke_normalization_and_figures(smoke_data):
     data = smoke_data / "results/emulator/data/real"
-    stats = Standardization.load(data / "normalization/Sines_p10_h1_raw.npz")
+    stats = Standardization.load(data / "normalization/Sines_b0_p10_h1_raw.npz")
     assert stats.input_mean.shape == (1 * 12 + 9 * 3,)
     # inputs at (p, h) = (10, 1): [u_t (3), y_t (9), u_{t+1} .. u_{t+9} (27)], so each block's
     # statistics are the training split's channel statistics, up to the windows' edges

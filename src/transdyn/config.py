@@ -94,7 +94,10 @@ def report_config(config: dict) -> dict:
         "budget": config["budget"],
         "data": {"source": config["data"]["source"], "label": config["data"].get("label")},
         "layout": config["layout"],
-        "benchmark": {key: config["benchmark"][key] for key in ("datasets", "horizons")},
+        "benchmark": {**{key: config["benchmark"][key] for key in ("datasets", "horizons")},
+                      "train_blocks": train_blocks(config)},
+        # each block's controller distribution, to name the training blocks
+        "distributions": {d: config["controllers"][d]["distributions"] for d in config["benchmark"]["datasets"]},
         "evaluation": {key: config["evaluation"][key] for key in ("stride", "metrics")},
         "training": {"seed": config["training"]["seed"]},
         "methods": {name: {"hyperparameters": block["hyperparameters"]} for name, block in config["methods"].items()},
@@ -140,10 +143,31 @@ def check_consistency(config: dict) -> None:
         if data[key] == "release" and data["source"] == "emulator":
             raise ConfigError(f"config key 'data.{key}': 'release' needs data.source edmond or local "
                               f"(the emulator records _full files only)")
+    _check_train_blocks(config)
     absent = [d for d in config["benchmark"]["datasets"] if d not in data["datasets"]]
     if absent:
         raise ConfigError(f"config key 'benchmark.datasets': {absent} not in data.datasets")
     _check_metrics(config)
+
+
+def train_blocks(config: dict) -> list[int]:
+    """benchmark.train_blocks: the blocks whose training rollouts models are
+    trained on, in turn; [0] (the paper's left/low) where not given. The
+    first is the report's primary block: the paper's tables and findings."""
+    return [int(b) for b in config["benchmark"].get("train_blocks", [0])]
+
+
+def _check_train_blocks(config: dict) -> None:
+    """Every training block exists in the layout; blocks other than 0 need
+    the _full recordings cut here (the release publishes block 0's splits only)."""
+    blocks, n_blocks = train_blocks(config), int(config["layout"]["n_blocks"])
+    outside = [b for b in blocks if b >= n_blocks]
+    if outside:
+        raise ConfigError(f"config key 'benchmark.train_blocks': {outside} not a block of the layout "
+                          f"(layout.n_blocks = {n_blocks}: blocks 0..{n_blocks - 1})")
+    if config["data"]["splits"] == "release" and blocks != [0]:
+        raise ConfigError("config key 'benchmark.train_blocks': blocks other than 0 need data.splits: derive "
+                          "(the release publishes the splits of block 0 only)")
 
 
 def _check_metrics(config: dict) -> None:
@@ -197,8 +221,9 @@ def _check_hyperparameters(name: str, given: dict, accepted: frozenset[str] | No
 
 
 def method_settings(config: dict, name: str) -> list[dict]:
-    """The (variant, dataset, p, h, averaging) cells method `name` trains on:
-    the benchmark grid, narrowed by its config block and by its support."""
+    """The (variant, dataset, block, p, h, averaging) cells method `name`
+    trains on: the benchmark grid, narrowed by its config block and by its
+    support, for every training block."""
     from transdyn import methods
 
     block, bench = config["methods"][name], config["benchmark"]
@@ -207,13 +232,14 @@ def method_settings(config: dict, name: str) -> list[dict]:
     for variant in bench["variants"]:
         if variant not in block["variants"]:
             continue
-        for dataset in bench["datasets"]:
+        for dataset, train in ((d, b) for d in bench["datasets"] for b in train_blocks(config)):
             for p in block.get("horizons", bench["horizons"]):
                 for h in block.get("histories", bench["histories"]):
                     for avg in block.get("averaging", bench["averaging"]):
                         in_grid = p in bench["horizons"] and h in bench["histories"] and avg in bench["averaging"]
                         if in_grid and support.allows(p, h, avg):
-                            cells.append(dict(variant=variant, dataset=dataset, p=p, h=h, averaging=avg))
+                            cells.append(dict(variant=variant, dataset=dataset, block=train, p=p, h=h,
+                                                      averaging=avg))
     return cells
 
 
@@ -223,7 +249,7 @@ def model_keys(config: dict, method: str | None = None) -> list[str]:
     from transdyn.grid import model_key
 
     names = [method] if method else list(config["methods"])
-    return [model_key(c["variant"], c["dataset"], m, c["p"], c["h"], c["averaging"])
+    return [model_key(c["variant"], c["dataset"], c["block"], m, c["p"], c["h"], c["averaging"])
             for m in names for c in method_settings(config, m)]
 
 

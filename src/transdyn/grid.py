@@ -1,8 +1,10 @@
 """The benchmark grid's names, defined once: a model's cell is (variant,
-dataset, method, horizon, history, averaging); paths and MLflow keys write it
-in the short form ``{variant}/{dataset}/{method}/p{horizon}_h{history}_{avg|raw}``
-(p and h as in the paper's eq. (1)); labels name a method setting as the
-paper's figures do ("avg-nn-his10")."""
+dataset, training block, method, horizon, history, averaging); paths and
+MLflow keys write it in the short form
+``{variant}/{dataset}/b{block}/{method}/p{horizon}_h{history}_{avg|raw}``
+(p and h as in the paper's eq. (1); block: the controller distribution whose
+training rollouts the model saw, b0 the paper's); labels name a method setting
+as the paper's figures do ("avg-nn-his10")."""
 
 from __future__ import annotations
 
@@ -29,9 +31,24 @@ def cell_name(horizon: int, history: int, averaging: bool) -> str:
     return CELL.format(p=int(horizon), h=int(history), avg=averaging_tag(averaging))
 
 
-def model_key(variant: str, dataset: str, method: str, horizon: int, history: int, averaging: bool) -> str:
+def block_tag(block: int) -> str:
+    """"b{block}": a training block's name in paths, keys and the report (b0: the paper's)."""
+    return f"b{int(block)}"
+
+
+def model_key(variant: str, dataset: str, block: int, method: str, horizon: int, history: int,
+              averaging: bool) -> str:
     """The stable key of one trained model: its place in the grid."""
-    return f"{variant}/{dataset}/{method}/{cell_name(horizon, history, averaging)}"
+    return f"{variant}/{dataset}/{block_tag(block)}/{method}/{cell_name(horizon, history, averaging)}"
+
+
+def role_blocks(block: int, n_blocks: int) -> dict[str, int]:
+    """{test role: the block whose test rollouts play it} for a model trained
+    on `block`: "test_iid" is its own block's, "test_transfer_k" block k's
+    (k != block). For block 0 these are the paper's names: test_transfer_1..3."""
+    roles = {"test_iid": int(block)}
+    roles.update({f"test_transfer_{k}": k for k in range(int(n_blocks)) if k != int(block)})
+    return roles
 
 
 def experiment_name(label: str, dataset: str) -> str:

@@ -4,7 +4,7 @@ The workflow's data files live under a results root ``R`` (``results/<label>``):
 
 - recordings     ``R/data/{variant}/{dataset}_full.npz`` (+ ``.meta.json`` sidecar)
 - splits         ``R/data/{variant}/splits/{dataset}_{split}.npz`` (+ sidecar)
-- normalization  ``R/data/{variant}/normalization/{dataset}_p{p}_h{h}_{avg}.npz``
+- normalization  ``R/data/{variant}/normalization/{dataset}_b{block}_p{p}_h{h}_{avg}.npz``
 
 ``write_manifest`` records, for each, its sha256 and size, where it came from
 (the emulator and its seed; the Edmond release and the file's address and
@@ -40,10 +40,11 @@ _DATASET = r"(?P<dataset>Sines|GPs)"
 _PATTERNS = {
     "recording": re.compile(rf"(?:^|/)data/{_VARIANT}/{_DATASET}_full\.npz$"),
     "split": re.compile(
-        rf"(?:^|/)data/{_VARIANT}/splits/{_DATASET}_(?P<split>training|validation|test_iid|test_transfer_\d+)\.npz$"
+        rf"(?:^|/)data/{_VARIANT}/splits/{_DATASET}_"
+        rf"(?P<split>(?:training|validation)(?:_b\d+)?|test_iid|test_transfer_\d+)\.npz$"
     ),
     "normalization": re.compile(
-        rf"(?:^|/)data/{_VARIANT}/normalization/{_DATASET}_p(?P<p>\d+)_h(?P<h>\d+)_(?P<avg>avg|raw)\.npz$"
+        rf"(?:^|/)data/{_VARIANT}/normalization/{_DATASET}_b(?P<block>\d+)_p(?P<p>\d+)_h(?P<h>\d+)_(?P<avg>avg|raw)\.npz$"
     ),
 }
 
@@ -78,7 +79,7 @@ def classify(path: str | os.PathLike) -> tuple[str, dict]:
     raise ValueError(
         f"{os.fspath(path)}: not a data file of the workflow (expected <root>/data/{{real,sim}}/"
         f"{{dataset}}_full.npz, .../splits/{{dataset}}_{{split}}.npz or "
-        f".../normalization/{{dataset}}_p{{p}}_h{{h}}_{{avg,raw}}.npz)"
+        f".../normalization/{{dataset}}_b{{block}}_p{{p}}_h{{h}}_{{avg,raw}}.npz)"
     )
 
 
@@ -139,7 +140,9 @@ def _sidecar(path: Path) -> dict:
 
 def _source_and_keys(path: Path, file_type: str, fields: Mapping) -> tuple[dict, tuple[str, ...]]:
     if file_type == "normalization":
-        training = path.parent.parent / "splits" / f"{fields['dataset']}_training.npz"
+        from transdyn.data.splits import training_split
+
+        training = path.parent.parent / "splits" / f"{fields['dataset']}_{training_split(int(fields['block']))}.npz"
         return {"type": "derived", "from": [str(training)]}, _CONFIG_KEYS["normalization"]
     metadata = _sidecar(path)
     origin = metadata.get("source")

@@ -24,7 +24,7 @@ from transdyn import provenance, tracking
 from transdyn.config import results_label
 from transdyn.evaluation.evaluate import errors_by_metric
 from transdyn.files import write_json
-from transdyn.grid import experiment_name, is_averaging, model_key
+from transdyn.grid import block_tag, experiment_name, is_averaging, model_key
 
 log = logging.getLogger(__name__)
 
@@ -88,24 +88,27 @@ def write_model_record(record_path, cell: dict, context: dict, result: dict, mod
                        data: dict | None = None) -> Path:
     """The record of one evaluated model's run, for `track_models`.
 
-    cell: variant, dataset, method, p, h, avg ("avg" | "raw"); context:
+    cell: variant, dataset, block (training; default 0), method, p, h, avg ("avg" | "raw"); context:
     budget, data_source, label (the results tree's), stride; result:
     evaluate_model's; data: {role: path} of every data file the model saw
     (training, validation, normalization, test splits), whose hashes the
     tracking job tags its run with."""
-    averaging = is_averaging(cell["avg"])
+    averaging, block = is_averaging(cell["avg"]), int(cell.get("block", 0))
     model_meta = json.loads((Path(model_dir) / "method.json").read_text())
     params = {"method": cell["method"], "variant": cell["variant"], "dataset": cell["dataset"],
-              "horizon": cell["p"], "history": cell["h"], "averaging": averaging,
+              "train_block": block, "horizon": cell["p"], "history": cell["h"], "averaging": averaging,
               "budget": context["budget"], "data_source": context["data_source"],
               "data_label": context["label"], "evaluation_stride": context["stride"],
+              # which block's test rollouts each test role holds (test_iid: the training block's)
+              **{f"test_block.{role}": b for role, b in result.get("metadata", {}).get("test_blocks", {}).items()},
               **{f"hp.{k}": v for k, v in model_meta["hyperparameters"].items()}}
     tags = {"data_source": context["data_source"], "data_label": context["label"], "git_commit": provenance.git_commit(),
-            "budget": context["budget"], "method": cell["method"], "variant": cell["variant"]}
+            "budget": context["budget"], "method": cell["method"], "variant": cell["variant"],
+            "train_block": block_tag(block)}
     if context["data_source"] == "emulator":
         tags["note"] = "lab emulator data, not the real robot"
     return write_json(record_path, {
-        "key": model_key(cell["variant"], cell["dataset"], cell["method"], cell["p"], cell["h"], averaging),
+        "key": model_key(cell["variant"], cell["dataset"], block, cell["method"], cell["p"], cell["h"], averaging),
         "experiment": experiment_name(context["label"], cell["dataset"]),
         "params": params, "metrics": _metrics(result, model_meta), "tags": tags,
         "artifacts": {"model": str(model_dir), "errors": str(errors_path),

@@ -56,6 +56,19 @@ def split(full_path, out_dir, dataset: str, variant: str, data: dict, layout: di
         splits.write_splits(full_path, out_dir, dataset, layout)
 
 
+def split_block(full_path, out_dir, dataset: str, data: dict, layout: dict, block: int) -> None:
+    """rule split_block: the training and validation splits of rotation block
+    `block` (>= 1), cut from the ``_full`` recording (the release publishes
+    block 0's only, so data.splits must be derive)."""
+    from transdyn.data import splits
+
+    if data["splits"] == "release":   # the config check refuses this first; a direct call too
+        raise ValueError(f"training block {block}: the release publishes block 0's splits only "
+                         "(data.splits: derive cuts every block's)")
+    names = (splits.training_split(block), splits.validation_split(block))
+    splits.write_splits(full_path, out_dir, dataset, layout, train_blocks=(block,), names=names)
+
+
 def normalize(training_path, out_paths, settings) -> None:
     """rule normalize: standardization statistics of the training windows
     (never materialized), one file per (horizon, history, "avg" | "raw") in
@@ -73,16 +86,20 @@ def normalize(training_path, out_paths, settings) -> None:
 
 
 def shift(training_path, test_paths: dict, normalization_paths, settings, out_path, shift_cfg: dict,
-          stride: int, seed: int, variant: str, dataset: str) -> None:
-    """rule shift: covariate shift between the training windows and each test
-    split's (transdyn.evaluation.shift), for every (p, h, avg) cell, on the
-    standardized inputs; one CSV row per (cell, test split)."""
+          stride: int, seed: int, variant: str, dataset: str, block: int = 0, test_blocks=None) -> None:
+    """rule shift: covariate shift between a training block's windows and
+    each test split's (transdyn.evaluation.shift), for every (p, h, avg)
+    cell, on the standardized inputs; one CSV row per (cell, test split).
+    test_paths: {test role: path}; test_blocks: {test role: block} (default:
+    the paper's, role_blocks(block, number of test splits))."""
     import pandas as pd
 
     from transdyn.data import recordings, windows
     from transdyn.evaluation import shift as measures
     from transdyn.evaluation.report import write_csv
-    from transdyn.grid import is_averaging
+    from transdyn.grid import is_averaging, role_blocks
+
+    test_blocks = test_blocks or role_blocks(block, len(test_paths))
 
     def load(path):
         return recordings.observations_actions(recordings.load_recording(path))
@@ -98,8 +115,8 @@ def shift(training_path, test_paths: dict, normalization_paths, settings, out_pa
             test = windows.Windows(*data, p, h, averaging, starts="shared", stride=int(stride))
             result = measures.window_shift(train, test, stats, int(shift_cfg["n_samples"]),
                                            int(shift_cfg["n_permutations"]), seed=int(seed) + k)
-            rows.append({"variant": variant, "dataset": dataset, "p": p, "h": h, "averaging": averaging,
-                         "split": split, **result})
+            rows.append({"variant": variant, "dataset": dataset, "block": int(block), "p": p, "h": h,
+                         "averaging": averaging, "split": split, "test_block": int(test_blocks[split]), **result})
             log.info("p=%d h=%d %s %s: MMD^2 %.4g (p %.3f), %.1f %% outside the box", p, h, avg, split,
                      result["mmd2"], result["p_value"], 100 * result["outside_box"])
     write_csv(pd.DataFrame(rows, columns=measures.SHIFT_COLUMNS), out_path)
@@ -199,20 +216,26 @@ def peak_rss_mb(benchmark_path) -> float | None:
 
 
 def evaluate(model_dir, split_paths: dict, errors_path, record_path, cell: dict,
-             context: dict, data: dict | None = None, train_benchmark=None) -> None:
+             context: dict, data: dict | None = None, train_benchmark=None, test_blocks=None) -> None:
     """rule evaluate: score one model on the test splits, save its errors file,
     and write the record of its MLflow run (transdyn.records).
 
-    cell: variant, dataset, method, p, h, avg; context: budget, data_source,
+    cell: variant, dataset, block (training; default 0), method, p, h, avg; context: budget, data_source,
     label (the results tree's), stride, metrics (registered names, default
     eq. (2) only), seeds; data: {role: path} of every
     data file the model saw; train_benchmark: the train job's Snakemake
-    benchmark file, whose peak RSS joins the model's cost."""
+    benchmark file, whose peak RSS joins the model's cost; test_blocks:
+    {test role: block whose test rollouts it holds} (default the paper's:
+    transdyn.grid.role_blocks)."""
     from transdyn import records
     from transdyn.evaluation import evaluate as scoring
     from transdyn.evaluation.metrics import DEFAULT_METRIC
 
-    meta = {**cell, "budget": context["budget"], "data_source": context["data_source"],
+    from transdyn.grid import role_blocks
+
+    cell = {**cell, "block": int(cell.get("block", 0))}
+    test_blocks = {role: int(b) for role, b in (test_blocks or role_blocks(cell["block"], len(split_paths))).items()}
+    meta = {**cell, "test_blocks": test_blocks, "budget": context["budget"], "data_source": context["data_source"],
             "data_label": context["label"], "seeds": context["seeds"]}
     result = scoring.evaluate_model(model_dir, split_paths, int(context["stride"]), meta,
                                     metrics=context.get("metrics", (DEFAULT_METRIC,)))
@@ -275,15 +298,36 @@ def _shift_results(df, shift_paths, outputs: dict, config: dict) -> tuple[dict, 
 
 
 def _cost_results(df, models, outputs: dict, config: dict) -> tuple[dict, object]:
-    """The cost table (CSV, and for the report) and one error-vs-cost figure per dataset."""
+    """The cost table of every model (CSV, and for the report) and one
+    error-vs-cost figure per dataset, of the primary block's models (another
+    block's are the same methods at about the same cost)."""
     from transdyn.evaluation import figures, report, tables as long_tables
 
     cost = long_tables.cost_table(df, models, config["report"]["rank_metric"])
     report.write_csv(cost, outputs["cost"])
+    primary = cost[cost["block"] == primary_block(config)]
     shown = {f"Error vs cost ({dataset})": figures.pareto_figure(
-        cost, outputs["cost_figure"][dataset], f"{dataset}, {report.caption(config)}", dataset)
+        primary, outputs["cost_figure"][dataset], f"{dataset}, {report.caption(config)}", dataset)
         for dataset in config["benchmark"]["datasets"]}
     return shown, cost
+
+
+def primary_block(config: dict) -> int:
+    """The training block of the paper's tables and findings: the first of
+    benchmark.train_blocks (0, the paper's, by default)."""
+    return int(config["benchmark"].get("train_blocks", [0])[0])
+
+
+def _rotation_results(df, models, outputs: dict, config: dict):
+    """The rotation summary (transdyn.evaluation.rotation) as CSV and for the report."""
+    from transdyn.evaluation import report, rotation
+
+    table = rotation.rotation_summary(
+        df, models, config["benchmark"]["datasets"], config["benchmark"].get("train_blocks", [0]),
+        config.get("distributions"), int(config["report"]["n_bootstrap"]), int(config["training"]["seed"]),
+        config["report"]["rank_metric"])
+    report.write_csv(table, outputs["rotation"])
+    return table
 
 
 def aggregate(errors_paths, runs_path, outputs: dict, config: dict, manifest_path=None, captions=None,
@@ -304,15 +348,18 @@ def aggregate(errors_paths, runs_path, outputs: dict, config: dict, manifest_pat
     from transdyn import provenance, records
     from transdyn.evaluation import report, tables as long_tables
 
-    df, models = long_tables.error_and_model_tables(errors_paths)
+    every_df, every_model = long_tables.error_and_model_tables(errors_paths)
+    # the paper's tables and findings: the models of the primary training block
+    block = primary_block(config)
+    df, models = every_df[every_df["block"] == block], every_model[every_model["block"] == block]
     datasets = config["benchmark"]["datasets"]
     results = [_dataset_results(df, models, dataset, outputs, config) for dataset in datasets]
     figures = {f"Figure {n} ({d})": outputs[f"figure{n}"][d] for d in datasets for n in (4, 5)}
     correlations = [r["corr"] for r in results]
     found = pd.concat([r["findings"] for r in results], ignore_index=True)
-    tables = {"summary": long_tables.summary_table(df), "transfer_gap": long_tables.transfer_gap(df),
+    tables = {"summary": long_tables.summary_table(every_df), "transfer_gap": long_tables.transfer_gap(every_df),
               "ranks": pd.concat([r["ranks"] for r in results]),
-              "convergence": long_tables.convergence_table(models)}
+              "convergence": long_tables.convergence_table(every_model)}
     if "gap_intervals" in outputs:
         tables["gap_intervals"] = pd.concat([r["gap_intervals"] for r in results], ignore_index=True)
         tables["best_pair"] = pd.concat([r["best_pair"] for r in results], ignore_index=True)
@@ -328,15 +375,19 @@ def aggregate(errors_paths, runs_path, outputs: dict, config: dict, manifest_pat
     context["figure_captions"] = {f"Figure {n} ({d})": captions.get(f"figure{n}", "")
                                   for d in datasets for n in (4, 5)}
     context["table_captions"] = {report.TABLE_TITLES[k]: captions[k] for k in tables if k in captions}
-    shown = {report.TABLE_TITLES[k]: t for k, t in tables.items()}
-    shown[report.UNCONVERGED_TITLE] = long_tables.unconverged_models(models)   # which cells, and by how much
+    shown = {}
+    if "rotation" in outputs:   # first of the tables: does the ordering survive another training block?
+        shown[report.ROTATION_TITLE] = _rotation_results(every_df, every_model, outputs, config)
+        context["table_captions"][report.ROTATION_TITLE] = captions.get("rotation", "")
+    shown.update({report.TABLE_TITLES[k]: t for k, t in tables.items()})
+    shown[report.UNCONVERGED_TITLE] = long_tables.unconverged_models(every_model)   # which cells, and by how much
     if "cost" in outputs:
-        cost_figures, shown[report.COST_TITLE] = _cost_results(df, models, outputs, config)
+        cost_figures, shown[report.COST_TITLE] = _cost_results(every_df, every_model, outputs, config)
         figures.update(cost_figures)
         context["figure_captions"].update({name: captions.get("cost_figure", "") for name in cost_figures})
         context["table_captions"][report.COST_TITLE] = captions.get("cost", "")
     if shift_paths:
-        shift_figures, shown[report.SHIFT_TITLE] = _shift_results(df, shift_paths, outputs, config)
+        shift_figures, shown[report.SHIFT_TITLE] = _shift_results(every_df, shift_paths, outputs, config)
         figures.update(shift_figures)
         context["figure_captions"].update({name: captions.get("shift_figure", "") for name in shift_figures})
         context["table_captions"][report.SHIFT_TITLE] = captions.get("shift", "")

@@ -151,6 +151,12 @@ twin:
   viscous_friction: [0.01, 0.01, 0.01]       # Nms/rad, as the published twin
 
 benchmark:
+  # Training blocks, in turn: models are trained on each listed block's
+  # training rollouts and tested on its own test rollouts (iid) and the other
+  # blocks' (transfer). 0 is the paper's (Sines: left/low); the report's
+  # paper tables use the first listed. [0, 1, 2, 3] is the full rotation
+  # (paper.yaml); the default budget trains on block 0 only (time).
+  train_blocks: [0]
   datasets: [Sines]
   variants: [real, sim]
   horizons: [1, 10, 100, 1000]

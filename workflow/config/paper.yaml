@@ -59,3 +59,8 @@ methods:
 
 evaluation:
   stride: 1          # every shared start index, as the paper
+
+benchmark:
+  # the full rotation: train on each of the four controller distributions in
+  # turn (the paper trains on block 0 only; its tables and findings stay block 0's)
+  train_blocks: [0, 1, 2, 3]

@@ -11,10 +11,12 @@ layout:
   n_prefix: 1000
 
 # Every method, on a narrowed grid: horizons {1, 10} and history 1
-# (default: horizons {1, 10, 100, 1000}, histories {1, 10}).
+# (default: horizons {1, 10, 100, 1000}, histories {1, 10}), and a rotation
+# over training blocks 0 and 3 (default: block 0 only).
 benchmark:
   horizons: [1, 10]
   histories: [1]
+  train_blocks: [0, 3]     # a rotation of two blocks: the paper's left/low and full/high
 
 evaluation:
   stride: 2

@@ -1,7 +1,7 @@
 # Input functions, wildcard constraints and cross-key config checks.
-from transdyn.config import check_consistency, check_methods, model_keys, report_config, results_label
-from transdyn.grid import CELL, averaging_tag
-from transdyn.data.splits import SPLITS
+from transdyn.config import check_consistency, check_methods, model_keys, report_config, results_label, train_blocks
+from transdyn.grid import CELL, averaging_tag, role_blocks
+from transdyn.data.splits import SPLITS, rotation_splits, test_split, training_split, validation_split
 
 check_consistency(config)
 check_methods(config)
@@ -9,12 +9,17 @@ check_methods(config)
 # Every output lives under R: results of different data (emulator, the real
 # release, a local copy) never share a tree, so they can never mix.
 R = f"results/{results_label(config)}"
+# The blocks models are trained on in turn (benchmark.train_blocks); each
+# one's models, errors and normalization live under b{block}.
+TRAIN_BLOCKS = train_blocks(config)
+ALL_SPLITS = SPLITS + rotation_splits(TRAIN_BLOCKS)
 
 
 wildcard_constraints:
     variant="real|sim",
     dataset="Sines|GPs",
-    split="|".join(SPLITS),
+    split="|".join(ALL_SPLITS),
+    block=r"\d+",
     p=r"\d+",
     h=r"\d+",
     avg="avg|raw",
@@ -43,24 +48,25 @@ def split_files():
         f"{R}/data/{{variant}}/splits/{{dataset}}_{{split}}.npz",
         variant=["real", "sim"],
         dataset=config["data"]["datasets"],
-        split=SPLITS,
+        split=ALL_SPLITS,
     )
 
 
 def settings():
-    """Every (variant, dataset, p, h, avg) of the benchmark grid."""
+    """Every (variant, dataset, block, p, h, avg) of the benchmark grid."""
     bench = config["benchmark"]
     return [
-        dict(variant=v, dataset=d, p=p, h=h, avg=averaging_tag(a))
+        dict(variant=v, dataset=d, block=b, p=p, h=h, avg=averaging_tag(a))
         for v in bench["variants"]
         for d in bench["datasets"]
+        for b in TRAIN_BLOCKS
         for p in bench["horizons"]
         for h in bench["histories"]
         for a in bench["averaging"]
     ]
 
 
-NORMALIZATION = f"{R}/data/{{variant}}/normalization/{{dataset}}_{CELL}.npz"
+NORMALIZATION = f"{R}/data/{{variant}}/normalization/{{dataset}}_b{{block}}_{CELL}.npz"
 
 
 def normalization_files():
@@ -68,8 +74,8 @@ def normalization_files():
 
 
 def normalization_settings():
-    """[p, h, avg] of every grid cell: one job per (variant, dataset) computes
-    them all from one load of the training split."""
+    """[p, h, avg] of every grid cell: one job per (variant, dataset, block)
+    computes them all from one load of the block's training split."""
     bench = config["benchmark"]
     return [
         [p, h, averaging_tag(a)]
@@ -95,7 +101,9 @@ def data_targets():
     return full_recordings() + split_files() + normalization_files() + data_figures() + [f"{R}/manifest.json"]
 
 
-MODEL = f"{R}/models/{{variant}}/{{dataset}}/{{method}}/{CELL}"
+MODEL = f"{R}/models/{{variant}}/{{dataset}}/b{{block}}/{{method}}/{CELL}"
+# a model's name in log and benchmark files
+JOB = f"{{variant}}_{{dataset}}_b{{block}}_{CELL}"
 
 
 def rule_name(method):
@@ -105,8 +113,7 @@ def rule_name(method):
 
 def train_benchmark(wildcards):
     """The benchmark file of the train job of one model (evaluate reads its peak RSS)."""
-    cell = CELL.format(p=wildcards.p, h=wildcards.h, avg=wildcards.avg)
-    return f"{R}/benchmarks/{rule_name(wildcards.method)}/{wildcards.variant}_{wildcards.dataset}_{cell}.tsv"
+    return f"{R}/benchmarks/{rule_name(wildcards.method)}/{JOB.format(**dict(wildcards.items()))}.tsv"
 
 
 def model_dirs(method=None):
@@ -114,17 +121,25 @@ def model_dirs(method=None):
     return [f"{R}/models/{key}" for key in model_keys(config, method)]
 
 
+def split_path(wildcards, split):
+    return f"{R}/data/{wildcards.variant}/splits/{wildcards.dataset}_{split}.npz"
+
+
 def training_inputs(wildcards):
-    base = f"{R}/data/{wildcards.variant}"
+    """The training block's training and validation splits and the cell's normalization."""
+    block = int(wildcards.block)
     return {
-        "training": f"{base}/splits/{wildcards.dataset}_training.npz",
-        "validation": f"{base}/splits/{wildcards.dataset}_validation.npz",
-        "normalization": f"{base}/normalization/{wildcards.dataset}_{CELL.format(p=wildcards.p, h=wildcards.h, avg=wildcards.avg)}.npz",
+        "training": split_path(wildcards, training_split(block)),
+        "validation": split_path(wildcards, validation_split(block)),
+        "normalization": NORMALIZATION.format(**dict(wildcards.items())),
     }
 
 
-ERRORS = f"{R}/errors/{{variant}}/{{dataset}}/{{method}}/{CELL}"
-TEST_SPLITS = [s for s in SPLITS if s.startswith("test_")]
+def training_split_file(wildcards):
+    return split_path(wildcards, training_split(int(wildcards.block)))
+
+
+ERRORS = f"{R}/errors/{{variant}}/{{dataset}}/b{{block}}/{{method}}/{CELL}"
 
 
 def errors_files(suffix=".npz"):
@@ -134,19 +149,32 @@ def errors_files(suffix=".npz"):
     ]
 
 
+def test_blocks(wildcards):
+    """{test role: block} for the training block: test_iid is its own block's
+    test rollouts, test_transfer_k block k's."""
+    return role_blocks(int(wildcards.block), config["layout"]["n_blocks"])
+
+
 def test_split_files(wildcards):
-    return {
-        split: f"{R}/data/{wildcards.variant}/splits/{wildcards.dataset}_{split}.npz"
-        for split in TEST_SPLITS
-    }
+    """{test role: the split file of the block that plays it}."""
+    return {role: split_path(wildcards, test_split(b)) for role, b in test_blocks(wildcards).items()}
 
 
-SHIFT = f"{R}/shift/{{variant}}_{{dataset}}.csv"
+def test_roles(wildcards):
+    return list(test_blocks(wildcards))
+
+
+def test_split_list(wildcards):
+    """The test split files in test_roles' order."""
+    return list(test_split_files(wildcards).values())
+
+
+SHIFT = f"{R}/shift/{{variant}}_{{dataset}}_b{{block}}.csv"
 
 
 def shift_files():
     bench = config["benchmark"]
-    return expand(SHIFT, variant=bench["variants"], dataset=bench["datasets"])
+    return expand(SHIFT, variant=bench["variants"], dataset=bench["datasets"], block=TRAIN_BLOCKS)
 
 
 def evaluation_context():
@@ -175,6 +203,7 @@ def report_outputs():
         "cost": f"{R}/tables/cost.csv",
         "gap_intervals": f"{R}/tables/transfer_gap_intervals.csv",
         "best_pair": f"{R}/tables/best_pair.csv",
+        "rotation": f"{R}/tables/rotation.csv",
         "cost_figure": {d: f"{R}/figures/cost_{d}.png" for d in datasets},
         "shift_figure": {d: f"{R}/figures/shift_{d}.png" for d in datasets},
         "report": f"{R}/report.html",
@@ -198,10 +227,11 @@ REPORT_CAPTIONS = {
     "cost": "cost.rst",
     "gap_intervals": "gap_intervals.rst",
     "best_pair": "best_pair.rst",
+    "rotation": "rotation.rst",
     "cost_figure": "cost_figure.rst",
 }
 REPORT_TABLES = ("summary", "transfer_gap", "ranks", "rank_correlation", "findings", "convergence",
-                 "gap_intervals", "best_pair")
+                 "gap_intervals", "best_pair", "rotation")
 
 
 def report_captions():

@@ -56,12 +56,36 @@ rule split:
         "../scripts/split.py"
 
 
+rule split_block:
+    # The training and validation splits of a rotation block (benchmark.
+    # train_blocks): a rule of its own, so that adding a block leaves block 0's
+    # splits, and every model trained on them, untouched.
+    wildcard_constraints:
+        block=r"[1-9]\d*",
+    input:
+        f"{R}/data/{{variant}}/{{dataset}}_full.npz",
+    output:
+        training=f"{R}/data/{{variant}}/splits/{{dataset}}_training_b{{block}}.npz",
+        validation=f"{R}/data/{{variant}}/splits/{{dataset}}_validation_b{{block}}.npz",
+    params:
+        layout=config["layout"],
+        data=config["data"],
+    conda:
+        "../../envs/transdyn.yaml"
+    log:
+        f"{R}/logs/split_block/{{variant}}_{{dataset}}_b{{block}}.log",
+    benchmark:
+        f"{R}/benchmarks/split_block/{{variant}}_{{dataset}}_b{{block}}.tsv"
+    script:
+        "../scripts/split_block.py"
+
+
 rule normalize:
     input:
-        f"{R}/data/{{variant}}/splits/{{dataset}}_training.npz",
+        training_split_file,
     output:
         expand(
-            f"{R}/data/{{{{variant}}}}/normalization/{{{{dataset}}}}_{CELL}.npz",
+            f"{R}/data/{{{{variant}}}}/normalization/{{{{dataset}}}}_b{{{{block}}}}_{CELL}.npz",
             zip,
             **normalization_grid(),
         ),
@@ -70,9 +94,9 @@ rule normalize:
     conda:
         "../../envs/transdyn.yaml"
     log:
-        f"{R}/logs/normalize/{{variant}}_{{dataset}}.log",
+        f"{R}/logs/normalize/{{variant}}_{{dataset}}_b{{block}}.log",
     benchmark:
-        f"{R}/benchmarks/normalize/{{variant}}_{{dataset}}.tsv"
+        f"{R}/benchmarks/normalize/{{variant}}_{{dataset}}_b{{block}}.tsv"
     script:
         "../scripts/normalize.py"
 

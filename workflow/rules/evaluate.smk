@@ -15,14 +15,16 @@ rule evaluate:
         record=f"{ERRORS}.record.json",
     params:
         context=evaluation_context(),
+        # which block's test rollouts each test role holds
+        test_blocks=test_blocks,
         # the train job's benchmark file (its peak memory goes into the record)
         train_benchmark=train_benchmark,
     conda:
         "../../envs/transdyn.yaml"
     log:
-        f"{R}/logs/evaluate/{{variant}}_{{dataset}}_{{method}}_{CELL}.log",
+        f"{R}/logs/evaluate/{{method}}_{JOB}.log",
     benchmark:
-        f"{R}/benchmarks/evaluate/{{variant}}_{{dataset}}_{{method}}_{CELL}.tsv"
+        f"{R}/benchmarks/evaluate/{{method}}_{JOB}.tsv"
     script:
         "../scripts/evaluate.py"
 
@@ -53,17 +55,18 @@ rule track:
 
 rule shift:
     input:
-        training=f"{R}/data/{{variant}}/splits/{{dataset}}_training.npz",
-        tests=expand(f"{R}/data/{{{{variant}}}}/splits/{{{{dataset}}}}_{{split}}.npz", split=TEST_SPLITS),
+        training=training_split_file,
+        tests=test_split_list,
         normalization=expand(
-            f"{R}/data/{{{{variant}}}}/normalization/{{{{dataset}}}}_{CELL}.npz",
+            f"{R}/data/{{{{variant}}}}/normalization/{{{{dataset}}}}_b{{{{block}}}}_{CELL}.npz",
             zip,
             **normalization_grid(),
         ),
     output:
         SHIFT,
     params:
-        splits=TEST_SPLITS,
+        roles=test_roles,
+        test_blocks=test_blocks,
         settings=normalization_settings(),
         shift=config["evaluation"]["shift"],
         stride=config["evaluation"]["stride"],
@@ -71,9 +74,9 @@ rule shift:
     conda:
         "../../envs/transdyn.yaml"
     log:
-        f"{R}/logs/shift/{{variant}}_{{dataset}}.log",
+        f"{R}/logs/shift/{{variant}}_{{dataset}}_b{{block}}.log",
     benchmark:
-        f"{R}/benchmarks/shift/{{variant}}_{{dataset}}.tsv"
+        f"{R}/benchmarks/shift/{{variant}}_{{dataset}}_b{{block}}.tsv"
     script:
         "../scripts/shift.py"
 

@@ -1,5 +1,5 @@
 # Stage 5: one rule per method (train_<method>), one job per
-# (variant, dataset, p, h, averaging) cell that the method supports.
+# (variant, dataset, training block, p, h, averaging) cell that the method supports.
 
 for _method in config["methods"]:
 
@@ -17,8 +17,8 @@ for _method in config["methods"]:
         conda:
             "../../envs/transdyn.yaml"
         log:
-            f"{R}/logs/{rule_name(_method)}/{{variant}}_{{dataset}}_{CELL}.log",
+            f"{R}/logs/{rule_name(_method)}/{JOB}.log",
         benchmark:
-            f"{R}/benchmarks/{rule_name(_method)}/{{variant}}_{{dataset}}_{CELL}.tsv"
+            f"{R}/benchmarks/{rule_name(_method)}/{JOB}.tsv"
         script:
             "../scripts/train.py"

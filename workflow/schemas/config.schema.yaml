@@ -277,6 +277,11 @@ properties:
     additionalProperties: false
     required: [datasets, variants, horizons, histories, averaging]
     properties:
+      train_blocks:
+        type: array
+        items: {type: integer, minimum: 0}
+        minItems: 1
+        uniqueItems: true
       datasets:
         type: array
         items: {type: string, enum: [Sines, GPs]}

@@ -8,6 +8,12 @@ and the last ``n_training`` the training set. Block k >= 1 contributes only
 its first ``n_test`` rollouts, as the transfer test set k. The first
 ``n_prefix`` recorded steps of every rollout are discarded (start-up
 transient), so the release's 15000 steps become T = 14000.
+
+Rotation (``benchmark.train_blocks``): training on block k >= 1 takes that
+block's validation and training rollouts (the same positions within the
+block as block 0's) as the extra splits ``validation_b{k}`` and
+``training_b{k}``; its test sets are the blocks' test splits above, each
+playing the role transdyn.grid.role_blocks gives it.
 """
 
 from __future__ import annotations
@@ -52,11 +58,33 @@ def split_names(layout: dict) -> tuple[str, ...]:
     return ("training", "validation", "test_iid") + transfer
 
 
-def split_indices(layout: dict) -> dict[str, np.ndarray]:
+def training_split(block: int) -> str:
+    """The training split of a training block: "training" (block 0, the
+    release's name) or "training_b{k}"."""
+    return "training" if int(block) == 0 else f"training_b{int(block)}"
+
+
+def validation_split(block: int) -> str:
+    """The validation split of a training block: "validation" or "validation_b{k}"."""
+    return "validation" if int(block) == 0 else f"validation_b{int(block)}"
+
+
+def test_split(block: int) -> str:
+    """The split holding a block's test rollouts: "test_iid" (block 0) or "test_transfer_{k}"."""
+    return "test_iid" if int(block) == 0 else f"test_transfer_{int(block)}"
+
+
+def rotation_splits(train_blocks) -> tuple[str, ...]:
+    """The extra split names the training blocks other than 0 need."""
+    return tuple(name for b in train_blocks if int(b) != 0 for name in (training_split(b), validation_split(b)))
+
+
+def split_indices(layout: dict, train_blocks=(0,)) -> dict[str, np.ndarray]:
     """Rollout indices of every split into the `_full` file.
 
     Returns {split: int64 array}, e.g. on the release (B = 50):
-    test_iid 0..8, validation 9..11, training 12..49, test_transfer_k = 50k..50k+8.
+    test_iid 0..8, validation 9..11, training 12..49, test_transfer_k = 50k..50k+8;
+    with train_blocks (1,): validation_b1 59..61, training_b1 62..99.
     """
     _check_layout(layout)
     size = block_size(layout)
@@ -69,6 +97,11 @@ def split_indices(layout: dict) -> dict[str, np.ndarray]:
     }
     for k in range(1, int(layout["n_blocks"])):
         indices[f"test_transfer_{k}"] = k * size + test
+    for k in train_blocks:
+        if not 0 <= int(k) < int(layout["n_blocks"]):
+            raise ValueError(f"training block {k}: not a block of the layout (n_blocks = {layout['n_blocks']})")
+        indices[training_split(k)] = int(k) * size + indices["training"]
+        indices[validation_split(k)] = int(k) * size + indices["validation"]
     return indices
 
 
@@ -90,8 +123,9 @@ def _check_arrays(arrays: dict, layout: dict) -> None:
             )
 
 
-def split_recording(arrays: dict, layout: dict) -> dict[str, dict[str, np.ndarray]]:
-    """Select each split's rollouts and drop the first n_prefix steps.
+def split_recording(arrays: dict, layout: dict, train_blocks=(0,), names=None) -> dict[str, dict[str, np.ndarray]]:
+    """Select each split's rollouts (names: only these splits) and drop the
+    first n_prefix steps.
 
     arrays: {channel: (S_full, T_recorded, 3)}.
     Returns {split: {channel: (S_split, T_recorded - n_prefix, 3)}}, fresh
@@ -102,12 +136,15 @@ def split_recording(arrays: dict, layout: dict) -> dict[str, dict[str, np.ndarra
     n_prefix = int(layout["n_prefix"])
     return {
         split: {key: np.ascontiguousarray(array[rollouts, n_prefix:]) for key, array in arrays.items()}
-        for split, rollouts in split_indices(layout).items()
+        for split, rollouts in split_indices(layout, train_blocks).items()
+        if names is None or split in names
     }
 
 
-def write_splits(full_path, out_dir, dataset: str, layout: dict) -> dict[str, Path]:
-    """Write `{out_dir}/{dataset}_{split}.npz` for every split of a `_full` file.
+def write_splits(full_path, out_dir, dataset: str, layout: dict, train_blocks=(0,), names=None) -> dict[str, Path]:
+    """Write `{out_dir}/{dataset}_{split}.npz` for every split of a `_full`
+    file, with the rotation's training and validation splits of
+    train_blocks; names: only these splits (default all).
 
     Each file is written atomically and validated by recordings.save_recording;
     its JSON sidecar names the source, the rollouts taken and the source's own
@@ -120,8 +157,8 @@ def write_splits(full_path, out_dir, dataset: str, layout: dict) -> dict[str, Pa
     n_rollouts = int(layout["n_blocks"]) * block_size(layout)
     # load_recording refuses a file that does not fit the layout, naming it.
     full = load_recording(full_path, n_rollouts=n_rollouts, min_steps=int(layout["n_prefix"]) + 1)
-    splits = split_recording(full, layout)
-    indices = split_indices(layout)
+    splits = split_recording(full, layout, train_blocks, names)
+    indices = split_indices(layout, train_blocks)
     source_metadata = load_metadata(full_path)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -45,7 +45,7 @@ GROWTH_MIN_FRACTION = 0.9
 #: (e) "for every method": every (label, p) cell, no exception.
 TRANSFER_MIN_FRACTION = 1.0
 #: (e) a bootstrap bound at 1 within float round-off is a perfect agreement.
-_TAU_ONE = 1.0 - 1e-9
+TAU_ONE = 1.0 - 1e-9
 
 HOLDS, FAILS, UNCONVERGED, UNTESTABLE = "holds", "does not hold", "not converged at this budget", "not testable"
 FINDING_COLUMNS = ("id", "statement", "statistic", "value", "verdict", "note")
@@ -176,10 +176,10 @@ def _finding_e(means, corr, models) -> dict:
     wide = wide.dropna(subset=["iid", "transfer"])
     above = (wide["transfer"] > wide["iid"]).to_numpy()
     fraction = float(above.mean())
-    holds = fraction >= TRANSFER_MIN_FRACTION and corr["high"] < _TAU_ONE
+    holds = fraction >= TRANSFER_MIN_FRACTION and corr["high"] < TAU_ONE
     offenders = sorted({lab for (lab, _), ok in zip(wide.index, above) if not ok})
     blamed = {} if holds else _unconverged(models, [("real", lab) for lab in offenders])
-    if corr["high"] >= _TAU_ONE or not set(offenders) <= set(blamed):
+    if corr["high"] >= TAU_ONE or not set(offenders) <= set(blamed):
         blamed = {}   # orderings that agree, or a converged counterexample: refuted, not untrained
     value = (f"{fraction:.3f} of {len(wide)} cells; tau {corr['tau']:.3f} "
              f"[{corr['low']:.3f}, {corr['high']:.3f}]")

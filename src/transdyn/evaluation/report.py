@@ -540,6 +540,8 @@ def budget_notes(config: dict) -> dict:
             f"{config['layout']['n_test']}/{config['layout']['n_validation']}/{config['layout']['n_training']}",
         "steps per rollout": config["layout"]["n_steps_recorded"] - config["layout"]["n_prefix"],
         "horizons": config["benchmark"]["horizons"],
+        "training blocks (rotation; paper: 0 only; tables and findings: the first)":
+            ", ".join(f"b{b}" for b in config["benchmark"].get("train_blocks", [0])),
         "evaluation stride (every k-th shared start index; paper: 1)": config["evaluation"]["stride"],
         "metrics (tables)": ", ".join(config["evaluation"]["metrics"]),
         "ranked by (Figures 4-5, tau, findings)": _metric_text(config["report"]["rank_metric"]),
@@ -564,6 +566,9 @@ COST_TITLE = ("Cost per model (fit s, warm prediction µs per window, fitted par
               "the train job's peak RSS MB) and its mean angle error")
 SHIFT_TITLE = ("Error growth with covariate shift (per method and horizon: slope of log(error / iid error) "
                "on MMD^2, Spearman's rho)")
+ROTATION_TITLE = ("Rotation over training blocks (real): per training block, the Kendall tau between its "
+                  "iid and transfer orderings with a 95 % bootstrap interval, the best labels, and whether the "
+                  "paper's finding holds")
 INPUTS_TITLE = "Input data (sha256, size, origin; `transdyn verify` re-checks them)"
 UNCONVERGED_TITLE = ("Models not converged at this budget (tail_improvement: relative fall of the "
                      "validation loss over the last half of the budget)")

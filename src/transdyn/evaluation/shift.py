@@ -103,8 +103,8 @@ def _check_samples(x, y) -> tuple[np.ndarray, np.ndarray]:
 #: training rows the percentile box is taken from (more than the MMD's subsample:
 #: the 1st and 99th percentiles need a few hundred rows per tail)
 BOX_ROWS = 4000
-SHIFT_COLUMNS = ("variant", "dataset", "p", "h", "averaging", "split", "mmd2", "p_value", "bandwidth",
-                 "outside_box", "n_train", "n_test", "n_permutations")
+SHIFT_COLUMNS = ("variant", "dataset", "block", "p", "h", "averaging", "split", "test_block", "mmd2", "p_value",
+                 "bandwidth", "outside_box", "n_train", "n_test", "n_permutations")
 
 
 def window_shift(train, test, stats, n_samples: int, n_permutations: int, seed: int) -> dict:

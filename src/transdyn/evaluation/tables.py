@@ -3,7 +3,10 @@ DataFrame (one row per model, split, test rollout, metric and error type), the m
 table (how each model's training ended) and the summaries built on them.
 
 Split kinds: "iid" is test_iid, "transfer" pools the rollouts of
-test_transfer_1..3 (the paper's "transfer test set").
+test_transfer_1..3 (the paper's "transfer test set"). Splits are roles
+relative to the model's training block (column block): test_iid holds the
+block's own test rollouts, test_transfer_k block k's (column test_block).
+Files written before the rotation have block 0 and the paper's roles.
 """
 
 from __future__ import annotations
@@ -11,11 +14,11 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from transdyn.grid import method_label
+from transdyn.grid import method_label, role_blocks
 from transdyn.evaluation.evaluate import check_test_split, errors_by_metric, load_errors
 
-COLUMNS = ("variant", "dataset", "method", "label", "p", "h", "averaging", "split", "split_kind",
-           "rollout", "metric", "error_type", "error", "baseline")
+COLUMNS = ("variant", "dataset", "block", "method", "label", "p", "h", "averaging", "split", "split_kind",
+           "test_block", "rollout", "metric", "error_type", "error", "baseline")
 _MODEL_KEYS = ("variant", "dataset", "method", "p", "h", "averaging")
 
 
@@ -53,16 +56,30 @@ def _loaded(paths):
         yield path, errors, meta
 
 
+def _block(meta: dict) -> int:
+    """The training block of an errors file (0 for files older than the rotation)."""
+    return int(meta.get("block", 0))
+
+
+def _test_blocks(meta: dict, splits) -> dict[str, int]:
+    """{split: block of its test rollouts}, the paper's where the file predates the rotation."""
+    known = meta.get("test_blocks") or role_blocks(_block(meta), len(splits))
+    return {split: int(known[split]) for split in splits}
+
+
 def _file_table(errors: dict, meta: dict) -> pd.DataFrame:
     """The long-format rows of one errors file."""
     fixed = {key: meta[key] for key in _MODEL_KEYS}
     fixed["label"] = method_label(meta["method"], meta["h"], meta["averaging"])
+    fixed["block"] = _block(meta)
+    test_blocks = _test_blocks(meta, errors)
     frames = []
     for split in sorted(errors):
         for metric, per_type in errors_by_metric(errors[split]).items():
             for error_type, (error, baseline) in per_type.items():
                 frames.append(pd.DataFrame(dict(
-                    fixed, split=split, split_kind=split_kind(split), rollout=np.arange(error.size),
+                    fixed, split=split, split_kind=split_kind(split), test_block=test_blocks[split],
+                    rollout=np.arange(error.size),
                     metric=metric, error_type=error_type, error=error, baseline=baseline)))
     return pd.concat(frames, ignore_index=True)
 
@@ -73,7 +90,7 @@ def error_table(paths) -> pd.DataFrame:
     metric: a registered metric (transdyn.evaluation.metrics; "mae" is
     eq. (2)); error: the model's (inf where it diverged); baseline: the
     no-change prediction's on the same windows. Two files for the same
-    (variant, dataset, label, p) are refused: they would be averaged together.
+    (variant, dataset, block, label, p) are refused: they would be averaged together.
     """
     return _error_table(_loaded(paths))
 
@@ -82,22 +99,23 @@ def _error_table(loaded) -> pd.DataFrame:
     frames, seen = [], {}
     for path, errors, meta in loaded:
         frame = _file_table(errors, meta)
-        key = tuple(frame.loc[0, ["variant", "dataset", "label", "p"]])
+        key = tuple(frame.loc[0, ["variant", "dataset", "block", "label", "p"]])
         if key in seen:
-            raise ValueError(f"{path} and {seen[key]} both hold (variant, dataset, label, p) = {key}")
+            raise ValueError(f"{path} and {seen[key]} both hold (variant, dataset, block, label, p) = {key}")
         seen[key] = path
         frames.append(frame)
     if not frames:
         raise ValueError("error_table: no errors files given")
     df = pd.concat(frames, ignore_index=True)[list(COLUMNS)]
-    return df.astype(dict(p="int64", h="int64", averaging="bool", rollout="int64",
+    return df.astype(dict(block="int64", test_block="int64", p="int64", h="int64", averaging="bool", rollout="int64",
                           error="float64", baseline="float64"))
 
 
-def select(df: pd.DataFrame, variant=None, dataset=None, error_types=None, metric=None) -> pd.DataFrame:
-    """Rows of one variant / dataset / metric / some error types; dataset or
-    metric None means "the only one": mixing Sines and GPs, or two metrics,
-    in one ranking would be meaningless."""
+def select(df: pd.DataFrame, variant=None, dataset=None, error_types=None, metric=None, block=None) -> pd.DataFrame:
+    """Rows of one variant / dataset / metric / training block / some error
+    types; dataset, metric or block None means "the only one": mixing Sines
+    and GPs, two metrics or two training blocks in one ranking would be
+    meaningless."""
     if metric is not None:
         df = df[df["metric"] == metric]
     elif df["metric"].nunique() > 1:
@@ -110,20 +128,24 @@ def select(df: pd.DataFrame, variant=None, dataset=None, error_types=None, metri
         df = df[df["dataset"] == dataset]
     elif df["dataset"].nunique() > 1:
         raise ValueError(f"several datasets {sorted(df['dataset'].unique())}: pass dataset=")
+    if block is not None:
+        df = df[df["block"] == int(block)]
+    elif df["block"].nunique() > 1:
+        raise ValueError(f"several training blocks {sorted(df['block'].unique())}: pass block=")
     if df.empty:
-        raise ValueError(f"no rows for variant={variant!r}, dataset={dataset!r}, metric={metric!r}, "
-                         f"error_types={error_types}")
+        raise ValueError(f"no rows for variant={variant!r}, dataset={dataset!r}, block={block!r}, "
+                         f"metric={metric!r}, error_types={error_types}")
     return df
 
 
 # ---- summaries -------------------------------------------------------------------
 
-_SUMMARY_KEYS = ["variant", "dataset", "label", "p", "split_kind", "metric", "error_type"]
+_SUMMARY_KEYS = ["variant", "dataset", "block", "label", "p", "split_kind", "metric", "error_type"]
 
 
 def summary_table(df: pd.DataFrame) -> pd.DataFrame:
-    """Mean and median per-rollout error per (variant, dataset, label, p,
-    split_kind, error_type); transfer pools the three transfer splits' rollouts.
+    """Mean and median per-rollout error per (variant, dataset, block, label,
+    p, split_kind, error_type); transfer pools the three transfer splits' rollouts.
     Columns: the keys, mean, median, baseline_mean, n_rollouts."""
     grouped = df.groupby(_SUMMARY_KEYS, sort=True)
     return grouped.agg(mean=("error", "mean"), median=("error", "median"),
@@ -131,7 +153,7 @@ def summary_table(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def transfer_gap(df: pd.DataFrame) -> pd.DataFrame:
-    """Per (variant, dataset, label, p, error_type): iid_mean, transfer_mean,
+    """Per (variant, dataset, block, label, p, error_type): iid_mean, transfer_mean,
     gap = transfer_mean - iid_mean (physical units) and ratio = transfer / iid."""
     summary = summary_table(df)
     keys = [k for k in _SUMMARY_KEYS if k != "split_kind"]
@@ -142,8 +164,8 @@ def transfer_gap(df: pd.DataFrame) -> pd.DataFrame:
     return out.reset_index()
 
 
-_MODEL_CELL = ["variant", "dataset", "method", "label", "p", "h", "averaging"]
-_SHIFT_KEYS = ["variant", "dataset", "p", "h", "averaging", "split"]
+_MODEL_CELL = ["variant", "dataset", "block", "method", "label", "p", "h", "averaging"]
+_SHIFT_KEYS = ["variant", "dataset", "block", "p", "h", "averaging", "split"]
 
 
 def shift_errors(df: pd.DataFrame, shift: pd.DataFrame, metric: str, error_type: str = "angle") -> pd.DataFrame:
@@ -152,11 +174,14 @@ def shift_errors(df: pd.DataFrame, shift: pd.DataFrame, metric: str, error_type:
     error = mean per-rollout error, ratio = error / the same model's test_iid
     error (1 on test_iid itself). shift: the shift CSVs' rows."""
     chosen = df[(df["metric"] == metric) & (df["error_type"] == error_type)]
-    per_split = chosen.groupby(_MODEL_CELL + ["split"], sort=True)["error"].mean().rename("error").reset_index()
+    per_split = (chosen.groupby(_MODEL_CELL + ["split", "test_block"], sort=True)["error"].mean()
+                 .rename("error").reset_index())
     iid = per_split[per_split["split"] == "test_iid"].set_index(_MODEL_CELL)["error"].rename("iid_error")
     out = per_split.join(iid, on=_MODEL_CELL)
     out["ratio"] = out["error"] / out["iid_error"]
-    measured = shift[_SHIFT_KEYS + ["mmd2", "p_value", "outside_box"]].astype({"averaging": bool})
+    if "block" not in shift:   # shift files older than the rotation: block 0's
+        shift = shift.assign(block=0)
+    measured = shift[_SHIFT_KEYS + ["mmd2", "p_value", "outside_box"]].astype({"averaging": bool, "block": "int64"})
     out = out.astype({"averaging": bool}).merge(measured, on=_SHIFT_KEYS, how="left")
     return out.assign(metric=metric, error_type=error_type)
 
@@ -207,7 +232,7 @@ def shift_growth(table: pd.DataFrame) -> pd.DataFrame:
 
 # ---- models and their convergence ----------------------------------------------------
 
-MODEL_COLUMNS = ("variant", "dataset", "method", "label", "p", "h", "averaging", "converged", "tail_improvement",
+MODEL_COLUMNS = ("variant", "dataset", "block", "method", "label", "p", "h", "averaging", "converged", "tail_improvement",
                  "criterion", "validation_score", "fit_seconds", "predict_us_per_window", "n_parameters",
                  "model_bytes", "train_peak_rss_mb")
 
@@ -216,7 +241,7 @@ def _model_row(meta: dict) -> dict:
     """One errors file's model: its grid cell and how its training ended."""
     # Files written before convergence was recorded: unknown, never assumed converged.
     convergence = meta.get("convergence") or {}
-    return dict({key: meta[key] for key in _MODEL_KEYS},
+    return dict({key: meta[key] for key in _MODEL_KEYS}, block=_block(meta),
                 label=method_label(meta["method"], meta["h"], meta["averaging"]),
                 converged=convergence.get("converged"), tail_improvement=convergence.get("tail_improvement"),
                 criterion=convergence.get("criterion"), validation_score=meta.get("validation_score"),
@@ -270,7 +295,7 @@ def unconverged_models(models: pd.DataFrame) -> pd.DataFrame:
     row per grid cell, the largest tail_improvement (how much the validation
     loss still fell over the last half of the budget) first."""
     keep = models[models["converged"].map(is_unconverged)]
-    columns = ["variant", "dataset", "method", "p", "h", "averaging", "tail_improvement", "criterion"]
+    columns = ["variant", "dataset", "block", "method", "p", "h", "averaging", "tail_improvement", "criterion"]
     return keep.sort_values("tail_improvement", ascending=False)[columns].reset_index(drop=True)
 
 
