@@ -183,7 +183,8 @@ def _simple_table(iid_means, transfer_means, spread=0.01, rng=None):
             for r, value in enumerate(values):
                 rows.append(dict(variant="real", dataset="Sines", block=0, method=f"m{i}", label=f"m{i}-his1", p=1, h=1,
                                  averaging=False, split=split, split_kind="iid" if split == "test_iid" else "transfer",
-                                 test_block=_test_block(split), rollout=r, metric="mae", error_type="angle", error=value, baseline=10.0))
+                                 test_block=_test_block(split), rollout=r, metric="mae", error_type="angle",
+                                 error=value, baseline=10.0))
     return pd.DataFrame(rows)
 
 
@@ -251,7 +252,8 @@ def _zero_fit_table():
                     rows.append(dict(variant=variant, dataset="Sines", block=0, method=label.split("-his")[0], label=label,
                                      p=1, h=1, averaging=False, split=split,
                                      split_kind="iid" if split == "test_iid" else "transfer", rollout=r,
-                                     test_block=_test_block(split), metric="mae", error_type="angle", error=value, baseline=0.05))
+                                     test_block=_test_block(split), metric="mae", error_type="angle", error=value,
+                                     baseline=0.05))
     return pd.DataFrame(rows)
 
 
@@ -379,7 +381,8 @@ def _findings_table(cells: dict) -> pd.DataFrame:
                 kind = "iid" if split == "test_iid" else "transfer"
                 for r, value in enumerate((iid if kind == "iid" else transfer) * np.array([0.99, 1.01])):
                     rows += [dict(variant=variant, dataset="Sines", block=0, method=method, label=label, p=p, h=h,
-                                  averaging=averaging, split=split, split_kind=kind, test_block=_test_block(split), rollout=r, metric="mae", error_type=t,
+                                  averaging=averaging, split=split, split_kind=kind, test_block=_test_block(split),
+                                  rollout=r, metric="mae", error_type=t,
                                   error=value, baseline=10.0) for t in ("angle", "velocity")]
     return pd.DataFrame(rows)
 

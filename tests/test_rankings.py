@@ -23,7 +23,8 @@ def table(errors: dict, p=1, error_type="angle") -> pd.DataFrame:
         for split, values in per_split.items():
             for rollout, value in enumerate(np.asarray(values, dtype=float)):
                 rows.append(dict(variant="real", dataset="Sines", block=0, method=label, label=label, p=p, h=1,
-                                 averaging=False, split=split, test_block=int(split.split("_")[-1]) if "transfer" in split else 0,
+                                 averaging=False, split=split,
+                                 test_block=int(split.split("_")[-1]) if "transfer" in split else 0,
                                  split_kind="iid" if split == "test_iid" else "transfer",
                                  rollout=rollout, metric="mae", error_type=error_type, error=value, baseline=1.0))
     return pd.DataFrame(rows, columns=list(COLUMNS))

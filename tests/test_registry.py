@@ -33,13 +33,13 @@ def _allowed(bench_values, block_values, supported):
 
 def _expected_model_count(config) -> int:
     """Models of the protocol, counted from the config: per method, variants x
-    datasets x horizons x histories x averaging, each the benchmark grid's
-    values narrowed by the method's block and declared support."""
+    datasets x training blocks x horizons x histories x averaging, each the
+    benchmark grid's values narrowed by the method's block and declared support."""
     bench, total = config["benchmark"], 0
     for name, block in config["methods"].items():
         support = methods.support(name)
         variants = [v for v in bench["variants"] if v in block["variants"]]
-        total += (len(variants) * len(bench["datasets"])
+        total += (len(variants) * len(bench["datasets"]) * len(bench.get("train_blocks", [0]))
                   * len(_allowed(bench["horizons"], block.get("horizons"), support.horizons))
                   * len(_allowed(bench["histories"], block.get("histories"), support.histories))
                   * len(_allowed(bench["averaging"], block.get("averaging"), support.averaging)))

@@ -108,7 +108,8 @@ def _long_table():
         for split, factor in (("test_iid", 1.0), ("test_transfer_1", 3.0), ("test_transfer_2", 5.0)):
             for rollout, wiggle in ((0, 0.9), (1, 1.1)):
                 rows.append(dict(variant="real", dataset="Sines", block=0, method=method, label=f"{method}-his1", p=1, h=1,
-                                 averaging=False, split=split, test_block=0 if split == "test_iid" else int(split[-1]), split_kind="iid" if split == "test_iid" else "transfer",
+                                 averaging=False, split=split, test_block=0 if split == "test_iid" else int(split[-1]),
+                                 split_kind="iid" if split == "test_iid" else "transfer",
                                  rollout=rollout, metric="mae", error_type="angle", error=scale * factor * wiggle,
                                  baseline=10.0))
     return pd.DataFrame(rows)

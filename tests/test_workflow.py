@@ -145,8 +145,10 @@ def test_smoke_mlflow_has_one_run_per_model(smoke_data):
         metrics = run.data.metrics
         assert duration_s >= metrics["fit_seconds"] + metrics["evaluate_seconds"] - 0.002, (duration_s, metrics)
         contexts = {t.value for i in run.inputs.dataset_inputs for t in i.tags if t.key == "mlflow.data.context"}
-        assert contexts == {"training", "validation", "test_iid", "test_transfer_1", "test_transfer_2",
-                            "test_transfer_3"}, run.info.run_name
+        block = int(run.data.params["train_block"])
+        assert contexts == {"training", "validation", "test_iid"} | {f"test_transfer_{k}" for k in range(4)
+                                                                     if k != block}, run.info.run_name
+        assert run.data.tags["train_block"] == f"b{block}" and run.info.run_name.split("/")[2] == f"b{block}"
         if run.data.params["method"] in ("nn", "linear-sgd"):   # one grid candidate: one curve, a step per epoch
             curve = client.get_metric_history(run.info.run_id, "training.val_loss")
             assert len(curve) >= 2 and sorted(m.step for m in curve) == list(range(len(curve))), run.info.run_name
@@ -165,7 +167,7 @@ def test_smoke_rerun_of_one_method_replaces_only_its_runs(smoke_data):
     assert sorted(after) == sorted(before)
     for key in before:
         changed = before[key] != after[key]
-        assert changed == (key.split("/")[2] == "linear"), key
+        assert changed == (key.split("/")[3] == "linear"), key
 
 
 def test_smoke_rerun_has_nothing_to_do(smoke_data):
@@ -220,10 +222,13 @@ def test_smoke_shift_measured_and_reported(smoke_data):
     config = load_config(SMOKE)
     bench = config["benchmark"]
     n_cells = len(bench["horizons"]) * len(bench["histories"]) * len(bench["averaging"])
-    for variant in bench["variants"]:
-        measured = pd.read_csv(smoke_data / f"results/emulator/shift/{variant}_Sines.csv")
+    for variant, block in ((v, b) for v in bench["variants"] for b in bench["train_blocks"]):
+        measured = pd.read_csv(smoke_data / f"results/emulator/shift/{variant}_Sines_b{block}.csv")
         assert len(measured) == n_cells * 4 and measured["mmd2"].notna().all(), variant
         assert measured["p_value"].between(0, 1).all() and (measured["n_permutations"] == 50).all()
+        # every (training block, test block) pair: the block's own test set is its iid one
+        assert (measured["block"] == block).all() and set(measured["test_block"]) == {0, 1, 2, 3}
+        assert (measured.loc[measured["split"] == "test_iid", "test_block"] == block).all()
     table = pd.read_csv(smoke_data / "results/emulator/tables/shift.csv")
     assert len(table) == 4 * len(_expected_models()) and table["mmd2"].notna().all()
     iid = table[table["split"] == "test_iid"]
@@ -248,3 +253,45 @@ def test_smoke_cost_of_every_model(smoke_data):
     assert cost["iid_error"].notna().all() and cost["transfer_error"].notna().all()
     assert (smoke_data / "results/emulator/figures/cost_Sines.png").read_bytes()[:4] == b"\x89PNG"
     assert "Cost per model" in (smoke_data / "results/emulator/report.html").read_text()
+
+
+def test_smoke_rotation_trains_each_block_on_its_own_rollouts(smoke_data):
+    """The smoke config rotates over blocks 0 and 3. A block-3 model's run
+    names training_b3, whose rollouts are block 3's training rollouts of the
+    _full recording (values equal, not only indices); its normalization is
+    that split's; its test roles name the right blocks; and the rotation
+    summary ranks both blocks."""
+    import json
+
+    import pandas as pd
+
+    from transdyn.data.recordings import load_metadata
+    from transdyn.data.splits import block_size, split_indices
+    from transdyn.evaluation.evaluate import load_errors
+
+    root, layout = smoke_data / "results/emulator", load_config(SMOKE)["layout"]
+    record = json.loads((root / "errors/real/Sines/b3/linear/p10_h1_raw.record.json").read_text())
+    training = Path(record["data"]["training"])
+    assert training.name == "Sines_training_b3.npz" and Path(record["data"]["validation"]).name == "Sines_validation_b3.npz"
+    expected = split_indices(layout, (3,))["training_b3"]
+    assert list(expected) == [3 * block_size(layout) + layout["n_test"] + layout["n_validation"] + i
+                              for i in range(layout["n_training"])]
+    part = load_recording(smoke_data / training)
+    assert load_metadata(smoke_data / training)["rollouts"] == expected.tolist()
+    full = load_recording(root / "data/real/Sines_full.npz")
+    np.testing.assert_array_equal(part["measured_angles"], full["measured_angles"][expected, layout["n_prefix"]:])
+    stats = Standardization.load(smoke_data / record["data"]["normalization"])
+    observations, _ = observations_actions(part)
+    np.testing.assert_allclose(stats.input_mean[3:12], observations.mean((0, 1)), atol=0.05)
+    _, meta = load_errors(root / "errors/real/Sines/b3/linear/p10_h1_raw.npz")
+    assert meta["block"] == 3 and meta["test_blocks"] == {"test_iid": 3, "test_transfer_0": 0,
+                                                          "test_transfer_1": 1, "test_transfer_2": 2}
+    assert Path(record["data"]["test_iid"]).name == "Sines_test_transfer_3.npz"
+    assert Path(record["data"]["test_transfer_0"]).name == "Sines_test_iid.npz"
+    rotation = pd.read_csv(root / "tables/rotation.csv")
+    assert rotation["block"].tolist() == [0, 3] and rotation["distribution"].tolist() == ["left, low", "full, high"]
+    assert rotation["tau"].between(-1, 1).all() and (rotation["tau_low"] <= rotation["tau_high"]).all()
+    assert "Rotation over training blocks" in (root / "report.html").read_text()
+    # the paper's tables stay block 0's
+    assert set(pd.read_csv(root / "tables/summary.csv")["block"]) == {0, 3}
+    assert len(pd.read_csv(root / "tables/average_ranks.csv")) == rotation.loc[0, "n_labels"]
