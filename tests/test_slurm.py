@@ -44,8 +44,8 @@ SETUP = REPO / ".ci" / "slurm-setup.sh"
 RUN_TIMEOUT_S = 2700
 SERVER_TIMEOUT_S = 300  # mlflow server takes ~20 s idle, minutes on a loaded machine
 
-RULES = ["acquire", "twin", "split", "normalize", "data_figures", "track", "evaluate",
-         "aggregate", "train_linear", "train_linear_sgd", "train_nn", "train_svgp", "train_eql",
+RULES = ["acquire", "twin", "split", "split_block", "normalize", "data_figures", "manifest", "track", "evaluate",
+         "rollout", "shift", "aggregate", "train_linear", "train_linear_sgd", "train_nn", "train_svgp", "train_eql",
          "train_sysid_cad", "train_sysid_ls", "train_sysid_lmi"]
 SUBMITTED = re.compile(r"Job \d+ has been submitted with SLURM jobid (\d+) \(log: (\S+)\)")
 
@@ -174,6 +174,13 @@ def _expected_models() -> list[str]:
     return sorted(model_keys(load_config(SMOKE)))
 
 
+def _expected_errors() -> list[str]:
+    """Keys of every errors file and MLflow run: the models' and their recursive rollouts'."""
+    from transdyn.config import load_config, recursive_keys
+
+    return sorted(_expected_models() + [key for key, _ in recursive_keys(load_config(SMOKE))])
+
+
 def _submissions(text: str) -> dict[str, str]:
     """{slurm job id: rule} of every job snakemake submitted (rule from its log path)."""
     out = {}
@@ -289,7 +296,7 @@ def test_mlflow_server_has_one_finished_run_per_model(slurm_smoke, mlflow_server
     experiment = client.get_experiment_by_name("transdyn-emulator-Sines")
     runs = client.search_runs([experiment.experiment_id], max_results=5000)
     model_runs = [r for r in runs if r.data.tags.get("transdyn.run_type") == "model"]
-    assert sorted(r.data.tags["transdyn.key"] for r in model_runs) == _expected_models()
+    assert sorted(r.data.tags["transdyn.key"] for r in model_runs) == _expected_errors()
     for run in model_runs:
         assert run.info.status == "FINISHED", run.data.tags["transdyn.key"]
         assert "test_iid.mae.angle" in run.data.metrics and "validation_score" in run.data.metrics

@@ -105,6 +105,19 @@ def _expected_models() -> list[str]:
     return sorted(model_keys(load_config(SMOKE)))
 
 
+def _expected_errors() -> list[str]:
+    """Keys of every errors file (and MLflow run): the models' and the
+    recursive rollouts' of every one-step model."""
+    from transdyn.config import recursive_keys
+
+    return sorted(_expected_models() + [key for key, _ in recursive_keys(load_config(SMOKE))])
+
+
+def _method(key: str) -> str:
+    """The method of a key {variant}/{dataset}/b{block}/{method}/{cell}."""
+    return key.split("/")[3]
+
+
 def _model_runs(workdir: Path) -> dict:
     from mlflow.tracking import MlflowClient
 
@@ -135,7 +148,7 @@ def test_smoke_mlflow_has_one_run_per_model(smoke_data):
     runs, client = _model_runs(smoke_data)
     model_runs = [r for r in runs if r.data.tags.get("transdyn.run_type") == "model"]
     keys = sorted(r.data.tags["transdyn.key"] for r in model_runs)
-    assert keys == _expected_models()  # none lost, none duplicated, after -j4
+    assert keys == _expected_errors()  # none lost, none duplicated, after -j4
     for run in model_runs:
         assert run.info.status == "FINISHED"
         assert "test_iid.mae.angle" in run.data.metrics and "validation_score" in run.data.metrics
@@ -167,7 +180,7 @@ def test_smoke_rerun_of_one_method_replaces_only_its_runs(smoke_data):
     assert sorted(after) == sorted(before)
     for key in before:
         changed = before[key] != after[key]
-        assert changed == (key.split("/")[3] == "linear"), key
+        assert changed == (_method(key) in ("linear", "rec-linear")), key   # its rollouts too
 
 
 def test_smoke_rerun_has_nothing_to_do(smoke_data):
@@ -187,19 +200,25 @@ def _planned_jobs(smoke_data: Path, tmp_path: Path, overlay: dict) -> dict[str, 
 
 def test_editing_one_methods_hyperparameters_reruns_only_that_method(smoke_data, tmp_path):
     counts = _planned_jobs(smoke_data, tmp_path, {"methods": {"nn": {"hyperparameters": {"max_epochs": 9}}}})
-    n_nn = sum(key.split("/")[2] == "nn" for key in _expected_models())
-    assert counts == {"train_nn": n_nn, "evaluate": n_nn, "track": 1, "aggregate": 1, "all": 1}
+    n_nn = sum(_method(key) == "nn" for key in _expected_models())
+    n_rollouts = sum(_method(key) == "nn" and "/p1_" in key for key in _expected_models())   # one per one-step model
+    assert counts == {"train_nn": n_nn, "evaluate": n_nn, "rollout": n_rollouts, "track": 1, "aggregate": 1,
+                      "all": 1}
 
 
 def test_editing_the_data_config_reruns_the_data_stages_and_everything_downstream(smoke_data, tmp_path):
     counts = _planned_jobs(smoke_data, tmp_path, {"emulator": {"seed": 7}})
     models = _expected_models()
+    blocks = load_config(SMOKE)["benchmark"]["train_blocks"]
     assert counts["acquire"] == 2 and counts["twin"] == 2 and counts["split"] == 4 and counts["manifest"] == 1
-    assert counts["normalize"] == 2 and counts["data_figures"] == 1
-    for method in {key.split("/")[2] for key in models}:
+    # normalization per (Sines real/sim, training block); a rotation block's splits per (variant, dataset)
+    assert counts["normalize"] == 2 * len(blocks) and counts["split_block"] == 4 * (len(blocks) - 1)
+    assert counts["data_figures"] == 1
+    for method in {_method(key) for key in models}:
         rule = "train_" + method.replace("-", "_")
-        assert counts[rule] == sum(key.split("/")[2] == method for key in models), rule
+        assert counts[rule] == sum(_method(key) == method for key in models), rule
     assert counts["evaluate"] == len(models) and counts["track"] == 1 and counts["aggregate"] == 1
+    assert counts["rollout"] == sum("/p1_" in key for key in models)
 
 
 def test_cli_checks_a_recording(smoke_data, tmp_path):
@@ -230,7 +249,7 @@ def test_smoke_shift_measured_and_reported(smoke_data):
         assert (measured["block"] == block).all() and set(measured["test_block"]) == {0, 1, 2, 3}
         assert (measured.loc[measured["split"] == "test_iid", "test_block"] == block).all()
     table = pd.read_csv(smoke_data / "results/emulator/tables/shift.csv")
-    assert len(table) == 4 * len(_expected_models()) and table["mmd2"].notna().all()
+    assert len(table) == 4 * len(_expected_errors()) and table["mmd2"].notna().all()
     iid = table[table["split"] == "test_iid"]
     # 1 on test_iid, undefined (0 / 0) where a model is exact there (sysid-cad on its own twin)
     np.testing.assert_allclose(iid.loc[iid["iid_error"] > 0, "ratio"], 1.0)
@@ -245,7 +264,7 @@ def test_smoke_cost_of_every_model(smoke_data):
     import pandas as pd
 
     cost = pd.read_csv(smoke_data / "results/emulator/tables/cost.csv")
-    assert len(cost) == len(_expected_models())
+    assert len(cost) == len(_expected_errors())
     assert (cost["predict_us_per_window"] > 0).all() and (cost["model_bytes"] > 0).all()
     assert (cost["train_peak_rss_mb"] > 50).all() and (cost["fit_seconds"] > 0).all()
     assert (cost.loc[cost["method"] == "sysid-cad", "n_parameters"] == 0).all()

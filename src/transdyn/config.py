@@ -253,6 +253,25 @@ def model_keys(config: dict, method: str | None = None) -> list[str]:
             for m in names for c in method_settings(config, m)]
 
 
+def recursive_horizons(config: dict) -> list[int]:
+    """evaluation.recursive.horizons ([] where not given: no rollouts)."""
+    return [int(p) for p in config["evaluation"].get("recursive", {}).get("horizons", [])]
+
+
+def recursive_keys(config: dict, method: str | None = None) -> list[tuple[str, str]]:
+    """(key of the rollout's errors, key of the one-step model it rolls out)
+    for every p = 1 model of the protocol (of one method, if given) and every
+    recursive horizon: ("real/Sines/b0/rec-linear/p10_h1_raw", "real/Sines/b0/linear/p1_h1_raw")."""
+    from transdyn.evaluation.recursive import recursive_name
+    from transdyn.grid import model_key
+
+    names = [method] if method else list(config["methods"])
+    return [(model_key(c["variant"], c["dataset"], c["block"], recursive_name(m), p, c["h"], c["averaging"]),
+             model_key(c["variant"], c["dataset"], c["block"], m, 1, c["h"], c["averaging"]))
+            for m in names for c in method_settings(config, m) if c["p"] == 1
+            for p in recursive_horizons(config)]
+
+
 def load_config(*overlays: str | Path) -> dict:
     """config.yaml deep-merged with each overlay in order, validated."""
     config = _read_yaml(DEFAULT_CONFIG)

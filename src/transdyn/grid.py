@@ -60,8 +60,12 @@ def method_label(method: str, history: int, averaging: bool) -> str:
     """The paper's name of a method setting, e.g. "avg-nn-his10", "linear-his1".
 
     System identification methods ("sysid-*") only take h = 1, so they carry
-    no history suffix (the paper's Figure 4 names them plainly).
+    no history suffix (the paper's Figure 4 names them plainly). A one-step
+    model's recursive rollouts ("rec-<method>") are its label behind "rec-":
+    "rec-avg-nn-his10", "rec-sysid-ls".
     """
+    if method.startswith("rec-"):
+        return "rec-" + method_label(method[len("rec-"):], history, averaging)
     label = f"avg-{method}" if averaging else method
     if method.startswith("sysid-"):
         return label

@@ -245,6 +245,36 @@ def evaluate(model_dir, split_paths: dict, errors_path, record_path, cell: dict,
     records.write_model_record(record_path, cell, context, result, model_dir, errors_path, data)
 
 
+def rollout(model_dir, split_paths: dict, outputs: dict, cell: dict, context: dict,
+            data: dict | None = None, test_blocks=None) -> None:
+    """rule rollout: the one-step model in model_dir rolled out recursively on
+    every test split (transdyn.evaluation.recursive) to every horizon P of
+    outputs ({P: (errors path, record path)}), each saved as the errors file
+    of method "rec-<method>" at p = P and its run's record.
+
+    cell: variant, dataset, block, method (the one-step model's), h, avg;
+    context, data, test_blocks: as evaluate's."""
+    from transdyn import records
+    from transdyn.evaluation import evaluate as scoring, recursive
+    from transdyn.evaluation.metrics import DEFAULT_METRIC
+    from transdyn.grid import role_blocks
+
+    cell = {**cell, "block": int(cell.get("block", 0)), "method": recursive.recursive_name(cell["method"])}
+    test_blocks = {role: int(b) for role, b in (test_blocks or role_blocks(cell["block"], len(split_paths))).items()}
+    meta = {**cell, "test_blocks": test_blocks, "budget": context["budget"], "data_source": context["data_source"],
+            "data_label": context["label"], "seeds": context["seeds"]}
+    results = recursive.evaluate_rollouts(model_dir, split_paths, int(context["stride"]), list(outputs), meta,
+                                          metrics=context.get("metrics", (DEFAULT_METRIC,)))
+    for horizon, (errors_path, record_path) in outputs.items():
+        result = results[int(horizon)]
+        diverged = {split: int((per["nonfinite_angle"] > 0).sum()) for split, per in result["errors"].items()}
+        log.info("%s rolled out to p=%d (%.1f s); diverged test rollouts per split: %s", cell["method"], horizon,
+                 result["seconds"], diverged)
+        scoring.save_errors(errors_path, result)
+        records.write_model_record(record_path, {**cell, "p": int(horizon)}, context, result, model_dir,
+                                   errors_path, data)
+
+
 def track(record_paths, runs_path, tracking_cfg: dict, label: str, datasets: list[str],
           manifest_path=None) -> None:
     """rule track: create the MLflow store once and log every model's run
@@ -256,6 +286,15 @@ def track(record_paths, runs_path, tracking_cfg: dict, label: str, datasets: lis
 
 # ---- results ---------------------------------------------------------------------------
 
+def direct_only(frame):
+    """The rows of direct models: the paper's statements (tau, findings,
+    rotation) are about them; recursive rollouts ("rec-*") rank beside them
+    in Figures 4-5 and the tables."""
+    from transdyn.evaluation.recursive import is_recursive
+
+    return frame[~frame["method"].map(is_recursive)]
+
+
 def _dataset_results(df, models, dataset: str, outputs: dict, config: dict) -> dict:
     """One dataset's Figures 4 and 5, average ranks, Kendall tau and findings,
     all by the metric report.rank_metric."""
@@ -264,11 +303,12 @@ def _dataset_results(df, models, dataset: str, outputs: dict, config: dict) -> d
     caption = f"{dataset}, {report.caption(config)}"
     metric = config["report"]["rank_metric"]
     ranks = rankings.average_ranks(df, dataset=dataset, metric=metric)
-    tau = rankings.rank_correlation(df, n_bootstrap=int(config["report"]["n_bootstrap"]),
+    direct, direct_models = direct_only(df), direct_only(models)
+    tau = rankings.rank_correlation(direct, n_bootstrap=int(config["report"]["n_bootstrap"]),
                                     seed=int(config["training"]["seed"]), dataset=dataset, metric=metric)
     figures.figure4(df, outputs["figure4"][dataset], caption, dataset=dataset, metric=metric)
     figures.figure5(ranks, outputs["figure5"][dataset], caption)
-    found = findings.findings(df, models, tau, dataset, metric=metric)
+    found = findings.findings(direct, direct_models, tau, dataset, metric=metric)
     log.info("%s: Kendall tau(iid, transfer) = %.3f [%.3f, %.3f]; findings %s", dataset, tau["tau"],
              tau["low"], tau["high"], dict(zip(found["id"], found["verdict"])))
     found.insert(0, "dataset", dataset)
@@ -323,7 +363,7 @@ def _rotation_results(df, models, outputs: dict, config: dict):
     from transdyn.evaluation import report, rotation
 
     table = rotation.rotation_summary(
-        df, models, config["benchmark"]["datasets"], config["benchmark"].get("train_blocks", [0]),
+        direct_only(df), direct_only(models), config["benchmark"]["datasets"], config["benchmark"].get("train_blocks", [0]),
         config.get("distributions"), int(config["report"]["n_bootstrap"]), int(config["training"]["seed"]),
         config["report"]["rank_metric"])
     report.write_csv(table, outputs["rotation"])
@@ -363,6 +403,8 @@ def aggregate(errors_paths, runs_path, outputs: dict, config: dict, manifest_pat
     if "gap_intervals" in outputs:
         tables["gap_intervals"] = pd.concat([r["gap_intervals"] for r in results], ignore_index=True)
         tables["best_pair"] = pd.concat([r["best_pair"] for r in results], ignore_index=True)
+    if "diverged" in outputs:
+        tables["diverged"] = long_tables.diverged_table(every_df, config["report"]["rank_metric"])
     for key, table in {**tables, "findings": found, "rank_correlation": pd.DataFrame(correlations)}.items():
         report.write_csv(table, outputs[key])
     context = {"budget": config["budget"], "data_source": config["data"]["source"], "findings": found,

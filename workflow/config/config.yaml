@@ -252,6 +252,10 @@ evaluation:
   # Covariate shift between training and test windows (rule shift): unbiased
   # MMD^2 on this many seeded windows of each side, with a permutation test.
   shift: {n_samples: 500, n_permutations: 200}
+  # Recursive rollouts (rule rollout): every p = 1 model fed its own
+  # predictions to these horizons, on the same start indices, ranked as
+  # "rec-<method>" beside the direct models; [] switches them off.
+  recursive: {horizons: [10, 100]}
 
 tracking:
   enabled: true      # false: the science without MLflow (no store, no runs)

@@ -59,6 +59,7 @@ methods:
 
 evaluation:
   stride: 1          # every shared start index, as the paper
+  recursive: {horizons: [10, 100, 1000]}
 
 benchmark:
   # the full rotation: train on each of the four controller distributions in

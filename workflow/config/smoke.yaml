@@ -21,6 +21,7 @@ benchmark:
 evaluation:
   stride: 2
   shift: {n_samples: 100, n_permutations: 50}
+  recursive: {horizons: [10]}
 
 report:
   n_bootstrap: 100

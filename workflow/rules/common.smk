@@ -1,5 +1,6 @@
 # Input functions, wildcard constraints and cross-key config checks.
-from transdyn.config import check_consistency, check_methods, model_keys, report_config, results_label, train_blocks
+from transdyn.config import (check_consistency, check_methods, model_keys, recursive_horizons, recursive_keys,
+                             report_config, results_label, train_blocks)
 from transdyn.grid import CELL, averaging_tag, role_blocks
 from transdyn.data.splits import SPLITS, rotation_splits, test_split, training_split, validation_split
 
@@ -125,14 +126,20 @@ def split_path(wildcards, split):
     return f"{R}/data/{wildcards.variant}/splits/{wildcards.dataset}_{split}.npz"
 
 
-def training_inputs(wildcards):
-    """The training block's training and validation splits and the cell's normalization."""
-    block = int(wildcards.block)
+def cell_training_inputs(cell):
+    """The training block's training and validation splits and the cell's
+    normalization; cell: {variant, dataset, block, p, h, avg}."""
+    base = f"{R}/data/{cell['variant']}/splits/{cell['dataset']}"
+    block = int(cell["block"])
     return {
-        "training": split_path(wildcards, training_split(block)),
-        "validation": split_path(wildcards, validation_split(block)),
-        "normalization": NORMALIZATION.format(**dict(wildcards.items())),
+        "training": f"{base}_{training_split(block)}.npz",
+        "validation": f"{base}_{validation_split(block)}.npz",
+        "normalization": NORMALIZATION.format(**cell),
     }
+
+
+def training_inputs(wildcards):
+    return cell_training_inputs(dict(wildcards.items()))
 
 
 def training_split_file(wildcards):
@@ -143,10 +150,30 @@ ERRORS = f"{R}/errors/{{variant}}/{{dataset}}/b{{block}}/{{method}}/{CELL}"
 
 
 def errors_files(suffix=".npz"):
-    """Errors file (or its MLflow run record, suffix .record.json) of every model."""
-    return [
-        d.replace(f"{R}/models/", f"{R}/errors/", 1) + suffix for d in model_dirs()
-    ]
+    """Errors file (or its MLflow run record, suffix .record.json) of every
+    model and of every one-step model's recursive rollouts."""
+    direct = [d.replace(f"{R}/models/", f"{R}/errors/", 1) + suffix for d in model_dirs()]
+    return direct + [f"{R}/errors/{key}{suffix}" for key, _ in recursive_keys(config)]
+
+
+# a one-step model's rollouts to every recursive horizon P, one job: errors
+# (and records) under method rec-<method>, one file per P
+ROLLOUT_JOB = "{variant}_{dataset}_b{block}_h{h}_{avg}"
+
+
+def rollout_outputs(suffix):
+    return expand(f"{R}/errors/{{{{variant}}}}/{{{{dataset}}}}/b{{{{block}}}}/rec-{{{{method}}}}/"
+                  f"p{{horizon}}_h{{{{h}}}}_{{{{avg}}}}{suffix}", horizon=recursive_horizons(config))
+
+
+def one_step_model(wildcards):
+    """The p = 1 model a rollout feeds its own predictions."""
+    return MODEL.format(**{**dict(wildcards.items()), "p": 1})
+
+
+def one_step_training_inputs(wildcards):
+    """training_inputs of the one-step model (its run names the data it saw)."""
+    return cell_training_inputs({**dict(wildcards.items()), "p": "1"})
 
 
 def test_blocks(wildcards):
@@ -204,6 +231,7 @@ def report_outputs():
         "gap_intervals": f"{R}/tables/transfer_gap_intervals.csv",
         "best_pair": f"{R}/tables/best_pair.csv",
         "rotation": f"{R}/tables/rotation.csv",
+        "diverged": f"{R}/tables/diverged.csv",
         "cost_figure": {d: f"{R}/figures/cost_{d}.png" for d in datasets},
         "shift_figure": {d: f"{R}/figures/shift_{d}.png" for d in datasets},
         "report": f"{R}/report.html",
@@ -228,10 +256,11 @@ REPORT_CAPTIONS = {
     "gap_intervals": "gap_intervals.rst",
     "best_pair": "best_pair.rst",
     "rotation": "rotation.rst",
+    "diverged": "diverged.rst",
     "cost_figure": "cost_figure.rst",
 }
 REPORT_TABLES = ("summary", "transfer_gap", "ranks", "rank_correlation", "findings", "convergence",
-                 "gap_intervals", "best_pair", "rotation")
+                 "gap_intervals", "best_pair", "rotation", "diverged")
 
 
 def report_captions():

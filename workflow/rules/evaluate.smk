@@ -128,3 +128,27 @@ rule aggregate:
         f"{R}/benchmarks/aggregate/aggregate.tsv"
     script:
         "../scripts/aggregate.py"
+
+
+rule rollout:
+    # a one-step model fed its own predictions to every horizon of
+    # evaluation.recursive, in one job (the rollout to the longest passes the others)
+    input:
+        unpack(test_split_files),
+        unpack(one_step_training_inputs),
+        model=one_step_model,
+    output:
+        errors=rollout_outputs(".npz"),
+        records=rollout_outputs(".record.json"),
+    params:
+        context=evaluation_context(),
+        test_blocks=test_blocks,
+        horizons=recursive_horizons(config),
+    conda:
+        "../../envs/transdyn.yaml"
+    log:
+        f"{R}/logs/rollout/{{method}}_{ROLLOUT_JOB}.log",
+    benchmark:
+        f"{R}/benchmarks/rollout/{{method}}_{ROLLOUT_JOB}.tsv"
+    script:
+        "../scripts/rollout.py"

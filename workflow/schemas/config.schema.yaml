@@ -356,6 +356,16 @@ properties:
         properties:
           n_samples: {type: integer, minimum: 10}
           n_permutations: {type: integer, minimum: 1}
+      recursive:
+        description: recursive rollouts of every one-step (p = 1) model (rule rollout)
+        type: object
+        additionalProperties: false
+        required: [horizons]
+        properties:
+          horizons:
+            type: array
+            uniqueItems: true
+            items: {type: integer, enum: [10, 100, 1000]}
       metrics:
         type: array
         minItems: 1

@@ -556,6 +556,8 @@ TABLE_TITLES = {"gap_intervals": "Transfer gap per label and horizon (real, angl
                 "best_pair": "The two best labels compared (real, angle): runner-up minus best, paired over "
                              "test rollouts, with a 95 % bootstrap interval and a sign-flip p-value",
                 "summary": "Mean / median error per method, horizon and split",
+                "diverged": "Diverged test rollouts (recursive rollouts, and any label with one; real and sim, "
+                            "angle): reported as inf error, never dropped",
                 "transfer_gap": "Transfer gap (transfer minus iid)",
                 "ranks": "Average rank (real data; angle and velocity; all horizons)",
                 "convergence": "Training convergence per method "

@@ -186,6 +186,20 @@ def shift_errors(df: pd.DataFrame, shift: pd.DataFrame, metric: str, error_type:
     return out.assign(metric=metric, error_type=error_type)
 
 
+def diverged_table(df: pd.DataFrame, metric: str, error_type: str = "angle") -> pd.DataFrame:
+    """Per (variant, dataset, block, label, p, split_kind): test rollouts and
+    how many of them diverged (a non-finite prediction somewhere: error inf),
+    for every recursive label ("rec-*") and every label with a diverged
+    rollout. Reported, never dropped: a diverged rollout ranks last."""
+    chosen = df[(df["metric"] == metric) & (df["error_type"] == error_type)]
+    keys = ["variant", "dataset", "block", "label", "p", "split_kind"]
+    out = chosen.assign(diverged=~np.isfinite(chosen["error"])).groupby(keys, sort=True).agg(
+        n_rollouts=("error", "size"), diverged=("diverged", "sum")).reset_index()
+    recursive = out["label"].str.startswith("rec-")
+    shown = recursive | out.groupby(["variant", "dataset", "block", "label"])["diverged"].transform("sum").gt(0)
+    return out[shown].reset_index(drop=True)
+
+
 COST_COLUMNS = ("fit_seconds", "predict_us_per_window", "n_parameters", "model_bytes", "train_peak_rss_mb")
 
 

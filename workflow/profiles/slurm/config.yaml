@@ -113,6 +113,9 @@ set-resources:
   split:
     mem_mb: "2000 * attempt"
     runtime: 30
+  split_block:                 # a rotation block's training and validation splits
+    mem_mb: "2000 * attempt"
+    runtime: 30
   normalize:
     mem_mb: "4000 * attempt"
     runtime: 60
@@ -169,6 +172,14 @@ set-resources:
   evaluate:
     mem_mb: "8000 * attempt"
     runtime: 240
+  # a one-step model fed its predictions P steps ahead at every start index:
+  # P batched predictions per test split (paper: P up to 1000, stride 1)
+  rollout:
+    mem_mb: "8000 * attempt"
+    runtime: 1440
+  shift:                       # MMD^2 with permutations per (cell, test split)
+    mem_mb: "4000 * attempt"
+    runtime: 120
   aggregate:
     mem_mb: "4000 * attempt"
     runtime: 60

@@ -1,0 +1,126 @@
+"""Recursive rollouts of one-step models (transdyn.evaluation.recursive):
+exact against the closed-form multi-step prediction of a known linear
+system, diverging rollouts reported, and the errors file of a rollout."""
+
+import numpy as np
+import pytest
+
+from transdyn.data import recordings
+from transdyn.data.windows import Windows, compute_standardization
+from transdyn.evaluation.recursive import evaluate_rollouts, rollout
+from transdyn.grid import method_label
+from transdyn.methods import get
+
+
+def _linear_system(n_rollouts=6, n_steps=1300, seed=0):
+    """y_{t+1} = A y_t + B u_t, A stable (spectral radius 0.95), u white."""
+    rng = np.random.default_rng(seed)
+    q, _ = np.linalg.qr(rng.standard_normal((9, 9)))
+    a = q @ np.diag(np.linspace(0.5, 0.95, 9)) @ q.T
+    b = 0.1 * rng.standard_normal((9, 3))
+    u = rng.standard_normal((n_rollouts, n_steps, 3))
+    y = np.zeros((n_rollouts, n_steps, 9))
+    y[:, 0] = rng.standard_normal((n_rollouts, 9))
+    for t in range(n_steps - 1):
+        y[:, t + 1] = y[:, t] @ a.T + u[:, t] @ b.T
+    return a, b, y, u
+
+
+def _closed_form(a, b, y, u, rollout_ids, t, horizon):
+    """y_{t+P} = A^P y_t + sum_j A^{P-1-j} B u_{t+j}."""
+    out = y[rollout_ids, t] @ np.linalg.matrix_power(a, horizon).T
+    for j in range(horizon):
+        out += u[rollout_ids, t + j] @ (np.linalg.matrix_power(a, horizon - 1 - j) @ b).T
+    return out
+
+
+@pytest.fixture(scope="module")
+def system_and_model():
+    a, b, y, u = _linear_system()
+    train = Windows(y, u, 1, 1, False)
+    model = get("linear")(seed=0, ridge=0.0, jitter=1e-12)
+    model.fit(train, Windows(y[:2], u[:2], 1, 1, False, stride=7), compute_standardization(train))
+    return a, b, y, u, model
+
+
+def test_one_step_fit_is_exact(system_and_model):
+    a, b, y, u, model = system_and_model
+    windows = Windows(y, u, 1, 1, False, starts=np.arange(9, 200))
+    rows = np.arange(windows.n)
+    np.testing.assert_allclose(model.predict_windows(windows), windows.targets(rows), atol=1e-9)
+
+
+@pytest.mark.parametrize("horizon", [10, 100])
+def test_rollout_of_a_linear_system_is_its_closed_form(system_and_model, horizon):
+    a, b, y, u, model = system_and_model
+    starts = np.arange(9, y.shape[1] - 1001, 37)
+    predicted = rollout(model, y, u, starts, [1, horizon])
+    rollout_ids, t = np.repeat(np.arange(y.shape[0]), starts.size), np.tile(starts, y.shape[0])
+    exact = _closed_form(a, b, y, u, rollout_ids, t, horizon)
+    scale = np.abs(exact).max()
+    np.testing.assert_allclose(predicted[horizon], exact, atol=1e-8 * scale)
+    # the first step is the direct one-step prediction of the same windows
+    windows = Windows(y, u, 1, 1, False, starts=starts)
+    np.testing.assert_allclose(predicted[1], model.predict_windows(windows), atol=1e-12)
+    # and not the recorded future: feeding back predictions is what is tested
+    assert not np.allclose(predicted[horizon], _closed_form(a, b, y, u, rollout_ids, t, 1))
+
+
+def test_rollout_with_history_and_averaging_matches_a_step_by_step_loop(system_and_model):
+    """h = 3 with averaged inputs: the batched rollout equals a plain loop that
+    rebuilds each window's inputs from a per-window trajectory."""
+    a, b, y, u, _ = system_and_model
+    train = Windows(y, u, 1, 3, True)
+    model = get("linear")(seed=0, ridge=0.0, jitter=1e-12)
+    model.fit(train, Windows(y[:2], u[:2], 1, 3, True, stride=7), compute_standardization(train))
+    starts = np.array([9, 400, 1000])
+    predicted = rollout(model, y, u, starts, [5])[5]
+    for row, (r, t) in enumerate((r, t) for r in range(y.shape[0]) for t in starts):
+        trajectory = list(y[r, t - 2:t + 1])
+        for k in range(5):
+            hist = np.array(trajectory[-3:])
+            inputs = np.concatenate([u[r, t + k - 2:t + k + 1].mean(0), hist.mean(0)])[None]
+            trajectory.append(model.predict(inputs, hist[-1:])[0])
+        np.testing.assert_allclose(predicted[row], trajectory[-1], rtol=1e-10, atol=1e-12)
+
+
+def test_rollout_refuses_a_multi_step_model_and_late_starts(system_and_model):
+    a, b, y, u, model = system_and_model
+    with pytest.raises(ValueError, match="start indices must lie in"):
+        rollout(model, y, u, np.array([y.shape[1] - 5]), [10])
+    direct = get("linear")(seed=0)
+    direct.setting_ = dict(horizon=10, history=1, averaging=False)
+    with pytest.raises(ValueError, match="one-step model"):
+        rollout(direct, y, u, np.array([9]), [10])
+
+
+def test_evaluate_rollouts_reports_a_diverging_model(system_and_model, tmp_path):
+    """An unstable one-step model (its predicted change scaled by 10: the
+    map's eigenvalues reach 1 - 10 x 0.5 = -4) overflows within 1000 steps:
+    every test rollout scores inf and the windows are counted, none dropped;
+    the stable model's are finite."""
+    a, b, y, u, model = system_and_model
+    model.save(tmp_path / "stable")
+    unstable = get("linear")(seed=0)
+    unstable.__dict__.update(model.__dict__)
+    unstable.weights_ = 10.0 * model.weights_
+    unstable.save(tmp_path / "unstable")
+    # a test split: the recording's channels, long enough for the shared starts
+    arrays = {"measured_angles": y[..., 0:3], "measured_velocities": y[..., 3:6], "measured_torques": y[..., 6:9],
+              "constrained_torques": u, "desired_torques": u}
+    split = recordings.save_recording(tmp_path / "Toy_test_iid.npz", arrays, metadata={"split": "test_iid"})
+    for name, finite in (("stable", True), ("unstable", False)):
+        results = evaluate_rollouts(tmp_path / name, {"test_iid": split}, stride=50, horizons=[10, 1000])
+        errors = results[1000]["errors"]["test_iid"]
+        assert np.isfinite(errors["mae/angle"]).all() == finite, name
+        if not finite:
+            assert np.isinf(errors["mae/angle"]).all() and (errors["nonfinite_angle"] > 0).all()
+        meta = results[1000]["metadata"]
+        assert meta["method"] == "rec-linear" and meta["p"] == 1000 and meta["h"] == 1
+        assert results[10]["n_windows"]["test_iid"] == y.shape[0] * errors["starts"].size
+
+
+def test_rec_labels():
+    assert method_label("rec-linear", 10, False) == "rec-linear-his10"
+    assert method_label("rec-nn", 1, True) == "rec-avg-nn-his1"
+    assert method_label("rec-sysid-ls", 1, False) == "rec-sysid-ls"
