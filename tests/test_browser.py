@@ -234,7 +234,7 @@ def test_snakemake_report_bundles_figures_tables_and_captions(smoke_data, tmp_pa
     probe.write_text(page[:page.rindex("</body>")] + _NAVIGATE + page[page.rindex("</body>"):], encoding="utf-8")
     dom = _chromium(probe.as_uri(), "--dump-dom")
     tables = re.search(r"data-tables=\"([^\"]*)\"", dom).group(1).split()
-    assert sorted(Path(t).name for t in tables) == ["average_ranks.csv", "best_pair.csv", "convergence.csv", "cost.csv", "diverged.csv",
+    assert sorted(Path(t).name for t in tables) == ["average_ranks.csv", "best_pair.csv", "calibration.csv", "convergence.csv", "cost.csv", "diverged.csv",
                                                     "findings.csv", "rank_correlation.csv", "rotation.csv", "shift.csv", "summary.csv",
                                                     "transfer_gap.csv", "transfer_gap_intervals.csv"]
     text = _visible_text(dom)

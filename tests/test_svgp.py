@@ -172,3 +172,29 @@ def test_kmeans_inducing_points_are_distinct_centroids(small_splits):
     assert np.array_equal(z, again)                       # seeded
     with pytest.raises(ValueError, match="init must be one of"):
         SparseVariationalGP(init="greedy")
+
+
+def test_predictive_distribution_is_the_graphs_latent_plus_noise(small_splits, fitted, tmp_path):
+    """predict_distribution (numpy, from the saved arrays) equals GPflow's
+    predict_y: the latent mean and variance of posterior_marginals plus the
+    likelihood's noise, scaled to physical units; a loaded model gives the
+    same without TensorFlow's model."""
+    model = fitted[False]
+    test = _windows(small_splits, "test_iid", False)
+    rows = np.arange(0, test.n, 13)
+    inputs, current = test.inputs(rows), test.current(rows)
+    mean, variance = model.predict_distribution(inputs, current)
+    x = model.stats_.scale_inputs(inputs)
+    z_mean, z_var = (t.numpy() for t in posterior_marginals(model.model_, x))
+    noise = model.model_.likelihood.variance.numpy()
+    std = model.stats_.target_std
+    np.testing.assert_allclose(mean, current + model.stats_.unscale_change(z_mean), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(variance, (z_var + noise) * std ** 2, rtol=1e-7)
+    assert (variance > noise * std ** 2 * (1 - 1e-9)).all()       # the latent part is not negative
+    model.save(tmp_path / "svgp")
+    loaded = Method.load(tmp_path / "svgp")
+    assert loaded._model is None and "q" in loaded.posterior_
+    again = loaded.predict_distribution(inputs, current)
+    np.testing.assert_array_equal(again[0], mean)
+    np.testing.assert_allclose(again[1], variance, rtol=1e-12)
+    assert loaded._model is None                                  # no TensorFlow model was rebuilt

@@ -314,3 +314,53 @@ def test_smoke_rotation_trains_each_block_on_its_own_rollouts(smoke_data):
     # the paper's tables stay block 0's
     assert set(pd.read_csv(root / "tables/summary.csv")["block"]) == {0, 3}
     assert len(pd.read_csv(root / "tables/average_ranks.csv")) == rotation.loc[0, "n_labels"]
+
+
+def test_smoke_recursive_rollouts_of_every_one_step_model(smoke_data):
+    """rule rollout: every p = 1 model's rollouts to p = 10 are errors files
+    of rec-<method> with their MLflow records; a system-identification model
+    integrates step by step anyway, so its rollout equals its direct p = 10
+    model's prediction exactly (on real and sim); the recursive labels rank
+    beside the direct ones and are listed with their diverged rollouts."""
+    import pandas as pd
+
+    from transdyn.config import recursive_keys
+    from transdyn.evaluation.evaluate import load_errors
+
+    root = smoke_data / "results/emulator"
+    pairs = recursive_keys(load_config(SMOKE))
+    assert pairs and all(f"/p1_" in one_step for _, one_step in pairs)
+    for key, one_step in pairs:
+        assert (root / "errors" / f"{key}.npz").exists() and (root / "errors" / f"{key}.record.json").exists(), key
+        assert (root / "models" / one_step / "method.json").exists(), one_step
+    for variant in ("real", "sim"):
+        rec, _ = load_errors(root / f"errors/{variant}/Sines/b0/rec-sysid-ls/p10_h1_raw.npz")
+        direct, _ = load_errors(root / f"errors/{variant}/Sines/b0/sysid-ls/p10_h1_raw.npz")
+        for split in direct:
+            np.testing.assert_allclose(rec[split]["mae/angle"], direct[split]["mae/angle"], rtol=1e-9, atol=1e-15)
+            np.testing.assert_array_equal(rec[split]["starts"], direct[split]["starts"])
+    ranks = pd.read_csv(root / "tables/average_ranks.csv")
+    assert {"rec-linear-his1", "rec-sysid-ls", "rec-nn-his1"} <= set(ranks["label"])
+    diverged = pd.read_csv(root / "tables/diverged.csv")
+    assert set(diverged["label"]) >= {"rec-linear-his1", "rec-svgp-his1"}
+    assert (diverged["diverged"] <= diverged["n_rollouts"]).all()
+
+
+def test_smoke_calibration_of_svgp_and_the_nn_ensemble(smoke_data):
+    """svgp and nn-ensemble are scored on their predicted distributions
+    (NLL, coverage, sharpness; iid beside transfer) and drawn in the
+    reliability diagram; a deterministic method has no such rows."""
+    import pandas as pd
+
+    root = smoke_data / "results/emulator"
+    table = pd.read_csv(root / "tables/calibration.csv")
+    labels = set(table["label"])
+    assert {"svgp-his1", "avg-svgp-his1", "nn-ensemble-his1"} <= labels
+    assert not any(label.startswith(("linear", "nn-his", "sysid", "rec-")) for label in labels)
+    for column in ("coverage50_iid", "coverage90_transfer"):
+        assert table[column].between(0, 1).all(), column
+    assert (table["coverage90_iid"] >= table["coverage50_iid"]).all()
+    assert (table["sharpness_iid"] > 0).all() and table["nll_transfer"].notna().all()
+    png = root / "figures/reliability_Sines.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+    assert "Reliability of predicted distributions" in (root / "report.html").read_text()

@@ -178,9 +178,12 @@ def _check_metrics(config: dict) -> None:
     unknown = [name for name in chosen if name not in metrics.names()]
     if unknown:
         raise ConfigError(f"config key 'evaluation.metrics': {unknown} not registered; known: {metrics.names()}")
-    if config["report"]["rank_metric"] not in chosen:
-        raise ConfigError(f"config key 'report.rank_metric': {config['report']['rank_metric']!r} is not in "
-                          f"evaluation.metrics {chosen}")
+    rank_metric = config["report"]["rank_metric"]
+    if rank_metric not in chosen:
+        raise ConfigError(f"config key 'report.rank_metric': {rank_metric!r} is not in evaluation.metrics {chosen}")
+    if metrics.get(rank_metric).needs_variance:
+        raise ConfigError(f"config key 'report.rank_metric': {rank_metric!r} scores a predicted distribution, "
+                          "which only some methods give; rank by an error metric (mae, rmse)")
 
 
 def check_methods(config: dict) -> None:

@@ -53,7 +53,7 @@ def _metrics(result: dict, model_meta: dict) -> dict:
 
 
 #: training-log fields that index an entry rather than measure it
-_CURVE_INDEX = ("candidate", "epoch", "step", "phase", "seconds")
+_CURVE_INDEX = ("candidate", "member", "epoch", "step", "phase", "seconds")
 
 
 def training_curves(training_log: list) -> dict[str, list[tuple[int, float, float]]]:

@@ -386,9 +386,9 @@ def aggregate(errors_paths, runs_path, outputs: dict, config: dict, manifest_pat
     import pandas as pd   # pandas, matplotlib, scipy: only this job needs them
 
     from transdyn import provenance, records
-    from transdyn.evaluation import report, tables as long_tables
+    from transdyn.evaluation import figures as plot, report, tables as long_tables
 
-    every_df, every_model = long_tables.error_and_model_tables(errors_paths)
+    every_df, every_model, reliability = long_tables.result_tables(errors_paths)
     # the paper's tables and findings: the models of the primary training block
     block = primary_block(config)
     df, models = every_df[every_df["block"] == block], every_model[every_model["block"] == block]
@@ -405,6 +405,8 @@ def aggregate(errors_paths, runs_path, outputs: dict, config: dict, manifest_pat
         tables["best_pair"] = pd.concat([r["best_pair"] for r in results], ignore_index=True)
     if "diverged" in outputs:
         tables["diverged"] = long_tables.diverged_table(every_df, config["report"]["rank_metric"])
+    if "calibration" in outputs:
+        tables["calibration"] = long_tables.calibration_table(every_df)
     for key, table in {**tables, "findings": found, "rank_correlation": pd.DataFrame(correlations)}.items():
         report.write_csv(table, outputs[key])
     context = {"budget": config["budget"], "data_source": config["data"]["source"], "findings": found,
@@ -423,6 +425,12 @@ def aggregate(errors_paths, runs_path, outputs: dict, config: dict, manifest_pat
         context["table_captions"][report.ROTATION_TITLE] = captions.get("rotation", "")
     shown.update({report.TABLE_TITLES[k]: t for k, t in tables.items()})
     shown[report.UNCONVERGED_TITLE] = long_tables.unconverged_models(every_model)   # which cells, and by how much
+    if "reliability_figure" in outputs:
+        for dataset in datasets:
+            name = f"Reliability of predicted distributions ({dataset})"
+            figures[name] = plot.reliability_figure(reliability, outputs["reliability_figure"][dataset],
+                                                    f"{dataset}, {report.caption(config)}", dataset)
+            context["figure_captions"][name] = captions.get("reliability_figure", "")
     if "cost" in outputs:
         cost_figures, shown[report.COST_TITLE] = _cost_results(every_df, every_model, outputs, config)
         figures.update(cost_figures)

@@ -196,6 +196,25 @@ methods:
       lr_schedule: cosine             # lr -> 0 over the 10 epochs (bench_convergence: better at equal steps)
       cache_mb: 0                     # gathering every window once only pays at full epochs (paper.yaml)
       device: auto
+  nn-ensemble:
+    # n_members nn models seeded seed, seed + 1, ...: the members' mean and
+    # variance, a distribution whose calibration the report scores. Each
+    # member costs one nn fit, so the default budget runs one history and
+    # raw inputs (the nn cells of the paper's best labels, nn-his10).
+    variants: [real]
+    histories: [10]
+    averaging: [false]
+    hyperparameters:
+      n_members: 5
+      grid: {lr: [0.003], l2: [0.0001], layers: [2], units: [128]}   # nn's point
+      batch_size: 512
+      max_epochs: 10
+      patience: 3
+      max_batches_per_epoch: 150
+      max_validation_windows: null
+      lr_schedule: cosine
+      cache_mb: 0
+      device: auto
   svgp:
     variants: [real, sim]
     # natural-gradient steps on q(u) and k-means inducing points: at p = 10
@@ -248,7 +267,9 @@ evaluation:
   # Registered metrics (transdyn.evaluation.metrics) computed per test rollout;
   # "mae" is the paper's eq. (2). Every one goes into the errors files, the
   # tables, the report and MLflow.
-  metrics: [mae, rmse]
+  # nll, coverage50, coverage90, sharpness score a predicted distribution:
+  # computed for the methods that predict one (svgp, nn-ensemble) only.
+  metrics: [mae, rmse, nll, coverage50, coverage90, sharpness]
   # Covariate shift between training and test windows (rule shift): unbiased
   # MMD^2 on this many seeded windows of each side, with a permutation test.
   shift: {n_samples: 500, n_permutations: 200}

@@ -18,6 +18,11 @@ benchmark:
   histories: [1]
   train_blocks: [0, 3]     # a rotation of two blocks: the paper's left/low and full/high
 
+methods:
+  nn-ensemble:
+    histories: [1]           # the smoke grid's only history
+    hyperparameters: {n_members: 3}
+
 evaluation:
   stride: 2
   shift: {n_samples: 100, n_permutations: 50}

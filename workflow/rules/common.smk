@@ -232,6 +232,8 @@ def report_outputs():
         "best_pair": f"{R}/tables/best_pair.csv",
         "rotation": f"{R}/tables/rotation.csv",
         "diverged": f"{R}/tables/diverged.csv",
+        "calibration": f"{R}/tables/calibration.csv",
+        "reliability_figure": {d: f"{R}/figures/reliability_{d}.png" for d in datasets},
         "cost_figure": {d: f"{R}/figures/cost_{d}.png" for d in datasets},
         "shift_figure": {d: f"{R}/figures/shift_{d}.png" for d in datasets},
         "report": f"{R}/report.html",
@@ -257,10 +259,12 @@ REPORT_CAPTIONS = {
     "best_pair": "best_pair.rst",
     "rotation": "rotation.rst",
     "diverged": "diverged.rst",
+    "calibration": "calibration.rst",
+    "reliability_figure": "reliability_figure.rst",
     "cost_figure": "cost_figure.rst",
 }
 REPORT_TABLES = ("summary", "transfer_gap", "ranks", "rank_correlation", "findings", "convergence",
-                 "gap_intervals", "best_pair", "rotation", "diverged")
+                 "gap_intervals", "best_pair", "rotation", "diverged", "calibration")
 
 
 def report_captions():

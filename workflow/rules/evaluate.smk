@@ -110,6 +110,10 @@ rule aggregate:
         ],
         report(report_outputs()["shift"], caption="../report/shift.rst", category="Tables"),
         [
+            report(f, caption="../report/reliability_figure.rst", category="Results")
+            for f in report_outputs()["reliability_figure"].values()
+        ],
+        [
             report(f, caption="../report/cost_figure.rst", category="Results")
             for f in report_outputs()["cost_figure"].values()
         ],

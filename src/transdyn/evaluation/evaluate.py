@@ -78,7 +78,7 @@ def errors_by_metric(per_split: dict) -> dict[str, dict[str, tuple[np.ndarray, n
 # ---- the metrics per rollout ----------------------------------------------------------
 
 def rollout_errors(predicted, target, rollout, n_rollouts: int,
-                   metrics=(DEFAULT_METRIC,)) -> dict[str, np.ndarray]:
+                   metrics=(DEFAULT_METRIC,), variance=None) -> dict[str, np.ndarray]:
     """Each metric per rollout and error type.
 
     predicted, target: (n, 9) y_{t+p} in physical units; rollout: (n,) int,
@@ -88,23 +88,30 @@ def rollout_errors(predicted, target, rollout, n_rollouts: int,
     counts of windows whose prediction of that error type holds NaN or inf. A
     rollout with any such window gets +inf for that error type in every metric,
     so a diverged model ranks last instead of its bad windows silently
-    dropping out of the mean.
+    dropping out of the mean. variance: (n, 9) predicted variances of a
+    method that predicts a distribution; the metrics that need one
+    (needs_variance) are computed only where it is given (a window whose
+    variance is not finite and positive counts as non-finite).
     """
     predicted = np.asarray(predicted, dtype=np.float64)
     target = np.asarray(target, dtype=np.float64)
     rollout = np.asarray(rollout, dtype=np.int64).ravel()
     _check_error_inputs(predicted, target, rollout, n_rollouts)
-    chosen = [metric_registry.get(name) for name in metrics]
+    chosen = [metric for metric in map(metric_registry.get, metrics) if variance is not None or not metric.needs_variance]
     counts = np.bincount(rollout, minlength=n_rollouts)
     if np.any(counts == 0):
         raise ValueError(f"rollouts {np.flatnonzero(counts == 0).tolist()} have no windows")
     out = {}
     for error_type, columns in ERROR_TYPE_COLUMNS.items():
         bad = ~np.all(np.isfinite(predicted[:, columns]), axis=1)               # (n,)
+        var = None if variance is None else np.asarray(variance, dtype=np.float64)[:, columns]
+        if var is not None:
+            bad |= ~np.all(np.isfinite(var) & (var > 0), axis=1)
+            var = np.where(bad[:, None], 1.0, var)
         n_bad = np.bincount(rollout, weights=bad, minlength=n_rollouts).astype(np.int64)
         residual = target[:, columns] - predicted[:, columns]
         for metric in chosen:
-            per_window = metric.window_value(residual)
+            per_window = metric.window_value(residual, var) if metric.needs_variance else metric.window_value(residual)
             # Zero the bad windows before summing: inf - inf or NaN would otherwise
             # leak NaN into the sum; the rollout is set to inf just below anyway.
             sums = np.bincount(rollout, weights=np.where(bad, 0.0, per_window), minlength=n_rollouts)
@@ -139,13 +146,43 @@ def evaluate_split(model: Method, windows: Windows, batch_size: int = 4096,
     rows = np.arange(windows.n)
     rollout = windows.index[:, 0]
     target, current = windows.targets(rows), windows.current(rows)
+    variance = None
     with np.errstate(over="ignore", invalid="ignore"):   # a diverging model is reported, not warned about
-        predicted = model.predict_windows(windows, batch_size=batch_size)
-    out = rollout_errors(predicted, target, rollout, windows.n_rollouts, metrics)
-    baseline = rollout_errors(no_change_prediction(current), target, rollout, windows.n_rollouts, metrics)
-    out.update({error_name(metric, error_type, baseline=True): baseline[error_name(metric, error_type)]
-                for metric in metrics for error_type in ERROR_TYPES})
+        if getattr(model, "predicts_distribution", False):   # duck-typed predictors (tests) predict a point
+            predicted, variance = model.predict_windows_distribution(windows, batch_size=batch_size)
+        else:
+            predicted = model.predict_windows(windows, batch_size=batch_size)
+    out = rollout_errors(predicted, target, rollout, windows.n_rollouts, metrics, variance)
+    add_baseline(out, no_change_prediction(current), target, rollout, windows.n_rollouts, metrics)
+    if variance is not None:
+        out.update(reliability(predicted, variance, target))
     out["starts"] = windows.starts.copy()
+    return out
+
+
+def add_baseline(out: dict, baseline_prediction, target, rollout, n_rollouts: int, metrics) -> None:
+    """Add the no-change baseline's errors of every metric in `out` on the
+    same windows (NaN for a metric of a distribution: the baseline predicts none)."""
+    baseline = rollout_errors(baseline_prediction, target, rollout, n_rollouts, metrics)
+    for name in [k for k in out if parse_error_name(k)]:
+        metric, error_type, _ = parse_error_name(name)
+        out[error_name(metric, error_type, baseline=True)] = baseline.get(name, np.full(n_rollouts, np.nan))
+
+
+#: array name prefix of a split's reliability curve (observed coverage per RELIABILITY_LEVELS)
+RELIABILITY = "reliability_"
+
+
+def reliability(predicted, variance, target) -> dict[str, np.ndarray]:
+    """{"reliability_<error type>": (levels,) share of the split's finite
+    windows and joints inside each central interval of RELIABILITY_LEVELS}."""
+    out = {}
+    for error_type, columns in ERROR_TYPE_COLUMNS.items():
+        residual, var = target[:, columns] - predicted[:, columns], variance[:, columns]
+        keep = np.all(np.isfinite(residual) & np.isfinite(var) & (var > 0), axis=1)
+        out[RELIABILITY + error_type] = np.array([metric_registry.covered(residual[keep], var[keep], level).mean()
+                                                  if keep.any() else np.nan
+                                                  for level in metric_registry.RELIABILITY_LEVELS])
     return out
 
 

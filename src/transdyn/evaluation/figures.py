@@ -325,3 +325,28 @@ def pareto_figure(cost: pd.DataFrame, path, caption: str, dataset: str, variant:
     _finish_panels(fig, colors, f"Error vs cost - {caption}",
                    f"{error_column.replace('_', ' ')} (angle, rad)", panels)
     return _save_figure(fig, path)
+
+
+def reliability_figure(table: pd.DataFrame, path, caption: str, dataset: str, variant: str = "real",
+                       error_type: str = "angle") -> Path:
+    """Reliability diagram: the observed share of targets inside each central
+    interval against its nominal level, one panel per horizon, one colour per
+    probabilistic label; solid: iid, dashed: transfer; the diagonal is a
+    calibrated predictor, below it an overconfident one. table:
+    tables.reliability_table()."""
+    rows = table[(table["dataset"] == dataset) & (table["variant"] == variant) & (table["error_type"] == error_type)]
+    fig, panels, colors = _horizon_panels(rows.assign(method=rows["label"]), (4.2, 4.2))
+    for ax, p, cell in panels:
+        ax.plot([0, 1], [0, 1], color="k", lw=0.8, alpha=0.5)
+        for (label, kind), curve in cell.groupby(["label", "split_kind"]):
+            curve = curve.sort_values("level")
+            ax.plot(curve["level"], curve["observed"], color=colors[label], marker="o", ms=3,
+                    linestyle="-" if kind == "iid" else "--")
+        ax.set_xlim(0, 1)
+        ax.set_ylim(0, 1)
+        ax.set_xlabel("nominal central interval")
+        ax.set_title(f"p = {p}")
+        ax.grid(alpha=0.3)
+    _finish_panels(fig, colors, f"Reliability ({error_type}; solid iid, dashed transfer) - {caption}",
+                   "observed share inside", panels)
+    return _save_figure(fig, path)

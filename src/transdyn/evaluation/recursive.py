@@ -122,10 +122,8 @@ def evaluate_rollouts(model_dir, split_paths: dict, stride: int, horizons, metad
         for p in horizons:
             target = observations[row_rollout, row_t + p]
             out = scoring.rollout_errors(predicted[p], target, row_rollout, observations.shape[0], metrics)
-            baseline = scoring.rollout_errors(no_change_prediction(current), target, row_rollout,
-                                              observations.shape[0], metrics)
-            out.update({scoring.error_name(m, e, baseline=True): baseline[scoring.error_name(m, e)]
-                        for m in metrics for e in scoring.ERROR_TYPES})
+            scoring.add_baseline(out, no_change_prediction(current), target, row_rollout, observations.shape[0],
+                                 metrics)
             out["starts"] = starts.copy()
             errors[p][split] = out
             spent[p] += seconds * p / max(horizons)   # the rollout to P is the first P steps of the longest

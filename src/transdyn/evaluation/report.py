@@ -556,6 +556,9 @@ TABLE_TITLES = {"gap_intervals": "Transfer gap per label and horizon (real, angl
                 "best_pair": "The two best labels compared (real, angle): runner-up minus best, paired over "
                              "test rollouts, with a 95 % bootstrap interval and a sign-flip p-value",
                 "summary": "Mean / median error per method, horizon and split",
+                "calibration": "Calibration of predicted distributions (real and sim, angle): Gaussian NLL, "
+                               "coverage of the central 50 % and 90 % intervals, sharpness (mean predicted std, "
+                               "rad) beside the observed mean absolute error, iid and transfer",
                 "diverged": "Diverged test rollouts (recursive rollouts, and any label with one; real and sim, "
                             "angle): reported as inf error, never dropped",
                 "transfer_gap": "Transfer gap (transfer minus iid)",

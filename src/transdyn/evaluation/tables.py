@@ -15,7 +15,8 @@ import numpy as np
 import pandas as pd
 
 from transdyn.grid import method_label, role_blocks
-from transdyn.evaluation.evaluate import check_test_split, errors_by_metric, load_errors
+from transdyn.evaluation.evaluate import ERROR_TYPES, RELIABILITY, check_test_split, errors_by_metric, load_errors
+from transdyn.evaluation.metrics import RELIABILITY_LEVELS
 
 COLUMNS = ("variant", "dataset", "block", "method", "label", "p", "h", "averaging", "split", "split_kind",
            "test_block", "rollout", "metric", "error_type", "error", "baseline")
@@ -282,6 +283,62 @@ def error_and_model_tables(paths) -> tuple[pd.DataFrame, pd.DataFrame]:
     """error_table and model_table of the same files, each file read once."""
     loaded = list(_loaded(paths))
     return _error_table(loaded), _model_table(loaded)
+
+
+def result_tables(paths) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+    """error_table, model_table and reliability_table of the same files, each read once."""
+    loaded = list(_loaded(paths))
+    return _error_table(loaded), _model_table(loaded), _reliability_table(loaded)
+
+
+# ---- calibration of predicted distributions ------------------------------------------
+
+RELIABILITY_COLUMNS = ("variant", "dataset", "block", "method", "label", "p", "split_kind", "error_type", "level",
+                       "observed")
+#: what the calibration table puts side by side: the metrics of a distribution and the observed error
+CALIBRATION_METRICS = ("nll", "coverage50", "coverage90", "sharpness", "mae")
+
+
+def reliability_table(paths) -> pd.DataFrame:
+    """Observed coverage of each central interval (RELIABILITY_LEVELS) per
+    model, split kind (transfer: the transfer splits' mean) and error type,
+    for the errors files of methods that predict a distribution."""
+    return _reliability_table(_loaded(paths))
+
+
+def _reliability_table(loaded) -> pd.DataFrame:
+    rows = []
+    for _, errors, meta in loaded:
+        label = method_label(meta["method"], meta["h"], meta["averaging"])
+        for error_type in ERROR_TYPES:
+            curves = {split: per[RELIABILITY + error_type] for split, per in errors.items()
+                      if RELIABILITY + error_type in per}
+            for kind in ("iid", "transfer"):
+                chosen = [c for split, c in curves.items() if split_kind(split) == kind]
+                if not chosen:
+                    continue
+                observed = np.nanmean(np.stack(chosen), axis=0)
+                rows += [dict(variant=meta["variant"], dataset=meta["dataset"], block=_block(meta),
+                              method=meta["method"], label=label, p=int(meta["p"]), split_kind=kind,
+                              error_type=error_type, level=level, observed=float(value))
+                         for level, value in zip(RELIABILITY_LEVELS, observed)]
+    return pd.DataFrame(rows, columns=list(RELIABILITY_COLUMNS))
+
+
+def calibration_table(df: pd.DataFrame, error_type: str = "angle") -> pd.DataFrame:
+    """Per (variant, dataset, block, label, p): NLL, 50 % and 90 % coverage,
+    sharpness (mean predicted std) and the observed mean absolute error, iid
+    and transfer side by side ("<metric>_iid", "<metric>_transfer"), for the
+    labels that predict a distribution: does the predicted uncertainty grow
+    as the error grows?"""
+    chosen = df[df["metric"].isin(CALIBRATION_METRICS) & (df["error_type"] == error_type)]
+    keys = ["variant", "dataset", "block", "label", "p"]
+    probabilistic = chosen[chosen["metric"] == "nll"][keys].drop_duplicates()
+    chosen = chosen.merge(probabilistic, on=keys)
+    wide = chosen.pivot_table(index=keys, columns=["metric", "split_kind"], values="error", aggfunc="mean")
+    wide.columns = [f"{metric}_{kind}" for metric, kind in wide.columns]
+    order = [f"{m}_{k}" for m in CALIBRATION_METRICS for k in ("iid", "transfer") if f"{m}_{k}" in wide.columns]
+    return wide[order].reset_index()
 
 
 def _is_known(value) -> bool:

@@ -49,6 +49,7 @@ BUILTIN = {
     "linear": Builtin("transdyn.methods.linear", Support(), LINEAR),
     "linear-sgd": Builtin("transdyn.methods.linear", Support(), LINEAR_SGD),
     "nn": Builtin("transdyn.methods.nn", Support(), NN),
+    "nn-ensemble": Builtin("transdyn.methods.nn", Support(), NN | {"n_members"}),
     "svgp": Builtin("transdyn.methods.svgp", Support(), SVGP),
     "eql": Builtin("transdyn.methods.eql", Support(averaging=(True,)), EQL),   # the paper's EQL averages
     "sysid-cad": Builtin("transdyn.methods.sysid", SYSID, SYSID_CAD),

@@ -69,6 +69,9 @@ class Method:
 
     name: ClassVar[str] = ""
     support: ClassVar[Support] = Support()
+    #: True where the method predicts a Gaussian per output (_predict_distribution):
+    #: evaluate then scores its calibration too (metrics with needs_variance)
+    predicts_distribution: ClassVar[bool] = False
 
     def __init__(self, seed: int = 0, **hyperparameters):
         self.seed = seed
@@ -111,6 +114,26 @@ class Method:
             chunk = rows[lo : lo + batch_size]
             out[lo : lo + chunk.size] = self.predict(windows.inputs(chunk), windows.current(chunk))
         return out
+
+    def predict_distribution(self, inputs: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and variance (n, 9 each, physical units) of the predicted
+        y_{t+p}, for a method that declares predicts_distribution."""
+        if not self.predicts_distribution:
+            raise NotImplementedError(f"method {self.name!r} predicts no distribution")
+        if self.stats_ is None:
+            raise RuntimeError(f"method {self.name!r}: predict called before fit/load")
+        return self._predict_distribution(np.asarray(inputs, dtype=np.float64), np.asarray(current, dtype=np.float64))
+
+    def predict_windows_distribution(self, windows: Windows, rows=None,
+                                     batch_size: int = 8192) -> tuple[np.ndarray, np.ndarray]:
+        """predict_distribution for the given rows of a window set, batch by batch."""
+        rows = np.arange(windows.n) if rows is None else np.asarray(rows)
+        mean, variance = np.empty((rows.size, windows.output_dim)), np.empty((rows.size, windows.output_dim))
+        for lo in range(0, rows.size, batch_size):
+            chunk = rows[lo : lo + batch_size]
+            mean[lo : lo + chunk.size], variance[lo : lo + chunk.size] = self.predict_distribution(
+                windows.inputs(chunk), windows.current(chunk))
+        return mean, variance
 
     def save(self, directory) -> None:
         """Write the model to `directory` atomically: a temp dir beside it
@@ -159,6 +182,9 @@ class Method:
         raise NotImplementedError
 
     def _predict(self, inputs: np.ndarray, current: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def _predict_distribution(self, inputs: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
 
     def _save_state(self, directory: Path) -> None:

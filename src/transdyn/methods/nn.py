@@ -24,7 +24,7 @@ from torch import nn
 
 from transdyn.methods._torch import (BatchSource, TorchGridMethod, clone_state, epoch_rows, epoch_windows,
                                      grid_candidates, seed_torch, validation_mse)
-from transdyn.methods.base import register
+from transdyn.methods.base import Method, register
 
 def build_mlp(input_dim: int, layers: int, units: int, output_dim: int) -> nn.Sequential:
     """`layers` hidden ReLU layers of `units` each, then a linear output layer."""
@@ -164,3 +164,65 @@ class NeuralNetwork(TorchGridMethod):
     def _build_net(self, architecture: dict) -> nn.Sequential:
         return build_mlp(architecture["input_dim"], architecture["layers"], architecture["units"],
                          architecture["output_dim"])
+
+
+@register("nn-ensemble")
+class NeuralNetworkEnsemble(Method):
+    """n_members independently seeded nn models (seeds seed, seed + 1, ...),
+    each trained as `nn` is with the same hyper-parameters; it predicts a
+    distribution: the members' mean and the variance across members (ddof 0),
+    the spread of models that fit the training data equally well (no noise
+    term: the members are trained on the mean squared error).
+
+    Hyper-parameters: n_members (default 5) and every one of `nn`'s.
+    """
+
+    predicts_distribution = True
+
+    def __init__(self, seed: int = 0, n_members: int = 5, grid: dict | None = None, batch_size: int = 512,
+                 max_epochs: int = 20, patience: int = 3, max_batches_per_epoch: int | None = None,
+                 max_validation_windows: int | None = None, device: str = "auto",
+                 lr_schedule: str = "constant", cache_mb: float = 1024):
+        if int(n_members) < 2:
+            raise ValueError(f"nn-ensemble: n_members must be >= 2 (a variance needs two), got {n_members}")
+        member = dict(grid=grid, batch_size=batch_size, max_epochs=max_epochs, patience=patience,
+                      max_batches_per_epoch=max_batches_per_epoch, max_validation_windows=max_validation_windows,
+                      device=device, lr_schedule=lr_schedule, cache_mb=cache_mb)
+        super().__init__(seed, n_members=n_members, **member)
+        self.member_hyperparameters = member
+        self.members_: list[NeuralNetwork] = []
+
+    def _fit(self, train, validation, rng) -> None:
+        self.members_ = []
+        for k in range(int(self.hyperparameters["n_members"])):
+            member = NeuralNetwork(seed=self.seed + k, **self.member_hyperparameters)
+            member.fit(train, validation, self.stats_)
+            self.members_.append(member)
+            # one curve per member (MLflow's charts): the member is the candidate index
+            self.training_log_ += [dict(e, member=k, candidate=f"{k}.{e.get('candidate', 0)}")
+                                   for e in member.training_log_]
+        flags = [m.convergence_.get("converged") for m in self.members_]
+        tails = [m.convergence_.get("tail_improvement") for m in self.members_]
+        self.convergence_ = dict(converged=None if None in flags else all(flags),
+                                 criterion=f"every member: {self.members_[0].convergence_.get('criterion')}",
+                                 tail_improvement=max((t for t in tails if t is not None), default=None))
+
+    def _member_predictions(self, inputs, current) -> np.ndarray:
+        return np.stack([m.predict(inputs, current) for m in self.members_])     # (M, n, 9)
+
+    def _predict(self, inputs, current):
+        return self._member_predictions(inputs, current).mean(axis=0)
+
+    def _predict_distribution(self, inputs, current):
+        predictions = self._member_predictions(inputs, current)
+        return predictions.mean(axis=0), predictions.var(axis=0)
+
+    def _n_parameters(self) -> int:
+        return int(sum(m.n_parameters_ or 0 for m in self.members_))
+
+    def _save_state(self, directory) -> None:
+        for k, member in enumerate(self.members_):
+            member.save(directory / f"member_{k}")
+
+    def _load_state(self, directory) -> None:
+        self.members_ = [Method.load(directory / f"member_{k}") for k in range(int(self.hyperparameters["n_members"]))]

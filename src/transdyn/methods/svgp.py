@@ -178,6 +178,38 @@ def posterior_mean_arrays(model) -> dict[str, np.ndarray]:
     return arrays
 
 
+def posterior_variance_arrays(model) -> dict[str, np.ndarray]:
+    """What the predictive variance needs beyond the mean's arrays: q (L, M, M)
+    with var_l(x) = variance_l + k_l(x, Z) q_l k_l(Z, x), i.e. q_l = Lmm^-T
+    (S S^T - I) Lmm^-1 for the whitened q(v) = N(q_mu, S S^T) (the variance
+    of posterior_marginals), and noise (L,), the likelihood's variances."""
+    import gpflow
+    from scipy.linalg import solve_triangular
+
+    arrays = posterior_mean_arrays(model)
+    q_sqrt, jitter = model.q_sqrt.numpy(), gpflow.config.default_jitter()
+    m = arrays["z"].shape[0]
+    q = np.empty((q_sqrt.shape[0], m, m))
+    for l in range(q_sqrt.shape[0]):
+        chol = np.linalg.cholesky(se_ard(arrays, l, arrays["z"]) + jitter * np.eye(m))
+        inv = solve_triangular(chol, np.eye(m), lower=True)                       # Lmm^-1
+        q[l] = inv.T @ (q_sqrt[l] @ q_sqrt[l].T - np.eye(m)) @ inv
+    noise = np.broadcast_to(np.asarray(model.likelihood.variance.numpy(), dtype=np.float64), (q.shape[0],))
+    return dict(q=q, noise=np.array(noise))
+
+
+def posterior_variance(arrays: dict, x: np.ndarray) -> np.ndarray:
+    """Latent variance (n, L) of q(f(x)) from posterior_mean_arrays plus
+    posterior_variance_arrays' q, for x (n, D)."""
+    z, w = arrays["z"], arrays["inv_lengthscale"] ** 2
+    n_out, m = arrays["alpha"].shape
+    cross = (x @ (z[None] * w[:, None, :]).reshape(n_out * m, -1).T).reshape(x.shape[0], n_out, m)
+    sq = np.maximum(((x * x) @ w.T)[:, :, None] + ((z * z) @ w.T).T[None] - 2.0 * cross, 0.0)
+    k = arrays["variance"][None, :, None] * np.exp(-0.5 * sq)            # (n, L, M)
+    k = k.transpose(1, 0, 2)                                              # (L, n, M)
+    return arrays["variance"][None, :] + ((k @ arrays["q"]) * k).sum(axis=2).T
+
+
 def se_ard(arrays: dict, l: int, x: np.ndarray) -> np.ndarray:
     """k_l(x, Z) of one output: (n, D) -> (n, M)."""
     scale = arrays["inv_lengthscale"][l]
@@ -241,7 +273,8 @@ def row_stream(n: int, batch_size: int, rng: np.random.Generator):
 
 @register("svgp")
 class SparseVariationalGP(Method):
-    """SVGP with 9 SE-ARD kernels over one shared set of inducing points.
+    """SVGP with 9 SE-ARD kernels over one shared set of inducing points; it
+    predicts a distribution (the latent variance plus the likelihood's noise).
 
     Hyper-parameters:
       n_inducing     inducing points M (paper 1000), initialized at a seeded
@@ -265,6 +298,8 @@ class SparseVariationalGP(Method):
                      Adam step on the rest.
       init           inducing points: "random" training inputs or "kmeans" centroids.
     """
+
+    predicts_distribution = True
 
     def __init__(self, seed: int = 0, n_inducing: int = 1000, batch_size: int = 1000, n_steps: int = 1000,
                  learning_rate: float = 0.01, eval_every: int = 100, patience: int | None = None,
@@ -419,6 +454,19 @@ class SparseVariationalGP(Method):
         """inputs (n, input_dim), current y_t (n, 9) -> y_{t+p} (n, 9), physical units."""
         return current + self.stats_.unscale_change(self._predict_z(self.stats_.scale_inputs(inputs)))
 
+    def _predict_distribution(self, inputs: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The predictive distribution of y_{t+p}: its mean, and the latent
+        variance plus the likelihood's noise, both scaled to physical units."""
+        if self.posterior_ is None or "q" not in self.posterior_:
+            # a model saved before the variance arrays were: computed from its parameters (TensorFlow)
+            self.posterior_ = {**posterior_mean_arrays(self.model_), **posterior_variance_arrays(self.model_)}
+        x = self.stats_.scale_inputs(inputs)
+        size = int(self.hyperparameters["predict_batch"])
+        z_var = np.concatenate([posterior_variance(self.posterior_, x[lo:lo + size])
+                                for lo in range(0, x.shape[0], size)]) + self.posterior_["noise"][None, :]
+        mean = current + self.stats_.unscale_change(self._predict_z(x))
+        return mean, z_var * np.square(self.stats_.target_std)[None, :]
+
     # ---- persistence ----------------------------------------------------------
     def _n_parameters(self) -> int:
         """Trainable numbers: inducing inputs, variational mean and covariance
@@ -432,6 +480,8 @@ class SparseVariationalGP(Method):
         values = unconstrained_values(self.model_)
         names = list(values)
         np.savez(directory / STATE_FILE, **{f"p{i:03d}": values[name] for i, name in enumerate(names)})
+        if "q" not in self.posterior_:
+            self.posterior_.update(posterior_variance_arrays(self.model_))
         np.savez(directory / POSTERIOR_FILE, **self.posterior_)
         (directory / SHAPE_FILE).write_text(json.dumps(dict(self.shape_, names=names), indent=1))
 
