@@ -207,12 +207,14 @@ def test_duplicate_grid_values_are_refused_by_the_schema(default_config, path, v
 
 def test_method_cells_stay_inside_the_benchmark_grid(default_config):
     """eql asks for averaging [true]; with benchmark.averaging [false] it gets no
-    cell (it once got p1_h1_avg, whose normalization nothing produced)."""
+    cell (it once got p1_h1_avg, whose normalization nothing produced); the
+    default nn-ensemble asks for histories [10], outside a grid of h = 1."""
     from transdyn.config import method_settings, model_keys
 
     config = copy.deepcopy(default_config)
     config["benchmark"].update(horizons=[1], histories=[1], averaging=[False])
-    assert method_settings(config, "eql") == []
+    assert method_settings(config, "eql") == [] and method_settings(config, "nn-ensemble") == []
     keys = model_keys(config)
     assert keys and all(key.endswith("p1_h1_raw") for key in keys)
-    assert len(keys) == sum(len(config["methods"][m]["variants"]) for m in config["methods"] if m != "eql")
+    assert len(keys) == sum(len(config["methods"][m]["variants"]) for m in config["methods"]
+                            if m not in ("eql", "nn-ensemble"))

@@ -20,6 +20,8 @@ TINY = {
                        validation_windows=500),
     "nn": dict(grid=dict(lr=[3e-3], l2=[0.0], layers=[1], units=[16]), batch_size=256, max_epochs=2,
                patience=1, max_batches_per_epoch=5, max_validation_windows=500, device="cpu"),
+    "nn-ensemble": dict(n_members=2, grid=dict(lr=[3e-3], l2=[0.0], layers=[1], units=[16]), batch_size=256,
+                        max_epochs=2, patience=1, max_batches_per_epoch=5, max_validation_windows=500, device="cpu"),
     "svgp": dict(n_inducing=20, n_steps=20, batch_size=128, eval_every=10, n_eval=256),
     "eql": dict(grid=dict(lr=[1e-2], layers=[1], unit_groups=[2], l0_lambda=[1e-2]), batch_size=128,
                 epochs_phase1=1, epochs_phase2=1, max_batches_per_epoch=5, max_validation_windows=500,
