@@ -72,17 +72,15 @@ def test_model_keys_carry_the_block(default):
     assert {k.split("/")[2] for k in keys} == {"b0", "b2"}
 
 
-@pytest.mark.parametrize("change,message", [
-    ({"benchmark": {"train_blocks": [0, 4]}}, r"'benchmark.train_blocks': \[4\] not a block of the layout"),
-    ({"benchmark": {"train_blocks": [1]}, "data": {"source": "local", "local_dir": "/x", "splits": "release"}},
-     "blocks other than 0 need data.splits: derive"),
-])
-def test_bad_train_blocks_are_refused_naming_the_key(default, change, message):
+def test_bad_train_blocks_are_refused_naming_the_key(default):
     config = copy.deepcopy(default)
-    for section, values in change.items():
-        config[section].update(values)
-    with pytest.raises(ConfigError, match=message):
+    config["benchmark"]["train_blocks"] = [0, 4]
+    with pytest.raises(ConfigError, match=r"'benchmark.train_blocks': \[4\] not a block of the layout"):
         check_consistency(config)
+    # the release's published splits serve block 0; a rotation block is cut from its _full file
+    config["benchmark"]["train_blocks"] = [0, 2]
+    config["data"].update(source="local", local_dir="/x", splits="release")
+    check_consistency(config)
 
 
 def _dry_run_jobs(tmp_path, overlay: dict) -> list[dict]:

@@ -158,16 +158,12 @@ def train_blocks(config: dict) -> list[int]:
 
 
 def _check_train_blocks(config: dict) -> None:
-    """Every training block exists in the layout; blocks other than 0 need
-    the _full recordings cut here (the release publishes block 0's splits only)."""
+    """Every training block exists in the layout."""
     blocks, n_blocks = train_blocks(config), int(config["layout"]["n_blocks"])
     outside = [b for b in blocks if b >= n_blocks]
     if outside:
         raise ConfigError(f"config key 'benchmark.train_blocks': {outside} not a block of the layout "
                           f"(layout.n_blocks = {n_blocks}: blocks 0..{n_blocks - 1})")
-    if config["data"]["splits"] == "release" and blocks != [0]:
-        raise ConfigError("config key 'benchmark.train_blocks': blocks other than 0 need data.splits: derive "
-                          "(the release publishes the splits of block 0 only)")
 
 
 def _check_metrics(config: dict) -> None:

@@ -58,13 +58,11 @@ def split(full_path, out_dir, dataset: str, variant: str, data: dict, layout: di
 
 def split_block(full_path, out_dir, dataset: str, data: dict, layout: dict, block: int) -> None:
     """rule split_block: the training and validation splits of rotation block
-    `block` (>= 1), cut from the ``_full`` recording (the release publishes
-    block 0's only, so data.splits must be derive)."""
+    `block` (>= 1), cut from the ``_full`` recording by the release's own rule
+    whatever data.splits says: the release publishes block 0's splits only
+    (the tests check that its published splits are this rule's cut)."""
     from transdyn.data import splits
 
-    if data["splits"] == "release":   # the config check refuses this first; a direct call too
-        raise ValueError(f"training block {block}: the release publishes block 0's splits only "
-                         "(data.splits: derive cuts every block's)")
     names = (splits.training_split(block), splits.validation_split(block))
     splits.write_splits(full_path, out_dir, dataset, layout, train_blocks=(block,), names=names)
 
