@@ -329,7 +329,7 @@ def test_smoke_recursive_rollouts_of_every_one_step_model(smoke_data):
 
     root = smoke_data / "results/emulator"
     pairs = recursive_keys(load_config(SMOKE))
-    assert pairs and all(f"/p1_" in one_step for _, one_step in pairs)
+    assert pairs and all("/p1_" in one_step for _, one_step in pairs)
     for key, one_step in pairs:
         assert (root / "errors" / f"{key}.npz").exists() and (root / "errors" / f"{key}.record.json").exists(), key
         assert (root / "models" / one_step / "method.json").exists(), one_step

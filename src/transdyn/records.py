@@ -107,6 +107,9 @@ def write_model_record(record_path, cell: dict, context: dict, result: dict, mod
             "train_block": block_tag(block)}
     if context["data_source"] == "emulator":
         tags["note"] = "lab emulator data, not the real robot"
+    if result.get("metadata", {}).get("recursive_of"):
+        # a recursive rollout: its model artifact is the one-step model it feeds back
+        tags["recursive_of"] = str(result["metadata"]["recursive_of"])
     return write_json(record_path, {
         "key": model_key(cell["variant"], cell["dataset"], block, cell["method"], cell["p"], cell["h"], averaging),
         "experiment": experiment_name(context["label"], cell["dataset"]),
