@@ -134,7 +134,10 @@ def test_mlflow_ui_lists_the_runs_of_the_store(mlflow_ui, store, smoke_data):
     assert len(listed) >= 10, (sorted(listed), text[:2000])
     assert listed <= set(runs), sorted(listed - set(runs))
     assert "report/Sines" in text    # the newest run, listed first
-    assert f"{len(runs)} matching runs" in text   # the footer counts every run of the store
+    # the footer counts the runs loaded: every run of the store, or (more than
+    # a page) a full first page and a "Load more" button for the rest
+    shown = int(re.search(r"(\d+)\s*matching runs", text).group(1))
+    assert shown == len(runs) or (100 <= shown < len(runs) and "Load more" in text), (shown, len(runs))
     _screenshot(url, smoke_data / "results/screenshots/mlflow-runs.png")
 
 

@@ -124,3 +124,20 @@ def test_rec_labels():
     assert method_label("rec-linear", 10, False) == "rec-linear-his10"
     assert method_label("rec-nn", 1, True) == "rec-avg-nn-his1"
     assert method_label("rec-sysid-ls", 1, False) == "rec-sysid-ls"
+
+
+def test_rollouts_only_to_horizons_of_the_benchmark_grid():
+    """A rollout ranks beside the direct models of its horizon: with the
+    grid at p = 1 only, the smoke config's rollouts to 10 are not made."""
+    import copy
+
+    from transdyn.config import load_config, recursive_horizons, recursive_keys
+    from smoke_run import SMOKE
+
+    config = load_config(SMOKE)
+    assert recursive_horizons(config) == [10]
+    keys = recursive_keys(config, "linear")
+    assert ("real/Sines/b0/rec-linear/p10_h1_raw", "real/Sines/b0/linear/p1_h1_raw") in keys
+    narrow = copy.deepcopy(config)
+    narrow["benchmark"]["horizons"] = [1]
+    assert recursive_horizons(narrow) == [] and recursive_keys(narrow) == []

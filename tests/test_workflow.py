@@ -253,7 +253,7 @@ def test_smoke_shift_measured_and_reported(smoke_data):
     iid = table[table["split"] == "test_iid"]
     # 1 on test_iid, undefined (0 / 0) where a model is exact there (sysid-cad on its own twin)
     np.testing.assert_allclose(iid.loc[iid["iid_error"] > 0, "ratio"], 1.0)
-    assert iid.loc[iid["iid_error"] == 0, "method"].isin(["sysid-cad"]).all()
+    assert iid.loc[iid["iid_error"] == 0, "method"].isin(["sysid-cad", "rec-sysid-cad"]).all()
     assert (smoke_data / "results/emulator/figures/shift_Sines.png").read_bytes()[:4] == b"\x89PNG"
     assert "Error growth with covariate shift" in (smoke_data / "results/emulator/report.html").read_text()
 
@@ -267,8 +267,8 @@ def test_smoke_cost_of_every_model(smoke_data):
     assert len(cost) == len(_expected_errors())
     assert (cost["predict_us_per_window"] > 0).all() and (cost["model_bytes"] > 0).all()
     assert (cost["train_peak_rss_mb"] > 50).all() and (cost["fit_seconds"] > 0).all()
-    assert (cost.loc[cost["method"] == "sysid-cad", "n_parameters"] == 0).all()
-    assert (cost.loc[cost["method"] != "sysid-cad", "n_parameters"] > 0).all()
+    fixed = cost["method"].isin(["sysid-cad", "rec-sysid-cad"])   # the CAD model fits nothing
+    assert (cost.loc[fixed, "n_parameters"] == 0).all() and (cost.loc[~fixed, "n_parameters"] > 0).all()
     assert cost["iid_error"].notna().all() and cost["transfer_error"].notna().all()
     assert (smoke_data / "results/emulator/figures/cost_Sines.png").read_bytes()[:4] == b"\x89PNG"
     assert "Cost per model" in (smoke_data / "results/emulator/report.html").read_text()
@@ -313,7 +313,9 @@ def test_smoke_rotation_trains_each_block_on_its_own_rollouts(smoke_data):
     assert "Rotation over training blocks" in (root / "report.html").read_text()
     # the paper's tables stay block 0's
     assert set(pd.read_csv(root / "tables/summary.csv")["block"]) == {0, 3}
-    assert len(pd.read_csv(root / "tables/average_ranks.csv")) == rotation.loc[0, "n_labels"]
+    ranks = pd.read_csv(root / "tables/average_ranks.csv")
+    direct = ranks[~ranks["label"].str.startswith("rec-")]   # the rotation ranks the direct models, as the paper
+    assert len(direct) == rotation.loc[0, "n_labels"] and len(ranks) > len(direct)
 
 
 def test_smoke_recursive_rollouts_of_every_one_step_model(smoke_data):

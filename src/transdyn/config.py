@@ -253,8 +253,11 @@ def model_keys(config: dict, method: str | None = None) -> list[str]:
 
 
 def recursive_horizons(config: dict) -> list[int]:
-    """evaluation.recursive.horizons ([] where not given: no rollouts)."""
-    return [int(p) for p in config["evaluation"].get("recursive", {}).get("horizons", [])]
+    """evaluation.recursive.horizons that are horizons of the benchmark grid
+    (a rollout ranks beside the direct models of its horizon; [] where not
+    given: no rollouts)."""
+    grid = {int(p) for p in config["benchmark"]["horizons"]}
+    return [int(p) for p in config["evaluation"].get("recursive", {}).get("horizons", []) if int(p) in grid]
 
 
 def recursive_keys(config: dict, method: str | None = None) -> list[tuple[str, str]]:

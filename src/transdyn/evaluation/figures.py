@@ -284,7 +284,8 @@ def shift_figure(table: pd.DataFrame, path, caption: str, dataset: str, variant:
     measured MMD^2 for the model's input layout, one panel per horizon, one
     colour per method; circles: transfer splits, crosses: test_iid (ratio 1,
     its own shift from the training windows). table: tables.shift_errors()."""
-    rows = table[(table["dataset"] == dataset) & (table["variant"] == variant)]
+    rows = table[(table["dataset"] == dataset) & (table["variant"] == variant)].dropna(subset=["mmd2", "ratio"])
+    rows = rows[np.isfinite(rows["ratio"]) & (rows["ratio"] > 0)]   # log axis: a diverged or exact model has no point
     fig, panels, colors = _horizon_panels(rows, (4.5, 4.2))
     for ax, p, cell in panels:
         for method, color in colors.items():
