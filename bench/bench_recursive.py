@@ -11,6 +11,10 @@ and the evaluation stride of the config:
 
 Best of --repeats alternating runs, in one process on one machine, so the
 ratio is what to compare across machines (they differ up to 3x in speed).
+A rollout to P is P sequential one-step predictions (each batched over all
+windows), a direct model one prediction with a longer input: the ratio's
+floor is about P x cost(one-step predict) / cost(P-step predict), e.g.
+100 x 121 / 418 = 29x in flops for linear at h = 10 raw.
 
     .venv/bin/python bench/bench_recursive.py [--results results/emulator] [--horizon 100]
         [--history 10] [--methods linear nn ...] [--repeats 2]
