@@ -73,7 +73,10 @@ methods:
 
 evaluation:
   stride: 1          # every shared start index, as the paper
-  recursive: {horizons: [10, 100, 1000]}
+  # not 1000: an svgp rollout to 100 took 60-190 s at the default budget
+  # (stride 10, 50 inducing points); stride 1 and 1000 inducing points make
+  # that ~200x, and 1000 steps 10x more again: days per model
+  recursive: {horizons: [10, 100]}
 
 benchmark:
   # the full rotation: train on each of the four controller distributions in
