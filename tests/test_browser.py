@@ -27,6 +27,7 @@ from transdyn.evaluation.report import caption_text
 
 CHROMIUM = shutil.which("chromium")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+MLFLOW_UI_PAGE = 100   # runs the MLflow UI's experiment page loads at first
 KEY = re.compile(r"(?:real|sim)/Sines/b\d+/[a-z-]+/p\d+_h\d+_(?:avg|raw)")   # a model run's name
 # the UI's model-training mode; bare #/experiments/<id> opens the GenAI overview (tracking.UI_MODE_QUERY)
 MODE = "?workflowType=machine_learning"
@@ -134,10 +135,10 @@ def test_mlflow_ui_lists_the_runs_of_the_store(mlflow_ui, store, smoke_data):
     assert len(listed) >= 10, (sorted(listed), text[:2000])
     assert listed <= set(runs), sorted(listed - set(runs))
     assert "report/Sines" in text    # the newest run, listed first
-    # the footer counts the runs loaded: every run of the store, or (more than
-    # a page) a full first page and a "Load more" button for the rest
+    # the footer counts the runs loaded: every run of the store up to the UI's
+    # first page (100 runs in MLflow 3.18; "Load more" fetches the rest)
     shown = int(re.search(r"(\d+)\s*matching runs", text).group(1))
-    assert shown == len(runs) or (100 <= shown < len(runs) and "Load more" in text), (shown, len(runs))
+    assert shown == min(len(runs), MLFLOW_UI_PAGE), (shown, len(runs))
     _screenshot(url, smoke_data / "results/screenshots/mlflow-runs.png")
 
 

@@ -150,9 +150,11 @@ def test_edmond_results_are_tracked_and_reported_apart(edmond_run):
     runs = [r for r in client.search_runs([experiment.experiment_id], max_results=1000)
             if r.data.tags.get("transdyn.run_type") == "model"]
     assert runs and all(r.data.tags["data_source"] == "edmond" for r in runs)
-    for run in runs:
-        variant = run.data.params["variant"]
-        training = f"results/edmond/data/{variant}/splits/Sines_training.npz"
+    from transdyn.data.splits import training_split
+
+    for run in runs:   # block 0 on the release's published split, a rotation block on its cut of _full
+        variant, block = run.data.params["variant"], int(run.data.params["train_block"])
+        training = f"results/edmond/data/{variant}/splits/Sines_{training_split(block)}.npz"
         assert run.data.tags["data.training.sha256"] == manifest["files"][training]["sha256"]
     html = (workdir / "results/edmond/report.html").read_text()
     assert "real robot" in html and "lab emulator" not in html.split("<h2")[0]
