@@ -213,6 +213,18 @@ def peak_rss_mb(benchmark_path) -> float | None:
     return None if record is None or record["max_rss_mb"] != record["max_rss_mb"] else record["max_rss_mb"]
 
 
+def _scored_cell(cell: dict, context: dict, n_splits: int, test_blocks=None) -> tuple[dict, dict]:
+    """(cell with its training block, the errors file's provenance): the
+    block (default 0), which block's test rollouts each test role holds
+    (default the paper's, transdyn.grid.role_blocks), budget, data and seeds."""
+    from transdyn.grid import role_blocks
+
+    cell = {**cell, "block": int(cell.get("block", 0))}
+    test_blocks = {role: int(b) for role, b in (test_blocks or role_blocks(cell["block"], n_splits)).items()}
+    return cell, {**cell, "test_blocks": test_blocks, "budget": context["budget"],
+                  "data_source": context["data_source"], "data_label": context["label"], "seeds": context["seeds"]}
+
+
 def evaluate(model_dir, split_paths: dict, errors_path, record_path, cell: dict,
              context: dict, data: dict | None = None, train_benchmark=None, test_blocks=None) -> None:
     """rule evaluate: score one model on the test splits, save its errors file,
@@ -229,12 +241,7 @@ def evaluate(model_dir, split_paths: dict, errors_path, record_path, cell: dict,
     from transdyn.evaluation import evaluate as scoring
     from transdyn.evaluation.metrics import DEFAULT_METRIC
 
-    from transdyn.grid import role_blocks
-
-    cell = {**cell, "block": int(cell.get("block", 0))}
-    test_blocks = {role: int(b) for role, b in (test_blocks or role_blocks(cell["block"], len(split_paths))).items()}
-    meta = {**cell, "test_blocks": test_blocks, "budget": context["budget"], "data_source": context["data_source"],
-            "data_label": context["label"], "seeds": context["seeds"]}
+    cell, meta = _scored_cell(cell, context, len(split_paths), test_blocks)
     result = scoring.evaluate_model(model_dir, split_paths, int(context["stride"]), meta,
                                     metrics=context.get("metrics", (DEFAULT_METRIC,)))
     if result["metadata"].get("train_peak_rss_mb") is None:
@@ -255,12 +262,8 @@ def rollout(model_dir, split_paths: dict, outputs: dict, cell: dict, context: di
     from transdyn import records
     from transdyn.evaluation import evaluate as scoring, recursive
     from transdyn.evaluation.metrics import DEFAULT_METRIC
-    from transdyn.grid import role_blocks
-
-    cell = {**cell, "block": int(cell.get("block", 0)), "method": recursive.recursive_name(cell["method"])}
-    test_blocks = {role: int(b) for role, b in (test_blocks or role_blocks(cell["block"], len(split_paths))).items()}
-    meta = {**cell, "test_blocks": test_blocks, "budget": context["budget"], "data_source": context["data_source"],
-            "data_label": context["label"], "seeds": context["seeds"]}
+    cell, meta = _scored_cell({**cell, "method": recursive.recursive_name(cell["method"])}, context,
+                              len(split_paths), test_blocks)
     results = recursive.evaluate_rollouts(model_dir, split_paths, int(context["stride"]), list(outputs), meta,
                                           metrics=context.get("metrics", (DEFAULT_METRIC,)))
     for horizon, (errors_path, record_path) in outputs.items():
@@ -353,15 +356,18 @@ def _cost_results(df, models, outputs: dict, config: dict) -> tuple[dict, object
 def primary_block(config: dict) -> int:
     """The training block of the paper's tables and findings: the first of
     benchmark.train_blocks (0, the paper's, by default)."""
-    return int(config["benchmark"].get("train_blocks", [0])[0])
+    from transdyn.config import train_blocks
+
+    return train_blocks(config)[0]
 
 
 def _rotation_results(df, models, outputs: dict, config: dict):
     """The rotation summary (transdyn.evaluation.rotation) as CSV and for the report."""
+    from transdyn.config import train_blocks
     from transdyn.evaluation import report, rotation
 
     table = rotation.rotation_summary(
-        direct_only(df), direct_only(models), config["benchmark"]["datasets"], config["benchmark"].get("train_blocks", [0]),
+        direct_only(df), direct_only(models), config["benchmark"]["datasets"], train_blocks(config),
         config.get("distributions"), int(config["report"]["n_bootstrap"]), int(config["training"]["seed"]),
         config["report"]["rank_metric"])
     report.write_csv(table, outputs["rotation"])

@@ -533,6 +533,9 @@ def _metric_text(name: str) -> str:
 
 def budget_notes(config: dict) -> dict:
     """What this budget trims, printed next to the figures."""
+    from transdyn.config import train_blocks
+    from transdyn.grid import block_tag
+
     methods = config["methods"]
     notes = {
         "budget": config["budget"],
@@ -541,7 +544,7 @@ def budget_notes(config: dict) -> dict:
         "steps per rollout": config["layout"]["n_steps_recorded"] - config["layout"]["n_prefix"],
         "horizons": config["benchmark"]["horizons"],
         "training blocks (rotation; paper: 0 only; tables and findings: the first)":
-            ", ".join(f"b{b}" for b in config["benchmark"].get("train_blocks", [0])),
+            ", ".join(block_tag(b) for b in train_blocks(config)),
         "evaluation stride (every k-th shared start index; paper: 1)": config["evaluation"]["stride"],
         "metrics (tables)": ", ".join(config["evaluation"]["metrics"]),
         "ranked by (Figures 4-5, tau, findings)": _metric_text(config["report"]["rank_metric"]),
