@@ -1,18 +1,21 @@
-"""Is each learner converged at the configured budget? Default vs 4x budget.
+"""Is each learner converged? Its configured stopping rule vs 4x the maximum and the patience.
 
 Trains nn, svgp, eql and linear-sgd at the config's hyper-parameters and at
-FACTOR times their training budget (the key in BUDGET_KEYS: more minibatches
-per epoch, or more SVGP steps; everything else equal) on representative cells
-of the default-size emulated Sines (real variant; recorded once and cached as
-by bench_training.py), one fresh subprocess per fit with one torch / TF
-thread, as a Snakemake job gets with -j2 on two cores. Prints, per learner
-and cell, the validation score (mean |error| over the 9 outputs, physical
-units, the `validation_score` of MLflow) and the fit time at both budgets, the
-relative gap (default - 4x) / 4x, and whether the default is within 5 %;
-also the gap of the standardized validation MSE over all validation windows
-(what the learners minimize; every output weighs the same, while the score is
-dominated by the velocities, the largest numbers in physical units) and the
-in-run tail improvement the model reported (transdyn.methods.base).
+FACTOR times their maximum number of validation checks *and* their patience
+(BUDGET_KEYS; everything else equal), on representative cells of the
+default-size emulated Sines (real variant; recorded once and cached as by
+bench_training.py), one fresh subprocess per fit with one torch / TF thread,
+as a Snakemake job gets with -j2 on two cores. A learner stopped by its
+plateau rule (methods/plateau.py) then has to go 4x as long without an
+improvement before it stops again: if more training would still buy
+accuracy, the 4x fit finds it. Prints, per learner and cell, the validation
+score (mean |error| over the 9 outputs, physical units, the
+`validation_score` of MLflow) and the fit time at both settings, the
+relative gap (1x - 4x) / 4x, and whether the 1x is within 5 %; also the gap
+of the standardized validation MSE over all validation windows (what the
+learners minimize; every output weighs the same, while the score is
+dominated by the velocities, the largest numbers in physical units), the
+in-run verdict of the 1x fit and the checks it took.
 
     .venv/bin/python bench/bench_convergence.py [--methods nn svgp] [--cells 10,1,raw ...]
         [--factor 4] [--config workflow/config/config.yaml] [--csv out.csv]
@@ -27,28 +30,25 @@ import os
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
-#: the hyper-parameter that sets each learner's training budget
-BUDGET_KEYS = {"nn": "max_batches_per_epoch", "eql": "max_batches_per_epoch",
-               "linear-sgd": "max_batches_per_epoch", "svgp": "n_steps"}
+#: the hyper-parameters that bound each learner's training: its most checks and its patience
+BUDGET_KEYS = {"nn": ("max_epochs", "patience"),   # nn-ensemble: its members are nn fits
+               "eql": ("epochs_phase1", "epochs_phase2", "patience"),
+               "linear-sgd": ("max_epochs", "patience"), "svgp": ("n_steps", "patience")}
 DEFAULT_CELLS = ["1,1,raw", "10,10,raw", "100,1,avg", "1000,10,avg", "1000,1,raw"]
 TOLERANCE = 0.05
+#: where the check is kept for the report's convergence table (report.convergence_check)
+RECORD = "docs/results/convergence_check.csv"
 
 
 def scaled(hyperparameters: dict, method: str, factor: float) -> dict:
-    """The hyper-parameters with the training budget multiplied by factor.
-
-    A budget key of None (a full pass per epoch) scales the number of epochs instead."""
+    """The hyper-parameters with the maximum and the patience multiplied by factor."""
     hp = copy.deepcopy(hyperparameters)
-    key = BUDGET_KEYS[method]
-    if hp.get(key) is None:
-        for epochs in ("max_epochs", "epochs_phase1", "epochs_phase2"):
-            if epochs in hp:
-                hp[epochs] = int(round(hp[epochs] * factor))
-    else:
+    for key in BUDGET_KEYS[method]:
         hp[key] = int(round(hp[key] * factor))
     return hp
 
@@ -72,7 +72,8 @@ def _fit(cache: Path, method: str, hp: dict, p: int, h: int, avg: bool, stride: 
     change = stats.scale_change(model.predict_windows(validation) - validation.current(rows))
     target = stats.scale_change(validation.targets(rows) - validation.current(rows))
     return dict(score=model.validation_score_, mse=float(np.mean((change - target) ** 2)), fit_s=fit_s,
-                converged=model.convergence_["converged"], tail=model.convergence_["tail_improvement"])
+                converged=model.convergence_["converged"], tail=model.convergence_["tail_improvement"],
+                checks=model.convergence_.get("checks"))
 
 
 def _child(args) -> None:
@@ -99,6 +100,8 @@ def main() -> None:
     parser.add_argument("--config", type=Path, action="append", default=None,
                         help="overlay(s) over workflow/config/config.yaml")
     parser.add_argument("--csv", type=Path, default=None)
+    parser.add_argument("--record", type=Path, default=Path(__file__).parent.parent / RECORD,
+                        help="the check the report reads (rows of the same method, cell and hyper-parameters replaced)")
     parser.add_argument("--cache", type=Path, default=Path("/tmp/transdyn-bench-training"))
     parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -108,7 +111,9 @@ def main() -> None:
     from bench_training import _record_split
 
     from transdyn.config import load_config
+    from transdyn.evaluation.tables import hyperparameters_digest
     from transdyn.methods import support
+    from transdyn.provenance import git_commit
 
     args.cache.mkdir(parents=True, exist_ok=True)
     _record_split(args.cache)
@@ -116,7 +121,7 @@ def main() -> None:
     stride = int(config["training"]["validation_stride"])
     rows = []
     print(f"{'method':11s} {'cell':12s} {'score 1x':>10s} {'score 4x':>10s} {'gap %':>7s} {'MSE gap %':>9s} "
-          f"{'fit 1x s':>9s} {'fit 4x s':>9s}  within 5 %  in-run tail % (1x)", flush=True)
+          f"{'fit 1x s':>9s} {'fit 4x s':>9s}  within 5 %  in-run (1x): converged, checks", flush=True)
     for method in args.methods:
         for cell in args.cells:
             p, h, kind = cell.split(",")
@@ -125,21 +130,43 @@ def main() -> None:
                 continue
             base = config["methods"][method]["hyperparameters"]
             spec = dict(method=method, p=p, h=h, avg=avg, stride=stride)
-            one = _run(args.cache, dict(spec, hp=base))
-            big = _run(args.cache, dict(spec, hp=scaled(base, method, args.factor)))
+            # the two fits side by side, one per core, as two -j2 train jobs run
+            with ThreadPoolExecutor(2) as pool:
+                one, big = pool.map(lambda hp: _run(args.cache, dict(spec, hp=hp)),
+                                    [base, scaled(base, method, args.factor)])
             gap = (one["score"] - big["score"]) / big["score"]
             mse_gap = (one["mse"] - big["mse"]) / big["mse"]
-            tail = "n/a" if one["tail"] is None else f"{100 * one['tail']:.1f}"
+            verdict = f"{one['converged']}, {one['checks']}"
             print(f"{method:11s} {cell:12s} {one['score']:10.5g} {big['score']:10.5g} {100 * gap:7.1f} "
                   f"{100 * mse_gap:9.1f} {one['fit_s']:9.1f} {big['fit_s']:9.1f}  "
-                  f"{'yes' if gap <= TOLERANCE else 'NO':10s} {tail}", flush=True)
-            rows.append(dict(method=method, cell=cell, score_1x=one["score"], score_4x=big["score"], gap=gap,
+                  f"{'yes' if gap <= TOLERANCE else 'NO':10s} {verdict}", flush=True)
+            rows.append(dict(method=method, cell=cell, hyperparameters_digest=hyperparameters_digest(base),
+                             git_commit=git_commit(), date=time.strftime("%Y-%m-%d"),
+                             score_1x=one["score"], score_4x=big["score"], gap=gap,
                              mse_1x=one["mse"], mse_4x=big["mse"], mse_gap=mse_gap,
-                             fit_s_1x=one["fit_s"], fit_s_4x=big["fit_s"], tail_1x=one["tail"]))
-    if args.csv:
-        import pandas as pd
+                             fit_s_1x=one["fit_s"], fit_s_4x=big["fit_s"], converged_1x=one["converged"],
+                             checks_1x=one["checks"], checks_4x=big["checks"]))
+    import pandas as pd
 
+    if args.csv:
         pd.DataFrame(rows).to_csv(args.csv, index=False)
+    if rows and args.record:
+        _update_record(args.record, pd.DataFrame(rows))
+
+
+def _update_record(path: Path, new) -> None:
+    """Merge this run's rows into the record, replacing the same (method, cell, hyper-parameters)."""
+    import pandas as pd
+
+    from transdyn.files import write_atomically
+
+    keys = ["method", "cell", "hyperparameters_digest"]
+    old = pd.read_csv(path) if path.exists() else pd.DataFrame(columns=new.columns)
+    kept = old[~old.set_index(keys).index.isin(new.set_index(keys).index)]
+    merged = pd.concat([kept, new], ignore_index=True).sort_values(keys)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomically({path: lambda tmp: merged.to_csv(tmp, index=False)})
+    print(f"record: {path} ({len(merged)} rows)")
 
 
 if __name__ == "__main__":

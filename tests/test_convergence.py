@@ -1,31 +1,78 @@
-"""Convergence as a measured property: curve_convergence and what learners report."""
+"""Convergence as a measured property: the plateau rule (methods/plateau.py) and what learners report."""
 
 import numpy as np
 import pytest
 
 from transdyn.methods import Method
-from transdyn.methods.base import TAIL_TOLERANCE, curve_convergence
 from transdyn.methods.linear import LinearRidge, LinearSGD
+from transdyn.methods.plateau import TAIL_TOLERANCE, Plateau
 from transdyn.data.windows import Windows, compute_standardization
 
 
-def test_tail_improvement_hand_computed():
-    # first half [4, 2] best 2; overall best 1.5 -> (2 - 1.5) / 1.5 = 1/3: still improving
-    out = curve_convergence([4.0, 2.0, 1.8, 1.5], stopped_early=False)
-    assert out["tail_improvement"] == pytest.approx(1 / 3)
-    assert out["converged"] is False
-    # first half best 1.0, overall 0.98 -> 2.04 % <= 5 %: converged though the budget ran out
-    out = curve_convergence([3.0, 1.0, 0.99, 0.98], stopped_early=False)
-    assert out["tail_improvement"] == pytest.approx(0.02 / 0.98)
-    assert out["converged"] is True and TAIL_TOLERANCE == 0.05
-    # odd length: the first half is the first 2 of 5 checks
-    assert curve_convergence([2.0, 1.0, 0.9, 0.5, 0.6], False)["tail_improvement"] == pytest.approx(1.0)
+def _run(plateau: Plateau, losses) -> list:
+    steps = []
+    for loss in losses:
+        steps.append(plateau.observe(loss))
+        if steps[-1].stop:
+            break
+    return steps
 
 
-def test_early_stopping_counts_as_converged_and_short_curves_are_unknown():
-    assert curve_convergence([4.0, 2.0, 1.0, 1.1, 1.2], stopped_early=True)["converged"] is True
-    assert curve_convergence([1.0], stopped_early=False)["converged"] is None
-    assert curve_convergence([np.nan, np.nan], stopped_early=False)["converged"] is None
+def test_plateau_cuts_then_stops_hand_computed():
+    # patience 2, two cuts of 0.5: improvements need > 10 % (min_delta 0.1)
+    rule = Plateau(patience=2, max_checks=100, lr_factor=0.5, lr_cuts=2, min_delta=0.1)
+    losses = [10.0, 8.0, 7.5, 7.4, 6.0, 5.9, 5.8, 5.7, 5.6, 5.5, 5.4]
+    steps = _run(rule, losses)
+    # 10 best; 8 (-20 %) improves; 7.5 (-6 %) and 7.4 stale -> cut 1 after check 3;
+    # 6.0 (-25 % of best 7.4) improves; 5.9, 5.8 stale -> cut 2 after check 6;
+    # 5.7, 5.6 stale at the last lr -> stop after check 8
+    assert [s.lr_cut for s in steps] == [False, False, False, True, False, False, True, False, False]
+    assert rule.cut_at == [3, 6] and len(steps) == 9 and steps[-1].stop
+    assert rule.stopped_early and rule.lr_scale == 0.25
+    # every new minimum is a snapshot, however small its margin
+    assert [s.is_best for s in steps] == [True] * 9
+    assert rule.best == 5.6
+    out = rule.convergence()
+    assert out["converged"] is True and out["checks"] == 9 and out["lr_cuts"] == 2
+    assert out["final_lr_scale"] == 0.25 and "early stopping" in out["criterion"]
+    # tail over the last 2 checks: best before them 5.8 -> (5.8 - 5.6) / 5.6
+    assert out["tail_improvement"] == pytest.approx(0.2 / 5.6)
+
+
+def test_a_slow_steady_decline_adds_up_to_an_improvement():
+    # -0.6 % per check never beats the best by 1 %, but beats the last counted improvement every 2nd check
+    rule = Plateau(patience=2, max_checks=9, lr_cuts=0, min_delta=0.01)
+    steps = _run(rule, [1.0 * 0.994 ** k for k in range(9)])
+    assert not rule.stopped_early and len(steps) == 9 and rule.stale == 0 and rule.anchor == 0.994 ** 8
+
+
+def test_budget_exhausted_converged_only_on_a_flat_tail():
+    still = Plateau(patience=3, max_checks=6, lr_cuts=0, min_delta=0.0)
+    _run(still, [6.0, 5.0, 4.0, 3.0, 2.0, 1.0])
+    out = still.convergence()
+    # best before the last 3 checks: 4.0 -> (4 - 1) / 1 = 300 %
+    assert out["converged"] is False and out["tail_improvement"] == pytest.approx(3.0)
+    assert "budget exhausted" in out["criterion"]
+    flat = Plateau(patience=2, max_checks=5, lr_cuts=0, min_delta=0.0)
+    _run(flat, [3.0, 1.0, 0.999, 0.998, 0.997])
+    out = flat.convergence()
+    # (0.999 - 0.997) / 0.997 = 0.2 % <= 1 %
+    assert out["tail_improvement"] == pytest.approx(0.002 / 0.997)
+    assert out["converged"] is True and TAIL_TOLERANCE == 0.01 and not flat.stopped_early
+
+
+def test_short_curves_are_unknown_and_bad_settings_refused():
+    rule = Plateau(patience=3, max_checks=2)
+    _run(rule, [1.0, 0.5])
+    assert rule.convergence()["converged"] is None
+    nan = Plateau(patience=1, max_checks=3, lr_cuts=0)
+    steps = _run(nan, [np.nan, np.nan, np.nan])
+    # a NaN is never an improvement: patience 1 stops at once, but there is no finite loss to judge
+    assert steps[-1].stop and not any(s.is_best for s in steps)
+    assert nan.convergence()["converged"] is False and "diverged" in nan.convergence()["criterion"]
+    for bad in (dict(patience=0), dict(lr_factor=1.0), dict(lr_cuts=-1), dict(min_delta=1.0), dict(max_checks=0)):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            Plateau(**dict(dict(patience=2, max_checks=5), **bad))
 
 
 def test_learners_report_and_persist_convergence(small_splits, tmp_path):
@@ -35,10 +82,67 @@ def test_learners_report_and_persist_convergence(small_splits, tmp_path):
     stats = compute_standardization(train)
     closed = LinearRidge().fit(train, val, stats)
     assert closed.convergence_ == dict(converged=True, criterion="closed form", tail_improvement=None)
-    # 4 short epochs from zero weights: the loss is still falling fast
-    sgd = LinearSGD(lr=1e-2, max_epochs=4, max_batches_per_epoch=5).fit(train, val, stats)
+    # 4 short epochs from zero weights: the loss is still falling fast, the cap ends it
+    sgd = LinearSGD(lr=1e-2, max_epochs=4, max_batches_per_epoch=5, patience=2).fit(train, val, stats)
     losses = [e["val_loss"] for e in sgd.training_log_]
+    assert len(losses) == 4 and losses[-1] < losses[0]
     assert sgd.convergence_["tail_improvement"] == pytest.approx((min(losses[:2]) - min(losses)) / min(losses))
     assert sgd.convergence_["converged"] is False
+    # the kept weights are the best check's: the validation loss of the saved model is the curve's minimum
+    rows = np.arange(val.n)
+    assert sgd._validation_loss(val, rows[:20000]) == pytest.approx(min(losses), rel=1e-9) or val.n > 20000
     sgd.save(tmp_path / "m")
     assert Method.load(tmp_path / "m").convergence_ == sgd.convergence_
+    # long enough to plateau: early stopping ends it and it counts as converged
+    done = LinearSGD(lr=1e-2, max_epochs=400, max_batches_per_epoch=5, patience=3, lr_cuts=1,
+                     min_delta=0.01).fit(train, val, stats)
+    assert done.convergence_["converged"] is True and done.convergence_["checks"] < 400
+    assert done.convergence_["lr_cuts"] == 1
+    assert [e["learning_rate"] for e in done.training_log_][-1] == pytest.approx(1e-2 * 0.3)
+
+
+def _models(rows):
+    import pandas as pd
+
+    from transdyn.evaluation.tables import MODEL_COLUMNS
+
+    return pd.DataFrame([dict(dict.fromkeys(MODEL_COLUMNS), **r) for r in rows], columns=list(MODEL_COLUMNS))
+
+
+def test_convergence_table_joins_the_check_measured_at_the_run_hyperparameters():
+    import pandas as pd
+
+    from transdyn.evaluation.tables import convergence_table, hyperparameters_digest
+
+    models = _models([dict(method="nn", label="nn-his1", converged=True, tail_improvement=0.001),
+                      dict(method="nn", label="nn-his10", converged=False, tail_improvement=0.2),
+                      dict(method="nn-ensemble", label="nn-ensemble-his10", converged=True),
+                      dict(method="svgp", label="svgp-his1", converged=None),
+                      dict(method="linear", label="linear-his1", converged=True)])
+    nn_hp, svgp_hp = dict(max_epochs=10, patience=3), dict(n_steps=100, patience=2)
+    check = pd.DataFrame([
+        dict(method="nn", cell="1,1,raw", hyperparameters_digest=hyperparameters_digest(nn_hp), gap=0.02, git_commit="abc"),
+        dict(method="nn", cell="10,10,raw", hyperparameters_digest=hyperparameters_digest(nn_hp), gap=0.04, git_commit="abc"),
+        # measured at other hyper-parameters: not this run's check
+        dict(method="nn", cell="100,1,avg", hyperparameters_digest="000000000000", gap=0.5, git_commit="old"),
+        dict(method="svgp", cell="1,1,raw", hyperparameters_digest="111111111111", gap=0.3, git_commit="old")])
+    table = convergence_table(models, check, {"nn": nn_hp, "nn-ensemble": dict(nn_hp, n_members=5),
+                                              "svgp": svgp_hp, "linear": {}}).set_index("method")
+    assert table.loc["nn", ["models", "converged", "not_converged", "unknown"]].tolist() == [2, 1, 1, 0]
+    assert table.loc["nn", "check_cells"] == 2 and table.loc["nn", "worst_gap_4x"] == 0.04
+    # the ensemble's members are nn fits at nn's settings: nn's check speaks for them
+    assert table.loc["nn-ensemble", "check_cells"] == 2 and table.loc["nn-ensemble", "worst_gap_4x"] == 0.04
+    assert table.loc["svgp", "check_cells"] == 0 and np.isnan(table.loc["svgp", "worst_gap_4x"])
+    assert table.loc["svgp", "unknown"] == 1
+
+
+def test_the_report_opens_with_a_preview_line_when_a_learner_did_not_converge():
+    from transdyn.evaluation.report import preview_note
+
+    done = _models([dict(method="nn", label="nn-his1", converged=True), dict(method="linear", label="l", converged=True)])
+    assert preview_note(done) is None
+    some = _models([dict(method="nn", label="a", converged=True), dict(method="nn", label="b", converged=False),
+                    dict(method="svgp", label="c", converged=False), dict(method="linear", label="l", converged=True)])
+    note = preview_note(some)
+    assert note.startswith("Preview: 2 of 4 models did not converge (nn 1 of 2, svgp 1 of 1)")
+    assert "preview" in note.split(";")[1]

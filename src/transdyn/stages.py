@@ -375,7 +375,7 @@ def _rotation_results(df, models, outputs: dict, config: dict):
 
 
 def aggregate(errors_paths, runs_path, outputs: dict, config: dict, manifest_path=None, captions=None,
-              shift_paths=None) -> None:
+              shift_paths=None, check_path=None) -> None:
     """rule aggregate: Figures 4 and 5, the tables, the findings and the
     report, and the report's MLflow run.
 
@@ -386,7 +386,9 @@ def aggregate(errors_paths, runs_path, outputs: dict, config: dict, manifest_pat
     captions `snakemake --report` shows (workflow/report/), printed under
     the same figures and tables of report.html. shift_paths: the shift
     CSVs (rule shift); with them, outputs shift (CSV) and shift_figure
-    ({dataset: path}) are written too."""
+    ({dataset: path}) are written too. check_path: bench_convergence's
+    record, whose 4x checks at this run's hyper-parameters join the
+    convergence table."""
     import pandas as pd   # pandas, matplotlib, scipy: only this job needs them
 
     from transdyn import provenance, records
@@ -403,7 +405,9 @@ def aggregate(errors_paths, runs_path, outputs: dict, config: dict, manifest_pat
     found = pd.concat([r["findings"] for r in results], ignore_index=True)
     tables = {"summary": long_tables.summary_table(every_df), "transfer_gap": long_tables.transfer_gap(every_df),
               "ranks": pd.concat([r["ranks"] for r in results]),
-              "convergence": long_tables.convergence_table(every_model)}
+              "convergence": long_tables.convergence_table(
+                  every_model, pd.read_csv(check_path) if check_path else None,
+                  {name: block["hyperparameters"] for name, block in config["methods"].items()})}
     if "gap_intervals" in outputs:
         tables["gap_intervals"] = pd.concat([r["gap_intervals"] for r in results], ignore_index=True)
         tables["best_pair"] = pd.concat([r["best_pair"] for r in results], ignore_index=True)
@@ -418,7 +422,8 @@ def aggregate(errors_paths, runs_path, outputs: dict, config: dict, manifest_pat
                "mlflow_links": records.links(runs_path, config["tracking"]["ui"]),
                "tracking_note": records.tracking_note(runs_path),
                "timings": report.timings_table(Path(outputs["report"]).parent / "benchmarks"),
-               "git_commit": provenance.git_commit(), "rank_metric": config["report"]["rank_metric"]}
+               "git_commit": provenance.git_commit(), "rank_metric": config["report"]["rank_metric"],
+               "preview_note": report.preview_note(every_model)}
     captions = {key: report.caption_text(text) for key, text in (captions or {}).items()}
     context["figure_captions"] = {f"Figure {n} ({d})": captions.get(f"figure{n}", "")
                                   for d in datasets for n in (4, 5)}

@@ -182,19 +182,27 @@ methods:
                       gram_budget_gflop: 1000}
   linear-sgd:
     variants: [real, sim]
-    hyperparameters: {lr: 0.01, batch_size: 512, max_epochs: 10, patience: 3,
-                      max_batches_per_epoch: 200, validation_windows: 20000}
+    # epochs of 200 batches, each followed by a validation check; the plateau
+    # rule (methods/plateau.py) cuts the lr and stops the fit
+    hyperparameters: {lr: 0.01, batch_size: 512, max_epochs: 200, max_batches_per_epoch: 200,
+                      validation_windows: 20000, patience: 5, lr_factor: 0.3, lr_cuts: 2, min_delta: 0.002}
   nn:
     variants: [real, sim]
     hyperparameters:
       grid: {lr: [0.003], l2: [0.0001], layers: [2], units: [128]}   # one point; paper grid in paper.yaml
       batch_size: 512
-      max_epochs: 10
-      patience: 3
-      max_batches_per_epoch: 150      # 76,800 of ~530k training windows per epoch
+      # an "epoch" of 100 batches (51,200 of ~530k training windows), each
+      # followed by a validation check; training ends by the plateau rule
+      # (methods/plateau.py), max_epochs is the rarely reached cap
+      max_batches_per_epoch: 200
+      max_epochs: 300
+      patience: 5
+      lr_factor: 0.3
+      lr_cuts: 2
+      min_delta: 0.002
+      weight_average: 0.999           # validate and keep the average of the last ~1000 steps' weights
       max_validation_windows: null    # training.validation_stride already thins validation
-      lr_schedule: cosine             # lr -> 0 over the 10 epochs (bench_convergence: better at equal steps)
-      cache_mb: 0                     # gathering every window once only pays at full epochs (paper.yaml)
+      cache_mb: 1024                  # windows gathered once when they fit (all cells but p = 1000 raw)
       device: auto
   nn-ensemble:
     # n_members nn models seeded seed, seed + 1, ...: the members' mean and
@@ -208,38 +216,42 @@ methods:
       n_members: 5
       grid: {lr: [0.003], l2: [0.0001], layers: [2], units: [128]}   # nn's point
       batch_size: 512
-      max_epochs: 10
-      patience: 3
-      max_batches_per_epoch: 150
+      max_batches_per_epoch: 200
+      max_epochs: 300
+      patience: 5
+      lr_factor: 0.3
+      lr_cuts: 2
+      min_delta: 0.002
+      weight_average: 0.999
       max_validation_windows: null
-      lr_schedule: cosine
-      cache_mb: 0
+      cache_mb: 1024
       device: auto
   svgp:
     variants: [real, sim]
-    # natural-gradient steps on q(u) and k-means inducing points: at p = 10
-    # the validation MSE after 150 steps fell from 0.065 (Adam alone, random
-    # Z) to 0.016 (README "Convergence at the default budget"). A natural-
-    # gradient step costs a second ELBO pass: 300 steps made the svgp jobs
-    # 1.5x the time of the former 150 Adam steps, more than the 45-minute
-    # budget has, so 150 steps it is.
-    hyperparameters: {n_inducing: 50, batch_size: 256, n_steps: 150, learning_rate: 0.05,
-                      eval_every: 50, patience: null, n_eval: 1024, lengthscale: 1.0,
-                      noise_variance: 0.1, predict_batch: 1024, natgrad_gamma: 0.1,
-                      init: kmeans}   # paper: 1000 inducing points, batch 1000
+    # natural-gradient steps on q(u), k-means inducing points; a validation
+    # check every 100 steps, the plateau rule ends the fit (n_steps: the cap)
+    hyperparameters: {n_inducing: 128, batch_size: 1000, n_steps: 20000, learning_rate: 0.01,
+                      eval_every: 100, patience: 5, lr_factor: 0.3, lr_cuts: 2, min_delta: 0.002,
+                      n_eval: 2048, lengthscale: 1.0, noise_variance: 0.1, predict_batch: 1024,
+                      natgrad_gamma: 0.1, init: kmeans, device: auto}   # paper: 1000 inducing points, batch 1000
   eql:
     variants: [real]                  # the paper ran EQL on real data only
     averaging: [true]
     hyperparameters:
       grid: {lr: [0.01], layers: [2], unit_groups: [10], l0_lambda: [0.001]}
-      epochs_phase1: 10
-      epochs_phase2: 10
+      epochs_phase1: 150              # the most epochs per phase; each ends by the plateau rule
+      epochs_phase2: 150
+      patience: 5
+      lr_factor: 0.3
+      lr_cuts: 2
+      min_delta: 0.002
       division_threshold: 0.1
       batch_size: 512
       adam_beta1: 0.9
-      max_batches_per_epoch: 100
+      max_batches_per_epoch: 200
+      weight_average: 0.999
       max_validation_windows: null
-      cache_mb: 0
+      cache_mb: 1024
       device: auto
   sysid-cad:
     variants: [real, sim]
@@ -287,6 +299,10 @@ tracking:
 report:
   n_bootstrap: 1000  # bootstrap resamples of test rollouts for the Kendall tau interval
   rank_metric: mae   # what Figures 4 and 5, the Kendall tau and the findings use (the paper: eq. (2), mae)
+  # bench/bench_convergence.py's record: 4x the maximum and the patience, per
+  # learner and sample cell; the convergence table shows the worst gap measured
+  # at exactly this run's hyper-parameters (none: "not checked")
+  convergence_check: docs/results/convergence_check.csv
 
 figures:
   rollout: 0                                 # which rollout of each block is plotted

@@ -15,7 +15,7 @@ methods:
       patience: 40          # reference: no early stopping (the best epoch is still kept)
       max_batches_per_epoch: null
       max_validation_windows: null
-      lr_schedule: constant   # as the reference; the default budget's cosine decay is for short runs
+      lr_cuts: 0              # a constant lr, as the reference (the default budget cuts it on plateaus)
       cache_mb: 1024          # full epochs: every window gathered once pays (below 1 GB)
       device: auto
   nn-ensemble:
@@ -29,7 +29,7 @@ methods:
       patience: 40
       max_batches_per_epoch: null
       max_validation_windows: null
-      lr_schedule: constant
+      lr_cuts: 0
       cache_mb: 1024
       device: auto
   eql:
@@ -43,6 +43,8 @@ methods:
                     0.01624, 0.02336, 0.0336, 0.04833, 0.06952, 0.1]   # np.logspace(-4, -1, 20)
       epochs_phase1: 20
       epochs_phase2: 20
+      patience: 20          # fixed-length phases at a constant lr, as the reference
+      lr_cuts: 0
       division_threshold: 0.1
       batch_size: 512
       adam_beta1: 0.4       # reference settings file
@@ -58,6 +60,7 @@ methods:
       learning_rate: 0.01
       eval_every: 500
       patience: 10
+      lr_cuts: 0            # a constant step size, as the paper's Adam
       n_eval: 4096
       lengthscale: 1.0
       noise_variance: 0.1
@@ -68,7 +71,7 @@ methods:
     hyperparameters: {ridge: 0.0, jitter: 1.0e-12, batch_size: 8192, max_windows: null,
                       gram_budget_gflop: null}   # every window
   linear-sgd:
-    hyperparameters: {lr: 0.001, batch_size: 512, max_epochs: 40, patience: 5,
+    hyperparameters: {lr: 0.001, batch_size: 512, max_epochs: 40, patience: 5, lr_cuts: 0,
                       max_batches_per_epoch: null, validation_windows: null}
 
 evaluation:

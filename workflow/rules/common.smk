@@ -215,6 +215,15 @@ def evaluation_context():
     }
 
 
+def convergence_check():
+    """[the convergence check the report's table reads] (report.convergence_check,
+    relative to the repository), or [] when the config names none."""
+    path = config["report"].get("convergence_check")
+    if not path:
+        return []
+    return [path if os.path.isabs(path) else os.path.join(workflow.basedir, path)]
+
+
 def report_outputs():
     datasets = config["benchmark"]["datasets"]
     return {

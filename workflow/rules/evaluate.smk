@@ -87,6 +87,8 @@ rule aggregate:
         shift=shift_files(),
         runs=f"{R}/mlflow/runs.json",
         manifest=f"{R}/manifest.json",
+        # bench_convergence's record: the 4x check beside each method's in-run verdicts
+        check=convergence_check(),
     output:
         [
             report(f, caption="../report/figure4.rst", category="Results")

@@ -390,6 +390,7 @@ properties:
     properties:
       n_bootstrap: {type: integer, minimum: 0}
       rank_metric: {type: string, description: "one of evaluation.metrics: what Figures 4-5, tau and the findings use"}
+      convergence_check: {type: ["string", "null"], description: "bench_convergence's record (CSV, relative to the repository) joined to the convergence table; null: none"}
 
   figures:
     type: object

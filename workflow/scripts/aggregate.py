@@ -6,6 +6,7 @@ run_logged(
     lambda: stages.aggregate(
         snakemake.input.errors, snakemake.input.runs, snakemake.params.outputs, snakemake.params.config,
         snakemake.input.manifest, captions=snakemake.params.captions, shift_paths=snakemake.input.shift,
+        check_path=(list(snakemake.input.check) or [None])[0],
     ),
     snakemake.log[0],
 )

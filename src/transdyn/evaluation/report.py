@@ -54,7 +54,9 @@ def _header(context: dict) -> list[str]:
     """Title, budget, data source (with the emulator box)."""
     esc = html.escape
     source = str(context.get("data_source", "unknown"))
-    parts = [f"<h1>{esc(context.get('title', 'transdyn report'))}</h1>",
+    # first line of the page: a run whose learners did not converge gives previews, not answers
+    parts = [f"<div class='warning preview'>{esc(context['preview_note'])}</div>"] if context.get("preview_note") else []
+    parts += [f"<h1>{esc(context.get('title', 'transdyn report'))}</h1>",
              f"<p><b>Budget:</b> {esc(str(context.get('budget', 'unknown')))} &nbsp; "
              f"<b>Data source:</b> {esc(_described(source))} &nbsp; "
              f"<b>Code commit:</b> {esc(str(context.get('git_commit') or git_commit()))}</p>"]
@@ -133,6 +135,8 @@ COLUMNS = {
     "tail_improvement": Column("tail improvement", "%", 100.0),
     "max_tail_improvement": Column("max tail improvement", "%", 100.0),
     "not_converged": Column("not converged"),
+    "check_cells": Column("4x-checked cells"), "worst_gap_4x": Column("worst 4x-check gap", "%", 100.0),
+    "check_commit": Column("checked at commit"),
     "fit_seconds": Column("fit time", "s"), "s": Column("time", "s"), "seconds": Column("time", "s"),
     "total_s": Column("total time", "s"), "max_job_s": Column("longest job", "s"),
     "max_rss_mb": Column("max RSS", "MB"), "size_mb": Column("size", "MB"),
@@ -566,8 +570,10 @@ TABLE_TITLES = {"gap_intervals": "Transfer gap per label and horizon (real, angl
                             "angle): reported as inf error, never dropped",
                 "transfer_gap": "Transfer gap (transfer minus iid)",
                 "ranks": "Average rank (real data; angle and velocity; all horizons)",
-                "convergence": "Training convergence per method "
-                               "(not converged: validation still improving when the budget ran out)"}
+                "convergence": "Training convergence per method (converged: ended by early stopping, or a "
+                               "flat validation curve at the cap; check_cells / worst_gap_4x: sample cells "
+                               "where bench_convergence trained with 4x the cap and the patience at these "
+                               "hyper-parameters, and the largest relative score gap it found)"}
 
 
 COST_TITLE = ("Cost per model (fit s, warm prediction µs per window, fitted parameters, bytes on disk, "
@@ -578,8 +584,25 @@ ROTATION_TITLE = ("Rotation over training blocks (real): per training block, the
                   "iid and transfer orderings with a 95 % bootstrap interval, the best labels, and whether the "
                   "paper's finding holds")
 INPUTS_TITLE = "Input data (sha256, size, origin; `transdyn verify` re-checks them)"
-UNCONVERGED_TITLE = ("Models not converged at this budget (tail_improvement: relative fall of the "
-                     "validation loss over the last half of the budget)")
+UNCONVERGED_TITLE = ("Models not converged by the plateau rule (tail_improvement: relative fall of the best "
+                     "validation loss over the last `patience` checks)")
+
+
+def preview_note(models) -> str | None:
+    """The report's first line when some iterative learner's models did not
+    converge by the plateau rule (methods/plateau.py): its findings are then
+    previews. models: model_table(); None when every model converged."""
+    from transdyn.evaluation.tables import is_unconverged
+
+    flags = models["converged"].map(is_unconverged)
+    if not flags.any():
+        return None
+    learners = models[models["method"].isin(models.loc[flags, "method"].unique())]
+    per = ", ".join(f"{method} {int(group['converged'].map(is_unconverged).sum())} of {len(group)}"
+                    for method, group in learners.groupby("method"))
+    return (f"Preview: {int(flags.sum())} of {len(models)} models did not converge ({per}); "
+            f"the learners are not converged, so every ranking and finding below is a preview, "
+            f"not the benchmark's answer.")
 
 
 def caption(config: dict) -> str:

@@ -350,15 +350,49 @@ def is_unconverged(value) -> bool:
     return _is_known(value) and not bool(value)
 
 
-def convergence_table(models: pd.DataFrame) -> pd.DataFrame:
-    """Per method: models, converged, not_converged, unknown, max_tail_improvement."""
+def hyperparameters_digest(hyperparameters: dict) -> str:
+    """A short fingerprint of one method's hyper-parameters (canonical JSON),
+    so that a convergence check is matched to the budget it measured."""
+    import hashlib
+    import json
+
+    return hashlib.sha256(json.dumps(hyperparameters, sort_keys=True).encode()).hexdigest()[:12]
+
+
+#: the columns of a convergence check (bench/bench_convergence.py --record)
+CHECK_COLUMNS = ("method", "cell", "hyperparameters_digest", "score_1x", "score_4x", "gap", "mse_gap",
+                 "fit_s_1x", "fit_s_4x", "converged_1x", "git_commit", "date")
+
+
+def convergence_table(models: pd.DataFrame, check: pd.DataFrame | None = None,
+                      hyperparameters: dict | None = None) -> pd.DataFrame:
+    """Per method: models, converged, not_converged, unknown, max_tail_improvement;
+    with a convergence check (bench_convergence's record) and the run's
+    {method: hyper-parameters}, also check_cells and worst_gap_4x: how many
+    sample cells 4x the maximum and the patience were measured on at exactly
+    these hyper-parameters, and the largest relative score gap among them
+    (NaN: not checked at these hyper-parameters)."""
     flags = models["converged"]
     frame = models.assign(is_true=flags.map(lambda v: _is_known(v) and bool(v)), is_false=flags.map(is_unconverged),
                           tail=pd.to_numeric(models["tail_improvement"], errors="coerce"))
     out = frame.groupby("method").agg(models=("label", "size"), converged=("is_true", "sum"),
                                       not_converged=("is_false", "sum"), max_tail_improvement=("tail", "max"))
     out.insert(3, "unknown", out["models"] - out["converged"] - out["not_converged"])
-    return out.reset_index()
+    out = out.reset_index()
+    if check is None or hyperparameters is None:
+        return out
+    rows = []
+    for method, hp in hyperparameters.items():
+        # an ensemble's members are nn fits: nn's check speaks for them when their settings are nn's
+        checked, hp = ("nn", {k: v for k, v in hp.items() if k != "n_members"}) if method == "nn-ensemble" \
+            else (method, hp)
+        mine = check[(check["method"] == checked) & (check["hyperparameters_digest"] == hyperparameters_digest(hp))]
+        if len(mine):
+            rows.append(dict(method=method, check_cells=len(mine), worst_gap_4x=float(mine["gap"].max()),
+                             check_commit=mine["git_commit"].iloc[0]))
+    worst = pd.DataFrame(rows, columns=["method", "check_cells", "worst_gap_4x", "check_commit"])
+    return out.merge(worst, on="method", how="left").assign(
+        check_cells=lambda t: t["check_cells"].fillna(0).astype(int))
 
 
 def unconverged_models(models: pd.DataFrame) -> pd.DataFrame:

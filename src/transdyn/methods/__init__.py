@@ -30,15 +30,16 @@ SYSID = Support(horizons=(1, 10, 100), histories=(1,), averaging=(False,))
 
 #: hyper-parameters of each constructor (the config's methods.<name>.hyperparameters)
 LINEAR = frozenset({"ridge", "jitter", "batch_size", "max_windows", "gram_budget_gflop"})
-LINEAR_SGD = frozenset({"lr", "batch_size", "max_epochs", "patience", "max_batches_per_epoch",
-                        "validation_windows"})
-NN = frozenset({"grid", "batch_size", "max_epochs", "patience", "max_batches_per_epoch",
-                "max_validation_windows", "device", "lr_schedule", "cache_mb"})
-SVGP = frozenset({"n_inducing", "batch_size", "n_steps", "learning_rate", "eval_every", "patience",
-                  "n_eval", "lengthscale", "noise_variance", "predict_batch", "natgrad_gamma", "init"})
-EQL = frozenset({"grid", "epochs_phase1", "epochs_phase2", "division_threshold", "batch_size",
-                 "adam_beta1", "log_alpha_init", "max_batches_per_epoch", "max_validation_windows",
-                 "device", "cache_mb"})
+#: the plateau rule of every iterative learner (methods/plateau.py)
+PLATEAU = frozenset({"patience", "lr_factor", "lr_cuts", "min_delta"})
+LINEAR_SGD = PLATEAU | {"lr", "batch_size", "max_epochs", "max_batches_per_epoch", "validation_windows"}
+NN = PLATEAU | {"grid", "batch_size", "max_epochs", "max_batches_per_epoch", "max_validation_windows", "device",
+                "cache_mb", "weight_average"}
+SVGP = PLATEAU | {"n_inducing", "batch_size", "n_steps", "learning_rate", "eval_every", "n_eval", "lengthscale",
+                  "noise_variance", "predict_batch", "natgrad_gamma", "init", "device"}
+EQL = PLATEAU | {"grid", "epochs_phase1", "epochs_phase2", "division_threshold", "batch_size", "adam_beta1",
+                 "log_alpha_init", "max_batches_per_epoch", "max_validation_windows", "device", "cache_mb",
+                 "weight_average"}
 SYSID_CAD = frozenset({"dt", "viscous_friction"})
 SYSID_FIT = frozenset({"dt", "smoothing_sigma", "cut_fraction", "n_samples", "regularization"})
 SYSID_LS = SYSID_FIT | {"armature"}

@@ -15,7 +15,16 @@ import torch
 from torch import nn
 
 from transdyn.data.windows import Standardization, Windows
-from transdyn.methods.base import Method, curve_convergence
+from transdyn.methods.base import Method
+from transdyn.methods.plateau import Plateau
+
+# Denormal floats take the CPU's slow path: as Adam's second moments and the
+# gradients of nearly settled units fall below ~1e-38, a step at p = 100
+# averaged grew 0.7 -> 3 s per 200-step epoch over 60 epochs; flushed to zero,
+# it stays at 0.7 s (bench/bench_learner_speed.py). Set for the whole process
+# (fit and prediction alike, so a loaded model computes what the fitted one
+# did); a denormal is below float32's resolution of anything this code adds it to.
+torch.set_flush_denormal(True)
 
 
 
@@ -159,9 +168,46 @@ def best_candidate(candidates: list[dict], train_candidate):
     return best
 
 
-def candidate_convergence(training_log: list[dict], index: int, stopped_early: bool) -> dict:
-    """curve_convergence of the selected grid candidate's validation curve."""
-    return curve_convergence([e["val_loss"] for e in training_log if e["candidate"] == index], stopped_early)
+def adam(parameters, lr: float, betas: tuple[float, float] = (0.9, 0.999)) -> torch.optim.Adam:
+    """torch's fused Adam: one kernel for all parameters instead of a dozen
+    elementwise ops per tensor (bench/bench_learner_speed.py: a 2 x 128 step
+    at batch 512 and 147 inputs, 4.8 -> 2.5 ms on one CPU thread)."""
+    return torch.optim.Adam(parameters, lr=float(lr), betas=betas, fused=True)
+
+
+class WeightAverage:
+    """An exponential moving average of a net's weights, the net that is
+    validated and kept: the average of the last ~1 / (1 - decay) steps has the
+    noise of SGD averaged out, so consecutive validation checks differ by the
+    progress made, not by where the last minibatch threw the weights, and the
+    plateau rule sees a plateau only when there is one (Polyak averaging).
+    decay 0 or None: no average, the net itself. The decay warms up as
+    min(decay, (1 + t) / (10 + t)) so the first steps are not held back by the
+    initial weights."""
+
+    def __init__(self, net: nn.Module, decay: float | None):
+        import copy
+
+        self.net, self.decay, self.steps = net, float(decay or 0.0), 0
+        if not 0.0 <= self.decay < 1.0:
+            raise ValueError(f"weight_average must be in [0, 1), got {decay}")
+        self.average = copy.deepcopy(net) if self.decay else net
+        self._pairs = ([p for p in self.average.parameters()], [p for p in net.parameters()]) if self.decay else None
+
+    @torch.no_grad()
+    def update(self) -> None:
+        """After each optimizer step: average <- average + (1 - decay_t) (net - average)."""
+        if not self.decay:
+            return
+        self.steps += 1
+        decay = min(self.decay, (1.0 + self.steps) / (10.0 + self.steps))
+        torch._foreach_lerp_(self._pairs[0], self._pairs[1], 1.0 - decay)
+
+
+def set_learning_rate(optimizer: torch.optim.Optimizer, lr: float) -> None:
+    """Set every parameter group's learning rate (a plateau cut)."""
+    for group in optimizer.param_groups:
+        group["lr"] = float(lr)
 
 
 def clone_state(net: nn.Module) -> dict:
@@ -209,16 +255,24 @@ class TorchGridMethod(Method):
     """A torch network fitted by grid search: every candidate is trained, the
     one with the lowest validation MSE is kept. Subclasses give
     _train_candidate (one candidate -> (net, validation MSE)), _architecture
-    (the selected net's facts, saved beside its weights), _build_net (a net
-    from those facts, for loading) and _stopped_early (whether a candidate's
-    training ended before its budget)."""
+    (the selected net's facts, saved beside its weights) and _build_net (a net
+    from those facts, for loading); each candidate leaves the Plateau that
+    ended its training in plateaus_[index], whose verdict becomes the
+    model's convergence_."""
 
     net_: nn.Module | None
     architecture_: dict | None
     device_: torch.device | None
 
+    def _plateau(self, max_checks: int) -> Plateau:
+        """A fresh plateau rule from the hyper-parameters, for at most max_checks checks."""
+        hp = self.hyperparameters
+        return Plateau(patience=hp["patience"], max_checks=max_checks, lr_factor=hp["lr_factor"],
+                       lr_cuts=hp["lr_cuts"], min_delta=hp["min_delta"])
+
     def _fit(self, train: Windows, validation: Windows, rng: np.random.Generator) -> None:
         self.device_ = resolve_device(self.device)
+        self.plateaus_: dict[int, Plateau] = {}
         val_rows = validation_rows(validation, self.max_validation_windows, rng)
         train_batches, val_batches = batch_sources(train, validation, self.stats_, self.device_,
                                                    self.hyperparameters["cache_mb"])
@@ -228,7 +282,7 @@ class TorchGridMethod(Method):
         self.architecture_ = dict(input_dim=train.input_dim, output_dim=train.output_dim,
                                   **self._architecture(params),
                                   selected=dict(candidate=index, val_loss=val_loss, **params))
-        self.convergence_ = candidate_convergence(self.training_log_, index, self._stopped_early(index))
+        self.convergence_ = self.plateaus_[index].convergence()
 
     def _train_candidate(self, index: int, params: dict, train: BatchSource, validation: BatchSource,
                          val_rows: np.ndarray) -> tuple[nn.Module, float]:
@@ -238,9 +292,6 @@ class TorchGridMethod(Method):
         raise NotImplementedError
 
     def _build_net(self, architecture: dict) -> nn.Module:
-        raise NotImplementedError
-
-    def _stopped_early(self, index: int) -> bool:
         raise NotImplementedError
 
     def _predict(self, inputs: np.ndarray, current: np.ndarray) -> np.ndarray:

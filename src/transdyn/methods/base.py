@@ -84,7 +84,7 @@ class Method:
         self.n_parameters_: int | None = None       # fitted numbers (None: the method does not say)
         self.train_peak_rss_mb_: float | None = None  # peak RSS of the process that fitted it (the train job sets it)
         self.fit_started_at_: float | None = None   # unix time the fit began (the train job sets it)
-        #: did training reach its optimum within the budget (curve_convergence)?
+        #: did training reach its optimum (methods/plateau.py: Plateau.convergence)?
         self.convergence_: dict = dict(converged=None, criterion="not reported", tail_improvement=None)
 
     # ---- public API ---------------------------------------------------------
@@ -197,35 +197,6 @@ class Method:
 
     def _load_state(self, directory: Path) -> None:
         raise NotImplementedError
-
-
-#: a learner whose validation loss still fell by more than this fraction over
-#: the last half of its budget is reported as not converged (the threshold the
-#: benchmark uses for "a 4x budget would change the score": 5 %)
-TAIL_TOLERANCE = 0.05
-
-
-def curve_convergence(losses, stopped_early: bool) -> dict:
-    """Convergence of an iterative fit from its validation-loss curve.
-
-    losses: validation losses at successive checks (epochs or steps), in
-    order; stopped_early: the fit ended because the loss stopped improving
-    (patience), not because the budget ran out. tail_improvement is the
-    relative drop of the best loss over the last half of the checks:
-    (best of the first half - best overall) / best overall.
-    """
-    losses = np.asarray(losses, dtype=np.float64)
-    if losses.size < 2 or not np.isfinite(losses).any():
-        return dict(converged=None, criterion="too few validation checks", tail_improvement=None)
-    best = float(np.nanmin(losses))
-    first_half = losses[: max(1, losses.size // 2)]
-    tail = float((np.nanmin(first_half) - best) / best) if best > 0 else 0.0
-    if stopped_early:
-        return dict(converged=True, criterion="early stopping: validation plateaued", tail_improvement=tail)
-    converged = tail <= TAIL_TOLERANCE
-    criterion = (f"budget exhausted; validation improved {100 * tail:.1f} % over the last half "
-                 f"({'<=' if converged else '>'} {100 * TAIL_TOLERANCE:.0f} %)")
-    return dict(converged=converged, criterion=criterion, tail_improvement=tail)
 
 
 def no_change_prediction(current: np.ndarray) -> np.ndarray:

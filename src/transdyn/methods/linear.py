@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 from scipy.linalg import blas, cho_factor, cho_solve
 
-from transdyn.methods.base import Method, curve_convergence, register
+from transdyn.methods.base import Method, register
+from transdyn.methods.plateau import Plateau
 from transdyn.data.windows import Windows
 
 
@@ -145,15 +146,25 @@ class LinearRidge(_LinearBase):
 
 @register("linear-sgd")
 class LinearSGD(_LinearBase):
-    """Least squares by minibatch stochastic gradient (Adam) with early
-    stopping. Hyper-parameters: lr, batch_size, max_epochs, patience,
-    max_batches_per_epoch (None = a full pass), validation_windows."""
+    """Least squares by minibatch stochastic gradient (Adam), trained until the
+    validation loss plateaus. Hyper-parameters: lr, batch_size, max_epochs
+    (the most epochs, i.e. validation checks), max_batches_per_epoch (None = a
+    full pass), validation_windows, and the plateau rule's patience,
+    lr_factor, lr_cuts, min_delta (methods/plateau.py)."""
 
     def __init__(self, seed=0, lr=1e-3, batch_size=512, max_epochs=20, patience=3,
-                 max_batches_per_epoch=None, validation_windows=20000):
+                 max_batches_per_epoch=None, validation_windows=20000, lr_factor=0.3, lr_cuts=2,
+                 min_delta=0.002):
         super().__init__(seed=seed, lr=lr, batch_size=batch_size, max_epochs=max_epochs,
                          patience=patience, max_batches_per_epoch=max_batches_per_epoch,
-                         validation_windows=validation_windows)
+                         validation_windows=validation_windows, lr_factor=lr_factor, lr_cuts=lr_cuts,
+                         min_delta=min_delta)
+        self._plateau()   # a bad plateau setting is refused at construction
+
+    def _plateau(self) -> Plateau:
+        hp = self.hyperparameters
+        return Plateau(patience=hp["patience"], max_checks=hp["max_epochs"], lr_factor=hp["lr_factor"],
+                       lr_cuts=hp["lr_cuts"], min_delta=hp["min_delta"])
 
     def _validation_loss(self, validation: Windows, rows) -> float:
         x = _design(self.stats_, validation.inputs(rows))
@@ -174,23 +185,24 @@ class LinearSGD(_LinearBase):
         hp = self.hyperparameters
         self.weights_ = np.zeros((train.input_dim + 1, 9))
         val_rows = _training_rows(validation, hp["validation_windows"], rng)
-        adam = _Adam(self.weights_.shape, float(hp["lr"]))
-        best, best_weights, stale, stopped = np.inf, self.weights_.copy(), 0, False
+        lr = float(hp["lr"])
+        adam, plateau = _Adam(self.weights_.shape, lr), self._plateau()
+        best_weights = self.weights_.copy()
         for epoch in range(int(hp["max_epochs"])):
             start = time.perf_counter()
             train_loss = self._epoch(train, rng, adam)
             val_loss = self._validation_loss(validation, val_rows)
             self.training_log_.append(dict(epoch=epoch, train_loss=train_loss, val_loss=val_loss,
-                                           seconds=time.perf_counter() - start))
-            if val_loss < best:
-                best, best_weights, stale = val_loss, self.weights_.copy(), 0
-            else:
-                stale += 1
-                if stale >= int(hp["patience"]):
-                    stopped = True
-                    break
+                                           learning_rate=adam.lr, seconds=time.perf_counter() - start))
+            step = plateau.observe(val_loss)
+            if step.is_best:
+                best_weights = self.weights_.copy()
+            if step.lr_cut:
+                adam.lr = lr * plateau.lr_scale
+            if step.stop:
+                break
         self.weights_ = best_weights
-        self.convergence_ = curve_convergence([e["val_loss"] for e in self.training_log_], stopped)
+        self.convergence_ = plateau.convergence()
 
 
 class _Adam:

@@ -22,8 +22,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from transdyn.methods._torch import (BatchSource, TorchGridMethod, clone_state, epoch_rows, epoch_windows,
-                                     grid_candidates, seed_torch, validation_mse)
+from transdyn.methods._torch import (BatchSource, TorchGridMethod, WeightAverage, adam, clone_state, epoch_rows,
+                                     grid_candidates, seed_torch, set_learning_rate, validation_mse)
 from transdyn.methods.base import Method, register
 
 def build_mlp(input_dim: int, layers: int, units: int, output_dim: int) -> nn.Sequential:
@@ -50,7 +50,6 @@ def hidden_kernel_l2(net: nn.Sequential) -> torch.Tensor:
 
 
 GRID_KEYS = ("lr", "l2", "layers", "units")
-LR_SCHEDULES = ("constant", "cosine")
 
 
 @register("nn")
@@ -63,76 +62,84 @@ class NeuralNetwork(TorchGridMethod):
         reference code's num_layers also counted the output layer);
         l2 = c in loss + c * sum ||W||^2 over the hidden kernels.
       batch_size: Adam minibatch size (paper 512).
-      max_epochs, patience: early stopping on validation MSE (epochs without
-        improvement); the best epoch's weights are kept.
       max_batches_per_epoch: null = full epoch, else a random subset of
-        max_batches_per_epoch * batch_size windows per epoch.
+        max_batches_per_epoch * batch_size windows per epoch; the validation
+        split is scored after every epoch.
+      max_epochs: the most epochs (validation checks) a fit may take.
+      patience, lr_factor, lr_cuts, min_delta: the plateau rule
+        (methods/plateau.py): after `patience` epochs without a validation
+        improvement > min_delta the lr is multiplied by lr_factor, at most
+        lr_cuts times; `patience` more such epochs at the last lr end the
+        fit (early stopping). lr_cuts 0: a constant lr, as the paper's.
       max_validation_windows: null = score all validation windows each epoch,
         else a fixed random subset of that many.
       device: auto | cpu | cuda.
-      lr_schedule: constant | cosine (per step, from lr to 0 over max_epochs).
       cache_mb: training / validation windows are gathered and standardized
         once when they fit in this many MB (float32), else per batch.
+      weight_average: decay of the moving average of the weights that is
+        validated and kept (e.g. 0.999: the last ~1000 steps); null: the
+        weights themselves, as the paper's.
     """
 
     def __init__(self, seed: int = 0, grid: dict | None = None, batch_size: int = 512,
                  max_epochs: int = 20, patience: int = 3, max_batches_per_epoch: int | None = None,
                  max_validation_windows: int | None = None, device: str = "auto",
-                 lr_schedule: str = "constant", cache_mb: float = 1024):
+                 lr_factor: float = 0.3, lr_cuts: int = 2, min_delta: float = 0.002, cache_mb: float = 1024,
+                 weight_average: float | None = None):
         grid = dict(lr=[1e-3], l2=[1e-4], layers=[2], units=[128]) if grid is None else grid
-        if lr_schedule not in LR_SCHEDULES:
-            raise ValueError(f"nn: lr_schedule must be one of {LR_SCHEDULES}, got {lr_schedule!r}")
         super().__init__(seed, grid=grid, batch_size=batch_size, max_epochs=max_epochs,
                          patience=patience, max_batches_per_epoch=max_batches_per_epoch,
                          max_validation_windows=max_validation_windows, device=device,
-                         lr_schedule=lr_schedule, cache_mb=cache_mb)
+                         lr_factor=lr_factor, lr_cuts=lr_cuts, min_delta=min_delta, cache_mb=cache_mb,
+                         weight_average=weight_average)
         self.candidates = grid_candidates(grid, GRID_KEYS)
-        self.batch_size, self.max_epochs, self.patience = int(batch_size), int(max_epochs), int(patience)
+        self.batch_size, self.max_epochs = int(batch_size), int(max_epochs)
         self.max_batches_per_epoch = max_batches_per_epoch
         self.max_validation_windows = max_validation_windows
         self.device = device
+        self._plateau(self.max_epochs)   # a bad plateau setting is refused at construction
         self.net_: nn.Sequential | None = None
         self.architecture_: dict | None = None
         self.device_: torch.device | None = None
-        self._stopped_early_by: dict[int, bool] = {}   # candidate -> ended by patience
 
     # ---- fitting -----------------------------------------------------------
     def _architecture(self, params: dict) -> dict:
         return dict(layers=int(params["layers"]), units=int(params["units"]))
 
-    def _stopped_early(self, index: int) -> bool:
-        return self._stopped_early_by[index]
-
     def _train_candidate(self, index: int, params: dict, train: BatchSource, validation: BatchSource,
                          val_rows: np.ndarray) -> tuple[nn.Sequential, float]:
-        """One candidate with early stopping -> (net with its best weights, best val MSE)."""
+        """One candidate trained until its validation MSE plateaus (methods/plateau.py)
+        -> (net with its best weights, best val MSE)."""
         # Re-seeding per candidate makes a candidate's result independent of
         # its position in the grid (and equal to a one-candidate fit).
         seed_torch(self.seed)
         shuffle_rng = np.random.default_rng(self.seed)
         dims = train.windows.input_dim, train.windows.output_dim
         net = build_mlp(dims[0], params["layers"], params["units"], dims[1]).to(self.device_)
-        optimizer = torch.optim.Adam(net.parameters(), lr=float(params["lr"]))
-        scheduler = self._lr_scheduler(optimizer, train)
-        best_state, best_loss, since_best = clone_state(net), np.inf, 0
-        self._stopped_early_by[index] = False
+        lr = float(params["lr"])
+        optimizer = adam(net.parameters(), lr)
+        average = WeightAverage(net, self.hyperparameters["weight_average"])
+        plateau = self._plateau(self.max_epochs)
+        best_state = clone_state(average.average)
         for epoch in range(self.max_epochs):
             started = time.perf_counter()
-            train_loss = self._train_epoch(net, optimizer, scheduler, float(params["l2"]), train, shuffle_rng)
-            val_loss = validation_mse(net, validation, val_rows, self.stats_, self.device_)
-            self.training_log_.append(dict(candidate=index, epoch=epoch, train_loss=train_loss,
-                                           val_loss=val_loss, seconds=time.perf_counter() - started, **params))
-            if val_loss < best_loss:
-                best_state, best_loss, since_best = clone_state(net), val_loss, 0
-            else:
-                since_best += 1
-                if since_best >= self.patience:
-                    self._stopped_early_by[index] = True
-                    break
+            train_loss = self._train_epoch(net, optimizer, average, float(params["l2"]), train, shuffle_rng)
+            val_loss = validation_mse(average.average, validation, val_rows, self.stats_, self.device_)
+            self.training_log_.append(dict(candidate=index, epoch=epoch, train_loss=train_loss, val_loss=val_loss,
+                                           learning_rate=lr * plateau.lr_scale, seconds=time.perf_counter() - started,
+                                           **params))
+            step = plateau.observe(val_loss)
+            if step.is_best:
+                best_state = clone_state(average.average)
+            if step.lr_cut:
+                set_learning_rate(optimizer, lr * plateau.lr_scale)
+            if step.stop:
+                break
+        self.plateaus_[index] = plateau
         net.load_state_dict(best_state)
-        return net, float(best_loss)
+        return net, float(plateau.best)
 
-    def _train_epoch(self, net: nn.Sequential, optimizer, scheduler, l2: float, train: BatchSource,
+    def _train_epoch(self, net: nn.Sequential, optimizer, average: WeightAverage, l2: float, train: BatchSource,
                      rng: np.random.Generator) -> float:
         """One (possibly capped) epoch of Adam steps -> mean minibatch MSE (standardized)."""
         net.train()
@@ -144,26 +151,24 @@ class NeuralNetwork(TorchGridMethod):
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
-            if scheduler is not None:
-                scheduler.step()
-            losses.append(float(mse.detach()))
-        return float(np.mean(losses))
-
-    def _lr_scheduler(self, optimizer, train: BatchSource):
-        """None (constant lr), or a per-step cosine decay to 0 over the whole
-        budget (max_epochs epochs), so the last steps take small, averaging
-        steps whatever the budget (a 4x budget decays 4x more slowly)."""
-        if self.hyperparameters["lr_schedule"] == "constant":
-            return None
-        size = epoch_windows(train.windows.n, self.batch_size, self.max_batches_per_epoch)
-        total = max(1, -(-size // self.batch_size) * self.max_epochs)   # optimizer steps in the budget
-        return torch.optim.lr_scheduler.LambdaLR(
-            optimizer, lambda k: 0.5 * (1.0 + np.cos(np.pi * min(k, total) / total)))
+            average.update()
+            losses.append(mse.detach())
+        return float(torch.stack(losses).mean())
 
     # ---- persistence -------------------------------------------------------------
     def _build_net(self, architecture: dict) -> nn.Sequential:
         return build_mlp(architecture["input_dim"], architecture["layers"], architecture["units"],
                          architecture["output_dim"])
+
+
+def members_convergence(members: list[dict]) -> dict:
+    """An ensemble is converged when every member is (unknown if any is);
+    its tail improvement is the members' largest."""
+    flags = [m.get("converged") for m in members]
+    tails = [m["tail_improvement"] for m in members if m.get("tail_improvement") is not None]
+    done = sum(bool(f) for f in flags if f is not None)
+    return dict(converged=None if None in flags else all(flags), tail_improvement=max(tails, default=None),
+                criterion=f"{done} of {len(members)} members converged; member 0: {members[0].get('criterion')}")
 
 
 @register("nn-ensemble")
@@ -182,12 +187,14 @@ class NeuralNetworkEnsemble(Method):
     def __init__(self, seed: int = 0, n_members: int = 5, grid: dict | None = None, batch_size: int = 512,
                  max_epochs: int = 20, patience: int = 3, max_batches_per_epoch: int | None = None,
                  max_validation_windows: int | None = None, device: str = "auto",
-                 lr_schedule: str = "constant", cache_mb: float = 1024):
+                 lr_factor: float = 0.3, lr_cuts: int = 2, min_delta: float = 0.002, cache_mb: float = 1024,
+                 weight_average: float | None = None):
         if int(n_members) < 2:
             raise ValueError(f"nn-ensemble: n_members must be >= 2 (a variance needs two), got {n_members}")
         member = dict(grid=grid, batch_size=batch_size, max_epochs=max_epochs, patience=patience,
                       max_batches_per_epoch=max_batches_per_epoch, max_validation_windows=max_validation_windows,
-                      device=device, lr_schedule=lr_schedule, cache_mb=cache_mb)
+                      device=device, lr_factor=lr_factor, lr_cuts=lr_cuts, min_delta=min_delta,
+                      cache_mb=cache_mb, weight_average=weight_average)
         super().__init__(seed, n_members=n_members, **member)
         self.member_hyperparameters = member
         self.members_: list[NeuralNetwork] = []
@@ -201,11 +208,7 @@ class NeuralNetworkEnsemble(Method):
             # one curve per member (MLflow's charts): the member is the candidate index
             self.training_log_ += [dict(e, member=k, candidate=f"{k}.{e.get('candidate', 0)}")
                                    for e in member.training_log_]
-        flags = [m.convergence_.get("converged") for m in self.members_]
-        tails = [m.convergence_.get("tail_improvement") for m in self.members_]
-        self.convergence_ = dict(converged=None if None in flags else all(flags),
-                                 criterion=f"every member: {self.members_[0].convergence_.get('criterion')}",
-                                 tail_improvement=max((t for t in tails if t is not None), default=None))
+        self.convergence_ = members_convergence([m.convergence_ for m in self.members_])
 
     def _member_predictions(self, inputs, current) -> np.ndarray:
         return np.stack([m.predict(inputs, current) for m in self.members_])     # (M, n, 9)

@@ -39,7 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
-from transdyn.methods.base import Method, curve_convergence, register
+from transdyn.methods.base import Method, register
+from transdyn.methods.plateau import Plateau
 from transdyn.data.windows import Windows
 
 STATE_FILE = "svgp_parameters.npz"
@@ -236,6 +237,19 @@ def posterior_mean(arrays: dict, x: np.ndarray) -> np.ndarray:
 
 
 INITS = ("random", "kmeans")
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def tf_device(name: str, gpus: list) -> str:
+    """The TensorFlow device a fit runs on: "auto" -> the first GPU when
+    TensorFlow sees one (gpus: tf.config.list_physical_devices("GPU")), else
+    the CPU; "cuda" without a GPU is refused rather than run slowly on the CPU."""
+    if name not in DEVICES:
+        raise ValueError(f"svgp: device must be one of {DEVICES}, got {name!r}")
+    if name == "cuda" and not gpus:
+        raise ValueError("svgp: device 'cuda' requested but TensorFlow sees no GPU "
+                         "(tf.config.list_physical_devices('GPU') is empty)")
+    return "/GPU:0" if gpus and name != "cpu" else "/CPU:0"
 
 
 def initial_inducing(train: Windows, stats, m: int, init: str, rng: np.random.Generator) -> np.ndarray:
@@ -280,11 +294,16 @@ class SparseVariationalGP(Method):
       n_inducing     inducing points M (paper 1000), initialized at a seeded
                      random subset of the standardized training inputs.
       batch_size     minibatch of the ELBO (paper 1000).
-      n_steps        Adam steps.
       learning_rate  Adam step size.
+      n_steps        the most optimizer steps.
       eval_every     steps between validation checks (0: only at the end);
                      the parameters with the lowest validation MSE are kept.
-      patience       stop after this many checks without improvement (None: never).
+      patience, lr_factor, lr_cuts, min_delta
+                     the plateau rule (methods/plateau.py): after `patience`
+                     checks without a validation improvement > min_delta the
+                     learning rate and the natural-gradient step are scaled
+                     by lr_factor, at most lr_cuts times; `patience` more such
+                     checks at the last rate end the fit (early stopping).
       n_eval         validation windows used for the checks (a seeded subset;
                      the full validation set at p = 1000 is slow to predict).
       lengthscale    initial lengthscale in units of sqrt(input_dim): inputs
@@ -297,20 +316,27 @@ class SparseVariationalGP(Method):
                      natural-gradient step of that size on q(u) before each
                      Adam step on the rest.
       init           inducing points: "random" training inputs or "kmeans" centroids.
+      device         auto (the first GPU TensorFlow sees, else the CPU) | cpu | cuda.
     """
 
     predicts_distribution = True
 
     def __init__(self, seed: int = 0, n_inducing: int = 1000, batch_size: int = 1000, n_steps: int = 1000,
-                 learning_rate: float = 0.01, eval_every: int = 100, patience: int | None = None,
+                 learning_rate: float = 0.01, eval_every: int = 100, patience: int = 5,
                  n_eval: int = 4096, lengthscale: float = 1.0, noise_variance: float = 0.1,
-                 predict_batch: int = 1024, natgrad_gamma: float | None = None, init: str = "random"):
+                 predict_batch: int = 1024, natgrad_gamma: float | None = None, init: str = "random",
+                 lr_factor: float = 0.3, lr_cuts: int = 2, min_delta: float = 0.002, device: str = "auto"):
         if init not in INITS:
             raise ValueError(f"svgp: init must be one of {INITS}, got {init!r}")
         super().__init__(seed, n_inducing=n_inducing, batch_size=batch_size, n_steps=n_steps,
                          learning_rate=learning_rate, eval_every=eval_every, patience=patience,
                          n_eval=n_eval, lengthscale=lengthscale, noise_variance=noise_variance,
-                         predict_batch=predict_batch, natgrad_gamma=natgrad_gamma, init=init)
+                         predict_batch=predict_batch, natgrad_gamma=natgrad_gamma, init=init,
+                         lr_factor=lr_factor, lr_cuts=lr_cuts, min_delta=min_delta, device=device)
+        if device not in DEVICES:
+            raise ValueError(f"svgp: device must be one of {DEVICES}, got {device!r}")
+        Plateau(patience=patience, max_checks=1, lr_factor=lr_factor, lr_cuts=lr_cuts,
+                min_delta=min_delta)   # a bad plateau setting is refused at construction
         self._model = None                 # the GPflow SVGP (rebuilt on demand after load)
         self._saved_values: dict | None = None   # its unconstrained values, after load
         self.shape_: dict | None = None    # input_dim, n_outputs, n_inducing, num_data
@@ -342,7 +368,8 @@ class SparseVariationalGP(Method):
         self.shape_ = dict(input_dim=train.input_dim, n_outputs=train.output_dim, n_inducing=m, num_data=train.n)
         self.model_ = self._new_model(initial_inducing(train, self.stats_, m, hp["init"], rng))
         eval_rows = np.sort(rng.choice(validation.n, size=min(int(hp["n_eval"]), validation.n), replace=False))
-        self._optimize(train, validation, eval_rows, rng)
+        with tf.device(tf_device(hp["device"], tf.config.list_physical_devices("GPU"))):
+            self._optimize(train, validation, eval_rows, rng)
         self.posterior_ = posterior_mean_arrays(self.model_)
 
     def _new_model(self, inducing: np.ndarray):
@@ -352,25 +379,25 @@ class SparseVariationalGP(Method):
         return build_model(shape["input_dim"], shape["n_outputs"], inducing, shape["num_data"],
                            float(hp["lengthscale"]) * np.sqrt(shape["input_dim"]), float(hp["noise_variance"]))
 
-    def _train_step(self):
+    def _train_step(self, optimizer, gamma: float | None):
         """A compiled step on the negative minibatch ELBO: (x (b, D), z (b, 9)) -> loss.
 
-        Adam on the hyper-parameters and Z; q(u) by Adam too, or, with
-        natgrad_gamma, by a natural-gradient step of that size first (Hensman
-        et al. 2013; Salimbeni et al. 2018): for a Gaussian likelihood one
-        step of size 1 on the full data would be the optimal q, so q tracks
-        the moving hyper-parameters instead of crawling after them.
+        Adam (`optimizer`) on the hyper-parameters and Z; q(u) by Adam too, or,
+        with gamma, by a natural-gradient step of that size first (Hensman et
+        al. 2013; Salimbeni et al. 2018): for a Gaussian likelihood one step of
+        size 1 on the full data would be the optimal q, so q tracks the moving
+        hyper-parameters instead of crawling after them. A plateau cut traces
+        the step again with the smaller gamma (twice per fit at most).
         """
         import gpflow
         import tensorflow as tf
 
-        model, gamma = self.model_, self.hyperparameters["natgrad_gamma"]
+        model = self.model_
         if gamma:
             gpflow.set_trainable(model.q_mu, False)
             gpflow.set_trainable(model.q_sqrt, False)
             natgrad = gpflow.optimizers.NaturalGradient(gamma=float(gamma))
         variables = model.trainable_variables
-        optimizer = tf.keras.optimizers.Adam(learning_rate=float(self.hyperparameters["learning_rate"]))
         optimizer.build(variables)              # slots made eagerly, not inside the traced step
         spec = [tf.TensorSpec([None, self.shape_["input_dim"]], tf.float64),
                 tf.TensorSpec([None, self.shape_["n_outputs"]], tf.float64)]
@@ -389,13 +416,20 @@ class SparseVariationalGP(Method):
 
     def _optimize(self, train: Windows, validation: Windows, eval_rows: np.ndarray,
                   rng: np.random.Generator) -> None:
-        """Adam for n_steps, validating every eval_every steps; keeps the best snapshot."""
+        """Adam (+ natural gradients) until the validation MSE plateaus
+        (methods/plateau.py), checked every eval_every steps, at most n_steps;
+        keeps the best snapshot. A plateau cut scales Adam's learning rate and
+        the natural-gradient step alike."""
+        import tensorflow as tf
+
         hp = self.hyperparameters
         n_steps, every = int(hp["n_steps"]), int(hp["eval_every"]) or int(hp["n_steps"])
-        patience = hp["patience"]
-        step, rows = self._train_step(), row_stream(train.n, int(hp["batch_size"]), rng)
-        best, best_mse, stale, losses, start = None, np.inf, 0, [], time.perf_counter()
-        stopped = False
+        lr, gamma = float(hp["learning_rate"]), hp["natgrad_gamma"]
+        plateau = Plateau(patience=hp["patience"], max_checks=-(-n_steps // every), lr_factor=hp["lr_factor"],
+                          lr_cuts=hp["lr_cuts"], min_delta=hp["min_delta"])
+        optimizer = tf.keras.optimizers.Adam(learning_rate=lr)
+        step, rows = self._train_step(optimizer, gamma), row_stream(train.n, int(hp["batch_size"]), rng)
+        best, losses, start = None, [], time.perf_counter()
         for k in range(1, n_steps + 1):
             batch = next(rows)
             x = self.stats_.scale_inputs(train.inputs(batch))
@@ -406,18 +440,20 @@ class SparseVariationalGP(Method):
             mse = self._validation_mse(validation, eval_rows)
             # ELBO: GPflow's full-data estimate (loss = -ELBO), averaged since the last check
             self.training_log_.append(dict(step=k, elbo=-float(np.mean(losses)), validation_mse=mse,
-                                           seconds=time.perf_counter() - start))
+                                           learning_rate=lr * plateau.lr_scale, seconds=time.perf_counter() - start))
             losses = []
-            if mse < best_mse:
-                best, best_mse, stale = unconstrained_values(self.model_), mse, 0
-            else:
-                stale += 1
-                if patience is not None and stale >= int(patience):
-                    stopped = True
-                    break
+            verdict = plateau.observe(mse)
+            if verdict.is_best:
+                best = unconstrained_values(self.model_)
+            if verdict.stop:
+                break
+            if verdict.lr_cut:
+                optimizer.learning_rate.assign(lr * plateau.lr_scale)
+                if gamma:
+                    step = self._train_step(optimizer, float(gamma) * plateau.lr_scale)
         if best is not None:
             assign_unconstrained(self.model_, best)
-        self.convergence_ = curve_convergence([e["validation_mse"] for e in self.training_log_], stopped)
+        self.convergence_ = plateau.convergence()
 
     def _validation_mse(self, validation: Windows, rows: np.ndarray) -> float:
         """Mean squared error of the standardized change on the given validation rows."""
