@@ -42,7 +42,7 @@ BUDGET_KEYS = {"nn": ("max_epochs", "patience"),   # nn-ensemble: its members ar
 DEFAULT_CELLS = ["1,1,raw", "10,10,raw", "100,1,avg", "1000,10,avg", "1000,1,raw"]
 TOLERANCE = 0.05
 #: where the check is kept for the report's convergence table (report.convergence_check)
-RECORD = "docs/results/convergence_check.csv"
+RECORD = "docs/convergence_check.csv"
 
 
 def scaled(hyperparameters: dict, method: str, factor: float) -> dict:
@@ -161,9 +161,9 @@ def _update_record(path: Path, new) -> None:
     from transdyn.files import write_atomically
 
     keys = ["method", "cell", "hyperparameters_digest"]
-    old = pd.read_csv(path) if path.exists() else pd.DataFrame(columns=new.columns)
+    old = pd.read_csv(path) if path.exists() else new.iloc[:0]
     kept = old[~old.set_index(keys).index.isin(new.set_index(keys).index)]
-    merged = pd.concat([kept, new], ignore_index=True).sort_values(keys)
+    merged = (pd.concat([kept, new], ignore_index=True) if len(kept) else new).sort_values(keys)
     path.parent.mkdir(parents=True, exist_ok=True)
     write_atomically({path: lambda tmp: merged.to_csv(tmp, index=False)})
     print(f"record: {path} ({len(merged)} rows)")

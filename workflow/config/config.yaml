@@ -185,7 +185,8 @@ methods:
     # epochs of 200 batches, each followed by a validation check; the plateau
     # rule (methods/plateau.py) cuts the lr and stops the fit
     hyperparameters: {lr: 0.01, batch_size: 512, max_epochs: 200, max_batches_per_epoch: 200,
-                      validation_windows: 20000, patience: 5, lr_factor: 0.3, lr_cuts: 2, min_delta: 0.002}
+                      validation_windows: 20000, patience: 5, lr_factor: 0.3, lr_cuts: 2, min_delta: 0.002,
+                      weight_average: 0.999}
   nn:
     variants: [real, sim]
     hyperparameters:
@@ -228,10 +229,13 @@ methods:
       device: auto
   svgp:
     variants: [real, sim]
-    # natural-gradient steps on q(u), k-means inducing points; a validation
-    # check every 100 steps, the plateau rule ends the fit (n_steps: the cap)
-    hyperparameters: {n_inducing: 128, batch_size: 1000, n_steps: 20000, learning_rate: 0.01,
-                      eval_every: 100, patience: 5, lr_factor: 0.3, lr_cuts: 2, min_delta: 0.002,
+    # natural-gradient steps on q(u), k-means inducing points, a validation
+    # check every 50 steps and the plateau rule. NOT converged at this cap:
+    # a step costs ~0.3 s at 128 inducing points and batch 1000 (float64, one
+    # thread), so training every svgp cell to its plateau is hours on 2 cores
+    # (README, "Convergence"); n_steps caps it and the report says so.
+    hyperparameters: {n_inducing: 64, batch_size: 500, n_steps: 400, learning_rate: 0.03,
+                      eval_every: 50, patience: 5, lr_factor: 0.3, lr_cuts: 2, min_delta: 0.002,
                       n_eval: 2048, lengthscale: 1.0, noise_variance: 0.1, predict_batch: 1024,
                       natgrad_gamma: 0.1, init: kmeans, device: auto}   # paper: 1000 inducing points, batch 1000
   eql:
@@ -302,7 +306,7 @@ report:
   # bench/bench_convergence.py's record: 4x the maximum and the patience, per
   # learner and sample cell; the convergence table shows the worst gap measured
   # at exactly this run's hyper-parameters (none: "not checked")
-  convergence_check: docs/results/convergence_check.csv
+  convergence_check: docs/convergence_check.csv
 
 figures:
   rollout: 0                                 # which rollout of each block is plotted

@@ -32,7 +32,8 @@ SYSID = Support(horizons=(1, 10, 100), histories=(1,), averaging=(False,))
 LINEAR = frozenset({"ridge", "jitter", "batch_size", "max_windows", "gram_budget_gflop"})
 #: the plateau rule of every iterative learner (methods/plateau.py)
 PLATEAU = frozenset({"patience", "lr_factor", "lr_cuts", "min_delta"})
-LINEAR_SGD = PLATEAU | {"lr", "batch_size", "max_epochs", "max_batches_per_epoch", "validation_windows"}
+LINEAR_SGD = PLATEAU | {"lr", "batch_size", "max_epochs", "max_batches_per_epoch", "validation_windows",
+                        "weight_average"}
 NN = PLATEAU | {"grid", "batch_size", "max_epochs", "max_batches_per_epoch", "max_validation_windows", "device",
                 "cache_mb", "weight_average"}
 SVGP = PLATEAU | {"n_inducing", "batch_size", "n_steps", "learning_rate", "eval_every", "n_eval", "lengthscale",

@@ -149,16 +149,20 @@ class LinearSGD(_LinearBase):
     """Least squares by minibatch stochastic gradient (Adam), trained until the
     validation loss plateaus. Hyper-parameters: lr, batch_size, max_epochs
     (the most epochs, i.e. validation checks), max_batches_per_epoch (None = a
-    full pass), validation_windows, and the plateau rule's patience,
-    lr_factor, lr_cuts, min_delta (methods/plateau.py)."""
+    full pass), validation_windows, the plateau rule's patience, lr_factor,
+    lr_cuts, min_delta (methods/plateau.py), and weight_average: the decay of
+    the moving average of the weights that is validated and kept (as nn's;
+    null: the iterate itself)."""
 
     def __init__(self, seed=0, lr=1e-3, batch_size=512, max_epochs=20, patience=3,
                  max_batches_per_epoch=None, validation_windows=20000, lr_factor=0.3, lr_cuts=2,
-                 min_delta=0.002):
+                 min_delta=0.002, weight_average=None):
         super().__init__(seed=seed, lr=lr, batch_size=batch_size, max_epochs=max_epochs,
                          patience=patience, max_batches_per_epoch=max_batches_per_epoch,
                          validation_windows=validation_windows, lr_factor=lr_factor, lr_cuts=lr_cuts,
-                         min_delta=min_delta)
+                         min_delta=min_delta, weight_average=weight_average)
+        if not 0.0 <= float(weight_average or 0.0) < 1.0:
+            raise ValueError(f"linear-sgd: weight_average must be in [0, 1), got {weight_average}")
         self._plateau()   # a bad plateau setting is refused at construction
 
     def _plateau(self) -> Plateau:
@@ -166,11 +170,12 @@ class LinearSGD(_LinearBase):
         return Plateau(patience=hp["patience"], max_checks=hp["max_epochs"], lr_factor=hp["lr_factor"],
                        lr_cuts=hp["lr_cuts"], min_delta=hp["min_delta"])
 
-    def _validation_loss(self, validation: Windows, rows) -> float:
+    def _validation_loss(self, validation: Windows, rows, weights=None) -> float:
         x = _design(self.stats_, validation.inputs(rows))
-        return float(np.mean((x @ self.weights_ - self._scaled_target(validation, rows)) ** 2))
+        weights = self.weights_ if weights is None else weights
+        return float(np.mean((x @ weights - self._scaled_target(validation, rows)) ** 2))
 
-    def _epoch(self, train: Windows, rng, adam: "_Adam") -> float:
+    def _epoch(self, train: Windows, rng, adam: "_Adam", average: "_Average") -> float:
         hp, losses = self.hyperparameters, []
         for i, rows in enumerate(train.batches(int(hp["batch_size"]), rng)):
             if hp["max_batches_per_epoch"] is not None and i >= hp["max_batches_per_epoch"]:
@@ -178,6 +183,7 @@ class LinearSGD(_LinearBase):
             x = _design(self.stats_, train.inputs(rows))
             residual = x @ self.weights_ - self._scaled_target(train, rows)
             adam.step(self.weights_, 2.0 * x.T @ residual / rows.size)
+            average.update(self.weights_)
             losses.append(float(np.mean(residual**2)))
         return float(np.mean(losses))
 
@@ -187,22 +193,40 @@ class LinearSGD(_LinearBase):
         val_rows = _training_rows(validation, hp["validation_windows"], rng)
         lr = float(hp["lr"])
         adam, plateau = _Adam(self.weights_.shape, lr), self._plateau()
+        average = _Average(self.weights_, hp["weight_average"])
         best_weights = self.weights_.copy()
         for epoch in range(int(hp["max_epochs"])):
             start = time.perf_counter()
-            train_loss = self._epoch(train, rng, adam)
-            val_loss = self._validation_loss(validation, val_rows)
+            train_loss = self._epoch(train, rng, adam, average)
+            val_loss = self._validation_loss(validation, val_rows, average.weights)
             self.training_log_.append(dict(epoch=epoch, train_loss=train_loss, val_loss=val_loss,
                                            learning_rate=adam.lr, seconds=time.perf_counter() - start))
             step = plateau.observe(val_loss)
             if step.is_best:
-                best_weights = self.weights_.copy()
+                best_weights = average.weights.copy()
             if step.lr_cut:
                 adam.lr = lr * plateau.lr_scale
             if step.stop:
                 break
         self.weights_ = best_weights
         self.convergence_ = plateau.convergence()
+
+
+class _Average:
+    """The moving average of the weights (methods/_torch.py's WeightAverage, in
+    numpy): decay_t = min(decay, (1 + t) / (10 + t)); decay 0 or None: the
+    iterate itself."""
+
+    def __init__(self, weights: np.ndarray, decay):
+        self.decay, self.steps = float(decay or 0.0), 0
+        self.weights = weights.copy() if self.decay else weights
+
+    def update(self, weights: np.ndarray) -> None:
+        if not self.decay:
+            return
+        self.steps += 1
+        decay = min(self.decay, (1.0 + self.steps) / (10.0 + self.steps))
+        self.weights += (1.0 - decay) * (weights - self.weights)
 
 
 class _Adam:
