@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 JOBS ?= 2
 
-.PHONY: venv reproduce data test test-slurm mutation lint ui clean
+.PHONY: venv reproduce quick data test test-slurm mutation lint ui clean
 
 $(BIN)/snakemake: envs/requirements.lock pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (transdyn needs Python 3.11; set PYTHON=...)"; exit 1; }
@@ -19,6 +19,10 @@ venv: $(BIN)/snakemake
 
 reproduce: venv
 	$(BIN)/snakemake -j$(JOBS)
+
+# A look at the whole pipeline in minutes; the report says its learners are not converged.
+quick: venv
+	$(BIN)/snakemake -j$(JOBS) --configfile workflow/config/quick.yaml
 
 data: venv
 	$(BIN)/snakemake -j$(JOBS) data

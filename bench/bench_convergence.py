@@ -103,10 +103,17 @@ def main() -> None:
     parser.add_argument("--record", type=Path, default=Path(__file__).parent.parent / RECORD,
                         help="the check the report reads (rows of the same method, cell and hyper-parameters replaced)")
     parser.add_argument("--cache", type=Path, default=Path("/tmp/transdyn-bench-training"))
+    parser.add_argument("--show", action="store_true",
+                        help="print the record as the README's markdown table and exit")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         return _child(args)
+    if args.show:
+        import pandas as pd
+
+        print(record_markdown(pd.read_csv(args.record)))
+        return
     sys.path.insert(0, str(Path(__file__).parent))
     from bench_training import _record_split
 
@@ -152,6 +159,20 @@ def main() -> None:
         pd.DataFrame(rows).to_csv(args.csv, index=False)
     if rows and args.record:
         _update_record(args.record, pd.DataFrame(rows))
+
+
+def record_markdown(record) -> str:
+    """The record as the README shows it: one row per (method, cell), in the record's order."""
+    lines = ["| learner | cell (p, h, inputs) | score 1x | score 4x | gap | MSE gap | fit 1x / 4x [s] "
+             "| checks 1x / 4x | in-run verdict (1x) | within 5 % | commit |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in record.itertuples():
+        verdict = "converged" if r.converged_1x is True or str(r.converged_1x) == "True" else "**not converged**"
+        lines.append(f"| {r.method} | {r.cell.replace(',', ', ')} | {r.score_1x:.4g} | {r.score_4x:.4g} "
+                     f"| {100 * r.gap:.1f} % | {100 * r.mse_gap:.1f} % | {r.fit_s_1x:.0f} / {r.fit_s_4x:.0f} "
+                     f"| {r.checks_1x} / {r.checks_4x} | {verdict} | {'yes' if r.gap <= TOLERANCE else '**no**'} "
+                     f"| {r.git_commit} |")
+    return "\n".join(lines)
 
 
 def _update_record(path: Path, new) -> None:

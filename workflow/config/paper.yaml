@@ -16,6 +16,7 @@ methods:
       max_batches_per_epoch: null
       max_validation_windows: null
       lr_cuts: 0              # a constant lr, as the reference (the default budget cuts it on plateaus)
+      weight_average: null    # the weights themselves, as the reference
       cache_mb: 1024          # full epochs: every window gathered once pays (below 1 GB)
       device: auto
   nn-ensemble:
@@ -30,6 +31,7 @@ methods:
       max_batches_per_epoch: null
       max_validation_windows: null
       lr_cuts: 0
+      weight_average: null
       cache_mb: 1024
       device: auto
   eql:
@@ -45,6 +47,7 @@ methods:
       epochs_phase2: 20
       patience: 20          # fixed-length phases at a constant lr, as the reference
       lr_cuts: 0
+      weight_average: null
       division_threshold: 0.1
       batch_size: 512
       adam_beta1: 0.4       # reference settings file
@@ -71,7 +74,7 @@ methods:
     hyperparameters: {ridge: 0.0, jitter: 1.0e-12, batch_size: 8192, max_windows: null,
                       gram_budget_gflop: null}   # every window
   linear-sgd:
-    hyperparameters: {lr: 0.001, batch_size: 512, max_epochs: 40, patience: 5, lr_cuts: 0,
+    hyperparameters: {lr: 0.001, batch_size: 512, max_epochs: 40, patience: 5, lr_cuts: 0, weight_average: null,
                       max_batches_per_epoch: null, validation_windows: null}
 
 evaluation:

@@ -18,10 +18,20 @@ benchmark:
   histories: [1]
   train_blocks: [0, 3]     # a rotation of two blocks: the paper's left/low and full/high
 
+# The learners keep the default's plateau rule with caps that suit tiny data
+# (an epoch here is one pass over ~4800 windows, 10 batches).
 methods:
+  linear-sgd:
+    hyperparameters: {max_epochs: 40}
+  nn:
+    hyperparameters: {max_epochs: 40}
   nn-ensemble:
     histories: [1]           # the smoke grid's only history
-    hyperparameters: {n_members: 3}
+    hyperparameters: {n_members: 3, max_epochs: 40}
+  eql:
+    hyperparameters: {epochs_phase1: 20, epochs_phase2: 20}
+  svgp:
+    hyperparameters: {n_inducing: 32, batch_size: 256, n_steps: 150}
 
 evaluation:
   stride: 2

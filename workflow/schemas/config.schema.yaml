@@ -38,7 +38,7 @@ properties:
   budget:
     description: name of the budget, printed in the report next to every figure
     type: string
-    enum: [smoke, default, paper]
+    enum: [smoke, quick, default, paper]
 
   data:
     type: object

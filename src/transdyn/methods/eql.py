@@ -247,7 +247,7 @@ class EquationLearner(TorchGridMethod):
         lr = float(params["lr"])
         optimizer = adam(net.parameters(), lr, betas=(self.adam_beta1, 0.999))
         average = WeightAverage(net, self.hyperparameters["weight_average"])
-        best_mse = np.inf
+        best_mse, epoch = np.inf, 0
         for phase, (epochs, l0_lambda) in enumerate([(self.epochs_phase1, 0.0),
                                                      (self.epochs_phase2, float(params["l0_lambda"]))], start=1):
             if epochs == 0:
@@ -259,10 +259,11 @@ class EquationLearner(TorchGridMethod):
                 sums = self._train_epoch(net, optimizer, average, l0_lambda, train, shuffle_rng)
                 val_mse = validation_mse(average.average, validation, val_rows, self.stats_, self.device_)
                 objective = val_mse + l0_lambda * float(average.average.l0_fraction().detach())
-                self.training_log_.append(dict(candidate=index, phase=phase, epoch=len(self.training_log_),
+                self.training_log_.append(dict(candidate=index, phase=phase, epoch=epoch,
                                                **sums, val_loss=val_mse, val_objective=objective,
                                                learning_rate=lr * plateau.lr_scale, seconds=time.perf_counter() - started,
                                                **params))
+                epoch += 1
                 step = plateau.observe(objective if np.isfinite(objective) else np.inf)
                 if step.is_best:
                     best_state, best_mse = clone_state(average.average), val_mse
