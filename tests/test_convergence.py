@@ -146,3 +146,66 @@ def test_the_report_opens_with_a_preview_line_when_a_learner_did_not_converge():
     note = preview_note(some)
     assert note.startswith("Preview: 2 of 4 models did not converge (nn 1 of 2, svgp 1 of 1)")
     assert "preview" in note.split(";")[1]
+
+
+def test_weight_average_is_the_warmed_up_moving_average_hand_computed():
+    import torch
+
+    from transdyn.methods._torch import WeightAverage
+
+    net = torch.nn.Linear(1, 1, bias=False)
+    with torch.no_grad():
+        net.weight.fill_(0.0)
+    average = WeightAverage(net, 0.9)
+    expected = 0.0
+    for t, value in enumerate([1.0, 2.0, 3.0, 4.0], start=1):
+        with torch.no_grad():
+            net.weight.fill_(value)
+        average.update()
+        decay = min(0.9, (1 + t) / (10 + t))      # 2/11, 3/12, 4/13, 5/14
+        expected = decay * expected + (1 - decay) * value
+    assert float(average.average.weight) == pytest.approx(expected, rel=1e-6)
+    assert float(net.weight) == 4.0               # the trained net is untouched
+    assert WeightAverage(net, None).average is net
+    with pytest.raises(ValueError, match="weight_average"):
+        WeightAverage(net, 1.0)
+
+
+def test_nn_trains_until_its_plateau_and_keeps_the_best_averaged_weights(small_splits):
+    from transdyn.methods._torch import validation_mse
+    from transdyn.methods.nn import NeuralNetwork
+
+    train = Windows(*small_splits["real"]["training"], 10, 1, False)
+    val = Windows(*small_splits["real"]["validation"], 10, 1, False)
+    stats = compute_standardization(train)
+    model = NeuralNetwork(grid=dict(lr=[1e-2], l2=[0.0], layers=[1], units=[16]), batch_size=64, max_epochs=500,
+                          max_batches_per_epoch=5, patience=3, lr_cuts=1, min_delta=0.01, weight_average=0.9,
+                          device="cpu", cache_mb=64).fit(train, val, stats)
+    out, log = model.convergence_, model.training_log_
+    assert out["converged"] is True and "early stopping" in out["criterion"] and out["checks"] < 500
+    assert out["lr_cuts"] == 1 and len(log) == out["checks"]
+    assert sorted({round(e["learning_rate"], 12) for e in log}) == [0.003, 0.01]
+    # the saved net is the best check's averaged weights: its validation MSE is the curve's minimum
+    rows = np.arange(val.n)
+    from transdyn.methods._torch import BatchSource
+
+    kept = validation_mse(model.net_, BatchSource(val, stats, model.device_), rows, stats, model.device_)
+    assert kept == pytest.approx(min(e["val_loss"] for e in log), rel=1e-5)
+
+
+def test_device_selection_on_a_machine_without_a_gpu():
+    import torch
+
+    from transdyn.methods._torch import resolve_device
+    from transdyn.methods.svgp import tf_device
+
+    assert tf_device("auto", []) == "/CPU:0" and tf_device("cpu", ["gpu0"]) == "/CPU:0"
+    assert tf_device("auto", ["gpu0"]) == "/GPU:0" and tf_device("cuda", ["gpu0"]) == "/GPU:0"
+    with pytest.raises(ValueError, match="TensorFlow sees no GPU"):
+        tf_device("cuda", [])
+    with pytest.raises(ValueError, match="device must be one of"):
+        tf_device("gpu", [])
+    if not torch.cuda.is_available():
+        assert resolve_device("auto") == torch.device("cpu")
+        with pytest.raises(ValueError, match="cuda"):
+            resolve_device("cuda")
