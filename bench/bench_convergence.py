@@ -117,6 +117,8 @@ def main() -> None:
     sys.path.insert(0, str(Path(__file__).parent))
     from bench_training import _record_split
 
+    import pandas as pd
+
     from transdyn.config import load_config
     from transdyn.evaluation.tables import hyperparameters_digest
     from transdyn.methods import support
@@ -126,6 +128,10 @@ def main() -> None:
     _record_split(args.cache)
     config = load_config(*(args.config or []))
     stride = int(config["training"]["validation_stride"])
+    # the code measured: the commit at the start, marked when src/ differs from it
+    dirty = subprocess.run(["git", "status", "--porcelain", "--", "src"], capture_output=True, text=True,
+                           cwd=Path(__file__).parent.parent).stdout.strip()
+    commit = git_commit() + ("+dirty" if dirty else "")
     rows = []
     print(f"{'method':11s} {'cell':12s} {'score 1x':>10s} {'score 4x':>10s} {'gap %':>7s} {'MSE gap %':>9s} "
           f"{'fit 1x s':>9s} {'fit 4x s':>9s}  within 5 %  in-run (1x): converged, checks", flush=True)
@@ -148,17 +154,15 @@ def main() -> None:
                   f"{100 * mse_gap:9.1f} {one['fit_s']:9.1f} {big['fit_s']:9.1f}  "
                   f"{'yes' if gap <= TOLERANCE else 'NO':10s} {verdict}", flush=True)
             rows.append(dict(method=method, cell=cell, hyperparameters_digest=hyperparameters_digest(base),
-                             git_commit=git_commit(), date=time.strftime("%Y-%m-%d"),
+                             git_commit=commit, date=time.strftime("%Y-%m-%d"),
                              score_1x=one["score"], score_4x=big["score"], gap=gap,
                              mse_1x=one["mse"], mse_4x=big["mse"], mse_gap=mse_gap,
                              fit_s_1x=one["fit_s"], fit_s_4x=big["fit_s"], converged_1x=one["converged"],
                              checks_1x=one["checks"], checks_4x=big["checks"]))
-    import pandas as pd
-
+            if args.record:   # after every cell: an interrupted bench keeps what it measured
+                _update_record(args.record, pd.DataFrame(rows[-1:]))
     if args.csv:
         pd.DataFrame(rows).to_csv(args.csv, index=False)
-    if rows and args.record:
-        _update_record(args.record, pd.DataFrame(rows))
 
 
 def record_markdown(record) -> str:
