@@ -11,7 +11,10 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import shutil
 import signal
+import sqlite3
 import subprocess
 import sys
 import textwrap
@@ -223,7 +226,7 @@ def _outcome(workdir: Path) -> dict:
     tables = _tables(root)
     runs = _runs(workdir)
     return {"errors": errors, "tables": tables, "runs": runs, "report": (root / "report.html").exists(),
-            "root": root}
+            "root": root, "workdir": workdir}
 
 
 def _model_files(root: Path) -> dict[str, bytes]:
@@ -339,3 +342,190 @@ def test_a_tracking_outage_costs_no_result_and_the_next_run_logs_everything(tmp_
     assert "failed" not in json.loads((root / "mlflow/runs.json").read_text())
     _check_runs(_runs(tmp_path), _expected_keys(reference))
     assert "MLflow tracking failed" not in (root / "report.html").read_text()
+
+
+# ------------------------------------- a rerun of track or aggregate killed on a complete tree
+#
+# The user's recoveries (README, "Troubleshooting"): `--forcerun track` after an
+# outage or a lost store, `-R aggregate`. Killed with kill -9 part-way, the next
+# plain run (after --unlock, with --rerun-incomplete) must leave the store with
+# exactly one FINISHED run per record, none RUNNING, and runs.json and the
+# report's links naming those runs. Each scenario starts from a copy of the
+# module's uninterrupted run (`reference`), so none costs a whole run.
+
+RUNS_JSON, REPORT_RUN = "results/emulator/mlflow/runs.json", "results/emulator/mlflow/report_run.json"
+
+
+def _copy_tree(source: Path, target: Path) -> Path:
+    """A copy of a finished run's workdir. MLflow keeps absolute artifact
+    locations in the store: rewritten to the copy's, so that it never logs
+    into (or deletes from) the shared tree."""
+    shutil.copytree(source, target, symlinks=True, dirs_exist_ok=True)
+    db = target / "results/mlflow/mlflow.db"
+    with sqlite3.connect(db) as con:
+        tables = {name for (name,) in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        for table, column in (("experiments", "artifact_location"), ("runs", "artifact_uri"),
+                              ("logged_models", "artifact_location")):
+            if table in tables:
+                con.execute(f"UPDATE {table} SET {column} = replace({column}, ?, ?)",
+                            (str(source), str(target)))
+        [(left,)] = con.execute("SELECT count(*) FROM runs WHERE artifact_uri LIKE ?", (f"%{source}%",))
+    assert left == 0
+    return target
+
+
+def _store_states(workdir: Path) -> dict[str, list[str]]:
+    """{run key: statuses of its active runs}, read with sqlite3 while a job may be writing."""
+    db = workdir / "results/mlflow/mlflow.db"
+    if not db.exists():
+        return {}
+    try:
+        with sqlite3.connect(f"{db.as_uri()}?mode=ro", uri=True, timeout=1) as con:
+            rows = con.execute("SELECT t.value, r.status FROM runs r JOIN tags t ON t.run_uuid = r.run_uuid "
+                               "WHERE t.key = 'transdyn.key' AND r.lifecycle_stage = 'active'").fetchall()
+    except sqlite3.OperationalError:   # the writer holds it, or has not made the tables yet
+        return {}
+    states: dict[str, list[str]] = {}
+    for key, status in rows:
+        states.setdefault(key, []).append(status)
+    return states
+
+
+def _counts(states: dict[str, list[str]], keys: list[str]) -> str:
+    """The store's runs per key as 'FINISHED/RUNNING: n keys', over the records' keys and the report's."""
+    from collections import Counter
+
+    per_key = Counter(f"{states.get(k, []).count('FINISHED')}/{states.get(k, []).count('RUNNING')}"
+                      for k in [*keys, "report/Sines"])
+    return ", ".join(f"{state} x{n}" for state, n in sorted(per_key.items()))
+
+
+def _kill_when(args: list[str], workdir: Path, ready) -> str:
+    """Run args in their own process group; SIGKILL the whole group once
+    ready() holds. Returns the run's output."""
+    log = open(workdir / "killed.log", "w")
+    proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    deadline = time.monotonic() + 900
+    try:
+        while not ready():
+            if proc.poll() is not None:
+                raise AssertionError(f"the run ended (code {proc.returncode}) before the kill point:\n"
+                                     f"{(workdir / 'killed.log').read_text()[-3000:]}")
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        os.killpg(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+        log.close()
+    return (workdir / "killed.log").read_text()
+
+
+def _report_running(workdir: Path) -> bool:
+    return "RUNNING" in _store_states(workdir).get("report/Sines", [])
+
+
+def _aggregate_started(workdir: Path):
+    """True a second after Snakemake removed aggregate's outputs (its job began)."""
+    since: list[float] = []
+
+    def ready() -> bool:
+        if not since and not (workdir / REPORT_RUN).exists():
+            since.append(time.monotonic())
+        return bool(since) and time.monotonic() - since[0] > 1.0
+    return ready
+
+
+def _check_store_matches(workdir: Path, keys: list[str]) -> None:
+    """One FINISHED run per record, none RUNNING; runs.json, report_run.json
+    and the report's links name exactly those runs."""
+    runs = _runs(workdir)
+    _check_runs(runs, keys)
+    active = {r.data.tags["transdyn.key"]: r.info.run_id for r in runs if r.info.lifecycle_stage == "active"}
+    tracked = json.loads((workdir / RUNS_JSON).read_text())
+    assert tracked["runs"] == {k: v for k, v in active.items() if k != "report/Sines"}
+    assert json.loads((workdir / REPORT_RUN).read_text())["runs"] == {"Sines": active["report/Sines"]}
+    html = (workdir / "results/emulator/report.html").read_text()
+    assert sorted(set(re.findall(r"/runs/([0-9a-f]{32})", html))) == sorted(tracked["runs"].values())
+
+
+def _resume_told(workdir: Path) -> str:
+    """_resume, returning what the last command (--rerun-incomplete) printed."""
+    refused = _run(_command(workdir), check=False)
+    said = refused.stdout + refused.stderr
+    assert refused.returncode != 0 and ("--unlock" in said or "--rerun-incomplete" in said), said[-2000:]
+    _run(_command(workdir) + ["--unlock"])
+    done = _run(_command(workdir) + ["--rerun-incomplete"])
+    return done.stdout + done.stderr
+
+
+@pytest.mark.workflow
+@pytest.mark.parametrize("rerun,point", [
+    ("track", "first runs"),      # the store gone (removed, or an outage's): killed once it holds 5 runs
+    ("track", "report run"),      # the same, killed while aggregate logs the report's run
+    ("aggregate", "start"),       # -R aggregate killed a second into its job
+    ("aggregate", "report run"),  # -R aggregate killed while it logs the report's run
+])
+def test_a_killed_rerun_of_track_or_aggregate_is_finished_by_the_next_run(tmp_path, reference, rerun, point,
+                                                                          capsys):
+    workdir = _copy_tree(reference["workdir"], tmp_path)
+    keys = _expected_keys(reference)
+    if rerun == "track":
+        shutil.rmtree(workdir / "results/mlflow")
+        args = _command(workdir) + ["--forcerun", "track"]
+    else:
+        args = _command(workdir) + ["-R", "aggregate"]
+    if point == "first runs":
+        ready = lambda: sum(len(v) for v in _store_states(workdir).values()) >= 5   # noqa: E731
+    elif point == "report run":
+        ready = lambda: _report_running(workdir)   # noqa: E731
+    else:
+        ready = _aggregate_started(workdir)
+    started = time.monotonic()
+    _kill_when(args, workdir, ready)
+    killed = _counts(_store_states(workdir), keys)
+    if point == "report run":
+        assert _report_running(workdir)
+    if rerun == "track":
+        assert not (workdir / RUNS_JSON).exists() or point == "report run"
+    told = _resume_told(workdir)
+    # the store lacks runs or holds a RUNNING one: the start check says so (-R aggregate
+    # killed early leaves it whole, and aggregate reruns as incomplete)
+    assert ("track reruns (then aggregate)" in told) == (point != "start"), told[-3000:]
+    if point == "report run":
+        assert "holds 1 RUNNING run (report/Sines) left by a killed job" in told, told[-3000:]
+    _check_store_matches(workdir, keys)
+    assert _tables(workdir / "results/emulator") == reference["tables"]
+    assert "Nothing to be done" in _run(_command(workdir) + ["-n"]).stdout
+    with capsys.disabled():
+        print(f"\n{rerun} killed at {point}: after the kill {killed}; after the rerun "
+              f"{_counts(_store_states(workdir), keys)} (FINISHED/RUNNING per key; {time.monotonic() - started:.0f} s)")
+
+
+@pytest.mark.workflow
+def test_the_next_plain_run_relogs_what_the_store_lost(tmp_path, reference):
+    """The store edited behind the workflow's back while runs.json stays: a
+    run deleted (in the UI, say) and a RUNNING run beside a key's FINISHED one
+    (a killed writer's). The start check says so in one line, a dry run lists
+    track and aggregate, and the plain run repairs the store."""
+    from mlflow.tracking import MlflowClient
+
+    workdir = _copy_tree(reference["workdir"], tmp_path)
+    keys = _expected_keys(reference)
+    tracked = json.loads((workdir / RUNS_JSON).read_text())
+    client = MlflowClient(f"sqlite:///{workdir}/results/mlflow/mlflow.db")
+    client.delete_run(tracked["runs"][keys[0]])
+    [experiment_id] = tracked["experiments"].values()
+    client.create_run(experiment_id, tags={"transdyn.key": keys[1], "transdyn.run_type": "model"})
+    before = _counts(_store_states(workdir), keys)
+    planned = _run(_command(workdir) + ["-n"])
+    said = [line for line in (planned.stdout + planned.stderr).splitlines() if line.startswith("transdyn:")]
+    assert said == [f"transdyn: the MLflow store {workdir}/results/mlflow/mlflow.db lacks a FINISHED run for 1 of "
+                    f"{len(keys)} records ({keys[0]}), holds 1 RUNNING run ({keys[1]}) left by a killed job: "
+                    "track reruns (then aggregate) and logs what is missing"], said
+    assert re.search(r"^track\s+1$", planned.stdout, re.M) and re.search(r"^aggregate\s+1$", planned.stdout, re.M)
+    _run(_command(workdir))
+    _check_store_matches(workdir, keys)
+    # the FINISHED run beside the RUNNING one is kept (the RUNNING one deleted)
+    assert json.loads((workdir / RUNS_JSON).read_text())["runs"][keys[1]] == tracked["runs"][keys[1]]
+    assert "Nothing to be done" in _run(_command(workdir) + ["-n"]).stdout
+    print(f"\nstore edited: before the run {before}; after it {_counts(_store_states(workdir), keys)}")

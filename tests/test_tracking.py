@@ -365,3 +365,92 @@ def test_runs_by_key_prefers_the_finished_run(store):
     # logging the key again replaces both, the RUNNING one included
     again = _log(uri, "k", 2.0)
     assert [r.info.run_id for r in _all_runs(uri, experiment_id, "k")] == [again]
+
+
+# ------------------------------------------------- the workflow-start check
+
+
+def _check(uri, tmp_path, records, **cfg):
+    """check_store on ``uri`` with runs.json / report_run.json / the trigger in tmp_path/state."""
+    state = tmp_path / "state"
+    return tracking.check_store({"uri": uri, **cfg}, records, [EXPERIMENT], ["Sines"], state / "runs.json",
+                                state / "report_run.json", state / "store_check.txt")
+
+
+def _write(path, content):
+    import json
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(content))
+
+
+def test_check_store_names_what_the_store_lacks_and_writes_the_trigger(store, tmp_path):
+    uri, experiment_id = store
+    keys = ["real/Sines/b0/nn/p1_h1_raw", "real/Sines/b0/nn/p10_h1_raw", "real/Sines/b0/linear/p1_h1_raw"]
+    records = {}
+    for key in keys:
+        records[key] = tmp_path / "errors" / f"{key}.record.json"
+        _write(records[key], {"key": key})
+    state, trigger = tmp_path / "state", tmp_path / "state" / "store_check.txt"
+    assert _check(uri, tmp_path, records) is None   # nothing logged yet: nothing to check
+    ids = {key: _log(uri, key, 1.0) for key in keys}
+    report = tracking.log_report_run(uri, EXPERIMENT, "report/Sines", {}, {}, {})
+    _write(state / "runs.json", {"uri": uri, "label": "x", "experiments": {EXPERIMENT: experiment_id}, "runs": ids})
+    _write(state / "report_run.json", {"uri": uri, "datasets": ["Sines"], "runs": {"Sines": report}})
+    assert _check(uri, tmp_path, records) is None and not trigger.exists()   # all there
+
+    client = MlflowClient(uri)
+    half = client.create_run(experiment_id, tags={tracking.KEY_TAG: keys[0]}).info.run_id   # a killed job's
+    said = _check(uri, tmp_path, records)
+    assert said == (f"transdyn: the MLflow store {tracking.sqlite_path(uri)} holds 1 RUNNING run ({keys[0]}) "
+                    "left by a killed job: track reruns (then aggregate) and logs what is missing")
+    assert trigger.read_text() == said + "\n"
+    client.delete_run(half)
+    client.delete_run(ids[keys[1]])   # deleted in the UI
+    said = _check(uri, tmp_path, records)
+    assert "lacks a FINISHED run for 1 of 3 records (real/Sines/b0/nn/p10_h1_raw)" in said and "RUNNING" not in said
+    # a record newer than runs.json is left to Snakemake (it reruns track for it anyway)
+    os.utime(records[keys[1]], (time.time() + 60, time.time() + 60))
+    assert _check(uri, tmp_path, records) is None
+    os.utime(records[keys[1]], (0, 0))
+    # the report run that report_run.json names is gone, and a key has two runs
+    tracking.purge_runs(uri, [report])
+    _log(uri, keys[1], 2.0)
+    later = tracking.log_model_run(uri, EXPERIMENT, "spare", {}, {}, {}, {})
+    client.set_tag(later, tracking.KEY_TAG, keys[2])
+    said = _check(uri, tmp_path, records)
+    assert "holds several runs for 1 key (real/Sines/b0/linear/p1_h1_raw)" in said
+    assert "lacks 2 runs (real/Sines/b0/nn/p10_h1_raw, ...) named in runs.json or report_run.json" in said
+    # no store at all, where runs.json names runs
+    db = tracking.sqlite_path(uri)
+    db.rename(db.with_suffix(".gone"))
+    assert _check(uri, tmp_path, records).startswith(f"transdyn: the MLflow store {db} does not exist: track reruns")
+
+
+def test_check_store_leaves_outages_servers_and_disabled_tracking_alone(store, tmp_path):
+    uri, _ = store
+    records = {"k": tmp_path / "k.record.json"}
+    _write(records["k"], {})
+    _write(tmp_path / "state" / "runs.json", {"uri": uri, "failed": "OperationalError: x", "runs": {}})
+    assert _check(uri, tmp_path, records) is None    # the outage's advice applies: -R track
+    _write(tmp_path / "state" / "runs.json", {"uri": uri, "runs": {"k": "f" * 32}})
+    assert "lacks a FINISHED run for 1 of 1 records (k)" in _check(uri, tmp_path, records)
+    assert _check(uri, tmp_path, records, enabled=False) is None
+    assert _check("http://127.0.0.1:1", tmp_path, records) is None
+    db = tracking.sqlite_path(uri)
+    db.write_bytes(b"not a database" * 100)
+    said = _check(uri, tmp_path, records)
+    assert said.startswith(f"transdyn: the MLflow store {db} could not be read (") and "\n" not in said
+
+
+def test_check_store_imports_no_mlflow(store, tmp_path):
+    uri, _ = store
+    script = textwrap.dedent("""
+        import sys
+        from transdyn import tracking
+        for enabled in (True, False):
+            tracking.check_store({"uri": sys.argv[1], "enabled": enabled}, {}, ["e"], ["Sines"], "runs.json",
+                                 "report_run.json", "store_check.txt")
+        assert not [m for m in sys.modules if m.split(".")[0] == "mlflow"], "mlflow imported"
+    """)
+    subprocess.run([sys.executable, "-c", script, uri], check=True, cwd=tmp_path)

@@ -190,14 +190,20 @@ def _log_records(uri: str, records: list[dict], names: list[str]) -> tuple[dict,
     not already there: ({experiment: id}, {key: run_id})."""
     experiments = tracking.init_store(uri, tracking.artifact_root(uri), names)
     log.info("MLflow store %s ready: %s", tracking.redact(uri), experiments)
-    existing = {name: tracking.runs_by_key(uri, name) for name in experiments}
+    existing = {name: tracking.keyed_runs(uri, name) for name in experiments}
     runs, logged = {}, 0
     for i, record in enumerate(records, 1):
-        old = existing.get(record["experiment"], {}).get(record["key"])
+        old, *others = existing.get(record["experiment"], {}).get(record["key"]) or [None]
         # only a FINISHED run of this very record counts: a run left RUNNING
         # by a killed job (or FAILED) is replaced, and deleted with the others
         if old is not None and tracking.is_finished(old) and old.data.tags.get(RECORD_TAG) == record["digest"]:
             runs[record["key"]] = old.info.run_id
+            if others:
+                # a kept run's siblings (RUNNING from a killed job, or an older run a
+                # killed replacement did not delete) would leave the key two runs
+                tracking.purge_runs(uri, [r.info.run_id for r in others])
+                log.info("%s: kept run %s, deleted %d other runs of the key", record["key"], old.info.run_id,
+                         len(others))
             continue
         runs[record["key"]] = tracking.log_model_run(
             uri, record["experiment"], record["key"], record["params"], record["metrics"], record["run_tags"],

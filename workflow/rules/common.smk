@@ -1,8 +1,11 @@
-# Input functions, wildcard constraints and cross-key config checks.
+# Input functions, wildcard constraints, cross-key config checks and the start check of the MLflow store.
+from snakemake.logging import logger
+
 from transdyn.config import (check_consistency, check_methods, model_keys, recursive_horizons, recursive_keys,
                              report_config, results_label, train_blocks)
-from transdyn.grid import CELL, averaging_tag, role_blocks
+from transdyn.grid import CELL, averaging_tag, experiment_name, role_blocks
 from transdyn.data.splits import SPLITS, rotation_splits, test_split, training_split, validation_split
+from transdyn.tracking import check_store
 
 check_consistency(config)
 check_methods(config)
@@ -156,6 +159,12 @@ def errors_files(suffix=".npz"):
     return direct + [f"{R}/errors/{key}{suffix}" for key, _ in recursive_keys(config)]
 
 
+def records_by_key():
+    """{run key: its record} of every model and rollout (errors_files' records)."""
+    keys = model_keys(config) + [key for key, _ in recursive_keys(config)]
+    return {key: f"{R}/errors/{key}.record.json" for key in keys}
+
+
 # a one-step model's rollouts to every recursive horizon P, one job: errors
 # (and records) under method rec-<method>, one file per P
 ROLLOUT_JOB = "{variant}_{dataset}_b{block}_h{h}_{avg}"
@@ -194,6 +203,20 @@ def test_roles(wildcards):
 def test_split_list(wildcards):
     """The test split files in test_roles' order."""
     return list(test_split_files(wildcards).values())
+
+
+# runs.json, track's output. A target itself, not only aggregate's input: a
+# forced track that is killed leaves it missing beside aggregate's complete
+# outputs, and Snakemake does not rerun a job for a missing intermediate file.
+RUNS = f"{R}/mlflow/runs.json"
+# Written by the start check below when the store lacks what runs.json and
+# report_run.json say it holds; newer than runs.json, it reruns track.
+STORE_CHECK = f"{R}/mlflow/store_check.txt"
+
+
+def store_check_input(wildcards):
+    """[STORE_CHECK] once the start check has written it, else []."""
+    return [STORE_CHECK] if os.path.exists(STORE_CHECK) else []
 
 
 SHIFT = f"{R}/shift/{{variant}}_{{dataset}}_b{{block}}.csv"
@@ -300,4 +323,20 @@ def report_targets():
             "report",
             "run",
         )
-    ]
+    ] + [RUNS]
+
+
+# Once per run, in the main process only (Slurm jobs parse this file too):
+# reads the sqlite store with sqlite3, imports no MLflow.
+if workflow.is_main_process:
+    _store_problem = check_store(
+        config["tracking"],
+        records_by_key(),
+        [experiment_name(results_label(config), d) for d in config["benchmark"]["datasets"]],
+        config["benchmark"]["datasets"],
+        RUNS,
+        report_outputs()["run"],
+        STORE_CHECK,
+    )
+    if _store_problem:
+        logger.warning(_store_problem)

@@ -37,8 +37,10 @@ rule track:
     input:
         records=errors_files(".record.json"),
         manifest=f"{R}/manifest.json",
+        # the start check's finding that the store lacks runs (common.smk)
+        store_check=store_check_input,
     output:
-        f"{R}/mlflow/runs.json",
+        RUNS,
     params:
         tracking=config["tracking"],
         label=results_label(config),
@@ -85,7 +87,7 @@ rule aggregate:
     input:
         errors=errors_files(),
         shift=shift_files(),
-        runs=f"{R}/mlflow/runs.json",
+        runs=RUNS,
         manifest=f"{R}/manifest.json",
         # bench_convergence's record: the 4x check beside each method's in-run verdicts
         check=convergence_check(),
