@@ -142,9 +142,11 @@ def test_the_report_opens_with_a_preview_line_when_a_learner_did_not_converge():
     done = _models([dict(method="nn", label="nn-his1", converged=True), dict(method="linear", label="l", converged=True)])
     assert preview_note(done) is None
     some = _models([dict(method="nn", label="a", converged=True), dict(method="nn", label="b", converged=False),
-                    dict(method="svgp", label="c", converged=False), dict(method="linear", label="l", converged=True)])
+                    dict(method="svgp", label="c", converged=False), dict(method="linear", label="l", converged=True),
+                    # capped before it had enough checks to judge: unknown, not shown converged
+                    dict(method="svgp", label="d", converged=None)])
     note = preview_note(some)
-    assert note.startswith("Preview: 2 of 4 models did not converge (nn 1 of 2, svgp 1 of 1)")
+    assert note.startswith("Preview: 3 of 5 models are not shown converged (nn 1 of 2, svgp 2 of 2)")
     assert "preview" in note.split(";")[1]
 
 

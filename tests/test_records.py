@@ -197,7 +197,7 @@ def test_aggregate_all_writes_findings_and_logs_their_verdicts(tmp_path, monkeyp
     text = outputs["report"].read_text(encoding="utf-8")
     assert text.index("Findings") < text.index("<img")
     # two nn models did not converge: the page's first line says its findings are previews
-    assert text.index("<div class='warning preview'>Preview: 2 of 12 models did not converge (nn 2 of 4)") \
+    assert text.index("<div class='warning preview'>Preview: 6 of 12 models are not shown converged (linear 4 of 4, nn 2 of 4)") \
         < text.index("<h1>")
     assert "<td class='verdict fails'>does not hold</td>" in text
     # the two unconverged nn models are listed by cell in the report

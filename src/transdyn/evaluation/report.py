@@ -592,15 +592,14 @@ def preview_note(models) -> str | None:
     """The report's first line when some iterative learner's models did not
     converge by the plateau rule (methods/plateau.py): its findings are then
     previews. models: model_table(); None when every model converged."""
-    from transdyn.evaluation.tables import is_unconverged
-
-    flags = models["converged"].map(is_unconverged)
+    # not shown converged: False, or unknown (a fit capped before it had enough checks to judge)
+    flags = models["converged"].map(lambda v: v is None or pd.isna(v) or not bool(v))
     if not flags.any():
         return None
     learners = models[models["method"].isin(models.loc[flags, "method"].unique())]
-    per = ", ".join(f"{method} {int(group['converged'].map(is_unconverged).sum())} of {len(group)}"
+    per = ", ".join(f"{method} {int(flags[group.index].sum())} of {len(group)}"
                     for method, group in learners.groupby("method"))
-    return (f"Preview: {int(flags.sum())} of {len(models)} models did not converge ({per}); "
+    return (f"Preview: {int(flags.sum())} of {len(models)} models are not shown converged ({per}); "
             f"the learners are not converged, so every ranking and finding below is a preview, "
             f"not the benchmark's answer.")
 
