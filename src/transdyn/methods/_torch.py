@@ -16,7 +16,7 @@ from torch import nn
 
 from transdyn.data.windows import Standardization, Windows
 from transdyn.methods.base import Method
-from transdyn.methods.plateau import Plateau
+from transdyn.methods.plateau import Plateau, average_decay
 
 # Denormal floats take the CPU's slow path: as Adam's second moments and the
 # gradients of nearly settled units fall below ~1e-38, a step at p = 100
@@ -181,9 +181,8 @@ class WeightAverage:
     noise of SGD averaged out, so consecutive validation checks differ by the
     progress made, not by where the last minibatch threw the weights, and the
     plateau rule sees a plateau only when there is one (Polyak averaging).
-    decay 0 or None: no average, the net itself. The decay warms up as
-    min(decay, (1 + t) / (10 + t)) so the first steps are not held back by the
-    initial weights."""
+    decay 0 or None: no average, the net itself; the decay warms up
+    (plateau.average_decay)."""
 
     def __init__(self, net: nn.Module, decay: float | None):
         import copy
@@ -200,8 +199,7 @@ class WeightAverage:
         if not self.decay:
             return
         self.steps += 1
-        decay = min(self.decay, (1.0 + self.steps) / (10.0 + self.steps))
-        torch._foreach_lerp_(self._pairs[0], self._pairs[1], 1.0 - decay)
+        torch._foreach_lerp_(self._pairs[0], self._pairs[1], 1.0 - average_decay(self.decay, self.steps))
 
 
 def set_learning_rate(optimizer: torch.optim.Optimizer, lr: float) -> None:
@@ -266,9 +264,7 @@ class TorchGridMethod(Method):
 
     def _plateau(self, max_checks: int) -> Plateau:
         """A fresh plateau rule from the hyper-parameters, for at most max_checks checks."""
-        hp = self.hyperparameters
-        return Plateau(patience=hp["patience"], max_checks=max_checks, lr_factor=hp["lr_factor"],
-                       lr_cuts=hp["lr_cuts"], min_delta=hp["min_delta"])
+        return Plateau.from_hyperparameters(self.hyperparameters, max_checks)
 
     def _fit(self, train: Windows, validation: Windows, rng: np.random.Generator) -> None:
         self.device_ = resolve_device(self.device)

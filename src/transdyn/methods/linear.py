@@ -23,7 +23,7 @@ import numpy as np
 from scipy.linalg import blas, cho_factor, cho_solve
 
 from transdyn.methods.base import Method, register
-from transdyn.methods.plateau import Plateau
+from transdyn.methods.plateau import Plateau, average_decay
 from transdyn.data.windows import Windows
 
 
@@ -166,9 +166,7 @@ class LinearSGD(_LinearBase):
         self._plateau()   # a bad plateau setting is refused at construction
 
     def _plateau(self) -> Plateau:
-        hp = self.hyperparameters
-        return Plateau(patience=hp["patience"], max_checks=hp["max_epochs"], lr_factor=hp["lr_factor"],
-                       lr_cuts=hp["lr_cuts"], min_delta=hp["min_delta"])
+        return Plateau.from_hyperparameters(self.hyperparameters, self.hyperparameters["max_epochs"])
 
     def _validation_loss(self, validation: Windows, rows, weights=None) -> float:
         x = _design(self.stats_, validation.inputs(rows))
@@ -214,7 +212,7 @@ class LinearSGD(_LinearBase):
 
 class _Average:
     """The moving average of the weights (methods/_torch.py's WeightAverage, in
-    numpy): decay_t = min(decay, (1 + t) / (10 + t)); decay 0 or None: the
+    numpy, with the same warm-up, plateau.average_decay); decay 0 or None: the
     iterate itself."""
 
     def __init__(self, weights: np.ndarray, decay):
@@ -225,8 +223,7 @@ class _Average:
         if not self.decay:
             return
         self.steps += 1
-        decay = min(self.decay, (1.0 + self.steps) / (10.0 + self.steps))
-        self.weights += (1.0 - decay) * (weights - self.weights)
+        self.weights += (1.0 - average_decay(self.decay, self.steps)) * (weights - self.weights)
 
 
 class _Adam:

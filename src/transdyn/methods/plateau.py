@@ -34,6 +34,15 @@ log = logging.getLogger(__name__)
 #: a fit that ran out of checks is converged when its best validation loss
 #: improved by at most this fraction over its last `patience` checks
 TAIL_TOLERANCE = 0.01
+#: the hyper-parameters every plateau-trained learner takes (constructor names)
+PLATEAU_KEYS = ("patience", "lr_factor", "lr_cuts", "min_delta")
+
+
+def average_decay(decay: float, steps: int) -> float:
+    """The moving average's decay after `steps` updates, warmed up as
+    min(decay, (1 + t) / (10 + t)) so the first steps are not held back by the
+    initial weights (nn and eql's WeightAverage, linear-sgd's _Average)."""
+    return min(float(decay), (1.0 + steps) / (10.0 + steps))
 
 
 @dataclass
@@ -70,6 +79,11 @@ class Plateau:
         if not 0.0 <= float(self.min_delta) < 1.0:
             raise ValueError(f"min_delta must be in [0, 1), got {self.min_delta}")
         self.patience, self.max_checks, self.lr_cuts = int(self.patience), int(self.max_checks), int(self.lr_cuts)
+
+    @classmethod
+    def from_hyperparameters(cls, hp: dict, max_checks: int) -> "Plateau":
+        """A fresh rule from a learner's hyper-parameters (PLATEAU_KEYS), for at most max_checks checks."""
+        return cls(max_checks=max_checks, **{key: hp[key] for key in PLATEAU_KEYS})
 
     @property
     def lr_scale(self) -> float:
@@ -148,5 +162,3 @@ class Step:
     stop: bool
 
 
-#: the hyper-parameters every plateau-trained learner takes (constructor names)
-PLATEAU_KEYS = ("patience", "lr_factor", "lr_cuts", "min_delta")

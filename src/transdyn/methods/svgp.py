@@ -335,8 +335,7 @@ class SparseVariationalGP(Method):
                          lr_factor=lr_factor, lr_cuts=lr_cuts, min_delta=min_delta, device=device)
         if device not in DEVICES:
             raise ValueError(f"svgp: device must be one of {DEVICES}, got {device!r}")
-        Plateau(patience=patience, max_checks=1, lr_factor=lr_factor, lr_cuts=lr_cuts,
-                min_delta=min_delta)   # a bad plateau setting is refused at construction
+        Plateau.from_hyperparameters(self.hyperparameters, 1)   # a bad plateau setting is refused at construction
         self._model = None                 # the GPflow SVGP (rebuilt on demand after load)
         self._saved_values: dict | None = None   # its unconstrained values, after load
         self.shape_: dict | None = None    # input_dim, n_outputs, n_inducing, num_data
@@ -425,8 +424,7 @@ class SparseVariationalGP(Method):
         hp = self.hyperparameters
         n_steps, every = int(hp["n_steps"]), int(hp["eval_every"]) or int(hp["n_steps"])
         lr, gamma = float(hp["learning_rate"]), hp["natgrad_gamma"]
-        plateau = Plateau(patience=hp["patience"], max_checks=-(-n_steps // every), lr_factor=hp["lr_factor"],
-                          lr_cuts=hp["lr_cuts"], min_delta=hp["min_delta"])
+        plateau = Plateau.from_hyperparameters(hp, -(-n_steps // every))
         optimizer = tf.keras.optimizers.Adam(learning_rate=lr)
         step, rows = self._train_step(optimizer, gamma), row_stream(train.n, int(hp["batch_size"]), rng)
         best, losses, start = None, [], time.perf_counter()
