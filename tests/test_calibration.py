@@ -58,9 +58,11 @@ def test_distribution_metrics_only_where_a_variance_is_given():
     out = rollout_errors(predicted[:100], target[:100], np.zeros(100, int), 1, ("mae", "nll"))
     assert "mae/angle" in out and "nll/angle" not in out
     variance = np.full((100, 9), 0.09)
-    variance[3, 0] = 0.0                      # a non-positive variance: the window counts as non-finite
+    variance[3, 0] = 0.0                      # a non-positive variance: nll is +inf, eq. (2) is not touched
     out = rollout_errors(predicted[:100], target[:100], np.zeros(100, int), 1, ("mae", "nll"), variance=variance)
-    assert np.isinf(out["nll/angle"]).all() and out["nonfinite_angle"][0] == 1 and np.isfinite(out["nll/velocity"])
+    assert np.isinf(out["nll/angle"]).all() and out["badvariance_angle"][0] == 1 and np.isfinite(out["nll/velocity"])
+    assert out["nonfinite_angle"][0] == 0
+    np.testing.assert_allclose(out["mae/angle"], np.abs(target[:100, :3] - predicted[:100, :3]).mean(), rtol=1e-12)
 
 
 # ---- the nn ensemble -----------------------------------------------------------------

@@ -84,6 +84,37 @@ def test_nonfinite_prediction_makes_that_rollout_inf():
     assert out["nonfinite_angle"].tolist() == [0, 1]
 
 
+def test_a_bad_variance_spoils_the_variance_metrics_only():
+    """Eq. (2) reads the mean only: a variance of 0 (w0) or NaN (w1) in rollout
+    0's angles makes nll +inf there, while mae keeps the hand example's 1.5."""
+    predicted, target, rollout = _hand_example()
+    variance = np.ones((3, 9))
+    variance[0, 1], variance[1, 0] = 0.0, np.nan
+    out = rollout_errors(predicted, target, rollout, 2, ("mae", "rmse", "nll"), variance=variance)
+    np.testing.assert_allclose(out["mae/angle"], [1.5, 0.3])
+    # rmse of rollout 0's angles: sqrt((1 + 4 + 9 + 9 + 0 + 0) / 6)
+    np.testing.assert_allclose(out["rmse/angle"], [np.sqrt(23 / 6), 0.3])
+    # rollout 1 untouched: residual -0.3 on each joint, variance 1
+    half_log = 0.5 * np.log(2 * np.pi)
+    assert out["nll/angle"][0] == np.inf
+    np.testing.assert_allclose(out["nll/angle"][1], half_log + 0.5 * 0.09)
+    # velocity variances are fine: residuals (0, 0, 0) and (-6, 0, 0) -> mean r^2/2 over joints 0 and 6
+    np.testing.assert_allclose(out["nll/velocity"][0], half_log + 3.0)
+    assert out["badvariance_angle"].tolist() == [2, 0] and out["badvariance_velocity"].tolist() == [0, 0]
+    assert out["nonfinite_angle"].tolist() == [0, 0]     # the mean itself is finite
+
+
+def test_a_bad_mean_still_spoils_every_metric_and_counts_apart_from_the_variance():
+    predicted, target, rollout = _hand_example()
+    predicted[2, 0] = np.nan                     # rollout 1's angle mean
+    variance = np.ones((3, 9))
+    variance[2, 0] = np.inf                      # and its variance
+    out = rollout_errors(predicted, target, rollout, 2, ("mae", "nll"), variance=variance)
+    assert out["mae/angle"].tolist() == [1.5, np.inf] and out["nll/angle"][1] == np.inf
+    assert out["nonfinite_angle"].tolist() == [0, 1] and out["badvariance_angle"].tolist() == [0, 1]
+    assert "badvariance_angle" not in rollout_errors(predicted, target, rollout, 2)
+
+
 def test_rollout_errors_refuses_bad_input():
     predicted, target, rollout = _hand_example()
     with pytest.raises(ValueError, match="differ"):

@@ -12,7 +12,8 @@ pairs. The no-change baseline is scored on the very same windows.
 The result of one model is written as an npz "errors file" (save_errors);
 everything downstream (transdyn.evaluation.tables) reads only these files.
 Inside a split its arrays are named ``{metric}/{error_type}``,
-``{metric}/baseline_{error_type}``, ``nonfinite_{error_type}`` and
+``{metric}/baseline_{error_type}``, ``nonfinite_{error_type}``,
+``badvariance_{error_type}`` (methods that predict a variance) and
 ``starts``; error_name and parse_error_name are the only code that writes or
 reads that convention (see docs/protocol.md, "Errors (eq. 2)").
 """
@@ -85,13 +86,18 @@ def rollout_errors(predicted, target, rollout, n_rollouts: int,
     the rollout of each window, in [0, n_rollouts); metrics: registered names.
     Returns {error_name(metric, error_type): (n_rollouts,) float64}, e.g.
     "mae/angle" (eq. 2), and {"nonfinite_angle", ...}: (n_rollouts,) int64
-    counts of windows whose prediction of that error type holds NaN or inf. A
-    rollout with any such window gets +inf for that error type in every metric,
-    so a diverged model ranks last instead of its bad windows silently
-    dropping out of the mean. variance: (n, 9) predicted variances of a
-    method that predicts a distribution; the metrics that need one
-    (needs_variance) are computed only where it is given (a window whose
-    variance is not finite and positive counts as non-finite).
+    counts of windows whose mean prediction of that error type holds NaN or
+    inf. A rollout with any such window gets +inf for that error type in
+    every metric, so a diverged model ranks last instead of its bad windows
+    silently dropping out of the mean.
+
+    variance: (n, 9) predicted variances of a method that predicts a
+    distribution; the metrics that need one (needs_variance) are computed
+    only where it is given. A window whose variance is not finite and
+    positive makes those metrics +inf for its rollout and is counted in
+    {"badvariance_angle", ...} (only returned with a variance); the point
+    metrics (mae, rmse: they read the mean only) keep what the mean gives,
+    so a calibration failure never changes eq. (2).
     """
     predicted = np.asarray(predicted, dtype=np.float64)
     target = np.asarray(target, dtype=np.float64)
@@ -103,21 +109,41 @@ def rollout_errors(predicted, target, rollout, n_rollouts: int,
         raise ValueError(f"rollouts {np.flatnonzero(counts == 0).tolist()} have no windows")
     out = {}
     for error_type, columns in ERROR_TYPE_COLUMNS.items():
-        bad = ~np.all(np.isfinite(predicted[:, columns]), axis=1)               # (n,)
-        var = None if variance is None else np.asarray(variance, dtype=np.float64)[:, columns]
-        if var is not None:
-            bad |= ~np.all(np.isfinite(var) & (var > 0), axis=1)
-            var = np.where(bad[:, None], 1.0, var)
-        n_bad = np.bincount(rollout, weights=bad, minlength=n_rollouts).astype(np.int64)
+        bad_mean = ~np.all(np.isfinite(predicted[:, columns]), axis=1)          # (n,)
+        bad_var, var = _bad_variance(variance, columns, bad_mean)
         residual = target[:, columns] - predicted[:, columns]
         for metric in chosen:
+            bad = bad_mean | bad_var if metric.needs_variance else bad_mean
             per_window = metric.window_value(residual, var) if metric.needs_variance else metric.window_value(residual)
-            # Zero the bad windows before summing: inf - inf or NaN would otherwise
-            # leak NaN into the sum; the rollout is set to inf just below anyway.
-            sums = np.bincount(rollout, weights=np.where(bad, 0.0, per_window), minlength=n_rollouts)
-            out[error_name(metric.name, error_type)] = np.where(n_bad > 0, np.inf, metric.per_rollout(sums / counts))
-        out[f"nonfinite_{error_type}"] = n_bad
+            out[error_name(metric.name, error_type)] = _rollout_means(metric, per_window, bad, rollout, counts)
+        out[f"nonfinite_{error_type}"] = _count(bad_mean, rollout, n_rollouts)
+        if variance is not None:
+            out[f"badvariance_{error_type}"] = _count(bad_var, rollout, n_rollouts)
     return out
+
+
+def _bad_variance(variance, columns, bad_mean) -> tuple[np.ndarray, np.ndarray | None]:
+    """(windows whose variance of the error type is not finite and positive,
+    the variance with those windows set to 1) -- all False and None without one.
+    The placeholder 1 keeps log(var) and r^2/var quiet; their values are dropped."""
+    if variance is None:
+        return np.zeros_like(bad_mean), None
+    var = np.asarray(variance, dtype=np.float64)[:, columns]
+    bad = ~np.all(np.isfinite(var) & (var > 0), axis=1)
+    return bad, np.where(bad[:, None], 1.0, var)
+
+
+def _rollout_means(metric, per_window, bad, rollout, counts) -> np.ndarray:
+    """The metric of each rollout from its windows' values; +inf where a window is bad."""
+    # Zero the bad windows before summing: inf - inf or NaN would otherwise
+    # leak NaN into the sum; the rollout is set to inf just below anyway.
+    sums = np.bincount(rollout, weights=np.where(bad, 0.0, per_window), minlength=counts.size)
+    n_bad = np.bincount(rollout, weights=bad, minlength=counts.size)
+    return np.where(n_bad > 0, np.inf, metric.per_rollout(sums / counts))
+
+
+def _count(flags, rollout, n_rollouts) -> np.ndarray:
+    return np.bincount(rollout, weights=flags, minlength=n_rollouts).astype(np.int64)
 
 
 def _check_error_inputs(predicted, target, rollout, n_rollouts) -> None:

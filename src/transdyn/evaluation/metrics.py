@@ -18,7 +18,9 @@ window_value takes the residuals and the predicted variances (n, 3) of a
 Gaussian predictive distribution per joint. It is computed for methods that
 declare ``predicts_distribution`` (svgp, nn-ensemble) and left out for the
 others (their errors files do not hold it; its no-change baseline, which
-predicts no variance, is NaN).
+predicts no variance, is NaN). A window whose variance is not finite and
+positive makes only these metrics +inf for its rollout; the point metrics
+keep what the mean prediction gives.
 """
 
 from __future__ import annotations
