@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -73,7 +75,9 @@ def test_bad_samples_are_refused(x, y, message):
 def test_shift_stage_measures_every_cell_and_split(small_recordings, small_config, tmp_path):
     """The rule's stage on a small emulated Sines: one row per (cell, test
     split); the (full, high) block's test set lies farther from the (left,
-    low) training windows than the iid test set, and significantly so."""
+    low) training windows than the iid test set. With 3 training and 2 test
+    rollouts the rollout-level test enumerates all C(5, 3) = 10 assignments,
+    so its smallest p-value is 1/10, which the transfer set reaches."""
     import pandas as pd
 
     from transdyn import stages
@@ -92,11 +96,13 @@ def test_shift_stage_measures_every_cell_and_split(small_recordings, small_confi
     table = pd.read_csv(out)
     assert list(table.columns) == list(shift.SHIFT_COLUMNS)
     assert len(table) == 2 * 4 and set(table["split"]) == set(tests)
-    assert table["p_value"].between(1 / 50, 1).all() and table["outside_box"].between(0, 1).all()
+    assert table["outside_box"].between(0, 1).all()
+    assert table["exact"].all() and (table["n_groups_train"] == 3).all() and (table["n_groups_test"] == 2).all()
+    assert (np.round(table["p_value"] * 10, 9) % 1 == 0).all() and table["p_value"].between(0.1, 1).all()
     for _, cell in table.groupby(["p", "h", "averaging"]):
         by_split = cell.set_index("split")
         assert by_split.loc["test_transfer_3", "mmd2"] > by_split.loc["test_iid", "mmd2"]
-        assert by_split.loc["test_transfer_3", "p_value"] <= 0.05
+        assert by_split.loc["test_transfer_3", "p_value"] == 0.1
 
 
 def _long_table():
@@ -144,3 +150,99 @@ def test_shift_growth_slope_by_hand():
     np.testing.assert_allclose(growth.loc["linear", "log_ratio_slope"], slope, rtol=1e-12)
     assert growth.loc["nn", "spearman_rho"] == pytest.approx(1.0)
     assert (growth["n_points"] == 3).all()
+
+
+# ---- the rollout-level permutation test ------------------------------------------------
+
+def _copies(rng, n_groups: int, copies: int, d: int = 2, offset=0.0):
+    """n_groups points drawn from N(offset, I), each repeated `copies` times
+    (the extreme of windows autocorrelated within a rollout), and their group ids."""
+    centers = rng.standard_normal((n_groups, d)) + offset
+    return np.repeat(centers, copies, axis=0), np.repeat(np.arange(n_groups), copies)
+
+
+def test_copies_within_a_group_fool_the_window_level_test_not_the_rollout_level_one():
+    rng = np.random.default_rng(0)
+    (x, x_groups), (y, y_groups) = _copies(rng, 10, 20), _copies(rng, 10, 20)
+    windows = shift.mmd_test(x, y, n_permutations=199, seed=0)
+    rollouts = shift.mmd_test(x, y, n_permutations=199, seed=0, x_groups=x_groups, y_groups=y_groups)
+    assert windows["mmd2"] == pytest.approx(rollouts["mmd2"], rel=1e-12)   # the statistic is the same
+    assert windows["p_value"] == 1 / 200 and rollouts["p_value"] > 0.2, (windows, rollouts)
+    assert (rollouts["n_groups_x"], rollouts["n_groups_y"], rollouts["exact"]) == (10, 10, False)
+    assert (windows["n_groups_x"], windows["n_groups_y"]) == (200, 200)
+
+
+def test_the_rollout_level_test_holds_its_level_where_the_window_level_one_always_rejects():
+    rejected = {"windows": 0, "rollouts": 0}
+    for k in range(20):
+        rng = np.random.default_rng(100 + k)
+        (x, x_groups), (y, y_groups) = _copies(rng, 10, 10), _copies(rng, 10, 10)
+        rejected["windows"] += shift.mmd_test(x, y, n_permutations=99, seed=k)["p_value"] < 0.05
+        rejected["rollouts"] += shift.mmd_test(x, y, n_permutations=99, seed=k, x_groups=x_groups,
+                                               y_groups=y_groups)["p_value"] < 0.05
+    # a valid test rejects 1 of 20 on average: P(>= 5) < 0.3 %
+    assert rejected["windows"] == 20 and rejected["rollouts"] < 5, rejected
+
+
+def test_few_groups_are_enumerated_exactly():
+    # 3 + 3 groups of 2 identical rows: x at 0, 1, 2, y at 10, 11, 12. Of the
+    # C(6, 3) = 20 assignments, the observed one and its mirror (y's groups as
+    # x) give the largest MMD^2, the same by symmetry; every mixed one is smaller.
+    x = np.repeat([[0.0], [1.0], [2.0]], 2, axis=0)
+    groups = [0, 0, 1, 1, 2, 2]
+    result = shift.mmd_test(x, x + 10, n_permutations=20, x_groups=groups, y_groups=groups)
+    assert result["exact"] and (result["n_groups_x"], result["n_groups_y"]) == (3, 3)
+    assert result["p_value"] == 2 / 20
+    np.testing.assert_allclose(result["mmd2"], shift.mmd2(x, x + 10), rtol=1e-12)
+    # one permutation fewer than the 20 assignments: sampled, (k + 1) / (19 + 1)
+    sampled = shift.mmd_test(x, x + 10, n_permutations=19, x_groups=groups, y_groups=groups)
+    assert not sampled["exact"] and sampled["p_value"] * 20 == round(sampled["p_value"] * 20)
+
+
+def test_exact_p_value_of_unequal_groups_by_brute_force():
+    # groups of 1, 2, 3 rows (x) and 2, 2 rows (y): each of the C(5, 3) = 10
+    # assignments' MMD^2 from the row-level mmd2 at the pooled bandwidth
+    rng = np.random.default_rng(4)
+    x, y = rng.standard_normal((6, 2)), rng.standard_normal((4, 2)) + 0.7
+    x_groups, y_groups = np.array([5, 7, 7, 9, 9, 9]), np.array([5, 5, 7, 7])   # x's 5 is not y's 5
+    result = shift.mmd_test(x, y, n_permutations=10, x_groups=x_groups, y_groups=y_groups)
+    pooled = np.concatenate([x, y])
+    group_rows = [[0], [1, 2], [3, 4, 5], [6, 7], [8, 9]]
+    bandwidth = shift.median_bandwidth(x, y)
+    values = []
+    for chosen in itertools.combinations(range(5), 3):
+        inside = sorted(sum((group_rows[g] for g in chosen), []))
+        outside = [row for row in range(10) if row not in inside]
+        values.append(shift.mmd2(pooled[inside], pooled[outside], bandwidth=bandwidth))
+    observed = shift.mmd2(x, y, bandwidth=bandwidth)
+    np.testing.assert_allclose(result["mmd2"], observed, rtol=1e-12)
+    assert result["exact"] and result["p_value"] == np.mean(np.array(values) >= observed - 1e-12)
+    assert result["p_value"] == 1 / 10      # the observed assignment is the most extreme of the 10
+
+
+def test_clearly_different_rollouts_still_reject():
+    rng = np.random.default_rng(5)
+    (x, x_groups), (y, y_groups) = _copies(rng, 15, 20, d=3), _copies(rng, 15, 20, d=3, offset=[1.5, 0.0, 0.0])
+    x, y = x + 0.1 * rng.standard_normal(x.shape), y + 0.1 * rng.standard_normal(y.shape)
+    result = shift.mmd_test(x, y, n_permutations=199, seed=0, x_groups=x_groups, y_groups=y_groups)
+    assert result["p_value"] == 1 / 200 and not result["exact"] and result["mmd2"] > 0
+
+
+def test_subsampling_keeps_each_rows_group():
+    # 40 rows of 4 groups, 10 kept: the groups counted are those of the kept rows
+    rng = np.random.default_rng(6)
+    x, y = rng.standard_normal((2, 40, 2))
+    groups = np.repeat(np.arange(4), 10)
+    result = shift.mmd_test(x, y, n_samples=10, n_permutations=50, seed=1, x_groups=groups, y_groups=groups)
+    kept = np.sort(np.random.default_rng(1).choice(40, size=10, replace=False))   # mmd_test's first draw
+    assert result["n_x"] == 10 and result["n_groups_x"] == np.unique(groups[kept]).size
+
+
+@pytest.mark.parametrize("x_groups,y_groups,message", [
+    ([0, 0, 1, 1], None, "both samples or for neither"),
+    ([0, 0, 1], [0, 0, 1, 1], "3 ids for 4 rows of x"),
+    ([0, 0, 1, 2], [0, 0, 0, 0], "can leave a side with fewer than 2 rows"),
+])
+def test_bad_groups_are_refused(x_groups, y_groups, message):
+    with pytest.raises(ValueError, match=message):
+        shift.mmd_test(np.zeros((4, 1)), np.ones((4, 1)), x_groups=x_groups, y_groups=y_groups)
