@@ -300,6 +300,11 @@ def tracking_note(runs_path) -> str | None:
     return None
 
 
+def finding_param(claim: str, label_set: str) -> str:
+    """The report run's param of a verdict: finding.a1 (the paper's label set), finding.a1.all."""
+    return f"finding.{claim}" if label_set == "paper" else f"finding.{claim}.{label_set}"
+
+
 def track_report(outputs: dict, config: dict, correlations: list[dict], found, manifest_path=None) -> None:
     """One report run per dataset: the report, tables, figures and data
     manifest as artifacts; tau and each finding's verdict (finding.a, ...)
@@ -328,7 +333,8 @@ def track_report(outputs: dict, config: dict, correlations: list[dict], found, m
             params = {"budget": config["budget"], "data_source": config["data"]["source"],
                       "data_label": results_label(config), "kendall_tau": corr["tau"],
                       "kendall_tau_low": corr["low"], "kendall_tau_high": corr["high"],
-                      **{f"finding.{key}": verdict for key, verdict in zip(verdicts["id"], verdicts["verdict"])}}
+                      **{finding_param(key, label_set): verdict for key, label_set, verdict
+                         in zip(verdicts["id"], verdicts["label_set"], verdicts["verdict"])}}
             runs[corr["dataset"]] = tracking.log_report_run(
                 uri, experiment_name(results_label(config), corr["dataset"]), f"report/{corr['dataset']}",
                 files, params, {"data_source": config["data"]["source"], "git_commit": provenance.git_commit()})

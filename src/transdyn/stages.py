@@ -287,36 +287,34 @@ def track(record_paths, runs_path, tracking_cfg: dict, label: str, datasets: lis
 
 # ---- results ---------------------------------------------------------------------------
 
-def direct_only(frame):
-    """The rows of direct models: the paper's statements (tau, findings,
-    rotation) are about them; recursive rollouts ("rec-*") rank beside them
-    in Figures 4-5 and the tables."""
-    from transdyn.evaluation.recursive import is_recursive
-
-    return frame[~frame["method"].map(is_recursive)]
-
-
 def _dataset_results(df, models, dataset: str, outputs: dict, config: dict) -> dict:
-    """One dataset's Figures 4 and 5, average ranks, Kendall tau and findings,
-    all by the metric report.rank_metric."""
+    """One dataset's Figures 4 and 5, average ranks (with intervals), Kendall
+    tau and findings, all by the metric report.rank_metric. Figure 5, tau and
+    the findings' deciding rows rank the paper's label set; the ranks table
+    and the sensitivity rows every label (recursive rollouts included)."""
+    import pandas as pd
+
     from transdyn.evaluation import figures, findings, rankings, report
+    from transdyn.evaluation.label_sets import paper_rows
 
     caption = f"{dataset}, {report.caption(config)}"
     metric = config["report"]["rank_metric"]
-    ranks = rankings.average_ranks(df, dataset=dataset, metric=metric)
-    direct, direct_models = direct_only(df), direct_only(models)
-    tau = rankings.rank_correlation(direct, n_bootstrap=int(config["report"]["n_bootstrap"]),
-                                    seed=int(config["training"]["seed"]), dataset=dataset, metric=metric)
-    figures.figure4(df, outputs["figure4"][dataset], caption, dataset=dataset, metric=metric)
-    figures.figure5(ranks, outputs["figure5"][dataset], caption)
-    found = findings.findings(direct, direct_models, tau, dataset, metric=metric)
-    log.info("%s: Kendall tau(iid, transfer) = %.3f [%.3f, %.3f]; findings %s", dataset, tau["tau"],
-             tau["low"], tau["high"], dict(zip(found["id"], found["verdict"])))
-    found.insert(0, "dataset", dataset)
     n_bootstrap, seed = int(config["report"]["n_bootstrap"]), int(config["training"]["seed"])
+    paper = paper_rows(df)
+    ranks = rankings.average_ranks(paper, dataset=dataset, metric=metric)
+    tau = rankings.rank_correlation(paper, n_bootstrap=n_bootstrap, seed=seed, dataset=dataset, metric=metric)
+    figures.figure4(df, outputs["figure4"][dataset], caption, dataset=dataset, metric=metric)
+    figures.figure5(ranks, outputs["figure5"][dataset], caption + ", the paper's methods")
+    evidence = findings.Evidence.of(df, models, dataset, metric, n_bootstrap, seed)
+    found = findings.judge(evidence)
+    log.info("%s: Kendall tau(iid, transfer) = %.3f [%.3f, %.3f]; findings %s", dataset, tau["tau"],
+             tau["low"], tau["high"], dict(zip(found["id"] + "/" + found["label_set"], found["verdict"])))
+    found.insert(0, "dataset", dataset)
     gaps = rankings.transfer_gap_intervals(df, n_bootstrap, seed, dataset=dataset, metric=metric)
+    gaps = gaps.merge(findings.gap_table(evidence), on=["label", "p"], how="left")
     pair = rankings.best_pair_differences(df, ranks, n_bootstrap, seed, dataset=dataset, metric=metric)
-    return {"ranks": ranks.assign(dataset=dataset).reset_index(), "corr": {"dataset": dataset, **tau},
+    rank_table = pd.concat([findings.rank_table(evidence, s) for s in findings.LABEL_SETS], ignore_index=True)
+    return {"ranks": rank_table.assign(dataset=dataset), "corr": {"dataset": dataset, **tau},
             "findings": found, "gap_intervals": gaps.assign(dataset=dataset), "best_pair": pair.assign(dataset=dataset)}
 
 
@@ -367,7 +365,7 @@ def _rotation_results(df, models, outputs: dict, config: dict):
     from transdyn.evaluation import report, rotation
 
     table = rotation.rotation_summary(
-        direct_only(df), direct_only(models), config["benchmark"]["datasets"], train_blocks(config),
+        df, models, config["benchmark"]["datasets"], train_blocks(config),
         config.get("distributions"), int(config["report"]["n_bootstrap"]), int(config["training"]["seed"]),
         config["report"]["rank_metric"])
     report.write_csv(table, outputs["rotation"])

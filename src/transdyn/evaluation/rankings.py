@@ -36,22 +36,28 @@ def _kind_matrix(df: pd.DataFrame, kind: str) -> tuple[pd.MultiIndex, np.ndarray
     return wide.index, wide.to_numpy(dtype=np.float64), blocks
 
 
-def _average_ranks(cells: pd.MultiIndex, means: np.ndarray) -> pd.DataFrame:
-    """Rank labels within each (p, error_type) group, then average per label.
+def average_rank_matrix(labels, groups, means: np.ndarray) -> pd.DataFrame:
+    """Rank labels within each group, then average per label.
 
-    cells (n_cells,) (label, p, error_type); means (n_cells, B), B resamples.
-    Returns (n_labels, B) average ranks, index label. A label is averaged
-    over the groups it appears in only.
+    labels, groups (n_cells,): each cell's label and group (e.g. (p,
+    error_type)); means (n_cells, B), B resamples. Returns (n_labels, B)
+    average ranks, index label. A label is averaged over the groups it
+    appears in only.
     """
-    labels = cells.get_level_values("label")
-    groups = pd.MultiIndex.from_arrays([cells.get_level_values("p"), cells.get_level_values("error_type")])
-    ranks = np.empty_like(means)
+    groups = pd.Index(groups)
+    ranks = np.empty_like(means, dtype=np.float64)
     for group in groups.unique():
         rows = np.flatnonzero(groups == group)
         # "average" gives tied labels the mean of the ranks they span; inf
         # (diverged) sorts last like any large error.
         ranks[rows] = stats.rankdata(means[rows], axis=0, method="average")
-    return pd.DataFrame(ranks, index=labels).groupby(level=0).mean()
+    return pd.DataFrame(ranks, index=pd.Index(labels, name="label")).groupby(level=0).mean()
+
+
+def _average_ranks(cells: pd.MultiIndex, means: np.ndarray) -> pd.DataFrame:
+    """average_rank_matrix over the (p, error_type) groups of cells (label, p, error_type)."""
+    groups = pd.MultiIndex.from_arrays([cells.get_level_values("p"), cells.get_level_values("error_type")])
+    return average_rank_matrix(cells.get_level_values("label"), groups, means)
 
 
 def average_ranks(df: pd.DataFrame, variant="real", error_types=("angle", "velocity"),
@@ -99,7 +105,7 @@ def rank_correlation(df: pd.DataFrame, n_bootstrap: int = 1000, seed: int = 0, v
     resampled = {}
     for kind in ("iid", "transfer"):
         cells, values, blocks = _kind_matrix(df, kind)
-        means = values[:, _resampled_columns(blocks, n_bootstrap, rng)].mean(axis=2)                         # (n_cells, B)
+        means = values[:, resampled_columns(blocks, n_bootstrap, rng)].mean(axis=2)                         # (n_cells, B)
         resampled[kind] = _average_ranks(cells, means).reindex(point.index)
     taus = np.array([stats.kendalltau(resampled["iid"][b], resampled["transfer"][b])[0]
                      for b in range(n_bootstrap)])
@@ -112,7 +118,7 @@ def rank_correlation(df: pd.DataFrame, n_bootstrap: int = 1000, seed: int = 0, v
 
 # ---- intervals for "better" and "higher" ---------------------------------------------------
 
-def _resampled_columns(blocks, n_bootstrap: int, rng) -> np.ndarray:
+def resampled_columns(blocks, n_bootstrap: int, rng) -> np.ndarray:
     """(n_bootstrap, n_columns) column draws: each split's rollouts with replacement."""
     return np.concatenate([rng.choice(block, size=(n_bootstrap, block.size)) for block in blocks], axis=1)
 
@@ -129,8 +135,8 @@ def transfer_gap_intervals(df: pd.DataFrame, n_bootstrap: int = 1000, seed: int 
     cells, iid, iid_blocks = _kind_matrix(df, "iid")
     transfer_cells, transfer, transfer_blocks = _kind_matrix(df, "transfer")
     transfer = pd.DataFrame(transfer, index=transfer_cells).reindex(cells).to_numpy()
-    iid_draws = iid[:, _resampled_columns(iid_blocks, n_bootstrap, rng)].mean(axis=2)
-    transfer_draws = transfer[:, _resampled_columns(transfer_blocks, n_bootstrap, rng)].mean(axis=2)
+    iid_draws = iid[:, resampled_columns(iid_blocks, n_bootstrap, rng)].mean(axis=2)
+    transfer_draws = transfer[:, resampled_columns(transfer_blocks, n_bootstrap, rng)].mean(axis=2)
     low, high = np.percentile(transfer_draws - iid_draws, [2.5, 97.5], axis=1)
     out = pd.DataFrame({"label": cells.get_level_values("label"), "p": cells.get_level_values("p"),
                         "iid_mean": iid.mean(axis=1), "transfer_mean": transfer.mean(axis=1)})

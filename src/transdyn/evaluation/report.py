@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 
 from transdyn.evaluation import metrics
-from transdyn.evaluation.findings import FAILS, FINDING_COLUMNS, HOLDS, UNCONVERGED, UNTESTABLE
+from transdyn.evaluation.findings import FAILS, HOLDS, INCONCLUSIVE, UNTESTABLE
 from transdyn.files import write_atomically
 from transdyn.provenance import git_commit
 
@@ -67,7 +67,7 @@ def _header(context: dict) -> list[str]:
     return parts
 
 
-_VERDICT_CLASS = {HOLDS: "holds", FAILS: "fails", UNCONVERGED: "unconverged", UNTESTABLE: "untestable"}
+_VERDICT_CLASS = {HOLDS: "holds", FAILS: "fails", INCONCLUSIVE: "inconclusive", UNTESTABLE: "untestable"}
 
 
 # ---- numbers and units ----------------------------------------------------------------
@@ -225,13 +225,29 @@ def split_by_error_type(df: pd.DataFrame) -> list[tuple[str | None, pd.DataFrame
 # ---- sections ------------------------------------------------------------------------
 
 
+#: the columns of the findings tables as the report shows them: the paper's
+#: label set with how each claim is judged, the sensitivity rows shorter
+PAPER_FINDING_COLUMNS = ("dataset", "id", "claim", "statistic", "threshold", "estimate", "low", "high", "value",
+                         "verdict", "note")
+SENSITIVITY_FINDING_COLUMNS = ("dataset", "id", "claim", "estimate", "low", "high", "value", "verdict", "note")
+
+
 def _findings_html(found: pd.DataFrame | None) -> list[str]:
-    """findings() rows (any datasets) as a table, the verdict colour-coded:
-    the first result a reader sees is what this run does and does not confirm."""
+    """findings() rows (any datasets) as two tables, the verdict colour-coded:
+    the paper's label set first (the first result a reader sees is what this
+    run does and does not confirm), then every label (the sensitivity rows)."""
     if found is None or found.empty:
         return []
-    columns = [c for c in ("dataset", *FINDING_COLUMNS) if c in found.columns]
-    return [table_html(found[columns])]
+    out = []
+    for label_set, columns, heading in (
+            ("paper", PAPER_FINDING_COLUMNS, "On the paper's methods"),
+            ("all", SENSITIVITY_FINDING_COLUMNS, "Sensitivity: every label (the closed-form linear model, "
+                                                 "the ensemble, recursive rollouts, added methods)")):
+        rows = found[found["label_set"] == label_set]
+        if not rows.empty:
+            out.append(f"<h3>{html.escape(heading)}</h3>")
+            out.append(table_html(rows[[c for c in columns if c in rows.columns]]))
+    return out
 
 
 def _how_to_read(context: dict) -> str:
@@ -396,7 +412,7 @@ _STYLE = ("body{font-family:sans-serif;max-width:1400px;margin:auto;padding:1em;
           "figure.zoomed figcaption{color:#fff}"
           ".verdict{font-weight:bold;white-space:nowrap}"
           ".holds{background:#d4edda;color:#155724}.fails{background:#f8d7da;color:#721c24}"
-          ".unconverged{background:#fff3cd;color:#856404}.untestable{color:#666}")
+          ".inconclusive{background:#fff3cd;color:#856404}.untestable{color:#666}")
 
 #: The page's only script, inline so that the file works offline and alone:
 #: sortable headers (numeric by data-sort), one filter box per table,

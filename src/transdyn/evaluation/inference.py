@@ -1,0 +1,150 @@
+"""Tests behind the findings: Holm's correction, exact and sampled sign-flip
+and permutation tests over whole test rollouts, and the calibrated test of
+"the iid and transfer orderings differ".
+
+Every test resamples test rollouts, never windows: the windows of one rollout
+share its controller and are strongly autocorrelated, while the rollouts of a
+split are independent draws of its controller distribution.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+#: the level every test of the findings is judged at
+ALPHA = 0.05
+#: sign patterns up to which a sign-flip test enumerates them all (2^12)
+EXACT_SIGN_FLIPS = 4096
+
+
+def holm(p_values) -> np.ndarray:
+    """Holm's step-down adjusted p-values (family-wise error rate), in the
+    input's order: the k-th smallest p times (m - k + 1), made monotone, at most 1."""
+    p = np.asarray(p_values, dtype=float)
+    if p.size == 0:
+        return p
+    order = np.argsort(p, kind="stable")
+    scaled = p[order] * (p.size - np.arange(p.size))
+    adjusted = np.empty_like(p)
+    adjusted[order] = np.minimum(1.0, np.maximum.accumulate(scaled))
+    return adjusted
+
+
+def _sign_patterns(n: int, n_samples: int, rng) -> tuple[np.ndarray, bool]:
+    """(patterns, exact): every +-1 pattern of length n where there are at
+    most EXACT_SIGN_FLIPS, else n_samples random ones."""
+    if 2 ** n <= EXACT_SIGN_FLIPS:
+        return np.array(list(itertools.product((1.0, -1.0), repeat=n))), True
+    return rng.choice([-1.0, 1.0], size=(int(n_samples), n)), False
+
+
+def sign_flip_test(differences, n_samples: int = 9999, rng=None) -> dict:
+    """Two-sided sign-flip test of "the paired differences are symmetric
+    about 0" (no difference between two models scored on the same rollouts).
+
+    Exact where the 2^n patterns are few enough (9 rollouts: 512), the
+    p-value then being the share of patterns whose |mean| reaches the
+    observed one; otherwise (k + 1) / (B + 1) over n_samples random patterns.
+    Returns difference (the mean), p_value, exact, n_rollouts."""
+    d = np.asarray(differences, dtype=float)
+    rng = np.random.default_rng(0) if rng is None else rng
+    patterns, exact = _sign_patterns(d.size, n_samples, rng)
+    observed = abs(d.mean())
+    # A relative tolerance keeps the observed pattern itself counted despite round-off.
+    reached = int(np.sum(np.abs(patterns @ d) / d.size >= observed * (1 - 1e-12)))
+    p_value = reached / len(patterns) if exact else (reached + 1) / (len(patterns) + 1)
+    return dict(difference=float(d.mean()), p_value=float(p_value), exact=exact, n_rollouts=int(d.size))
+
+
+def _assignments(n_first: int, n_total: int, n_samples: int, rng) -> np.ndarray:
+    """(B, n_total) booleans, True for the rollouts drawn into the first group."""
+    order = np.argsort(rng.random((int(n_samples), n_total)), axis=1)   # a random permutation per row
+    out = np.zeros((int(n_samples), n_total), dtype=bool)
+    np.put_along_axis(out, order[:, :n_first], True, axis=1)
+    return out
+
+
+def scaled_mean_test(first, second, factor: float = 1.0, n_samples: int = 9999, rng=None) -> dict:
+    """Is mean(second) different from factor x mean(first)? A permutation
+    test of two independent sets of rollouts (e.g. iid and transfer): under
+    "second is distributed as factor x first" the pooled values factor x
+    first and second are exchangeable, so whole rollouts are reassigned.
+    Returns ratio (mean(second) / mean(first)), p_value (two-sided,
+    (k + 1) / (B + 1)), p_greater, p_less (one-sided)."""
+    x = factor * np.asarray(first, dtype=float)
+    y = np.asarray(second, dtype=float)
+    rng = np.random.default_rng(0) if rng is None else rng
+    pooled = np.concatenate([x, y])
+    drawn = _assignments(y.size, pooled.size, n_samples, rng)
+    total = pooled.sum()
+    y_means = (drawn @ pooled) / y.size
+    x_means = (total - drawn @ pooled) / x.size
+    observed = y.mean() - x.mean()
+    perm = y_means - x_means
+    tol = 1e-12 * max(abs(observed), np.abs(pooled).max(initial=0.0))
+    greater = (np.sum(perm >= observed - tol) + 1) / (n_samples + 1)
+    less = (np.sum(perm <= observed + tol) + 1) / (n_samples + 1)
+    ratio = y.mean() / (x.mean() / factor) if x.mean() != 0 else np.inf
+    return dict(ratio=float(ratio), p_value=float(min(1.0, 2 * min(greater, less))),
+                p_greater=float(greater), p_less=float(less))
+
+
+# ---- orderings ----------------------------------------------------------------------------
+
+def kendall_tau_b(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Kendall's tau-b between the rows of a and b, (B, n) each: (B,), NaN
+    where one row is all ties. Equal to scipy.stats.kendalltau per row."""
+    a, b = np.atleast_2d(a), np.atleast_2d(b)
+    i, j = np.triu_indices(a.shape[1], k=1)
+    sa, sb = np.sign(a[:, i] - a[:, j]), np.sign(b[:, i] - b[:, j])
+    untied_a, untied_b = np.sum(sa != 0, axis=1), np.sum(sb != 0, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.sum(sa * sb, axis=1) / np.sqrt(untied_a * untied_b)
+
+
+def rollout_ranks(errors: np.ndarray) -> np.ndarray:
+    """Within-rollout ranks: errors (n_rollouts, n_groups, n_labels), NaN
+    where a label is absent from a group; each rollout's labels ranked per
+    group (1 = best, ties averaged, absent labels NaN)."""
+    from scipy import stats
+
+    ranks = stats.rankdata(np.where(np.isnan(errors), np.inf, errors), axis=2, method="average")
+    return np.where(np.isnan(errors), np.nan, ranks)
+
+
+def _set_scores(ranks: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Mean within-rollout rank per label of weighted rollout sets:
+    ranks (R, G, L), weights (B, R) summing to 1 per row -> (B, L), averaged
+    over the groups a label appears in."""
+    present = ~np.isnan(ranks[0])                               # (G, L), the same in every rollout
+    per_group = np.einsum("br,rgl->bgl", weights, np.nan_to_num(ranks))
+    return np.where(present, per_group, 0.0).sum(axis=1) / present.sum(axis=0)
+
+
+def orderings_test(iid: np.ndarray, transfer: np.ndarray, n_permutations: int = 999, seed: int = 0) -> dict:
+    """Do the iid and transfer orderings of the labels differ? A permutation
+    test over whole test rollouts.
+
+    iid (R1, G, L), transfer (R2, G, L): per-rollout errors of L labels in G
+    groups (p, error type), NaN where a label is absent. Each rollout's
+    labels are ranked within each group, which takes away the scale (transfer
+    errors are larger) and keeps the ordering. The statistic is Kendall's
+    tau-b between the two sets' mean within-rollout ranks; under "the same
+    ordering" the rollouts' rank vectors are exchangeable between the sets,
+    so the null distribution comes from reassigning whole rollouts (the
+    same R1 / R2 sizes). p_value: (k + 1) / (B + 1), k the permutations
+    whose tau is at most the observed one (a small tau is evidence of a
+    difference). Returns tau, p_value, n_permutations."""
+    ranks = rollout_ranks(np.concatenate([iid, transfer]))
+    n1, n = iid.shape[0], ranks.shape[0]
+    rng = np.random.default_rng(seed)
+    drawn = np.vstack([np.arange(n) < n1, _assignments(n1, n, n_permutations, rng)])
+    first = drawn / n1
+    second = ~drawn / (n - n1)
+    taus = kendall_tau_b(_set_scores(ranks, first), _set_scores(ranks, second))
+    observed = taus[0]
+    reached = int(np.sum(taus[1:] <= observed + 1e-12))
+    return dict(tau=float(observed), p_value=float((reached + 1) / (n_permutations + 1)),
+                n_permutations=int(n_permutations))

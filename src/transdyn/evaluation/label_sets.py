@@ -1,0 +1,51 @@
+"""Which labels a claim of the paper is judged on, and which family each
+method belongs to.
+
+The paper's claims are decided on the paper's own methods (`PAPER_METHODS`);
+everything else this benchmark adds (the closed-form `linear`, `nn-ensemble`,
+recursive rollouts, a user's method) is ranked beside them in the "all"
+label set, a sensitivity check of the same claims. The families follow the
+paper's reading of its Figure 5: neural networks and Gaussian processes are
+flexible learners that lose rank on transfer, the linear model and EQL are
+rigid ones that gain.
+"""
+
+from __future__ import annotations
+
+#: the methods of the paper (its linear model was trained by SGD: linear-sgd)
+PAPER_METHODS = ("nn", "svgp", "eql", "linear-sgd", "sysid-cad", "sysid-ls", "sysid-lmi")
+#: black boxes that can fit anything they are shown
+FLEXIBLE_METHODS = ("nn", "nn-ensemble", "svgp")
+#: models with a fixed, simple structure
+RIGID_METHODS = ("linear", "linear-sgd", "eql")
+#: the label sets a claim is computed on: the paper's decides, "all" is the sensitivity row
+LABEL_SETS = ("paper", "all")
+#: the paper's "linear-his10", per label set
+LINEAR_HIS10 = {"paper": ("linear-sgd-his10",), "all": ("linear-his10", "linear-sgd-his10")}
+#: the paper's "neural networks", per label set
+NN_METHODS = {"paper": ("nn",), "all": ("nn", "nn-ensemble")}
+
+
+def in_label_set(method: str, label_set: str) -> bool:
+    """Does a method's label belong to the label set ("paper" or "all")?"""
+    if label_set not in LABEL_SETS:
+        raise ValueError(f"label set {label_set!r}: expected one of {', '.join(LABEL_SETS)}")
+    return label_set == "all" or method in PAPER_METHODS
+
+
+def is_sysid(method: str) -> bool:
+    return method.startswith("sysid-")
+
+
+def family(method: str) -> str:
+    """"flexible", "rigid", "sysid" or "other" (a method the paper has no word for)."""
+    if method in FLEXIBLE_METHODS:
+        return "flexible"
+    if method in RIGID_METHODS:
+        return "rigid"
+    return "sysid" if is_sysid(method) else "other"
+
+
+def paper_rows(frame):
+    """The rows (of a long error or model table) of the paper's methods."""
+    return frame[frame["method"].isin(PAPER_METHODS)]
