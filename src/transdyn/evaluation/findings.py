@@ -104,10 +104,10 @@ CLAIMS = {
            "95 % bootstrap intervals (per label in the note)",
            "holds: flexible interval above 0 and rigid below 0; does not hold: either on the wrong side"),
     "d3": ("The iid and transfer orderings differ significantly",
-           "permutation test of whole rollouts between the iid and transfer sets, statistic Kendall tau of "
-           "the mean within-rollout ranks (calibrated under identical orderings); Figure 5's tau with its "
-           "bootstrap interval beside it",
-           f"holds: p < {ALPHA:g}; does not hold: p >= {ALPHA:g}"),
+           "label pairs ordered one way on iid and the other on transfer: per pair and set a one-sided t-test "
+           "of the per-rollout mean log error ratio, both sets significant in opposite directions "
+           "(intersection-union), Holm across pairs; Figure 5's tau with its bootstrap interval beside it",
+           f"holds: at least one reversal at Holm-adjusted p < {ALPHA:g}; does not hold: none"),
 }
 
 
@@ -638,17 +638,34 @@ def _rollout_cube(sample: _Sample, labels) -> np.ndarray:
 def claim_d3(ev: Evidence, label_set: str) -> Row:
     labels = ev.labels(label_set)
     iid, transfer = ev.sample("real", "iid"), ev.sample("real", "transfer")
-    if iid is None or transfer is None or len(labels) < 3:
-        return _untestable("needs at least 3 labels with real iid and transfer errors")
-    test = inference.orderings_test(_rollout_cube(iid, labels), _rollout_cube(transfer, labels),
-                                    n_permutations=max(999, ev.n_bootstrap), seed=ev.seed)
+    if iid is None or transfer is None or len(labels) < 2:
+        return _untestable("needs at least 2 labels with real iid and transfer errors")
+    pairs = inference.reversal_test(_rollout_cube(iid, labels), _rollout_cube(transfer, labels), sorted(labels))
+    adjusted = inference.holm([pair["p_value"] for pair in pairs])
+    reversed_ = [(pair, p) for pair, p in zip(pairs, adjusted) if p < ALPHA]
     iid_ranks, transfer_ranks = ev.ranks(labels, ("iid",)), ev.ranks(labels, ("transfer",))
     taus = inference.kendall_tau_b(iid_ranks.to_numpy().T, transfer_ranks.loc[iid_ranks.index].to_numpy().T)
     low, high = _percentiles(taus[1:])
-    verdict = HOLDS if test["p_value"] < ALPHA else FAILS
-    value = (f"permutation p = {test['p_value']:.3g} ({test['n_permutations']} reassignments of whole rollouts; "
-             f"rollout-rank tau {test['tau']:.3f}); Figure 5 tau {taus[0]:.3f} [{low:.3f}, {high:.3f}]")
-    return _guarded(Row(value, verdict, low, high, estimate=taus[0]), ev, labels)
+    # One reversal of two converged models is enough; reversals that all
+    # involve an unconverged model leave the claim open (by _guarded).
+    converged = [(pair, p) for pair, p in reversed_
+                 if not ev.unconverged([pair["first"], pair["second"]])]
+    verdict = HOLDS if reversed_ else FAILS
+    smallest = float(min(adjusted)) if len(adjusted) else np.nan
+    value = (f"{len(reversed_)} of {len(pairs)} label pairs reverse significantly (Holm; smallest adjusted p "
+             f"{smallest:.2g}); Figure 5 tau {taus[0]:.3f} [{low:.3f}, {high:.3f}]")
+    shown = sorted(converged or reversed_, key=lambda item: item[1])[:6]
+    note = "; ".join(f"{_better(pair, 'iid')} on iid, {_better(pair, 'transfer')} on transfer (p {p:.2g})"
+                     for pair, p in shown)
+    deciding = [] if converged else {lab for pair, _ in reversed_ for lab in (pair["first"], pair["second"])}
+    deciding = deciding if reversed_ else labels
+    return _guarded(Row(value, verdict, low, high, note, taus[0]), ev, sorted(deciding))
+
+
+def _better(pair: dict, kind: str) -> str:
+    """"a < b": the better label of a pair on one set (a negative log ratio: first is better)."""
+    first_better = pair[f"{kind}_log_ratio"] < 0
+    return f"{pair['first']} < {pair['second']}" if first_better else f"{pair['second']} < {pair['first']}"
 
 
 RANK_COLUMNS = ("label_set", "label", "method", "iid_rank", "iid_low", "iid_high", "p_best_iid", "transfer_rank",

@@ -104,47 +104,50 @@ def kendall_tau_b(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return np.sum(sa * sb, axis=1) / np.sqrt(untied_a * untied_b)
 
 
-def rollout_ranks(errors: np.ndarray) -> np.ndarray:
-    """Within-rollout ranks: errors (n_rollouts, n_groups, n_labels), NaN
-    where a label is absent from a group; each rollout's labels ranked per
-    group (1 = best, ties averaged, absent labels NaN)."""
+def _pair_log_ratios(errors: np.ndarray) -> np.ndarray:
+    """(R, G, L) errors -> (R, L, L): per rollout, the mean over the groups
+    where both labels exist of log(e_i / e_j); NaN for a pair with no common
+    group, inf where a model diverged."""
+    logs = np.log(np.maximum(errors, np.finfo(float).tiny))
+    with np.errstate(invalid="ignore"):
+        pairs = logs[:, :, :, None] - logs[:, :, None, :]
+    with np.errstate(invalid="ignore"), np.testing.suppress_warnings() as sup:
+        sup.filter(RuntimeWarning)
+        return np.nanmean(pairs, axis=1)
+
+
+def _t_one_sided(ratios: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(p of "mean < 0", p of "mean > 0") per pair: one-sample t-tests over
+    the rollouts (axis 0); without spread the sign of the mean is certain."""
     from scipy import stats
 
-    ranks = stats.rankdata(np.where(np.isnan(errors), np.inf, errors), axis=2, method="average")
-    return np.where(np.isnan(errors), np.nan, ranks)
+    n = ratios.shape[0]
+    mean, sd = ratios.mean(axis=0), ratios.std(axis=0, ddof=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(sd > 0, mean / (sd / np.sqrt(n)), np.sign(mean) * np.inf)
+    t = np.nan_to_num(t, nan=0.0)   # no spread and no difference: no evidence either way
+    return stats.t.cdf(t, n - 1), stats.t.sf(t, n - 1)
 
 
-def _set_scores(ranks: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Mean within-rollout rank per label of weighted rollout sets:
-    ranks (R, G, L), weights (B, R) summing to 1 per row -> (B, L), averaged
-    over the groups a label appears in."""
-    present = ~np.isnan(ranks[0])                               # (G, L), the same in every rollout
-    per_group = np.einsum("br,rgl->bgl", weights, np.nan_to_num(ranks))
-    return np.where(present, per_group, 0.0).sum(axis=1) / present.sum(axis=0)
-
-
-def orderings_test(iid: np.ndarray, transfer: np.ndarray, n_permutations: int = 999, seed: int = 0) -> dict:
-    """Do the iid and transfer orderings of the labels differ? A permutation
-    test over whole test rollouts.
+def reversal_test(iid: np.ndarray, transfer: np.ndarray, labels) -> list[dict]:
+    """Pairs of labels ordered one way on iid and the other way on transfer.
 
     iid (R1, G, L), transfer (R2, G, L): per-rollout errors of L labels in G
-    groups (p, error type), NaN where a label is absent. Each rollout's
-    labels are ranked within each group, which takes away the scale (transfer
-    errors are larger) and keeps the ordering. The statistic is Kendall's
-    tau-b between the two sets' mean within-rollout ranks; under "the same
-    ordering" the rollouts' rank vectors are exchangeable between the sets,
-    so the null distribution comes from reassigning whole rollouts (the
-    same R1 / R2 sizes). p_value: (k + 1) / (B + 1), k the permutations
-    whose tau is at most the observed one (a small tau is evidence of a
-    difference). Returns tau, p_value, n_permutations."""
-    ranks = rollout_ranks(np.concatenate([iid, transfer]))
-    n1, n = iid.shape[0], ranks.shape[0]
-    rng = np.random.default_rng(seed)
-    drawn = np.vstack([np.arange(n) < n1, _assignments(n1, n, n_permutations, rng)])
-    first = drawn / n1
-    second = ~drawn / (n - n1)
-    taus = kendall_tau_b(_set_scores(ranks, first), _set_scores(ranks, second))
-    observed = taus[0]
-    reached = int(np.sum(taus[1:] <= observed + 1e-12))
-    return dict(tau=float(observed), p_value=float((reached + 1) / (n_permutations + 1)),
-                n_permutations=int(n_permutations))
+    groups (p, error type), NaN where a label is absent. For a pair (i, j) and
+    a set, the per-rollout statistic is the mean over their common groups of
+    log(e_i / e_j) (the rollout's difficulty, shared by both, cancels); a
+    one-sided t-test over the set's rollouts says whether i is better. A
+    reversal needs both sets to be significant in opposite directions (an
+    intersection-union test: its p is the larger of the two), and either
+    direction counts (x 2). Under one true ordering on both sets, a reversal
+    needs a false positive on one set, whatever each set's noise. Pairs with
+    a diverged model (inf) have no ordering to reverse and are left out.
+    Returns per pair: first, second, iid_log_ratio, transfer_log_ratio,
+    p_value (before Holm; the caller corrects across pairs)."""
+    ratios = {name: _pair_log_ratios(errors) for name, errors in (("iid", iid), ("transfer", transfer))}
+    (iid_less, iid_greater), (tr_less, tr_greater) = (_t_one_sided(r) for r in ratios.values())
+    p = np.minimum(1.0, 2 * np.minimum(np.maximum(iid_less, tr_greater), np.maximum(iid_greater, tr_less)))
+    finite = np.isfinite(ratios["iid"]).all(axis=0) & np.isfinite(ratios["transfer"]).all(axis=0)
+    return [dict(first=labels[i], second=labels[j], iid_log_ratio=float(ratios["iid"][:, i, j].mean()),
+                 transfer_log_ratio=float(ratios["transfer"][:, i, j].mean()), p_value=float(p[i, j]))
+            for i, j in itertools.combinations(range(len(labels)), 2) if finite[i, j]]
