@@ -68,7 +68,7 @@ CLAIMS = {
            "does not hold: any of them on the wrong side"),
     "b1": ("The mean and the spread of the errors grow with the horizon p",
            "per (label, split kind) series on real: every step to the next p raises the mean angle error "
-           "(paired sign-flip test, Holm across all steps) and the spread (std over rollouts) at the largest "
+           "(paired sign-flip test at 0.05, every step) and the spread (std over rollouts) at the largest "
            "p exceeds the smallest p's (95 % paired bootstrap interval)",
            f"holds: >= {TREND_MIN_FRACTION:g} of the series grow significantly; does not hold: "
            f"fewer even counting the undecided ones"),
@@ -183,11 +183,14 @@ class Evidence:
         return sorted(lab for lab in present if in_label_set(self.methods[lab], label_set))
 
     def unconverged(self, labels, variants=("real",)) -> list[str]:
-        """The labels (of those given) with a model whose training did not converge."""
+        """The labels (of those given) with a model not shown converged:
+        converged False, or unknown (e.g. a capped svgp with too few checks).
+        No model table at all: convergence is not judged."""
         if self.models is None or self.models.empty:
             return []
         part = self.models[self.models["variant"].isin(variants) & self.models["label"].isin(list(labels))]
-        return sorted(set(part.loc[part["converged"].map(is_unconverged), "label"]))
+        shown = part["converged"].map(lambda value: not is_unconverged(value) and not pd.isna(value))
+        return sorted(set(part.loc[~shown.astype(bool), "label"]))
 
     def ranks(self, labels, kinds=("iid",), variant="real", error_types=RANKED_TYPES) -> pd.DataFrame | None:
         """Average ranks (Figure 5's) of the labels over the (kind, p, error
@@ -275,7 +278,7 @@ def _guarded(row: Row, ev: Evidence, deciding, variants=("real",)) -> Row:
     unconverged model becomes inconclusive, naming the models."""
     blamed = ev.unconverged(deciding, variants)
     if row.verdict in (HOLDS, FAILS) and blamed:
-        note = f"would be '{row.verdict}', but decided with unconverged models: {_names(blamed)}"
+        note = f"would be '{row.verdict}', but decided with models not shown converged: {_names(blamed)}"
         row.note = "; ".join(n for n in (note, row.note) if n)
         row.verdict = INCONCLUSIVE
     return row
@@ -378,12 +381,13 @@ def claim_b1(ev: Evidence, label_set: str) -> Row:
     series = _series_steps(ev, labels)
     if not series:
         return _untestable("needs real errors at two or more horizons")
-    adjusted = iter(inference.holm([s["p_value"] for row in series for s in row["steps"]]))
+    # A series grows when every one of its steps does (an intersection-union
+    # test, no correction needed); the count over series is the statistic.
     unconverged = set(ev.unconverged(labels))
     support = undecided = 0
     against = []
     for row in series:
-        steps = [(s["difference"], next(adjusted)) for s in row["steps"]]
+        steps = [(s["difference"], s["p_value"]) for s in row["steps"]]
         up = all(d > 0 and p < ALPHA for d, p in steps) and row["spread_low"] > 1
         down = any(d < 0 and p < ALPHA for d, p in steps) or row["spread_high"] < 1
         if row["label"] in unconverged:
@@ -399,7 +403,7 @@ def claim_b1(ev: Evidence, label_set: str) -> Row:
     value = f"{support} of {n} series grow significantly, {len(against)} do not, {undecided} undecided"
     note = f"not growing: {', '.join(against[:6])}" if against else ""
     if unconverged & {row["label"] for row in series}:
-        note = "; ".join(n_ for n_ in (note, f"undecided as unconverged: {_names(unconverged)}") if n_)
+        note = "; ".join(n_ for n_ in (note, f"undecided as not shown converged: {_names(unconverged)}") if n_)
     return Row(value, verdict, support / n, (support + undecided) / n, note, support / n)
 
 
@@ -464,7 +468,7 @@ def claim_b3(ev: Evidence, label_set: str) -> Row:
     verdict = _by_fraction(support, undecided, len(pairs), TREND_MIN_FRACTION)
     note = "avg minus raw, Holm-adjusted p: " + "; ".join(parts)
     if unconverged:
-        note += f"; undecided as unconverged: {_names(unconverged)}"
+        note += f"; undecided as not shown converged: {_names(unconverged)}"
     return Row(f"{support} of {len(pairs)} pairs worse with averaging at p = {p}, {undecided} undecided",
                verdict, support / len(pairs), (support + undecided) / len(pairs), note, support / len(pairs))
 
@@ -538,7 +542,8 @@ def _gap_tests(ev: Evidence, labels) -> list[dict]:
     """Per real (label, p): transfer / iid mean angle error and the
     permutation tests against D1_MIN_RATIO and 1."""
     iid, transfer = ev.sample("real", "iid"), ev.sample("real", "transfer")
-    rng = np.random.default_rng(ev.seed)
+    n_iid, n_transfer = iid.errors.shape[1], transfer.errors.shape[1]
+    drawn = inference.assignments(n_transfer, n_iid + n_transfer, N_PERMUTATIONS, np.random.default_rng(ev.seed))
     out = []
     for row in iid.rows(labels, ["angle"]):
         label, p, _ = iid.cells[row]
@@ -546,8 +551,8 @@ def _gap_tests(ev: Evidence, labels) -> list[dict]:
         if not len(other):
             continue
         first, second = iid.errors[row], transfer.errors[other[0]]
-        substantial = inference.scaled_mean_test(first, second, D1_MIN_RATIO, N_PERMUTATIONS, rng)
-        higher = inference.scaled_mean_test(first, second, 1.0, N_PERMUTATIONS, rng)
+        substantial = inference.scaled_mean_test(first, second, D1_MIN_RATIO, drawn=drawn)
+        higher = inference.scaled_mean_test(first, second, 1.0, drawn=drawn)
         out.append(dict(label=label, p=int(p), ratio=substantial["ratio"], p_above=substantial["p_greater"],
                         p_short=substantial["p_less"], p_below=higher["p_less"]))
     return out
@@ -597,7 +602,7 @@ def claim_d1(ev: Evidence, label_set: str) -> Row:
              f"min {ratios.min():.2f}")
     notes = [f"transfer below iid: {', '.join(lower[:6])}" if lower else "",
              f"not substantially higher: {', '.join(not_substantial[:6])}" if not_substantial else "",
-             f"undecided as unconverged: {_names(unconverged)}" if unconverged else ""]
+             f"undecided as not shown converged: {_names(unconverged)}" if unconverged else ""]
     return Row(value, verdict, support / n, (support + undecided) / n, "; ".join(n_ for n_ in notes if n_),
                support / n)
 

@@ -66,18 +66,28 @@ def _assignments(n_first: int, n_total: int, n_samples: int, rng) -> np.ndarray:
     return out
 
 
-def scaled_mean_test(first, second, factor: float = 1.0, n_samples: int = 9999, rng=None) -> dict:
+def assignments(n_first: int, n_total: int, n_samples: int, rng) -> np.ndarray:
+    """(B, n_total) random reassignments of whole rollouts, True for the first
+    group; scaled_mean_test's, drawn once where many cells share the rollouts
+    (Holm's correction holds under any dependence between the tests)."""
+    return _assignments(n_first, n_total, n_samples, rng)
+
+
+def scaled_mean_test(first, second, factor: float = 1.0, n_samples: int = 9999, rng=None,
+                     drawn: np.ndarray | None = None) -> dict:
     """Is mean(second) different from factor x mean(first)? A permutation
     test of two independent sets of rollouts (e.g. iid and transfer): under
     "second is distributed as factor x first" the pooled values factor x
     first and second are exchangeable, so whole rollouts are reassigned.
-    Returns ratio (mean(second) / mean(first)), p_value (two-sided,
+    drawn: assignments(len(second), len(first) + len(second), B, rng), to
+    reuse. Returns ratio (mean(second) / mean(first)), p_value (two-sided,
     (k + 1) / (B + 1)), p_greater, p_less (one-sided)."""
     x = factor * np.asarray(first, dtype=float)
     y = np.asarray(second, dtype=float)
     rng = np.random.default_rng(0) if rng is None else rng
     pooled = np.concatenate([x, y])
-    drawn = _assignments(y.size, pooled.size, n_samples, rng)
+    drawn = _assignments(y.size, pooled.size, n_samples, rng) if drawn is None else drawn
+    n_samples = drawn.shape[0]
     total = pooled.sum()
     y_means = (drawn @ pooled) / y.size
     x_means = (total - drawn @ pooled) / x.size

@@ -1,0 +1,399 @@
+"""Findings on constructed error tables whose verdicts are known by hand:
+for every claim a table on which it holds, one on which it does not, one on
+which it is inconclusive because a model not shown converged decides it,
+and one on which the deciding interval contains the threshold.
+
+PAPER is built so that every claim holds (see _means): per label a quality
+q on iid and on transfer times a base error that grows 10x per horizon,
+multiplicative rollout noise of 2 %, transfer errors 3x the quality q_tr.
+"""
+
+import zlib
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from transdyn.evaluation.findings import (CLAIMS, FAILS, FINDING_COLUMNS, HOLDS, INCONCLUSIVE, UNTESTABLE,
+                                          Evidence, findings, gap_table, rank_table)
+from transdyn.evaluation.inference import holm, kendall_tau_b, reversal_test, scaled_mean_test, sign_flip_test
+
+HORIZONS = (1, 10, 100, 1000)
+TRANSFER = ("test_transfer_1", "test_transfer_2", "test_transfer_3")
+N_ROLLOUTS = 9
+BASE = {1: 1e-3, 10: 1e-2, 100: 1e-1, 1000: 1.0}
+SYSID_GROWTH = {1: 1.0, 10: 3.0, 100: 10.0}          # sysid grows 1000x from p = 1 to 100, the others 100x
+# label: (q_iid, q_transfer); transfer mean = 3 x q_transfer x base
+QUALITY = {
+    "nn-his1": (1.0, 1.2), "nn-his10": (1.1, 1.3), "avg-nn-his1": (1.2, 1.4), "avg-nn-his10": (1.3, 1.5),
+    "linear-sgd-his10": (1.4, 0.7), "linear-sgd-his1": (1.5, 0.75), "avg-linear-sgd-his10": (1.6, 0.8),
+    "avg-linear-sgd-his1": (1.7, 0.85), "svgp-his1": (1.8, 2.2), "eql-his1": (2.0, 0.9),
+    "sysid-ls": (3.0, 3.0), "sysid-cad": (3.5, 3.5),
+}
+REAL_ONLY = ("eql-his1",)   # the paper ran EQL on real data only
+
+
+def _setting(label: str) -> tuple[str, int, bool]:
+    averaging = label.startswith("avg-")
+    base = label[4:] if averaging else label
+    if base.startswith("sysid-"):
+        return base, 1, averaging
+    method, h = base.rsplit("-his", 1)
+    return method, int(h), averaging
+
+
+def _means(quality=QUALITY) -> dict:
+    """{(variant, label): {p: (iid mean, transfer mean)}}: PAPER's angle errors."""
+    out = {}
+    for label, (q_iid, q_transfer) in quality.items():
+        sysid = label.startswith("sysid-")
+        horizons = (1, 10, 100) if sysid else HORIZONS
+        grow = SYSID_GROWTH if sysid else {p: 1.0 for p in HORIZONS}
+        out[("real", label)] = {p: (q_iid * BASE[p] * grow[p], 3 * q_transfer * BASE[p] * grow[p]) for p in horizons}
+        if label in REAL_ONLY:
+            continue
+        # sim: the same ordering 10x lower; system identification exact up to 1e-5 of the baseline
+        out[("sim", label)] = ({p: (1e-5 * 10 * BASE[p], 2e-5 * 10 * BASE[p]) for p in horizons} if sysid else
+                               {p: (0.1 * a, 0.1 * b) for p, (a, b) in out[("real", label)].items()})
+    return out
+
+
+PAPER = _means()
+
+
+def _noise(key: str, size: int, sigma: float) -> np.ndarray:
+    """Multiplicative rollout noise, the same for the same key in every test."""
+    return np.exp(sigma * np.random.default_rng(zlib.crc32(key.encode())).standard_normal(size))
+
+
+def table(means: dict, noise: float = 0.02, noisy=None) -> pd.DataFrame:
+    """The long error table of `means` (angle; velocity 2x, the same ordering),
+    9 rollouts per split, baseline 10 x base. noisy: {(variant, label): sigma}
+    overrides the noise of some series."""
+    rows = []
+    for (variant, label), per_p in means.items():
+        method, h, averaging = _setting(label)
+        sigma = (noisy or {}).get((variant, label), noise)
+        for p, (iid, transfer) in per_p.items():
+            for split in ("test_iid",) + TRANSFER:
+                kind = "iid" if split == "test_iid" else "transfer"
+                for error_type, factor in (("angle", 1.0), ("velocity", 2.0)):
+                    values = factor * (iid if kind == "iid" else transfer) * _noise(
+                        f"{variant}/{label}/{p}/{split}/{error_type}", N_ROLLOUTS, sigma)
+                    rows += [dict(variant=variant, dataset="Sines", block=0, method=method, label=label, p=p, h=h,
+                                  averaging=averaging, split=split, split_kind=kind, rollout=r, metric="mae",
+                                  error_type=error_type, error=v, baseline=10 * BASE[p] * factor)
+                             for r, v in enumerate(values)]
+    return pd.DataFrame(rows)
+
+
+def models(means: dict, unconverged=()) -> pd.DataFrame:
+    """A model table: every model converged except the (variant, label) pairs
+    (or labels, for both variants) in `unconverged`."""
+    rows = []
+    for (variant, label), per_p in means.items():
+        method, h, averaging = _setting(label)
+        blamed = label in unconverged or (variant, label) in unconverged
+        rows += [dict(variant=variant, dataset="Sines", block=0, method=method, label=label, p=p, h=h,
+                      averaging=averaging, converged=not blamed) for p in per_p]
+    return pd.DataFrame(rows)
+
+
+def verdicts(means: dict, unconverged=(), label_set: str = "paper", **table_options) -> pd.DataFrame:
+    found = findings(table(means, **table_options), models(means, unconverged), "Sines", n_bootstrap=200)
+    return found[found["label_set"] == label_set].set_index("id")
+
+
+def changed(means: dict = PAPER, **entries) -> dict:
+    """A copy of means with entries replaced: real__nn_his1={...} names ("real", "nn-his1")."""
+    out = {key: dict(value) for key, value in means.items()}
+    for name, value in entries.items():
+        variant, label = name.split("__")
+        out[(variant, label.replace("_", "-"))] = value
+    return out
+
+
+def scaled(label: str, iid: float = 1.0, transfer: float = 1.0, horizons=HORIZONS, means: dict = PAPER) -> dict:
+    """{p: (iid, transfer)} of a real label with its means multiplied at some horizons."""
+    return {p: (a * iid, b * transfer) if p in horizons else (a, b) for p, (a, b) in means[("real", label)].items()}
+
+
+@pytest.fixture(scope="module")
+def paper() -> pd.DataFrame:
+    return verdicts(PAPER)
+
+
+# ---- the table on which every claim holds ------------------------------------------------------
+
+def test_every_claim_holds_on_the_paper_like_table(paper):
+    assert list(paper.index) == list(CLAIMS)
+    assert paper["verdict"].to_dict() == {key: HOLDS for key in CLAIMS}, paper[["value", "note"]].to_string()
+    found = findings(table(PAPER), models(PAPER), "Sines", n_bootstrap=200)
+    assert list(found.columns) == list(FINDING_COLUMNS)
+    assert list(found["label_set"]) == ["paper"] * len(CLAIMS) + ["all"] * len(CLAIMS)
+
+
+def test_the_paper_like_values_are_the_hand_computed_ones(paper):
+    # a1: the sim ordering is the real one: tau 1 over the 9 labels on both variants (no sysid, no eql)
+    assert paper.loc["a1", "value"] == "tau 1.000 over 9 labels" and paper.loc["a1", "low"] == 1.0
+    # a2: sysid-ls (real iid rank 11 of 12) is 3.0 / 1.0 x nn-his1's error times SYSID_GROWTH (1, 3, 10):
+    # geometric mean 3 x 30^(1/3) = 9.32; 1e-5 of the baseline on sim
+    assert paper.loc["a2", "estimate"] == pytest.approx(3 * 30 ** (1 / 3), rel=0.02)
+    assert "sysid-ls: sim 1e-05 x baseline" in paper.loc["a2", "value"]
+    # b1: 12 real labels x 2 kinds, every one grows 10x per step
+    assert paper.loc["b1", "value"] == "24 of 24 series grow significantly, 0 do not, 0 undecided"
+    # b2: sysid grows 1000x from p = 1 to 100, the others 100x: log 10 = 2.30
+    assert paper.loc["b2", "estimate"] == pytest.approx(np.log(10), abs=0.05)
+    # b3: nn-his1, nn-his10, linear-sgd-his1, linear-sgd-his10 are 14-20 % better than with averaging
+    assert paper.loc["b3", "value"] == "4 of 4 pairs worse with averaging at p = 1000, 0 undecided"
+    # c1, c2: the best label in every resample; d3: nn-his1 vs linear-sgd-his10 reverses, among others
+    assert paper.loc["c1", "estimate"] == 1.0 and paper.loc["c1", "value"].startswith("best: nn-his1 (rank 1.00")
+    assert paper.loc["c2", "value"].startswith("best: linear-sgd-his10 (rank 1.00")
+    # d1: 46 (label, p) cells, transfer / iid 1.35-3.7 (eql 2.7 / 2.0 the lowest)
+    assert paper.loc["d1", "value"].startswith("46 of 46 cells significantly above 1.2x")
+    assert "min 1.35" in paper.loc["d1", "value"]
+    # d2: iid ranks nn 1-4, svgp 9; transfer nn 6-9, svgp 10: +5 x 4 and +1 -> +4.2; rigid: -4 x 4 and -5 -> -4.2
+    assert paper.loc["d2", "value"].startswith("flexible +4.20 [+4.20, +4.20]; rigid -4.20 [-4.20, -4.20]")
+    assert "nn-his1 < linear-sgd-his10 on iid" not in paper.loc["d3", "note"]   # nn-his1 is better on iid
+    assert "linear-sgd-his10 < nn-his1 on transfer" in paper.loc["d3", "note"] or "of 66 label pairs" in \
+        paper.loc["d3", "value"]
+
+
+# ---- each claim: does not hold, inconclusive (not converged), inconclusive (interval) --------------
+
+def _real(label: str, iid: float = 1.0, transfer: float = 1.0, horizons=HORIZONS) -> dict:
+    """{p: (iid, transfer)} of a real PAPER label, its means multiplied at some horizons."""
+    return {p: (a * iid, b * transfer) if p in horizons else (a, b) for p, (a, b) in PAPER[("real", label)].items()}
+
+
+def _with(**entries) -> dict:
+    """PAPER with real labels replaced: nn_his1=... names ("real", "nn-his1")."""
+    out = dict(PAPER)
+    out.update({("real", name.replace("_", "-")): value for name, value in entries.items()})
+    return out
+
+
+def _reversed_sim() -> dict:
+    """PAPER with the sim order of the learned labels reversed."""
+    learned = [lab for lab in QUALITY if not lab.startswith("sysid-") and lab not in REAL_ONLY]
+    out = dict(PAPER)
+    out.update({("sim", lab): PAPER[("sim", mirror)] for lab, mirror in zip(learned, reversed(learned))})
+    return out
+
+
+def _averaging(factor: float) -> dict:
+    """PAPER with every avg label at p = 1000 at factor x its raw label's error."""
+    return _with(**{f"avg_{raw.replace('-', '_')}": {**PAPER[("real", f"avg-{raw}")],
+                                                      1000: tuple(factor * v for v in PAPER[("real", raw)][1000])}
+                    for raw in ("nn-his1", "nn-his10", "linear-sgd-his1", "linear-sgd-his10")})
+
+
+_FLAT_SYSID = {f"sysid_{m}": {p: (q * BASE[p], 3 * q * BASE[p]) for p in (1, 10, 100)}
+               for m, q in (("ls", 3.0), ("cad", 3.5))}
+# sysid growing 150x from p = 1 to 100 against the others' 100x: near a tie under 20 % noise
+_CLOSE_SYSID = {f"sysid_{m}": {p: (q * BASE[p] * g, 3 * q * BASE[p]) for p, g in ((1, 1.0), (10, 1.5 ** 0.5), (100, 1.5))}
+                for m, q in (("ls", 3.0), ("cad", 3.5))}
+_SAME_ORDER = {label.replace("-", "_"): {p: (a, 3 * a) for p, (a, _) in PAPER[("real", label)].items()}
+               for label in QUALITY}
+
+# claim: (a table where it does not hold,
+#         labels whose models, not converged, decide PAPER's verdict,
+#         a table on which the deciding interval contains the threshold)
+CASES = {
+    "a1": (dict(means=_reversed_sim()), ("nn-his10",), dict(means=PAPER, noisy={("sim", lab): 1.0 for lab in QUALITY})),
+    "a2": (dict(means=_with(sysid_ls={p: (0.9 * BASE[p], 9 * BASE[p]) for p in (1, 10, 100)})), ("nn-his1",),
+           dict(means=_with(sysid_ls={p: (2.0 * BASE[p], 9 * BASE[p]) for p in (1, 10, 100)}))),
+    "b1": (dict(means=_with(**{lab.replace("-", "_"): {p: (1e-3 / p, 3e-3 / p) for p in HORIZONS}
+                               for lab in ("nn-his1", "nn-his10", "avg-nn-his1")})),
+           ("nn-his1", "nn-his10", "avg-nn-his1"), dict(means=PAPER, noise=1.5)),
+    "b2": (dict(means=_with(**_FLAT_SYSID, svgp_his1=_real("svgp-his1", 10.0, 10.0, (100, 1000)))),
+           ("sysid-ls", "sysid-cad"), dict(means=_with(**_CLOSE_SYSID), noise=0.2)),
+    "b3": (dict(means=_averaging(0.8)), ("avg-nn-his1",), dict(means=_averaging(1.0))),
+    "b4": (dict(means=_with(svgp_his1=_real("svgp-his1", 0.4, horizons=(1000,)))), ("nn-his1",),
+           dict(means=_with(svgp_his1=_real("svgp-his1", 1.0 / 1.8, horizons=(1000,))), noise=0.1)),
+    "c1": (dict(means=_with(eql_his1=_real("eql-his1", 0.4))), ("linear-sgd-his10",),
+           dict(means=_with(linear_sgd_his10=_real("linear-sgd-his10", 1.0 / 1.4)), noise=0.1)),
+    "c2": (dict(means=_with(nn_his1=_real("nn-his1", transfer=0.5))), ("nn-his1",),
+           dict(means=_with(linear_sgd_his1=_real("linear-sgd-his1", transfer=0.7 / 0.75)), noise=0.1)),
+    "d1": (dict(means=_with(eql_his1={**PAPER[("real", "eql-his1")], 10: (0.02, 0.01)})),
+           ("nn-his1", "nn-his10", "avg-nn-his1"),
+           dict(means=_with(**{lab.replace("-", "_"): {p: (a, 1.2 * a) for p, (a, _) in PAPER[("real", lab)].items()}
+                               for lab in QUALITY}))),
+    "d2": (dict(means=_with(**{**_SAME_ORDER, "svgp_his1": {p: (a, 3 * 0.5 * BASE[p]) for p, (a, _) in
+                                                           PAPER[("real", "svgp-his1")].items()}})), ("svgp-his1",),
+           dict(means=_with(**_SAME_ORDER), noise=0.3)),
+}
+
+
+@pytest.mark.parametrize("claim", sorted(CASES))
+def test_a_claim_fails_on_a_converged_counterexample(claim):
+    found = verdicts(**CASES[claim][0])
+    assert found.loc[claim, "verdict"] == FAILS, found.loc[claim, ["value", "note"]].to_dict()
+
+
+@pytest.mark.parametrize("claim", sorted(CASES))
+def test_a_claim_decided_by_a_model_not_shown_converged_is_inconclusive(claim):
+    found = verdicts(PAPER, unconverged=CASES[claim][1])
+    assert found.loc[claim, "verdict"] == INCONCLUSIVE, found.loc[claim, ["value", "note"]].to_dict()
+    if claim not in ("b1", "b3", "d1"):   # the count claims say "undecided as not shown converged"
+        assert "decided with models not shown converged" in found.loc[claim, "note"]
+        assert "would be 'holds'" in found.loc[claim, "note"]
+
+
+@pytest.mark.parametrize("claim", sorted(CASES))
+def test_a_claim_whose_interval_contains_the_threshold_is_inconclusive(claim):
+    found = verdicts(**CASES[claim][2])
+    assert found.loc[claim, "verdict"] == INCONCLUSIVE, found.loc[claim, ["value", "note"]].to_dict()
+    assert "not shown converged" not in found.loc[claim, "note"]
+
+
+def test_d3_fails_on_identical_orderings_and_is_inconclusive_when_only_unconverged_pairs_reverse():
+    """d3's verdict is its test's: "differ significantly" does not hold
+    without a significant reversal, so it has no interval case."""
+    same = verdicts(_with(**_SAME_ORDER))
+    assert same.loc["d3", "verdict"] == FAILS
+    assert same.loc["d3", "value"].startswith("0 of 66 label pairs reverse significantly")
+    # only nn-his1 moves: from best on iid to worst learned on transfer
+    moved = _with(**{**_SAME_ORDER, "nn_his1": {p: (a, 3 * 2.5 * BASE[p])
+                                                for p, (a, _) in PAPER[("real", "nn-his1")].items()}})
+    alone = verdicts(moved)
+    assert alone.loc["d3", "verdict"] == HOLDS and "nn-his1" in alone.loc["d3", "note"]
+    blamed = verdicts(moved, unconverged=("nn-his1",))
+    assert blamed.loc["d3", "verdict"] == INCONCLUSIVE and "nn-his1" in blamed.loc["d3", "note"]
+
+
+def test_a_model_that_lost_while_not_converged_leaves_c1_inconclusive():
+    """c1 holds on PAPER; if the runner-up from another family is not shown
+    converged, more training might have made it win."""
+    found = verdicts(PAPER, unconverged=("linear-sgd-his10",))
+    assert found.loc["c1", "verdict"] == INCONCLUSIVE
+    found = verdicts(PAPER, unconverged=("nn-his10",))          # a loser of the same family decides nothing
+    assert found.loc["c1", "verdict"] == HOLDS
+
+
+def test_unknown_convergence_counts_as_not_shown_converged():
+    m = models(PAPER)
+    m["converged"] = m["converged"].astype(object)
+    m.loc[m["label"] == "nn-his1", "converged"] = None
+    found = findings(table(PAPER), m, "Sines", n_bootstrap=200).set_index(["label_set", "id"])
+    assert found.loc[("paper", "c1"), "verdict"] == INCONCLUSIVE
+
+
+def test_claims_are_not_testable_without_what_they_need():
+    real_only = {key: value for key, value in PAPER.items() if key[0] == "real" and not key[1].startswith("sysid")}
+    found = verdicts(real_only)
+    assert found.loc[["a1", "a2", "b2"], "verdict"].tolist() == [UNTESTABLE] * 3
+    assert found.loc["a1", "note"] == "needs at least 3 non-sysid labels on both real and sim"
+
+
+# ---- the label sets ----------------------------------------------------------------------------
+
+def test_the_paper_label_set_decides_and_every_label_is_a_sensitivity_row():
+    """The closed-form linear-his10 and an ensemble are beyond the paper: they
+    move the sensitivity rows, not the paper's."""
+    more = dict(PAPER)
+    more[("real", "linear-his10")] = {p: (1.45 * BASE[p], 3 * 0.6 * BASE[p]) for p in HORIZONS}   # best on transfer
+    more[("real", "nn-ensemble-his10")] = {p: (0.9 * BASE[p], 3 * 1.2 * BASE[p]) for p in HORIZONS}  # best on iid
+    found = findings(table(more), models(more), "Sines", n_bootstrap=200).set_index(["label_set", "id"])
+    assert found.loc[("paper", "c2"), "value"].startswith("best: linear-sgd-his10")
+    assert found.loc[("all", "c2"), "value"].startswith("best: linear-his10")
+    assert found.loc[("all", "c2"), "verdict"] == HOLDS          # linear-his10 counts on every label
+    assert found.loc[("paper", "c1"), "value"].startswith("best: nn-his1 (")
+    assert found.loc[("all", "c1"), "value"].startswith("best: nn-ensemble-his10")
+    assert found.loc[("all", "c1"), "verdict"] == HOLDS          # an ensemble of networks is a neural network
+
+
+def test_rank_table_gives_intervals_and_the_probability_of_being_best():
+    ev = Evidence.of(table(PAPER), models(PAPER), "Sines", n_bootstrap=200)
+    ranks = rank_table(ev, "paper").set_index("label")
+    assert ranks.loc["nn-his1", ["iid_rank", "iid_low", "iid_high", "p_best_iid"]].tolist() == [1.0, 1.0, 1.0, 1.0]
+    assert ranks.loc["linear-sgd-his10", ["transfer_rank", "p_best_transfer"]].tolist() == [1.0, 1.0]
+    assert ranks["p_best_iid"].sum() == pytest.approx(1.0)
+    # sysid exists at p <= 100 only: 3 horizons x 2 error types
+    assert ranks.loc["sysid-ls", "n_groups"] == 6 and ranks.loc["nn-his1", "n_groups"] == 8
+
+
+def test_gap_table_corrects_across_cells():
+    ev = Evidence.of(table(PAPER), models(PAPER), "Sines", n_bootstrap=50)
+    gaps = gap_table(ev, "paper")
+    assert len(gaps) == 46
+    np.testing.assert_allclose(gaps["p_above_holm"], holm(gaps["p_above"]))
+    assert (gaps["p_above_holm"] < 0.05).all() and (gaps["p_below_holm"] == 1.0).all()
+
+
+def test_findings_are_reproducible():
+    df, m = table(PAPER, noise=0.2), models(PAPER)
+    pd.testing.assert_frame_equal(findings(df, m, "Sines", n_bootstrap=100), findings(df, m, "Sines", n_bootstrap=100))
+
+
+# ---- the tests behind the verdicts ---------------------------------------------------------------
+
+def test_holm_by_hand():
+    # sorted 0.005, 0.01, 0.03, 0.04 x 4, 3, 2, 1 = 0.02, 0.03, 0.06, 0.04 -> monotone 0.02, 0.03, 0.06, 0.06
+    np.testing.assert_allclose(holm([0.01, 0.04, 0.03, 0.005]), [0.03, 0.06, 0.06, 0.02])
+
+
+def test_sign_flip_is_exact_for_nine_rollouts():
+    # all 9 positive: only the observed pattern and its mirror reach |mean|: 2 / 512
+    assert sign_flip_test(np.ones(9)) == dict(difference=1.0, p_value=2 / 512, exact=True, n_rollouts=9)
+    # one of 9 negative, |d| equal: patterns with |sum| >= 7 have at most one sign differing from
+    # the observed or its mirror: 2 x (1 + 9) = 20 of 512
+    assert sign_flip_test(np.array([1.0] * 8 + [-1.0]))["p_value"] == pytest.approx(20 / 512)
+    assert not sign_flip_test(np.ones(20))["exact"]
+
+
+def test_scaled_mean_test_compares_against_the_factor():
+    rng = np.random.default_rng(0)
+    iid, transfer = rng.normal(1.0, 0.05, 9), rng.normal(3.0, 0.15, 27)
+    above = scaled_mean_test(iid, transfer, 1.2, 999, rng)
+    assert above["ratio"] == pytest.approx(transfer.mean() / iid.mean())
+    assert above["p_greater"] == pytest.approx(1 / 1000) and above["p_less"] == 1.0
+    assert scaled_mean_test(iid, transfer, 5.0, 999, rng)["p_less"] == pytest.approx(1 / 1000)
+
+
+def test_kendall_tau_b_is_scipys():
+    from scipy import stats
+
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(size=(6, 9)), rng.normal(size=(6, 9))
+    a[1], b[2] = np.round(a[1]), np.round(b[2])     # ties
+    np.testing.assert_allclose(kendall_tau_b(a, b), [stats.kendalltau(x, y)[0] for x, y in zip(a, b)])
+
+
+def test_reversal_test_is_two_t_tests_by_hand():
+    from scipy import stats
+
+    rng = np.random.default_rng(3)
+    iid, transfer = np.exp(0.1 * rng.normal(size=(9, 8, 3))), np.exp(0.1 * rng.normal(size=(27, 8, 3)))
+    iid[:, :, 0] *= 0.9
+    transfer[:, :, 0] *= 1.1
+    iid[:, 7, 2] = transfer[:, 7, 2] = np.nan          # label c is absent from the last group
+    pairs = {(p["first"], p["second"]): p for p in reversal_test(iid, transfer, list("abc"))}
+    for second, index, groups in (("b", 1, slice(0, 8)), ("c", 2, slice(0, 7))):
+        d_iid = (np.log(iid[:, groups, 0]) - np.log(iid[:, groups, index])).mean(axis=1)
+        d_transfer = (np.log(transfer[:, groups, 0]) - np.log(transfer[:, groups, index])).mean(axis=1)
+        less, greater = (stats.ttest_1samp(d_iid, 0, alternative=a).pvalue for a in ("less", "greater"))
+        t_less, t_greater = (stats.ttest_1samp(d_transfer, 0, alternative=a).pvalue for a in ("less", "greater"))
+        expected = min(1.0, 2 * min(max(less, t_greater), max(greater, t_less)))
+        assert pairs[("a", second)]["p_value"] == pytest.approx(expected, rel=1e-9)
+        assert pairs[("a", second)]["p_value"] < 0.01
+
+
+def test_the_orderings_test_keeps_its_level_under_identical_orderings():
+    """The simulation of bench/bench_orderings_test.py (identical true
+    orderings, labels 2 % apart, either set's noise doubled): the reversal
+    test's false-positive rate is at most its nominal 5 % in every scenario,
+    where the former bootstrap rule's is not; and it finds a 6 % reversal."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    from bench_orderings_test import SCENARIOS, false_positive_rates
+
+    for name, (iid_noise, transfer_noise, swap) in SCENARIOS.items():
+        rates = false_positive_rates(60, iid_noise, transfer_noise, swap=swap)
+        if swap:
+            assert rates["reversal"] >= 0.6, name
+        else:
+            assert rates["reversal"] <= 0.05, name
+    assert false_positive_rates(60, 0.05, 0.10)["bootstrap"] > 0.5
