@@ -8,6 +8,7 @@ q on iid and on transfer times a base error that grows 10x per horizon,
 multiplicative rollout noise of 2 %, transfer errors 3x the quality q_tr.
 """
 
+import re
 import zlib
 
 import numpy as np
@@ -397,3 +398,22 @@ def test_the_orderings_test_keeps_its_level_under_identical_orderings():
         else:
             assert rates["reversal"] <= 0.05, name
     assert false_positive_rates(60, 0.05, 0.10)["bootstrap"] > 0.5
+
+
+def test_report_shows_the_paper_rows_first_then_the_sensitivity_rows(tmp_path):
+    from transdyn.evaluation.report import write_report
+
+    found = findings(table(PAPER), models(PAPER, unconverged=("nn-his1",)), "Sines", n_bootstrap=100)
+    found.insert(0, "dataset", "Sines")
+    context = dict(budget="smoke", data_source="emulator", findings=found, budget_notes={"nn": "20 epochs"},
+                   rank_correlation=None)
+    text = write_report(tmp_path / "report.html", {}, {}, context).read_text(encoding="utf-8")
+    paper_at, all_at = text.index("On the paper&#x27;s methods"), text.index("Sensitivity: every label")
+    assert text.index("Findings") < paper_at < all_at < text.rindex("What this budget trims")
+    verdict_cells = re.findall(r"<td class='verdict (\w+)'>([^<]+)</td>", text)
+    assert len(verdict_cells) == 2 * len(CLAIMS)
+    assert {(css, shown) for css, shown in verdict_cells} <= {("holds", HOLDS), ("fails", FAILS),
+                                                            ("inconclusive", INCONCLUSIVE),
+                                                            ("untestable", UNTESTABLE)}
+    # nn-his1, not shown converged, decides c1 (the winner): inconclusive, in yellow
+    assert ("inconclusive", INCONCLUSIVE) in verdict_cells and ".inconclusive{background:#fff3cd" in text

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from transdyn.evaluation import evaluate
+from transdyn.evaluation.findings import FINDING_COLUMNS
 
 from transdyn import grid, stages, tracking
 from transdyn import records as run_records
@@ -177,17 +178,23 @@ def test_aggregate_all_writes_findings_and_logs_their_verdicts(tmp_path, monkeyp
     outputs = _outputs(tmp_path / "results")
     stages.aggregate(_errors_files(tmp_path), runs_path, outputs, _config(uri))
 
-    found = pd.read_csv(outputs["findings"]).set_index("id")
-    assert list(found.columns) == ["dataset", "statement", "statistic", "value", "verdict", "note"]
-    # (a) sysid-ls: 0 on sim, (3 + 4) / 2 / 10 = 0.35 on real, iid rank 3 of 3;
-    # (b) its two zero series on sim do not grow: 10 of 12 < 0.9; (c) nn-his1 best iid;
-    # (d) no linear-his10 label; (e) every real cell transfers worse, tau 1/3
-    assert found["verdict"].to_dict() == {"a": "holds", "b": "does not hold", "c": "holds", "d": "not testable",
-                                          "e": "holds"}
-    assert "sysid-ls: sim 0, real 0.35 x baseline" in found.loc["a", "value"]
-    assert found.loc["b", "value"].startswith("0.833 of 12 series")
-    assert "nn-his1: 2 of 2 models not converged" in found.loc["c", "note"]
-    assert found.loc["e", "value"] == "1.000 of 6 cells; tau 0.333 [0.333, 0.333]"
+    found = pd.read_csv(outputs["findings"]).set_index(["label_set", "id"])
+    assert list(found.reset_index().columns) == ["label_set", "id", "dataset", *FINDING_COLUMNS[2:]]
+    paper, every = found.loc["paper"], found.loc["all"]
+    # the paper's label set here is nn-his1 and sysid-ls (linear-his1 is the closed form, beyond the paper)
+    assert paper.loc[["a1", "b3", "c2", "d2"], "verdict"].tolist() == ["not testable"] * 4
+    # nn-his1 wins c1, but its real models stopped while improving: inconclusive, and the note says who
+    assert paper.loc["c1", "verdict"] == "inconclusive"
+    assert paper.loc["c1", "note"] == "would be 'holds', but decided with models not shown converged: nn-his1"
+    assert paper.loc["c1", "value"] == "best: nn-his1 (rank 1.00 [1.00, 1.00] of 2); P(a neural network best) = 1.000"
+    # on every label: nn-his1 best on iid (1 < 2), linear-his1 on transfer (10 < 20): a reversal of every
+    # rollout (2 iid and 6 transfer rollouts within 1 % of each mean), decided by models not shown converged
+    # (nn-his1 stopped early, linear-his1's files predate the convergence record)
+    assert every.loc["d3", "value"].startswith("1 of 3 label pairs reverse significantly")
+    assert every.loc["d3", "verdict"] == "inconclusive" and "linear-his1, nn-his1" in every.loc["d3", "note"]
+    # a2: sysid-ls is exact on sim (0) and (3 + 4) / 2 ... x the best learned (nn-his1: 1, 2) on real:
+    # geometric mean of 3 / 1 and 4 / 2 = sqrt(6) = 2.45
+    assert paper.loc["a2", "estimate"] == pytest.approx(6 ** 0.5, rel=0.02)
 
     convergence = pd.read_csv(outputs["convergence"]).set_index("method")
     assert convergence.loc["nn", ["models", "converged", "not_converged", "unknown"]].tolist() == [4, 2, 2, 0]
@@ -199,15 +206,16 @@ def test_aggregate_all_writes_findings_and_logs_their_verdicts(tmp_path, monkeyp
     # two nn models did not converge: the page's first line says its findings are previews
     assert text.index("<div class='warning preview'>Preview: 6 of 12 models are not shown converged (linear 4 of 4, nn 2 of 4)") \
         < text.index("<h1>")
-    assert "<td class='verdict fails'>does not hold</td>" in text
+    assert "<td class='verdict inconclusive'>inconclusive</td>" in text
     # the two unconverged nn models are listed by cell in the report
     start = text.index("<section id='models-not-converged-by-the-plateau-rule")
     unconverged = text[start:text.index("</section>", start)]
     assert unconverged.count("<td>nn</td>") == 2
     report_run = _store_runs({"uri": uri})["report/Sines"]
-    assert {k: v for k, v in report_run.data.params.items() if k.startswith("finding.")} == {
-        "finding.a": "holds", "finding.b": "does not hold", "finding.c": "holds", "finding.d": "not testable",
-        "finding.e": "holds"}
+    params = {k: v for k, v in report_run.data.params.items() if k.startswith("finding.")}
+    assert len(params) == 2 * 11
+    assert params["finding.c1"] == "inconclusive" and params["finding.a1"] == "not testable"
+    assert params["finding.d3.all"] == "inconclusive"
 
 
 # ---- outages: the science never depends on the tracking store ------------------------------

@@ -16,7 +16,7 @@ from test_splits import CHANNELS, SMALL, decode, labelled_recording
 from transdyn.config import ConfigError, check_consistency, load_config, model_keys
 from transdyn.data import recordings
 from transdyn.data.splits import rotation_splits, split_indices, write_splits
-from transdyn.evaluation.findings import FAILS, HOLDS
+from transdyn.evaluation.findings import HOLDS, INCONCLUSIVE
 from transdyn.evaluation.rotation import ROTATION_COLUMNS, is_flexible, rotation_summary
 from transdyn.grid import model_key, role_blocks
 
@@ -148,12 +148,14 @@ def _block_rows(block: int, iid: dict, transfer: dict) -> list[dict]:
 
 
 def test_rotation_summary_judges_each_block_on_its_own_models():
-    labels = ("nn-his1", "svgp-his1", "linear-his1", "sysid-ls")
-    # block 0: the flexible learners lead on iid and fall behind on transfer: the finding holds
+    labels = ("nn-his1", "svgp-his1", "linear-sgd-his1", "sysid-ls")
+    # block 0: the flexible learners lead on iid and fall behind on transfer: d2 and d3 hold
     b0 = _block_rows(0, dict(zip(labels, (1.0, 2.0, 3.0, 4.0))), dict(zip(labels, (40.0, 30.0, 20.0, 10.0))))
-    # block 3: the same order on both: the orderings do not differ
+    # block 3: the same order on both: the orderings do not differ, no rank changes
     b3 = _block_rows(3, dict(zip(labels, (1.0, 2.0, 3.0, 4.0))), dict(zip(labels, (10.0, 20.0, 30.0, 40.0))))
-    df = pd.DataFrame(b0 + b3)
+    # the closed-form linear model is beyond the paper: the rotation judges the paper's methods
+    extra = _block_rows(0, {"linear-his1": 0.5}, {"linear-his1": 5.0})
+    df = pd.DataFrame(b0 + b3 + extra)
     models = pd.DataFrame([dict(variant="real", dataset="Sines", block=b, label=lab, converged=(b, lab) != (3, "nn-his1"))
                            for b in (0, 3) for lab in labels])
     table = rotation_summary(df, models, ["Sines"], [0, 3], {"Sines": [["left", "low"], ["left", "high"],
@@ -161,20 +163,24 @@ def test_rotation_summary_judges_each_block_on_its_own_models():
                              n_bootstrap=50, seed=0)
     assert list(table.columns) == list(ROTATION_COLUMNS)
     first, second = table.iloc[0], table.iloc[1]
-    assert (first["block"], first["distribution"]) == (0, "left, low")
+    assert (first["block"], first["distribution"], first["n_labels"]) == (0, "left, low", 4)
     # hand-computed: iid ranks 1, 2, 3, 4; transfer ranks 4, 3, 2, 1 -> tau = -1
-    assert first["tau"] == pytest.approx(-1.0) and first["tau_high"] < 1
+    assert first["tau"] == pytest.approx(-1.0) and first["tau_high"] == pytest.approx(-1.0)
     assert (first["best_iid"], first["best_transfer"]) == ("nn-his1", "sysid-ls")
-    # nn: 1 -> 4, svgp: 2 -> 3: they lose (3 + 1) / 2 = 2 ranks on average
+    # nn: 1 -> 4, svgp: 2 -> 3: they lose (3 + 1) / 2 = 2 ranks on average; linear-sgd gains one (3 -> 2)
     assert first["flexible_rank_change"] == pytest.approx(2.0)
+    assert first["rank_changes"] == "holds: flexible +2.00 [+2.00, +2.00]; rigid -1.00 [-1.00, -1.00]"
+    # every rollout orders the 4 labels the same way: all 6 pairs reverse, with certainty
+    assert first["orderings"].startswith("holds: 6 of 6 label pairs reverse significantly")
     assert first["verdict"] == HOLDS and first["not_converged"] == "0 of 4"
     assert (second["block"], second["distribution"]) == (3, "full, high")
-    assert second["tau"] == pytest.approx(1.0) and not second["orderings_differ"]
-    assert second["flexible_rank_change"] == pytest.approx(0.0) and second["verdict"] == FAILS
+    assert second["tau"] == pytest.approx(1.0) and second["flexible_rank_change"] == pytest.approx(0.0)
+    # no reversal would be "does not hold", but nn-his1 of block 3 is not shown converged
+    assert second["orderings"].startswith("inconclusive: 0 of 6 label pairs")
+    assert second["verdict"] == INCONCLUSIVE and "nn-his1" in second["note"]
     assert second["not_converged"] == "1 of 4"
 
 
-def test_flexible_labels():
-    assert [is_flexible(x) for x in ("nn-his1", "avg-nn-his10", "svgp-his10", "avg-eql-his1", "linear-his10",
-                                     "linear-sgd-his1", "sysid-ls")] == [True, True, True, True, False, False,
-                                                                         False]
+def test_flexible_methods():
+    assert [is_flexible(m) for m in ("nn", "nn-ensemble", "svgp", "eql", "linear", "linear-sgd", "sysid-ls")] == [
+        True, True, True, False, False, False, False]
