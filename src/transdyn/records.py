@@ -307,7 +307,7 @@ def finding_param(claim: str, label_set: str) -> str:
 
 def track_report(outputs: dict, config: dict, correlations: list[dict], found, manifest_path=None) -> None:
     """One report run per dataset: the report, tables, figures and data
-    manifest as artifacts; tau and each finding's verdict (finding.a, ...)
+    manifest as artifacts; tau and each finding's verdict (finding.a1, ... and finding.a1.all, ...)
     as params. Writes outputs["run"] ({uri (redacted), datasets, runs}) in
     any case: a tracking failure adds {"failed": "<one line>"} and logs one
     warning line; tracking.enabled false writes {"disabled": true} and

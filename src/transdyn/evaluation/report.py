@@ -575,7 +575,8 @@ def budget_notes(config: dict) -> dict:
 
 
 #: report title of each table written to results/tables/ (key: its report_outputs() entry)
-TABLE_TITLES = {"gap_intervals": "Transfer gap per label and horizon (real, angle), with 95 % bootstrap intervals",
+TABLE_TITLES = {"gap_intervals": ("Transfer gap per label and horizon (real, angle), with 95 % bootstrap intervals "
+                                  "and Holm-adjusted permutation tests"),
                 "best_pair": "The two best labels compared (real, angle): runner-up minus best, paired over "
                              "test rollouts, with a 95 % bootstrap interval and a sign-flip p-value",
                 "summary": "Mean / median error per method, horizon and split",
@@ -585,7 +586,8 @@ TABLE_TITLES = {"gap_intervals": "Transfer gap per label and horizon (real, angl
                 "diverged": "Diverged test rollouts (recursive rollouts, and any label with one; real and sim, "
                             "angle): reported as inf error, never dropped",
                 "transfer_gap": "Transfer gap (transfer minus iid)",
-                "ranks": "Average rank (real data; angle and velocity; all horizons)",
+                "ranks": "Average rank (real data; angle and velocity; all horizons), per label set, with 95 % "
+                         "bootstrap intervals and the probability of being best",
                 "convergence": "Training convergence per method (converged: ended by early stopping, or a "
                                "flat validation curve at the cap; check_cells / worst_gap_4x: sample cells "
                                "where bench_convergence trained with 4x the cap and the patience at these "
@@ -596,9 +598,8 @@ COST_TITLE = ("Cost per model (fit s, warm prediction µs per window, fitted par
               "the train job's peak RSS MB) and its mean angle error")
 SHIFT_TITLE = ("Error growth with covariate shift (per method and horizon: slope of log(error / iid error) "
                "on MMD^2, Spearman's rho)")
-ROTATION_TITLE = ("Rotation over training blocks (real): per training block, the Kendall tau between its "
-                  "iid and transfer orderings with a 95 % bootstrap interval, the best labels, and whether the "
-                  "paper's finding holds")
+ROTATION_TITLE = ("Rotation over training blocks (real, the paper's methods): per training block, the best "
+                  "labels, the Kendall tau of its iid and transfer orderings, and claims d2 and d3")
 INPUTS_TITLE = "Input data (sha256, size, origin; `transdyn verify` re-checks them)"
 UNCONVERGED_TITLE = ("Models not converged by the plateau rule (tail_improvement: relative fall of the best "
                      "validation loss over the last `patience` checks)")
