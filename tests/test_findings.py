@@ -417,3 +417,18 @@ def test_report_shows_the_paper_rows_first_then_the_sensitivity_rows(tmp_path):
                                                             ("untestable", UNTESTABLE)}
     # nn-his1, not shown converged, decides c1 (the winner): inconclusive, in yellow
     assert ("inconclusive", INCONCLUSIVE) in verdict_cells and ".inconclusive{background:#fff3cd" in text
+
+
+def test_the_findings_command_prints_a_runs_table_as_markdown(tmp_path, capsys):
+    from transdyn.cli import main
+
+    found = findings(table(PAPER), models(PAPER), "Sines", n_bootstrap=50)
+    found.insert(0, "dataset", "Sines")
+    path = tmp_path / "findings.csv"
+    found.to_csv(path, index=False)
+    assert main(["findings", str(path)]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 2 + len(CLAIMS)                 # header, rule, one row per claim of the paper's set
+    assert lines[2].startswith("| Sines | a1 | The methods' relative performance") and "| holds |" in lines[2]
+    assert "| 1 [1, 1] | holds |" in lines[2]           # tau 1 with a degenerate interval
+    assert main(["findings", str(tmp_path / "missing.csv")]) != 0

@@ -7,6 +7,7 @@
     transdyn verify results/emulator/manifest.json
     transdyn config --configfile workflow/config/smoke.yaml
     transdyn emulator-ablation --out results/emulator_ablation.md
+    transdyn findings results/emulator/tables/findings.csv
 
 Every subcommand takes --configfile (repeatable overlays over config.yaml).
 """
@@ -97,6 +98,17 @@ def _show_config(args) -> None:
     print()
 
 
+def _findings(args) -> None:
+    import pandas as pd
+
+    from transdyn.evaluation.findings import markdown
+
+    path = Path(args.table)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such findings table (the aggregate rule writes tables/findings.csv)")
+    print(markdown(pd.read_csv(path), args.label_set))
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="transdyn", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -131,6 +143,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--effects", nargs="+", default=[], metavar="EFFECT",
                    help="effects to switch off (default: every one in emulator.effects)")
     p.add_argument("--out", default=None, help="write the Markdown table here (and a .csv beside it)")
+    p = command("findings", _findings, "print a run's findings table (tables/findings.csv) as Markdown")
+    p.add_argument("table")
+    p.add_argument("--label-set", default="paper", choices=["paper", "all"])
     return parser
 
 

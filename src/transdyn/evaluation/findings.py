@@ -721,3 +721,19 @@ def judge(ev: Evidence) -> pd.DataFrame:
             rows.append(dict(zip(FINDING_COLUMNS, (key, label_set, *CLAIMS[key], row.estimate, row.low, row.high,
                                                    row.value, row.verdict, row.note))))
     return pd.DataFrame(rows, columns=list(FINDING_COLUMNS))
+
+
+def markdown(found: pd.DataFrame, label_set: str = "paper") -> str:
+    """A findings table (findings() or tables/findings.csv) of one label set
+    as Markdown: dataset, id, claim, estimate [interval], verdict, value, note."""
+    if label_set not in LABEL_SETS:
+        raise ValueError(f"label set {label_set!r}: expected one of {', '.join(LABEL_SETS)}")
+    rows = found[found["label_set"] == label_set].fillna({"value": "", "note": ""})
+    lines = ["| dataset | id | claim | estimate [95 % interval] | verdict | value | note |",
+             "|---|---|---|---|---|---|---|"]
+    for row in rows.itertuples():
+        interval = f" [{row.low:.3g}, {row.high:.3g}]" if np.isfinite(row.low) and np.isfinite(row.high) else ""
+        estimate = f"{row.estimate:.3g}{interval}" if np.isfinite(row.estimate) else ""
+        cells = [getattr(row, "dataset", ""), row.id, row.claim, estimate, row.verdict, row.value, row.note]
+        lines.append("| " + " | ".join(str(c).replace("|", "/") for c in cells) + " |")
+    return "\n".join(lines)
