@@ -8,6 +8,7 @@
     transdyn config --configfile workflow/config/smoke.yaml
     transdyn emulator-ablation --out results/emulator_ablation.md
     transdyn findings results/emulator/tables/findings.csv
+    transdyn results-doc results/quick --out docs/results.md
 
 Every subcommand takes --configfile (repeatable overlays over config.yaml).
 """
@@ -109,6 +110,12 @@ def _findings(args) -> None:
     print(markdown(pd.read_csv(path), args.label_set))
 
 
+def _results_doc(args) -> None:
+    from transdyn.evaluation.results_doc import write_results_doc
+
+    print(write_results_doc(args.run, args.out))
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="transdyn", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -146,6 +153,9 @@ def _parser() -> argparse.ArgumentParser:
     p = command("findings", _findings, "print a run's findings table (tables/findings.csv) as Markdown")
     p.add_argument("table")
     p.add_argument("--label-set", default="paper", choices=["paper", "all"])
+    p = command("results-doc", _results_doc, "write docs/results.md from one run's tables (results/<label>/)")
+    p.add_argument("run", help="the run's results tree, e.g. results/emulator")
+    p.add_argument("--out", default="docs/results.md")
     return parser
 
 

@@ -59,7 +59,7 @@ def _header(context: dict) -> list[str]:
     parts += [f"<h1>{esc(context.get('title', 'transdyn report'))}</h1>",
              f"<p><b>Budget:</b> {esc(str(context.get('budget', 'unknown')))} &nbsp; "
              f"<b>Data source:</b> {esc(_described(source))} &nbsp; "
-             f"<b>Code commit:</b> {esc(str(context.get('git_commit') or git_commit()))}</p>"]
+             f"{COMMIT_LABEL} {esc(str(context.get('git_commit') or git_commit()))}</p>"]
     if source == "emulator":
         parts.append(f"<div class='warning'>{EMULATOR_WARNING}.</div>")
     if context.get("provenance_note"):
@@ -510,6 +510,16 @@ def write_report(path, tables: dict, figures: dict, context: dict) -> Path:
     path = Path(path)
     write_atomically({path: lambda temp: temp.write_text(text, encoding="utf-8")})
     return path
+
+
+#: how the page states the commit it was built at (report_commit reads it back)
+COMMIT_LABEL = "<b>Code commit:</b>"
+
+
+def report_commit(path) -> str | None:
+    """The commit a report.html was built at, as its header states it (None if absent)."""
+    match = re.search(re.escape(COMMIT_LABEL) + r" ([^<\s]+)", Path(path).read_text(encoding="utf-8"))
+    return match.group(1) if match else None
 
 
 def write_csv(df: pd.DataFrame, path, index: bool = False) -> Path:
