@@ -45,8 +45,8 @@ RUN_TIMEOUT_S = 2700
 SERVER_TIMEOUT_S = 300  # mlflow server takes ~20 s idle, minutes on a loaded machine
 
 RULES = ["acquire", "twin", "split", "split_block", "normalize", "data_figures", "manifest", "track", "evaluate",
-         "rollout", "shift", "aggregate", "train_linear", "train_linear_sgd", "train_nn", "train_svgp", "train_eql",
-         "train_sysid_cad", "train_sysid_ls", "train_sysid_lmi"]
+         "rollout", "shift", "aggregate", "train_linear", "train_linear_sgd", "train_nn", "train_nn_ensemble", "train_svgp",
+         "train_eql", "train_sysid_cad", "train_sysid_ls", "train_sysid_lmi"]
 SUBMITTED = re.compile(r"Job \d+ has been submitted with SLURM jobid (\d+) \(log: (\S+)\)")
 
 pytestmark = [pytest.mark.slurm, pytest.mark.workflow]
@@ -325,7 +325,7 @@ def test_tracking_uri_from_config_reaches_slurm_jobs(slurm_smoke, mlflow_server)
 def test_gpu_request_is_opt_in(cluster):
     """No GPU is asked for unless TRANSDYN_SLURM_GPUS says so: sbatch refuses a
     GPU job on a cluster without GPUs (like this test node)."""
-    gpu_rules = {"train_nn", "train_eql", "train_svgp"}
+    gpu_rules = {"train_nn", "train_nn_ensemble", "train_eql", "train_svgp"}
     plain = _parsed_profile({})
     assert all(plain["set-resources"][r]["gpu"] == 0 for r in gpu_rules)
     assert "slurm_partition" not in plain["default-resources"]

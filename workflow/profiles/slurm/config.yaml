@@ -13,7 +13,7 @@
 # runs unchanged on a CPU-only cluster (and on the single-node test cluster of
 # .ci/slurm-setup.sh, used by tests/test_slurm.py):
 #   TRANSDYN_SLURM_PARTITION      partition of every job (default: the cluster's default partition)
-#   TRANSDYN_SLURM_GPUS           GPUs per job of train_nn, train_eql, train_svgp
+#   TRANSDYN_SLURM_GPUS           GPUs per job of train_nn, train_nn_ensemble, train_eql, train_svgp
 #                                 (default 0: no GPU requested, they train on CPU)
 #   TRANSDYN_SLURM_GPU_PARTITION  partition of those GPU jobs (default: TRANSDYN_SLURM_PARTITION)
 #   TRANSDYN_SLURM_GPU_MODEL      optional GPU model (sbatch --gpus=<model>:<n>)
@@ -135,6 +135,15 @@ set-resources:
   train_nn:                    # paper: 108-point grid x 40 epochs
     mem_mb: "8000 * attempt"
     runtime: 1440
+    cpus_per_task: 2
+    gpu: ?gpus
+    ?if gpus and gpu_partition:
+      slurm_partition: ?repr(gpu_partition)
+    ?if gpus and gpu_model:
+      gpu_model: ?repr(gpu_model)
+  train_nn_ensemble:           # 5 nn members, each the nn fit with another seed
+    mem_mb: "8000 * attempt"
+    runtime: 2880
     cpus_per_task: 2
     gpu: ?gpus
     ?if gpus and gpu_partition:
