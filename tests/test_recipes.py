@@ -1,0 +1,107 @@
+"""The recipes of docs/extending.md, executed as written: a method added in
+its three places (module, registry entry, config block) trains, evaluates
+and is scheduled in a smoke run of a copy of this checkout; the metric
+computes what its formula says; the data-source overlay validates."""
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from smoke_run import SMOKE  # tests/ is on pytest's sys.path
+
+ROOT = Path(__file__).resolve().parents[1]
+RECIPES = ROOT / "docs" / "extending.md"
+
+
+def _blocks(language: str) -> list[str]:
+    return re.findall(rf"```{language}\n(.*?)```", RECIPES.read_text(), flags=re.S)
+
+
+def _copy_of_the_checkout(target: Path) -> Path:
+    """The tracked files of this checkout (as they are on disk) under target."""
+    names = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True).stdout
+    for name in filter(None, names.decode().split("\0")):
+        source = ROOT / name
+        if source.is_file():
+            (target / name).parent.mkdir(parents=True, exist_ok=True)
+            (target / name).write_bytes(source.read_bytes())
+    return target
+
+
+@pytest.mark.workflow
+def test_the_method_recipe_runs_end_to_end(tmp_path):
+    module, entry, _ = _blocks("python")
+    config_block = yaml.safe_load(_blocks("yaml")[0])
+    repo = _copy_of_the_checkout(tmp_path / "repo")
+    path = module.splitlines()[0].removeprefix("# ").strip()
+    assert path == "src/transdyn/methods/mean_change.py"
+    (repo / path).write_text(module)
+    registry = repo / "src/transdyn/methods/__init__.py"
+    text = registry.read_text()
+    assert "BUILTIN = {\n" in text
+    registry.write_text(text.replace("BUILTIN = {\n", "BUILTIN = {\n" + entry, 1))
+    overlay = tmp_path / "mean_change.yaml"
+    overlay.write_text(yaml.safe_dump(config_block))
+    env = {**os.environ, "PYTHONPATH": str(repo / "src")}
+    snakemake = [str(Path(sys.executable).parent / "snakemake"), "--configfile", str(SMOKE), str(overlay)]
+    # the whole DAG schedules the new method's rule: one job per cell of the smoke grid (2 variants x 2 p x 2 inputs)
+    dry = subprocess.run(snakemake + ["-n", "--quiet", "rules"], cwd=repo, env=env, capture_output=True, text=True)
+    assert dry.returncode == 0, dry.stdout[-2000:] + dry.stderr[-2000:]
+    assert re.search(r"^train_mean_change\s+8$", dry.stdout, flags=re.M), dry.stdout
+    target = "results/emulator/errors/real/Sines/b0/mean-change/p10_h1_raw.npz"
+    run = subprocess.run(snakemake + ["-j2", target], cwd=repo, env=env, capture_output=True, text=True)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    probe = ("import json, sys, numpy as np; from transdyn.evaluation.evaluate import load_errors; "
+             "errors, meta = load_errors(sys.argv[1]); e = errors['test_iid']; "
+             "print(json.dumps(dict(method=meta['method'], mae=float(np.mean(e['mae/angle'])), "
+             "baseline=float(np.mean(e['mae/baseline_angle'])), converged=meta['convergence']['converged'])))")
+    out = subprocess.run([sys.executable, "-c", probe, str(repo / target)], env=env, capture_output=True,
+                         text=True, check=True)
+    result = yaml.safe_load(out.stdout)
+    assert result["method"] == "mean-change" and result["converged"] is True
+    # the mean change beats "no change" at p = 10 only where the robot drifts; it is finite and of its order
+    assert np.isfinite(result["mae"]) and 0.2 * result["baseline"] < result["mae"] < 5 * result["baseline"]
+
+
+@pytest.fixture
+def maxjoint():
+    from transdyn.evaluation import metrics
+
+    namespace = {"register": metrics.register, "Metric": metrics.Metric, "np": np}
+    exec(_blocks("python")[2], namespace)      # the recipe's own line
+    yield metrics.get("maxjoint")
+    metrics.METRICS.pop("maxjoint")
+
+
+def test_the_metric_recipe_computes_its_formula(maxjoint, tmp_path):
+    from transdyn.config import load_config
+    from transdyn.evaluation.evaluate import rollout_errors
+
+    # two rollouts of two windows; angle residuals (3 joints) by hand
+    target = np.zeros((4, 9))
+    predicted = np.zeros((4, 9))
+    predicted[:, :3] = [[0.1, -0.4, 0.2], [0.3, 0.0, 0.0], [-0.2, 0.1, 0.0], [0.0, 0.0, 0.5]]
+    out = rollout_errors(predicted, target, np.array([0, 0, 1, 1]), 2, metrics=("mae", "maxjoint"))
+    # max |r| per window: 0.4, 0.3 | 0.2, 0.5 -> rollout means 0.35, 0.35
+    np.testing.assert_allclose(out["maxjoint/angle"], [0.35, 0.35])
+    overlay = tmp_path / "metric.yaml"
+    overlay.write_text(_blocks("yaml")[1])
+    config = load_config(overlay)
+    assert config["evaluation"]["metrics"] == ["mae", "rmse", "maxjoint"]
+
+
+def test_the_data_source_recipe_validates(tmp_path):
+    from transdyn.config import load_config, results_label
+
+    block = yaml.safe_load(_blocks("yaml")[2])
+    block["data"]["local_dir"] = str(tmp_path)
+    overlay = tmp_path / "local.yaml"
+    overlay.write_text(yaml.safe_dump(block))
+    config = load_config(overlay)
+    assert config["data"]["source"] == "local" and results_label(config) == "my-robot"
