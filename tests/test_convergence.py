@@ -213,8 +213,8 @@ def test_device_selection_on_a_machine_without_a_gpu():
             resolve_device("cuda")
 
 
-def test_the_readme_shows_the_convergence_record_as_recorded():
-    """The README's table of 4x checks is bench_convergence --show of the committed record, not a copy by hand."""
+def test_the_docs_show_the_convergence_record_as_recorded():
+    """docs/convergence.md's table of 4x checks is bench_convergence --show of the committed record, not a copy by hand."""
     import sys
     from pathlib import Path
 
@@ -224,7 +224,7 @@ def test_the_readme_shows_the_convergence_record_as_recorded():
     sys.path.insert(0, str(repo / "bench"))
     from bench_convergence import RECORD, record_markdown
 
-    text = (repo / "README.md").read_text()
+    text = (repo / "docs" / "convergence.md").read_text()
     begin, end = "<!-- bench_convergence --show: begin -->\n", "\n<!-- bench_convergence --show: end -->"
     shown = text[text.index(begin) + len(begin):text.index(end)]
     assert shown == record_markdown(pd.read_csv(repo / RECORD))

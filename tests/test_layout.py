@@ -80,7 +80,15 @@ def test_nothing_points_outside_the_repository():
 
 def test_docs_exist_and_link_each_other():
     docs = ROOT / "docs"
-    for name in ("protocol.md", "robot-and-emulator.md", "architecture.md"):
+    for name in ("protocol.md", "robot-and-emulator.md", "architecture.md", "operations.md", "extending.md",
+                 "convergence.md", "results.md"):
         text = (docs / name).read_text()
         for target in re.findall(r"\]\(([\w-]+\.md)\)", text):
             assert (docs / target).is_file(), f"docs/{name} links to missing {target}"
+        for image in re.findall(r"\]\((img/[\w.-]+)\)", text):
+            assert (docs / image).is_file(), f"docs/{name} shows missing {image}"
+    readme = (ROOT / "README.md").read_text()
+    for target in re.findall(r"\]\((docs/[\w./-]+)\)", readme):
+        assert (ROOT / target).is_file(), f"README.md links to missing {target}"
+    # the README stays a five-minute read; results, operations and recipes live in docs/
+    assert len(readme.splitlines()) <= 200

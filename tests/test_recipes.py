@@ -105,3 +105,34 @@ def test_the_data_source_recipe_validates(tmp_path):
     overlay.write_text(yaml.safe_dump(block))
     config = load_config(overlay)
     assert config["data"]["source"] == "local" and results_label(config) == "my-robot"
+
+
+def test_the_library_recipe_fits_and_predicts_on_a_runs_splits(smoke_data, monkeypatch):
+    block = _blocks("python")[3]
+    assert "windows_from_split" in block
+    monkeypatch.chdir(smoke_data)            # the recipe's paths are relative to the checkout
+    namespace = {}
+    exec(block, namespace)
+    y_pred, test = namespace["y_pred"], namespace["test"]
+    assert y_pred.shape == (test.n, 9) and np.isfinite(y_pred).all()
+    # a linear one-step-ahead-of-10 model beats "no change" on its own iid test rollouts
+    truth, current = test.targets(np.arange(test.n)), test.current(np.arange(test.n))
+    assert np.abs(y_pred - truth).mean() < np.abs(current - truth).mean()
+
+
+def test_the_pyfunc_recipe_loads_and_predicts_a_tracked_model(smoke_data, monkeypatch):
+    import json
+
+    import mlflow.pyfunc
+    import pandas as pd
+
+    text = (ROOT / "docs" / "operations.md").read_text()
+    block = next(b for b in re.findall(r"```python\n(.*?)```", text, flags=re.S) if "mlflow.pyfunc" in b)
+    results = smoke_data / "results"
+    runs = json.loads((results / "emulator" / "mlflow" / "runs.json").read_text())
+    run_id = runs["runs"]["real/Sines/b0/linear/p10_h1_raw"]
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", runs["uri"])
+    columns = mlflow.pyfunc.load_model(f"runs:/{run_id}/mlflow_model").metadata.get_input_schema().input_names()
+    namespace = {"frame": pd.DataFrame(np.zeros((3, len(columns))), columns=columns)}
+    exec(block.replace("<run id>", run_id), namespace)
+    assert np.asarray(namespace["y"]).shape == (3, 9)

@@ -233,7 +233,7 @@ methods:
     # check every 50 steps and the plateau rule. NOT converged at this cap:
     # a step costs ~0.3 s at 128 inducing points and batch 1000 (float64, one
     # thread), so training every svgp cell to its plateau is hours on 2 cores
-    # (README, "Convergence"); n_steps caps it and the report says so.
+    # (docs/convergence.md); n_steps caps it and the report says so.
     hyperparameters: {n_inducing: 64, batch_size: 500, n_steps: 400, learning_rate: 0.03,
                       eval_every: 50, patience: 5, lr_factor: 0.3, lr_cuts: 2, min_delta: 0.002,
                       n_eval: 2048, lengthscale: 1.0, noise_variance: 0.1, predict_batch: 1024,

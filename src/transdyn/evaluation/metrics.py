@@ -11,7 +11,7 @@ metric, so a diverged model ranks last.
 To add one: write its window_value (and finish, if any), ``register`` it
 below, and list its name in ``evaluation.metrics`` of the config; evaluate,
 the long error table, the rankings (``report.rank_metric``), the report and
-MLflow pick it up by name. See the README, "Adding a metric".
+MLflow pick it up by name. See docs/extending.md, "Adding a metric".
 
 A metric with ``needs_variance`` scores a predicted distribution: its
 window_value takes the residuals and the predicted variances (n, 3) of a

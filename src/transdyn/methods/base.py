@@ -8,7 +8,7 @@ the full window matrix, so it must train from minibatches or streamed sums.
 Adding a method: subclass `Method`, implement `_fit`, `_predict`,
 `_save_state`, `_load_state`, decorate with `@register("name")`, add the
 module and the settings it supports to `BUILTIN` in `transdyn.methods`, and
-add a config block under `methods:` (see README, "Adding a method"). A class
+add a config block under `methods:` (see docs/extending.md, "Adding a method"). A class
 registered at run time, outside `BUILTIN`, declares `support` itself.
 """
 
