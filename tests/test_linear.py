@@ -185,3 +185,40 @@ def test_gram_budget_in_flops():
     assert gram_windows(420, None, 1000) == 5_642_035          # p = 100, h = 10: 1e12 / 421^2, every window
     assert gram_windows(420, 50_000, 1000) == 50_000           # the explicit cap wins when smaller
     assert gram_windows(420, None, None) is None
+
+
+def test_sgd_keeps_the_weights_of_its_best_validation_check(small_splits):
+    """The plateau rule stops `patience` checks after the best one: the model
+    must hold the best check's weights, not the last check's."""
+    train, val = _windows(small_splits, "training"), _windows(small_splits, "validation")
+    model = LinearSGD(max_epochs=30, patience=2, lr_cuts=0, lr=0.05, validation_windows=None, weight_average=None)
+    model.fit(train, val, compute_standardization(train))
+    losses = [entry["val_loss"] for entry in model.training_log_]
+    best = int(np.argmin(losses))
+    assert best < len(losses) - 1 and losses[-1] > losses[best]     # it ran past its best check
+    rows = np.arange(val.n)
+    assert model._validation_loss(val, rows) == pytest.approx(losses[best], rel=1e-12)
+
+
+def test_validation_score_is_the_mean_error_against_the_target(small_splits):
+    """validation_score_: mean |prediction - y_{t+p}| over the validation windows'
+    9 outputs, by hand (not against y_t)."""
+    train, val = _windows(small_splits, "training"), _windows(small_splits, "validation")
+    model = LinearRidge().fit(train, val, compute_standardization(train))
+    rows = np.arange(val.n)
+    by_hand = np.mean(np.abs(model.predict(val.inputs(rows), val.current(rows)) - val.targets(rows)))
+    assert model.validation_score_ == pytest.approx(by_hand, rel=1e-12)
+    against_current = np.mean(np.abs(model.predict(val.inputs(rows), val.current(rows)) - val.current(rows)))
+    assert abs(against_current - by_hand) > 0.1 * by_hand
+
+
+def test_predict_windows_in_small_batches_covers_every_row(small_splits):
+    train, val = _windows(small_splits, "training"), _windows(small_splits, "validation")
+    model = LinearRidge().fit(train, val, compute_standardization(train))
+    test = _windows(small_splits, "test_iid")
+    assert test.n > 7 * 3
+    whole = model.predict(test.inputs(np.arange(test.n)), test.current(np.arange(test.n)))
+    # BLAS may round a batch of 7 rows differently in the last bit; a skipped row would hold garbage
+    np.testing.assert_allclose(model.predict_windows(test, batch_size=7), whole, rtol=1e-12, atol=1e-14)
+    rows = np.arange(3, test.n, 5)
+    np.testing.assert_allclose(model.predict_windows(test, rows=rows, batch_size=4), whole[rows], rtol=1e-12, atol=1e-14)

@@ -160,3 +160,31 @@ def test_fewer_than_two_labels_is_refused():
     errors = _random_errors(n_labels=1)
     with pytest.raises(ValueError, match="at least 2 method labels"):
         correlation(table(errors), n_bootstrap=10)
+
+
+def test_a_gap_below_zero_excludes_zero_too():
+    """interval_excludes_0 is two-sided: a transfer error clearly below iid
+    (every resample) counts as excluding 0, like one clearly above."""
+    from transdyn.evaluation.rankings import transfer_gap_intervals
+
+    rows = []
+    for label, (iid, transfer) in {"a": (2.0, 1.0), "b": (1.0, 2.0), "c": (1.0, 1.0)}.items():
+        for split in ("test_iid", "test_transfer_1", "test_transfer_2", "test_transfer_3"):
+            for r, wiggle in enumerate((0.99, 1.0, 1.01)):
+                value = (iid if split == "test_iid" else transfer) * wiggle
+                rows.append(dict(variant="real", dataset="Sines", block=0, method=label, label=label, p=1, h=1,
+                                 averaging=False, split=split, split_kind="iid" if split == "test_iid" else "transfer",
+                                 test_block=0, rollout=r, metric="mae", error_type="angle", error=value, baseline=1.0))
+    gaps = transfer_gap_intervals(pd.DataFrame(rows), n_bootstrap=200, dataset="Sines").set_index("label")
+    assert gaps.loc["a", "high"] < 0 and gaps.loc["a", "interval_excludes_0"]
+    assert gaps.loc["b", "low"] > 0 and gaps.loc["b", "interval_excludes_0"]
+    assert gaps.loc["c", "low"] <= 0 <= gaps.loc["c", "high"] and not gaps.loc["c", "interval_excludes_0"]
+
+
+def test_the_paired_p_value_counts_the_observed_difference():
+    """(k + 1) / (B + 1): with one random sign pattern that cannot reach the
+    observed mean of 20 equal differences, k = 0 and p = 1 / 2, never 0."""
+    from transdyn.evaluation.rankings import paired_difference
+
+    out = paired_difference(np.zeros(20), np.ones(20), n_bootstrap=1, rng=np.random.default_rng(0))
+    assert out["p_value"] == 0.5 and out["difference"] == 1.0
