@@ -95,7 +95,8 @@ def test_benchmark_datasets_must_be_recorded(default):
 
 # ---- labels, the aggregate rule's view, reading files, the method checks ----------------
 
-from transdyn.config import _read_yaml, check_methods, report_config, results_label, source_label  # noqa: E402
+from transdyn.config import _read_yaml, check_methods, report_config, source_label  # noqa: E402
+from transdyn.grid import results_label  # noqa: E402
 
 
 def test_results_label_is_the_data_label_else_the_source():

@@ -3,7 +3,7 @@ for every claim a table on which it holds, one on which it does not, one on
 which it is inconclusive because a model not shown converged decides it,
 and one on which the deciding interval contains the threshold.
 
-PAPER is built so that every claim holds (see _means): per label a quality
+PAPER_LIKE is built so that every claim holds (see _means): per label a quality
 q on iid and on transfer times a base error that grows 10x per horizon,
 multiplicative rollout noise of 2 %, transfer errors 3x the quality q_tr.
 """
@@ -44,7 +44,7 @@ def _setting(label: str) -> tuple[str, int, bool]:
 
 
 def _means(quality=QUALITY) -> dict:
-    """{(variant, label): {p: (iid mean, transfer mean)}}: PAPER's angle errors."""
+    """{(variant, label): {p: (iid mean, transfer mean)}}: PAPER_LIKE's angle errors."""
     out = {}
     for label, (q_iid, q_transfer) in quality.items():
         sysid = label.startswith("sysid-")
@@ -59,7 +59,7 @@ def _means(quality=QUALITY) -> dict:
     return out
 
 
-PAPER = _means()
+PAPER_LIKE = _means()
 
 
 def _noise(key: str, size: int, sigma: float) -> np.ndarray:
@@ -105,7 +105,7 @@ def verdicts(means: dict, unconverged=(), label_set: str = "paper", **table_opti
     return found[found["label_set"] == label_set].set_index("id")
 
 
-def changed(means: dict = PAPER, **entries) -> dict:
+def changed(means: dict = PAPER_LIKE, **entries) -> dict:
     """A copy of means with entries replaced: real__nn_his1={...} names ("real", "nn-his1")."""
     out = {key: dict(value) for key, value in means.items()}
     for name, value in entries.items():
@@ -114,14 +114,14 @@ def changed(means: dict = PAPER, **entries) -> dict:
     return out
 
 
-def scaled(label: str, iid: float = 1.0, transfer: float = 1.0, horizons=HORIZONS, means: dict = PAPER) -> dict:
+def scaled(label: str, iid: float = 1.0, transfer: float = 1.0, horizons=HORIZONS, means: dict = PAPER_LIKE) -> dict:
     """{p: (iid, transfer)} of a real label with its means multiplied at some horizons."""
     return {p: (a * iid, b * transfer) if p in horizons else (a, b) for p, (a, b) in means[("real", label)].items()}
 
 
 @pytest.fixture(scope="module")
 def paper() -> pd.DataFrame:
-    return verdicts(PAPER)
+    return verdicts(PAPER_LIKE)
 
 
 # ---- the table on which every claim holds ------------------------------------------------------
@@ -129,7 +129,7 @@ def paper() -> pd.DataFrame:
 def test_every_claim_holds_on_the_paper_like_table(paper):
     assert list(paper.index) == list(CLAIMS)
     assert paper["verdict"].to_dict() == {key: HOLDS for key in CLAIMS}, paper[["value", "note"]].to_string()
-    found = findings(table(PAPER), models(PAPER), "Sines", n_bootstrap=200)
+    found = findings(table(PAPER_LIKE), models(PAPER_LIKE), "Sines", n_bootstrap=200)
     assert list(found.columns) == list(FINDING_COLUMNS)
     assert list(found["label_set"]) == ["paper"] * len(CLAIMS) + ["all"] * len(CLAIMS)
 
@@ -163,29 +163,29 @@ def test_the_paper_like_values_are_the_hand_computed_ones(paper):
 # ---- each claim: does not hold, inconclusive (not converged), inconclusive (interval) --------------
 
 def _real(label: str, iid: float = 1.0, transfer: float = 1.0, horizons=HORIZONS) -> dict:
-    """{p: (iid, transfer)} of a real PAPER label, its means multiplied at some horizons."""
-    return {p: (a * iid, b * transfer) if p in horizons else (a, b) for p, (a, b) in PAPER[("real", label)].items()}
+    """{p: (iid, transfer)} of a real PAPER_LIKE label, its means multiplied at some horizons."""
+    return {p: (a * iid, b * transfer) if p in horizons else (a, b) for p, (a, b) in PAPER_LIKE[("real", label)].items()}
 
 
 def _with(**entries) -> dict:
-    """PAPER with real labels replaced: nn_his1=... names ("real", "nn-his1")."""
-    out = dict(PAPER)
+    """PAPER_LIKE with real labels replaced: nn_his1=... names ("real", "nn-his1")."""
+    out = dict(PAPER_LIKE)
     out.update({("real", name.replace("_", "-")): value for name, value in entries.items()})
     return out
 
 
 def _reversed_sim() -> dict:
-    """PAPER with the sim order of the learned labels reversed."""
+    """PAPER_LIKE with the sim order of the learned labels reversed."""
     learned = [lab for lab in QUALITY if not lab.startswith("sysid-") and lab not in REAL_ONLY]
-    out = dict(PAPER)
-    out.update({("sim", lab): PAPER[("sim", mirror)] for lab, mirror in zip(learned, reversed(learned))})
+    out = dict(PAPER_LIKE)
+    out.update({("sim", lab): PAPER_LIKE[("sim", mirror)] for lab, mirror in zip(learned, reversed(learned))})
     return out
 
 
 def _averaging(factor: float) -> dict:
-    """PAPER with every avg label at p = 1000 at factor x its raw label's error."""
-    return _with(**{f"avg_{raw.replace('-', '_')}": {**PAPER[("real", f"avg-{raw}")],
-                                                      1000: tuple(factor * v for v in PAPER[("real", raw)][1000])}
+    """PAPER_LIKE with every avg label at p = 1000 at factor x its raw label's error."""
+    return _with(**{f"avg_{raw.replace('-', '_')}": {**PAPER_LIKE[("real", f"avg-{raw}")],
+                                                      1000: tuple(factor * v for v in PAPER_LIKE[("real", raw)][1000])}
                     for raw in ("nn-his1", "nn-his10", "linear-sgd-his1", "linear-sgd-his10")})
 
 
@@ -194,19 +194,19 @@ _FLAT_SYSID = {f"sysid_{m}": {p: (q * BASE[p], 3 * q * BASE[p]) for p in (1, 10,
 # sysid growing 150x from p = 1 to 100 against the others' 100x: near a tie under 20 % noise
 _CLOSE_SYSID = {f"sysid_{m}": {p: (q * BASE[p] * g, 3 * q * BASE[p]) for p, g in ((1, 1.0), (10, 1.5 ** 0.5), (100, 1.5))}
                 for m, q in (("ls", 3.0), ("cad", 3.5))}
-_SAME_ORDER = {label.replace("-", "_"): {p: (a, 3 * a) for p, (a, _) in PAPER[("real", label)].items()}
+_SAME_ORDER = {label.replace("-", "_"): {p: (a, 3 * a) for p, (a, _) in PAPER_LIKE[("real", label)].items()}
                for label in QUALITY}
 
 # claim: (a table where it does not hold,
-#         labels whose models, not converged, decide PAPER's verdict,
+#         labels whose models, not converged, decide PAPER_LIKE's verdict,
 #         a table on which the deciding interval contains the threshold)
 CASES = {
-    "a1": (dict(means=_reversed_sim()), ("nn-his10",), dict(means=PAPER, noisy={("sim", lab): 1.0 for lab in QUALITY})),
+    "a1": (dict(means=_reversed_sim()), ("nn-his10",), dict(means=PAPER_LIKE, noisy={("sim", lab): 1.0 for lab in QUALITY})),
     "a2": (dict(means=_with(sysid_ls={p: (0.9 * BASE[p], 9 * BASE[p]) for p in (1, 10, 100)})), ("nn-his1",),
            dict(means=_with(sysid_ls={p: (2.0 * BASE[p], 9 * BASE[p]) for p in (1, 10, 100)}))),
     "b1": (dict(means=_with(**{lab.replace("-", "_"): {p: (1e-3 / p, 3e-3 / p) for p in HORIZONS}
                                for lab in ("nn-his1", "nn-his10", "avg-nn-his1")})),
-           ("nn-his1", "nn-his10", "avg-nn-his1"), dict(means=PAPER, noise=1.5)),
+           ("nn-his1", "nn-his10", "avg-nn-his1"), dict(means=PAPER_LIKE, noise=1.5)),
     "b2": (dict(means=_with(**_FLAT_SYSID, svgp_his1=_real("svgp-his1", 10.0, 10.0, (100, 1000)))),
            ("sysid-ls", "sysid-cad"), dict(means=_with(**_CLOSE_SYSID), noise=0.2)),
     "b3": (dict(means=_averaging(0.8)), ("avg-nn-his1",), dict(means=_averaging(1.0))),
@@ -216,12 +216,12 @@ CASES = {
            dict(means=_with(linear_sgd_his10=_real("linear-sgd-his10", 1.0 / 1.4)), noise=0.1)),
     "c2": (dict(means=_with(nn_his1=_real("nn-his1", transfer=0.5))), ("nn-his1",),
            dict(means=_with(linear_sgd_his1=_real("linear-sgd-his1", transfer=0.7 / 0.75)), noise=0.1)),
-    "d1": (dict(means=_with(eql_his1={**PAPER[("real", "eql-his1")], 10: (0.02, 0.01)})),
+    "d1": (dict(means=_with(eql_his1={**PAPER_LIKE[("real", "eql-his1")], 10: (0.02, 0.01)})),
            ("nn-his1", "nn-his10", "avg-nn-his1"),
-           dict(means=_with(**{lab.replace("-", "_"): {p: (a, 1.2 * a) for p, (a, _) in PAPER[("real", lab)].items()}
+           dict(means=_with(**{lab.replace("-", "_"): {p: (a, 1.2 * a) for p, (a, _) in PAPER_LIKE[("real", lab)].items()}
                                for lab in QUALITY}))),
     "d2": (dict(means=_with(**{**_SAME_ORDER, "svgp_his1": {p: (a, 3 * 0.5 * BASE[p]) for p, (a, _) in
-                                                           PAPER[("real", "svgp-his1")].items()}})), ("svgp-his1",),
+                                                           PAPER_LIKE[("real", "svgp-his1")].items()}})), ("svgp-his1",),
            dict(means=_with(**_SAME_ORDER), noise=0.3)),
 }
 
@@ -234,7 +234,7 @@ def test_a_claim_fails_on_a_converged_counterexample(claim):
 
 @pytest.mark.parametrize("claim", sorted(CASES))
 def test_a_claim_decided_by_a_model_not_shown_converged_is_inconclusive(claim):
-    found = verdicts(PAPER, unconverged=CASES[claim][1])
+    found = verdicts(PAPER_LIKE, unconverged=CASES[claim][1])
     assert found.loc[claim, "verdict"] == INCONCLUSIVE, found.loc[claim, ["value", "note"]].to_dict()
     if claim not in ("b1", "b3", "d1"):   # the count claims say "undecided as not shown converged"
         assert "decided with models not shown converged" in found.loc[claim, "note"]
@@ -256,7 +256,7 @@ def test_d3_fails_on_identical_orderings_and_is_inconclusive_when_only_unconverg
     assert same.loc["d3", "value"].startswith("0 of 66 label pairs reverse significantly")
     # only nn-his1 moves: from best on iid to worst learned on transfer
     moved = _with(**{**_SAME_ORDER, "nn_his1": {p: (a, 3 * 2.5 * BASE[p])
-                                                for p, (a, _) in PAPER[("real", "nn-his1")].items()}})
+                                                for p, (a, _) in PAPER_LIKE[("real", "nn-his1")].items()}})
     alone = verdicts(moved)
     assert alone.loc["d3", "verdict"] == HOLDS and "nn-his1" in alone.loc["d3", "note"]
     blamed = verdicts(moved, unconverged=("nn-his1",))
@@ -264,24 +264,24 @@ def test_d3_fails_on_identical_orderings_and_is_inconclusive_when_only_unconverg
 
 
 def test_a_model_that_lost_while_not_converged_leaves_c1_inconclusive():
-    """c1 holds on PAPER; if the runner-up from another family is not shown
+    """c1 holds on PAPER_LIKE; if the runner-up from another family is not shown
     converged, more training might have made it win."""
-    found = verdicts(PAPER, unconverged=("linear-sgd-his10",))
+    found = verdicts(PAPER_LIKE, unconverged=("linear-sgd-his10",))
     assert found.loc["c1", "verdict"] == INCONCLUSIVE
-    found = verdicts(PAPER, unconverged=("nn-his10",))          # a loser of the same family decides nothing
+    found = verdicts(PAPER_LIKE, unconverged=("nn-his10",))          # a loser of the same family decides nothing
     assert found.loc["c1", "verdict"] == HOLDS
 
 
 def test_unknown_convergence_counts_as_not_shown_converged():
-    m = models(PAPER)
+    m = models(PAPER_LIKE)
     m["converged"] = m["converged"].astype(object)
     m.loc[m["label"] == "nn-his1", "converged"] = None
-    found = findings(table(PAPER), m, "Sines", n_bootstrap=200).set_index(["label_set", "id"])
+    found = findings(table(PAPER_LIKE), m, "Sines", n_bootstrap=200).set_index(["label_set", "id"])
     assert found.loc[("paper", "c1"), "verdict"] == INCONCLUSIVE
 
 
 def test_claims_are_not_testable_without_what_they_need():
-    real_only = {key: value for key, value in PAPER.items() if key[0] == "real" and not key[1].startswith("sysid")}
+    real_only = {key: value for key, value in PAPER_LIKE.items() if key[0] == "real" and not key[1].startswith("sysid")}
     found = verdicts(real_only)
     assert found.loc[["a1", "a2", "b2"], "verdict"].tolist() == [UNTESTABLE] * 3
     assert found.loc["a1", "note"] == "needs at least 3 non-sysid labels on both real and sim"
@@ -292,7 +292,7 @@ def test_claims_are_not_testable_without_what_they_need():
 def test_the_paper_label_set_decides_and_every_label_is_a_sensitivity_row():
     """The closed-form linear-his10 and an ensemble are beyond the paper: they
     move the sensitivity rows, not the paper's."""
-    more = dict(PAPER)
+    more = dict(PAPER_LIKE)
     more[("real", "linear-his10")] = {p: (1.45 * BASE[p], 3 * 0.6 * BASE[p]) for p in HORIZONS}   # best on transfer
     more[("real", "nn-ensemble-his10")] = {p: (0.9 * BASE[p], 3 * 1.2 * BASE[p]) for p in HORIZONS}  # best on iid
     found = findings(table(more), models(more), "Sines", n_bootstrap=200).set_index(["label_set", "id"])
@@ -305,7 +305,7 @@ def test_the_paper_label_set_decides_and_every_label_is_a_sensitivity_row():
 
 
 def test_rank_table_gives_intervals_and_the_probability_of_being_best():
-    ev = Evidence.of(table(PAPER), models(PAPER), "Sines", n_bootstrap=200)
+    ev = Evidence.of(table(PAPER_LIKE), models(PAPER_LIKE), "Sines", n_bootstrap=200)
     ranks = rank_table(ev, "paper").set_index("label")
     assert ranks.loc["nn-his1", ["iid_rank", "iid_low", "iid_high", "p_best_iid"]].tolist() == [1.0, 1.0, 1.0, 1.0]
     assert ranks.loc["linear-sgd-his10", ["transfer_rank", "p_best_transfer"]].tolist() == [1.0, 1.0]
@@ -315,7 +315,7 @@ def test_rank_table_gives_intervals_and_the_probability_of_being_best():
 
 
 def test_gap_table_corrects_across_cells():
-    ev = Evidence.of(table(PAPER), models(PAPER), "Sines", n_bootstrap=50)
+    ev = Evidence.of(table(PAPER_LIKE), models(PAPER_LIKE), "Sines", n_bootstrap=50)
     gaps = gap_table(ev, "paper")
     assert len(gaps) == 46
     np.testing.assert_allclose(gaps["p_above_holm"], holm(gaps["p_above"]))
@@ -323,7 +323,7 @@ def test_gap_table_corrects_across_cells():
 
 
 def test_findings_are_reproducible():
-    df, m = table(PAPER, noise=0.2), models(PAPER)
+    df, m = table(PAPER_LIKE, noise=0.2), models(PAPER_LIKE)
     pd.testing.assert_frame_equal(findings(df, m, "Sines", n_bootstrap=100), findings(df, m, "Sines", n_bootstrap=100))
 
 
@@ -403,7 +403,7 @@ def test_the_orderings_test_keeps_its_level_under_identical_orderings():
 def test_report_shows_the_paper_rows_first_then_the_sensitivity_rows(tmp_path):
     from transdyn.evaluation.report import write_report
 
-    found = findings(table(PAPER), models(PAPER, unconverged=("nn-his1",)), "Sines", n_bootstrap=100)
+    found = findings(table(PAPER_LIKE), models(PAPER_LIKE, unconverged=("nn-his1",)), "Sines", n_bootstrap=100)
     found.insert(0, "dataset", "Sines")
     context = dict(budget="smoke", data_source="emulator", findings=found, budget_notes={"nn": "20 epochs"},
                    rank_correlation=None)
@@ -422,7 +422,7 @@ def test_report_shows_the_paper_rows_first_then_the_sensitivity_rows(tmp_path):
 def test_the_findings_command_prints_a_runs_table_as_markdown(tmp_path, capsys):
     from transdyn.cli import main
 
-    found = findings(table(PAPER), models(PAPER), "Sines", n_bootstrap=50)
+    found = findings(table(PAPER_LIKE), models(PAPER_LIKE), "Sines", n_bootstrap=50)
     found.insert(0, "dataset", "Sines")
     path = tmp_path / "findings.csv"
     found.to_csv(path, index=False)

@@ -42,7 +42,7 @@ def test_the_method_recipe_runs_end_to_end(tmp_path):
     path = module.splitlines()[0].removeprefix("# ").strip()
     assert path == "src/transdyn/methods/mean_change.py"
     (repo / path).write_text(module)
-    registry = repo / "src/transdyn/methods/__init__.py"
+    registry = repo / "src/transdyn/methods/registry.py"
     text = registry.read_text()
     assert "BUILTIN = {\n" in text
     registry.write_text(text.replace("BUILTIN = {\n", "BUILTIN = {\n" + entry, 1))
@@ -97,7 +97,8 @@ def test_the_metric_recipe_computes_its_formula(maxjoint, tmp_path):
 
 
 def test_the_data_source_recipe_validates(tmp_path):
-    from transdyn.config import load_config, results_label
+    from transdyn.config import load_config
+    from transdyn.grid import results_label
 
     block = yaml.safe_load(_blocks("yaml")[2])
     block["data"]["local_dir"] = str(tmp_path)

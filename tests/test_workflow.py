@@ -285,7 +285,8 @@ def test_smoke_rotation_trains_each_block_on_its_own_rollouts(smoke_data):
     import pandas as pd
 
     from transdyn.data.recordings import load_metadata
-    from transdyn.data.splits import block_size, split_indices
+    from transdyn.data.blocks import block_size
+    from transdyn.data.splits import split_indices
     from transdyn.evaluation.evaluate import load_errors
 
     root, layout = smoke_data / "results/emulator", load_config(SMOKE)["layout"]

@@ -49,7 +49,8 @@ def _split(args) -> None:
 
 
 def _check(args) -> None:
-    from transdyn.data.recordings import expected_rollouts, load_recording
+    from transdyn.data.blocks import expected_rollouts
+    from transdyn.data.recordings import load_recording
 
     config = _config(args)
     layout = config["layout"]
@@ -62,7 +63,7 @@ def _check(args) -> None:
 
 def _verify(args) -> None:
     from transdyn import provenance
-    from transdyn.config import results_label
+    from transdyn.grid import results_label
 
     manifest = args.manifest or str(Path("results") / results_label(_config(args)) / "manifest.json")
     results = provenance.verify(manifest)

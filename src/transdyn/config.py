@@ -79,12 +79,6 @@ def _check_interval(key: str, interval) -> None:
         raise ConfigError(f"config key '{key}': expected [low, high] with low < high, got {interval}")
 
 
-def results_label(config: dict) -> str:
-    """The results tree of this config's data: results/<label>/ (data.label,
-    else data.source), so that results of different data never mix."""
-    return config["data"].get("label") or config["data"]["source"]
-
-
 def report_config(config: dict) -> dict:
     """The part of the config the aggregate job reads (the report, its tables
     and its MLflow run), and nothing else: the rule takes this as its params,
@@ -115,7 +109,7 @@ def source_label(source: str) -> str:
 
 def check_consistency(config: dict) -> None:
     """Rules the schema cannot express, each naming its key."""
-    from transdyn.data.splits import block_size
+    from transdyn.data.blocks import block_size
 
     layout = config["layout"]
     steps = layout["n_steps_recorded"] - layout["n_prefix"]

@@ -51,6 +51,12 @@ def role_blocks(block: int, n_blocks: int) -> dict[str, int]:
     return roles
 
 
+def results_label(config: dict) -> str:
+    """The results tree of this config's data: results/<label>/ (data.label,
+    else data.source), so that results of different data never mix."""
+    return config["data"].get("label") or config["data"]["source"]
+
+
 def experiment_name(label: str, dataset: str) -> str:
     """One MLflow experiment per (data, dataset): runs on different data never share one."""
     return f"transdyn-{label}-{dataset}"

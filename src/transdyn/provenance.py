@@ -31,6 +31,7 @@ from pathlib import Path
 
 from transdyn.data.recordings import load_metadata, sha256_of
 from transdyn.files import json_default, write_json
+from transdyn.grid import results_label
 
 
 FILE_TYPES = ("recording", "split", "normalization")
@@ -205,8 +206,6 @@ def write_manifest(paths: Iterable[str | os.PathLike], out_path: str | os.PathLi
 
     Returns {"label", "data_source", "created" (ISO 8601, UTC), "files":
     {path as given: describe(path)}}, files sorted by path."""
-    from transdyn.config import results_label
-
     entries = [describe(path, config) for path in paths]
     manifest = {
         "label": results_label(config),

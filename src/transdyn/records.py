@@ -21,10 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from transdyn import provenance, tracking
-from transdyn.config import results_label
 from transdyn.evaluation.evaluate import errors_by_metric
 from transdyn.files import write_json
-from transdyn.grid import block_tag, experiment_name, is_averaging, model_key
+from transdyn.grid import block_tag, experiment_name, is_averaging, model_key, results_label
 
 log = logging.getLogger(__name__)
 

@@ -2,8 +2,8 @@
 from snakemake.logging import logger
 
 from transdyn.config import (check_consistency, check_methods, model_keys, recursive_horizons, recursive_keys,
-                             report_config, results_label, train_blocks)
-from transdyn.grid import CELL, averaging_tag, experiment_name, role_blocks
+                             report_config, train_blocks)
+from transdyn.grid import CELL, averaging_tag, experiment_name, results_label, role_blocks
 from transdyn.data.splits import SPLITS, rotation_splits, test_split, training_split, validation_split
 from transdyn.tracking import check_store
 

@@ -16,7 +16,8 @@ from typing import Mapping
 
 from transdyn.data import dataverse, recordings
 from transdyn.files import write_atomically
-from transdyn.data.recordings import RecordingError, RecordingTooLarge, check_arrays, expected_rollouts, load_recording
+from transdyn.data.blocks import expected_rollouts
+from transdyn.data.recordings import RecordingError, RecordingTooLarge, check_arrays, load_recording
 
 SOURCES = ("emulator", "edmond", "local")
 DEFAULT_BASE_URL = "https://edmond.mpg.de"

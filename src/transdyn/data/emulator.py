@@ -25,7 +25,7 @@ import zlib
 
 import numpy as np
 
-from transdyn.data import controllers, robot, safety, splits
+from transdyn.data import blocks, controllers, robot, safety
 from transdyn.data.driver import Driver
 from transdyn.data.plant import Plant, State
 from transdyn.data.recordings import CHANNELS as _CHANNELS
@@ -108,7 +108,7 @@ def record(dataset: str, config: dict):
         raise ValueError(f"dataset {dataset!r}: the emulator records {sorted(CONTROLLERS)}")
     em, layout = config["emulator"], config["layout"]
     ctrl_cfg = config["controllers"][dataset]
-    block_size = splits.block_size(layout)
+    block_size = blocks.block_size(layout)
     n_steps = layout["n_steps_recorded"]
     plant = Plant.from_config(em, config["safety"])
     rng = _dataset_rng(em, dataset)

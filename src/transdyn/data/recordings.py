@@ -260,7 +260,7 @@ def load_recording(
 
     path: an ``.npz`` archive with the five CHANNELS. Other members (the
     release's ``index``, notes, junk) are ignored: never opened or read.
-    n_rollouts: required S, e.g. expected_rollouts(layout); None accepts any.
+    n_rollouts: required S, e.g. blocks.expected_rollouts(layout); None accepts any.
     min_steps: smallest acceptable T, e.g. layout n_prefix + 1; None accepts any.
     max_bytes: largest total of the five arrays' data in bytes (config
     ``data.max_bytes``); None means DEFAULT_MAX_BYTES.
@@ -393,10 +393,3 @@ def observations_actions(arrays: Mapping[str, np.ndarray]) -> tuple[np.ndarray, 
         axis=-1,
     )
     return obs, arrays["constrained_torques"]
-
-
-def expected_rollouts(layout: Mapping) -> int:
-    """Rollouts S in a ``_full`` file: n_blocks x the block size (transdyn.data.splits.block_size)."""
-    from transdyn.data.splits import block_size
-
-    return int(layout["n_blocks"]) * block_size(layout)

@@ -22,6 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
+from transdyn.data.blocks import block_size, expected_rollouts
+from transdyn.data.recordings import load_metadata, load_recording, save_recording
+
 #: Split names of the release (4 blocks: iid + 3 transfer sets).
 SPLITS = (
     "training",
@@ -45,11 +48,6 @@ def _check_layout(layout: dict) -> None:
         lowest = 0 if key == "n_prefix" else 1
         if int(value) != value or value < lowest:
             raise ValueError(f"layout: {key} must be an integer >= {lowest}, got {value!r}")
-
-
-def block_size(layout: dict) -> int:
-    """Rollouts per block, B = n_test + n_validation + n_training."""
-    return int(layout["n_test"] + layout["n_validation"] + layout["n_training"])
 
 
 def split_names(layout: dict) -> tuple[str, ...]:
@@ -107,7 +105,7 @@ def split_indices(layout: dict, train_blocks=(0,)) -> dict[str, np.ndarray]:
 
 def _check_arrays(arrays: dict, layout: dict) -> None:
     """Refuse channels whose rollout or step count does not fit the layout."""
-    n_rollouts = int(layout["n_blocks"]) * block_size(layout)
+    n_rollouts = expected_rollouts(layout)
     n_prefix = int(layout["n_prefix"])
     for key, array in arrays.items():
         if array.ndim != 3:
@@ -150,11 +148,8 @@ def write_splits(full_path, out_dir, dataset: str, layout: dict, train_blocks=(0
     its JSON sidecar names the source, the rollouts taken and the source's own
     metadata (e.g. the emulator's seeds). Returns {split: path}.
     """
-    # Imported here so the index logic above works without the recordings module.
-    from transdyn.data.recordings import load_metadata, load_recording, save_recording
-
     _check_layout(layout)
-    n_rollouts = int(layout["n_blocks"]) * block_size(layout)
+    n_rollouts = expected_rollouts(layout)
     # load_recording refuses a file that does not fit the layout, naming it.
     full = load_recording(full_path, n_rollouts=n_rollouts, min_steps=int(layout["n_prefix"]) + 1)
     splits = split_recording(full, layout, train_blocks, names)

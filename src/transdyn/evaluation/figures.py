@@ -15,7 +15,7 @@ from matplotlib.patches import Patch  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from transdyn.data.splits import block_size  # noqa: E402
+from transdyn.data.blocks import block_size  # noqa: E402
 from transdyn.evaluation.metrics import DEFAULT_METRIC  # noqa: E402
 from transdyn.evaluation.tables import select  # noqa: E402
 from transdyn.files import write_atomically  # noqa: E402

@@ -7,7 +7,7 @@ the full window matrix, so it must train from minibatches or streamed sums.
 
 Adding a method: subclass `Method`, implement `_fit`, `_predict`,
 `_save_state`, `_load_state`, decorate with `@register("name")`, add the
-module and the settings it supports to `BUILTIN` in `transdyn.methods`, and
+module and the settings it supports to `BUILTIN` in `transdyn.methods.registry`, and
 add a config block under `methods:` (see docs/extending.md, "Adding a method"). A class
 registered at run time, outside `BUILTIN`, declares `support` itself.
 """
@@ -24,44 +24,7 @@ import numpy as np
 
 from transdyn.files import json_text, make_temp_dir, replace_directory
 from transdyn.data.windows import Standardization, Windows
-
-REGISTRY: dict[str, type["Method"]] = {}
-
-
-@dataclass(frozen=True)
-class Support:
-    """The settings a method can be run at (None = any)."""
-
-    horizons: tuple[int, ...] | None = None
-    histories: tuple[int, ...] | None = None
-    averaging: tuple[bool, ...] = (False, True)
-
-    def allows(self, horizon: int, history: int, averaging: bool) -> bool:
-        return (
-            (self.horizons is None or horizon in self.horizons)
-            and (self.histories is None or history in self.histories)
-            and averaging in self.averaging
-        )
-
-
-def register(name: str):
-    """Class decorator: add a method to the registry under `name`."""
-
-    def add(cls):
-        from transdyn.methods import BUILTIN  # the package is fully imported before any method module
-
-        if name in REGISTRY:
-            raise ValueError(f"method {name!r} is registered twice")
-        if name in BUILTIN:
-            declared = BUILTIN[name].support
-            if "support" in vars(cls) and cls.support != declared:
-                raise ValueError(f"method {name!r}: class declares {cls.support}, BUILTIN {declared}")
-            cls.support = declared
-        cls.name = name
-        REGISTRY[name] = cls
-        return cls
-
-    return add
+from transdyn.methods.registry import Support, get
 
 
 class Method:
@@ -159,8 +122,6 @@ class Method:
     def load(cls, directory) -> "Method":
         """Load any registered method from a directory written by save()."""
         directory = Path(directory)
-        from transdyn.methods import get  # imports the method's module on demand
-
         meta = json.loads((directory / "method.json").read_text())
         impl = get(meta["method"])
         model = impl(seed=meta["seed"], **meta["hyperparameters"])

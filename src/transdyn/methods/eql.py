@@ -44,7 +44,7 @@ from torch import nn
 
 from transdyn.methods._torch import (BatchSource, TorchGridMethod, WeightAverage, adam, clone_state, epoch_rows, grid_candidates, seed_torch,
                                      set_learning_rate, validation_mse)
-from transdyn.methods.base import register
+from transdyn.methods.registry import register
 
 # Hard-concrete constants (Louizos et al. 2018).
 BETA = 2.0 / 3.0

@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 from scipy.linalg import blas, cho_factor, cho_solve
 
-from transdyn.methods.base import Method, register
+from transdyn.methods.base import Method
+from transdyn.methods.registry import register
 from transdyn.methods.plateau import Plateau, average_decay
 from transdyn.data.windows import Windows
 

@@ -24,7 +24,8 @@ from torch import nn
 
 from transdyn.methods._torch import (BatchSource, TorchGridMethod, WeightAverage, adam, clone_state, epoch_rows,
                                      grid_candidates, seed_torch, set_learning_rate, validation_mse)
-from transdyn.methods.base import Method, register
+from transdyn.methods.base import Method
+from transdyn.methods.registry import register
 
 def build_mlp(input_dim: int, layers: int, units: int, output_dim: int) -> nn.Sequential:
     """`layers` hidden ReLU layers of `units` each, then a linear output layer."""

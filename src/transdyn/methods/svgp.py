@@ -39,7 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
-from transdyn.methods.base import Method, register
+from transdyn.methods.base import Method
+from transdyn.methods.registry import register
 from transdyn.methods.plateau import Plateau
 from transdyn.data.windows import Windows
 

@@ -49,7 +49,8 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
 from transdyn.data import robot
-from transdyn.methods.base import Method, register
+from transdyn.methods.base import Method
+from transdyn.methods.registry import register
 from transdyn.data.windows import N_ACT, N_OBS, Windows
 
 #: Time steps per regressor chunk: (CHUNK, 3, 36) float64 is 8.6 MB.
