@@ -50,10 +50,11 @@ def test_the_method_recipe_runs_end_to_end(tmp_path):
     overlay.write_text(yaml.safe_dump(config_block))
     env = {**os.environ, "PYTHONPATH": str(repo / "src")}
     snakemake = [str(Path(sys.executable).parent / "snakemake"), "--configfile", str(SMOKE), str(overlay)]
-    # the whole DAG schedules the new method's rule: one job per cell of the smoke grid (2 variants x 2 p x 2 inputs)
+    # the whole DAG schedules the new method's rule: one job per cell of the smoke grid
+    # (2 variants x 2 p x 2 inputs x 2 training blocks)
     dry = subprocess.run(snakemake + ["-n", "--quiet", "rules"], cwd=repo, env=env, capture_output=True, text=True)
     assert dry.returncode == 0, dry.stdout[-2000:] + dry.stderr[-2000:]
-    assert re.search(r"^train_mean_change\s+8$", dry.stdout, flags=re.M), dry.stdout
+    assert re.search(r"^train_mean_change\s+16$", dry.stdout, flags=re.M), dry.stdout
     target = "results/emulator/errors/real/Sines/b0/mean-change/p10_h1_raw.npz"
     run = subprocess.run(snakemake + ["-j2", target], cwd=repo, env=env, capture_output=True, text=True)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
