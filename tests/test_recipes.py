@@ -36,7 +36,7 @@ def _copy_of_the_checkout(target: Path) -> Path:
 
 @pytest.mark.workflow
 def test_the_method_recipe_runs_end_to_end(tmp_path):
-    module, entry, _ = _blocks("python")
+    module, entry = _blocks("python")[:2]
     config_block = yaml.safe_load(_blocks("yaml")[0])
     repo = _copy_of_the_checkout(tmp_path / "repo")
     path = module.splitlines()[0].removeprefix("# ").strip()

@@ -75,7 +75,7 @@ def test_declared_support_matches_the_paper():
 
 
 def test_a_builtin_class_contradicting_its_declaration_is_refused(monkeypatch):
-    monkeypatch.setitem(BUILTIN, "test-contradiction", methods.Builtin("nowhere", Support(histories=(1,)), frozenset()))
+    monkeypatch.setitem(BUILTIN, "test-contradiction", methods.Builtin("nowhere", Support(histories=(1,))))
     with pytest.raises(ValueError, match="test-contradiction"):
         @register("test-contradiction")
         class Contradicting(Method):
@@ -115,9 +115,10 @@ def test_declared_hyperparameters_are_the_constructor_parameters(name):
     swallow a misspelled key."""
     cls = methods.get(name)
     assert methods.constructor_hyperparameters(cls) is not None, f"{cls.__name__}.__init__ takes **kwargs"
-    assert BUILTIN[name].hyperparameters == methods.constructor_hyperparameters(cls)
-    assert methods.hyperparameters(name) == BUILTIN[name].hyperparameters
-    assert "seed" not in BUILTIN[name].hyperparameters
+    # read from the module's source without importing it, equal to the imported class's signature
+    assert methods.registry.declared_hyperparameters(name) == methods.constructor_hyperparameters(cls)
+    assert methods.hyperparameters(name) == methods.constructor_hyperparameters(cls)
+    assert "seed" not in methods.hyperparameters(name)
 
 
 @pytest.mark.parametrize("overlay", [None, "smoke.yaml", "paper.yaml", "real.yaml"])
@@ -135,7 +136,7 @@ def test_a_misspelled_hyperparameter_is_refused_at_start(default_config):
         check_methods(config)
     message = str(caught.value)
     assert "'methods.linear.hyperparameters.max_windws'" in message and "\n" not in message
-    assert str(sorted(BUILTIN["linear"].hyperparameters)) in message  # the accepted keys
+    assert str(sorted(methods.hyperparameters("linear"))) in message  # the accepted keys
     with pytest.raises(ConfigError, match=r"methods\.linear\.hyperparameters\.max_windws"):
         validate(config)
 

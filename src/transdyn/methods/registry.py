@@ -1,22 +1,25 @@
-"""The method registry: which methods exist, where each built-in lives, the
-(p, h, averaging) settings it supports and the hyper-parameters its
-constructor accepts.
+"""The method registry: which methods exist, where each built-in lives and
+the (p, h, averaging) settings it supports; the hyper-parameters a method
+accepts are its constructor's, as in scikit-learn.
 
 Built-in methods are imported on first use (`get`), so a job that trains or
 evaluates the linear model never pays for importing torch or TensorFlow. The
-declarations sit here, next to each module's name, so the config validation
-(run at every Snakemake start) reads them without importing torch,
-TensorFlow or cvxpy; `register` hands the support declaration to the class,
-and tests/test_registry.py checks the hyper-parameter names against each
-constructor's signature. A leaf of the methods package: base.py imports it,
-never the other way round.
+support declarations sit here, next to each module's name, and the
+constructor's parameters are read from the module's source, so the config
+validation (run at every Snakemake start) needs neither torch, TensorFlow
+nor cvxpy; `register` hands the support declaration to the class. A leaf
+of the methods package: base.py imports it, never the other way round.
 """
 
 from __future__ import annotations
 
+import ast
+import functools
 import importlib
+import importlib.util
 import inspect
 from dataclasses import dataclass
+from pathlib import Path
 from typing import NamedTuple
 
 #: name -> the registered class (a Method subclass), filled by `register`
@@ -60,7 +63,6 @@ def register(name: str):
 class Builtin(NamedTuple):
     module: str        # imported by `get` on first use; it registers the class
     support: Support   # the (p, h, averaging) settings the method can run at
-    hyperparameters: frozenset[str]  # the constructor's keyword arguments, seed aside
 
 
 #: system identification: history 1 only (the model takes one state), no
@@ -68,35 +70,18 @@ class Builtin(NamedTuple):
 #: costly, as in the paper)
 SYSID = Support(horizons=(1, 10, 100), histories=(1,), averaging=(False,))
 
-#: hyper-parameters of each constructor (the config's methods.<name>.hyperparameters)
-LINEAR = frozenset({"ridge", "jitter", "batch_size", "max_windows", "gram_budget_gflop"})
-#: the plateau rule of every iterative learner (methods/plateau.py)
-PLATEAU = frozenset({"patience", "lr_factor", "lr_cuts", "min_delta"})
-LINEAR_SGD = PLATEAU | {"lr", "batch_size", "max_epochs", "max_batches_per_epoch", "validation_windows",
-                        "weight_average"}
-NN = PLATEAU | {"grid", "batch_size", "max_epochs", "max_batches_per_epoch", "max_validation_windows", "device",
-                "cache_mb", "weight_average"}
-SVGP = PLATEAU | {"n_inducing", "batch_size", "n_steps", "learning_rate", "eval_every", "n_eval", "lengthscale",
-                  "noise_variance", "predict_batch", "natgrad_gamma", "init", "device"}
-EQL = PLATEAU | {"grid", "epochs_phase1", "epochs_phase2", "division_threshold", "batch_size", "adam_beta1",
-                 "log_alpha_init", "max_batches_per_epoch", "max_validation_windows", "device", "cache_mb",
-                 "weight_average"}
-SYSID_CAD = frozenset({"dt", "viscous_friction"})
-SYSID_FIT = frozenset({"dt", "smoothing_sigma", "cut_fraction", "n_samples", "regularization"})
-SYSID_LS = SYSID_FIT | {"armature"}
-SYSID_LMI = SYSID_FIT | {"solver", "mass_bounds"}
-
-#: registry name -> where it lives, what it supports, which hyper-parameters it takes
+#: registry name -> where it lives and what it supports; its hyper-parameters
+#: are its constructor's (read from the module's source, `hyperparameters`)
 BUILTIN = {
-    "linear": Builtin("transdyn.methods.linear", Support(), LINEAR),
-    "linear-sgd": Builtin("transdyn.methods.linear", Support(), LINEAR_SGD),
-    "nn": Builtin("transdyn.methods.nn", Support(), NN),
-    "nn-ensemble": Builtin("transdyn.methods.nn", Support(), NN | {"n_members"}),
-    "svgp": Builtin("transdyn.methods.svgp", Support(), SVGP),
-    "eql": Builtin("transdyn.methods.eql", Support(averaging=(True,)), EQL),   # the paper's EQL averages
-    "sysid-cad": Builtin("transdyn.methods.sysid", SYSID, SYSID_CAD),
-    "sysid-ls": Builtin("transdyn.methods.sysid", SYSID, SYSID_LS),
-    "sysid-lmi": Builtin("transdyn.methods.sysid", SYSID, SYSID_LMI),
+    "linear": Builtin("transdyn.methods.linear", Support()),
+    "linear-sgd": Builtin("transdyn.methods.linear", Support()),
+    "nn": Builtin("transdyn.methods.nn", Support()),
+    "nn-ensemble": Builtin("transdyn.methods.nn", Support()),
+    "svgp": Builtin("transdyn.methods.svgp", Support()),
+    "eql": Builtin("transdyn.methods.eql", Support(averaging=(True,))),   # the paper's EQL averages
+    "sysid-cad": Builtin("transdyn.methods.sysid", SYSID),
+    "sysid-ls": Builtin("transdyn.methods.sysid", SYSID),
+    "sysid-lmi": Builtin("transdyn.methods.sysid", SYSID),
 }
 
 
@@ -138,12 +123,37 @@ def constructor_hyperparameters(cls: type) -> frozenset[str] | None:
     return frozenset(p.name for p in parameters if p.kind in kinds and p.name != "seed")
 
 
+def _registered_under(node: ast.ClassDef, name: str) -> bool:
+    """Is the class decorated @register(name)?"""
+    return any(isinstance(d, ast.Call) and getattr(d.func, "id", getattr(d.func, "attr", None)) == "register"
+               and d.args and isinstance(d.args[0], ast.Constant) and d.args[0].value == name
+               for d in node.decorator_list)
+
+
+@functools.lru_cache(maxsize=None)
+def declared_hyperparameters(name: str) -> frozenset[str] | None:
+    """A built-in's hyper-parameters, its constructor's keyword arguments
+    (seed aside), read from the module's source: the config check runs at
+    every Snakemake start and must not import torch, TensorFlow or cvxpy.
+    None where the constructor takes **kwargs or the class is not found."""
+    origin = importlib.util.find_spec(BUILTIN[name].module).origin
+    for node in ast.walk(ast.parse(Path(origin).read_text(encoding="utf-8"))):
+        if isinstance(node, ast.ClassDef) and _registered_under(node, name):
+            init = next((f for f in node.body if isinstance(f, ast.FunctionDef) and f.name == "__init__"), None)
+            if init is None or init.args.kwarg is not None:
+                return None
+            arguments = [a.arg for a in init.args.args[1:] + init.args.kwonlyargs]
+            return frozenset(a for a in arguments if a != "seed")
+    return None
+
+
 def hyperparameters(name: str) -> frozenset[str] | None:
     """The hyper-parameter names method `name` accepts, without importing a
-    built-in's module: a built-in's declaration, else (a method registered at
-    run time) its constructor's signature; None when it accepts any."""
-    if name in BUILTIN:
-        return BUILTIN[name].hyperparameters
-    if name in REGISTRY:
+    built-in's module: its constructor's parameters, read from the source
+    for a built-in, from the signature for a class registered at run time;
+    None when it accepts any."""
+    if name in REGISTRY and name not in BUILTIN:
         return constructor_hyperparameters(REGISTRY[name])
+    if name in BUILTIN:
+        return declared_hyperparameters(name)
     raise _unknown(name)
