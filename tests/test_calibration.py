@@ -119,9 +119,17 @@ def test_evaluate_scores_a_distribution_and_a_reliability_curve(ensemble, tmp_pa
     assert np.isnan(out["nll/baseline_angle"]).all() and np.isfinite(out["mae/baseline_angle"]).all()
     curve = out["reliability_angle"]
     assert curve.shape == (len(metrics.RELIABILITY_LEVELS),) and (np.diff(curve) >= 0).all()
-    # pooled over the split, the curve at 50 % and 90 % is the rollout coverages' window-weighted mean
-    np.testing.assert_allclose(curve[[4, 8]].mean(), np.mean([out["coverage50/angle"].mean(),
-                                                              out["coverage90/angle"].mean()]), atol=0.02)
+    # by hand from the same predictions: the curve pools every window and joint at each level; the
+    # coverage metrics are per-rollout means at 0.5 and 0.9, whose window-weighted mean is the pooled share
+    rows = np.arange(test.n)
+    mean, variance = model.predict_windows_distribution(test, rows)
+    residual, var = test.targets(rows)[:, :3] - mean[:, :3], variance[:, :3]
+    np.testing.assert_allclose(curve, [metrics.covered(residual, var, level).mean()
+                                       for level in metrics.RELIABILITY_LEVELS], rtol=1e-12)
+    windows_per_rollout = np.bincount(test.index[:, 0], minlength=test.n_rollouts)
+    for name, level in (("coverage50", 0.5), ("coverage90", 0.9)):
+        pooled = np.average(out[f"{name}/angle"], weights=windows_per_rollout)
+        assert pooled == pytest.approx(metrics.covered(residual, var, level).mean(), rel=1e-12), name
 
 
 def test_calibration_table_puts_iid_and_transfer_side_by_side():

@@ -1,6 +1,7 @@
 """Stage 6: eq. (2) per rollout, shared start indices, errors files."""
 
 import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
@@ -173,8 +174,17 @@ def test_evaluate_model_shapes_and_baseline(evaluated, split_files):
         for name in ("angle", "velocity", "torque"):
             assert errors[f"mae/{name}"].shape == (n,) and errors[f"mae/baseline_{name}"].shape == (n,)
             assert np.all(np.isfinite(errors[f"mae/{name}"])) and np.all(errors[f"mae/baseline_{name}"] > 0)
-    # the time reported is the one recorded in the errors file's metadata
-    assert result["metadata"]["evaluate_seconds"] == result["seconds"]
+
+
+def test_the_evaluation_time_is_measured_and_kept_in_the_errors_file(evaluated, split_files, tmp_path):
+    _, directory, _ = evaluated
+    paths = {s: split_files[s] for s in TEST_SPLITS}
+    start = time.perf_counter()
+    result = evaluate_model(directory, paths, stride=3, metadata=dict(META, method="linear"))
+    wall = time.perf_counter() - start
+    assert 0 < result["seconds"] <= wall          # load + predict, inside the call
+    _, meta = load_errors(save_errors(tmp_path / "errors.npz", result))
+    assert meta["evaluate_seconds"] == result["seconds"]   # what the record and MLflow read back
 
 
 class _OffsetModel:

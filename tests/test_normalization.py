@@ -7,16 +7,17 @@ import pytest
 from transdyn import stages
 
 from transdyn.data import recordings, splits
-from transdyn.data.windows import Standardization, Windows, compute_standardization
+from transdyn.data.windows import Standardization, Windows, compute_standardization, windows_from_split
+from transdyn.methods import Method
 
 
 @pytest.fixture(scope="module")
 def split_files(small_recordings, small_config, tmp_path_factory):
-    """training and validation split files of the small real recording."""
+    """training, validation and test_iid split files of the small real recording."""
     folder = tmp_path_factory.mktemp("splits")
     parts = splits.split_recording(small_recordings["real"], small_config["layout"])
     return {name: recordings.save_recording(folder / f"{name}.npz", parts[name])
-            for name in ("training", "validation")}
+            for name in ("training", "validation", "test_iid")}
 
 
 def _stats_file(split_files, tmp_path, p, h, avg, name="norm.npz"):
@@ -38,7 +39,12 @@ def test_the_cell_is_stored_and_the_right_cell_trains(split_files, tmp_path):
     stats = Standardization.load(norm)
     assert (stats.horizon, stats.history, stats.averaging) == (10, 2, True)
     out = _train(split_files, norm, tmp_path, 10, 2, True)
-    assert any(out.iterdir())
+    # "trains": the saved model is of this cell, standardized by this file, and predicts finite values
+    model = Method.load(out)
+    assert model.setting_ == dict(horizon=10, history=2, averaging=True)
+    np.testing.assert_array_equal(model.stats_.input_mean, stats.input_mean)
+    test = windows_from_split(split_files["test_iid"], 10, 2, True, starts="shared")
+    assert np.isfinite(model.predict_windows(test, rows=np.arange(50))).all()
 
 
 @pytest.mark.parametrize("asked", [(100, 2, True), (10, 5, True), (10, 2, False)],
