@@ -222,3 +222,35 @@ def test_predict_windows_in_small_batches_covers_every_row(small_splits):
     np.testing.assert_allclose(model.predict_windows(test, batch_size=7), whole, rtol=1e-12, atol=1e-14)
     rows = np.arange(3, test.n, 5)
     np.testing.assert_allclose(model.predict_windows(test, rows=rows, batch_size=4), whole[rows], rtol=1e-12, atol=1e-14)
+
+
+def test_linear_equals_least_squares_on_a_design_built_by_hand(small_splits):
+    """An independent reference: eq. (1)'s rows (h = 2, p = 5, raw actions)
+    built by a plain loop from the split's arrays, raw units and a bias,
+    solved by numpy's lstsq for the change y_{t+p} - y_t. Least squares is
+    invariant to the affine standardization the method applies, so both must
+    predict the same y_{t+p} on the test windows."""
+    h, p = 2, 5
+    obs, act = small_splits["real"]["training"]
+
+    def row(o, a, t):   # U_{t-h+1..t}, Y_{t-h+1..t}, U_{t+1..t+p-1}, bias
+        return np.concatenate([a[t - h + 1:t + 1].ravel(), o[t - h + 1:t + 1].ravel(), a[t + 1:t + p].ravel(), [1.0]])
+
+    design, change = [], []
+    for o, a in zip(obs, act):
+        for t in range(h - 1, o.shape[0] - p):
+            design.append(row(o, a, t))
+            change.append(o[t + p] - o[t])
+    weights, *_ = np.linalg.lstsq(np.array(design), np.array(change), rcond=None)
+    train = _windows(small_splits, "training", p=p, h=h)
+    assert train.n == len(design)                   # the same windows, counted by hand
+    model = LinearRidge().fit(train, _windows(small_splits, "validation", p=p, h=h), compute_standardization(train))
+    test_obs, test_act = small_splits["real"]["test_iid"]
+    test = _windows(small_splits, "test_iid", p=p, h=h)
+    rollouts, starts = test.index[:, 0], test.index[:, 1]
+    by_hand = np.array([test_obs[r, t] + row(test_obs[r], test_act[r], t) @ weights for r, t in zip(rollouts, starts)])
+    predicted = model.predict_windows(test)
+    scale = np.abs(by_hand - test.current(np.arange(test.n))).mean(axis=0)   # the change being predicted
+    # measured: 1.1e-6 of the mean predicted change at worst (the Cholesky solve of the normal
+    # equations against lstsq's SVD on correlated history columns); a wrong window or column is O(1)
+    assert np.max(np.abs(predicted - by_hand) / scale) < 1e-5
