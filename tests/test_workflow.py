@@ -315,8 +315,10 @@ def test_smoke_rotation_trains_each_block_on_its_own_rollouts(smoke_data):
     # the paper's tables stay block 0's
     assert set(pd.read_csv(root / "tables/summary.csv")["block"]) == {0, 3}
     ranks = pd.read_csv(root / "tables/average_ranks.csv")
-    direct = ranks[~ranks["label"].str.startswith("rec-")]   # the rotation ranks the direct models, as the paper
-    assert len(direct) == rotation.loc[0, "n_labels"] and len(ranks) > len(direct)
+    paper, every = ranks[ranks["label_set"] == "paper"], ranks[ranks["label_set"] == "all"]
+    # the rotation ranks the paper's methods; the sensitivity set adds the closed form, the ensemble, rec-*
+    assert len(paper) == rotation.loc[0, "n_labels"] and not paper["label"].str.startswith("rec-").any()
+    assert every["label"].str.startswith("rec-").any() and set(paper["label"]) < set(every["label"])
 
 
 def test_smoke_recursive_rollouts_of_every_one_step_model(smoke_data):
