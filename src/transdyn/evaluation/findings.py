@@ -26,7 +26,7 @@ from transdyn.evaluation import inference
 from transdyn.evaluation.inference import ALPHA
 from transdyn.evaluation.label_sets import LABEL_SETS, LINEAR_HIS10, NN_METHODS, family, in_label_set, is_sysid
 from transdyn.evaluation.metrics import DEFAULT_METRIC
-from transdyn.evaluation.rankings import average_rank_matrix, resampled_columns
+from transdyn.evaluation.rankings import average_rank_matrix, kind_matrix, resampled_columns
 from transdyn.evaluation.tables import is_unconverged, select
 
 # Each threshold is read off the claim's wording and fixed before any result
@@ -144,16 +144,10 @@ class _Sample:
         return self.means(self.rows([label], [error_type], p), values)[0]
 
 
-def _sample(df: pd.DataFrame, n_bootstrap: int, rng) -> _Sample:
-    wide = {v: df.pivot_table(index=["label", "p", "error_type"], columns=["split", "rollout"], values=v,
-                              aggfunc="first").sort_index(axis=1) for v in ("error", "baseline")}
-    if wide["error"].isna().to_numpy().any():
-        missing = wide["error"].index[wide["error"].isna().any(axis=1)].tolist()
-        raise ValueError(f"findings: some models lack test rollouts the others have, e.g. {missing[:3]}")
-    splits = wide["error"].columns.get_level_values("split")
-    blocks = [np.flatnonzero(splits == s) for s in pd.unique(splits)]
-    return _Sample(wide["error"].index, wide["error"].to_numpy(float), wide["baseline"].to_numpy(float),
-                   resampled_columns(blocks, n_bootstrap, rng))
+def _sample(df: pd.DataFrame, kind: str, n_bootstrap: int, rng) -> _Sample:
+    cells, errors, blocks = kind_matrix(df, kind)
+    _, baseline, _ = kind_matrix(df, kind, "baseline")
+    return _Sample(cells, errors, baseline, resampled_columns(blocks, n_bootstrap, rng))
 
 
 class Evidence:
@@ -164,8 +158,9 @@ class Evidence:
         rng = np.random.default_rng(seed)
         self.df, self.models, self.n_bootstrap, self.seed = df, models, int(n_bootstrap), int(seed)
         self.methods = dict(zip(df["label"], df["method"]))
-        self.samples = {(variant, kind): _sample(part, n_bootstrap, rng)
+        self.samples = {(variant, kind): _sample(part, kind, n_bootstrap, rng)
                         for (variant, kind), part in df.groupby(["variant", "split_kind"], sort=True)}
+        self._ranks = {}   # several claims and the ranks table rank the same labels
 
     @classmethod
     def of(cls, df: pd.DataFrame, models, dataset=None, metric=DEFAULT_METRIC, n_bootstrap: int = 1000,
@@ -194,7 +189,14 @@ class Evidence:
 
     def ranks(self, labels, kinds=("iid",), variant="real", error_types=RANKED_TYPES) -> pd.DataFrame | None:
         """Average ranks (Figure 5's) of the labels over the (kind, p, error
-        type) groups: (n_labels, 1 + B), the point ranks then each resample's."""
+        type) groups: (n_labels, 1 + B), the point ranks then each resample's
+        (computed once per argument set; do not modify the frame)."""
+        key = (tuple(sorted(labels)), tuple(kinds), variant, tuple(error_types))
+        if key not in self._ranks:
+            self._ranks[key] = self._average_ranks(labels, kinds, variant, error_types)
+        return self._ranks[key]
+
+    def _average_ranks(self, labels, kinds, variant, error_types) -> pd.DataFrame | None:
         parts = []
         for kind in kinds:
             sample = self.sample(variant, kind)
@@ -505,17 +507,16 @@ def claim_b4(ev: Evidence, label_set: str) -> Row:
         return _untestable("needs real iid errors")
     p = int(max(sample.cells.get_level_values("p")))
     labels = sorted(set(sample.cells[sample.rows(ev.labels(label_set), ["angle"], p)].get_level_values("label")))
-    wide = [lab for lab in labels if not lab.startswith("avg-") and family(ev.methods[lab]) != "other"
+    # labels are of the label set already: the closed-form linear only in "all"
+    wide = [lab for lab in labels if not lab.startswith("avg-")
             and ev.methods[lab] in (*NN_METHODS[label_set], "linear", "linear-sgd")]
-    wide = [lab for lab in wide if in_label_set(ev.methods[lab], label_set)]
     if not wide or len(wide) == len(labels):
         return _untestable(f"needs nn or linear labels without averaging and others at p = {p}")
     rows = sample.rows(labels, RANKED_TYPES, p)
     cells = sample.cells[rows]
     ranks = average_rank_matrix(np.asarray(cells.get_level_values("label")),
                                 np.asarray(cells.get_level_values("error_type")), sample.means(rows))
-    row = _best_row(ev, ranks, wide, f"raw nn/linear at p = {p}")
-    return row
+    return _best_row(ev, ranks, wide, f"raw nn/linear at p = {p}")
 
 
 def claim_c1(ev: Evidence, label_set: str) -> Row:

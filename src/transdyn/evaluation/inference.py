@@ -9,6 +9,7 @@ split are independent draws of its controller distribution.
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import numpy as np
@@ -32,11 +33,19 @@ def holm(p_values) -> np.ndarray:
     return adjusted
 
 
+@functools.lru_cache(maxsize=None)
+def _all_sign_patterns(n: int) -> np.ndarray:
+    """Every +-1 pattern of length n (read-only: shared by every call)."""
+    patterns = np.array(list(itertools.product((1.0, -1.0), repeat=n)))
+    patterns.setflags(write=False)
+    return patterns
+
+
 def _sign_patterns(n: int, n_samples: int, rng) -> tuple[np.ndarray, bool]:
     """(patterns, exact): every +-1 pattern of length n where there are at
     most EXACT_SIGN_FLIPS, else n_samples random ones."""
     if 2 ** n <= EXACT_SIGN_FLIPS:
-        return np.array(list(itertools.product((1.0, -1.0), repeat=n))), True
+        return _all_sign_patterns(n), True
     return rng.choice([-1.0, 1.0], size=(int(n_samples), n)), False
 
 
@@ -58,19 +67,15 @@ def sign_flip_test(differences, n_samples: int = 9999, rng=None) -> dict:
     return dict(difference=float(d.mean()), p_value=float(p_value), exact=exact, n_rollouts=int(d.size))
 
 
-def _assignments(n_first: int, n_total: int, n_samples: int, rng) -> np.ndarray:
-    """(B, n_total) booleans, True for the rollouts drawn into the first group."""
+def assignments(n_first: int, n_total: int, n_samples: int, rng) -> np.ndarray:
+    """(B, n_total) random reassignments of whole rollouts, True for the
+    rollouts drawn into the first group; scaled_mean_test's, drawn once where
+    many cells share the rollouts (Holm's correction holds under any
+    dependence between the tests)."""
     order = np.argsort(rng.random((int(n_samples), n_total)), axis=1)   # a random permutation per row
     out = np.zeros((int(n_samples), n_total), dtype=bool)
     np.put_along_axis(out, order[:, :n_first], True, axis=1)
     return out
-
-
-def assignments(n_first: int, n_total: int, n_samples: int, rng) -> np.ndarray:
-    """(B, n_total) random reassignments of whole rollouts, True for the first
-    group; scaled_mean_test's, drawn once where many cells share the rollouts
-    (Holm's correction holds under any dependence between the tests)."""
-    return _assignments(n_first, n_total, n_samples, rng)
 
 
 def scaled_mean_test(first, second, factor: float = 1.0, n_samples: int = 9999, rng=None,
@@ -86,7 +91,7 @@ def scaled_mean_test(first, second, factor: float = 1.0, n_samples: int = 9999, 
     y = np.asarray(second, dtype=float)
     rng = np.random.default_rng(0) if rng is None else rng
     pooled = np.concatenate([x, y])
-    drawn = _assignments(y.size, pooled.size, n_samples, rng) if drawn is None else drawn
+    drawn = assignments(y.size, pooled.size, n_samples, rng) if drawn is None else drawn
     n_samples = drawn.shape[0]
     total = pooled.sum()
     y_means = (drawn @ pooled) / y.size

@@ -14,8 +14,9 @@ from transdyn.evaluation.metrics import DEFAULT_METRIC
 from transdyn.evaluation.tables import select
 
 
-def _kind_matrix(df: pd.DataFrame, kind: str) -> tuple[pd.MultiIndex, np.ndarray, list[np.ndarray]]:
-    """Errors of one split kind as a matrix, for exact and bootstrapped means.
+def kind_matrix(df: pd.DataFrame, kind: str, value: str = "error") -> tuple[pd.MultiIndex, np.ndarray, list[np.ndarray]]:
+    """Errors (or another column, e.g. "baseline") of one split kind as a
+    matrix, for exact and bootstrapped means.
 
     Returns cells: MultiIndex (label, p, error_type) of the rows; values
     (n_cells, n_columns), the columns being the kind's test rollouts, split by
@@ -25,7 +26,7 @@ def _kind_matrix(df: pd.DataFrame, kind: str) -> tuple[pd.MultiIndex, np.ndarray
     """
     part = df[df["split_kind"] == kind]
     wide = part.pivot_table(index=["label", "p", "error_type"], columns=["split", "rollout"],
-                            values="error", aggfunc="first").sort_index(axis=1)
+                            values=value, aggfunc="first").sort_index(axis=1)
     if wide.isna().to_numpy().any():
         # A model evaluated on fewer rollouts than the others would be
         # compared on different test data.
@@ -76,7 +77,7 @@ def average_ranks(df: pd.DataFrame, variant="real", error_types=("angle", "veloc
     df = select(df, variant, dataset, error_types, metric)
     out = {}
     for kind in ("iid", "transfer"):
-        cells, values, _ = _kind_matrix(df, kind)
+        cells, values, _ = kind_matrix(df, kind)
         out[f"{kind}_rank"] = _average_ranks(cells, values.mean(axis=1, keepdims=True))[0]
         if kind == "iid":
             out["n_groups"] = pd.Series(cells.get_level_values("label")).value_counts()
@@ -104,7 +105,7 @@ def rank_correlation(df: pd.DataFrame, n_bootstrap: int = 1000, seed: int = 0, v
     tau, p_value = stats.kendalltau(point["iid_rank"], point["transfer_rank"])
     resampled = {}
     for kind in ("iid", "transfer"):
-        cells, values, blocks = _kind_matrix(df, kind)
+        cells, values, blocks = kind_matrix(df, kind)
         means = values[:, resampled_columns(blocks, n_bootstrap, rng)].mean(axis=2)                         # (n_cells, B)
         resampled[kind] = _average_ranks(cells, means).reindex(point.index)
     taus = np.array([stats.kendalltau(resampled["iid"][b], resampled["transfer"][b])[0]
@@ -132,8 +133,8 @@ def transfer_gap_intervals(df: pd.DataFrame, n_bootstrap: int = 1000, seed: int 
     high, ratio (transfer / iid), interval_excludes_0."""
     df = select(df, variant, dataset, (error_type,), metric)
     rng = np.random.default_rng(seed)
-    cells, iid, iid_blocks = _kind_matrix(df, "iid")
-    transfer_cells, transfer, transfer_blocks = _kind_matrix(df, "transfer")
+    cells, iid, iid_blocks = kind_matrix(df, "iid")
+    transfer_cells, transfer, transfer_blocks = kind_matrix(df, "transfer")
     transfer = pd.DataFrame(transfer, index=transfer_cells).reindex(cells).to_numpy()
     iid_draws = iid[:, resampled_columns(iid_blocks, n_bootstrap, rng)].mean(axis=2)
     transfer_draws = transfer[:, resampled_columns(transfer_blocks, n_bootstrap, rng)].mean(axis=2)
