@@ -119,10 +119,10 @@ def main() -> None:
 
     import pandas as pd
 
-    from transdyn.config import load_config
+    from transdyn.core.config import load_config
     from transdyn.evaluation.tables import hyperparameters_digest
     from transdyn.methods import support
-    from transdyn.provenance import git_commit
+    from transdyn.core.revision import git_commit
 
     args.cache.mkdir(parents=True, exist_ok=True)
     _record_split(args.cache)
@@ -183,7 +183,7 @@ def _update_record(path: Path, new) -> None:
     """Merge this run's rows into the record, replacing the same (method, cell, hyper-parameters)."""
     import pandas as pd
 
-    from transdyn.files import write_atomically
+    from transdyn.core.files import write_atomically
 
     keys = ["method", "cell", "hyperparameters_digest"]
     old = pd.read_csv(path) if path.exists() else new.iloc[:0]

@@ -82,7 +82,7 @@ def main() -> None:
     sys.path.insert(0, str(Path(__file__).parent))
     from bench_training import _record_split
 
-    from transdyn.config import load_config
+    from transdyn.core.config import load_config
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cells", nargs="*", default=DEFAULT_CELLS, help="p,h,avg|raw")

@@ -39,10 +39,10 @@ def _best(fn, repeats: int) -> float:
 
 
 def main() -> None:
-    from transdyn.config import load_config
+    from transdyn.core.config import load_config
     from transdyn.evaluation.evaluate import evaluate_model
     from transdyn.evaluation.recursive import evaluate_rollouts
-    from transdyn.grid import cell_name
+    from transdyn.core.grid import cell_name
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--results", type=Path, default=Path("results/emulator"))

@@ -84,7 +84,7 @@ def main(argv=None) -> int:
     print(f"exit code {code}; wall {wall:.0f} s ({wall / 60:.1f} min); peak summed RSS {peak / 2**30:.2f} GiB")
 
     sys.path.insert(0, str(REPO / "src"))
-    from transdyn.evaluation.report import timings_table
+    from transdyn.core.benchmarks import timings_table
 
     # results/<label>/benchmarks since the results trees were split by data; results/benchmarks before
     trees = sorted((args.dir / "results").glob("*/benchmarks")) or [args.dir / "results" / "benchmarks"]

@@ -29,7 +29,7 @@ METHODS = ["linear", "linear-sgd", "nn", "svgp", "eql", "sysid-ls", "sysid-lmi"]
 def _record_split(cache: Path) -> None:
     """Record the default layout's Sines once and write its training/validation splits."""
     from transdyn.data import emulator, recordings, splits
-    from transdyn.config import load_config
+    from transdyn.core.config import load_config
 
     config = load_config()
     full = cache / "Sines_full.npz"
@@ -42,7 +42,7 @@ def _record_split(cache: Path) -> None:
 
 def _fit_one(cache: Path, method: str, p: int, h: int) -> dict:
     """Runs in the child: load, standardize, fit; report seconds and RSS."""
-    from transdyn.config import load_config
+    from transdyn.core.config import load_config
     from transdyn.methods import get
     from transdyn.data.windows import compute_standardization, windows_from_split
 

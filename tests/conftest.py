@@ -11,7 +11,7 @@ import pytest
 from smoke_run import run_smoke
 
 from transdyn.data import emulator, recordings, splits, twin
-from transdyn.config import load_config
+from transdyn.core.config import load_config
 
 SMALL_LAYOUT = dict(n_blocks=4, n_test=2, n_validation=1, n_training=3, n_steps_recorded=2200, n_prefix=200)
 

@@ -8,12 +8,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from transdyn.evaluation.figures import ZERO_GID, ZERO_NOTE, draw_figure4, figure4, figure5
+from transdyn.reporting.figures import ZERO_GID, ZERO_NOTE, draw_figure4, figure4, figure5
 from transdyn.evaluation.rankings import average_ranks, rank_correlation
-from transdyn.evaluation.report import EMULATOR_WARNING, write_report
+from transdyn.reporting.report import EMULATOR_WARNING, write_report
 from transdyn.evaluation.tables import (convergence_table, error_and_model_tables, error_table, model_table,
                                         summary_table, transfer_gap, unconverged_models)
-from transdyn.grid import method_label
+from transdyn.core.grid import method_label
 from transdyn.evaluation.evaluate import save_errors
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -23,7 +23,7 @@ import pytest
 
 from smoke_run import REPO, SMOKE, snakemake  # tests/ is on pytest's sys.path
 
-from transdyn.evaluation.report import caption_text
+from transdyn.reporting.report import caption_text
 
 CHROMIUM = shutil.which("chromium")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

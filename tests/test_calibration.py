@@ -12,7 +12,7 @@ import torch
 from transdyn.data.windows import Windows, compute_standardization
 from transdyn.evaluation import metrics
 from transdyn.evaluation.evaluate import evaluate_split, rollout_errors
-from transdyn.evaluation.figures import reliability_figure
+from transdyn.reporting.figures import reliability_figure
 from transdyn.evaluation.tables import calibration_table
 from transdyn.methods import Method, get
 

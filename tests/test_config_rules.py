@@ -1,4 +1,4 @@
-"""Each cross-key rule of transdyn.config.check_consistency, refused on an edited
+"""Each cross-key rule of transdyn.core.config.check_consistency, refused on an edited
 copy of the default config, by check_consistency and by validate, naming its key."""
 
 import copy
@@ -6,7 +6,7 @@ import re
 
 import pytest
 
-from transdyn.config import ConfigError, check_consistency, load_config, validate
+from transdyn.core.config import ConfigError, check_consistency, load_config, validate
 
 
 @pytest.fixture(scope="module")
@@ -95,8 +95,9 @@ def test_benchmark_datasets_must_be_recorded(default):
 
 # ---- labels, the aggregate rule's view, reading files, the method checks ----------------
 
-from transdyn.config import _read_yaml, check_methods, report_config, source_label  # noqa: E402
-from transdyn.grid import results_label  # noqa: E402
+from transdyn.core.config import _read_yaml, report_config, source_label  # noqa: E402
+from transdyn.plan import check_methods  # noqa: E402
+from transdyn.core.grid import results_label  # noqa: E402
 
 
 def test_results_label_is_the_data_label_else_the_source():
@@ -125,7 +126,7 @@ def test_report_config_is_exactly_the_sections_aggregate_reads(default):
         "distributions": {"Sines": config["controllers"]["Sines"]["distributions"]},
         "evaluation": {"stride": config["evaluation"]["stride"], "metrics": config["evaluation"]["metrics"]},
         "training": {"seed": config["training"]["seed"]},
-        "methods": {name: {"hyperparameters": block["hyperparameters"]} for name, block in config["methods"].items()},
+        "methods": {name: {"hyperparameters": entry["hyperparameters"]} for name, entry in config["methods"].items()},
         "report": config["report"],
         "tracking": config["tracking"],
     }

@@ -137,7 +137,7 @@ def test_convergence_table_joins_the_check_measured_at_the_run_hyperparameters()
 
 
 def test_the_report_opens_with_a_preview_line_when_a_learner_did_not_converge():
-    from transdyn.evaluation.report import preview_note
+    from transdyn.reporting.report import preview_note
 
     done = _models([dict(method="nn", label="nn-his1", converged=True), dict(method="linear", label="l", converged=True)])
     assert preview_note(done) is None

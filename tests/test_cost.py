@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from transdyn import stages
+from transdyn.core.benchmarks import peak_rss_mb
 from transdyn.evaluation import tables
 
 
@@ -37,10 +37,10 @@ def test_cost_table_joins_each_models_cost_and_errors():
 def test_peak_rss_from_a_benchmark_file(tmp_path):
     path = tmp_path / "train.tsv"
     path.write_text("s\th:m:s\tmax_rss\tmax_vms\n12.5\t0:00:12\t321.5\t900.0\n")
-    assert stages.peak_rss_mb(path) == 321.5
-    assert stages.peak_rss_mb(tmp_path / "absent.tsv") is None
+    assert peak_rss_mb(path) == 321.5
+    assert peak_rss_mb(tmp_path / "absent.tsv") is None
     path.write_text("s\th:m:s\tmax_rss\tmax_vms\n12.5\t0:00:12\tNA\t900.0\n")
-    assert stages.peak_rss_mb(path) is None
+    assert peak_rss_mb(path) is None
 
 
 @pytest.mark.parametrize("name,armature,expected", [("sysid-cad", False, 0), ("sysid-ls", False, 36),

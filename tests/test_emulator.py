@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 import yaml
 
-from transdyn.data import blocks, emulator, plant, recordings, robot, safety
+from transdyn.core.layout import expected_rollouts
+from transdyn.data import emulator, plant, recordings, robot, safety
 
 CONFIG_PATH = Path(__file__).resolve().parents[1] / "workflow" / "config" / "config.yaml"
 # 4 blocks x (2 + 1 + 1) = 16 rollouts of 600 steps: about 1 s per recording.
@@ -66,7 +67,7 @@ def test_release_format(recorded, config):
         assert arrays[key].shape == shape, key
         assert arrays[key].dtype == np.float64, key
         assert np.all(np.isfinite(arrays[key])), key
-    recordings.check_arrays(arrays, "emulated", n_rollouts=blocks.expected_rollouts(layout),
+    recordings.check_arrays(arrays, "emulated", n_rollouts=expected_rollouts(layout),
                             min_steps=layout["n_prefix"] + 1)
 
 

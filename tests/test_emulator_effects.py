@@ -11,7 +11,7 @@ import pytest
 import scipy.linalg
 import scipy.signal
 
-from transdyn import ablation
+from transdyn.experiments import ablation
 from transdyn.data import emulator, plant, robot
 from transdyn.data.plant import EFFECTS, Plant, State
 
@@ -402,7 +402,7 @@ def test_ablation_refuses_an_unknown_effect():
      "'emulator.effects.hard_stops.margin': [0.1, 0.1] is too short"),
 ])
 def test_a_bad_effect_is_named_with_what_is_wrong(name, value, message):
-    from transdyn.config import ConfigError, validate
+    from transdyn.core.config import ConfigError, validate
 
     config = small_config()
     _effects(config)[name] = value
@@ -412,7 +412,7 @@ def test_a_bad_effect_is_named_with_what_is_wrong(name, value, message):
 
 
 def test_every_effect_must_be_listed():
-    from transdyn.config import ConfigError, validate
+    from transdyn.core.config import ConfigError, validate
 
     config = small_config()
     del _effects(config)["cogging"]

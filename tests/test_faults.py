@@ -116,7 +116,7 @@ def test_save_killed_midway_keeps_the_old_model_and_the_next_save_cleans_up(tmp_
 KILLED_WRITE = textwrap.dedent("""
     import sys, time
     from pathlib import Path
-    from transdyn.files import write_atomically
+    from transdyn.core.files import write_atomically
 
     def slow(temp):
         temp.write_text("half")
@@ -129,7 +129,7 @@ KILLED_WRITE = textwrap.dedent("""
 def test_a_write_killed_midway_leaves_the_old_file_and_its_temp_is_swept_next_time(tmp_path):
     """A killed aggregate's half-written table must neither replace the old
     one nor be uploaded later with the tables/ folder."""
-    from transdyn.files import write_atomically
+    from transdyn.core.files import write_atomically
 
     target = tmp_path / "tables" / "summary.csv"
     write_atomically({target: lambda temp: temp.write_text("old")})

@@ -401,7 +401,7 @@ def test_the_orderings_test_keeps_its_level_under_identical_orderings():
 
 
 def test_report_shows_the_paper_rows_first_then_the_sensitivity_rows(tmp_path):
-    from transdyn.evaluation.report import write_report
+    from transdyn.reporting.report import write_report
 
     found = findings(table(PAPER_LIKE), models(PAPER_LIKE, unconverged=("nn-his1",)), "Sines", n_bootstrap=100)
     found.insert(0, "dataset", "Sines")

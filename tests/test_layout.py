@@ -1,10 +1,12 @@
-"""The architecture's promises that a reader relies on: each rule's script
-calls the stages function named after it, layers import downwards only, and
-nothing points at a file outside the repository."""
+"""The architecture's promises that a reader relies on: every rule runs one
+generic script that calls the function STAGES names for it, layers import
+downwards only, no module imports inside a function but a heavy optional
+dependency, and nothing points at a file outside the repository."""
 
 from __future__ import annotations
 
 import ast
+import inspect
 import re
 import subprocess
 from pathlib import Path
@@ -12,9 +14,11 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SCRIPTS = sorted((ROOT / "workflow" / "scripts").glob("*.py"))
-#: rule train_<method> shares one script, train.py
-SCRIPT_FUNCTION = {"train": "train"}
+RULES = ROOT / "workflow" / "rules"
+SRC = ROOT / "src" / "transdyn"
+#: what a function may import inside its body (each such import says why): heavy, optional at run time
+HEAVY = ("torch", "tensorflow", "gpflow", "matplotlib", "cvxpy", "mlflow", "pinocchio", "robot_properties_fingers",
+         "transdyn.tracking.serving")
 
 
 def _imports(path: Path) -> set[str]:
@@ -29,37 +33,94 @@ def _imports(path: Path) -> set[str]:
     return names
 
 
-@pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: p.stem)
-def test_each_rule_script_calls_its_stage_and_nothing_else(script):
+def _rules() -> set[str]:
+    return set(re.findall(r"^rule (\w+):", "".join(p.read_text() for p in RULES.glob("*.smk")), flags=re.M))
+
+
+def test_every_rule_runs_the_one_generic_script():
+    assert sorted(p.name for p in (ROOT / "workflow" / "scripts").glob("*.py")) == ["stage.py"]
+    scripts = re.findall(r"^\s+script:\n\s+\"([^\"]+)\"", "".join(p.read_text() for p in RULES.glob("*.smk")),
+                         flags=re.M)
+    assert len(scripts) == len(_rules()) + 1 and set(scripts) == {"../scripts/stage.py"}   # + the train_<method> loop
+
+
+def test_every_rule_has_a_stage_and_every_stage_a_rule():
     from transdyn import stages
 
-    function = SCRIPT_FUNCTION.get(script.stem, script.stem)
-    assert callable(getattr(stages, function, None)), f"transdyn.stages has no {function}()"
-    transdyn_imports = {m for m in _imports(script) if m.startswith("transdyn")}
-    assert transdyn_imports <= {"transdyn", "transdyn.stages", "transdyn.logs", "transdyn.logs.run_logged"}, \
-        transdyn_imports
-    calls = {node.func.attr for node in ast.walk(ast.parse(script.read_text()))
-             if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
-             and isinstance(node.func.value, ast.Name) and node.func.value.id == "stages"}
-    assert calls == {function}
+    assert _rules() | {"train"} == set(stages.STAGES)
+    for rule in stages.STAGES:
+        assert callable(stages.stage_of(rule)), rule
+    assert stages.stage_of("train_sysid_ls") is stages.train
+    with pytest.raises(KeyError, match="rule nope: no stage"):
+        stages.stage_of("nope")
 
 
-def test_every_rule_has_a_script_and_a_stage():
-    rules = set(re.findall(r"^rule (\w+):", "".join(p.read_text() for p in (ROOT / "workflow" / "rules").glob("*.smk")),
-                           flags=re.M))
-    scripts = {p.stem for p in SCRIPTS}
-    assert rules == scripts - {"train"}, (rules, scripts)   # train_<method> rules are made in a loop
+class _Fields(dict):
+    """A stand-in for one of a Snakemake job's Namedlists: named entries only."""
 
 
-@pytest.mark.parametrize("package, forbidden", [
-    ("data", ("transdyn.methods", "transdyn.evaluation", "transdyn.stages", "transdyn.records")),
-    ("methods", ("transdyn.evaluation", "transdyn.stages", "transdyn.records")),
-    ("evaluation", ("transdyn.stages", "transdyn.records")),
-])
-def test_layers_import_downwards_only(package, forbidden):
-    for path in (ROOT / "src" / "transdyn" / package).glob("*.py"):
-        bad = {m for m in _imports(path) if m.startswith(forbidden)}
+class _Job:
+    def __init__(self, **fields):
+        self.wildcards, self.input, self.output, self.params = (_Fields(fields.get(k, {})) for k in
+                                                                ("wildcards", "input", "output", "params"))
+        self.resources, self.threads = {}, 3
+
+
+def test_job_arguments_passes_the_named_fields_and_the_derived_ones():
+    from transdyn import stages
+
+    def stage(model, errors, cell, test_splits, threads, context=None, unused=None):
+        return None
+
+    job = _Job(wildcards={"variant": "real", "block": "3", "p": "10", "h": "1", "avg": "raw"},
+               input={"model": "m", "test_iid": "a", "test_transfer_0": "b", "training": "t"},
+               output={"errors": "e"}, params={"context": {"k": 1}})
+    arguments = stages.job_arguments("evaluate", stage, job)
+    assert arguments == {"model": "m", "errors": "e", "context": {"k": 1}, "threads": 3,
+                         "cell": {"variant": "real", "block": 3, "p": 10, "h": 1, "avg": "raw"},
+                         "test_splits": {"test_iid": "a", "test_transfer_0": "b"}}
+    with pytest.raises(TypeError, match=r"rule evaluate: .*needs \['errors'\], which the rule does not name"):
+        stages.job_arguments("evaluate", stage, _Job(input={"model": "m"}))
+    with pytest.raises(ValueError, match="'model' is named twice"):
+        stages.job_arguments("evaluate", stage, _Job(input={"model": "m"}, params={"model": "x"}))
+
+
+LAYERS = ("core", "data", "methods", "evaluation", "tracking", "reporting", "experiments")
+TOP = ("transdyn.plan", "transdyn.stages", "transdyn.cli")
+
+
+@pytest.mark.parametrize("package", LAYERS)
+def test_layers_import_downwards_only(package):
+    """core < data < methods < evaluation < tracking < reporting, experiments < plan, stages, cli."""
+    above = tuple(f"transdyn.{name}" for name in LAYERS[LAYERS.index(package) + 1:]) + TOP
+    for path in (SRC / package).glob("*.py"):
+        bad = {m for m in _imports(path) if m.startswith(above)}
         assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}"
+
+
+def _function_imports(path: Path) -> list[tuple[int, str]]:
+    """(line, module) of every import inside a function of a file."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            for sub in ast.walk(node):
+                if isinstance(sub, ast.Import):
+                    found += [(sub.lineno, alias.name) for alias in sub.names]
+                elif isinstance(sub, ast.ImportFrom):
+                    found += [(sub.lineno, f"{sub.module}.{alias.name}") for alias in sub.names]
+    return found
+
+
+def test_functions_import_only_heavy_optional_dependencies_and_say_so():
+    bad = []
+    for path in sorted(SRC.rglob("*.py")):
+        lines = path.read_text().splitlines()
+        for line, module in _function_imports(path):
+            heavy = module.startswith(HEAVY)
+            said = "#" in lines[line - 1] or any("#" in lines[k] for k in range(max(0, line - 3), line - 1))
+            if not (heavy and said):
+                bad.append(f"{path.relative_to(ROOT)}:{line} {module}")
+    assert not bad, bad
 
 
 def test_nothing_points_outside_the_repository():

@@ -7,13 +7,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from transdyn.config import ConfigError, check_consistency, load_config, report_config
+from transdyn.core.config import ConfigError, load_config, report_config
+from transdyn.plan import check
 from transdyn.evaluation import metrics
 from transdyn.evaluation.evaluate import (error_name, errors_by_metric, load_errors, parse_error_name,
                                           rollout_errors, save_errors)
 from transdyn.evaluation.rankings import average_ranks
 from transdyn.evaluation.tables import error_table, select, summary_table
-from transdyn.records import _metrics as run_metrics
+from transdyn.tracking.records import _metrics as run_metrics
 
 SPLITS = ("test_iid", "test_transfer_1", "test_transfer_2", "test_transfer_3")
 
@@ -127,12 +128,12 @@ def test_config_refuses_an_unknown_metric_or_a_rank_metric_not_computed():
     config = load_config()
     config["evaluation"]["metrics"] = ["mae", "r2"]
     with pytest.raises(ConfigError, match=r"'evaluation.metrics': \['r2'\] not registered"):
-        check_consistency(config)
+        check(config)
     config = load_config()
     config["evaluation"]["metrics"] = ["mae"]
     config["report"]["rank_metric"] = "rmse"
     with pytest.raises(ConfigError, match=r"'report.rank_metric': 'rmse' is not in evaluation.metrics"):
-        check_consistency(config)
+        check(config)
 
 
 def test_the_aggregate_rule_sees_only_the_sections_it_reads():

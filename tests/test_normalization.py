@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from transdyn import stages
+from transdyn.core.grid import averaging_tag
 
 from transdyn.data import recordings, splits
 from transdyn.data.windows import Standardization, Windows, compute_standardization, windows_from_split
@@ -30,7 +31,7 @@ def _stats_file(split_files, tmp_path, p, h, avg, name="norm.npz"):
 def _train(split_files, norm, tmp_path, p, h, avg):
     out = tmp_path / "model"
     stages.train("linear", {"max_windows": 2000}, {"seed": 0, "validation_stride": 50},
-                         split_files["training"], split_files["validation"], norm, out, p, h, avg)
+                 split_files["training"], split_files["validation"], norm, out, {"p": p, "h": h, "avg": averaging_tag(avg)})
     return out
 
 

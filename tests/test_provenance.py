@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from transdyn import provenance
+from transdyn.tracking import provenance
 
 from transdyn.data import recordings
-from transdyn.config import load_config
+from transdyn.core.config import load_config
 from transdyn.data.twin import write_twin
 from transdyn.stages import normalize as write_normalization
 from transdyn.data.splits import split_names, write_splits

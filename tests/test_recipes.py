@@ -1,5 +1,5 @@
 """The recipes of docs/extending.md, executed as written: a method added in
-its three places (module, registry entry, config block) trains, evaluates
+its three places (module, registry entry, config entry) trains, evaluates
 and is scheduled in a smoke run of a copy of this checkout; the metric
 computes what its formula says; the data-source overlay validates."""
 
@@ -81,7 +81,7 @@ def maxjoint():
 
 
 def test_the_metric_recipe_computes_its_formula(maxjoint, tmp_path):
-    from transdyn.config import load_config
+    from transdyn.core.config import load_config
     from transdyn.evaluation.evaluate import rollout_errors
 
     # two rollouts of two windows; angle residuals (3 joints) by hand
@@ -98,8 +98,8 @@ def test_the_metric_recipe_computes_its_formula(maxjoint, tmp_path):
 
 
 def test_the_data_source_recipe_validates(tmp_path):
-    from transdyn.config import load_config
-    from transdyn.grid import results_label
+    from transdyn.core.config import load_config
+    from transdyn.core.grid import results_label
 
     block = yaml.safe_load(_blocks("yaml")[2])
     block["data"]["local_dir"] = str(tmp_path)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from transdyn.data import acquire as acq
-from transdyn.data import blocks
+from transdyn.core.layout import expected_rollouts
 from transdyn.data import recordings as rec
 
 # 4 blocks x (1 test + 0 validation + 1 training) = 8 rollouts of 50 steps.
@@ -146,7 +146,7 @@ def test_load_refuses_bad_file(tmp_path, case):
     build, expected = BAD_FILES[case]
     path = build(tmp_path / "Sines_full.npz")
     with pytest.raises(rec.RecordingError) as caught:
-        rec.load_recording(path, n_rollouts=blocks.expected_rollouts(LAYOUT), min_steps=LAYOUT["n_prefix"] + 1)
+        rec.load_recording(path, n_rollouts=expected_rollouts(LAYOUT), min_steps=LAYOUT["n_prefix"] + 1)
     message = str(caught.value)
     assert message.startswith("Sines_full.npz: ")
     assert "\n" not in message
@@ -300,5 +300,5 @@ def test_observations_actions_shapes_and_order():
 
 
 def test_expected_rollouts():
-    assert blocks.expected_rollouts(LAYOUT) == 8
-    assert blocks.expected_rollouts({"n_blocks": 4, "n_test": 9, "n_validation": 3, "n_training": 38}) == 200
+    assert expected_rollouts(LAYOUT) == 8
+    assert expected_rollouts({"n_blocks": 4, "n_test": 9, "n_validation": 3, "n_training": 38}) == 200

@@ -13,8 +13,10 @@ import pytest
 from transdyn.evaluation import evaluate
 from transdyn.evaluation.findings import FINDING_COLUMNS
 
-from transdyn import grid, stages, tracking
-from transdyn import records as run_records
+from transdyn.reporting import assemble, outputs
+from transdyn.core import grid
+from transdyn.tracking import store as tracking
+from transdyn.tracking import records as run_records
 
 
 STARTED = 1_765_000_000.0   # a unix time in December 2025
@@ -151,11 +153,7 @@ def _errors_files(root: Path) -> list[Path]:
 
 
 def _outputs(root: Path) -> dict:
-    tables = {k: root / f"tables/{k}.csv" for k in ("summary", "transfer_gap", "ranks", "rank_correlation",
-                                                      "findings", "convergence")}
-    return {"figure4": {"Sines": root / "figures/figure4_Sines.png"},
-            "figure5": {"Sines": root / "figures/figure5_Sines.png"}, **tables,
-            "report": root / "report.html", "run": root / "mlflow/report_run.json"}
+    return outputs.paths(root, ["Sines"])
 
 
 def _config(uri: str) -> dict:
@@ -176,7 +174,7 @@ def test_aggregate_all_writes_findings_and_logs_their_verdicts(tmp_path, monkeyp
     runs_path = tmp_path / "mlflow" / "runs.json"
     run_records.track_models([], runs_path, {"uri": uri}, "emulator", ["Sines"])
     outputs = _outputs(tmp_path / "results")
-    stages.aggregate(_errors_files(tmp_path), runs_path, outputs, _config(uri))
+    assemble.aggregate(_errors_files(tmp_path), runs_path, outputs, _config(uri))
 
     found = pd.read_csv(outputs["findings"]).set_index(["label_set", "id"])
     assert list(found.reset_index().columns) == ["label_set", "id", "dataset", *FINDING_COLUMNS[2:]]
@@ -201,7 +199,7 @@ def test_aggregate_all_writes_findings_and_logs_their_verdicts(tmp_path, monkeyp
     assert convergence.loc["nn", "max_tail_improvement"] == pytest.approx(0.2)
     assert convergence.loc["linear", ["models", "unknown"]].tolist() == [4, 4]
 
-    text = outputs["report"].read_text(encoding="utf-8")
+    text = Path(outputs["report"]).read_text(encoding="utf-8")
     assert text.index("Findings") < text.index("<img")
     # two nn models did not converge: the page's first line says its findings are previews
     assert text.index("<div class='warning preview'>Preview: 6 of 12 models are not shown converged (linear 4 of 4, nn 2 of 4)") \
@@ -267,17 +265,17 @@ def test_aggregate_all_writes_everything_when_tracking_fails(tmp_path, monkeypat
     with caplog.at_level(logging.INFO):
         run_records.track_models([_record(tmp_path, "real/Sines/nn/p1_h1_raw", 0.1)], runs_path, config["tracking"],
                                "emulator", ["Sines"])
-        stages.aggregate(_errors_files(tmp_path), runs_path, outputs, config)
+        assemble.aggregate(_errors_files(tmp_path), runs_path, outputs, config)
     elapsed = time.monotonic() - start
 
     assert json.loads(runs_path.read_text())["failed"].startswith("TrackingUnavailable")
     for key, path in outputs.items():   # every figure, table, the report and its run file
         for one in (path.values() if isinstance(path, dict) else [path]):
             assert Path(one).exists(), key
-    text = outputs["report"].read_text(encoding="utf-8")
+    text = Path(outputs["report"]).read_text(encoding="utf-8")
     assert "MLflow tracking failed" in text and "--forcerun track" in text and "/#/experiments/" not in text
     assert "Findings" in text and "<img" in text
-    report_run = json.loads(outputs["run"].read_text())
+    report_run = json.loads(Path(outputs["run"]).read_text())
     assert report_run["runs"] == {} and "no MLflow server answers" in report_run["failed"]
     warnings = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
     assert len(warnings) == 2, warnings   # one line per job: the model runs, the report run
@@ -295,11 +293,11 @@ def test_tracking_off_imports_no_mlflow_and_the_report_says_so(tmp_path, monkeyp
     outputs = _outputs(tmp_path / "results")
     run_records.track_models([_record(tmp_path, "real/Sines/nn/p1_h1_raw", 0.1)], runs_path, config["tracking"],
                            "emulator", ["Sines"])
-    stages.aggregate(_errors_files(tmp_path), runs_path, outputs, config)
+    assemble.aggregate(_errors_files(tmp_path), runs_path, outputs, config)
     assert json.loads(runs_path.read_text()) == {"uri": None, "label": "emulator", "disabled": True,
                                                  "experiments": {}, "runs": {}}
-    assert json.loads(outputs["run"].read_text())["disabled"] is True
-    assert "MLflow tracking was off (tracking.enabled: false)" in outputs["report"].read_text(encoding="utf-8")
+    assert json.loads(Path(outputs["run"]).read_text())["disabled"] is True
+    assert "MLflow tracking was off (tracking.enabled: false)" in Path(outputs["report"]).read_text(encoding="utf-8")
     assert not (tmp_path / "mlflow" / "mlflow.db").exists()
 
 

@@ -8,7 +8,7 @@ import pytest
 from transdyn.data import recordings
 from transdyn.data.windows import Windows, compute_standardization
 from transdyn.evaluation.recursive import evaluate_rollouts, rollout
-from transdyn.grid import method_label
+from transdyn.core.grid import method_label
 from transdyn.methods import get
 
 
@@ -131,7 +131,8 @@ def test_rollouts_only_to_horizons_of_the_benchmark_grid():
     grid at p = 1 only, the smoke config's rollouts to 10 are not made."""
     import copy
 
-    from transdyn.config import load_config, recursive_horizons, recursive_keys
+    from transdyn.core.config import load_config
+    from transdyn.plan import recursive_horizons, recursive_keys
     from smoke_run import SMOKE
 
     config = load_config(SMOKE)

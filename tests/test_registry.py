@@ -7,7 +7,8 @@ import sys
 import pytest
 
 from transdyn import methods
-from transdyn.config import WORKFLOW_DIR, ConfigError, check_methods, load_config, validate
+from transdyn.core.config import WORKFLOW_DIR, ConfigError, load_config, validate
+from transdyn.plan import check, check_methods
 from transdyn.methods import BUILTIN, Method, Support, register
 
 
@@ -15,9 +16,9 @@ def test_config_validation_imports_no_heavy_library():
     """Snakemake validates the config at every start: that must not import
     torch, TensorFlow, cvxpy or MLflow (seconds each, per start)."""
     code = ("import sys\n"
-            "from transdyn.config import load_config, method_settings\n"
+            "from transdyn.core.config import load_config\nfrom transdyn.plan import method_cells\n"
             "config = load_config()\n"
-            "cells = sum(len(method_settings(config, m)) for m in config['methods'])\n"
+            "cells = sum(len(method_cells(config, m)) for m in config['methods'])\n"
             "heavy = [m for m in ('torch', 'tensorflow', 'gpflow', 'cvxpy', 'mlflow', 'pinocchio') if m in sys.modules]\n"
             "print(cells, heavy)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
@@ -26,7 +27,7 @@ def test_config_validation_imports_no_heavy_library():
 
 
 def _allowed(bench_values, block_values, supported):
-    """The grid values a method trains at: the benchmark's, narrowed by its block and support."""
+    """The grid values a method trains at: the benchmark's, narrowed by its config entry and support."""
     return [v for v in bench_values
             if (block_values is None or v in block_values) and (supported is None or v in supported)]
 
@@ -34,20 +35,20 @@ def _allowed(bench_values, block_values, supported):
 def _expected_model_count(config) -> int:
     """Models of the protocol, counted from the config: per method, variants x
     datasets x training blocks x horizons x histories x averaging, each the
-    benchmark grid's values narrowed by the method's block and declared support."""
+    benchmark grid's values narrowed by the method's config entry and declared support."""
     bench, total = config["benchmark"], 0
-    for name, block in config["methods"].items():
+    for name, entry in config["methods"].items():
         support = methods.support(name)
-        variants = [v for v in bench["variants"] if v in block["variants"]]
+        variants = [v for v in bench["variants"] if v in entry["variants"]]
         total += (len(variants) * len(bench["datasets"]) * len(bench.get("train_blocks", [0]))
-                  * len(_allowed(bench["horizons"], block.get("horizons"), support.horizons))
-                  * len(_allowed(bench["histories"], block.get("histories"), support.histories))
-                  * len(_allowed(bench["averaging"], block.get("averaging"), support.averaging)))
+                  * len(_allowed(bench["horizons"], entry.get("horizons"), support.horizons))
+                  * len(_allowed(bench["histories"], entry.get("histories"), support.histories))
+                  * len(_allowed(bench["averaging"], entry.get("averaging"), support.averaging)))
     return total
 
 
 def test_model_keys_count_follows_the_config():
-    from transdyn.config import model_keys
+    from transdyn.plan import model_keys
 
     config = load_config()
     keys = model_keys(config)
@@ -124,8 +125,8 @@ def test_declared_hyperparameters_are_the_constructor_parameters(name):
 @pytest.mark.parametrize("overlay", [None, "smoke.yaml", "paper.yaml", "real.yaml"])
 def test_every_configured_hyperparameter_is_accepted(overlay):
     config = load_config(*([WORKFLOW_DIR / "config" / overlay] if overlay else []))
-    for name, block in config["methods"].items():
-        given = set(block["hyperparameters"])
+    for name, entry in config["methods"].items():
+        given = set(entry["hyperparameters"])
         assert given <= methods.hyperparameters(name), (overlay, name, given - methods.hyperparameters(name))
 
 
@@ -138,7 +139,7 @@ def test_a_misspelled_hyperparameter_is_refused_at_start(default_config):
     assert "'methods.linear.hyperparameters.max_windws'" in message and "\n" not in message
     assert str(sorted(methods.hyperparameters("linear"))) in message  # the accepted keys
     with pytest.raises(ConfigError, match=r"methods\.linear\.hyperparameters\.max_windws"):
-        validate(config)
+        check(config)   # the start-up check of the workflow and the CLI
 
 
 def test_seed_is_not_a_hyperparameter(default_config):
@@ -151,7 +152,7 @@ def test_seed_is_not_a_hyperparameter(default_config):
 
 def test_misspelled_hyperparameter_refused_without_importing_heavy_libraries():
     code = ("import sys\n"
-            "from transdyn.config import ConfigError, load_config, check_methods\n"
+            "from transdyn.core.config import ConfigError, load_config\nfrom transdyn.plan import check_methods\n"
             "config = load_config()\n"
             "config['methods']['nn']['hyperparameters']['max_epoch'] = 3\n"
             "try:\n"
@@ -210,11 +211,11 @@ def test_method_cells_stay_inside_the_benchmark_grid(default_config):
     """eql asks for averaging [true]; with benchmark.averaging [false] it gets no
     cell (it once got p1_h1_avg, whose normalization nothing produced); the
     default nn-ensemble asks for histories [10], outside a grid of h = 1."""
-    from transdyn.config import method_settings, model_keys
+    from transdyn.plan import method_cells, model_keys
 
     config = copy.deepcopy(default_config)
     config["benchmark"].update(horizons=[1], histories=[1], averaging=[False])
-    assert method_settings(config, "eql") == [] and method_settings(config, "nn-ensemble") == []
+    assert method_cells(config, "eql") == [] and method_cells(config, "nn-ensemble") == []
     keys = model_keys(config)
     assert keys and all(key.endswith("p1_h1_raw") for key in keys)
     assert len(keys) == sum(len(config["methods"][m]["variants"]) for m in config["methods"]

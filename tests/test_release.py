@@ -16,8 +16,8 @@ from transdyn import stages
 
 from transdyn.data import release
 from transdyn.data.acquire import AcquireError
-from transdyn.config import ConfigError, check_consistency
-from transdyn.grid import results_label
+from transdyn.core.config import ConfigError, check_consistency
+from transdyn.core.grid import results_label
 from transdyn.data.recordings import CHANNELS, RecordingError, load_metadata, load_recording
 from transdyn.data.splits import SPLITS
 

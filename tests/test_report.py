@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from transdyn.evaluation.report import (COLLAPSE_ROWS, caption_text, format_number, si_scale,
+from transdyn.reporting.report import (COLLAPSE_ROWS, caption_text, format_number, si_scale,
                                         split_by_error_type, table_html, write_report)
 
 
@@ -99,3 +99,20 @@ def test_report_has_contents_how_to_read_captions_and_its_script(tmp_path):
     assert section.index("Mean per label.") < section.index("<h4>angle errors</h4>") < section.index(
         "mean [\u00b5rad]") < section.index("<h4>velocity errors</h4>") < section.index("mean [mrad/s]")
     assert "<script>" in text and "data-report-js" in text and "<script src" not in text   # inline: works offline
+
+
+def test_every_output_is_declared_once_with_its_caption():
+    from transdyn.core.config import REPO_ROOT
+    from transdyn.reporting import outputs
+
+    keys = [o.key for o in outputs.OUTPUTS]
+    assert len(set(keys)) == len(keys) and len({o.path for o in outputs.OUTPUTS}) == len(keys)
+    folder = REPO_ROOT / outputs.CAPTION_FOLDER
+    captioned = {o.caption for o in outputs.OUTPUTS if o.caption}
+    assert captioned == {p.name for p in folder.glob("*.rst")} - {"workflow.rst"}   # each file someone's
+    assert all(o.title for o in outputs.tables() if o.key not in ("findings", "rank_correlation"))
+    assert outputs.paths("R", ["Sines", "GPs"])["figure4"] == {"Sines": "R/figures/figure4_Sines.png",
+                                                                "GPs": "R/figures/figure4_GPs.png"}
+    assert outputs.paths("R", ["Sines"])["ranks"] == "R/tables/average_ranks.csv"
+    assert set(outputs.paths("R", ["Sines"], "data_figures")) == {"figure2", "twin_overlay"}
+    assert outputs.BY_KEY["figure4"].heading("GPs") == "Figure 4 (GPs)"

@@ -11,7 +11,7 @@ import pytest
 
 from transdyn.cli import main
 from transdyn.evaluation.findings import markdown
-from transdyn.evaluation.results_doc import results_markdown
+from transdyn.reporting.results_doc import results_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -13,12 +13,13 @@ import yaml
 from smoke_run import snakemake  # tests/ is on pytest's sys.path
 from test_splits import CHANNELS, SMALL, decode, labelled_recording
 
-from transdyn.config import ConfigError, check_consistency, load_config, model_keys
+from transdyn.core.config import ConfigError, check_consistency, load_config
+from transdyn.plan import model_keys
 from transdyn.data import recordings
 from transdyn.data.splits import rotation_splits, split_indices, write_splits
 from transdyn.evaluation.findings import HOLDS, INCONCLUSIVE
 from transdyn.evaluation.rotation import ROTATION_COLUMNS, is_flexible, rotation_summary
-from transdyn.grid import model_key, role_blocks
+from transdyn.core.grid import model_key, role_blocks
 
 
 def test_role_blocks_are_the_papers_for_block_0_and_relative_otherwise():

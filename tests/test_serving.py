@@ -17,7 +17,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from transdyn import serving, tracking
+from transdyn.tracking import serving
+from transdyn.tracking import store as tracking
 from transdyn.data.windows import Windows, compute_standardization
 from transdyn.methods.linear import LinearRidge
 

@@ -92,7 +92,7 @@ def test_shift_stage_measures_every_cell_and_split(small_recordings, small_confi
     tests = {split: path for split, path in paths.items() if split.startswith("test_")}
     out = tmp_path / "shift.csv"
     stages.shift(paths["training"], tests, norms, settings, out, {"n_samples": 150, "n_permutations": 49},
-                 stride=5, seed=0, variant="real", dataset="Sines")
+                 stride=5, seed=0, cell={"variant": "real", "dataset": "Sines", "block": 0})
     table = pd.read_csv(out)
     assert list(table.columns) == list(shift.SHIFT_COLUMNS)
     assert len(table) == 2 * 4 and set(table["split"]) == set(tests)

@@ -29,7 +29,7 @@ import yte
 
 from test_registry import _expected_model_count  # tests/ is on pytest's sys.path
 
-from transdyn.config import load_config
+from transdyn.core.config import load_config
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -169,14 +169,16 @@ def slurm_smoke(cluster, mlflow_server, tmp_path_factory):
 
 def _expected_models() -> list[str]:
     """Model keys the smoke config must produce, from the library's own grid."""
-    from transdyn.config import load_config, model_keys
+    from transdyn.core.config import load_config
+    from transdyn.plan import model_keys
 
     return sorted(model_keys(load_config(SMOKE)))
 
 
 def _expected_errors() -> list[str]:
     """Keys of every errors file and MLflow run: the models' and their recursive rollouts'."""
-    from transdyn.config import load_config, recursive_keys
+    from transdyn.core.config import load_config
+    from transdyn.plan import recursive_keys
 
     return sorted(_expected_models() + [key for key, _ in recursive_keys(load_config(SMOKE))])
 

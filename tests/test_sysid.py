@@ -138,7 +138,7 @@ def test_armature_columns_recover_the_rotor_inertia():
     alone: a rotor inertia on joint 1 (2) acts like more inertia of link 1 (2)
     about its own axis, so the least-squares split between the two follows
     the regularization towards CAD, not the truth."""
-    from transdyn import ablation
+    from transdyn.experiments import ablation
     from transdyn.data import emulator, recordings, splits
 
     from test_emulator import small_config

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from transdyn import tracking
+from transdyn.tracking import store as tracking
 
 mlflow = pytest.importorskip("mlflow")
 from mlflow.entities import ViewType  # noqa: E402
@@ -87,13 +87,10 @@ def test_tracking_uri_precedence(monkeypatch, tmp_path):
     assert tracking.tracking_uri() == "http://example:5000"
 
 
-def test_artifact_root_lock_and_url(tmp_path, monkeypatch):
+def test_artifact_root_and_url(tmp_path):
     uri = tracking._sqlite_uri(tmp_path / "m" / "mlflow.db")
     assert tracking.artifact_root(uri) == (tmp_path / "m" / "artifacts").as_uri()
     assert tracking.artifact_root("http://h:5000") is None
-    assert tracking.lock_path(uri) == tmp_path / "m" / "mlflow.db.lock"
-    monkeypatch.chdir(tmp_path)
-    assert tracking.lock_path("http://h:5000") == tmp_path / "results" / "mlflow" / "tracking.lock"
     assert tracking.run_url(uri, "3", "abc") == "http://127.0.0.1:5000/#/experiments/3/runs/abc?workflowType=machine_learning"
     assert tracking.run_url(uri, "3", "abc", ui="http://ui:1/") == "http://ui:1/#/experiments/3/runs/abc?workflowType=machine_learning"
     assert tracking.run_url("http://srv:5000", "3", "abc") == "http://srv:5000/#/experiments/3/runs/abc?workflowType=machine_learning"
@@ -260,7 +257,7 @@ def test_retries_only_when_the_database_is_locked(monkeypatch):
 WORKER = textwrap.dedent(
     """
     import sys, pathlib
-    from transdyn import tracking
+    from transdyn.tracking import store as tracking
     uri, worker, scratch = sys.argv[1], int(sys.argv[2]), pathlib.Path(sys.argv[3])
     def log(j, value):
         art = scratch / f"w{worker}_k{j}_{value}.txt"
@@ -447,7 +444,7 @@ def test_check_store_imports_no_mlflow(store, tmp_path):
     uri, _ = store
     script = textwrap.dedent("""
         import sys
-        from transdyn import tracking
+        from transdyn.tracking import store as tracking
         for enabled in (True, False):
             tracking.check_store({"uri": sys.argv[1], "enabled": enabled}, {}, ["e"], ["Sines"], "runs.json",
                                  "report_run.json", "store_check.txt")

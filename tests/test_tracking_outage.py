@@ -25,8 +25,9 @@ from pathlib import Path
 
 import pytest
 
-from transdyn import grid, tracking
-from transdyn import records as run_records
+from transdyn.core import grid
+from transdyn.tracking import store as tracking
+from transdyn.tracking import records as run_records
 
 mlflow = pytest.importorskip("mlflow")
 from mlflow.entities import ViewType  # noqa: E402
@@ -199,7 +200,7 @@ def test_a_corrupt_store_fails_nothing_and_a_repaired_one_logs_every_record(tmp_
 KILLED_TRACK = textwrap.dedent(
     """
     import sys
-    from transdyn import records as run_records
+    from transdyn.tracking import records as run_records
     uri, runs_path, records = sys.argv[1], sys.argv[2], sys.argv[3:]
     run_records.track_models(records, runs_path, {"uri": uri}, "emulator", ["Sines"])
     """

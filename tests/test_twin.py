@@ -10,7 +10,8 @@ import pinocchio as pin
 import pytest
 import yaml
 
-from transdyn.data import blocks, emulator, recordings, robot, twin
+from transdyn.core.layout import expected_rollouts
+from transdyn.data import emulator, recordings, robot, twin
 
 CONFIG_PATH = Path(__file__).resolve().parents[1] / "workflow" / "config" / "config.yaml"
 ENCODER_RESOLUTION = 3.5e-5  # rad per count at the joint (docs/robot-and-emulator.md)
@@ -49,7 +50,7 @@ def test_twin_parameters():
 
 def test_twin_release_format(twinned, config):
     _, arrays, twin_arrays, metadata = twinned
-    recordings.check_arrays(twin_arrays, "twin", n_rollouts=blocks.expected_rollouts(config["layout"]),
+    recordings.check_arrays(twin_arrays, "twin", n_rollouts=expected_rollouts(config["layout"]),
                             min_steps=config["layout"]["n_prefix"] + 1)
     for key in recordings.CHANNELS:
         assert twin_arrays[key].shape == arrays[key].shape, key

@@ -15,10 +15,11 @@ import yaml
 from smoke_run import SMOKE, snakemake  # tests/ is on pytest's sys.path
 from test_registry import _expected_model_count
 
-from transdyn.config import load_config
+from transdyn.core.config import load_config
 from transdyn.data.recordings import load_recording, observations_actions
 from transdyn.data.splits import SPLITS
 from transdyn.data.windows import Standardization
+from transdyn.reporting import outputs
 
 pytestmark = pytest.mark.workflow
 
@@ -100,7 +101,8 @@ def test_smoke_normalization_and_figures(smoke_data):
 
 def _expected_models() -> list[str]:
     """Model keys the smoke config must produce, from the library's own grid."""
-    from transdyn.config import load_config, model_keys
+    from transdyn.core.config import load_config
+    from transdyn.plan import model_keys
 
     return sorted(model_keys(load_config(SMOKE)))
 
@@ -108,7 +110,7 @@ def _expected_models() -> list[str]:
 def _expected_errors() -> list[str]:
     """Keys of every errors file (and MLflow run): the models' and the
     recursive rollouts' of every one-step model."""
-    from transdyn.config import recursive_keys
+    from transdyn.plan import recursive_keys
 
     return sorted(_expected_models() + [key for key, _ in recursive_keys(load_config(SMOKE))])
 
@@ -129,17 +131,22 @@ def _model_runs(workdir: Path) -> dict:
 
 def test_smoke_every_model_evaluated_and_reported(smoke_data):
     expected = _expected_models()
-    # counted from the smoke config's grid, each method's block and support (not a number that
+    # counted from the smoke config's grid, each method's config entry and support (not a number that
     # breaks on any config edit): 4 cells x 2 variants x 4 learners, 2 eql, 3 sysid x 2 x 2 today
     assert len(expected) == _expected_model_count(load_config(SMOKE))
     for key in expected:
         assert (smoke_data / "results/emulator/models" / key / "method.json").exists(), key
         assert (smoke_data / "results/emulator/errors" / f"{key}.npz").exists(), key
-    for name in ("figure4_Sines.png", "figure5_Sines.png"):
-        assert (smoke_data / "results/emulator/figures" / name).read_bytes()[:4] == b"\x89PNG"
-    for name in ("summary", "transfer_gap", "average_ranks", "rank_correlation"):
-        table = (smoke_data / "results/emulator/tables" / f"{name}.csv").read_text()
-        assert len(table.splitlines()) > 1, name
+    # every declared output of the aggregate and data_figures rules, figures as PNGs, tables with rows
+    for rule in ("aggregate", "data_figures"):
+        for key, files in outputs.paths(smoke_data / "results/emulator", ["Sines"], rule).items():
+            for path in map(Path, files.values() if isinstance(files, dict) else [files]):
+                if path.suffix == ".png":
+                    assert path.read_bytes()[:4] == b"\x89PNG", key
+                elif path.suffix == ".csv" and key != "diverged":   # smoke: no rollout diverges
+                    assert len(path.read_text().splitlines()) > 1, key
+                else:
+                    assert path.stat().st_size > 0, key
     html = (smoke_data / "results/emulator/report.html").read_text()
     assert "lab emulator" in html and "data:image/png;base64," in html
 
@@ -285,7 +292,7 @@ def test_smoke_rotation_trains_each_block_on_its_own_rollouts(smoke_data):
     import pandas as pd
 
     from transdyn.data.recordings import load_metadata
-    from transdyn.data.blocks import block_size
+    from transdyn.core.layout import block_size
     from transdyn.data.splits import split_indices
     from transdyn.evaluation.evaluate import load_errors
 
@@ -329,7 +336,7 @@ def test_smoke_recursive_rollouts_of_every_one_step_model(smoke_data):
     beside the direct ones and are listed with their diverged rollouts."""
     import pandas as pd
 
-    from transdyn.config import recursive_keys
+    from transdyn.plan import recursive_keys
     from transdyn.evaluation.evaluate import load_errors
 
     root = smoke_data / "results/emulator"

@@ -18,7 +18,7 @@ import yaml
 from dataverse_server import FakeDataverse
 
 from transdyn.data import emulator, twin
-from transdyn.config import load_config
+from transdyn.core.config import load_config
 from transdyn.data.recordings import CHANNELS, load_recording
 from transdyn.data.splits import SPLITS
 

@@ -20,38 +20,51 @@ import json
 import sys
 from pathlib import Path
 
-from transdyn import logs
+import pandas as pd
+
+from transdyn import plan, stages
+from transdyn.core import logs
+from transdyn.core.config import load_config
+from transdyn.core.files import write_atomically
+from transdyn.core.grid import DATASETS, VARIANTS, results_label
+from transdyn.core.layout import expected_rollouts
+from transdyn.data.acquire import acquire_recording
+from transdyn.data.recordings import load_recording
+from transdyn.evaluation.findings import markdown
+from transdyn.experiments import ablation
+from transdyn.reporting.results_doc import write_results_doc
+from transdyn.tracking import provenance
 
 
 def _config(args) -> dict:
-    from transdyn.config import load_config
-
-    return load_config(*args.configfile)
+    """The merged config, checked as the workflow checks it at start-up."""
+    config = load_config(*args.configfile)
+    plan.check(config)
+    return config
 
 
 def _acquire(args) -> None:
-    from transdyn.data.acquire import acquire_recording
-
     acquire_recording(_config(args), args.dataset, Path(args.out))
 
 
 def _twin(args) -> None:
-    from transdyn.data.twin import write_twin
-
+    """The twin rule's stage: the release's own twin where data.twin says so, else the CAD twin."""
     config = _config(args)
-    write_twin(args.recording, args.out, config["twin"], config["emulator"]["dt"])
+    dataset = args.dataset or Path(args.recording).name.removesuffix("_full.npz")
+    if dataset not in DATASETS:
+        raise ValueError(f"{args.recording}: cannot tell the dataset from the name (<dataset>_full.npz); "
+                         "give --dataset Sines or GPs")
+    stages.twin(args.recording, args.out, dataset, config["data"], config["twin"], config["emulator"]["dt"],
+                config["layout"])
 
 
 def _split(args) -> None:
-    from transdyn.data.splits import write_splits
-
-    write_splits(args.recording, Path(args.out_dir), args.dataset, _config(args)["layout"])
+    """The split rule's stage: the release's own splits where data.splits says so, else cut."""
+    config = _config(args)
+    stages.split(args.recording, Path(args.out_dir), args.dataset, args.variant, config["data"], config["layout"])
 
 
 def _check(args) -> None:
-    from transdyn.data.blocks import expected_rollouts
-    from transdyn.data.recordings import load_recording
-
     config = _config(args)
     layout = config["layout"]
     n_rollouts = None if args.any_size else expected_rollouts(layout)
@@ -62,9 +75,6 @@ def _check(args) -> None:
 
 
 def _verify(args) -> None:
-    from transdyn import provenance
-    from transdyn.grid import results_label
-
     manifest = args.manifest or str(Path("results") / results_label(_config(args)) / "manifest.json")
     results = provenance.verify(manifest)
     bad = [r for r in results if r["status"] != "ok"]
@@ -83,9 +93,6 @@ def _verify(args) -> None:
 
 
 def _ablation(args) -> None:
-    from transdyn import ablation
-    from transdyn.files import write_atomically
-
     table, sim = ablation.run(_config(args), args.effects or None)
     text = ablation.format_table(table, sim)
     print(text)
@@ -101,10 +108,6 @@ def _show_config(args) -> None:
 
 
 def _findings(args) -> None:
-    import pandas as pd
-
-    from transdyn.evaluation.findings import markdown
-
     path = Path(args.table)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such findings table (the aggregate rule writes tables/findings.csv)")
@@ -112,8 +115,6 @@ def _findings(args) -> None:
 
 
 def _results_doc(args) -> None:
-    from transdyn.evaluation.results_doc import write_results_doc
-
     print(write_results_doc(args.run, args.out))
 
 
@@ -130,14 +131,17 @@ def _parser() -> argparse.ArgumentParser:
         return p
 
     p = command("acquire", _acquire, "record (emulator) or fetch (edmond, local) a _full recording")
-    p.add_argument("--dataset", required=True, choices=["Sines", "GPs"])
+    p.add_argument("--dataset", required=True, choices=DATASETS)
     p.add_argument("--out", required=True)
-    p = command("twin", _twin, "simulate the CAD twin of a recording")
+    p = command("twin", _twin, "the sim variant of a recording: the CAD twin, or the release's (data.twin)")
     p.add_argument("recording")
     p.add_argument("out")
-    p = command("split", _split, "write the six split files of a _full recording")
+    p.add_argument("--dataset", default=None, choices=DATASETS,
+                   help="default: from the recording's name, <dataset>_full.npz")
+    p = command("split", _split, "write the six split files of a _full recording (cut, or the release's)")
     p.add_argument("recording")
-    p.add_argument("--dataset", required=True, choices=["Sines", "GPs"])
+    p.add_argument("--dataset", required=True, choices=DATASETS)
+    p.add_argument("--variant", default="real", choices=VARIANTS)
     p.add_argument("--out-dir", required=True)
     p = command("check", _check, "validate a recording against the release format")
     p.add_argument("recording")

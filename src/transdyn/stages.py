@@ -1,144 +1,185 @@
-"""The workflow's stages, one function per Snakemake rule and named after it
-(rule ``train_<method>`` calls ``train``). The rule scripts in
-workflow/scripts/ call only these; each works without Snakemake too: it reads
-its input files, validates them, and writes its outputs atomically.
+"""The workflow's stages: the function each Snakemake rule runs, by name.
+
+Every rule runs workflow/scripts/stage.py, which calls ``run_job``: it
+looks the rule's function up in STAGES and calls it with the job's named
+inputs, outputs, params and wildcards as keyword arguments (a rule names its
+fields after the function's parameters). One hop from a rule to the function
+that does its work; each works without Snakemake too (the `transdyn` command
+and the tests call them), reads its input files, validates them and writes
+its outputs atomically.
 
     acquire -> twin -> split -> normalize -> train -> evaluate -> track -> aggregate
-                                data_figures, manifest (beside them)
+               data_figures, manifest, split_block, shift, rollout (beside them)
 """
 
 from __future__ import annotations
 
+import importlib
+import inspect
 import logging
 import os
+import resource
 import time
 from pathlib import Path
 
+import pandas as pd
+
+from transdyn.core.benchmarks import peak_rss_mb
+from transdyn.core.files import write_csv
+from transdyn.core.grid import Cell, role_blocks, typed_wildcards
+from transdyn.core.logs import run_logged
+from transdyn.data import recordings, release, splits, windows
+from transdyn.data.twin import write_twin
+from transdyn.evaluation import evaluate as scoring, recursive, shift as measures
+from transdyn.evaluation.metrics import DEFAULT_METRIC
+from transdyn.methods import get as method_class   # declarations only: torch loads with the method
+from transdyn.tracking import records as run_records
+
 log = logging.getLogger(__name__)
+
+#: rule name -> "module:function" it runs (train_<method> rules run "train").
+#: Imported by name, so a job imports only its own stage's module (matplotlib
+#: for the figures, MLflow for tracking).
+STAGES = {
+    "acquire": "transdyn.data.acquire:acquire_recording",
+    "twin": "transdyn.stages:twin",
+    "split": "transdyn.stages:split",
+    "split_block": "transdyn.stages:split_block",
+    "normalize": "transdyn.stages:normalize",
+    "data_figures": "transdyn.reporting.figures:data_figures",
+    "manifest": "transdyn.tracking.provenance:write_manifest",
+    "train": "transdyn.stages:train",
+    "evaluate": "transdyn.stages:evaluate",
+    "rollout": "transdyn.stages:rollout",
+    "shift": "transdyn.stages:shift",
+    "track": "transdyn.tracking.records:track_models",
+    "aggregate": "transdyn.reporting.assemble:aggregate",
+}
+#: the rules one per method (train_nn, train_sysid_ls, ...) all run STAGES["train"]
+TRAIN_PREFIX = "train_"
+
+
+def stage_of(rule: str):
+    """The function rule `rule` runs."""
+    name = "train" if rule.startswith(TRAIN_PREFIX) else rule
+    if name not in STAGES:
+        raise KeyError(f"rule {rule}: no stage (transdyn.stages.STAGES names {sorted(STAGES)})")
+    module, function = STAGES[name].split(":")
+    return getattr(importlib.import_module(module), function)
+
+
+def _named(fields) -> dict:
+    """{name: value} of a Snakemake Namedlist's named entries."""
+    return dict(fields.items())
+
+
+def job_arguments(rule: str, function, job) -> dict:
+    """The keyword arguments of function from a Snakemake job: its named
+    wildcards, inputs, outputs and params, and four derived ones: ``cell``
+    (the wildcards, block, p and h as ints), ``test_splits`` ({test role:
+    path} of the inputs named test_*), ``inputs`` (every named input) and
+    ``threads`` (Slurm's cpus_per_task where the profile sets it, else the
+    rule's threads). A required parameter the job does not name is an error."""
+    offered = {}
+    for fields in (job.wildcards, job.input, job.output, job.params):
+        for name, value in _named(fields).items():
+            if name in offered:
+                raise ValueError(f"rule {rule}: {name!r} is named twice (wildcard, input, output or param)")
+            offered[name] = value
+    inputs = _named(job.input)
+    offered.update(cell=typed_wildcards(_named(job.wildcards)), inputs=inputs,
+                   test_splits={role: path for role, path in inputs.items() if role.startswith("test_")},
+                   threads=int(job.resources.get("cpus_per_task", 0) or job.threads))
+    parameters = inspect.signature(function).parameters
+    missing = [name for name, p in parameters.items() if p.default is p.empty and name not in offered]
+    if missing:
+        raise TypeError(f"rule {rule}: {function.__module__}.{function.__name__} needs {missing}, "
+                        "which the rule does not name")
+    return {name: offered[name] for name in parameters if name in offered}
+
+
+def run_job(job) -> None:
+    """The stage of job's rule, with its log file (workflow/scripts/stage.py)."""
+    function = stage_of(job.rule)
+    arguments = job_arguments(job.rule, function, job)
+    run_logged(lambda: function(**arguments), job.log[0] if job.log else None)
 
 
 # ---- data --------------------------------------------------------------------------
 
-def acquire(config: dict, dataset: str, dest) -> Path:
-    """rule acquire: ``<dataset>_full.npz`` from the emulator, Edmond or a local
-    directory (``data.source``); see transdyn.data.acquire."""
-    from transdyn.data.acquire import acquire_recording
-
-    return acquire_recording(config, dataset, Path(dest))
-
-
-def twin(real_path, out_path, dataset: str, data: dict, twin_cfg: dict, dt: float, layout: dict) -> None:
-    """rule twin: the sim variant of dataset: the release's own twin where
-    ``data.twin`` is release and the release has one (Sines), else our CAD
-    twin of real_path (transdyn.data.twin.write_twin)."""
-    from transdyn.data import release
-    from transdyn.data.twin import write_twin
-
+def twin(recording, npz, dataset: str, data: dict, twin_options: dict, dt: float, layout: dict) -> None:
+    """rule twin: the sim variant of dataset at npz: the release's own twin
+    where ``data.twin`` is release and the release has one (Sines), else our
+    CAD twin of the real recording (transdyn.data.twin.write_twin)."""
     if release.uses_release_twin(data, dataset):
-        release.install_release_twin(data, dataset, out_path, layout)
+        release.install_release_twin(data, dataset, npz, layout)
         return
     if data["twin"] == "release":
         log.warning("the release has no twin of %s (only of %s): simulating it (data.twin)",
                     dataset, ", ".join(release.TWIN_DATASETS))
-    write_twin(real_path, out_path, twin_cfg, dt)
+    write_twin(recording, npz, twin_options, dt)
 
 
-def split(full_path, out_dir, dataset: str, variant: str, data: dict, layout: dict) -> None:
-    """rule split: the six splits of (dataset, variant): the release's own files
-    where ``data.splits`` is release (and, for sim, the twin is the release's
-    too), else cut from the ``_full`` recording at full_path."""
-    from transdyn.data import release, splits
-
+def split(recording, out_dir, dataset: str, variant: str, data: dict, layout: dict) -> None:
+    """rule split: the six splits of (dataset, variant) in out_dir: the
+    release's own files where ``data.splits`` is release (and, for sim, the
+    twin is the release's too), else cut from the ``_full`` recording."""
     published = variant == "real" or release.uses_release_twin(data, dataset)
     if data["splits"] == "release" and published:
-        release.install_release_splits(data, dataset, variant, out_dir, layout)
+        release.install_release_splits(data, dataset, variant, Path(out_dir), layout)
     else:
-        splits.write_splits(full_path, out_dir, dataset, layout)
+        splits.write_splits(recording, Path(out_dir), dataset, layout)
 
 
-def split_block(full_path, out_dir, dataset: str, data: dict, layout: dict, block: int) -> None:
+def split_block(recording, out_dir, dataset: str, layout: dict, block) -> None:
     """rule split_block: the training and validation splits of rotation block
     `block` (>= 1), cut from the ``_full`` recording by the release's own rule
     whatever data.splits says: the release publishes block 0's splits only
     (the tests check that its published splits are this rule's cut)."""
-    from transdyn.data import splits
-
+    block = int(block)
     names = (splits.training_split(block), splits.validation_split(block))
-    splits.write_splits(full_path, out_dir, dataset, layout, train_blocks=(block,), names=names)
+    splits.write_splits(recording, Path(out_dir), dataset, layout, train_blocks=(block,), names=names)
 
 
-def normalize(training_path, out_paths, settings) -> None:
+def normalize(training, normalization, cells) -> None:
     """rule normalize: standardization statistics of the training windows
-    (never materialized), one file per (horizon, history, "avg" | "raw") in
-    settings, from one load of the split."""
-    from transdyn.data import recordings, windows
-    from transdyn.grid import is_averaging
-
-    arrays = recordings.load_recording(training_path)
-    observations, actions = recordings.observations_actions(arrays)
-    for out_path, (horizon, history, avg) in zip(out_paths, settings):
-        train = windows.Windows(observations, actions, int(horizon), int(history), is_averaging(avg))
+    (never materialized), one file of normalization per [p, h, "avg" | "raw"]
+    of cells, from one load of the split."""
+    observations, actions = recordings.observations_actions(recordings.load_recording(training))
+    for out_path, cell in zip(normalization, map(Cell.parse, cells)):
+        train = windows.Windows(observations, actions, cell.p, cell.h, cell.averaging)
         windows.compute_standardization(train).save(out_path)
-        log.info("p=%s h=%s %s: %d training windows, input dim %d -> %s",
-                 horizon, history, avg, train.n, train.input_dim, out_path)
+        log.info("%s: %d training windows, input dim %d -> %s", cell.name, train.n, train.input_dim, out_path)
 
 
-def shift(training_path, test_paths: dict, normalization_paths, settings, out_path, shift_cfg: dict,
-          stride: int, seed: int, variant: str, dataset: str, block: int = 0, test_blocks=None) -> None:
+def shift(training, test_splits: dict, normalization, cells, table, shift_options: dict, stride: int,
+          seed: int, cell: dict, test_blocks=None) -> None:
     """rule shift: covariate shift between a training block's windows and
-    each test split's (transdyn.evaluation.shift), for every (p, h, avg)
-    cell, on the standardized inputs; one CSV row per (cell, test split).
-    test_paths: {test role: path}; test_blocks: {test role: block} (default:
-    the paper's, role_blocks(block, number of test splits))."""
-    import pandas as pd
-
-    from transdyn.data import recordings, windows
-    from transdyn.evaluation import shift as measures
-    from transdyn.evaluation.report import write_csv
-    from transdyn.grid import is_averaging, role_blocks
-
-    test_blocks = test_blocks or role_blocks(block, len(test_paths))
-
-    def load(path):
-        return recordings.observations_actions(recordings.load_recording(path))
-
-    train_data, tests = load(training_path), {split: load(path) for split, path in test_paths.items()}
+    each test split's (transdyn.evaluation.shift), for every [p, h, avg] of
+    cells, on the standardized inputs of its normalization file; one CSV row
+    per (cell, test split) in table. test_splits: {test role: path}; cell:
+    variant, dataset, block; test_blocks: {test role: block} (default: the
+    paper's, role_blocks(block, number of test splits))."""
+    block = int(cell.get("block", 0))
+    test_blocks = test_blocks or role_blocks(block, len(test_splits))
+    train_data = recordings.observations_actions(recordings.load_recording(training))
+    tests = {role: recordings.observations_actions(recordings.load_recording(path))
+             for role, path in test_splits.items()}
     rows = []
-    for norm_path, (horizon, history, avg) in zip(normalization_paths, settings):
-        p, h, averaging = int(horizon), int(history), is_averaging(avg)
+    for norm_path, grid_cell in zip(normalization, map(Cell.parse, cells)):
+        p, h, averaging = grid_cell
         stats = windows.Standardization.load(norm_path)
         stats.check_cell(p, h, averaging, path=norm_path)
         train = windows.Windows(*train_data, p, h, averaging)
-        for k, (split, data) in enumerate(sorted(tests.items())):
+        for k, (role, data) in enumerate(sorted(tests.items())):
             test = windows.Windows(*data, p, h, averaging, starts="shared", stride=int(stride))
-            result = measures.window_shift(train, test, stats, int(shift_cfg["n_samples"]),
-                                           int(shift_cfg["n_permutations"]), seed=int(seed) + k)
-            rows.append({"variant": variant, "dataset": dataset, "block": int(block), "p": p, "h": h,
-                         "averaging": averaging, "split": split, "test_block": int(test_blocks[split]), **result})
-            log.info("p=%d h=%d %s %s: MMD^2 %.4g (p %.3f), %.1f %% outside the box", p, h, avg, split,
+            result = measures.window_shift(train, test, stats, int(shift_options["n_samples"]),
+                                           int(shift_options["n_permutations"]), seed=int(seed) + k)
+            rows.append({"variant": cell["variant"], "dataset": cell["dataset"], "block": block, "p": p, "h": h,
+                         "averaging": averaging, "split": role, "test_block": int(test_blocks[role]), **result})
+            log.info("%s %s: MMD^2 %.4g (p %.3f), %.1f %% outside the box", grid_cell.name, role,
                      result["mmd2"], result["p_value"], 100 * result["outside_box"])
-    write_csv(pd.DataFrame(rows, columns=measures.SHIFT_COLUMNS), out_path)
-
-
-def data_figures(real_path, sim_path, figure2_path, overlay_path,
-                 layout, distributions, rollout: int, source: str) -> None:
-    """rule data_figures: the paper's Figure 2 and the twin-vs-recording overlay."""
-    from transdyn.config import source_label
-    from transdyn.data import recordings
-    from transdyn.evaluation import figures
-
-    real = recordings.load_recording(real_path)
-    sim = recordings.load_recording(sim_path)
-    label = source_label(source)
-    figures.figure2(real, layout, distributions, rollout, figure2_path, label)
-    figures.twin_overlay(real, sim, rollout, overlay_path, label)
-
-
-def manifest(paths, out_path, config: dict) -> dict:
-    """rule manifest: sha256, size and origin of every data file."""
-    from transdyn.provenance import write_manifest
-
-    return write_manifest(list(paths), out_path, config)
+    write_csv(pd.DataFrame(rows, columns=measures.SHIFT_COLUMNS), table)
 
 
 # ---- models --------------------------------------------------------------------------
@@ -162,34 +203,29 @@ def limit_threads(threads: int | None) -> None:
         os.environ[name] = str(int(threads))
 
 
-def train(method: str, hyperparameters: dict, training: dict, training_path, validation_path,
-          normalization_path, out_dir, horizon: int, history: int, averaging: bool | str,
-          threads: int | None = None) -> None:
-    """rule train_<method>: fit one registered method on one grid cell and save
-    it to out_dir (averaging: a bool or the path's "avg" | "raw"; threads:
-    CPU threads torch / TensorFlow may use; None = their default)."""
-    from transdyn.data.windows import Standardization, windows_from_split
-    from transdyn.grid import is_averaging
-    from transdyn.methods import get
-
-    limit_threads(threads)
-    averaging = is_averaging(averaging) if isinstance(averaging, str) else bool(averaging)
-
-    train = windows_from_split(training_path, horizon, history, averaging)
-    validation = windows_from_split(validation_path, horizon, history, averaging,
-                                    stride=int(training["validation_stride"]))
-    stats = Standardization.load(normalization_path)
-    stats.check_cell(horizon, history, averaging, train.input_dim, path=normalization_path)
-    model = get(method)(seed=int(training["seed"]), **hyperparameters)
-    log.info("%s at p=%d h=%d averaging=%s: %d training / %d validation windows, input dim %d",
-             method, horizon, history, averaging, train.n, validation.n, train.input_dim)
-    model.fit_started_at_ = time.time()   # the MLflow run starts here
+def train(method: str, hyperparameters: dict, training_options: dict, training, validation, normalization,
+          model, cell: dict, threads: int | None = None) -> None:
+    """rule train_<method>: fit one registered method on one grid cell (cell:
+    p, h, avg) and save it to the directory model (training_options: the
+    config's training section; threads: CPU threads torch / TensorFlow may
+    use; None = their default)."""
+    limit_threads(threads)   # before the method's module imports torch or TensorFlow
+    horizon, history, averaging = Cell.parse([cell["p"], cell["h"], cell["avg"]])
+    train_windows = windows.windows_from_split(training, horizon, history, averaging)
+    validation_windows = windows.windows_from_split(validation, horizon, history, averaging,
+                                                    stride=int(training_options["validation_stride"]))
+    stats = windows.Standardization.load(normalization)
+    stats.check_cell(horizon, history, averaging, train_windows.input_dim, path=normalization)
+    fitted = method_class(method)(seed=int(training_options["seed"]), **hyperparameters)
+    log.info("%s at p=%d h=%d averaging=%s: %d training / %d validation windows, input dim %d", method,
+             horizon, history, averaging, train_windows.n, validation_windows.n, train_windows.input_dim)
+    fitted.fit_started_at_ = time.time()   # the MLflow run starts here
     start = time.perf_counter()
-    model.fit(train, validation, stats)
-    model.fit_seconds_ = time.perf_counter() - start
-    model.train_peak_rss_mb_ = process_peak_rss_mb()
-    log.info("fitted in %.1f s; validation mean |error| %.4g", model.fit_seconds_, model.validation_score_)
-    model.save(out_dir)
+    fitted.fit(train_windows, validation_windows, stats)
+    fitted.fit_seconds_ = time.perf_counter() - start
+    fitted.train_peak_rss_mb_ = process_peak_rss_mb()
+    log.info("fitted in %.1f s; validation mean |error| %.4g", fitted.fit_seconds_, fitted.validation_score_)
+    fitted.save(model)
 
 
 def process_peak_rss_mb() -> float:
@@ -197,262 +233,67 @@ def process_peak_rss_mb() -> float:
     Snakemake's benchmark samples a job's memory every few seconds, so a job
     shorter than that reports only its launcher's few MB: the train job
     measures itself."""
-    import resource
-
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def peak_rss_mb(benchmark_path) -> float | None:
-    """The peak RSS (MB) a Snakemake benchmark file recorded, None if absent
-    (the fallback for models saved before they measured themselves)."""
-    from transdyn.evaluation.report import benchmark_record
-
-    if not benchmark_path or not Path(benchmark_path).is_file():
-        return None
-    record = benchmark_record(benchmark_path)
-    return None if record is None or record["max_rss_mb"] != record["max_rss_mb"] else record["max_rss_mb"]
 
 
 def _scored_cell(cell: dict, context: dict, n_splits: int, test_blocks=None) -> tuple[dict, dict]:
     """(cell with its training block, the errors file's provenance): the
     block (default 0), which block's test rollouts each test role holds
-    (default the paper's, transdyn.grid.role_blocks), budget, data and seeds."""
-    from transdyn.grid import role_blocks
-
+    (default the paper's, transdyn.core.grid.role_blocks), budget, data and seeds."""
     cell = {**cell, "block": int(cell.get("block", 0))}
     test_blocks = {role: int(b) for role, b in (test_blocks or role_blocks(cell["block"], n_splits)).items()}
     return cell, {**cell, "test_blocks": test_blocks, "budget": context["budget"],
                   "data_source": context["data_source"], "data_label": context["label"], "seeds": context["seeds"]}
 
 
-def evaluate(model_dir, split_paths: dict, errors_path, record_path, cell: dict,
-             context: dict, data: dict | None = None, train_benchmark=None, test_blocks=None) -> None:
+def _seen(inputs: dict | None, test_splits: dict) -> dict | None:
+    """{role: path} of every data file a model saw, in the record's order."""
+    if inputs is None:
+        return None
+    return {role: inputs[role] for role in ("training", "validation", "normalization", *test_splits)}
+
+
+def evaluate(model, test_splits: dict, errors, record, cell: dict, context: dict, inputs: dict | None = None,
+             train_benchmark=None, test_blocks=None) -> None:
     """rule evaluate: score one model on the test splits, save its errors file,
-    and write the record of its MLflow run (transdyn.records).
+    and write the record of its MLflow run (transdyn.tracking.records).
 
-    cell: variant, dataset, block (training; default 0), method, p, h, avg; context: budget, data_source,
-    label (the results tree's), stride, metrics (registered names, default
-    eq. (2) only), seeds; data: {role: path} of every
-    data file the model saw; train_benchmark: the train job's Snakemake
-    benchmark file, whose peak RSS joins the model's cost; test_blocks:
-    {test role: block whose test rollouts it holds} (default the paper's:
-    transdyn.grid.role_blocks)."""
-    from transdyn import records
-    from transdyn.evaluation import evaluate as scoring
-    from transdyn.evaluation.metrics import DEFAULT_METRIC
-
-    cell, meta = _scored_cell(cell, context, len(split_paths), test_blocks)
-    result = scoring.evaluate_model(model_dir, split_paths, int(context["stride"]), meta,
+    cell: variant, dataset, block (training; default 0), method, p, h, avg;
+    context: budget, data_source, label (the results tree's), stride, metrics
+    (registered names, default eq. (2) only), seeds; inputs: the job's named
+    inputs (training, validation, normalization and the test splits, whose
+    hashes the run carries); train_benchmark: the train job's Snakemake
+    benchmark file, whose peak RSS joins the model's cost where the model
+    did not measure it; test_blocks: {test role: block whose test rollouts
+    it holds} (default the paper's: transdyn.core.grid.role_blocks)."""
+    cell, meta = _scored_cell(cell, context, len(test_splits), test_blocks)
+    result = scoring.evaluate_model(model, test_splits, int(context["stride"]), meta,
                                     metrics=context.get("metrics", (DEFAULT_METRIC,)))
     if result["metadata"].get("train_peak_rss_mb") is None:
         result["metadata"]["train_peak_rss_mb"] = peak_rss_mb(train_benchmark)
-    scoring.save_errors(errors_path, result)
-    records.write_model_record(record_path, cell, context, result, model_dir, errors_path, data)
+    scoring.save_errors(errors, result)
+    run_records.write_model_record(record, cell, context, result, model, errors, _seen(inputs, test_splits))
 
 
-def rollout(model_dir, split_paths: dict, outputs: dict, cell: dict, context: dict,
-            data: dict | None = None, test_blocks=None) -> None:
-    """rule rollout: the one-step model in model_dir rolled out recursively on
+def rollout(model, test_splits: dict, errors, records, horizons, cell: dict, context: dict,
+            inputs: dict | None = None, test_blocks=None) -> None:
+    """rule rollout: the one-step model in model rolled out recursively on
     every test split (transdyn.evaluation.recursive) to every horizon P of
-    outputs ({P: (errors path, record path)}), each saved as the errors file
-    of method "rec-<method>" at p = P and its run's record.
+    horizons, each saved as the errors file (errors, in horizons' order) of
+    method "rec-<method>" at p = P and its run's record (records).
 
     cell: variant, dataset, block, method (the one-step model's), h, avg;
-    context, data, test_blocks: as evaluate's."""
-    from transdyn import records
-    from transdyn.evaluation import evaluate as scoring, recursive
-    from transdyn.evaluation.metrics import DEFAULT_METRIC
+    context, inputs, test_blocks: as evaluate's."""
     cell, meta = _scored_cell({**cell, "method": recursive.recursive_name(cell["method"])}, context,
-                              len(split_paths), test_blocks)
-    results = recursive.evaluate_rollouts(model_dir, split_paths, int(context["stride"]), list(outputs), meta,
+                              len(test_splits), test_blocks)
+    horizons = [int(p) for p in horizons]
+    results = recursive.evaluate_rollouts(model, test_splits, int(context["stride"]), horizons, meta,
                                           metrics=context.get("metrics", (DEFAULT_METRIC,)))
-    for horizon, (errors_path, record_path) in outputs.items():
-        result = results[int(horizon)]
-        diverged = {split: int((per["nonfinite_angle"] > 0).sum()) for split, per in result["errors"].items()}
+    for horizon, errors_path, record_path in zip(horizons, errors, records):
+        result = results[horizon]
+        diverged = {role: int((per["nonfinite_angle"] > 0).sum()) for role, per in result["errors"].items()}
         log.info("%s rolled out to p=%d (%.1f s); diverged test rollouts per split: %s", cell["method"], horizon,
                  result["seconds"], diverged)
         scoring.save_errors(errors_path, result)
-        records.write_model_record(record_path, {**cell, "p": int(horizon)}, context, result, model_dir,
-                                   errors_path, data)
-
-
-def track(record_paths, runs_path, tracking_cfg: dict, label: str, datasets: list[str],
-          manifest_path=None) -> None:
-    """rule track: create the MLflow store once and log every model's run
-    (transdyn.records.track_models)."""
-    from transdyn import records
-
-    records.track_models(record_paths, runs_path, tracking_cfg, label, datasets, manifest_path)
-
-
-# ---- results ---------------------------------------------------------------------------
-
-def _dataset_results(df, models, dataset: str, outputs: dict, config: dict) -> dict:
-    """One dataset's Figures 4 and 5, average ranks (with intervals), Kendall
-    tau and findings, all by the metric report.rank_metric. Figure 5, tau and
-    the findings' deciding rows rank the paper's label set; the ranks table
-    and the sensitivity rows every label (recursive rollouts included)."""
-    import pandas as pd
-
-    from transdyn.evaluation import figures, findings, rankings, report
-    from transdyn.evaluation.label_sets import paper_rows
-
-    caption = f"{dataset}, {report.caption(config)}"
-    metric = config["report"]["rank_metric"]
-    n_bootstrap, seed = int(config["report"]["n_bootstrap"]), int(config["training"]["seed"])
-    paper = paper_rows(df)
-    ranks = rankings.average_ranks(paper, dataset=dataset, metric=metric)
-    tau = rankings.rank_correlation(paper, n_bootstrap=n_bootstrap, seed=seed, dataset=dataset, metric=metric)
-    figures.figure4(df, outputs["figure4"][dataset], caption, dataset=dataset, metric=metric)
-    figures.figure5(ranks, outputs["figure5"][dataset], caption + ", the paper's methods")
-    evidence = findings.Evidence.of(df, models, dataset, metric, n_bootstrap, seed)
-    found = findings.judge(evidence)
-    log.info("%s: Kendall tau(iid, transfer) = %.3f [%.3f, %.3f]; findings %s", dataset, tau["tau"],
-             tau["low"], tau["high"], dict(zip(found["id"] + "/" + found["label_set"], found["verdict"])))
-    found.insert(0, "dataset", dataset)
-    gaps = rankings.transfer_gap_intervals(df, n_bootstrap, seed, dataset=dataset, metric=metric)
-    gaps = gaps.merge(findings.gap_table(evidence), on=["label", "p"], how="left")
-    pair = rankings.best_pair_differences(df, ranks, n_bootstrap, seed, dataset=dataset, metric=metric)
-    rank_table = pd.concat([findings.rank_table(evidence, s) for s in findings.LABEL_SETS], ignore_index=True)
-    return {"ranks": rank_table.assign(dataset=dataset), "corr": {"dataset": dataset, **tau},
-            "findings": found, "gap_intervals": gaps.assign(dataset=dataset), "best_pair": pair.assign(dataset=dataset)}
-
-
-def _shift_results(df, shift_paths, outputs: dict, config: dict) -> tuple[dict, object]:
-    """The shift table (each model's error per split beside the split's
-    measured shift) as CSV, one error-vs-shift figure per dataset, and the
-    per-method growth table for the report."""
-    import pandas as pd
-
-    from transdyn.evaluation import figures, report, tables as long_tables
-
-    measured = pd.concat([pd.read_csv(path) for path in shift_paths], ignore_index=True)
-    table = long_tables.shift_errors(df, measured, config["report"]["rank_metric"])
-    report.write_csv(table, outputs["shift"])
-    shown = {}
-    for dataset in config["benchmark"]["datasets"]:
-        shown[f"Error growth with shift ({dataset})"] = figures.shift_figure(
-            table, outputs["shift_figure"][dataset], f"{dataset}, {report.caption(config)}", dataset)
-    return shown, long_tables.shift_growth(table)
-
-
-def _cost_results(df, models, outputs: dict, config: dict) -> tuple[dict, object]:
-    """The cost table of every model (CSV, and for the report) and one
-    error-vs-cost figure per dataset, of the primary block's models (another
-    block's are the same methods at about the same cost)."""
-    from transdyn.evaluation import figures, report, tables as long_tables
-
-    cost = long_tables.cost_table(df, models, config["report"]["rank_metric"])
-    report.write_csv(cost, outputs["cost"])
-    primary = cost[cost["block"] == primary_block(config)]
-    shown = {f"Error vs cost ({dataset})": figures.pareto_figure(
-        primary, outputs["cost_figure"][dataset], f"{dataset}, {report.caption(config)}", dataset)
-        for dataset in config["benchmark"]["datasets"]}
-    return shown, cost
-
-
-def primary_block(config: dict) -> int:
-    """The training block of the paper's tables and findings: the first of
-    benchmark.train_blocks (0, the paper's, by default)."""
-    from transdyn.config import train_blocks
-
-    return train_blocks(config)[0]
-
-
-def _rotation_results(df, models, outputs: dict, config: dict):
-    """The rotation summary (transdyn.evaluation.rotation) as CSV and for the report."""
-    from transdyn.config import train_blocks
-    from transdyn.evaluation import report, rotation
-
-    table = rotation.rotation_summary(
-        df, models, config["benchmark"]["datasets"], train_blocks(config),
-        config.get("distributions"), int(config["report"]["n_bootstrap"]), int(config["training"]["seed"]),
-        config["report"]["rank_metric"])
-    report.write_csv(table, outputs["rotation"])
-    return table
-
-
-def aggregate(errors_paths, runs_path, outputs: dict, config: dict, manifest_path=None, captions=None,
-              shift_paths=None, check_path=None) -> None:
-    """rule aggregate: Figures 4 and 5, the tables, the findings and the
-    report, and the report's MLflow run.
-
-    outputs: figure4, figure5 ({dataset: path}), summary, transfer_gap, ranks,
-    rank_correlation, findings, convergence (CSV paths), report (HTML path),
-    run (JSON path). manifest_path: the data manifest, whose input hashes
-    the report prints. captions: {outputs key: reStructuredText}, the
-    captions `snakemake --report` shows (workflow/report/), printed under
-    the same figures and tables of report.html. shift_paths: the shift
-    CSVs (rule shift); with them, outputs shift (CSV) and shift_figure
-    ({dataset: path}) are written too. check_path: bench_convergence's
-    record, whose 4x checks at this run's hyper-parameters join the
-    convergence table."""
-    import pandas as pd   # pandas, matplotlib, scipy: only this job needs them
-
-    from transdyn import provenance, records
-    from transdyn.evaluation import figures as plot, report, tables as long_tables
-
-    every_df, every_model, reliability = long_tables.result_tables(errors_paths)
-    # the paper's tables and findings: the models of the primary training block
-    block = primary_block(config)
-    df, models = every_df[every_df["block"] == block], every_model[every_model["block"] == block]
-    datasets = config["benchmark"]["datasets"]
-    results = [_dataset_results(df, models, dataset, outputs, config) for dataset in datasets]
-    figures = {f"Figure {n} ({d})": outputs[f"figure{n}"][d] for d in datasets for n in (4, 5)}
-    correlations = [r["corr"] for r in results]
-    found = pd.concat([r["findings"] for r in results], ignore_index=True)
-    tables = {"summary": long_tables.summary_table(every_df), "transfer_gap": long_tables.transfer_gap(every_df),
-              "ranks": pd.concat([r["ranks"] for r in results]),
-              "convergence": long_tables.convergence_table(
-                  every_model, pd.read_csv(check_path) if check_path else None,
-                  {name: block["hyperparameters"] for name, block in config["methods"].items()})}
-    if "gap_intervals" in outputs:
-        tables["gap_intervals"] = pd.concat([r["gap_intervals"] for r in results], ignore_index=True)
-        tables["best_pair"] = pd.concat([r["best_pair"] for r in results], ignore_index=True)
-    if "diverged" in outputs:
-        tables["diverged"] = long_tables.diverged_table(every_df, config["report"]["rank_metric"])
-    if "calibration" in outputs:
-        tables["calibration"] = long_tables.calibration_table(every_df)
-    for key, table in {**tables, "findings": found, "rank_correlation": pd.DataFrame(correlations)}.items():
-        report.write_csv(table, outputs[key])
-    context = {"budget": config["budget"], "data_source": config["data"]["source"], "findings": found,
-               "budget_notes": report.budget_notes(config), "rank_correlation": correlations[0],
-               "mlflow_links": records.links(runs_path, config["tracking"]["ui"]),
-               "tracking_note": records.tracking_note(runs_path),
-               "timings": report.timings_table(Path(outputs["report"]).parent / "benchmarks"),
-               "git_commit": provenance.git_commit(), "rank_metric": config["report"]["rank_metric"],
-               "preview_note": report.preview_note(every_model)}
-    captions = {key: report.caption_text(text) for key, text in (captions or {}).items()}
-    context["figure_captions"] = {f"Figure {n} ({d})": captions.get(f"figure{n}", "")
-                                  for d in datasets for n in (4, 5)}
-    context["table_captions"] = {report.TABLE_TITLES[k]: captions[k] for k in tables if k in captions}
-    shown = {}
-    if "rotation" in outputs:   # first of the tables: does the ordering survive another training block?
-        shown[report.ROTATION_TITLE] = _rotation_results(every_df, every_model, outputs, config)
-        context["table_captions"][report.ROTATION_TITLE] = captions.get("rotation", "")
-    shown.update({report.TABLE_TITLES[k]: t for k, t in tables.items()})
-    shown[report.UNCONVERGED_TITLE] = long_tables.unconverged_models(every_model)   # which cells, and by how much
-    if "reliability_figure" in outputs:
-        for dataset in datasets:
-            name = f"Reliability of predicted distributions ({dataset})"
-            figures[name] = plot.reliability_figure(reliability, outputs["reliability_figure"][dataset],
-                                                    f"{dataset}, {report.caption(config)}", dataset)
-            context["figure_captions"][name] = captions.get("reliability_figure", "")
-    if "cost" in outputs:
-        cost_figures, shown[report.COST_TITLE] = _cost_results(every_df, every_model, outputs, config)
-        figures.update(cost_figures)
-        context["figure_captions"].update({name: captions.get("cost_figure", "") for name in cost_figures})
-        context["table_captions"][report.COST_TITLE] = captions.get("cost", "")
-    if shift_paths:
-        shift_figures, shown[report.SHIFT_TITLE] = _shift_results(every_df, shift_paths, outputs, config)
-        figures.update(shift_figures)
-        context["figure_captions"].update({name: captions.get("shift_figure", "") for name in shift_figures})
-        context["table_captions"][report.SHIFT_TITLE] = captions.get("shift", "")
-    if manifest_path:
-        data_manifest = provenance.load_manifest(manifest_path)
-        shown[report.INPUTS_TITLE] = provenance.input_hashes_table(data_manifest)
-        context["provenance_note"] = provenance.unpinned_note(data_manifest)
-        if context["provenance_note"]:
-            log.warning("%s", context["provenance_note"])
-    report.write_report(outputs["report"], shown, figures, context)
-    records.track_report(outputs, config, correlations, found, manifest_path)
+        run_records.write_model_record(record_path, {**cell, "p": horizon}, context, result, model,
+                                   errors_path, _seen(inputs, test_splits))

@@ -1,14 +1,14 @@
 # Input functions, wildcard constraints, cross-key config checks and the start check of the MLflow store.
 from snakemake.logging import logger
 
-from transdyn.config import (check_consistency, check_methods, model_keys, recursive_horizons, recursive_keys,
-                             report_config, train_blocks)
-from transdyn.grid import CELL, averaging_tag, experiment_name, results_label, role_blocks
+from transdyn.core.config import report_config, train_blocks
+from transdyn.plan import check, model_keys, recursive_horizons, recursive_keys
+from transdyn.core.grid import CELL, DATASETS, VARIANTS, cells, experiment_name, results_label, role_blocks
 from transdyn.data.splits import SPLITS, rotation_splits, test_split, training_split, validation_split
-from transdyn.tracking import check_store
+from transdyn.reporting import outputs
+from transdyn.tracking.store import check_store
 
-check_consistency(config)
-check_methods(config)
+check(config)
 
 # Every output lives under R: results of different data (emulator, the real
 # release, a local copy) never share a tree, so they can never mix.
@@ -20,8 +20,8 @@ ALL_SPLITS = SPLITS + rotation_splits(TRAIN_BLOCKS)
 
 
 wildcard_constraints:
-    variant="real|sim",
-    dataset="Sines|GPs",
+    variant="|".join(VARIANTS),
+    dataset="|".join(DATASETS),
     split="|".join(ALL_SPLITS),
     block=r"\d+",
     p=r"\d+",
@@ -42,7 +42,7 @@ def data_params(wildcards=None):
 def full_recordings():
     return expand(
         f"{R}/data/{{variant}}/{{dataset}}_full.npz",
-        variant=["real", "sim"],
+        variant=VARIANTS,
         dataset=config["data"]["datasets"],
     )
 
@@ -50,55 +50,45 @@ def full_recordings():
 def split_files():
     return expand(
         f"{R}/data/{{variant}}/splits/{{dataset}}_{{split}}.npz",
-        variant=["real", "sim"],
+        variant=VARIANTS,
         dataset=config["data"]["datasets"],
         split=ALL_SPLITS,
     )
 
 
-def settings():
-    """Every (variant, dataset, block, p, h, avg) of the benchmark grid."""
+def grid_cells():
+    """Every (variant, dataset, block, p, h, avg) of the benchmark grid, as wildcards."""
     bench = config["benchmark"]
-    return [
-        dict(variant=v, dataset=d, block=b, p=p, h=h, avg=averaging_tag(a))
-        for v in bench["variants"]
-        for d in bench["datasets"]
-        for b in TRAIN_BLOCKS
-        for p in bench["horizons"]
-        for h in bench["histories"]
-        for a in bench["averaging"]
-    ]
+    return [dict(variant=v, dataset=d, block=b, **cell.wildcards)
+            for v in bench["variants"] for d in bench["datasets"] for b in TRAIN_BLOCKS
+            for cell in cells(bench)]
 
 
 NORMALIZATION = f"{R}/data/{{variant}}/normalization/{{dataset}}_b{{block}}_{CELL}.npz"
 
 
 def normalization_files():
-    return [NORMALIZATION.format(**s) for s in settings()]
+    return [NORMALIZATION.format(**wildcards) for wildcards in grid_cells()]
 
 
-def normalization_settings():
+def normalization_cells():
     """[p, h, avg] of every grid cell: one job per (variant, dataset, block)
     computes them all from one load of the block's training split."""
-    bench = config["benchmark"]
-    return [
-        [p, h, averaging_tag(a)]
-        for p in bench["horizons"]
-        for h in bench["histories"]
-        for a in bench["averaging"]
-    ]
+    return [[cell.p, cell.h, cell.wildcards["avg"]] for cell in cells(config["benchmark"])]
 
 
 def normalization_grid():
     """The same cells as expand(..., zip) keyword lists."""
-    cells = normalization_settings()
-    return dict(p=[c[0] for c in cells], h=[c[1] for c in cells], avg=[c[2] for c in cells])
+    grid = normalization_cells()
+    return dict(p=[c[0] for c in grid], h=[c[1] for c in grid], avg=[c[2] for c in grid])
 
 
 def data_figures():
+    """Figure 2 and the twin overlay, of Sines only (the paper's Figure 2 shows its controllers)."""
     if "Sines" not in config["data"]["datasets"]:
         return []
-    return [f"{R}/figures/figure2_Sines.png", f"{R}/figures/twin_overlay_Sines.png"]
+    return [path[dataset] for path in outputs.paths(R, ["Sines"], rule="data_figures").values()
+            for dataset in path]
 
 
 def data_targets():
@@ -123,6 +113,11 @@ def train_benchmark(wildcards):
 def model_dirs(method=None):
     """Model directories of every (method, cell) the protocol allows."""
     return [f"{R}/models/{key}" for key in model_keys(config, method)]
+
+
+def splits_dir(wildcards):
+    """The folder of a variant's split files (rules split, split_block)."""
+    return f"{R}/data/{wildcards.variant}/splits"
 
 
 def split_path(wildcards, split):
@@ -196,15 +191,6 @@ def test_split_files(wildcards):
     return {role: split_path(wildcards, test_split(b)) for role, b in test_blocks(wildcards).items()}
 
 
-def test_roles(wildcards):
-    return list(test_blocks(wildcards))
-
-
-def test_split_list(wildcards):
-    """The test split files in test_roles' order."""
-    return list(test_split_files(wildcards).values())
-
-
 # runs.json, track's output. A target itself, not only aggregate's input: a
 # forced track that is killed leaves it missing beside aggregate's complete
 # outputs, and Snakemake does not rerun a job for a missing intermediate file.
@@ -248,82 +234,35 @@ def convergence_check():
 
 
 def report_outputs():
-    datasets = config["benchmark"]["datasets"]
-    return {
-        "figure4": {d: f"{R}/figures/figure4_{d}.png" for d in datasets},
-        "figure5": {d: f"{R}/figures/figure5_{d}.png" for d in datasets},
-        "summary": f"{R}/tables/summary.csv",
-        "transfer_gap": f"{R}/tables/transfer_gap.csv",
-        "ranks": f"{R}/tables/average_ranks.csv",
-        "rank_correlation": f"{R}/tables/rank_correlation.csv",
-        "findings": f"{R}/tables/findings.csv",
-        "convergence": f"{R}/tables/convergence.csv",
-        "shift": f"{R}/tables/shift.csv",
-        "cost": f"{R}/tables/cost.csv",
-        "gap_intervals": f"{R}/tables/transfer_gap_intervals.csv",
-        "best_pair": f"{R}/tables/best_pair.csv",
-        "rotation": f"{R}/tables/rotation.csv",
-        "diverged": f"{R}/tables/diverged.csv",
-        "calibration": f"{R}/tables/calibration.csv",
-        "reliability_figure": {d: f"{R}/figures/reliability_{d}.png" for d in datasets},
-        "cost_figure": {d: f"{R}/figures/cost_{d}.png" for d in datasets},
-        "shift_figure": {d: f"{R}/figures/shift_{d}.png" for d in datasets},
-        "report": f"{R}/report.html",
-        "run": f"{R}/mlflow/report_run.json",
-    }
+    """{key: path or {dataset: path}} of every aggregate output (transdyn.reporting.outputs)."""
+    return outputs.paths(R, config["benchmark"]["datasets"])
 
 
-# The captions `snakemake --report` shows, in workflow/report/; the aggregate
-# job prints the same text under the same figures and tables of report.html.
-REPORT_CAPTIONS = {
-    "figure4": "figure4.rst",
-    "figure5": "figure5.rst",
-    "summary": "summary.rst",
-    "transfer_gap": "transfer_gap.rst",
-    "ranks": "average_ranks.rst",
-    "rank_correlation": "rank_correlation.rst",
-    "findings": "findings.rst",
-    "convergence": "convergence.rst",
-    "shift": "shift.rst",
-    "shift_figure": "shift_figure.rst",
-    "cost": "cost.rst",
-    "gap_intervals": "gap_intervals.rst",
-    "best_pair": "best_pair.rst",
-    "rotation": "rotation.rst",
-    "diverged": "diverged.rst",
-    "calibration": "calibration.rst",
-    "reliability_figure": "reliability_figure.rst",
-    "cost_figure": "cost_figure.rst",
-}
-REPORT_TABLES = ("summary", "transfer_gap", "ranks", "rank_correlation", "findings", "convergence",
-                 "gap_intervals", "best_pair", "rotation", "diverged", "calibration")
+def declared(key):
+    """One declared output as a rule's output, {dataset} left a wildcard, in Snakemake's report."""
+    output = outputs.BY_KEY[key]
+    return report(f"{R}/{output.path}", caption=f"../report/{output.caption}", category=output.category)
+
+
+def reported(rule):
+    """The rule's declared outputs, each in Snakemake's report where it has a category."""
+    files = []
+    for output in outputs.of_rule(rule):
+        paths = output.files(R, config["benchmark"]["datasets"])
+        for path in paths.values() if isinstance(paths, dict) else [paths]:
+            files.append(report(path, caption=f"../report/{output.caption}", category=output.category)
+                         if output.category else path)
+    return files
 
 
 def report_captions():
-    """{report_outputs() key: caption text} (a param: editing one reruns aggregate)."""
-    folder = os.path.join(workflow.basedir, "workflow", "report")
-    captions = {}
-    for key, name in REPORT_CAPTIONS.items():
-        with open(os.path.join(folder, name), encoding="utf-8") as handle:
-            captions[key] = handle.read()
-    return captions
+    """{output key: caption text} (a param: editing a caption reruns aggregate)."""
+    return outputs.captions(workflow.basedir)
 
 
 def report_targets():
-    out = report_outputs()
-    return list(out["figure4"].values()) + list(out["figure5"].values()) + [
-        out[k]
-        for k in (
-            "summary",
-            "transfer_gap",
-            "ranks",
-            "rank_correlation",
-            "findings",
-            "convergence",
-            "report",
-            "run",
-        )
-    ] + [RUNS]
+    """Every aggregate output, and runs.json."""
+    return [str(path) for path in reported("aggregate")] + [RUNS]
 
 
 # Once per run, in the main process only (Slurm jobs parse this file too):

@@ -3,7 +3,7 @@
 
 rule acquire:
     output:
-        npz=f"{R}/data/real/{{dataset}}_full.npz",
+        dest=f"{R}/data/real/{{dataset}}_full.npz",
         meta=f"{R}/data/real/{{dataset}}_full.meta.json",
     params:
         config=data_params,
@@ -14,17 +14,17 @@ rule acquire:
     benchmark:
         f"{R}/benchmarks/acquire/{{dataset}}.tsv"
     script:
-        "../scripts/acquire.py"
+        "../scripts/stage.py"
 
 
 rule twin:
     input:
-        f"{R}/data/real/{{dataset}}_full.npz",
+        recording=f"{R}/data/real/{{dataset}}_full.npz",
     output:
         npz=f"{R}/data/sim/{{dataset}}_full.npz",
         meta=f"{R}/data/sim/{{dataset}}_full.meta.json",
     params:
-        twin=config["twin"],
+        twin_options=config["twin"],
         dt=config["emulator"]["dt"],
         data=config["data"],
         layout=config["layout"],
@@ -35,15 +35,16 @@ rule twin:
     benchmark:
         f"{R}/benchmarks/twin/{{dataset}}.tsv"
     script:
-        "../scripts/twin.py"
+        "../scripts/stage.py"
 
 
 rule split:
     input:
-        f"{R}/data/{{variant}}/{{dataset}}_full.npz",
+        recording=f"{R}/data/{{variant}}/{{dataset}}_full.npz",
     output:
-        expand(f"{R}/data/{{{{variant}}}}/splits/{{{{dataset}}}}_{{split}}.npz", split=SPLITS),
+        splits=expand(f"{R}/data/{{{{variant}}}}/splits/{{{{dataset}}}}_{{split}}.npz", split=SPLITS),
     params:
+        out_dir=splits_dir,
         layout=config["layout"],
         data=config["data"],
     conda:
@@ -53,7 +54,7 @@ rule split:
     benchmark:
         f"{R}/benchmarks/split/{{variant}}_{{dataset}}.tsv"
     script:
-        "../scripts/split.py"
+        "../scripts/stage.py"
 
 
 rule split_block:
@@ -63,11 +64,12 @@ rule split_block:
     wildcard_constraints:
         block=r"[1-9]\d*",
     input:
-        f"{R}/data/{{variant}}/{{dataset}}_full.npz",
+        recording=f"{R}/data/{{variant}}/{{dataset}}_full.npz",
     output:
         training=f"{R}/data/{{variant}}/splits/{{dataset}}_training_b{{block}}.npz",
         validation=f"{R}/data/{{variant}}/splits/{{dataset}}_validation_b{{block}}.npz",
     params:
+        out_dir=splits_dir,
         layout=config["layout"],
         data=config["data"],
     conda:
@@ -77,20 +79,20 @@ rule split_block:
     benchmark:
         f"{R}/benchmarks/split_block/{{variant}}_{{dataset}}_b{{block}}.tsv"
     script:
-        "../scripts/split_block.py"
+        "../scripts/stage.py"
 
 
 rule normalize:
     input:
-        training_split_file,
+        training=training_split_file,
     output:
-        expand(
+        normalization=expand(
             f"{R}/data/{{{{variant}}}}/normalization/{{{{dataset}}}}_b{{{{block}}}}_{CELL}.npz",
             zip,
             **normalization_grid(),
         ),
     params:
-        settings=normalization_settings(),
+        cells=normalization_cells(),
     conda:
         "../../envs/transdyn.yaml"
     log:
@@ -98,7 +100,7 @@ rule normalize:
     benchmark:
         f"{R}/benchmarks/normalize/{{variant}}_{{dataset}}_b{{block}}.tsv"
     script:
-        "../scripts/normalize.py"
+        "../scripts/stage.py"
 
 
 rule data_figures:
@@ -108,16 +110,8 @@ rule data_figures:
         real=f"{R}/data/real/{{dataset}}_full.npz",
         sim=f"{R}/data/sim/{{dataset}}_full.npz",
     output:
-        figure2=report(
-            f"{R}/figures/figure2_{{dataset}}.png",
-            caption="../report/figure2.rst",
-            category="Data",
-        ),
-        overlay=report(
-            f"{R}/figures/twin_overlay_{{dataset}}.png",
-            caption="../report/twin_overlay.rst",
-            category="Data",
-        ),
+        figure2_path=declared("figure2"),
+        overlay_path=declared("twin_overlay"),
     params:
         layout=config["layout"],
         distributions=config["controllers"]["Sines"]["distributions"],
@@ -130,18 +124,16 @@ rule data_figures:
     benchmark:
         f"{R}/benchmarks/data_figures/{{dataset}}.tsv"
     script:
-        "../scripts/data_figures.py"
+        "../scripts/stage.py"
 
 
 rule manifest:
     # sha256, size, origin and producing config keys of every data file, for
     # the report, the MLflow runs' tags and `transdyn verify`
     input:
-        full_recordings(),
-        split_files(),
-        normalization_files(),
+        files=full_recordings() + split_files() + normalization_files(),
     output:
-        f"{R}/manifest.json",
+        manifest=f"{R}/manifest.json",
     params:
         # the sections data files depend on: a method's settings do not touch it
         config={key: config[key] for key in DATA_CONFIG_SECTIONS + ("twin", "benchmark")},
@@ -152,4 +144,4 @@ rule manifest:
     benchmark:
         f"{R}/benchmarks/manifest/manifest.tsv"
     script:
-        "../scripts/manifest.py"
+        "../scripts/stage.py"

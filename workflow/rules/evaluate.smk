@@ -26,7 +26,7 @@ rule evaluate:
     benchmark:
         f"{R}/benchmarks/evaluate/{{method}}_{JOB}.tsv"
     script:
-        "../scripts/evaluate.py"
+        "../scripts/stage.py"
 
 
 rule track:
@@ -40,7 +40,7 @@ rule track:
         # the start check's finding that the store lacks runs (common.smk)
         store_check=store_check_input,
     output:
-        RUNS,
+        runs=RUNS,
     params:
         tracking=config["tracking"],
         label=results_label(config),
@@ -52,25 +52,24 @@ rule track:
     benchmark:
         f"{R}/benchmarks/track/track.tsv"
     script:
-        "../scripts/track.py"
+        "../scripts/stage.py"
 
 
 rule shift:
     input:
+        unpack(test_split_files),
         training=training_split_file,
-        tests=test_split_list,
         normalization=expand(
             f"{R}/data/{{{{variant}}}}/normalization/{{{{dataset}}}}_b{{{{block}}}}_{CELL}.npz",
             zip,
             **normalization_grid(),
         ),
     output:
-        SHIFT,
+        table=SHIFT,
     params:
-        roles=test_roles,
         test_blocks=test_blocks,
-        settings=normalization_settings(),
-        shift=config["evaluation"]["shift"],
+        cells=normalization_cells(),
+        shift_options=config["evaluation"]["shift"],
         stride=config["evaluation"]["stride"],
         seed=config["training"]["seed"],
     conda:
@@ -80,7 +79,7 @@ rule shift:
     benchmark:
         f"{R}/benchmarks/shift/{{variant}}_{{dataset}}_b{{block}}.tsv"
     script:
-        "../scripts/shift.py"
+        "../scripts/stage.py"
 
 
 rule aggregate:
@@ -92,38 +91,7 @@ rule aggregate:
         # bench_convergence's record: the 4x check beside each method's in-run verdicts
         check=convergence_check(),
     output:
-        [
-            report(f, caption="../report/figure4.rst", category="Results")
-            for f in report_outputs()["figure4"].values()
-        ],
-        [
-            report(f, caption="../report/figure5.rst", category="Results")
-            for f in report_outputs()["figure5"].values()
-        ],
-        [
-            report(
-                report_outputs()[key],
-                caption=f"../report/{REPORT_CAPTIONS[key]}",
-                category="Tables",
-            )
-            for key in REPORT_TABLES
-        ],
-        [
-            report(f, caption="../report/shift_figure.rst", category="Results")
-            for f in report_outputs()["shift_figure"].values()
-        ],
-        report(report_outputs()["shift"], caption="../report/shift.rst", category="Tables"),
-        [
-            report(f, caption="../report/reliability_figure.rst", category="Results")
-            for f in report_outputs()["reliability_figure"].values()
-        ],
-        [
-            report(f, caption="../report/cost_figure.rst", category="Results")
-            for f in report_outputs()["cost_figure"].values()
-        ],
-        report(report_outputs()["cost"], caption="../report/cost.rst", category="Tables"),
-        report_outputs()["report"],
-        report_outputs()["run"],
+        reported("aggregate"),
     params:
         outputs=report_outputs(),
         captions=report_captions(),
@@ -135,7 +103,7 @@ rule aggregate:
     benchmark:
         f"{R}/benchmarks/aggregate/aggregate.tsv"
     script:
-        "../scripts/aggregate.py"
+        "../scripts/stage.py"
 
 
 rule rollout:
@@ -159,4 +127,4 @@ rule rollout:
     benchmark:
         f"{R}/benchmarks/rollout/{{method}}_{ROLLOUT_JOB}.tsv"
     script:
-        "../scripts/rollout.py"
+        "../scripts/stage.py"

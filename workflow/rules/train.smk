@@ -9,11 +9,11 @@ for _method in config["methods"]:
         input:
             unpack(training_inputs),
         output:
-            directory(MODEL.replace("{method}", _method)),
+            model=directory(MODEL.replace("{method}", _method)),
         params:
             method=_method,
             hyperparameters=config["methods"][_method]["hyperparameters"],
-            training=config["training"],
+            training_options=config["training"],
         conda:
             "../../envs/transdyn.yaml"
         log:
@@ -21,4 +21,4 @@ for _method in config["methods"]:
         benchmark:
             f"{R}/benchmarks/{rule_name(_method)}/{JOB}.tsv"
         script:
-            "../scripts/train.py"
+            "../scripts/stage.py"

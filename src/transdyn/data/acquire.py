@@ -15,9 +15,10 @@ from pathlib import Path
 from typing import Mapping
 
 from transdyn.data import dataverse, recordings
-from transdyn.files import write_atomically
-from transdyn.data.blocks import expected_rollouts
+from transdyn.core.files import write_atomically
+from transdyn.core.layout import expected_rollouts
 from transdyn.data.recordings import RecordingError, RecordingTooLarge, check_arrays, load_recording
+from transdyn.data import emulator
 
 SOURCES = ("emulator", "edmond", "local")
 DEFAULT_BASE_URL = "https://edmond.mpg.de"
@@ -184,8 +185,6 @@ def _acquire_edmond(data: Mapping, layout: Mapping, dataset: str, dest: Path) ->
 
 def _acquire_emulator(config: Mapping, dataset: str, dest: Path) -> Path:
     """Record a dataset with the lab emulator and save it in the release format."""
-    from transdyn.data import emulator  # heavy (robot model); only this source needs it
-
     arrays, metadata = emulator.record(dataset, config)
     n_rollouts, min_steps = _layout_limits(config["layout"])
     recordings.check_arrays(arrays, dest.name, n_rollouts=n_rollouts, min_steps=min_steps)

@@ -31,7 +31,10 @@ from pathlib import Path
 from typing import Callable, TypeVar
 
 from transdyn.data.recordings import sha256_of
-from transdyn.files import write_json
+from transdyn.core.files import write_json
+import requests
+from urllib3.exceptions import IncompleteRead, NewConnectionError, ReadTimeoutError
+import pooch
 
 log = logging.getLogger(__name__)
 
@@ -124,9 +127,6 @@ def _classify(error: Exception, timeout_s: float) -> Exception:
 
     The message is the problem alone; callers add the file, URL and config key.
     """
-    import requests
-    from urllib3.exceptions import IncompleteRead, NewConnectionError, ReadTimeoutError
-
     if isinstance(error, requests.HTTPError) and error.response is not None:
         status = error.response.status_code
         text = f"HTTP {status} {error.response.reason or ''}".rstrip()
@@ -214,8 +214,6 @@ def _parse_files(payload, url: str) -> dict[str, ReleaseFile]:
 
 
 def _list(base_url: str, doi: str, timeout_s: float, retries: int, subject: str) -> dict[str, ReleaseFile]:
-    import requests
-
     url = dataset_url(base_url, doi)
 
     def attempt() -> dict[str, ReleaseFile]:
@@ -325,9 +323,6 @@ def _progressbar() -> bool:
 
 def _fetch_once(url: str, entry: ReleaseFile, cache_dir: Path, timeout_s: float) -> Path:
     """One pooch download of url into cache_dir/<name>, checked against the listed MD5."""
-    import pooch
-    import requests
-
     downloader = pooch.HTTPDownloader(timeout=timeout_s, progressbar=_progressbar())
     try:
         return Path(

@@ -25,7 +25,8 @@ import zlib
 
 import numpy as np
 
-from transdyn.data import blocks, controllers, robot, safety
+from transdyn.core.layout import block_size
+from transdyn.data import controllers, robot, safety
 from transdyn.data.driver import Driver
 from transdyn.data.plant import Plant, State
 from transdyn.data.recordings import CHANNELS as _CHANNELS
@@ -108,20 +109,20 @@ def record(dataset: str, config: dict):
         raise ValueError(f"dataset {dataset!r}: the emulator records {sorted(CONTROLLERS)}")
     em, layout = config["emulator"], config["layout"]
     ctrl_cfg = config["controllers"][dataset]
-    block_size = blocks.block_size(layout)
+    per_block = block_size(layout)
     n_steps = layout["n_steps_recorded"]
     plant = Plant.from_config(em, config["safety"])
     rng = _dataset_rng(em, dataset)
     draw_parameters, build_controller = CONTROLLERS[dataset]
     distributions = ctrl_cfg["distributions"][: layout["n_blocks"]]
-    block_params = [draw_parameters(ctrl_cfg, dist, block_size, rng) for dist in distributions]
+    block_params = [draw_parameters(ctrl_cfg, dist, per_block, rng) for dist in distributions]
     # All blocks advance in one lockstep batch: numpy's per-call overhead, not
     # arithmetic, dominates at 3 joints, so a wider batch is nearly free.
     params = {k: np.concatenate([bp[k] for bp in block_params]) for k in block_params[0]}
     desired_fn = build_controller(ctrl_cfg, params, n_steps, rng)
-    n_rollouts = block_size * len(distributions)
+    n_rollouts = per_block * len(distributions)
     log.info("%s: recording %d blocks x %d rollouts x %d steps in lockstep",
-             dataset, len(distributions), block_size, n_steps)
+             dataset, len(distributions), per_block, n_steps)
     q0 = np.tile(np.asarray(em["initial_position"], dtype=float), (n_rollouts, 1))
     arrays = _record_rollouts(plant, desired_fn, q0, config, n_steps, rng)
     metadata = {

@@ -4,7 +4,7 @@ Every effect is one entry of the config's ``emulator.effects`` (its magnitude,
 with the source of the number beside it in config.yaml) and can be switched
 off by setting the entry to ``false``; docs/robot-and-emulator.md has the
 table. `EFFECTS` lists them in that table's order, which the ablation
-(transdyn.ablation) follows.
+(transdyn.experiments.ablation) follows.
 
 State, per rollout and joint (arrays (S, 3)): the motor angle and velocity
 ``qm, vm`` (in joint units: the motor's angle divided by the gear ratio, which

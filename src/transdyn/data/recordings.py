@@ -25,7 +25,7 @@ from typing import Mapping
 
 import numpy as np
 
-from transdyn.files import json_text, write_atomically
+from transdyn.core.files import json_text, write_atomically
 
 CHANNELS = (
     "measured_angles",  # rad

@@ -16,7 +16,8 @@ import logging
 from pathlib import Path
 from typing import Mapping
 
-from transdyn.data import acquire, blocks, recordings
+from transdyn.core.layout import expected_rollouts
+from transdyn.data import acquire, recordings
 from transdyn.data.recordings import DEFAULT_MAX_BYTES, RecordingError, load_recording
 from transdyn.data.splits import split_names
 
@@ -54,7 +55,7 @@ def install_release_twin(data: Mapping, dataset: str, dest, layout: Mapping) -> 
     (and the size bound ``data.max_bytes``)."""
     name = release_name(dataset, "full", "sim")
     path, origin = _fetched(data, name)
-    load_recording(path, n_rollouts=blocks.expected_rollouts(layout), min_steps=int(layout["n_prefix"]) + 1,
+    load_recording(path, n_rollouts=expected_rollouts(layout), min_steps=int(layout["n_prefix"]) + 1,
                    max_bytes=data.get("max_bytes", DEFAULT_MAX_BYTES))
     log.info("sim variant of %s: the release's own twin %s", dataset, name)
     return acquire.install(path, Path(dest), {**origin, "variant": "sim", "dataset": dataset})

@@ -39,7 +39,7 @@ GRAVITY = np.array([0.0, 0.0, -9.81])
 
 def urdf_path() -> str:
     """Path of the finger's URDF shipped by robot-properties-fingers."""
-    from robot_properties_fingers import get_urdf_base_path
+    from robot_properties_fingers import get_urdf_base_path  # heavy: the robot's URDF package, imported where used
 
     return str(get_urdf_base_path("one") / "finger.urdf")
 
@@ -47,7 +47,7 @@ def urdf_path() -> str:
 @lru_cache(maxsize=1)
 def pinocchio_model():
     """The CAD model (Pinocchio `Model`), loaded once per process."""
-    import pinocchio as pin
+    import pinocchio as pin  # heavy: Pinocchio, imported where used
 
     return pin.buildModelFromUrdf(urdf_path())
 
@@ -68,7 +68,7 @@ class Kinematics:
 @lru_cache(maxsize=1)
 def kinematics() -> Kinematics:
     """Read the chain from the Pinocchio model (a serial chain 1 -> 2 -> 3)."""
-    import pinocchio as pin
+    import pinocchio as pin  # heavy: Pinocchio, imported where used
 
     model = pinocchio_model()
     assert model.nv == N_JOINTS and list(model.parents)[1:] == [0, 1, 2]

@@ -13,7 +13,7 @@ Rotation (``benchmark.train_blocks``): training on block k >= 1 takes that
 block's validation and training rollouts (the same positions within the
 block as block 0's) as the extra splits ``validation_b{k}`` and
 ``training_b{k}``; its test sets are the blocks' test splits above, each
-playing the role transdyn.grid.role_blocks gives it.
+playing the role transdyn.core.grid.role_blocks gives it.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from transdyn.data.blocks import block_size, expected_rollouts
+from transdyn.core.layout import block_size, expected_rollouts
 from transdyn.data.recordings import load_metadata, load_recording, save_recording
 
 #: Split names of the release (4 blocks: iid + 3 transfer sets).

@@ -24,7 +24,8 @@ from typing import Iterator
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from transdyn.files import write_atomically
+from transdyn.core.files import write_atomically
+from transdyn.data.recordings import load_recording, observations_actions
 
 N_OBS = 9
 N_ACT = 3
@@ -241,7 +242,6 @@ def windows_from_split(path, horizon: int, history: int, averaging: bool,
                        starts="all", stride: int = 1, dtype=np.float64) -> Windows:
     """Windows of one split file (`{dataset}_{split}.npz`)."""
     # Imported here so windows work on in-memory arrays without the I/O module.
-    from transdyn.data.recordings import load_recording, observations_actions
 
     observations, actions = observations_actions(load_recording(path))
     return Windows(observations, actions, horizon, history, averaging, starts, stride, dtype)
@@ -299,7 +299,7 @@ class Standardization:
         return z * self.target_std + self.target_mean
 
     def save(self, path) -> None:
-        """Write an npz atomically (transdyn.files.write_atomically)."""
+        """Write an npz atomically (transdyn.core.files.write_atomically)."""
         cell = {k: getattr(self, k) for k in self._CELL if getattr(self, k) is not None}
 
         def write(temp: Path) -> None:

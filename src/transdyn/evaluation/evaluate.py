@@ -28,11 +28,11 @@ from pathlib import Path
 import numpy as np
 
 from transdyn.methods import Method, no_change_prediction
-from transdyn.files import json_default, write_atomically
+from transdyn.core.files import json_default, write_atomically
 from transdyn.data.windows import Windows, windows_from_split
 from transdyn.evaluation import metrics as metric_registry
 from transdyn.evaluation.metrics import DEFAULT_METRIC
-from transdyn.provenance import git_commit
+from transdyn.core.revision import git_commit
 
 #: Error types and the observation columns they average over (the order of the 9 observations).
 ERROR_TYPE_COLUMNS = {"angle": slice(0, 3), "velocity": slice(3, 6), "torque": slice(6, 9)}

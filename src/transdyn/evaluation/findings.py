@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from transdyn.core.grid import VARIANTS
 from transdyn.evaluation import inference
 from transdyn.evaluation.inference import ALPHA
 from transdyn.evaluation.label_sets import LABEL_SETS, LINEAR_HIS10, NN_METHODS, family, in_label_set, is_sysid
@@ -309,7 +310,7 @@ def claim_a1(ev: Evidence, label_set: str) -> Row:
     verdict = _by_interval(low, high, A1_TAU_MIN)
     row = Row(f"tau {taus[0]:.3f} over {len(labels)} labels", verdict, low, high,
               _interval_note(verdict, low, high, A1_TAU_MIN), taus[0])
-    return _guarded(row, ev, labels, ("real", "sim"))
+    return _guarded(row, ev, labels, VARIANTS)
 
 
 def _best_learned(sample: _Sample, labels, p: int) -> tuple[str, np.ndarray]:
@@ -349,7 +350,7 @@ def claim_a2(ev: Evidence, label_set: str) -> Row:
     undecided = [name for name, v in verdicts.items() if v == INCONCLUSIVE]
     note = f"undecided: {', '.join(undecided)}" if undecided and FAILS not in verdicts.values() else ""
     row = Row(value, all_of(*verdicts.values()), rlo, rhi, note, ratio[0])
-    return _guarded(row, ev, [best, *sorted(set(winners))], ("real", "sim"))
+    return _guarded(row, ev, [best, *sorted(set(winners))], VARIANTS)
 
 
 # ---- b: the horizon ------------------------------------------------------------------------------

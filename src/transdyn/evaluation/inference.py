@@ -13,6 +13,7 @@ import functools
 import itertools
 
 import numpy as np
+from scipy import stats
 
 #: the level every test of the findings is judged at
 ALPHA = 0.05
@@ -134,8 +135,6 @@ def _pair_log_ratios(errors: np.ndarray) -> np.ndarray:
 def _t_one_sided(ratios: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(p of "mean < 0", p of "mean > 0") per pair: one-sample t-tests over
     the rollouts (axis 0); without spread the sign of the mean is certain."""
-    from scipy import stats
-
     n = ratios.shape[0]
     mean, sd = ratios.mean(axis=0), ratios.std(axis=0, ddof=1)
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -22,6 +22,12 @@ from __future__ import annotations
 import numpy as np
 
 from transdyn.data.windows import N_ACT, N_OBS, start_indices
+import time
+from transdyn.data.recordings import load_recording, observations_actions
+from transdyn.evaluation import evaluate as scoring
+from transdyn.methods import Method, no_change_prediction
+from transdyn.evaluation.evaluate import directory_bytes
+from transdyn.core.revision import git_commit
 
 #: the label prefix of a recursive rollout's method: "rec-linear"
 PREFIX = "rec-"
@@ -98,12 +104,6 @@ def evaluate_rollouts(model_dir, split_paths: dict, stride: int, horizons, metad
     one-step model's history, averaging and training facts; "recursive_of"
     the one-step model's directory; predict_us_per_window the rollout's
     cost per window, comparable with a direct model's)."""
-    import time
-
-    from transdyn.data.recordings import load_recording, observations_actions
-    from transdyn.evaluation import evaluate as scoring
-    from transdyn.methods import Method, no_change_prediction
-
     metrics = tuple(metrics or (scoring.DEFAULT_METRIC,))
     model = Method.load(model_dir)
     horizons = sorted({int(p) for p in horizons})
@@ -134,9 +134,6 @@ def evaluate_rollouts(model_dir, split_paths: dict, stride: int, horizons, metad
 
 
 def _metadata(model, model_dir, stride, horizon, given, metrics, seconds, n_windows) -> dict:
-    from transdyn.evaluation.evaluate import directory_bytes
-    from transdyn.provenance import git_commit
-
     setting = model.setting_
     meta = dict(method=recursive_name(model.name), p=int(horizon), h=int(setting["history"]),
                 averaging=bool(setting["averaging"]), stride=int(stride), recursive_of=str(model_dir),

@@ -14,9 +14,12 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from transdyn.grid import method_label, role_blocks
+from transdyn.core.grid import method_label, role_blocks
 from transdyn.evaluation.evaluate import ERROR_TYPES, RELIABILITY, check_test_split, errors_by_metric, load_errors
 from transdyn.evaluation.metrics import RELIABILITY_LEVELS
+from scipy import stats
+import hashlib
+import json
 
 COLUMNS = ("variant", "dataset", "block", "method", "label", "p", "h", "averaging", "split", "split_kind",
            "test_block", "rollout", "metric", "error_type", "error", "baseline")
@@ -180,8 +183,6 @@ def shift_errors(df: pd.DataFrame, shift: pd.DataFrame, metric: str, error_type:
     iid = per_split[per_split["split"] == "test_iid"].set_index(_MODEL_CELL)["error"].rename("iid_error")
     out = per_split.join(iid, on=_MODEL_CELL)
     out["ratio"] = out["error"] / out["iid_error"]
-    if "block" not in shift:   # shift files older than the rotation: block 0's
-        shift = shift.assign(block=0)
     measured = shift[_SHIFT_KEYS + ["mmd2", "p_value", "outside_box"]].astype({"averaging": bool, "block": "int64"})
     out = out.astype({"averaging": bool}).merge(measured, on=_SHIFT_KEYS, how="left")
     return out.assign(metric=metric, error_type=error_type)
@@ -229,8 +230,6 @@ def shift_growth(table: pd.DataFrame) -> pd.DataFrame:
     """Per (variant, dataset, method, p): how fast the error ratio grows with
     the measured shift over the method's (label, split) points: the least-
     squares slope of log(ratio) on MMD^2 and Spearman's rho with its p-value."""
-    from scipy import stats
-
     rows = []
     for keys, group in table.dropna(subset=["mmd2", "ratio"]).groupby(["variant", "dataset", "method", "p"]):
         finite = group[np.isfinite(group["ratio"]) & (group["ratio"] > 0)]
@@ -353,9 +352,6 @@ def is_unconverged(value) -> bool:
 def hyperparameters_digest(hyperparameters: dict) -> str:
     """A short fingerprint of one method's hyper-parameters (canonical JSON),
     so that a convergence check is matched to the budget it measured."""
-    import hashlib
-    import json
-
     return hashlib.sha256(json.dumps(hyperparameters, sort_keys=True).encode()).hexdigest()[:12]
 
 

@@ -17,6 +17,7 @@ from torch import nn
 from transdyn.data.windows import Standardization, Windows
 from transdyn.methods.base import Method
 from transdyn.methods.plateau import Plateau, average_decay
+import copy
 
 # Denormal floats take the CPU's slow path: as Adam's second moments and the
 # gradients of nearly settled units fall below ~1e-38, a step at p = 100
@@ -185,8 +186,6 @@ class WeightAverage:
     (plateau.average_decay)."""
 
     def __init__(self, net: nn.Module, decay: float | None):
-        import copy
-
         self.net, self.decay, self.steps = net, float(decay or 0.0), 0
         if not 0.0 <= self.decay < 1.0:
             raise ValueError(f"weight_average must be in [0, 1), got {decay}")

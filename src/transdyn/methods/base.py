@@ -7,8 +7,8 @@ the full window matrix, so it must train from minibatches or streamed sums.
 
 Adding a method: subclass `Method`, implement `_fit`, `_predict`,
 `_save_state`, `_load_state`, decorate with `@register("name")`, add the
-module and the settings it supports to `BUILTIN` in `transdyn.methods.registry`, and
-add a config block under `methods:` (see docs/extending.md, "Adding a method"). A class
+module and the cells it supports to `BUILTIN` in `transdyn.methods.registry`, and
+add a config entry under `methods:` (see docs/extending.md, "Adding a method"). A class
 registered at run time, outside `BUILTIN`, declares `support` itself.
 """
 
@@ -22,7 +22,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from transdyn.files import json_text, make_temp_dir, replace_directory
+from transdyn.core.files import json_text, make_temp_dir, replace_directory
 from transdyn.data.windows import Standardization, Windows
 from transdyn.methods.registry import Support, get
 

@@ -179,7 +179,7 @@ GRID_KEYS = ("lr", "layers", "unit_groups", "l0_lambda")
 class EquationLearner(TorchGridMethod):
     """EQL with division output and L0 gates; averaged inputs only.
 
-    Hyper-parameters (config block `methods: eql:`):
+    Hyper-parameters (config entry `methods: eql:`):
       grid: {lr, layers, unit_groups, l0_lambda} lists; the full product is
         searched. layers = number of hidden layers; unit_groups = u, the number
         of units of *each* type (identity, sin, cos, multiplication) per layer.

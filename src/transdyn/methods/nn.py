@@ -57,7 +57,7 @@ GRID_KEYS = ("lr", "l2", "layers", "units")
 class NeuralNetwork(TorchGridMethod):
     """ReLU MLP on the standardized change; every (p, h, averaging) supported.
 
-    Hyper-parameters (config block `methods: nn:`):
+    Hyper-parameters (config entry `methods: nn:`):
       grid: {lr, l2, layers, units} lists; the full product is searched.
         layers = number of hidden layers, as the paper words it (the
         reference code's num_layers also counted the output layer);

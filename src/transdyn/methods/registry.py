@@ -1,5 +1,5 @@
 """The method registry: which methods exist, where each built-in lives and
-the (p, h, averaging) settings it supports; the hyper-parameters a method
+the (p, h, averaging) cells it supports; the hyper-parameters a method
 accepts are its constructor's, as in scikit-learn.
 
 Built-in methods are imported on first use (`get`), so a job that trains or
@@ -28,7 +28,7 @@ REGISTRY: dict[str, type] = {}
 
 @dataclass(frozen=True)
 class Support:
-    """The settings a method can be run at (None = any)."""
+    """The cells a method can be run at: allowed p, h and averaging (None = any)."""
 
     horizons: tuple[int, ...] | None = None
     histories: tuple[int, ...] | None = None
@@ -62,7 +62,7 @@ def register(name: str):
 
 class Builtin(NamedTuple):
     module: str        # imported by `get` on first use; it registers the class
-    support: Support   # the (p, h, averaging) settings the method can run at
+    support: Support   # the (p, h, averaging) cells the method can run at
 
 
 #: system identification: history 1 only (the model takes one state), no
@@ -105,7 +105,7 @@ def get(name: str) -> type:
 
 
 def support(name: str) -> Support:
-    """The settings method `name` supports, without importing a built-in's module."""
+    """The cells method `name` supports, without importing a built-in's module."""
     if name in REGISTRY:
         return REGISTRY[name].support
     if name in BUILTIN:

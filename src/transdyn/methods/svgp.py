@@ -43,6 +43,8 @@ from transdyn.methods.base import Method
 from transdyn.methods.registry import register
 from transdyn.methods.plateau import Plateau
 from transdyn.data.windows import Windows
+from scipy.linalg import solve_triangular
+from scipy.cluster.vq import kmeans2
 
 STATE_FILE = "svgp_parameters.npz"
 SHAPE_FILE = "svgp.json"
@@ -57,7 +59,7 @@ def build_model(input_dim: int, n_outputs: int, inducing: np.ndarray, num_data: 
     SeparateIndependent(n_outputs SE-ARD kernels) and one shared Z.
     num_data scales the minibatch likelihood term to the full training set.
     """
-    import gpflow
+    import gpflow  # heavy: GPflow (TensorFlow), imported where used
 
     kernels = [gpflow.kernels.SquaredExponential(variance=1.0, lengthscales=np.full(input_dim, lengthscale))
                for _ in range(n_outputs)]
@@ -79,7 +81,7 @@ def se_ard_covariances(model, x):
     expanded into matrix products so no (L, N, D) tensor is built (D is
     about 3000 at p = 1000).
     """
-    import gpflow
+    import gpflow  # heavy: GPflow (TensorFlow), imported where used
     import tensorflow as tf
 
     kernels = model.kernel.kernels
@@ -110,7 +112,7 @@ def posterior_marginals(model, x):
     A = Lmm^-1 Kmn (L, M, N), whitened u = Lmm v, q(v) = N(q_mu, S S^T):
     mean = A^T q_mu, var = diag(Knn) - sum_m A^2 + sum_m (S^T A)^2.
     """
-    import tensorflow as tf
+    import tensorflow as tf  # heavy: TensorFlow, imported where used
 
     kmm, kmn, knn = se_ard_covariances(model, x)
     a = tf.linalg.triangular_solve(tf.linalg.cholesky(kmm), kmn, lower=True)   # (L, M, N)
@@ -126,7 +128,7 @@ def negative_elbo(model, x, z):
     As gpflow's SVGP.training_loss: the expected log likelihood of the batch,
     scaled by num_data / b to the full training set, minus KL(q(v) || N(0, I)).
     """
-    import tensorflow as tf
+    import tensorflow as tf  # heavy: TensorFlow, imported where used
 
     mean, var = posterior_marginals(model, x)
     expected = tf.reduce_sum(model.likelihood.variational_expectations(x, mean, var, z))
@@ -141,14 +143,14 @@ def unconstrained_values(model) -> dict[str, np.ndarray]:
     than the constrained values, whose softplus inverse need not round-trip
     bit for bit) makes snapshots and save/load exact.
     """
-    from gpflow.utilities import parameter_dict
+    from gpflow.utilities import parameter_dict  # heavy: GPflow (TensorFlow), imported where used
 
     return {name: param.unconstrained_variable.numpy().copy() for name, param in parameter_dict(model).items()}
 
 
 def assign_unconstrained(model, values: dict[str, np.ndarray]) -> None:
     """Inverse of unconstrained_values: write every parameter's unconstrained variable."""
-    from gpflow.utilities import parameter_dict
+    from gpflow.utilities import parameter_dict  # heavy: GPflow (TensorFlow), imported where used
 
     params = parameter_dict(model)
     if set(params) != set(values):
@@ -161,9 +163,7 @@ def posterior_mean_arrays(model) -> dict[str, np.ndarray]:
     """The posterior mean of a whitened shared-Z SVGP as numpy arrays:
     z (M, D), inv_lengthscale (L, D), variance (L,), alpha (L, M), where
     mean_l(x) = variance_l exp(-|x - z|^2_l / 2) @ alpha_l (zero mean function)."""
-    import gpflow
-    from scipy.linalg import solve_triangular
-
+    import gpflow  # heavy: GPflow (TensorFlow), imported where used
     if not isinstance(model.mean_function, gpflow.mean_functions.Zero):
         raise ValueError("posterior_mean_arrays assumes GPflow's zero mean function")
     kernels = model.kernel.kernels
@@ -185,9 +185,7 @@ def posterior_variance_arrays(model) -> dict[str, np.ndarray]:
     with var_l(x) = variance_l + k_l(x, Z) q_l k_l(Z, x), i.e. q_l = Lmm^-T
     (S S^T - I) Lmm^-1 for the whitened q(v) = N(q_mu, S S^T) (the variance
     of posterior_marginals), and noise (L,), the likelihood's variances."""
-    import gpflow
-    from scipy.linalg import solve_triangular
-
+    import gpflow  # heavy: GPflow (TensorFlow), imported where used
     arrays = posterior_mean_arrays(model)
     q_sqrt, jitter = model.q_sqrt.numpy(), gpflow.config.default_jitter()
     m = arrays["z"].shape[0]
@@ -263,7 +261,6 @@ def initial_inducing(train: Windows, stats, m: int, init: str, rng: np.random.Ge
     """
     if init == "random":
         return stats.scale_inputs(train.inputs(np.sort(rng.choice(train.n, size=m, replace=False))))
-    from scipy.cluster.vq import kmeans2
 
     rows = np.sort(rng.choice(train.n, size=min(train.n, 20 * m), replace=False))
     x = stats.scale_inputs(train.inputs(rows))
@@ -389,7 +386,7 @@ class SparseVariationalGP(Method):
         hyper-parameters instead of crawling after them. A plateau cut traces
         the step again with the smaller gamma (twice per fit at most).
         """
-        import gpflow
+        import gpflow  # heavy: GPflow (TensorFlow), imported where used
         import tensorflow as tf
 
         model = self.model_
@@ -420,7 +417,7 @@ class SparseVariationalGP(Method):
         (methods/plateau.py), checked every eval_every steps, at most n_steps;
         keeps the best snapshot. A plateau cut scales Adam's learning rate and
         the natural-gradient step alike."""
-        import tensorflow as tf
+        import tensorflow as tf  # heavy: TensorFlow, imported where used
 
         hp = self.hyperparameters
         n_steps, every = int(hp["n_steps"]), int(hp["eval_every"]) or int(hp["n_steps"])
@@ -463,7 +460,7 @@ class SparseVariationalGP(Method):
     def _mean_function(self):
         """The compiled posterior mean x (b, D) -> (b, 9), traced once per model,
         for the validation checks during training (eager GPflow is slow)."""
-        import tensorflow as tf
+        import tensorflow as tf  # heavy: TensorFlow, imported where used
 
         if self._mean_fn is None:
             model = self.model_

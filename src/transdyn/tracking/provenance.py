@@ -24,20 +24,21 @@ import hashlib
 import json
 import os
 import re
-import subprocess
 from collections.abc import Iterable, Mapping
 from datetime import UTC, datetime
 from pathlib import Path
 
 from transdyn.data.recordings import load_metadata, sha256_of
-from transdyn.files import json_default, write_json
-from transdyn.grid import results_label
+from transdyn.core.files import json_default, write_json
+from transdyn.core.grid import DATASETS, VARIANTS, results_label
+from transdyn.data.splits import training_split
+import pandas as pd
 
 
 FILE_TYPES = ("recording", "split", "normalization")
 
-_VARIANT = r"(?P<variant>real|sim)"
-_DATASET = r"(?P<dataset>Sines|GPs)"
+_VARIANT = rf"(?P<variant>{'|'.join(VARIANTS)})"
+_DATASET = rf"(?P<dataset>{'|'.join(DATASETS)})"
 _PATTERNS = {
     "recording": re.compile(rf"(?:^|/)data/{_VARIANT}/{_DATASET}_full\.npz$"),
     "split": re.compile(
@@ -141,8 +142,6 @@ def _sidecar(path: Path) -> dict:
 
 def _source_and_keys(path: Path, file_type: str, fields: Mapping) -> tuple[dict, tuple[str, ...]]:
     if file_type == "normalization":
-        from transdyn.data.splits import training_split
-
         training = path.parent.parent / "splits" / f"{fields['dataset']}_{training_split(int(fields['block']))}.npz"
         return {"type": "derived", "from": [str(training)]}, _CONFIG_KEYS["normalization"]
     metadata = _sidecar(path)
@@ -201,20 +200,20 @@ def describe(path: str | os.PathLike, config: Mapping) -> dict:
     }
 
 
-def write_manifest(paths: Iterable[str | os.PathLike], out_path: str | os.PathLike, config: Mapping) -> dict:
-    """Describe every path and write the manifest JSON to out_path atomically.
+def write_manifest(files: Iterable[str | os.PathLike], manifest: str | os.PathLike, config: Mapping) -> dict:
+    """Describe every data file and write the manifest JSON to `manifest` atomically.
 
     Returns {"label", "data_source", "created" (ISO 8601, UTC), "files":
     {path as given: describe(path)}}, files sorted by path."""
-    entries = [describe(path, config) for path in paths]
-    manifest = {
+    entries = [describe(path, config) for path in files]
+    content = {
         "label": results_label(config),
         "data_source": config["data"]["source"],
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
         "files": {entry["path"]: entry for entry in sorted(entries, key=lambda e: e["path"])},
     }
-    write_json(out_path, manifest)
-    return manifest
+    write_json(manifest, content)
+    return content
 
 
 def load_manifest(manifest_path: str | os.PathLike) -> dict:
@@ -276,8 +275,6 @@ def source_summary(source: Mapping) -> str:
 def input_hashes_table(manifest: Mapping):
     """pandas DataFrame of the manifest's files for the report: path, file_type,
     sha256 (first 12 hex digits), size_mb, source (one-line summary)."""
-    import pandas as pd
-
     rows = [{"path": entry["path"], "file_type": entry["file_type"], "sha256": entry["sha256"][:12],
              "size_mb": round(entry["size"] / 1e6, 3), "source": source_summary(entry["source"])}
             for entry in manifest["files"].values()]
@@ -329,15 +326,3 @@ def unpinned_note(manifest: Mapping) -> str | None:
     if not parts:
         return None
     return "; ".join(parts) + " (pin them in data.edmond.sha256)"
-
-
-def git_commit() -> str:
-    """Short hash of the checkout this library runs from, or "unknown"
-    (no git, not a repository, e.g. an installed wheel)."""
-    try:
-        done = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent,
-                              capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    commit = done.stdout.strip()
-    return commit if done.returncode == 0 and commit else "unknown"

@@ -33,6 +33,7 @@ from transdyn.data import emulator, recordings, splits, twin
 from transdyn.data.plant import EFFECTS
 from transdyn.data.windows import Windows, compute_standardization
 from transdyn.evaluation.evaluate import error_name, evaluate_split
+from transdyn.methods import get
 
 log = logging.getLogger(__name__)
 
@@ -96,8 +97,6 @@ def _windows(data, horizon: int, history: int, starts="all", stride: int = 1) ->
 
 def _score(model_spec, data: dict, horizon: int, config: dict) -> float:
     """Mean eq. (2) angle error (rad) of one model fitted on data's training split."""
-    from transdyn.methods import get
-
     _, method, history, extra, scored_on = model_spec
     train = _windows(data["training"], horizon, history)
     validation = _windows(data["validation"], horizon, history, stride=5)

@@ -9,9 +9,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import jsonschema
 import yaml
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
+from transdyn.core.layout import block_size
+
+REPO_ROOT = Path(__file__).resolve().parents[3]
 WORKFLOW_DIR = REPO_ROOT / "workflow"
 DEFAULT_CONFIG = WORKFLOW_DIR / "config" / "config.yaml"
 SCHEMA = WORKFLOW_DIR / "schemas" / "config.schema.yaml"
@@ -47,8 +50,6 @@ def _read_yaml(path: Path) -> dict:
 
 def validate(config: dict) -> dict:
     """Check the config against the schema and the cross-key rules."""
-    import jsonschema
-
     schema = _read_yaml(SCHEMA)
     validator = jsonschema.Draft202012Validator(schema)
     errors = sorted(validator.iter_errors(config), key=lambda e: list(e.absolute_path))
@@ -57,7 +58,6 @@ def validate(config: dict) -> dict:
         key = ".".join(str(p) for p in err.absolute_path) or "<top level>"
         raise ConfigError(f"config key '{key}': {err.message}")
     check_consistency(config)
-    check_methods(config)
     return config
 
 
@@ -94,7 +94,7 @@ def report_config(config: dict) -> dict:
         "distributions": {d: config["controllers"][d]["distributions"] for d in config["benchmark"]["datasets"]},
         "evaluation": {key: config["evaluation"][key] for key in ("stride", "metrics")},
         "training": {"seed": config["training"]["seed"]},
-        "methods": {name: {"hyperparameters": block["hyperparameters"]} for name, block in config["methods"].items()},
+        "methods": {name: {"hyperparameters": entry["hyperparameters"]} for name, entry in config["methods"].items()},
         "report": config["report"],
         "tracking": config["tracking"],
     }
@@ -109,8 +109,6 @@ def source_label(source: str) -> str:
 
 def check_consistency(config: dict) -> None:
     """Rules the schema cannot express, each naming its key."""
-    from transdyn.data.blocks import block_size
-
     layout = config["layout"]
     steps = layout["n_steps_recorded"] - layout["n_prefix"]
     longest = max(config["benchmark"]["horizons"]) + max(config["benchmark"]["histories"])
@@ -141,7 +139,6 @@ def check_consistency(config: dict) -> None:
     absent = [d for d in config["benchmark"]["datasets"] if d not in data["datasets"]]
     if absent:
         raise ConfigError(f"config key 'benchmark.datasets': {absent} not in data.datasets")
-    _check_metrics(config)
 
 
 def train_blocks(config: dict) -> list[int]:
@@ -158,114 +155,6 @@ def _check_train_blocks(config: dict) -> None:
     if outside:
         raise ConfigError(f"config key 'benchmark.train_blocks': {outside} not a block of the layout "
                           f"(layout.n_blocks = {n_blocks}: blocks 0..{n_blocks - 1})")
-
-
-def _check_metrics(config: dict) -> None:
-    """evaluation.metrics are registered; report.rank_metric is one of them."""
-    from transdyn.evaluation import metrics
-
-    chosen = config["evaluation"]["metrics"]
-    unknown = [name for name in chosen if name not in metrics.names()]
-    if unknown:
-        raise ConfigError(f"config key 'evaluation.metrics': {unknown} not registered; known: {metrics.names()}")
-    rank_metric = config["report"]["rank_metric"]
-    if rank_metric not in chosen:
-        raise ConfigError(f"config key 'report.rank_metric': {rank_metric!r} is not in evaluation.metrics {chosen}")
-    if metrics.get(rank_metric).needs_variance:
-        raise ConfigError(f"config key 'report.rank_metric': {rank_metric!r} scores a predicted distribution, "
-                          "which only some methods give; rank by an error metric (mae, rmse)")
-
-
-def check_methods(config: dict) -> None:
-    """Every configured method is registered, given only hyper-parameters its
-    constructor accepts, and asked only for settings it supports."""
-    from transdyn import methods  # declarations only: no torch/TensorFlow import here
-
-    for name, block in config["methods"].items():
-        if name not in methods.names():
-            raise ConfigError(f"config key 'methods.{name}': no such method; registered: {methods.names()}")
-        _check_hyperparameters(name, block.get("hyperparameters") or {}, methods.hyperparameters(name))
-        support = methods.support(name)
-        allowed = {"horizons": support.horizons, "histories": support.histories,
-                   "averaging": support.averaging}
-        for key, supported in allowed.items():
-            asked = block.get(key)
-            if asked is None or supported is None:
-                continue
-            bad = [v for v in asked if v not in supported]
-            if bad:
-                raise ConfigError(
-                    f"config key 'methods.{name}.{key}': {name} does not support {bad} "
-                    f"(supported: {list(supported)})"
-                )
-
-
-def _check_hyperparameters(name: str, given: dict, accepted: frozenset[str] | None) -> None:
-    """Refuse a hyper-parameter the method's constructor does not take (a typo
-    would otherwise fail only when its training job starts, or be ignored)."""
-    if accepted is None:  # a run-time method whose constructor takes **kwargs
-        return
-    unknown = sorted(set(given) - accepted)
-    if unknown:
-        raise ConfigError(
-            f"config key 'methods.{name}.hyperparameters.{unknown[0]}': not a hyper-parameter of {name}; "
-            f"accepted: {sorted(accepted)}"
-        )
-
-
-def method_settings(config: dict, name: str) -> list[dict]:
-    """The (variant, dataset, block, p, h, averaging) cells method `name`
-    trains on: the benchmark grid, narrowed by its config block and by its
-    support, for every training block."""
-    from transdyn import methods
-
-    block, bench = config["methods"][name], config["benchmark"]
-    support = methods.support(name)
-    cells = []
-    for variant in bench["variants"]:
-        if variant not in block["variants"]:
-            continue
-        for dataset, train in ((d, b) for d in bench["datasets"] for b in train_blocks(config)):
-            for p in block.get("horizons", bench["horizons"]):
-                for h in block.get("histories", bench["histories"]):
-                    for avg in block.get("averaging", bench["averaging"]):
-                        in_grid = p in bench["horizons"] and h in bench["histories"] and avg in bench["averaging"]
-                        if in_grid and support.allows(p, h, avg):
-                            cells.append(dict(variant=variant, dataset=dataset, block=train, p=p, h=h,
-                                                      averaging=avg))
-    return cells
-
-
-def model_keys(config: dict, method: str | None = None) -> list[str]:
-    """transdyn.grid.model_key of every model the protocol trains (of one
-    method, if given): paths and MLflow runs use it."""
-    from transdyn.grid import model_key
-
-    names = [method] if method else list(config["methods"])
-    return [model_key(c["variant"], c["dataset"], c["block"], m, c["p"], c["h"], c["averaging"])
-            for m in names for c in method_settings(config, m)]
-
-
-def recursive_horizons(config: dict) -> list[int]:
-    """evaluation.recursive.horizons that are horizons of the benchmark grid
-    (a rollout ranks beside the direct models of its horizon; [] where not
-    given: no rollouts)."""
-    grid = {int(p) for p in config["benchmark"]["horizons"]}
-    return [int(p) for p in config["evaluation"].get("recursive", {}).get("horizons", []) if int(p) in grid]
-
-
-def recursive_keys(config: dict, method: str | None = None) -> list[tuple[str, str]]:
-    """(key of the rollout's errors, key of the one-step model it rolls out)
-    for every p = 1 model of the protocol (of one method, if given) and every
-    recursive horizon: ("real/Sines/b0/rec-linear/p10_h1_raw", "real/Sines/b0/linear/p1_h1_raw")."""
-    from transdyn.evaluation.recursive import recursive_name
-    from transdyn.grid import model_key
-
-    names = [method] if method else list(config["methods"])
-    return [(model_key(c["variant"], c["dataset"], c["block"], recursive_name(m), p, c["h"], c["averaging"]),
-             model_key(c["variant"], c["dataset"], c["block"], m, 1, c["h"], c["averaging"]))
-            for m in names for c in method_settings(config, m) if c["p"] == 1
-            for p in recursive_horizons(config)]
 
 
 def load_config(*overlays: str | Path) -> dict:

@@ -8,6 +8,12 @@ as the paper's figures do ("avg-nn-his10")."""
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
+#: the data variants: the robot's recordings and their simulated twin
+VARIANTS = ("real", "sim")
+#: the datasets: the two controller families of the release
+DATASETS = ("Sines", "GPs")
 AVERAGING_TAGS = {True: "avg", False: "raw"}
 #: a cell's short form, with Snakemake's wildcard names: p = horizon, h = history, avg = averaging tag
 CELL = "p{p}_h{h}_{avg}"
@@ -29,6 +35,46 @@ def is_averaging(tag: str) -> bool:
 def cell_name(horizon: int, history: int, averaging: bool) -> str:
     """"p{horizon}_h{history}_{avg|raw}", the last part of a model's key."""
     return CELL.format(p=int(horizon), h=int(history), avg=averaging_tag(averaging))
+
+
+class Cell(NamedTuple):
+    """One (horizon p, history h, averaging) of the grid: a model's input
+    layout, the last part of its key ("p10_h1_avg")."""
+
+    p: int
+    h: int
+    averaging: bool
+
+    @classmethod
+    def parse(cls, values) -> "Cell":
+        """From [p, h, "avg" | "raw"] as the rules and paths write it."""
+        p, h, tag = values
+        return cls(int(p), int(h), is_averaging(tag))
+
+    @property
+    def name(self) -> str:
+        return cell_name(self.p, self.h, self.averaging)
+
+    @property
+    def wildcards(self) -> dict:
+        """{p, h, avg} as Snakemake's wildcards spell them."""
+        return {"p": self.p, "h": self.h, "avg": averaging_tag(self.averaging)}
+
+
+def cells(benchmark: dict) -> list[Cell]:
+    """Every cell of the benchmark grid (the config's benchmark section), in
+    the order horizons, histories, averaging."""
+    return [Cell(int(p), int(h), bool(a)) for p in benchmark["horizons"] for h in benchmark["histories"]
+            for a in benchmark["averaging"]]
+
+
+#: the wildcards whose values are integers
+INTEGER_WILDCARDS = ("block", "p", "h")
+
+
+def typed_wildcards(wildcards: dict) -> dict:
+    """A job's wildcards with block, p and h as ints (avg stays "avg" | "raw")."""
+    return {name: int(value) if name in INTEGER_WILDCARDS else value for name, value in wildcards.items()}
 
 
 def block_tag(block: int) -> str:

@@ -4,7 +4,6 @@ embedded) that says first what the run does and does not confirm."""
 from __future__ import annotations
 
 import base64
-import glob
 import html
 import json
 import math
@@ -17,8 +16,11 @@ import pandas as pd
 
 from transdyn.evaluation import metrics
 from transdyn.evaluation.findings import FAILS, HOLDS, INCONCLUSIVE, UNTESTABLE
-from transdyn.files import write_atomically
-from transdyn.provenance import git_commit
+from transdyn.core.files import write_atomically
+from transdyn.core.revision import git_commit
+from transdyn.core.config import source_label
+from transdyn.core.config import train_blocks
+from transdyn.core.grid import block_tag
 
 EMULATOR_WARNING = "These data come from the lab emulator, not from the real robot"
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -42,8 +44,6 @@ def _tau_text(corr: dict | None) -> str:
 
 def _described(source: str) -> str:
     """The source's name with what it is, e.g. "edmond: real robot (Edmond release)"."""
-    from transdyn.config import source_label
-
     try:
         return f"{source}: {source_label(source)}"
     except KeyError:
@@ -522,50 +522,12 @@ def report_commit(path) -> str | None:
     return match.group(1) if match else None
 
 
-def write_csv(df: pd.DataFrame, path, index: bool = False) -> Path:
-    """A table as CSV, written atomically (for results/tables/)."""
-    path = Path(path)
-    write_atomically({path: lambda temp: df.to_csv(temp, index=index)})
-    return path
-
-
-
-
-def benchmark_record(path) -> dict | None:
-    """The last line of a Snakemake benchmark file: {"s": wall seconds,
-    "max_rss_mb": peak RSS, NaN where Snakemake measured none}; None if the
-    file holds no line."""
-    frame = pd.read_csv(path, sep="\t")
-    if not len(frame):
-        return None
-    return {"s": float(frame["s"].iloc[-1]),
-            "max_rss_mb": float(pd.to_numeric(frame["max_rss"], errors="coerce").iloc[-1])}
-
-
-def timings_table(benchmark_dir="results/benchmarks"):
-    """Per-rule wall time from Snakemake's benchmark: files (sum and max)."""
-    rows = []
-    for path in sorted(glob.glob(f"{benchmark_dir}/*/*.tsv")):
-        record = benchmark_record(path)
-        if record:
-            rows.append({"rule": Path(path).parent.name, **record})
-    if not rows:
-        return pd.DataFrame(columns=["rule", "jobs", "total_s", "max_job_s", "max_rss_mb"])
-    df = pd.DataFrame(rows)
-    return (df.groupby("rule").agg(jobs=("s", "size"), total_s=("s", "sum"), max_job_s=("s", "max"),
-                                   max_rss_mb=("max_rss_mb", "max"))
-            .reset_index().sort_values("total_s", ascending=False))
-
-
 def _metric_text(name: str) -> str:
     return f"{name}: {metrics.get(name).summary}"
 
 
 def budget_notes(config: dict) -> dict:
     """What this budget trims, printed next to the figures."""
-    from transdyn.config import train_blocks
-    from transdyn.grid import block_tag
-
     methods = config["methods"]
     notes = {
         "budget": config["budget"],
@@ -579,37 +541,11 @@ def budget_notes(config: dict) -> dict:
         "metrics (tables)": ", ".join(config["evaluation"]["metrics"]),
         "ranked by (Figures 4-5, tau, findings)": _metric_text(config["report"]["rank_metric"]),
     }
-    for name, block in methods.items():
-        notes[f"{name} hyper-parameters"] = json.dumps(block["hyperparameters"], sort_keys=True)
+    for name, entry in methods.items():
+        notes[f"{name} hyper-parameters"] = json.dumps(entry["hyperparameters"], sort_keys=True)
     return notes
 
 
-#: report title of each table written to results/tables/ (key: its report_outputs() entry)
-TABLE_TITLES = {"gap_intervals": ("Transfer gap per label and horizon (real, angle), with 95 % bootstrap intervals "
-                                  "and Holm-adjusted permutation tests"),
-                "best_pair": "The two best labels compared (real, angle): runner-up minus best, paired over "
-                             "test rollouts, with a 95 % bootstrap interval and a sign-flip p-value",
-                "summary": "Mean / median error per method, horizon and split",
-                "calibration": "Calibration of predicted distributions (real and sim, angle): Gaussian NLL, "
-                               "coverage of the central 50 % and 90 % intervals, sharpness (mean predicted std, "
-                               "rad) beside the observed mean absolute error, iid and transfer",
-                "diverged": "Diverged test rollouts (recursive rollouts, and any label with one; real and sim, "
-                            "angle): reported as inf error, never dropped",
-                "transfer_gap": "Transfer gap (transfer minus iid)",
-                "ranks": "Average rank (real data; angle and velocity; all horizons), per label set, with 95 % "
-                         "bootstrap intervals and the probability of being best",
-                "convergence": "Training convergence per method (converged: ended by early stopping, or a "
-                               "flat validation curve at the cap; check_cells / worst_gap_4x: sample cells "
-                               "where bench_convergence trained with 4x the cap and the patience at these "
-                               "hyper-parameters, and the largest relative score gap it found)"}
-
-
-COST_TITLE = ("Cost per model (fit s, warm prediction µs per window, fitted parameters, bytes on disk, "
-              "the train job's peak RSS MB) and its mean angle error")
-SHIFT_TITLE = ("Error growth with covariate shift (per method and horizon: slope of log(error / iid error) "
-               "on MMD^2, Spearman's rho)")
-ROTATION_TITLE = ("Rotation over training blocks (real, the paper's methods): per training block, the best "
-                  "labels, the Kendall tau of its iid and transfer orderings, and claims d2 and d3")
 INPUTS_TITLE = "Input data (sha256, size, origin; `transdyn verify` re-checks them)"
 UNCONVERGED_TITLE = ("Models not converged by the plateau rule (tail_improvement: relative fall of the best "
                      "validation loss over the last `patience` checks)")

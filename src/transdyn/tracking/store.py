@@ -6,20 +6,14 @@ Contract (docs/architecture.md, "Tracking"):
   sqlite store at ``results/mlflow/mlflow.db``; artifacts of a sqlite store
   live in ``artifacts/`` beside the database (``results/mlflow/artifacts`` by
   default). For an ``http(s)://`` URI the server decides where artifacts go.
-* ``init_store`` runs once, in one process, before any parallel job. MLflow
-  3.18 corrupts a *fresh* sqlite store when several processes migrate it at
-  once, and racing processes can create the same experiment twice; so the
-  logging functions refuse to create either (they raise and name
-  ``init_store``).
+* One process writes: the track job creates and migrates the store
+  (``init_store``) and logs every model's run; the aggregate job, after it,
+  logs the report's. The logging functions refuse to create a store or an
+  experiment (they raise and name ``init_store``), so a stray writer fails
+  instead of migrating a store twice.
 * Every run carries the tag ``transdyn.key``. Logging a key again replaces its
   run: the new run is logged completely first, then the older runs with that
   key are deleted, so a failed rerun leaves the previous result in place.
-* The find-create-delete sequence holds an exclusive ``fcntl.flock`` on a
-  lock file beside the sqlite database (``<db>.lock``). For an http URI the
-  lock is ``results/mlflow/tracking.lock`` under the working directory, which
-  serializes the jobs of one host only: on several nodes use an
-  ``mlflow server`` (its database serializes the writes) and accept that two
-  hosts logging the *same* key at once may leave two runs for it.
 * Replaced runs are purged (metadata and artifacts, as ``mlflow gc`` does)
   where the store supports hard deletion, i.e. the sqlite store; against a
   server they are only soft-deleted (lifecycle stage ``deleted``, hidden from
@@ -40,7 +34,6 @@ Contract (docs/architecture.md, "Tracking"):
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import logging
 import math
@@ -54,13 +47,16 @@ from pathlib import Path
 from typing import Iterator, Mapping
 from urllib.parse import urlparse
 
+import requests
+
+from transdyn.core.files import write_atomically
+
 log = logging.getLogger(__name__)
 
 KEY_TAG = "transdyn.key"
 RUN_TYPE_TAG = "transdyn.run_type"   # "model" or "report"
 NONFINITE_TAG = "transdyn.nonfinite_metrics"
 DEFAULT_DB = Path("results") / "mlflow" / "mlflow.db"
-HTTP_LOCK = Path("results") / "mlflow" / "tracking.lock"
 # MLflow 3.18's limits (mlflow.utils.validation); longer params are truncated
 # here so that a long config value never makes a whole run fail.
 MAX_PARAM_VALUE = 6000
@@ -185,8 +181,6 @@ def preflight(uri: str, timeout_s: float = 5.0) -> None:
     other stores."""
     if urlparse(uri).scheme not in ("http", "https"):
         return
-    import requests
-
     url = without_userinfo(uri).rstrip("/") + "/health"
     insecure = os.environ.get("MLFLOW_TRACKING_INSECURE_TLS", "").strip().lower() in ("true", "1")
     verify = False if insecure else os.environ.get("MLFLOW_TRACKING_SERVER_CERT_PATH") or True
@@ -257,26 +251,7 @@ def run_url(uri: str, experiment_id: str, run_id: str, ui: str = "http://127.0.0
     return f"{without_userinfo(base).rstrip('/')}/#/experiments/{experiment_id}/runs/{run_id}{UI_MODE_QUERY}"
 
 
-# ------------------------------------------------------------ lock, retries
-
-
-def lock_path(uri: str) -> Path:
-    """The lock file serializing writes: beside the sqlite DB, else local."""
-    db = sqlite_path(uri)
-    return db.with_name(db.name + ".lock") if db is not None else Path.cwd() / HTTP_LOCK
-
-
-@contextlib.contextmanager
-def store_lock(uri: str) -> Iterator[None]:
-    """Hold an exclusive flock for the store (blocks until it is free)."""
-    path = lock_path(uri)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+# ------------------------------------------------------------ retries
 
 
 def _is_locked_error(err: BaseException) -> bool:
@@ -309,15 +284,15 @@ def _with_retries(action, what: str):
 
 def _client(uri: str):
     """An MlflowClient for ``uri`` (imported late: mlflow is slow to import)."""
-    from mlflow.tracking import MlflowClient
+    from mlflow.tracking import MlflowClient  # heavy: MLflow, imported where used
 
     return MlflowClient(tracking_uri=uri)
 
 
 def init_store(uri: str, artifact_root_uri: str | None, experiment_names: list[str]) -> dict[str, str]:
     """Create/migrate the store and create the missing experiments; return
-    ``{name: experiment_id}``. Idempotent. Run it once, in one process,
-    before any parallel job (see the module docstring for why).
+    ``{name: experiment_id}``. Idempotent; the one writer calls it first
+    (see the module docstring).
 
     Each experiment's artifacts go to ``<artifact_root_uri>/<name>``; with
     ``artifact_root_uri`` None the server (or MLflow's default) decides.
@@ -325,11 +300,9 @@ def init_store(uri: str, artifact_root_uri: str | None, experiment_names: list[s
     db = sqlite_path(uri)
     if db is not None:
         db.parent.mkdir(parents=True, exist_ok=True)
-    # The lock makes even two accidental concurrent inits safe.
-    with store_lock(uri):
-        client = _client(uri)
-        client.search_experiments(max_results=1)  # creates and migrates the schema
-        return {name: _ensure_experiment(client, name, artifact_root_uri) for name in experiment_names}
+    client = _client(uri)
+    client.search_experiments(max_results=1)  # creates and migrates the schema
+    return {name: _ensure_experiment(client, name, artifact_root_uri) for name in experiment_names}
 
 
 #: MLflow 3's experiment kind for classic model training: its UI then opens
@@ -353,8 +326,8 @@ def _ensure_experiment(client, name: str, root: str | None) -> str:
 
 
 def _experiment_id(client, uri: str, name: str) -> str:
-    """The id of an existing experiment; refuse to create one here, since
-    racing jobs would duplicate it (and could corrupt a fresh store)."""
+    """The id of an existing experiment; refuse to create one here: only
+    init_store creates experiments (and migrates the store)."""
     experiment = client.get_experiment_by_name(name)
     if experiment is None or experiment.lifecycle_stage != "active":
         raise RuntimeError(f"MLflow experiment {name!r} does not exist in {uri}: run tracking.init_store first")
@@ -419,11 +392,10 @@ def runs_by_key(uri: str, experiment_name: str) -> dict:
 
 
 def purge_runs(uri: str, run_ids) -> None:
-    """Delete runs (and, on sqlite, their rows and artifacts) under the store lock."""
+    """Delete runs (and, on sqlite, their rows and artifacts)."""
     client = _client(uri)
-    with store_lock(uri):
-        for run_id in run_ids:
-            _with_retries(lambda: _purge(client, run_id), f"deleting run {run_id}")
+    for run_id in run_ids:
+        _with_retries(lambda: _purge(client, run_id), f"deleting run {run_id}")
 
 
 def is_finished(run) -> bool:
@@ -471,7 +443,7 @@ def check_artifacts(artifacts: Mapping) -> dict[str, Path]:
 def _history_metrics(histories: Mapping | None, start_ms: int) -> list:
     """MLflow Metric objects of metric histories {key: [(step, value,
     seconds since the start), ...]}; non-finite values are left out."""
-    from mlflow.entities import Metric
+    from mlflow.entities import Metric  # heavy: MLflow, imported where used
 
     return [Metric(str(key), float(value), start_ms + int(round(1000 * elapsed)), int(step))
             for key, points in (histories or {}).items() for step, value, elapsed in points
@@ -485,7 +457,7 @@ DIGEST_CHARS = 12
 
 def _dataset_inputs(datasets) -> list:
     """MLflow dataset inputs of [{name, sha256, source (a path or URL), context}, ...]."""
-    from mlflow.data.dataset_source_registry import resolve_dataset_source
+    from mlflow.data.dataset_source_registry import resolve_dataset_source  # heavy: MLflow, imported where used
     from mlflow.data.meta_dataset import MetaDataset
     from mlflow.entities import DatasetInput, InputTag
 
@@ -519,7 +491,7 @@ class RunExtras:
 def _log_contents(client, run_id: str, start_ms: int, params, metrics, tags, artifacts,
                   extras: RunExtras) -> None:
     """Log params, metrics, tags, metric histories, dataset inputs and artifacts into an open run."""
-    from mlflow.entities import Metric, Param, RunTag
+    from mlflow.entities import Metric, Param, RunTag  # heavy: MLflow, imported where used
 
     now = int(time.time() * 1000)
     history = _history_metrics(extras.histories, start_ms)
@@ -539,7 +511,7 @@ def _log_contents(client, run_id: str, start_ms: int, params, metrics, tags, art
     if inputs:
         client.log_inputs(run_id, datasets=inputs)
     if extras.pyfunc_model is not None:
-        from transdyn import serving
+        from transdyn.tracking import serving   # heavy: imports MLflow's pyfunc
 
         serving.log_pyfunc(client, run_id, extras.pyfunc_model)
     for name, path in artifacts.items():
@@ -552,7 +524,7 @@ def _log_contents(client, run_id: str, start_ms: int, params, metrics, tags, art
 def _purge(client, run_id: str) -> None:
     """Delete a run; where the store can hard-delete (sqlite), also drop its
     rows and artifacts as ``mlflow gc`` does, so reruns leave no debris."""
-    from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository
+    from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository  # heavy: MLflow, imported where used
 
     run = client.get_run(run_id)
     client.delete_run(run_id)
@@ -586,7 +558,7 @@ def _ms(seconds: float | None) -> int | None:
 def _replace_run(client, uri, experiment_name, key, run_type, params, metrics, tags, artifacts,
                  extras: RunExtras) -> str:
     """Log a complete new run for ``key``, then delete its older runs."""
-    from mlflow.entities import RunStatus
+    from mlflow.entities import RunStatus  # heavy: MLflow, imported where used
 
     experiment_id = _experiment_id(client, uri, experiment_name)
     old = [r.info.run_id for r in _search_all(client, experiment_id, _key_filter(key))]
@@ -608,7 +580,7 @@ def _replace_run(client, uri, experiment_name, key, run_type, params, metrics, t
 
 def _log_keyed_run(uri, experiment_name, key, run_type, params, metrics, tags, artifacts,
                    extras: RunExtras = RunExtras()) -> str:
-    """Validate, then replace the run for ``key`` under the store lock."""
+    """Validate, then replace the run for ``key``."""
     validate_key(key)
     _require_store(uri)
     finite, skipped = _metrics(metrics)
@@ -617,15 +589,12 @@ def _log_keyed_run(uri, experiment_name, key, run_type, params, metrics, tags, a
         all_tags[NONFINITE_TAG] = ",".join(skipped)
     all_tags.pop(KEY_TAG, None)  # the key is set by create_run, never overridden
     files = check_artifacts(artifacts)
-    # Build the client (which imports MLflow's store, seconds of work) before
-    # taking the lock, so that parallel jobs do not queue behind imports.
     client = _client(uri)
-    with store_lock(uri):
-        return _with_retries(
-            lambda: _replace_run(client, uri, experiment_name, key, run_type, _params(params), finite, all_tags, files,
-                                 extras),
-            f"logging {key}",
-        )
+    return _with_retries(
+        lambda: _replace_run(client, uri, experiment_name, key, run_type, _params(params), finite, all_tags, files,
+                             extras),
+        f"logging {key}",
+    )
 
 
 def log_model_run(
@@ -653,7 +622,7 @@ def log_model_run(
     datasets: the data the model saw, [{name, sha256, source, context}, ...]
     (context: training, validation, test_iid, test_transfer_k).
     pyfunc_model: a directory written by Method.save, also logged as an
-    MLflow pyfunc model under ``mlflow_model`` (transdyn.serving)."""
+    MLflow pyfunc model under ``mlflow_model`` (transdyn.tracking.serving)."""
     extras = RunExtras(start_time, end_time, histories, datasets, pyfunc_model)
     return _log_keyed_run(uri, experiment_name, key, "model", params, metrics, tags, artifacts, extras)
 
@@ -796,7 +765,6 @@ def check_store(tracking_cfg: Mapping, records: Mapping[str, str | os.PathLike],
         return None
     message = (f"transdyn: the MLflow store {db} {', '.join(lacks)}: track reruns (then aggregate) "
                f"and logs what is missing")
-    from transdyn.files import write_atomically
 
     trigger = Path(trigger_path)
     write_atomically({trigger: lambda temp: temp.write_text(message + "\n")})

@@ -20,10 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-from transdyn import provenance, tracking
+from transdyn.core.revision import git_commit
+from transdyn.tracking import provenance, store
 from transdyn.evaluation.evaluate import errors_by_metric
-from transdyn.files import write_json
-from transdyn.grid import block_tag, experiment_name, is_averaging, model_key, results_label
+from transdyn.core.files import write_json
+from transdyn.core.grid import block_tag, experiment_name, is_averaging, model_key, results_label
+from transdyn.data.recordings import sha256_of
 
 log = logging.getLogger(__name__)
 
@@ -101,7 +103,7 @@ def write_model_record(record_path, cell: dict, context: dict, result: dict, mod
               # which block's test rollouts each test role holds (test_iid: the training block's)
               **{f"test_block.{role}": b for role, b in result.get("metadata", {}).get("test_blocks", {}).items()},
               **{f"hp.{k}": v for k, v in model_meta["hyperparameters"].items()}}
-    tags = {"data_source": context["data_source"], "data_label": context["label"], "git_commit": provenance.git_commit(),
+    tags = {"data_source": context["data_source"], "data_label": context["label"], "git_commit": git_commit(),
             "budget": context["budget"], "method": cell["method"], "variant": cell["variant"],
             "train_block": block_tag(block)}
     if context["data_source"] == "emulator":
@@ -146,8 +148,8 @@ def _read_records(record_paths, manifest) -> list[dict]:
     for path in sorted(map(str, record_paths)):
         text = Path(path).read_text()
         record, digest = json.loads(text), hashlib.sha256(text.encode()).hexdigest()
-        tracking.validate_key(record["key"])
-        tracking.check_artifacts(record["artifacts"])
+        store.validate_key(record["key"])
+        store.check_artifacts(record["artifacts"])
         tags = {**record["tags"], RECORD_TAG: digest}
         if manifest is not None and record.get("data"):
             tags.update(provenance.data_tags(manifest, record["data"]))
@@ -163,8 +165,6 @@ def _datasets(record: dict, tags: dict) -> list[dict]:
     """The record's split files as MLflow datasets: name (the file's stem),
     sha256 (the manifest's, else hashed here), source (the file) and
     context (its role: training, validation, test_iid, test_transfer_k)."""
-    from transdyn.data.recordings import sha256_of
-
     out = []
     for role, path in sorted((record.get("data") or {}).items()):
         if DATASET_ROLES.match(role):
@@ -187,24 +187,24 @@ def _saved_model(record: dict) -> str | None:
 def _log_records(uri: str, records: list[dict], names: list[str]) -> tuple[dict, dict]:
     """Create the store and experiments, then log every record whose run is
     not already there: ({experiment: id}, {key: run_id})."""
-    experiments = tracking.init_store(uri, tracking.artifact_root(uri), names)
-    log.info("MLflow store %s ready: %s", tracking.redact(uri), experiments)
-    existing = {name: tracking.keyed_runs(uri, name) for name in experiments}
+    experiments = store.init_store(uri, store.artifact_root(uri), names)
+    log.info("MLflow store %s ready: %s", store.redact(uri), experiments)
+    existing = {name: store.keyed_runs(uri, name) for name in experiments}
     runs, logged = {}, 0
     for i, record in enumerate(records, 1):
         old, *others = existing.get(record["experiment"], {}).get(record["key"]) or [None]
         # only a FINISHED run of this very record counts: a run left RUNNING
         # by a killed job (or FAILED) is replaced, and deleted with the others
-        if old is not None and tracking.is_finished(old) and old.data.tags.get(RECORD_TAG) == record["digest"]:
+        if old is not None and store.is_finished(old) and old.data.tags.get(RECORD_TAG) == record["digest"]:
             runs[record["key"]] = old.info.run_id
             if others:
                 # a kept run's siblings (RUNNING from a killed job, or an older run a
                 # killed replacement did not delete) would leave the key two runs
-                tracking.purge_runs(uri, [r.info.run_id for r in others])
+                store.purge_runs(uri, [r.info.run_id for r in others])
                 log.info("%s: kept run %s, deleted %d other runs of the key", record["key"], old.info.run_id,
                          len(others))
             continue
-        runs[record["key"]] = tracking.log_model_run(
+        runs[record["key"]] = store.log_model_run(
             uri, record["experiment"], record["key"], record["params"], record["metrics"], record["run_tags"],
             record["artifacts"], start_time=record.get("started_at"), end_time=record.get("evaluated_at"),
             histories=record.get("histories"), datasets=record["datasets"], pyfunc_model=_saved_model(record))
@@ -216,9 +216,9 @@ def _log_records(uri: str, records: list[dict], names: list[str]) -> tuple[dict,
 
 
 def _warn_credentials(uri: str) -> None:
-    if tracking.has_userinfo(uri):
+    if store.has_userinfo(uri):
         log.warning("the tracking URI %s carries credentials: they are never written here, but give them "
-                    "as MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD instead", tracking.redact(uri))
+                    "as MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD instead", store.redact(uri))
 
 
 def _tracked(uri: str, tracking_cfg: dict, what: str, action):
@@ -228,27 +228,26 @@ def _tracked(uri: str, tracking_cfg: dict, what: str, action):
     started = time.monotonic()
     per_request = math.nan
     try:
-        with tracking.bounded_waits(_max_wait_s(tracking_cfg)) as per_request:
-            tracking.preflight(uri, min(5.0, max(1.0, _max_wait_s(tracking_cfg) / 2)))
+        with store.bounded_waits(_max_wait_s(tracking_cfg)) as per_request:
+            store.preflight(uri, min(5.0, max(1.0, _max_wait_s(tracking_cfg) / 2)))
             return action(), None
     except Exception as err:  # an outage must never fail the science
-        failed = tracking.describe_failure(err)
+        failed = store.describe_failure(err)
         hint = (" (check MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD)"
                 if re.search(r"error code 40[13]\b", failed) else "")
         log.warning("MLflow tracking failed (%s) after %.1f s (store %s, at most %.0f s per request): %s%s; %s",
-                    what, time.monotonic() - started, tracking.redact(uri), per_request, failed, hint, RELOG_ADVICE)
+                    what, time.monotonic() - started, store.redact(uri), per_request, failed, hint, RELOG_ADVICE)
         return None, failed
 
 
-def track_models(record_paths, runs_path, tracking_cfg: dict, label: str, datasets: list[str],
-                 manifest_path=None) -> None:
+def track_models(records, runs, tracking: dict, label: str, datasets: list[str], manifest=None) -> None:
     """The one job that writes model runs: create and migrate the store and
-    its experiments (never from racing processes: see tracking.init_store), then log a run
+    its experiments (transdyn.tracking.store.init_store), then log a run
     per record, replacing the run of the same key. A record already logged
     (a FINISHED run with its digest, tag transdyn.record) keeps its run, so
     a partial rerun replaces only the runs of the models it re-evaluated.
     Writes {uri (redacted), label, experiments, runs: {key: run_id}} to
-    `runs_path`. With a manifest, each run is tagged with the sha256 of
+    `runs`. With a manifest, each run is tagged with the sha256 of
     every data file its record names.
 
     The records are checked first (a bad one fails the job). After that no
@@ -257,23 +256,23 @@ def track_models(record_paths, runs_path, tracking_cfg: dict, label: str, datase
     with no runs, and one warning line says how to re-log
     (``RELOG_ADVICE``). With tracking.enabled false, MLflow is not even
     imported and runs.json says {"disabled": true}."""
-    manifest = provenance.load_manifest(manifest_path) if manifest_path else None
-    records = _read_records(record_paths, manifest)
-    if not _tracking_enabled(tracking_cfg):
-        log.info("tracking is off (tracking.enabled: false): %d records not logged to MLflow", len(records))
-        write_json(runs_path, {"uri": None, "label": label, "disabled": True, "experiments": {}, "runs": {}})
+    data_manifest = provenance.load_manifest(manifest) if manifest else None
+    loaded = _read_records(records, data_manifest)
+    if not _tracking_enabled(tracking):
+        log.info("tracking is off (tracking.enabled: false): %d records not logged to MLflow", len(loaded))
+        write_json(runs, {"uri": None, "label": label, "disabled": True, "experiments": {}, "runs": {}})
         return
-    uri = tracking.tracking_uri(tracking_cfg.get("uri"))
+    uri = store.tracking_uri(tracking.get("uri"))
     _warn_credentials(uri)
     names = [experiment_name(label, d) for d in datasets]
-    result, failed = _tracked(uri, tracking_cfg, f"{len(records)} model records",
-                              lambda: _log_records(uri, records, names))
-    content = {"uri": tracking.redact(uri), "label": label}
+    result, failed = _tracked(uri, tracking, f"{len(loaded)} model records",
+                              lambda: _log_records(uri, loaded, names))
+    content = {"uri": store.redact(uri), "label": label}
     if failed is not None:
         content.update(failed=failed, experiments={}, runs={})
     else:
         content.update(experiments=result[0], runs=result[1])
-    write_json(runs_path, content)
+    write_json(runs, content)
 
 
 def links(runs_path, ui: str) -> list[tuple[str, str]]:
@@ -283,7 +282,7 @@ def links(runs_path, ui: str) -> list[tuple[str, str]]:
     links = []
     for key, run_id in sorted(tracked.get("runs", {}).items()):
         experiment_id = tracked["experiments"][experiment_name(tracked["label"], key.split("/")[1])]
-        links.append((key, tracking.run_url(tracked["uri"] or ui, experiment_id, run_id, ui)))
+        links.append((key, store.run_url(tracked["uri"] or ui, experiment_id, run_id, ui)))
     return links
 
 
@@ -317,7 +316,7 @@ def track_report(outputs: dict, config: dict, correlations: list[dict], found, m
         log.info("tracking is off (tracking.enabled: false): no report run logged")
         write_json(outputs["run"], {"uri": None, "disabled": True, "datasets": datasets, "runs": {}})
         return
-    uri = tracking.tracking_uri(tracking_cfg.get("uri"))
+    uri = store.tracking_uri(tracking_cfg.get("uri"))
     files = {"report": outputs["report"], "tables": Path(outputs["summary"]).parent}
     if manifest_path:
         files["manifest"] = manifest_path
@@ -334,14 +333,14 @@ def track_report(outputs: dict, config: dict, correlations: list[dict], found, m
                       "kendall_tau_low": corr["low"], "kendall_tau_high": corr["high"],
                       **{finding_param(key, label_set): verdict for key, label_set, verdict
                          in zip(verdicts["id"], verdicts["label_set"], verdicts["verdict"])}}
-            runs[corr["dataset"]] = tracking.log_report_run(
+            runs[corr["dataset"]] = store.log_report_run(
                 uri, experiment_name(results_label(config), corr["dataset"]), f"report/{corr['dataset']}",
-                files, params, {"data_source": config["data"]["source"], "git_commit": provenance.git_commit()})
+                files, params, {"data_source": config["data"]["source"], "git_commit": git_commit()})
             log.info("report run for %s: %s", corr["dataset"], runs[corr["dataset"]])
         return runs
 
     runs, failed = _tracked(uri, tracking_cfg, "the report run", log_runs)
-    content = {"uri": tracking.redact(uri), "datasets": datasets, "runs": runs or {}}
+    content = {"uri": store.redact(uri), "datasets": datasets, "runs": runs or {}}
     if failed is not None:
         content["failed"] = failed
     write_json(outputs["run"], content)

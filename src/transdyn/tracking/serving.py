@@ -17,6 +17,9 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
+
+from transdyn.methods import Method
 
 #: the 9 observations, in the order of every (n, 9) array of the project
 OBSERVATIONS = tuple(f"{quantity}{joint}" for quantity in ("angle", "velocity", "torque") for joint in range(3))
@@ -30,8 +33,6 @@ try:   # the class is defined only where MLflow is installed (it is, in the lock
         """Loads the saved Method from the artifact "model" and predicts with it."""
 
         def load_context(self, context) -> None:
-            from transdyn.methods import Method
-
             self.method = Method.load(context.artifacts["model"])
             self.input_dim = int(self.method.stats_.input_mean.size)
 
@@ -40,7 +41,6 @@ try:   # the class is defined only where MLflow is installed (it is, in the lock
             if values.ndim != 2 or values.shape[1] != self.input_dim + len(OBSERVATIONS):
                 raise ValueError(f"expected (n, {self.input_dim + len(OBSERVATIONS)}) rows: {self.input_dim} "
                                  f"eq. (1) inputs then y_t (9), got {values.shape}")
-            import pandas as pd
 
             predicted = self.method.predict(values[:, : self.input_dim], values[:, self.input_dim :])
             return pd.DataFrame(predicted, columns=[f"y_t+p.{name}" for name in OBSERVATIONS])
@@ -54,7 +54,7 @@ def input_columns(input_dim: int) -> list[str]:
 
 
 def _signature(input_dim: int):
-    from mlflow.models.signature import ModelSignature
+    from mlflow.models.signature import ModelSignature  # heavy: MLflow, imported where used
     from mlflow.types.schema import ColSpec, Schema
 
     return ModelSignature(inputs=Schema([ColSpec("double", name) for name in input_columns(input_dim)]),
@@ -70,7 +70,7 @@ def model_input_dim(model_dir) -> int:
 def save_pyfunc(model_dir, out_dir) -> Path:
     """Write the MLflow model (MLmodel, signature, the saved Method as its
     artifact) of the model in model_dir to out_dir (which must not exist)."""
-    import mlflow.pyfunc
+    import mlflow.pyfunc  # heavy: MLflow, imported where used
 
     meta = json.loads((Path(model_dir) / "method.json").read_text())
     mlflow.pyfunc.save_model(

@@ -17,8 +17,8 @@ from pathlib import Path
 import pandas as pd
 
 from transdyn.evaluation.findings import markdown as findings_markdown
-from transdyn.evaluation.report import report_commit
-from transdyn.files import write_atomically
+from transdyn.reporting.report import report_commit
+from transdyn.core.files import write_atomically
 
 #: the run's files the page reads, relative to its results tree
 RUN_FILES = {"findings": "tables/findings.csv", "ranks": "tables/average_ranks.csv",

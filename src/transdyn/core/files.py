@@ -145,3 +145,10 @@ def replace_directory(new: Path, directory: Path) -> None:
     os.replace(directory, aside / "old")
     os.replace(new, directory)
     shutil.rmtree(aside, ignore_errors=True)
+
+
+def write_csv(df, path, index: bool = False) -> Path:
+    """A table (a pandas DataFrame) as CSV, written atomically."""
+    path = Path(path)
+    write_atomically({path: lambda temp: df.to_csv(temp, index=index)})
+    return path

@@ -15,10 +15,13 @@ from matplotlib.patches import Patch  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from transdyn.data.blocks import block_size  # noqa: E402
+from transdyn.core.config import source_label  # noqa: E402
+from transdyn.core.grid import VARIANTS  # noqa: E402
+from transdyn.core.layout import block_size  # noqa: E402
+from transdyn.data.recordings import load_recording  # noqa: E402
 from transdyn.evaluation.metrics import DEFAULT_METRIC  # noqa: E402
-from transdyn.evaluation.tables import select  # noqa: E402
-from transdyn.files import write_atomically  # noqa: E402
+from transdyn.evaluation.tables import pareto_front, select  # noqa: E402
+from transdyn.core.files import write_atomically  # noqa: E402
 
 JOINT_COLORS = ("tab:blue", "tab:orange", "tab:green")
 KIND_COLORS = {"iid": "tab:blue", "transfer": "tab:orange"}
@@ -100,6 +103,15 @@ Y_MARGIN = 1.5
 ZERO_LABEL = "exact zero (below axis)"
 ZERO_NOTE = f"\u25bc {ZERO_LABEL}"
 ZERO_GID = "exact_zero"   # lets tests and readers of the Figure find the markers
+
+
+def data_figures(real, sim, figure2_path, overlay_path, layout: dict, distributions, rollout: int,
+                 source: str) -> None:
+    """rule data_figures: the paper's Figure 2 of the recording at real and the
+    overlay of one of its rollouts with the twin at sim."""
+    recording, label = load_recording(real), source_label(source)
+    figure2(recording, layout, distributions, rollout, figure2_path, label)
+    twin_overlay(recording, load_recording(sim), rollout, overlay_path, label)
 
 
 def _zero_level(row: pd.DataFrame) -> float:
@@ -185,7 +197,7 @@ def draw_figure4(df: pd.DataFrame, caption: str, dataset=None, metric=DEFAULT_ME
     so a label's boxes line up down the page; the width grows with the number
     of labels and each panel keeps its own tick labels."""
     df = select(df, dataset=dataset, error_types=("angle",), metric=metric)
-    variants = [v for v in ("real", "sim") if v in set(df["variant"])] or sorted(df["variant"].unique())
+    variants = [v for v in VARIANTS if v in set(df["variant"])] or sorted(df["variant"].unique())
     horizons = sorted(df["p"].unique())
     labels = sorted(df["label"].unique())
     rotation, tick_height = _tick_layout(labels)
@@ -307,8 +319,6 @@ def pareto_figure(cost: pd.DataFrame, path, caption: str, dataset: str, variant:
     """Error against cost per model label, one panel per horizon, log-log,
     one colour per method; the Pareto front (no label both cheaper and more
     accurate) joined and named. cost: tables.cost_table()."""
-    from transdyn.evaluation.tables import pareto_front
-
     rows = cost[(cost["dataset"] == dataset) & (cost["variant"] == variant)]
     fig, panels, colors = _horizon_panels(rows.dropna(subset=[cost_column, error_column]), (4.8, 4.4))
     for ax, p, cell in panels:

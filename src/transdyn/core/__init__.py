@@ -1,0 +1,1 @@
+"""Core utilities every layer uses: the config, the grid's names, atomic files, logging."""

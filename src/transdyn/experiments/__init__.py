@@ -1,0 +1,1 @@
+"""Experiments beside the benchmark: the emulator ablation (`transdyn emulator-ablation`)."""

@@ -1,0 +1,118 @@
+"""What a config asks the workflow to run: the cells each method trains on,
+the keys of its models and of their recursive rollouts, and the checks that
+the methods and metrics it names are registered and supported. The rules
+(common.smk) read it; it reads the registries, so it sits above methods and
+evaluation (core.config only loads and validates)."""
+
+from __future__ import annotations
+
+from transdyn import methods  # the registry's declarations only: no torch/TensorFlow import
+from transdyn.core.config import ConfigError, check_consistency, train_blocks
+from transdyn.core.grid import model_key
+from transdyn.evaluation import metrics
+from transdyn.evaluation.recursive import recursive_name
+
+
+def check(config: dict) -> None:
+    """Every rule the schema cannot express (core.config.check_consistency),
+    and the methods and metrics the config names."""
+    check_consistency(config)
+    check_metrics(config)
+    check_methods(config)
+
+
+def check_metrics(config: dict) -> None:
+    """evaluation.metrics are registered; report.rank_metric is one of them."""
+    chosen = config["evaluation"]["metrics"]
+    unknown = [name for name in chosen if name not in metrics.names()]
+    if unknown:
+        raise ConfigError(f"config key 'evaluation.metrics': {unknown} not registered; known: {metrics.names()}")
+    rank_metric = config["report"]["rank_metric"]
+    if rank_metric not in chosen:
+        raise ConfigError(f"config key 'report.rank_metric': {rank_metric!r} is not in evaluation.metrics {chosen}")
+    if metrics.get(rank_metric).needs_variance:
+        raise ConfigError(f"config key 'report.rank_metric': {rank_metric!r} scores a predicted distribution, "
+                          "which only some methods give; rank by an error metric (mae, rmse)")
+
+
+def check_methods(config: dict) -> None:
+    """Every configured method is registered, given only hyper-parameters its
+    constructor accepts, and asked only for cells it supports."""
+    for name, entry in config["methods"].items():
+        if name not in methods.names():
+            raise ConfigError(f"config key 'methods.{name}': no such method; registered: {methods.names()}")
+        _check_hyperparameters(name, entry.get("hyperparameters") or {}, methods.hyperparameters(name))
+        support = methods.support(name)
+        allowed = {"horizons": support.horizons, "histories": support.histories,
+                   "averaging": support.averaging}
+        for key, supported in allowed.items():
+            asked = entry.get(key)
+            if asked is None or supported is None:
+                continue
+            bad = [v for v in asked if v not in supported]
+            if bad:
+                raise ConfigError(
+                    f"config key 'methods.{name}.{key}': {name} does not support {bad} "
+                    f"(supported: {list(supported)})"
+                )
+
+
+def _check_hyperparameters(name: str, given: dict, accepted: frozenset[str] | None) -> None:
+    """Refuse a hyper-parameter the method's constructor does not take (a typo
+    would otherwise fail only when its training job starts, or be ignored)."""
+    if accepted is None:  # a run-time method whose constructor takes **kwargs
+        return
+    unknown = sorted(set(given) - accepted)
+    if unknown:
+        raise ConfigError(
+            f"config key 'methods.{name}.hyperparameters.{unknown[0]}': not a hyper-parameter of {name}; "
+            f"accepted: {sorted(accepted)}"
+        )
+
+
+def method_cells(config: dict, name: str) -> list[dict]:
+    """The (variant, dataset, block, p, h, averaging) cells method `name`
+    trains on: the benchmark grid, narrowed by its config entry and by its
+    support, for every training block."""
+    entry, bench = config["methods"][name], config["benchmark"]
+    support = methods.support(name)
+    cells = []
+    for variant in bench["variants"]:
+        if variant not in entry["variants"]:
+            continue
+        for dataset, train in ((d, b) for d in bench["datasets"] for b in train_blocks(config)):
+            for p in entry.get("horizons", bench["horizons"]):
+                for h in entry.get("histories", bench["histories"]):
+                    for avg in entry.get("averaging", bench["averaging"]):
+                        in_grid = p in bench["horizons"] and h in bench["histories"] and avg in bench["averaging"]
+                        if in_grid and support.allows(p, h, avg):
+                            cells.append(dict(variant=variant, dataset=dataset, block=train, p=p, h=h,
+                                                      averaging=avg))
+    return cells
+
+
+def model_keys(config: dict, method: str | None = None) -> list[str]:
+    """transdyn.core.grid.model_key of every model the protocol trains (of one
+    method, if given): paths and MLflow runs use it."""
+    names = [method] if method else list(config["methods"])
+    return [model_key(c["variant"], c["dataset"], c["block"], m, c["p"], c["h"], c["averaging"])
+            for m in names for c in method_cells(config, m)]
+
+
+def recursive_horizons(config: dict) -> list[int]:
+    """evaluation.recursive.horizons that are horizons of the benchmark grid
+    (a rollout ranks beside the direct models of its horizon; [] where not
+    given: no rollouts)."""
+    grid = {int(p) for p in config["benchmark"]["horizons"]}
+    return [int(p) for p in config["evaluation"].get("recursive", {}).get("horizons", []) if int(p) in grid]
+
+
+def recursive_keys(config: dict, method: str | None = None) -> list[tuple[str, str]]:
+    """(key of the rollout's errors, key of the one-step model it rolls out)
+    for every p = 1 model of the protocol (of one method, if given) and every
+    recursive horizon: ("real/Sines/b0/rec-linear/p10_h1_raw", "real/Sines/b0/linear/p1_h1_raw")."""
+    names = [method] if method else list(config["methods"])
+    return [(model_key(c["variant"], c["dataset"], c["block"], recursive_name(m), p, c["h"], c["averaging"]),
+             model_key(c["variant"], c["dataset"], c["block"], m, 1, c["h"], c["averaging"]))
+            for m in names for c in method_cells(config, m) if c["p"] == 1
+            for p in recursive_horizons(config)]

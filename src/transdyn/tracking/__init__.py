@@ -1,0 +1,1 @@
+"""MLflow and provenance: the store, the runs' records, serving, the data manifest."""
