@@ -7,7 +7,9 @@ of a tree written before metrics had names (``{split}/{error_type}``) is
 compared with ``{split}/mae/{error_type}`` of the other. Tables: CSV text
 byte for byte; where the second tree's table has a ``metric`` column, its
 ``mae`` rows without that column. Prints one line per table and the count of
-differences; exits 1 on any.
+differences; exits 1 on any. The cost table's measurements of the machine
+(CLOCK_COLUMNS: seconds, memory, and bytes on disk, which hold the fit's
+seconds) are left out: two runs never agree on them.
 """
 
 from __future__ import annotations
@@ -47,6 +49,14 @@ def compare_errors(a: Path, b: Path) -> tuple[int, int, int]:
     return len(files), arrays, bad
 
 
+#: columns that measure the run, not compute its results (cost.csv)
+CLOCK_COLUMNS = ("fit_seconds", "predict_us_per_window", "model_bytes", "train_peak_rss_mb")
+
+
+def _results_only(df: pd.DataFrame) -> pd.DataFrame:
+    return df.drop(columns=[c for c in CLOCK_COLUMNS if c in df.columns])
+
+
 def compare_tables(a: Path, b: Path) -> int:
     """Differences between the tables/*.csv of two trees (printed one per line)."""
     bad = 0
@@ -57,7 +67,8 @@ def compare_tables(a: Path, b: Path) -> int:
             new = new[new["metric"] == "mae"].drop(columns="metric").reset_index(drop=True)
         old = pd.read_csv(io.StringIO(old_text), float_precision="round_trip")
         # the round trip is exact for these files: check it, then compare what pandas writes
-        same = old.to_csv(index=False) == old_text and new.to_csv(index=False) == old_text
+        same = old.to_csv(index=False) == old_text and \
+            _results_only(new).to_csv(index=False) == _results_only(old).to_csv(index=False)
         print(("same " if same else "DIFF ") + table.name)
         bad += not same
     return bad

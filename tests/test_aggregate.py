@@ -11,7 +11,7 @@ import pytest
 from transdyn.reporting.figures import ZERO_GID, ZERO_NOTE, draw_figure4, figure4, figure5
 from transdyn.evaluation.rankings import average_ranks, rank_correlation
 from transdyn.reporting.report import EMULATOR_WARNING, write_report
-from transdyn.evaluation.tables import (convergence_table, error_and_model_tables, error_table, model_table,
+from transdyn.evaluation.tables import (convergence_table, error_table, model_table, result_tables,
                                         summary_table, transfer_gap, unconverged_models)
 from transdyn.core.grid import method_label
 from transdyn.evaluation.evaluate import save_errors
@@ -52,6 +52,9 @@ def _rollouts(kind: str, mean: float) -> dict:
                                np.array([1.5, 1.5]) * mean)))
 
 
+PAPER_TEST_BLOCKS = {"test_iid": 0, "test_transfer_1": 1, "test_transfer_2": 2, "test_transfer_3": 3}
+
+
 def _result(variant, name, p, means, special=None):
     """An evaluate_model-like result for one model; torque: A much better in
     iid, so counting torque would change the ranks."""
@@ -62,11 +65,12 @@ def _result(variant, name, p, means, special=None):
         for error_type, mean in (("angle", means[(kind, "angle")]), ("velocity", means[(kind, "velocity")]),
                                  ("torque", torque)):
             for split, values in _rollouts(kind, mean).items():
-                errors[split][error_type] = values
-                errors[split][f"baseline_{error_type}"] = np.full(2, 200.0)
+                errors[split][f"mae/{error_type}"] = values
+                errors[split][f"mae/baseline_{error_type}"] = np.full(2, 200.0)
     for (split, error_type), values in (special or {}).items():
-        errors[split][error_type] = np.asarray(values, dtype=float)
-    metadata = dict(variant=variant, dataset="Sines", method=method, p=p, h=h, averaging=avg, stride=1)
+        errors[split][f"mae/{error_type}"] = np.asarray(values, dtype=float)
+    metadata = dict(variant=variant, dataset="Sines", block=0, method=method, p=p, h=h, averaging=avg, stride=1,
+                    test_blocks=PAPER_TEST_BLOCKS)
     return dict(errors=errors, metadata=metadata)
 
 
@@ -107,11 +111,10 @@ def test_method_label(args, label):
 def test_error_table_long_format(table):
     assert list(table.columns) == ["variant", "dataset", "block", "method", "label", "p", "h", "averaging", "split",
                                    "split_kind", "test_block", "rollout", "metric", "error_type", "error", "baseline"]
-    # files written before the rotation: block 0, the paper's test blocks
+    # block 0's models: the paper's test blocks
     assert set(table["block"]) == {0}
     assert dict(table[["split", "test_block"]].drop_duplicates().to_numpy()) == {
         "test_iid": 0, "test_transfer_1": 1, "test_transfer_2": 2, "test_transfer_3": 3}
-    # these files name eq. (2)'s arrays as files did before metrics had names ("angle"): read as mae
     assert set(table["metric"]) == {"mae"}
     # 7 models x 4 splits x 2 rollouts x 3 error types
     assert len(table) == 7 * 4 * 2 * 3
@@ -346,7 +349,7 @@ def test_model_table_reads_convergence_and_tolerates_its_absence(tmp_path):
     unconverged = _result("real", "B", 1, REAL[("B", 1)])
     unconverged["metadata"].update(convergence=dict(converged=False, criterion="validation still improving",
                                                    tail_improvement=0.25), validation_score=0.5, fit_seconds=3.0)
-    old = _result("real", "A", 1, REAL[("A", 1)])   # written before convergence was recorded
+    old = _result("real", "A", 1, REAL[("A", 1)])   # a method that gives no convergence verdict
     closed = _result("real", "C", 1, REAL[("C", 1)])
     closed["metadata"]["convergence"] = dict(converged=True, criterion="closed form", tail_improvement=None)
     paths = [save_errors(tmp_path / f"{name}.npz", result)
@@ -367,7 +370,7 @@ def test_model_table_reads_convergence_and_tolerates_its_absence(tmp_path):
     assert summary.loc["linear", ["models", "converged", "not_converged", "unknown"]].tolist() == [1, 0, 0, 1]
     assert summary.loc["sysid-ls", ["converged", "unknown"]].tolist() == [1, 0]
     # the report's one-pass loader gives the same two tables
-    both = error_and_model_tables(paths)
+    both = result_tables(paths)
     pd.testing.assert_frame_equal(both[0], error_table(paths))
     pd.testing.assert_frame_equal(both[1], model_table(paths))
     # only the unconverged model is listed (unknown and converged ones are not), with its cell and tail

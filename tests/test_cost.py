@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from transdyn.core.benchmarks import peak_rss_mb
+from transdyn.core.benchmarks import benchmark_record
 from transdyn.evaluation import tables
 
 
@@ -34,13 +34,14 @@ def test_cost_table_joins_each_models_cost_and_errors():
     assert (row["n_parameters"], row["model_bytes"], row["train_peak_rss_mb"]) == (117, 4096, 150.0)
 
 
-def test_peak_rss_from_a_benchmark_file(tmp_path):
+def test_time_and_peak_rss_from_a_benchmark_file(tmp_path):
     path = tmp_path / "train.tsv"
     path.write_text("s\th:m:s\tmax_rss\tmax_vms\n12.5\t0:00:12\t321.5\t900.0\n")
-    assert peak_rss_mb(path) == 321.5
-    assert peak_rss_mb(tmp_path / "absent.tsv") is None
+    assert benchmark_record(path) == {"s": 12.5, "max_rss_mb": 321.5}
     path.write_text("s\th:m:s\tmax_rss\tmax_vms\n12.5\t0:00:12\tNA\t900.0\n")
-    assert peak_rss_mb(path) is None
+    assert np.isnan(benchmark_record(path)["max_rss_mb"])
+    path.write_text("s\th:m:s\tmax_rss\tmax_vms\n")
+    assert benchmark_record(path) is None
 
 
 @pytest.mark.parametrize("name,armature,expected", [("sysid-cad", False, 0), ("sysid-ls", False, 36),
@@ -77,9 +78,10 @@ def test_torch_parameter_count_is_the_networks():
     assert model._n_parameters() == 13 * 8 + 9 * 9 == np.sum([p.numel() for p in net.parameters()])
 
 
-def test_a_model_saved_without_its_count_is_counted_on_load(small_splits, tmp_path):
+def test_a_model_keeps_its_count_and_one_of_another_format_is_refused(small_splits, tmp_path):
     import json
 
+    from transdyn.core.formats import FormatError
     from transdyn.data.windows import Windows, compute_standardization
     from transdyn.methods import Method, get
 
@@ -88,7 +90,8 @@ def test_a_model_saved_without_its_count_is_counted_on_load(small_splits, tmp_pa
     model = get("sysid-ls")().fit(train, train, compute_standardization(train))
     model.save(tmp_path / "m")
     meta = json.loads((tmp_path / "m" / "method.json").read_text())
-    assert meta["n_parameters"] == 36
-    del meta["n_parameters"]
+    assert meta["n_parameters"] == 36 == Method.load(tmp_path / "m").n_parameters_
+    del meta["format"]   # as an earlier, unreleased transdyn wrote it
     (tmp_path / "m" / "method.json").write_text(json.dumps(meta))
-    assert Method.load(tmp_path / "m").n_parameters_ == 36
+    with pytest.raises(FormatError, match=r"/m: a model file of no format version; .*retrain it"):
+        Method.load(tmp_path / "m")

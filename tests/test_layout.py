@@ -6,7 +6,6 @@ dependency, and nothing points at a file outside the repository."""
 from __future__ import annotations
 
 import ast
-import inspect
 import re
 import subprocess
 from pathlib import Path

@@ -51,17 +51,17 @@ def test_a_diverged_window_is_inf_in_every_metric():
     assert np.isfinite(out["rmse/angle"][0]) and out["nonfinite_angle"].tolist() == [0, 1]
 
 
-def test_error_names_round_trip_and_old_files_read_as_eq2():
+def test_error_names_round_trip_and_names_without_a_metric_are_no_errors():
     assert error_name("rmse", "velocity") == "rmse/velocity"
     assert error_name("mae", "angle", baseline=True) == "mae/baseline_angle"
     for metric in ("mae", "rmse", "my_metric2"):
         for error_type in ("angle", "velocity", "torque"):
             for baseline in (False, True):
                 assert parse_error_name(error_name(metric, error_type, baseline)) == (metric, error_type, baseline)
-    assert parse_error_name("angle") == ("mae", "angle", False)
-    assert parse_error_name("baseline_torque") == ("mae", "torque", True)
+    assert parse_error_name("angle") is None and parse_error_name("baseline_torque") is None
     assert parse_error_name("nonfinite_angle") is None and parse_error_name("starts") is None
-    arrays = {"angle": np.ones(2), "baseline_angle": np.full(2, 3.0)}
+    arrays = {"mae/angle": np.ones(2), "mae/baseline_angle": np.full(2, 3.0), "angle": np.zeros(2)}
+    assert list(errors_by_metric(arrays)) == ["mae"]
     ((error, baseline),) = errors_by_metric(arrays)["mae"].values()
     assert error.tolist() == [1, 1] and baseline.tolist() == [3, 3]
 
@@ -97,7 +97,8 @@ def _errors_file(path, label_scale: float, metric_names):
         out.update({error_name(m, c, True): baseline[error_name(m, c)] for m in metric_names
                     for c in ("angle", "velocity", "torque")})
         errors[split] = out
-    meta = dict(variant="real", dataset="Sines", method="nn", p=1, h=int(label_scale), averaging=False)
+    meta = dict(variant="real", dataset="Sines", block=0, method="nn", p=1, h=int(label_scale), averaging=False,
+                test_blocks={split: k for k, split in enumerate(SPLITS)})
     return save_errors(path, dict(errors=errors, metadata=meta))
 
 

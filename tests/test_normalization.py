@@ -1,10 +1,11 @@
 """A normalization file is tied to its (p, h, averaging) cell: train_model
-refuses one computed for another cell; files without a stored cell still load."""
+refuses one computed for another cell, and a file of another format version."""
 
 import numpy as np
 import pytest
 
 from transdyn import stages
+from transdyn.core.formats import FormatError
 from transdyn.core.grid import averaging_tag
 
 from transdyn.data import recordings, splits
@@ -72,35 +73,32 @@ def test_averaged_files_of_different_p_have_the_same_width_but_are_told_apart(sp
         a.check_cell(100, 2, True, b.input_mean.size)
 
 
-def _old_format(split_files, tmp_path, p, h, avg):
-    """A file as written before the cell was stored: the four arrays only."""
+def _unversioned(split_files, tmp_path, p, h, avg):
+    """A file as an earlier, unreleased transdyn wrote it: the four arrays, no format version."""
     stats = Standardization.load(_stats_file(split_files, tmp_path, p, h, avg, "new.npz"))
     path = tmp_path / "old.npz"
     np.savez(path, input_mean=stats.input_mean, input_std=stats.input_std,
              target_mean=stats.target_mean, target_std=stats.target_std)
-    return path, stats
+    return path
 
 
-def test_an_old_format_file_still_loads_and_trains(split_files, tmp_path):
-    path, new = _old_format(split_files, tmp_path, 10, 2, True)
-    old = Standardization.load(path)
-    assert (old.horizon, old.history, old.averaging) == (None, None, None)
-    for key in ("input_mean", "input_std", "target_mean", "target_std"):
-        np.testing.assert_array_equal(getattr(old, key), getattr(new, key))
-    # no cell stored: any cell of the same width is accepted (as before) ...
-    old.check_cell(100, 2, True, old.input_mean.size)
-    assert any(_train(split_files, path, tmp_path, 10, 2, True).iterdir())
+def test_a_file_without_the_format_version_is_refused_and_nothing_trains(split_files, tmp_path):
+    path = _unversioned(split_files, tmp_path, 10, 2, True)
+    with pytest.raises(FormatError) as info:
+        Standardization.load(path)
+    message = str(info.value)
+    assert "\n" not in message and str(path) in message and "no format version" in message
+    assert "reads version 1 only" in message and "-R normalize" in message
+    with pytest.raises(FormatError):
+        _train(split_files, path, tmp_path, 10, 2, True)
+    assert not (tmp_path / "model").exists()
 
 
-def test_an_old_format_file_of_another_width_is_refused(split_files, tmp_path):
-    path, _ = _old_format(split_files, tmp_path, 10, 2, True)
-    with pytest.raises(ValueError, match="input width") as info:
-        _train(split_files, path, tmp_path, 10, 5, False)
-    assert str(path) in str(info.value)
-
-
-def test_a_file_without_the_arrays_is_not_a_standardization_file(tmp_path):
-    path = tmp_path / "bad.npz"
-    np.savez(path, input_mean=np.zeros(3), horizon=1, history=1, averaging=False)
-    with pytest.raises(KeyError, match="not a standardization file"):
+def test_a_file_of_another_format_version_is_refused(split_files, tmp_path):
+    stats = Standardization.load(_stats_file(split_files, tmp_path, 10, 2, True))
+    path = tmp_path / "v2.npz"
+    np.savez(path, input_mean=stats.input_mean, input_std=stats.input_std, target_mean=stats.target_mean,
+             target_std=stats.target_std, horizon=10, history=2, averaging=True, format=2)
+    with pytest.raises(FormatError, match=r"v2\.npz: a normalization file of format version 2; this transdyn "
+                                          r"reads version 1 only"):
         Standardization.load(path)

@@ -237,7 +237,7 @@ def test_input_hashes_table(tree):
 def _acquired(path: Path, metadata: dict) -> str:
     """A recording installed like acquire does: its sidecar holds its sha256."""
     recordings.save_recording(path, _arrays(2))
-    recordings.save_metadata(path, {**metadata, "sha256": provenance.sha256_file(path)})
+    recordings.metadata_path(path).write_text(recordings.metadata_text({**metadata, "sha256": provenance.sha256_file(path)}))
     return str(path)
 
 

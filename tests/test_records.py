@@ -127,13 +127,13 @@ def _errors(iid: float, transfer: float) -> dict:
     errors = {}
     for split in ("test_iid",) + TRANSFER:
         values = (iid if split == "test_iid" else transfer) * np.array([0.99, 1.01])
-        errors[split] = {name: values for name in ("angle", "velocity", "torque")}
-        errors[split].update({f"baseline_{name}": np.full(2, 10.0) for name in ("angle", "velocity", "torque")})
+        errors[split] = {f"mae/{name}": values for name in ("angle", "velocity", "torque")}
+        errors[split].update({f"mae/baseline_{name}": np.full(2, 10.0) for name in ("angle", "velocity", "torque")})
     return errors
 
 
 def _convergence(variant: str, method: str):
-    """nn on real stopped while improving; linear files predate the key."""
+    """nn on real stopped while improving; linear gives no verdict."""
     if method == "nn":
         return dict(converged=variant != "real", criterion="validation curve", tail_improvement=0.2)
     return None if method == "linear" else dict(converged=True, criterion="closed form", tail_improvement=None)
@@ -143,8 +143,9 @@ def _errors_files(root: Path) -> list[Path]:
     paths = []
     for (variant, method, h), per_p in CELLS.items():
         for p, (iid, transfer) in per_p.items():
-            meta = dict(variant=variant, dataset="Sines", method=method, p=p, h=h, averaging=False,
-                        validation_score=0.1, fit_seconds=2.0)
+            meta = dict(variant=variant, dataset="Sines", block=0, method=method, p=p, h=h, averaging=False,
+                        validation_score=0.1, fit_seconds=2.0,
+                        test_blocks={"test_iid": 0, **{split: int(split[-1]) for split in TRANSFER}})
             if _convergence(variant, method) is not None:
                 meta["convergence"] = _convergence(variant, method)
             path = root / "errors" / variant / method / f"p{p}.npz"

@@ -142,11 +142,12 @@ def test_results_label_defaults_to_the_source(default_config):
 
 
 def _errors_file(path, label):
-    errors = {split: {**{k: np.array([0.5, 0.7]) for k in ("angle", "velocity", "torque")},
-                      **{f"baseline_{k}": np.ones(2) for k in ("angle", "velocity", "torque")}}
-              for split in SPLITS if split.startswith("test_")}
-    meta = dict(variant="real", dataset="Sines", method="linear", p=1, h=1, averaging=False,
-                data_source=label, data_label=label)
+    tests = [split for split in SPLITS if split.startswith("test_")]
+    errors = {split: {**{f"mae/{k}": np.array([0.5, 0.7]) for k in ("angle", "velocity", "torque")},
+                      **{f"mae/baseline_{k}": np.ones(2) for k in ("angle", "velocity", "torque")}}
+              for split in tests}
+    meta = dict(variant="real", dataset="Sines", block=0, method="linear", p=1, h=1, averaging=False,
+                data_source=label, data_label=label, test_blocks={split: k for k, split in enumerate(tests)})
     return evaluate.save_errors(path, dict(errors=errors, metadata=meta))
 
 

@@ -18,7 +18,8 @@ from transdyn.plan import model_keys
 from transdyn.data import recordings
 from transdyn.data.splits import rotation_splits, split_indices, write_splits
 from transdyn.evaluation.findings import HOLDS, INCONCLUSIVE
-from transdyn.evaluation.rotation import ROTATION_COLUMNS, is_flexible, rotation_summary
+from transdyn.evaluation.label_sets import family
+from transdyn.evaluation.rotation import ROTATION_COLUMNS, rotation_summary
 from transdyn.core.grid import model_key, role_blocks
 
 
@@ -183,5 +184,5 @@ def test_rotation_summary_judges_each_block_on_its_own_models():
 
 
 def test_flexible_methods():
-    assert [is_flexible(m) for m in ("nn", "nn-ensemble", "svgp", "eql", "linear", "linear-sgd", "sysid-ls")] == [
-        True, True, True, False, False, False, False]
+    assert [family(m) == "flexible" for m in ("nn", "nn-ensemble", "svgp", "eql", "linear", "linear-sgd",
+                                               "sysid-ls")] == [True, True, True, False, False, False, False]

@@ -24,7 +24,6 @@ from pathlib import Path
 
 import pandas as pd
 
-from transdyn.core.benchmarks import peak_rss_mb
 from transdyn.core.files import write_csv
 from transdyn.core.grid import Cell, role_blocks, typed_wildcards
 from transdyn.core.logs import run_logged
@@ -254,7 +253,7 @@ def _seen(inputs: dict | None, test_splits: dict) -> dict | None:
 
 
 def evaluate(model, test_splits: dict, errors, record, cell: dict, context: dict, inputs: dict | None = None,
-             train_benchmark=None, test_blocks=None) -> None:
+             test_blocks=None) -> None:
     """rule evaluate: score one model on the test splits, save its errors file,
     and write the record of its MLflow run (transdyn.tracking.records).
 
@@ -262,15 +261,11 @@ def evaluate(model, test_splits: dict, errors, record, cell: dict, context: dict
     context: budget, data_source, label (the results tree's), stride, metrics
     (registered names, default eq. (2) only), seeds; inputs: the job's named
     inputs (training, validation, normalization and the test splits, whose
-    hashes the run carries); train_benchmark: the train job's Snakemake
-    benchmark file, whose peak RSS joins the model's cost where the model
-    did not measure it; test_blocks: {test role: block whose test rollouts
-    it holds} (default the paper's: transdyn.core.grid.role_blocks)."""
+    hashes the run carries); test_blocks: {test role: block whose test
+    rollouts it holds} (default the paper's: transdyn.core.grid.role_blocks)."""
     cell, meta = _scored_cell(cell, context, len(test_splits), test_blocks)
     result = scoring.evaluate_model(model, test_splits, int(context["stride"]), meta,
                                     metrics=context.get("metrics", (DEFAULT_METRIC,)))
-    if result["metadata"].get("train_peak_rss_mb") is None:
-        result["metadata"]["train_peak_rss_mb"] = peak_rss_mb(train_benchmark)
     scoring.save_errors(errors, result)
     run_records.write_model_record(record, cell, context, result, model, errors, _seen(inputs, test_splits))
 

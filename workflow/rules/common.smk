@@ -105,11 +105,6 @@ def rule_name(method):
     return f"train_{method.replace('-', '_')}"
 
 
-def train_benchmark(wildcards):
-    """The benchmark file of the train job of one model (evaluate reads its peak RSS)."""
-    return f"{R}/benchmarks/{rule_name(wildcards.method)}/{JOB.format(**dict(wildcards.items()))}.tsv"
-
-
 def model_dirs(method=None):
     """Model directories of every (method, cell) the protocol allows."""
     return [f"{R}/models/{key}" for key in model_keys(config, method)]

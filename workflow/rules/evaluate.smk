@@ -17,8 +17,6 @@ rule evaluate:
         context=evaluation_context(),
         # which block's test rollouts each test role holds
         test_blocks=test_blocks,
-        # the train job's benchmark file (its peak memory goes into the record)
-        train_benchmark=train_benchmark,
     conda:
         "../../envs/transdyn.yaml"
     log:

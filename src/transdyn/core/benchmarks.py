@@ -1,5 +1,4 @@
-"""Snakemake's benchmark files: one job's wall time and peak memory, and the
-per-rule timings table of report.html."""
+"""Snakemake's benchmark files: the per-rule timings table of report.html."""
 
 from __future__ import annotations
 
@@ -18,15 +17,6 @@ def benchmark_record(path) -> dict | None:
         return None
     return {"s": float(frame["s"].iloc[-1]),
             "max_rss_mb": float(pd.to_numeric(frame["max_rss"], errors="coerce").iloc[-1])}
-
-
-def peak_rss_mb(benchmark_path) -> float | None:
-    """The peak RSS (MB) a Snakemake benchmark file recorded, None if absent
-    or unmeasured."""
-    if not benchmark_path or not Path(benchmark_path).is_file():
-        return None
-    record = benchmark_record(benchmark_path)
-    return None if record is None or record["max_rss_mb"] != record["max_rss_mb"] else record["max_rss_mb"]
 
 
 def timings_table(benchmark_dir="results/benchmarks"):

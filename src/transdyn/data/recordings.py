@@ -313,14 +313,6 @@ def metadata_text(metadata: Mapping) -> str:
     return json_text(dict(metadata), indent=2, sort_keys=True)
 
 
-def save_metadata(path: str | os.PathLike, metadata: Mapping) -> Path:
-    """Write metadata as the JSON sidecar of recording ``path``, atomically; return its path."""
-    target = metadata_path(path)
-    text = metadata_text(metadata)
-    write_atomically({target: lambda temp: temp.write_text(text)})
-    return target
-
-
 def load_metadata(path: str | os.PathLike) -> dict:
     """Read the recording's JSON sidecar; {} when there is none."""
     target = metadata_path(path)

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Mapping
 
 from transdyn.core.layout import expected_rollouts
-from transdyn.data import acquire, recordings
+from transdyn.data import acquire
 from transdyn.data.recordings import DEFAULT_MAX_BYTES, RecordingError, load_recording
 from transdyn.data.splits import split_names
 

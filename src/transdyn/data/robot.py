@@ -449,10 +449,8 @@ def rigid_body_torque(q, qd, qdd, inertial: np.ndarray, gravity: bool = True) ->
 def inverse_dynamics(q, qd, qdd, theta: np.ndarray) -> np.ndarray:
     """Joint torque (B,3) Nm that produces qdd: rigid body + friction."""
     inertial, viscous, coulomb = split_parameters(theta)
-    b, (q, qd, qdd) = _component_major(q, qd, qdd)
-    program = recorded(_rigid_body_tape, _inertial_key(inertial), True)
-    rigid = _run(program, (np.sin(q), np.cos(q), qd, qdd), b)[0]
-    return rigid + friction_torque(qd, viscous[:, None], coulomb[:, None]).T
+    _, (velocity,) = _component_major(qd)
+    return rigid_body_torque(q, qd, qdd, inertial) + friction_torque(velocity, viscous[:, None], coulomb[:, None]).T
 
 
 def mass_matrix_and_bias(q, qd, inertial: np.ndarray):

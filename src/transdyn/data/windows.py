@@ -24,6 +24,7 @@ from typing import Iterator
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
+from transdyn.core import formats
 from transdyn.core.files import write_atomically
 from transdyn.data.recordings import load_recording, observations_actions
 
@@ -256,7 +257,7 @@ class Standardization:
     input_mean, input_std (input_dim,); target_mean, target_std (9,), in the
     units of the features (rad, rad/s, Nm). Constant features have std 1.
     horizon, history, averaging: the grid cell the statistics were computed
-    for (None in files written before the cell was stored).
+    for (None for statistics made in memory, never saved with a cell).
     """
 
     input_mean: np.ndarray
@@ -273,8 +274,7 @@ class Standardization:
     def check_cell(self, horizon: int, history: int, averaging: bool, input_dim: int | None = None,
                    path=None) -> None:
         """Refuse statistics computed for another (p, h, averaging) cell, or of
-        another input width. A file without a stored cell (older format) is
-        checked on the width only."""
+        another input width."""
         where = f"{path}: " if path is not None else ""
         asked = (int(horizon), int(history), bool(averaging))
         if self.horizon is not None:
@@ -301,6 +301,7 @@ class Standardization:
     def save(self, path) -> None:
         """Write an npz atomically (transdyn.core.files.write_atomically)."""
         cell = {k: getattr(self, k) for k in self._CELL if getattr(self, k) is not None}
+        cell["format"] = formats.version("normalization")
 
         def write(temp: Path) -> None:
             with open(temp, "wb") as handle:   # a file object stops numpy appending ".npz"
@@ -311,10 +312,10 @@ class Standardization:
 
     @classmethod
     def load(cls, path) -> "Standardization":
-        """Read a file written by save(); names the file and key if one is missing.
-        Files written before the cell was stored load with horizon, history and
-        averaging None; a file with only part of the cell is refused."""
+        """Read a file written by save(); names the file and key if one is missing,
+        and refuses a file of another format version or with only part of the cell."""
         with np.load(path) as data:
+            formats.check(path, "normalization", data["format"] if "format" in data.files else None)
             missing = [k for k in cls._ARRAYS if k not in data.files]
             if missing:
                 raise KeyError(f"{path}: not a standardization file, missing {missing}")

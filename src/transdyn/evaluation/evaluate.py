@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from transdyn.methods import Method, no_change_prediction
+from transdyn.core import formats
 from transdyn.core.files import json_default, write_atomically
 from transdyn.data.windows import Windows, windows_from_split
 from transdyn.evaluation import metrics as metric_registry
@@ -40,6 +41,7 @@ ERROR_TYPES = tuple(ERROR_TYPE_COLUMNS)
 #: Split names an errors file may hold: the iid test set and any transfer set.
 _TEST_SPLIT = re.compile(r"^test_(iid|transfer_\d+)$")
 _METADATA_KEY = "metadata"
+_FORMAT_KEY = "format"
 
 
 # ---- names inside an errors file ------------------------------------------------------
@@ -55,14 +57,13 @@ def error_name(metric: str, error_type: str, baseline: bool = False) -> str:
 
 def parse_error_name(name: str) -> tuple[str, str, bool] | None:
     """(metric, error_type, baseline) of an error array's name, None for the
-    other arrays (nonfinite counts, starts). Files written before metrics had
-    names hold eq. (2) only, as "angle" / "baseline_angle": read as "mae"."""
+    other arrays (nonfinite counts, starts)."""
     metric, _, rest = name.rpartition("/")
     baseline = rest.startswith(_BASELINE)
     error_type = rest[len(_BASELINE):] if baseline else rest
-    if error_type not in ERROR_TYPE_COLUMNS:
+    if not metric or error_type not in ERROR_TYPE_COLUMNS:
         return None
-    return metric or DEFAULT_METRIC, error_type, baseline
+    return metric, error_type, baseline
 
 
 def errors_by_metric(per_split: dict) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
@@ -295,13 +296,15 @@ def save_errors(path, result: dict) -> Path:
     Keys "{split}/{name}" (e.g. "test_iid/mae/angle", "test_iid/mae/baseline_angle",
     "test_iid/nonfinite_angle", "test_iid/starts"), each a 1-d array, and
     "metadata", the run's metadata as a JSON string (no pickles, so the file
-    loads with allow_pickle=False).
+    loads with allow_pickle=False), and "format", the errors format's version
+    (transdyn.core.formats).
     """
     path = Path(path)
     arrays = {f"{split}/{name}": np.asarray(value)
               for split, per_split in result["errors"].items() for name, value in per_split.items()}
     # Serialise before touching the disk: bad metadata must leave no file.
     arrays[_METADATA_KEY] = np.array(json.dumps(result["metadata"], sort_keys=True, default=json_default))
+    arrays[_FORMAT_KEY] = np.array(formats.version("errors"))
 
     def write(temp: Path) -> None:
         with open(temp, "wb") as handle:  # a file object stops numpy appending ".npz"
@@ -317,10 +320,11 @@ def load_errors(path) -> tuple[dict[str, dict[str, np.ndarray]], dict]:
     with np.load(path, allow_pickle=False) as data:
         if _METADATA_KEY not in data.files:
             raise KeyError(f"{path}: not an errors file, no key {_METADATA_KEY!r}")
+        formats.check(path, "errors", data[_FORMAT_KEY] if _FORMAT_KEY in data.files else None)
         metadata = json.loads(str(data[_METADATA_KEY]))
         errors: dict[str, dict[str, np.ndarray]] = {}
         for key in data.files:
-            if key == _METADATA_KEY:
+            if key in (_METADATA_KEY, _FORMAT_KEY):
                 continue
             split, _, name = key.partition("/")
             errors.setdefault(split, {})[name] = data[key]

@@ -38,10 +38,6 @@ def recursive_name(method: str) -> str:
     return PREFIX + method
 
 
-def is_recursive(method: str) -> bool:
-    return method.startswith(PREFIX)
-
-
 def _history(x: np.ndarray, rollout: np.ndarray, last: np.ndarray, h: int) -> np.ndarray:
     """x[rollout, last-h+1 .. last] per row: (n, h, C)."""
     return x[rollout[:, None], last[:, None] + np.arange(1 - h, 1)[None, :]]

@@ -15,18 +15,13 @@ from __future__ import annotations
 import pandas as pd
 
 from transdyn.evaluation.findings import Evidence, all_of, claim_d2, claim_d3
-from transdyn.evaluation.label_sets import FLEXIBLE_METHODS, family
+from transdyn.evaluation.label_sets import family
 from transdyn.evaluation.metrics import DEFAULT_METRIC
 from transdyn.evaluation.tables import is_unconverged, select
 
 ROTATION_COLUMNS = ("dataset", "block", "distribution", "n_labels", "best_iid", "best_iid_rank", "best_transfer",
                     "best_transfer_rank", "tau", "tau_low", "tau_high", "orderings", "flexible_rank_change",
                     "rank_changes", "verdict", "not_converged", "note")
-
-
-def is_flexible(method: str) -> bool:
-    """The paper's flexible learners: nn (and its ensemble) and svgp."""
-    return method in FLEXIBLE_METHODS
 
 
 def distribution_name(distributions: dict, dataset: str, block: int) -> str:

@@ -6,7 +6,6 @@ Split kinds: "iid" is test_iid, "transfer" pools the rollouts of
 test_transfer_1..3 (the paper's "transfer test set"). Splits are roles
 relative to the model's training block (column block): test_iid holds the
 block's own test rollouts, test_transfer_k block k's (column test_block).
-Files written before the rotation have block 0 and the paper's roles.
 """
 
 from __future__ import annotations
@@ -14,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from transdyn.core.grid import method_label, role_blocks
+from transdyn.core.grid import method_label
 from transdyn.evaluation.evaluate import ERROR_TYPES, RELIABILITY, check_test_split, errors_by_metric, load_errors
 from transdyn.evaluation.metrics import RELIABILITY_LEVELS
 from scipy import stats
@@ -32,10 +31,14 @@ def split_kind(split: str) -> str:
     return "iid" if split == "test_iid" else "transfer"
 
 
+#: what every errors file's metadata names (evaluate writes them all)
+_REQUIRED_KEYS = _MODEL_KEYS + ("block", "test_blocks")
+
+
 def _check_model_keys(path, meta: dict) -> None:
-    for key in _MODEL_KEYS:
+    for key in _REQUIRED_KEYS:
         if key not in meta:
-            raise KeyError(f"{path}: metadata lacks {key!r} (need {', '.join(_MODEL_KEYS)})")
+            raise KeyError(f"{path}: metadata lacks {key!r} (need {', '.join(_REQUIRED_KEYS)})")
 
 
 def _data_of(meta: dict) -> str:
@@ -61,14 +64,13 @@ def _loaded(paths):
 
 
 def _block(meta: dict) -> int:
-    """The training block of an errors file (0 for files older than the rotation)."""
-    return int(meta.get("block", 0))
+    """The training block of an errors file."""
+    return int(meta["block"])
 
 
 def _test_blocks(meta: dict, splits) -> dict[str, int]:
-    """{split: block of its test rollouts}, the paper's where the file predates the rotation."""
-    known = meta.get("test_blocks") or role_blocks(_block(meta), len(splits))
-    return {split: int(known[split]) for split in splits}
+    """{split: block of its test rollouts}."""
+    return {split: int(meta["test_blocks"][split]) for split in splits}
 
 
 def _file_table(errors: dict, meta: dict) -> pd.DataFrame:
@@ -253,7 +255,7 @@ MODEL_COLUMNS = ("variant", "dataset", "block", "method", "label", "p", "h", "av
 
 def _model_row(meta: dict) -> dict:
     """One errors file's model: its grid cell and how its training ended."""
-    # Files written before convergence was recorded: unknown, never assumed converged.
+    # a method without a convergence verdict: unknown, never assumed converged
     convergence = meta.get("convergence") or {}
     return dict({key: meta[key] for key in _MODEL_KEYS}, block=_block(meta),
                 label=method_label(meta["method"], meta["h"], meta["averaging"]),
@@ -276,12 +278,6 @@ def _model_table(loaded) -> pd.DataFrame:
     frame = pd.DataFrame([_model_row(meta) for _, _, meta in loaded], columns=list(MODEL_COLUMNS))
     frame["converged"] = frame["converged"].astype(object).where(frame["converged"].notna(), None)
     return frame
-
-
-def error_and_model_tables(paths) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """error_table and model_table of the same files, each file read once."""
-    loaded = list(_loaded(paths))
-    return _error_table(loaded), _model_table(loaded)
 
 
 def result_tables(paths) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:

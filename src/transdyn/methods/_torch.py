@@ -28,7 +28,6 @@ import copy
 torch.set_flush_denormal(True)
 
 
-
 def resolve_device(name: str) -> torch.device:
     """"auto" -> cuda when available else cpu; "cpu" / "cuda" as given."""
     if name == "auto":
@@ -137,12 +136,6 @@ class BatchSource:
             return self.cached[0][index], self.cached[1][index]
         x, z = self._arrays(np.asarray(rows))
         return torch.from_numpy(x).to(self.device), torch.from_numpy(z).to(self.device)
-
-
-def standardized_batch(windows: Windows, rows: np.ndarray, stats: Standardization,
-                       device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rows -> (x (b, input_dim), z (b, 9)) standardized float32 tensors on device."""
-    return BatchSource(windows, stats, device).batch(rows)
 
 
 @torch.no_grad()

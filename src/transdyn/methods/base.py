@@ -16,12 +16,12 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
 
+from transdyn.core import formats
 from transdyn.core.files import json_text, make_temp_dir, replace_directory
 from transdyn.data.windows import Standardization, Windows
 from transdyn.methods.registry import Support, get
@@ -104,7 +104,7 @@ class Method:
         directory = Path(directory)
         tmp = make_temp_dir(directory)
         try:
-            meta = dict(method=self.name, seed=self.seed, hyperparameters=self.hyperparameters,
+            meta = dict(format=formats.version("model"), method=self.name, seed=self.seed, hyperparameters=self.hyperparameters,
                         setting=self.setting_, validation_score=self.validation_score_,
                         fit_seconds=self.fit_seconds_, fit_started_at=self.fit_started_at_,
                         n_parameters=self.n_parameters_, train_peak_rss_mb=self.train_peak_rss_mb_,
@@ -123,19 +123,19 @@ class Method:
         """Load any registered method from a directory written by save()."""
         directory = Path(directory)
         meta = json.loads((directory / "method.json").read_text())
+        formats.check(directory, "model", meta.get("format"))
         impl = get(meta["method"])
         model = impl(seed=meta["seed"], **meta["hyperparameters"])
         model.setting_ = meta["setting"]
         model.validation_score_ = meta["validation_score"]
-        model.fit_seconds_ = meta.get("fit_seconds")
-        model.fit_started_at_ = meta.get("fit_started_at")
-        model.train_peak_rss_mb_ = meta.get("train_peak_rss_mb")
-        model.convergence_ = meta.get("convergence", model.convergence_)
+        model.fit_seconds_ = meta["fit_seconds"]
+        model.fit_started_at_ = meta["fit_started_at"]
+        model.train_peak_rss_mb_ = meta["train_peak_rss_mb"]
+        model.convergence_ = meta["convergence"]
         model.stats_ = Standardization.load(directory / "standardization.npz")
         model.training_log_ = json.loads((directory / "training_log.json").read_text())
         model._load_state(directory)
-        # a model saved before the count was recorded: counted from its state
-        model.n_parameters_ = meta["n_parameters"] if "n_parameters" in meta else model._n_parameters()
+        model.n_parameters_ = meta["n_parameters"]
         return model
 
     # ---- hooks ----------------------------------------------------------------

@@ -489,9 +489,6 @@ class SparseVariationalGP(Method):
     def _predict_distribution(self, inputs: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The predictive distribution of y_{t+p}: its mean, and the latent
         variance plus the likelihood's noise, both scaled to physical units."""
-        if self.posterior_ is None or "q" not in self.posterior_:
-            # a model saved before the variance arrays were: computed from its parameters (TensorFlow)
-            self.posterior_ = {**posterior_mean_arrays(self.model_), **posterior_variance_arrays(self.model_)}
         x = self.stats_.scale_inputs(inputs)
         size = int(self.hyperparameters["predict_batch"])
         z_var = np.concatenate([posterior_variance(self.posterior_, x[lo:lo + size])
@@ -526,10 +523,8 @@ class SparseVariationalGP(Method):
         with np.load(directory / STATE_FILE) as data:
             values = {name: data[f"p{i:03d}"] for i, name in enumerate(names)}
         self._model, self._saved_values = None, values
-        self.posterior_ = None   # a model saved before the numpy posterior existed: computed on demand
-        if (directory / POSTERIOR_FILE).exists():
-            with np.load(directory / POSTERIOR_FILE) as data:
-                self.posterior_ = {key: data[key] for key in data.files}
+        with np.load(directory / POSTERIOR_FILE) as data:
+            self.posterior_ = {key: data[key] for key in data.files}
 
     # ---- introspection (tests, reports) -----------------------------------------
     @property

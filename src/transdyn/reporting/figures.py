@@ -281,6 +281,13 @@ def _horizon_panels(rows: pd.DataFrame, panel_size: tuple[float, float]):
     return fig, [(ax, p, rows[rows["p"] == p]) for ax, p in zip(axes[0], horizons)], colors
 
 
+def _label_panel(ax, p: int, xlabel: str, **grid) -> None:
+    """A horizon panel's x label, its title p = <p> and a light grid."""
+    ax.set_xlabel(xlabel)
+    ax.set_title(f"p = {p}")
+    ax.grid(alpha=0.3, **grid)
+
+
 def _finish_panels(fig, colors: dict, title: str, ylabel: str, panels) -> None:
     """Method legend below the panels, the y label on the first, the title."""
     if panels:
@@ -306,9 +313,7 @@ def shift_figure(table: pd.DataFrame, path, caption: str, dataset: str, variant:
             ax.scatter(own.loc[~iid, "mmd2"], own.loc[~iid, "ratio"], color=color, s=18, alpha=0.8)
             ax.scatter(own.loc[iid, "mmd2"], own.loc[iid, "ratio"], color=color, marker="x", s=18)
         ax.set_yscale("log")
-        ax.set_xlabel("MMD$^2$ of the test split vs the training windows")
-        ax.set_title(f"p = {p}")
-        ax.grid(alpha=0.3)
+        _label_panel(ax, p, "MMD$^2$ of the test split vs the training windows")
     _finish_panels(fig, colors, f"Error growth with covariate shift - {caption}",
                    "error / the model's test_iid error", panels)
     return _save_figure(fig, path)
@@ -330,9 +335,7 @@ def pareto_figure(cost: pd.DataFrame, path, caption: str, dataset: str, variant:
                         xytext=(3, 3), textcoords="offset points")
         ax.set_xscale("log")
         ax.set_yscale("log")
-        ax.set_xlabel(cost_column.replace("_", " "))
-        ax.set_title(f"p = {p}")
-        ax.grid(alpha=0.3, which="both")
+        _label_panel(ax, p, cost_column.replace("_", " "), which="both")
     _finish_panels(fig, colors, f"Error vs cost - {caption}",
                    f"{error_column.replace('_', ' ')} (angle, rad)", panels)
     return _save_figure(fig, path)
@@ -355,9 +358,7 @@ def reliability_figure(table: pd.DataFrame, path, caption: str, dataset: str, va
                     linestyle="-" if kind == "iid" else "--")
         ax.set_xlim(0, 1)
         ax.set_ylim(0, 1)
-        ax.set_xlabel("nominal central interval")
-        ax.set_title(f"p = {p}")
-        ax.grid(alpha=0.3)
+        _label_panel(ax, p, "nominal central interval")
     _finish_panels(fig, colors, f"Reliability ({error_type}; solid iid, dashed transfer) - {caption}",
                    "observed share inside", panels)
     return _save_figure(fig, path)

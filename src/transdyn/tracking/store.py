@@ -223,11 +223,6 @@ def sqlite_path(uri: str) -> Path | None:
     return Path(path).absolute() if path else None
 
 
-def is_sqlite(uri: str) -> bool:
-    """True for a file-backed sqlite tracking store."""
-    return sqlite_path(uri) is not None
-
-
 def artifact_root(uri: str) -> str | None:
     """Where a store's experiments keep artifacts: ``artifacts/`` beside a
     sqlite database, as an absolute ``file://`` URI; None for a server,
