@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     sys.path.insert(0, str(REPO / "src"))
     from transdyn.core.benchmarks import timings_table
 
-    # results/<label>/benchmarks since the results trees were split by data; results/benchmarks before
+    # results/<name>/benchmarks since the results trees were split by data; results/benchmarks before
     trees = sorted((args.dir / "results").glob("*/benchmarks")) or [args.dir / "results" / "benchmarks"]
     table = timings_table(str(trees[0]))
     if len(table):

@@ -95,31 +95,31 @@ def test_benchmark_datasets_must_be_recorded(default):
 
 # ---- labels, the aggregate rule's view, reading files, the method checks ----------------
 
-from transdyn.core.config import _read_yaml, report_config, source_label  # noqa: E402
+from transdyn.core.config import _read_yaml, report_config, describe_source  # noqa: E402
 from transdyn.plan import check_methods  # noqa: E402
-from transdyn.core.grid import results_label  # noqa: E402
+from transdyn.core.grid import results_name  # noqa: E402
 
 
 def test_results_label_is_the_data_label_else_the_source():
-    assert results_label({"data": {"label": "lab-copy", "source": "local"}}) == "lab-copy"
-    assert results_label({"data": {"label": None, "source": "edmond"}}) == "edmond"
-    assert results_label({"data": {"source": "emulator"}}) == "emulator"
+    assert results_name({"data": {"name": "lab-copy", "source": "local"}}) == "lab-copy"
+    assert results_name({"data": {"name": None, "source": "edmond"}}) == "edmond"
+    assert results_name({"data": {"source": "emulator"}}) == "emulator"
 
 
 def test_source_label_says_what_the_data_are():
-    assert source_label("emulator") == "lab emulator, not the real robot"
-    assert source_label("edmond") == "real robot (Edmond release)"
-    assert source_label("local") == "local files in the release format"
+    assert describe_source("emulator") == "lab emulator, not the real robot"
+    assert describe_source("edmond") == "real robot (Edmond release)"
+    assert describe_source("local") == "local files in the release format"
     with pytest.raises(KeyError):
-        source_label("Edmond")
+        describe_source("Edmond")
 
 
 def test_report_config_is_exactly_the_sections_aggregate_reads(default):
     config = copy.deepcopy(default)
-    config["data"]["label"] = "mine"
+    config["data"]["name"] = "mine"
     expected = {
         "budget": config["budget"],
-        "data": {"source": config["data"]["source"], "label": "mine"},
+        "data": {"source": config["data"]["source"], "name": "mine"},
         "layout": config["layout"],
         "benchmark": {"datasets": config["benchmark"]["datasets"], "horizons": config["benchmark"]["horizons"],
                       "train_blocks": [0]},

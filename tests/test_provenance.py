@@ -91,7 +91,7 @@ def _split(variant: str = "real", split: str = "validation") -> str:
 def test_entries_hash_size_kind_and_source(tree, config):
     paths, manifest = tree
     assert json.loads(MANIFEST.read_text()) == manifest
-    assert manifest["label"] == "emulator" and manifest["data_source"] == "emulator"
+    assert manifest["results_name"] == "emulator" and manifest["data_source"] == "emulator"
     assert datetime.fromisoformat(manifest["created"]).tzinfo is not None
     assert sorted(manifest["files"]) == sorted(paths) and len(paths) == 2 + 2 * 4 + 2
     for path, entry in manifest["files"].items():
@@ -192,7 +192,7 @@ def _cli(*args):
 
 def test_cli_verify(tree):
     paths, _ = tree
-    done = _cli()  # the default: results/<label>/manifest.json of the default config
+    done = _cli()  # the default: results/<name>/manifest.json of the default config
     assert done.returncode == 0, done.stderr
     assert f"{len(paths)} files ok" in done.stdout
 
@@ -253,7 +253,7 @@ def test_edmond_and_local_sources_and_unpinned_note(tmp_path, monkeypatch, confi
     gps = _acquired(data / "GPs_full.npz", {**origin, "url": "https://e/api/access/datafile/12",
                                               "file_id": 12, "sha256_pinned": "a" * 64})
     manifest = provenance.write_manifest([sines, gps], "results/edmond/manifest.json", edmond)
-    assert manifest["label"] == "edmond" and manifest["data_source"] == "edmond"
+    assert manifest["results_name"] == "edmond" and manifest["data_source"] == "edmond"
     assert manifest["files"][sines]["source"] == {
         "type": "edmond", "file": "Sines_full.npz", "doi": "10.17617/3.ZT6K7P",
         "url": "https://e/api/access/datafile/11", "file_id": 11, "md5": "0" * 32, "sha256_pinned": None}

@@ -99,14 +99,14 @@ def test_the_metric_recipe_computes_its_formula(maxjoint, tmp_path):
 
 def test_the_data_source_recipe_validates(tmp_path):
     from transdyn.core.config import load_config
-    from transdyn.core.grid import results_label
+    from transdyn.core.grid import results_name
 
     block = yaml.safe_load(_blocks("yaml")[2])
     block["data"]["local_dir"] = str(tmp_path)
     overlay = tmp_path / "local.yaml"
     overlay.write_text(yaml.safe_dump(block))
     config = load_config(overlay)
-    assert config["data"]["source"] == "local" and results_label(config) == "my-robot"
+    assert config["data"]["source"] == "local" and results_name(config) == "my-robot"
 
 
 def test_the_library_recipe_fits_and_predicts_on_a_runs_splits(smoke_data, monkeypatch):

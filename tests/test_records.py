@@ -295,7 +295,7 @@ def test_tracking_off_imports_no_mlflow_and_the_report_says_so(tmp_path, monkeyp
     run_records.track_models([_record(tmp_path, "real/Sines/nn/p1_h1_raw", 0.1)], runs_path, config["tracking"],
                            "emulator", ["Sines"])
     assemble.aggregate(_errors_files(tmp_path), runs_path, outputs, config)
-    assert json.loads(runs_path.read_text()) == {"uri": None, "label": "emulator", "disabled": True,
+    assert json.loads(runs_path.read_text()) == {"uri": None, "results_name": "emulator", "disabled": True,
                                                  "experiments": {}, "runs": {}}
     assert json.loads(Path(outputs["run"]).read_text())["disabled"] is True
     assert "MLflow tracking was off (tracking.enabled: false)" in Path(outputs["report"]).read_text(encoding="utf-8")

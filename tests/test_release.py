@@ -17,7 +17,7 @@ from transdyn import stages
 from transdyn.data import release
 from transdyn.data.acquire import AcquireError
 from transdyn.core.config import ConfigError, check_consistency
-from transdyn.core.grid import results_label
+from transdyn.core.grid import results_name
 from transdyn.data.recordings import CHANNELS, RecordingError, load_metadata, load_recording
 from transdyn.data.splits import SPLITS
 
@@ -134,11 +134,11 @@ def test_release_files_need_a_release(default_config, key):
 
 def test_results_label_defaults_to_the_source(default_config):
     config = copy.deepcopy(default_config)
-    assert results_label(config) == "emulator"
+    assert results_name(config) == "emulator"
     config["data"]["source"] = "edmond"
-    assert results_label(config) == "edmond"
-    config["data"]["label"] = "edmond-v2"
-    assert results_label(config) == "edmond-v2"
+    assert results_name(config) == "edmond"
+    config["data"]["name"] = "edmond-v2"
+    assert results_name(config) == "edmond-v2"
 
 
 def _errors_file(path, label):
@@ -147,7 +147,7 @@ def _errors_file(path, label):
                       **{f"mae/baseline_{k}": np.ones(2) for k in ("angle", "velocity", "torque")}}
               for split in tests}
     meta = dict(variant="real", dataset="Sines", block=0, method="linear", p=1, h=1, averaging=False,
-                data_source=label, data_label=label, test_blocks={split: k for k, split in enumerate(tests)})
+                data_source=label, results_name=label, test_blocks={split: k for k, split in enumerate(tests)})
     return evaluate.save_errors(path, dict(errors=errors, metadata=meta))
 
 
@@ -157,4 +157,4 @@ def test_errors_of_different_data_are_never_combined(tmp_path):
     assert len(tables.error_table([emulated])) == 4 * 3 * 2
     with pytest.raises(ValueError, match=r"b.npz was evaluated on data 'edmond', .*a.npz on 'emulator'"):
         tables.error_table([emulated, real])
-    assert json.loads(json.dumps(evaluate.load_errors(real)[1]))["data_label"] == "edmond"
+    assert json.loads(json.dumps(evaluate.load_errors(real)[1]))["results_name"] == "edmond"

@@ -392,7 +392,7 @@ def test_check_store_names_what_the_store_lacks_and_writes_the_trigger(store, tm
     assert _check(uri, tmp_path, records) is None   # nothing logged yet: nothing to check
     ids = {key: _log(uri, key, 1.0) for key in keys}
     report = tracking.log_report_run(uri, EXPERIMENT, "report/Sines", {}, {}, {})
-    _write(state / "runs.json", {"uri": uri, "label": "x", "experiments": {EXPERIMENT: experiment_id}, "runs": ids})
+    _write(state / "runs.json", {"uri": uri, "results_name": "x", "experiments": {EXPERIMENT: experiment_id}, "runs": ids})
     _write(state / "report_run.json", {"uri": uri, "datasets": ["Sines"], "runs": {"Sines": report}})
     assert _check(uri, tmp_path, records) is None and not trigger.exists()   # all there
 

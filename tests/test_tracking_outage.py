@@ -90,7 +90,7 @@ def _warnings(caplog) -> list[str]:
 
 def _assert_failed(tracked: dict, caplog, what: str) -> None:
     """runs.json and the log of a track job that could not track."""
-    assert set(tracked) == {"uri", "label", "failed", "experiments", "runs"}
+    assert set(tracked) == {"uri", "results_name", "failed", "experiments", "runs"}
     assert tracked["experiments"] == {} and tracked["runs"] == {} and what in tracked["failed"]
     assert "\n" not in tracked["failed"]
     failures = [w for w in _warnings(caplog) if "MLflow tracking failed" in w]
@@ -280,7 +280,7 @@ def test_credentials_never_reach_runs_json_the_report_or_the_log(tmp_path, caplo
     run_records.track_report(outputs, config, [{"dataset": "Sines", "tau": 1.0, "low": 1.0, "high": 1.0}], found)
     # links, even from a runs.json written with the raw URI
     raw = tmp_path / "raw_runs.json"
-    raw.write_text(json.dumps({"uri": uri, "label": LABEL, "experiments": {EXPERIMENT: "1"},
+    raw.write_text(json.dumps({"uri": uri, "results_name": LABEL, "experiments": {EXPERIMENT: "1"},
                                "runs": {"real/Sines/nn/p1_h1_raw": "abc"}}))
     [(_, link)] = run_records.links(raw, "http://127.0.0.1:5000")
     assert link.startswith("http://127.0.0.1:") and "@" not in link

@@ -26,7 +26,7 @@ from transdyn import plan, stages
 from transdyn.core import logs
 from transdyn.core.config import load_config
 from transdyn.core.files import write_atomically
-from transdyn.core.grid import DATASETS, VARIANTS, results_label
+from transdyn.core.grid import DATASETS, VARIANTS, results_name
 from transdyn.core.layout import expected_rollouts
 from transdyn.data.acquire import acquire_recording
 from transdyn.data.recordings import load_recording
@@ -75,7 +75,7 @@ def _check(args) -> None:
 
 
 def _verify(args) -> None:
-    manifest = args.manifest or str(Path("results") / results_label(_config(args)) / "manifest.json")
+    manifest = args.manifest or str(Path("results") / results_name(_config(args)) / "manifest.json")
     results = provenance.verify(manifest)
     bad = [r for r in results if r["status"] != "ok"]
     for r in bad:
@@ -148,7 +148,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--any-size", action="store_true", help="do not check the rollout count")
     p = command("verify", _verify, "re-hash the data files against the provenance manifest")
     p.add_argument("manifest", nargs="?", default=None,
-                   help="manifest JSON (default: results/<label>/manifest.json of the config)")
+                   help="manifest JSON (default: results/<name>/manifest.json of the config)")
     command("config", _show_config, "print the merged, validated config as JSON")
     p = command("emulator-ablation", _ablation,
                 "each emulator effect switched off in turn: its share of the sim-to-real gap")
@@ -158,7 +158,7 @@ def _parser() -> argparse.ArgumentParser:
     p = command("findings", _findings, "print a run's findings table (tables/findings.csv) as Markdown")
     p.add_argument("table")
     p.add_argument("--label-set", default="paper", choices=["paper", "all"])
-    p = command("results-doc", _results_doc, "write docs/results.md from one run's tables (results/<label>/)")
+    p = command("results-doc", _results_doc, "write docs/results.md from one run's tables (results/<name>/)")
     p.add_argument("run", help="the run's results tree, e.g. results/emulator")
     p.add_argument("--out", default="docs/results.md")
     return parser

@@ -242,7 +242,7 @@ def _scored_cell(cell: dict, context: dict, n_splits: int, test_blocks=None) -> 
     cell = {**cell, "block": int(cell.get("block", 0))}
     test_blocks = {role: int(b) for role, b in (test_blocks or role_blocks(cell["block"], n_splits)).items()}
     return cell, {**cell, "test_blocks": test_blocks, "budget": context["budget"],
-                  "data_source": context["data_source"], "data_label": context["label"], "seeds": context["seeds"]}
+                  "data_source": context["data_source"], "results_name": context["results_name"], "seeds": context["seeds"]}
 
 
 def _seen(inputs: dict | None, test_splits: dict) -> dict | None:
@@ -258,7 +258,7 @@ def evaluate(model, test_splits: dict, errors, record, cell: dict, context: dict
     and write the record of its MLflow run (transdyn.tracking.records).
 
     cell: variant, dataset, block (training; default 0), method, p, h, avg;
-    context: budget, data_source, label (the results tree's), stride, metrics
+    context: budget, data_source, results_name (the results tree's), stride, metrics
     (registered names, default eq. (2) only), seeds; inputs: the job's named
     inputs (training, validation, normalization and the test splits, whose
     hashes the run carries); test_blocks: {test role: block whose test

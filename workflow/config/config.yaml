@@ -6,9 +6,9 @@ data:
   # emulator (offline default: the lab emulator records both datasets) |
   # edmond (download the real release) | local (a directory in the release format)
   source: emulator
-  # Results go to results/<label>/; null: the source's name. Two sources (or
-  # two local directories with their own labels) never share a results tree.
-  label: null
+  # Results go to results/<name>/; null: the source's name. Two sources (or
+  # two local directories with their own names) never share a results tree.
+  name: null
   datasets: [Sines, GPs]
   local_dir: null
   # Largest recording accepted, in bytes of array data (from the npz members'

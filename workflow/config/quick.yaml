@@ -7,7 +7,7 @@
 budget: quick
 
 data:
-  label: quick
+  name: quick
 
 methods:
   linear-sgd:

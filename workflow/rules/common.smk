@@ -3,8 +3,10 @@ from snakemake.logging import logger
 
 from transdyn.core.config import report_config, train_blocks
 from transdyn.plan import check, model_keys, recursive_horizons, recursive_keys
-from transdyn.core.grid import CELL, DATASETS, VARIANTS, cells, experiment_name, results_label, role_blocks
+from transdyn.core.grid import CELL, DATASETS, VARIANTS, cells, experiment_name, results_name, role_blocks
 from transdyn.data.splits import SPLITS, rotation_splits, test_split, training_split, validation_split
+from transdyn.core import paths
+from transdyn.data.recordings import metadata_path
 from transdyn.reporting import outputs
 from transdyn.tracking.store import check_store
 
@@ -12,7 +14,7 @@ check(config)
 
 # Every output lives under R: results of different data (emulator, the real
 # release, a local copy) never share a tree, so they can never mix.
-R = f"results/{results_label(config)}"
+R = f"results/{results_name(config)}"
 # The blocks models are trained on in turn (benchmark.train_blocks); each
 # one's models, errors and normalization live under b{block}.
 TRAIN_BLOCKS = train_blocks(config)
@@ -39,21 +41,28 @@ def data_params(wildcards=None):
     return {key: config[key] for key in DATA_CONFIG_SECTIONS}
 
 
+# The path templates of transdyn.core.paths below R; braces are wildcards.
+RECORDING = paths.under(R, paths.RECORDING)
+SPLIT = paths.under(R, paths.SPLIT)
+NORMALIZATION = paths.under(R, paths.NORMALIZATION)
+MODEL = paths.under(R, paths.MODEL)
+ERRORS = paths.under(R, paths.ERRORS)
+SHIFT = paths.under(R, paths.SHIFT)
+MANIFEST = paths.under(R, paths.MANIFEST)
+fill = paths.fill
+
+
+def sidecar(recording):
+    """The JSON sidecar of a recording path."""
+    return str(metadata_path(recording))
+
+
 def full_recordings():
-    return expand(
-        f"{R}/data/{{variant}}/{{dataset}}_full.npz",
-        variant=VARIANTS,
-        dataset=config["data"]["datasets"],
-    )
+    return expand(RECORDING, variant=VARIANTS, dataset=config["data"]["datasets"])
 
 
 def split_files():
-    return expand(
-        f"{R}/data/{{variant}}/splits/{{dataset}}_{{split}}.npz",
-        variant=VARIANTS,
-        dataset=config["data"]["datasets"],
-        split=ALL_SPLITS,
-    )
+    return expand(SPLIT, variant=VARIANTS, dataset=config["data"]["datasets"], split=ALL_SPLITS)
 
 
 def grid_cells():
@@ -62,9 +71,6 @@ def grid_cells():
     return [dict(variant=v, dataset=d, block=b, **cell.wildcards)
             for v in bench["variants"] for d in bench["datasets"] for b in TRAIN_BLOCKS
             for cell in cells(bench)]
-
-
-NORMALIZATION = f"{R}/data/{{variant}}/normalization/{{dataset}}_b{{block}}_{CELL}.npz"
 
 
 def normalization_files():
@@ -77,10 +83,9 @@ def normalization_cells():
     return [[cell.p, cell.h, cell.wildcards["avg"]] for cell in cells(config["benchmark"])]
 
 
-def normalization_grid():
-    """The same cells as expand(..., zip) keyword lists."""
-    grid = normalization_cells()
-    return dict(p=[c[0] for c in grid], h=[c[1] for c in grid], avg=[c[2] for c in grid])
+def normalization_outputs():
+    """The normalization file of every cell of one (variant, dataset, block), wildcards left in braces."""
+    return [fill(NORMALIZATION, **cell.wildcards) for cell in cells(config["benchmark"])]
 
 
 def data_figures():
@@ -92,10 +97,9 @@ def data_figures():
 
 
 def data_targets():
-    return full_recordings() + split_files() + normalization_files() + data_figures() + [f"{R}/manifest.json"]
+    return full_recordings() + split_files() + normalization_files() + data_figures() + [MANIFEST]
 
 
-MODEL = f"{R}/models/{{variant}}/{{dataset}}/b{{block}}/{{method}}/{CELL}"
 # a model's name in log and benchmark files
 JOB = f"{{variant}}_{{dataset}}_b{{block}}_{CELL}"
 
@@ -107,27 +111,26 @@ def rule_name(method):
 
 def model_dirs(method=None):
     """Model directories of every (method, cell) the protocol allows."""
-    return [f"{R}/models/{key}" for key in model_keys(config, method)]
+    return [paths.under(R, f"models/{key}") for key in model_keys(config, method)]
 
 
 def splits_dir(wildcards):
     """The folder of a variant's split files (rules split, split_block)."""
-    return f"{R}/data/{wildcards.variant}/splits"
+    return fill(paths.under(R, paths.SPLITS_DIR), variant=wildcards.variant)
 
 
 def split_path(wildcards, split):
-    return f"{R}/data/{wildcards.variant}/splits/{wildcards.dataset}_{split}.npz"
+    return fill(SPLIT, variant=wildcards.variant, dataset=wildcards.dataset, split=split)
 
 
 def cell_training_inputs(cell):
     """The training block's training and validation splits and the cell's
     normalization; cell: {variant, dataset, block, p, h, avg}."""
-    base = f"{R}/data/{cell['variant']}/splits/{cell['dataset']}"
     block = int(cell["block"])
     return {
-        "training": f"{base}_{training_split(block)}.npz",
-        "validation": f"{base}_{validation_split(block)}.npz",
-        "normalization": NORMALIZATION.format(**cell),
+        "training": fill(SPLIT, variant=cell["variant"], dataset=cell["dataset"], split=training_split(block)),
+        "validation": fill(SPLIT, variant=cell["variant"], dataset=cell["dataset"], split=validation_split(block)),
+        "normalization": fill(NORMALIZATION, **cell),
     }
 
 
@@ -139,20 +142,17 @@ def training_split_file(wildcards):
     return split_path(wildcards, training_split(int(wildcards.block)))
 
 
-ERRORS = f"{R}/errors/{{variant}}/{{dataset}}/b{{block}}/{{method}}/{CELL}"
-
-
 def errors_files(suffix=".npz"):
     """Errors file (or its MLflow run record, suffix .record.json) of every
     model and of every one-step model's recursive rollouts."""
-    direct = [d.replace(f"{R}/models/", f"{R}/errors/", 1) + suffix for d in model_dirs()]
-    return direct + [f"{R}/errors/{key}{suffix}" for key, _ in recursive_keys(config)]
+    keys = model_keys(config) + [key for key, _ in recursive_keys(config)]
+    return [paths.under(R, f"errors/{key}{suffix}") for key in keys]
 
 
 def records_by_key():
     """{run key: its record} of every model and rollout (errors_files' records)."""
     keys = model_keys(config) + [key for key, _ in recursive_keys(config)]
-    return {key: f"{R}/errors/{key}.record.json" for key in keys}
+    return {key: paths.under(R, f"errors/{key}.record.json") for key in keys}
 
 
 # a one-step model's rollouts to every recursive horizon P, one job: errors
@@ -161,8 +161,7 @@ ROLLOUT_JOB = "{variant}_{dataset}_b{block}_h{h}_{avg}"
 
 
 def rollout_outputs(suffix):
-    return expand(f"{R}/errors/{{{{variant}}}}/{{{{dataset}}}}/b{{{{block}}}}/rec-{{{{method}}}}/"
-                  f"p{{horizon}}_h{{{{h}}}}_{{{{avg}}}}{suffix}", horizon=recursive_horizons(config))
+    return [fill(ERRORS, method="rec-{method}", p=horizon) + suffix for horizon in recursive_horizons(config)]
 
 
 def one_step_model(wildcards):
@@ -189,18 +188,15 @@ def test_split_files(wildcards):
 # runs.json, track's output. A target itself, not only aggregate's input: a
 # forced track that is killed leaves it missing beside aggregate's complete
 # outputs, and Snakemake does not rerun a job for a missing intermediate file.
-RUNS = f"{R}/mlflow/runs.json"
+RUNS = paths.under(R, paths.RUNS)
 # Written by the start check below when the store lacks what runs.json and
 # report_run.json say it holds; newer than runs.json, it reruns track.
-STORE_CHECK = f"{R}/mlflow/store_check.txt"
+STORE_CHECK = paths.under(R, paths.STORE_CHECK)
 
 
 def store_check_input(wildcards):
     """[STORE_CHECK] once the start check has written it, else []."""
     return [STORE_CHECK] if os.path.exists(STORE_CHECK) else []
-
-
-SHIFT = f"{R}/shift/{{variant}}_{{dataset}}_b{{block}}.csv"
 
 
 def shift_files():
@@ -212,7 +208,7 @@ def evaluation_context():
     return {
         "budget": config["budget"],
         "data_source": config["data"]["source"],
-        "label": results_label(config),
+        "results_name": results_name(config),
         "stride": config["evaluation"]["stride"],
         "metrics": config["evaluation"]["metrics"],
         "seeds": {"training": config["training"]["seed"], "emulator": config["emulator"]["seed"]},
@@ -266,7 +262,7 @@ if workflow.is_main_process:
     _store_problem = check_store(
         config["tracking"],
         records_by_key(),
-        [experiment_name(results_label(config), d) for d in config["benchmark"]["datasets"]],
+        [experiment_name(results_name(config), d) for d in config["benchmark"]["datasets"]],
         config["benchmark"]["datasets"],
         RUNS,
         report_outputs()["run"],

@@ -1,10 +1,10 @@
-# Stages 1-4: acquire, twin, split, normalize (+ the data figures), under R = results/<label>.
+# Stages 1-4: acquire, twin, split, normalize (+ the data figures), under R = results/<name>.
 
 
 rule acquire:
     output:
-        dest=f"{R}/data/real/{{dataset}}_full.npz",
-        meta=f"{R}/data/real/{{dataset}}_full.meta.json",
+        dest=fill(RECORDING, variant="real"),
+        meta=sidecar(fill(RECORDING, variant="real")),
     params:
         config=data_params,
     conda:
@@ -19,10 +19,10 @@ rule acquire:
 
 rule twin:
     input:
-        recording=f"{R}/data/real/{{dataset}}_full.npz",
+        recording=fill(RECORDING, variant="real"),
     output:
-        npz=f"{R}/data/sim/{{dataset}}_full.npz",
-        meta=f"{R}/data/sim/{{dataset}}_full.meta.json",
+        npz=fill(RECORDING, variant="sim"),
+        meta=sidecar(fill(RECORDING, variant="sim")),
     params:
         twin_options=config["twin"],
         dt=config["emulator"]["dt"],
@@ -40,9 +40,9 @@ rule twin:
 
 rule split:
     input:
-        recording=f"{R}/data/{{variant}}/{{dataset}}_full.npz",
+        recording=RECORDING,
     output:
-        splits=expand(f"{R}/data/{{{{variant}}}}/splits/{{{{dataset}}}}_{{split}}.npz", split=SPLITS),
+        splits=[fill(SPLIT, split=split) for split in SPLITS],
     params:
         out_dir=splits_dir,
         layout=config["layout"],
@@ -64,10 +64,10 @@ rule split_block:
     wildcard_constraints:
         block=r"[1-9]\d*",
     input:
-        recording=f"{R}/data/{{variant}}/{{dataset}}_full.npz",
+        recording=RECORDING,
     output:
-        training=f"{R}/data/{{variant}}/splits/{{dataset}}_training_b{{block}}.npz",
-        validation=f"{R}/data/{{variant}}/splits/{{dataset}}_validation_b{{block}}.npz",
+        training=fill(SPLIT, split="training_b{block}"),
+        validation=fill(SPLIT, split="validation_b{block}"),
     params:
         out_dir=splits_dir,
         layout=config["layout"],
@@ -86,11 +86,7 @@ rule normalize:
     input:
         training=training_split_file,
     output:
-        normalization=expand(
-            f"{R}/data/{{{{variant}}}}/normalization/{{{{dataset}}}}_b{{{{block}}}}_{CELL}.npz",
-            zip,
-            **normalization_grid(),
-        ),
+        normalization=normalization_outputs(),
     params:
         cells=normalization_cells(),
     conda:
@@ -107,8 +103,8 @@ rule data_figures:
     wildcard_constraints:
         dataset="Sines",
     input:
-        real=f"{R}/data/real/{{dataset}}_full.npz",
-        sim=f"{R}/data/sim/{{dataset}}_full.npz",
+        real=fill(RECORDING, variant="real"),
+        sim=fill(RECORDING, variant="sim"),
     output:
         figure2_path=declared("figure2"),
         overlay_path=declared("twin_overlay"),
@@ -133,7 +129,7 @@ rule manifest:
     input:
         files=full_recordings() + split_files() + normalization_files(),
     output:
-        manifest=f"{R}/manifest.json",
+        manifest=MANIFEST,
     params:
         # the sections data files depend on: a method's settings do not touch it
         config={key: config[key] for key in DATA_CONFIG_SECTIONS + ("twin", "benchmark")},

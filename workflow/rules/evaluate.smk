@@ -34,14 +34,14 @@ rule track:
     # never a rule input.
     input:
         records=errors_files(".record.json"),
-        manifest=f"{R}/manifest.json",
+        manifest=MANIFEST,
         # the start check's finding that the store lacks runs (common.smk)
         store_check=store_check_input,
     output:
         runs=RUNS,
     params:
         tracking=config["tracking"],
-        label=results_label(config),
+        results_name=results_name(config),
         datasets=config["benchmark"]["datasets"],
     conda:
         "../../envs/transdyn.yaml"
@@ -57,11 +57,7 @@ rule shift:
     input:
         unpack(test_split_files),
         training=training_split_file,
-        normalization=expand(
-            f"{R}/data/{{{{variant}}}}/normalization/{{{{dataset}}}}_b{{{{block}}}}_{CELL}.npz",
-            zip,
-            **normalization_grid(),
-        ),
+        normalization=normalization_outputs(),
     output:
         table=SHIFT,
     params:
@@ -85,7 +81,7 @@ rule aggregate:
         errors=errors_files(),
         shift=shift_files(),
         runs=RUNS,
-        manifest=f"{R}/manifest.json",
+        manifest=MANIFEST,
         # bench_convergence's record: the 4x check beside each method's in-run verdicts
         check=convergence_check(),
     output:

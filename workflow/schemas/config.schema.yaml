@@ -43,14 +43,14 @@ properties:
   data:
     type: object
     additionalProperties: false
-    required: [source, label, datasets, local_dir, max_bytes, splits, twin, edmond]
+    required: [source, name, datasets, local_dir, max_bytes, splits, twin, edmond]
     properties:
       source:
         description: where the real recordings come from
         type: string
         enum: [emulator, edmond, local]
-      label:
-        description: results go to results/<label>/ (null = the source's name)
+      name:
+        description: results go to results/<name>/ (null = the source's name)
         type: [string, "null"]
         pattern: "^[A-Za-z0-9][A-Za-z0-9_.-]*$"
       datasets:

@@ -86,7 +86,7 @@ def report_config(config: dict) -> dict:
     timeout) does not rerun it by itself."""
     return {
         "budget": config["budget"],
-        "data": {"source": config["data"]["source"], "label": config["data"].get("label")},
+        "data": {"source": config["data"]["source"], "name": config["data"].get("name")},
         "layout": config["layout"],
         "benchmark": {**{key: config["benchmark"][key] for key in ("datasets", "horizons")},
                       "train_blocks": train_blocks(config)},
@@ -100,7 +100,7 @@ def report_config(config: dict) -> dict:
     }
 
 
-def source_label(source: str) -> str:
+def describe_source(source: str) -> str:
     """How figures and the report name the data, so emulated data is never taken for real."""
     return {"emulator": "lab emulator, not the real robot",
             "edmond": "real robot (Edmond release)",

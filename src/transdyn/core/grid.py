@@ -17,6 +17,8 @@ DATASETS = ("Sines", "GPs")
 AVERAGING_TAGS = {True: "avg", False: "raw"}
 #: a cell's short form, with Snakemake's wildcard names: p = horizon, h = history, avg = averaging tag
 CELL = "p{p}_h{h}_{avg}"
+#: a model's key (its path below models/ and errors/, its MLflow tag), with the same wildcard names
+KEY = "{variant}/{dataset}/b{block}/{method}/" + CELL
 
 
 def averaging_tag(averaging: bool) -> str:
@@ -85,7 +87,8 @@ def block_tag(block: int) -> str:
 def model_key(variant: str, dataset: str, block: int, method: str, horizon: int, history: int,
               averaging: bool) -> str:
     """The stable key of one trained model: its place in the grid."""
-    return f"{variant}/{dataset}/{block_tag(block)}/{method}/{cell_name(horizon, history, averaging)}"
+    return KEY.format(variant=variant, dataset=dataset, block=int(block), method=method, p=int(horizon),
+                      h=int(history), avg=averaging_tag(averaging))
 
 
 def role_blocks(block: int, n_blocks: int) -> dict[str, int]:
@@ -97,15 +100,15 @@ def role_blocks(block: int, n_blocks: int) -> dict[str, int]:
     return roles
 
 
-def results_label(config: dict) -> str:
-    """The results tree of this config's data: results/<label>/ (data.label,
+def results_name(config: dict) -> str:
+    """The results tree of this config's data: results/<name>/ (data.name,
     else data.source), so that results of different data never mix."""
-    return config["data"].get("label") or config["data"]["source"]
+    return config["data"].get("name") or config["data"]["source"]
 
 
-def experiment_name(label: str, dataset: str) -> str:
+def experiment_name(results_name: str, dataset: str) -> str:
     """One MLflow experiment per (data, dataset): runs on different data never share one."""
-    return f"transdyn-{label}-{dataset}"
+    return f"transdyn-{results_name}-{dataset}"
 
 
 def method_label(method: str, history: int, averaging: bool) -> str:

@@ -43,7 +43,7 @@ def _check_model_keys(path, meta: dict) -> None:
 
 def _data_of(meta: dict) -> str:
     """Which data an errors file was evaluated on (its results tree's label)."""
-    return str(meta.get("data_label") or meta.get("data_source") or "unknown")
+    return str(meta.get("results_name") or meta.get("data_source") or "unknown")
 
 
 def _loaded(paths):

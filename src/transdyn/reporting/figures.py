@@ -15,7 +15,7 @@ from matplotlib.patches import Patch  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from transdyn.core.config import source_label  # noqa: E402
+from transdyn.core.config import describe_source  # noqa: E402
 from transdyn.core.grid import VARIANTS  # noqa: E402
 from transdyn.core.layout import block_size  # noqa: E402
 from transdyn.data.recordings import load_recording  # noqa: E402
@@ -109,7 +109,7 @@ def data_figures(real, sim, figure2_path, overlay_path, layout: dict, distributi
                  source: str) -> None:
     """rule data_figures: the paper's Figure 2 of the recording at real and the
     overlay of one of its rollouts with the twin at sim."""
-    recording, label = load_recording(real), source_label(source)
+    recording, label = load_recording(real), describe_source(source)
     figure2(recording, layout, distributions, rollout, figure2_path, label)
     twin_overlay(recording, load_recording(sim), rollout, overlay_path, label)
 

@@ -19,7 +19,7 @@ class Output:
     """One output file (or one per dataset: ``{dataset}`` in its path)."""
 
     key: str
-    #: relative to results/<label>/
+    #: relative to results/<name>/
     path: str
     #: its heading in report.html ("{dataset}" filled in); None: shown elsewhere or not at all
     title: str | None = None

@@ -18,7 +18,7 @@ from transdyn.evaluation import metrics
 from transdyn.evaluation.findings import FAILS, HOLDS, INCONCLUSIVE, UNTESTABLE
 from transdyn.core.files import write_atomically
 from transdyn.core.revision import git_commit
-from transdyn.core.config import source_label
+from transdyn.core.config import describe_source
 from transdyn.core.config import train_blocks
 from transdyn.core.grid import block_tag
 
@@ -45,7 +45,7 @@ def _tau_text(corr: dict | None) -> str:
 def _described(source: str) -> str:
     """The source's name with what it is, e.g. "edmond: real robot (Edmond release)"."""
     try:
-        return f"{source}: {source_label(source)}"
+        return f"{source}: {describe_source(source)}"
     except KeyError:
         return source
 

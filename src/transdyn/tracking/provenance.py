@@ -1,6 +1,6 @@
 """Provenance of the benchmark's data files: a manifest, and checking against it.
 
-The workflow's data files live under a results root ``R`` (``results/<label>``):
+The workflow's data files live under a results root ``R`` (``results/<name>``):
 
 - recordings     ``R/data/{variant}/{dataset}_full.npz`` (+ ``.meta.json`` sidecar)
 - splits         ``R/data/{variant}/splits/{dataset}_{split}.npz`` (+ sidecar)
@@ -23,32 +23,22 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import re
 from collections.abc import Iterable, Mapping
 from datetime import UTC, datetime
 from pathlib import Path
 
 from transdyn.data.recordings import load_metadata, sha256_of
 from transdyn.core.files import json_default, write_json
-from transdyn.core.grid import DATASETS, VARIANTS, results_label
+from transdyn.core import paths
+from transdyn.core.grid import results_name
 from transdyn.data.splits import training_split
 import pandas as pd
 
 
 FILE_TYPES = ("recording", "split", "normalization")
 
-_VARIANT = rf"(?P<variant>{'|'.join(VARIANTS)})"
-_DATASET = rf"(?P<dataset>{'|'.join(DATASETS)})"
-_PATTERNS = {
-    "recording": re.compile(rf"(?:^|/)data/{_VARIANT}/{_DATASET}_full\.npz$"),
-    "split": re.compile(
-        rf"(?:^|/)data/{_VARIANT}/splits/{_DATASET}_"
-        rf"(?P<split>(?:training|validation)(?:_b\d+)?|test_iid|test_transfer_\d+)\.npz$"
-    ),
-    "normalization": re.compile(
-        rf"(?:^|/)data/{_VARIANT}/normalization/{_DATASET}_b(?P<block>\d+)_p(?P<p>\d+)_h(?P<h>\d+)_(?P<avg>avg|raw)\.npz$"
-    ),
-}
+#: each data file type's path template (the rules build the paths from the same ones)
+_TEMPLATES = {"recording": paths.RECORDING, "split": paths.SPLIT, "normalization": paths.NORMALIZATION}
 
 #: data.source values whose files are acquired (not derived by the workflow)
 _ACQUIRED = ("emulator", "edmond", "local")
@@ -73,11 +63,10 @@ def classify(path: str | os.PathLike) -> tuple[str, dict]:
     """(file_type, fields of the path pattern: variant, dataset, ...) of a data file.
 
     Raises ValueError naming a path that matches none of the data-file patterns."""
-    text = Path(path).as_posix()
-    for file_type, pattern in _PATTERNS.items():
-        match = pattern.search(text)
-        if match:
-            return file_type, match.groupdict()
+    for file_type, template in _TEMPLATES.items():
+        fields = paths.parse(template, path)
+        if fields is not None:
+            return file_type, fields
     raise ValueError(
         f"{os.fspath(path)}: not a data file of the workflow (expected <root>/data/{{real,sim}}/"
         f"{{dataset}}_full.npz, .../splits/{{dataset}}_{{split}}.npz or "
@@ -203,11 +192,11 @@ def describe(path: str | os.PathLike, config: Mapping) -> dict:
 def write_manifest(files: Iterable[str | os.PathLike], manifest: str | os.PathLike, config: Mapping) -> dict:
     """Describe every data file and write the manifest JSON to `manifest` atomically.
 
-    Returns {"label", "data_source", "created" (ISO 8601, UTC), "files":
+    Returns {"results_name", "data_source", "created" (ISO 8601, UTC), "files":
     {path as given: describe(path)}}, files sorted by path."""
     entries = [describe(path, config) for path in files]
     content = {
-        "label": results_label(config),
+        "results_name": results_name(config),
         "data_source": config["data"]["source"],
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
         "files": {entry["path"]: entry for entry in sorted(entries, key=lambda e: e["path"])},

@@ -24,7 +24,7 @@ from transdyn.core.revision import git_commit
 from transdyn.tracking import provenance, store
 from transdyn.evaluation.evaluate import errors_by_metric
 from transdyn.core.files import write_json
-from transdyn.core.grid import block_tag, experiment_name, is_averaging, model_key, results_label
+from transdyn.core.grid import block_tag, experiment_name, is_averaging, model_key, results_name
 from transdyn.data.recordings import sha256_of
 
 log = logging.getLogger(__name__)
@@ -90,7 +90,7 @@ def write_model_record(record_path, cell: dict, context: dict, result: dict, mod
     """The record of one evaluated model's run, for `track_models`.
 
     cell: variant, dataset, block (training; default 0), method, p, h, avg ("avg" | "raw"); context:
-    budget, data_source, label (the results tree's), stride; result:
+    budget, data_source, results_name (the results tree's), stride; result:
     evaluate_model's; data: {role: path} of every data file the model saw
     (training, validation, normalization, test splits), whose hashes the
     tracking job tags its run with."""
@@ -99,11 +99,11 @@ def write_model_record(record_path, cell: dict, context: dict, result: dict, mod
     params = {"method": cell["method"], "variant": cell["variant"], "dataset": cell["dataset"],
               "train_block": block, "horizon": cell["p"], "history": cell["h"], "averaging": averaging,
               "budget": context["budget"], "data_source": context["data_source"],
-              "data_label": context["label"], "evaluation_stride": context["stride"],
+              "results_name": context["results_name"], "evaluation_stride": context["stride"],
               # which block's test rollouts each test role holds (test_iid: the training block's)
               **{f"test_block.{role}": b for role, b in result.get("metadata", {}).get("test_blocks", {}).items()},
               **{f"hp.{k}": v for k, v in model_meta["hyperparameters"].items()}}
-    tags = {"data_source": context["data_source"], "data_label": context["label"], "git_commit": git_commit(),
+    tags = {"data_source": context["data_source"], "results_name": context["results_name"], "git_commit": git_commit(),
             "budget": context["budget"], "method": cell["method"], "variant": cell["variant"],
             "train_block": block_tag(block)}
     if context["data_source"] == "emulator":
@@ -113,7 +113,7 @@ def write_model_record(record_path, cell: dict, context: dict, result: dict, mod
         tags["recursive_of"] = str(result["metadata"]["recursive_of"])
     return write_json(record_path, {
         "key": model_key(cell["variant"], cell["dataset"], block, cell["method"], cell["p"], cell["h"], averaging),
-        "experiment": experiment_name(context["label"], cell["dataset"]),
+        "experiment": experiment_name(context["results_name"], cell["dataset"]),
         "params": params, "metrics": _metrics(result, model_meta), "tags": tags,
         "artifacts": {"model": str(model_dir), "errors": str(errors_path),
                       "training_log": str(Path(model_dir) / "training_log.json")},
@@ -240,13 +240,13 @@ def _tracked(uri: str, tracking_cfg: dict, what: str, action):
         return None, failed
 
 
-def track_models(records, runs, tracking: dict, label: str, datasets: list[str], manifest=None) -> None:
+def track_models(records, runs, tracking: dict, results_name: str, datasets: list[str], manifest=None) -> None:
     """The one job that writes model runs: create and migrate the store and
     its experiments (transdyn.tracking.store.init_store), then log a run
     per record, replacing the run of the same key. A record already logged
     (a FINISHED run with its digest, tag transdyn.record) keeps its run, so
     a partial rerun replaces only the runs of the models it re-evaluated.
-    Writes {uri (redacted), label, experiments, runs: {key: run_id}} to
+    Writes {uri (redacted), results_name, experiments, runs: {key: run_id}} to
     `runs`. With a manifest, each run is tagged with the sha256 of
     every data file its record names.
 
@@ -260,14 +260,14 @@ def track_models(records, runs, tracking: dict, label: str, datasets: list[str],
     loaded = _read_records(records, data_manifest)
     if not _tracking_enabled(tracking):
         log.info("tracking is off (tracking.enabled: false): %d records not logged to MLflow", len(loaded))
-        write_json(runs, {"uri": None, "label": label, "disabled": True, "experiments": {}, "runs": {}})
+        write_json(runs, {"uri": None, "results_name": results_name, "disabled": True, "experiments": {}, "runs": {}})
         return
     uri = store.tracking_uri(tracking.get("uri"))
     _warn_credentials(uri)
-    names = [experiment_name(label, d) for d in datasets]
+    names = [experiment_name(results_name, d) for d in datasets]
     result, failed = _tracked(uri, tracking, f"{len(loaded)} model records",
                               lambda: _log_records(uri, loaded, names))
-    content = {"uri": store.redact(uri), "label": label}
+    content = {"uri": store.redact(uri), "results_name": results_name}
     if failed is not None:
         content.update(failed=failed, experiments={}, runs={})
     else:
@@ -281,7 +281,7 @@ def links(runs_path, ui: str) -> list[tuple[str, str]]:
     tracked = json.loads(Path(runs_path).read_text())
     links = []
     for key, run_id in sorted(tracked.get("runs", {}).items()):
-        experiment_id = tracked["experiments"][experiment_name(tracked["label"], key.split("/")[1])]
+        experiment_id = tracked["experiments"][experiment_name(tracked["results_name"], key.split("/")[1])]
         links.append((key, store.run_url(tracked["uri"] or ui, experiment_id, run_id, ui)))
     return links
 
@@ -329,12 +329,12 @@ def track_report(outputs: dict, config: dict, correlations: list[dict], found, m
         for corr in correlations:
             verdicts = found[found["dataset"] == corr["dataset"]]
             params = {"budget": config["budget"], "data_source": config["data"]["source"],
-                      "data_label": results_label(config), "kendall_tau": corr["tau"],
+                      "results_name": results_name(config), "kendall_tau": corr["tau"],
                       "kendall_tau_low": corr["low"], "kendall_tau_high": corr["high"],
                       **{finding_param(key, label_set): verdict for key, label_set, verdict
                          in zip(verdicts["id"], verdicts["label_set"], verdicts["verdict"])}}
             runs[corr["dataset"]] = store.log_report_run(
-                uri, experiment_name(results_label(config), corr["dataset"]), f"report/{corr['dataset']}",
+                uri, experiment_name(results_name(config), corr["dataset"]), f"report/{corr['dataset']}",
                 files, params, {"data_source": config["data"]["source"], "git_commit": git_commit()})
             log.info("report run for %s: %s", corr["dataset"], runs[corr["dataset"]])
         return runs

@@ -714,7 +714,7 @@ def check_store(tracking_cfg: Mapping, records: Mapping[str, str | os.PathLike],
 
     records: {key: record path} of the run's models and rollouts (those on
     disk count);
-    experiments: the label's experiment names; runs_path, report_run_path:
+    experiments: the results tree's experiment names; runs_path, report_run_path:
     what track and aggregate last wrote. Checked:
 
     * a record on disk with no active FINISHED run of its key -- those newer
@@ -727,7 +727,7 @@ def check_store(tracking_cfg: Mapping, records: Mapping[str, str | os.PathLike],
     Only a sqlite store is checked, with sqlite3 (an ``http(s)://`` store
     would need MLflow and a network wait); nothing when tracking is off, or
     when runs.json says tracking failed (the outage advice applies). With
-    neither runs.json nor a run of the label's experiments in the store,
+    neither runs.json nor a run of the results tree's experiments in the store,
     nothing was logged yet and there is nothing to check."""
     if not tracking_cfg.get("enabled", True):
         return None
