@@ -128,7 +128,7 @@ def test_derived_splits_equal_the_release_files(edmond_run, server, release, tmp
     """data.splits: derive cuts exactly what the release published."""
     workdir, _, _ = edmond_run
     before = len(server.hits)
-    overlay = _overlay(tmp_path / "derive.yaml", server, workdir / "cache", splits="derive", label="derived")
+    overlay = _overlay(tmp_path / "derive.yaml", server, workdir / "cache", splits="derive", name="derived")
     _run("data", "-j2", "--configfile", str(SMOKE), str(REAL), str(overlay), cwd=workdir)
     assert len(server.hits) == before   # every file came from the cache
     for name in ("Sines", "GPs"):
