@@ -139,8 +139,9 @@ def test_smoke_every_model_evaluated_and_reported(smoke_data):
         assert (smoke_data / "results/emulator/errors" / f"{key}.npz").exists(), key
     # every declared output of the aggregate and data_figures rules, figures as PNGs, tables with rows
     for rule in ("aggregate", "data_figures"):
-        for key, files in outputs.paths(smoke_data / "results/emulator", ["Sines"], rule).items():
-            for path in map(Path, files.values() if isinstance(files, dict) else [files]):
+        for output in outputs.of_rule(rule):
+            key = output.key
+            for path in map(Path, output.file_list(smoke_data / "results/emulator", ["Sines"])):
                 if path.suffix == ".png":
                     assert path.read_bytes()[:4] == b"\x89PNG", key
                 elif path.suffix == ".csv" and key != "diverged":   # smoke: no rollout diverges

@@ -92,8 +92,7 @@ def data_figures():
     """Figure 2 and the twin overlay, of Sines only (the paper's Figure 2 shows its controllers)."""
     if "Sines" not in config["data"]["datasets"]:
         return []
-    return [path[dataset] for path in outputs.paths(R, ["Sines"], rule="data_figures").values()
-            for dataset in path]
+    return [path for output in outputs.of_rule("data_figures") for path in output.file_list(R, ["Sines"])]
 
 
 def data_targets():
@@ -239,8 +238,7 @@ def reported(rule):
     """The rule's declared outputs, each in Snakemake's report where it has a category."""
     files = []
     for output in outputs.of_rule(rule):
-        paths = output.files(R, config["benchmark"]["datasets"])
-        for path in paths.values() if isinstance(paths, dict) else [paths]:
+        for path in output.file_list(R, config["benchmark"]["datasets"]):
             files.append(report(path, caption=f"../report/{output.caption}", category=output.category)
                          if output.category else path)
     return files

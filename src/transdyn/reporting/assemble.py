@@ -85,7 +85,7 @@ def _csv_tables(every_df, every_model, shift_paths, config: dict, check_path) ->
     return csv, shown
 
 
-def _draw_figures(every_df, reliability, csv: dict, outputs: dict, config: dict) -> None:
+def _draw_figures(reliability, csv: dict, outputs: dict, config: dict) -> None:
     """The figures beside Figures 4 and 5 (those are drawn per dataset with the ranks)."""
     primary = csv["cost"][csv["cost"]["block"] == primary_block(config)]   # other blocks: the same methods
     _per_dataset_figures("reliability_figure", lambda path, caption, dataset: plot.reliability_figure(
@@ -137,7 +137,7 @@ def aggregate(errors, runs, outputs: dict, config: dict, manifest=None, captions
     tables["rank_correlation"] = pd.DataFrame(correlations)
     for output in declared.tables():
         write_csv(tables[output.key], outputs[output.key])
-    _draw_figures(every_df, reliability, tables, outputs, config)
+    _draw_figures(reliability, tables, outputs, config)
     figure_files, table_frames = _shown(tables, shown, outputs, config)
     table_frames[report.UNCONVERGED_TITLE] = long_tables.unconverged_models(every_model)
     context = _context(runs, outputs, config, every_model, tables["findings"], correlations[0], captions)

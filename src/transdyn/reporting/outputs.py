@@ -41,6 +41,11 @@ class Output:
             return {dataset: template.format(dataset=dataset) for dataset in datasets}
         return template
 
+    def file_list(self, root, datasets) -> list[str]:
+        """files() as a flat list: its one path, or one per dataset."""
+        files = self.files(root, datasets)
+        return list(files.values()) if isinstance(files, dict) else [files]
+
     def heading(self, dataset: str | None = None) -> str:
         return self.title.format(dataset=dataset)
 
