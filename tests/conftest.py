@@ -4,14 +4,21 @@ smoke workflow run, each made once per session."""
 from __future__ import annotations
 
 import copy
+import os
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 
 from smoke_run import run_smoke
 
 from transdyn.data import emulator, recordings, splits, twin
 from transdyn.core.config import load_config
+
+# CI draws the same examples every run (a failure there is reproducible); locally they vary
+settings.register_profile("ci", derandomize=True, deadline=None, print_blob=True)
+if os.environ.get("CI", "").lower() == "true":
+    settings.load_profile("ci")
 
 SMALL_LAYOUT = dict(n_blocks=4, n_test=2, n_validation=1, n_training=3, n_steps_recorded=2200, n_prefix=200)
 

@@ -32,9 +32,19 @@ KEY = re.compile(r"(?:real|sim)/Sines/b\d+/[a-z-]+/p\d+_h\d+_(?:avg|raw)")   # a
 # the UI's model-training mode; bare #/experiments/<id> opens the GenAI overview (tracking.UI_MODE_QUERY)
 MODE = "?workflowType=machine_learning"
 
-pytestmark = [pytest.mark.workflow,
-              pytest.mark.skipif(CHROMIUM is None, reason="chromium not installed: apt-get install chromium "
-                                 "(Debian's package, /usr/bin/chromium) to run the browser tests")]
+MISSING = ("chromium not installed: apt-get install chromium (Debian's package, /usr/bin/chromium) to run "
+           "the browser tests")
+#: in CI (CI=true; .ci/run installs chromium) a missing browser fails these tests instead of skipping them
+IN_CI = os.environ.get("CI", "").lower() == "true"
+
+pytestmark = [pytest.mark.workflow, pytest.mark.skipif(CHROMIUM is None and not IN_CI, reason=MISSING)]
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _chromium_present():
+    """Before the session's smoke run: fails at once in CI when chromium is missing."""
+    if CHROMIUM is None:   # reached only in CI
+        pytest.fail(f"CI=true but {MISSING}")
 
 
 def _chromium(url: str, *args: str, budget_ms: int = 20000) -> str:
