@@ -155,3 +155,57 @@ def test_splits_are_disjoint_and_every_block_trained_on_covers_each_rollout_once
     parts += [every[f"{role}_b{k}"] for k in range(1, layout["n_blocks"]) for role in ("training", "validation")]
     covered = np.sort(np.concatenate(parts))
     np.testing.assert_array_equal(covered, np.arange(total))
+
+
+# ---- the closed-form linear model is least squares -------------------------------------------------
+
+def _loop_windows(observations, actions, p, h, averaging):
+    """Eq. (1) by a plain loop over rollouts and start indices t = h-1 .. T-1-p:
+    (inputs with a leading 1, y_t, y_{t+p}), rows rollout-major."""
+    rows, current, target = [], [], []
+    for obs, act in zip(observations, actions):
+        for t in range(h - 1, obs.shape[0] - p):
+            u_hist, y_hist, u_next = act[t - h + 1:t + 1], obs[t - h + 1:t + 1], act[t + 1:t + p]
+            if averaging:
+                parts = [u_hist.mean(axis=0), y_hist.mean(axis=0)] + ([u_next.mean(axis=0)] if p > 1 else [])
+            else:
+                parts = [u_hist.ravel(), y_hist.ravel(), u_next.ravel()]
+            rows.append(np.concatenate([[1.0], *parts]))
+            current.append(obs[t])
+            target.append(obs[t + p])
+    return np.array(rows), np.array(current), np.array(target)
+
+
+CELLS = st.one_of(
+    st.tuples(st.sampled_from([1, 2, 5, 10]), st.integers(1, 10), st.booleans()),
+    st.tuples(st.just(1000), st.integers(1, 10), st.just(True)),   # p = 1000: averaged (raw: 3000 columns)
+)
+
+
+@settings(max_examples=12, deadline=None)
+@given(CELLS, st.integers(0, 2**32 - 1))
+def test_linear_predicts_what_least_squares_on_a_looped_design_predicts(cell, seed):
+    """On random, well-posed data (Gaussian observations and actions, more
+    windows than columns) LinearRidge without a ridge predicts exactly the
+    y_{t+p} of numpy's lstsq on eq. (1)'s rows built by a loop: standardizing
+    the inputs and the change is an affine reparametrization, which least
+    squares with an intercept does not see."""
+    from transdyn.data.windows import Windows, compute_standardization
+    from transdyn.methods.linear import LinearRidge
+
+    p, h, averaging = cell
+    rng = np.random.default_rng(seed)
+    n_steps = p + h + 400
+    observations = rng.normal(size=(3, n_steps, 9)) * rng.uniform(0.1, 5.0, size=9)
+    actions = rng.normal(size=(3, n_steps, 3)) * rng.uniform(0.1, 5.0, size=3)
+    train = Windows(observations, actions, p, h, averaging)
+    design, current, target = _loop_windows(observations, actions, p, h, averaging)
+    assert train.n == len(design) and train.input_dim == design.shape[1] - 1
+    assume(design.shape[0] > 2 * design.shape[1])   # well-posed
+    model = LinearRidge(ridge=0.0).fit(train, train, compute_standardization(train))
+    weights, *_ = np.linalg.lstsq(design, target - current, rcond=None)
+    expected = current + design @ weights
+    predicted = model.predict_windows(train)
+    scale = np.abs(target - current).max(axis=0)
+    # measured on five cells (p up to 1000, h up to 10): at most 9.9e-13 of the change's scale; 1e-9 is 1000x that
+    np.testing.assert_allclose(predicted, expected, rtol=0, atol=1e-9 * scale.max())
