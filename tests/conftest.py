@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import copy
 import os
+import time
 from pathlib import Path
 
 import pytest
 from hypothesis import settings
 
-from smoke_run import run_smoke
+from smoke_run import SMOKE_SECONDS, run_smoke
 
 from transdyn.data import emulator, recordings, splits, twin
 from transdyn.core.config import load_config
@@ -59,3 +60,15 @@ def smoke_data(tmp_path_factory) -> Path:
     """The workdir of one whole smoke run (results/, .snakemake/), shared by
     test_workflow.py and test_browser.py: it takes about three minutes."""
     return run_smoke(tmp_path_factory.mktemp("smoke"))
+
+
+_SESSION_START = time.perf_counter()
+
+
+def pytest_terminal_summary(terminalreporter):
+    """The suite's wall time beside the smoke DAG's own, so that two machines can be compared
+    (the suite's target: 10 minutes on a machine that runs the smoke DAG in about 4.5 min)."""
+    suite = time.perf_counter() - _SESSION_START
+    smoke = ", ".join(f"{s:.0f} s" for s in SMOKE_SECONDS) or "not run"
+    terminalreporter.write_line(f"transdyn: tests took {suite:.0f} s ({suite / 60:.1f} min); "
+                                f"the whole smoke DAG (-j4): {smoke}; CPUs: {os.cpu_count()}")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -22,7 +23,13 @@ def snakemake(*args, cwd=REPO, check=True) -> subprocess.CompletedProcess:
     return proc
 
 
+#: wall seconds of each whole smoke DAG this session ran (the suite's summary prints them)
+SMOKE_SECONDS: list[float] = []
+
+
 def run_smoke(workdir: Path) -> Path:
     """The whole smoke DAG in workdir, at -j4: parallel jobs must lose no MLflow run."""
+    start = time.perf_counter()
     snakemake("-j4", "--configfile", str(SMOKE), "--directory", str(workdir))
+    SMOKE_SECONDS.append(time.perf_counter() - start)
     return workdir
