@@ -209,3 +209,27 @@ def test_linear_predicts_what_least_squares_on_a_looped_design_predicts(cell, se
     scale = np.abs(target - current).max(axis=0)
     # measured on five cells (p up to 1000, h up to 10): at most 9.9e-13 of the change's scale; 1e-9 is 1000x that
     np.testing.assert_allclose(predicted, expected, rtol=0, atol=1e-9 * scale.max())
+
+
+# ---- findings verdicts on generated tables with known answers -------------------------------------
+
+def _transfer_scaled(factor: float) -> dict:
+    """test_findings' PAPER_LIKE table with every real transfer mean multiplied by factor."""
+    from test_findings import PAPER_LIKE
+
+    return {key: ({p: (a, factor * b) for p, (a, b) in per_p.items()} if key[0] == "real" else per_p)
+            for key, per_p in PAPER_LIKE.items()}
+
+
+@settings(max_examples=6, deadline=None)
+@given(st.one_of(st.floats(1.0, 5.0), st.floats(0.05, 0.3)))
+def test_d1_holds_exactly_when_every_transfer_error_is_well_above_iid(factor):
+    """PAPER_LIKE's real transfer / iid ratios lie in 1.35 .. 3.7 (2 % rollout noise). Times a
+    factor >= 1 every cell is above d1's 1.2x, so d1 holds; times <= 0.3 every ratio is below
+    1.11, so no cell is above it and d1 does not hold."""
+    from test_findings import verdicts
+
+    from transdyn.evaluation.findings import FAILS, HOLDS
+
+    verdict = verdicts(_transfer_scaled(factor)).loc["d1", "verdict"]
+    assert verdict == (HOLDS if factor >= 1.0 else FAILS), (factor, verdict)
