@@ -1,10 +1,14 @@
-"""Real faults, end to end: `kill -9` of the whole snakemake process tree at
-three points of a run, then what Snakemake tells the user to do (`--unlock`,
-then the same command with `--rerun-incomplete`); a model write killed
-half-way; and the same config run twice giving the same bits.
+"""Real faults, end to end: `kill -9` of the whole snakemake process tree in
+training, in track and in aggregate, then what Snakemake tells the user to do
+(`--unlock`, then the same command with `--rerun-incomplete`); a model write
+killed half-way; a tracking outage; and the same config run twice giving the
+same bits.
 
 The workflow runs use the smoke data of Sines on one grid cell (real, p = 1,
-h = 1, raw), so that every stage exists and a run takes well under a minute.
+h = 1, raw), so that every stage exists and a run takes about a minute. Two
+whole runs are made (the module's uninterrupted `reference` and the outage
+run, which is also the second run of the same bits); every kill starts from a
+copy of the reference and forces only the stage it kills.
 """
 
 from __future__ import annotations
@@ -164,34 +168,6 @@ def _run(args, check=True) -> subprocess.CompletedProcess:
     return proc
 
 
-def _run_killed(workdir: Path, started: Path) -> str:
-    """Start the run in its own process group; SIGKILL the whole group once
-    `started` (a log file of the stage to interrupt) exists. Returns its output."""
-    log = open(workdir / "killed.log", "w")
-    proc = subprocess.Popen(_command(workdir), stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-    deadline = time.monotonic() + 900
-    while not (started.exists() and started.stat().st_size > 0):
-        if proc.poll() is not None:
-            raise AssertionError(f"the run ended (code {proc.returncode}) before {started} appeared")
-        assert time.monotonic() < deadline
-        time.sleep(0.1)
-    time.sleep(1.0)                                   # let the stage get under way
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
-    log.close()
-    return (workdir / "killed.log").read_text()
-
-
-def _resume(workdir: Path) -> None:
-    """What Snakemake tells the user after a kill: unlock, then rerun incomplete jobs."""
-    refused = _run(_command(workdir), check=False)
-    said = refused.stdout + refused.stderr
-    # Snakemake names the stale lock or the incomplete outputs, whichever it meets first
-    assert refused.returncode != 0 and ("--unlock" in said or "--rerun-incomplete" in said), said[-2000:]
-    _run(_command(workdir) + ["--unlock"])
-    _run(_command(workdir) + ["--rerun-incomplete"])
-
-
 def _runs(workdir: Path) -> list:
     from mlflow.tracking import MlflowClient
 
@@ -280,67 +256,96 @@ def _expected_keys(reference: dict) -> list[str]:
                   if r.data.tags.get("transdyn.run_type") == "model")
 
 
+#: the log of the training job the kill interrupts (svgp: the slowest to train)
+TRAINING_LOG = "results/emulator/logs/train_svgp/real_Sines_b0_p1_h1_raw.log"
+
+
 @pytest.mark.workflow
-@pytest.mark.parametrize("stage,started", [
-    ("training", "results/emulator/logs/train_svgp/real_Sines_b0_p1_h1_raw.log"),
-    ("track", "results/emulator/logs/track/track.log"),
-    ("aggregate", "results/emulator/logs/aggregate/aggregate.log"),
-])
-def test_kill_9_then_unlock_and_rerun_incomplete_equals_an_uninterrupted_run(tmp_path, reference, stage, started):
-    killed = _run_killed(tmp_path, tmp_path / started)
-    assert "(100%) done" not in killed and not (tmp_path / "results/emulator/mlflow/report_run.json").exists()
-    _resume(tmp_path)
-    outcome = _outcome(tmp_path)
+def test_kill_9_in_training_then_unlock_and_rerun_incomplete_equals_an_uninterrupted_run(tmp_path, reference):
+    """A copy of the uninterrupted run, its svgp models trained again
+    (--forcerun train_svgp) and the run killed a second into a training job.
+    What Snakemake then asks for (--unlock, the same command with
+    --rerun-incomplete) gives the uninterrupted run's errors, tables and runs.
+    (Kills of track and aggregate: the tests of a killed rerun below.)"""
+    workdir = _copy_tree(reference["workdir"], tmp_path)
+    log = workdir / TRAINING_LOG
+    log.unlink()
+    since: list[float] = []
+
+    def training() -> bool:   # a second after the job's first line
+        if not since and log.exists() and log.stat().st_size > 0:
+            since.append(time.monotonic())
+        return bool(since) and time.monotonic() - since[0] > 1.0
+
+    forced = ["--forcerun", "train_svgp"]
+    killed = _kill_when(_command(workdir) + forced, workdir, training)
+    assert "(100%) done" not in killed
+    assert "fitted in" not in log.read_text()                      # killed while it trained
+    _resume_told(workdir, forced)
+    outcome = _outcome(workdir)
+    assert "fitted in" in log.read_text()                          # trained again, to the end
     _same_errors(outcome["errors"], reference["errors"])
     assert outcome["tables"] == reference["tables"]
     assert outcome["report"]
     _check_runs(outcome["runs"], _expected_keys(reference))
-    assert not list((tmp_path / "results/emulator/models").rglob(".*.tmp-*"))
+    assert not list((workdir / "results/emulator/models").rglob(".*.tmp-*"))
 
 
-@pytest.mark.workflow
-def test_same_config_twice_gives_the_same_bits(tmp_path, reference):
-    """A second run in fresh processes: identical error arrays, model files and figures."""
-    _run(_command(tmp_path))
-    again = _outcome(tmp_path)
-    _same_errors(again["errors"], reference["errors"])
-    assert again["tables"] == reference["tables"]
-    ours, theirs = _model_files(again["root"]), _model_files(reference["root"])
-    assert sorted(ours) == sorted(theirs) and len(ours) > 20
-    assert [name for name in ours if ours[name] != theirs[name]] == []
-    assert _untimed_meta(again["root"]) == _untimed_meta(reference["root"])
-    figures = sorted((reference["root"] / "figures").glob("*.png"))
-    assert any(f.name.startswith("cost_") for f in figures)
-    for figure in figures:
-        if figure.name.startswith("cost_"):   # error against measured fit seconds: a clock on one axis
-            continue
-        assert (again["root"] / "figures" / figure.name).read_bytes() == figure.read_bytes(), figure.name
-
-
-@pytest.mark.workflow
-def test_a_tracking_outage_costs_no_result_and_the_next_run_logs_everything(tmp_path, reference):
-    """The whole run against an MLflow URI where nothing listens: every result
-    is produced and the report says tracking failed; pointing the config back
-    at a store reruns `track` (its params changed), which logs every model."""
+@pytest.fixture(scope="module")
+def outage_run(tmp_path_factory) -> dict:
+    """The whole run again, in fresh processes, against an MLflow URI where
+    nothing listens (it changes no model, error or figure: only tracking)."""
     import socket
 
+    workdir = tmp_path_factory.mktemp("outage")
     with socket.socket() as probe:          # a port that was free a moment ago: nothing listens
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
-    down = tmp_path / "down.yaml"
+    down = workdir / "down.yaml"
     down.write_text(yaml.safe_dump({"tracking": {"uri": f"http://127.0.0.1:{port}", "max_wait_s": 5}}))
     started = time.monotonic()
-    _run(_command(tmp_path, down))
-    root = tmp_path / "results/emulator"
+    _run(_command(workdir, down))
+    root = workdir / "results/emulator"
+    return {"workdir": workdir, "root": root, "seconds": time.monotonic() - started,
+            "models": _model_files(root), "meta": _untimed_meta(root),
+            "figures": {p.name: p.read_bytes() for p in sorted((root / "figures").glob("*.png"))}}
+
+
+@pytest.mark.workflow
+def test_same_config_twice_gives_the_same_bits(outage_run, reference):
+    """A second whole run in fresh processes (the outage run): identical error
+    arrays, tables, model files and figures."""
+    root = outage_run["root"]
+    _same_errors(_outcome_errors(root), reference["errors"])
+    assert _tables(root) == reference["tables"]
+    ours, theirs = outage_run["models"], _model_files(reference["root"])
+    assert sorted(ours) == sorted(theirs) and len(ours) > 20
+    assert [name for name in ours if ours[name] != theirs[name]] == []
+    assert outage_run["meta"] == _untimed_meta(reference["root"])
+    figures = sorted((reference["root"] / "figures").glob("*.png"))
+    assert any(f.name.startswith("cost_") for f in figures)
+    assert sorted(outage_run["figures"]) == [f.name for f in figures]
+    for figure in figures:
+        if figure.name.startswith("cost_"):   # error against measured fit seconds: a clock on one axis
+            continue
+        assert outage_run["figures"][figure.name] == figure.read_bytes(), figure.name
+
+
+@pytest.mark.workflow
+def test_a_tracking_outage_costs_no_result_and_the_next_run_logs_everything(outage_run, reference):
+    """The whole run against an MLflow URI where nothing listens: every result
+    is produced and the report says tracking failed; pointing the config back
+    at a store reruns `track` (its params changed), which logs every model."""
+    workdir, root = outage_run["workdir"], outage_run["root"]
     assert "failed" in json.loads((root / "mlflow/runs.json").read_text())
     html = (root / "report.html").read_text()
     assert "MLflow tracking failed" in html and "--forcerun track" in html
     _same_errors(_outcome_errors(root), reference["errors"])
     assert _tables(root) == reference["tables"]
-    assert time.monotonic() - started < 600
-    _run(_command(tmp_path))                 # the default store again: track and aggregate rerun
+    assert outage_run["seconds"] < 600
+    _run(_command(workdir))                  # the default store again: track and aggregate rerun
     assert "failed" not in json.loads((root / "mlflow/runs.json").read_text())
-    _check_runs(_runs(tmp_path), _expected_keys(reference))
+    _check_runs(_runs(workdir), _expected_keys(reference))
     assert "MLflow tracking failed" not in (root / "report.html").read_text()
 
 
@@ -448,13 +453,15 @@ def _check_store_matches(workdir: Path, keys: list[str]) -> None:
     assert sorted(set(re.findall(r"/runs/([0-9a-f]{32})", html))) == sorted(tracked["runs"].values())
 
 
-def _resume_told(workdir: Path) -> str:
-    """_resume, returning what the last command (--rerun-incomplete) printed."""
-    refused = _run(_command(workdir), check=False)
+def _resume_told(workdir: Path, options: list[str] = ()) -> str:
+    """What Snakemake tells the user after a kill: unlock, then the same
+    command (with options) and --rerun-incomplete. Returns what the last
+    command printed."""
+    refused = _run(_command(workdir) + [*options], check=False)
     said = refused.stdout + refused.stderr
     assert refused.returncode != 0 and ("--unlock" in said or "--rerun-incomplete" in said), said[-2000:]
     _run(_command(workdir) + ["--unlock"])
-    done = _run(_command(workdir) + ["--rerun-incomplete"])
+    done = _run(_command(workdir) + [*options, "--rerun-incomplete"])
     return done.stdout + done.stderr
 
 
