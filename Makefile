@@ -35,10 +35,12 @@ test-slurm: venv
 	$(BIN)/python -m pytest -ra -m slurm tests/test_slurm.py
 
 # Mutation testing of the modules that decide the numbers ([tool.mutmut] in
-# pyproject.toml; resumable), then the share of mutants killed per module.
+# pyproject.toml; resumable) and the hand-written mutants mutmut cannot make,
+# then the share killed per module, written to docs/mutation.md.
 mutation: venv
 	$(BIN)/mutmut run --max-children $(JOBS) || true
-	$(BIN)/python tests/mutation_scores.py mutants
+	$(BIN)/python tests/mutation_hand.py mutants/hand.json
+	$(BIN)/python tests/mutation_scores.py mutants --write docs/mutation.md
 
 # The MLflow UI on the default store, on this machine only, without MLflow 3's
 # job runner (its GenAI scorer workers hold ~2.5 GB this project never uses).

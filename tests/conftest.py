@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from hypothesis import settings
 
-from smoke_run import SMOKE_SECONDS, run_smoke
+from smoke_run import JOBS, SMOKE_SECONDS, run_smoke
 
 from transdyn.data import emulator, recordings, splits, twin
 from transdyn.core.config import load_config
@@ -58,7 +58,7 @@ def small_splits(small_recordings, small_config) -> dict:
 @pytest.fixture(scope="session")
 def smoke_data(tmp_path_factory) -> Path:
     """The workdir of one whole smoke run (results/, .snakemake/), shared by
-    test_workflow.py and test_browser.py: it takes about three minutes."""
+    test_workflow.py, test_browser.py and others: the suite's costliest step."""
     return run_smoke(tmp_path_factory.mktemp("smoke"))
 
 
@@ -71,4 +71,4 @@ def pytest_terminal_summary(terminalreporter):
     suite = time.perf_counter() - _SESSION_START
     smoke = ", ".join(f"{s:.0f} s" for s in SMOKE_SECONDS) or "not run"
     terminalreporter.write_line(f"transdyn: tests took {suite:.0f} s ({suite / 60:.1f} min); "
-                                f"the whole smoke DAG (-j4): {smoke}; CPUs: {os.cpu_count()}")
+                                f"the whole smoke DAG (-j{JOBS}): {smoke}; CPUs: {os.cpu_count()}")

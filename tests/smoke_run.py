@@ -1,10 +1,11 @@
 """Running the workflow from the tests: the snakemake command of this venv,
 the smoke config, and the one smoke run that test_workflow.py and
-test_browser.py share (the `smoke_data` fixture in conftest.py; it costs
-about three minutes, so it runs once per session)."""
+test_browser.py share (the `smoke_data` fixture in conftest.py; the
+suite's costliest step, so it runs once per session)."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import time
@@ -27,9 +28,13 @@ def snakemake(*args, cwd=REPO, check=True) -> subprocess.CompletedProcess:
 SMOKE_SECONDS: list[float] = []
 
 
+#: as many jobs as the machine has cores: more only makes the jobs' threads contend
+JOBS = os.cpu_count() or 1
+
+
 def run_smoke(workdir: Path) -> Path:
-    """The whole smoke DAG in workdir, at -j4: parallel jobs must lose no MLflow run."""
+    """The whole smoke DAG in workdir, JOBS jobs at a time."""
     start = time.perf_counter()
-    snakemake("-j4", "--configfile", str(SMOKE), "--directory", str(workdir))
+    snakemake(f"-j{JOBS}", "--configfile", str(SMOKE), "--directory", str(workdir))
     SMOKE_SECONDS.append(time.perf_counter() - start)
     return workdir

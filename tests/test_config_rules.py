@@ -96,7 +96,7 @@ def test_benchmark_datasets_must_be_recorded(default):
 # ---- labels, the aggregate rule's view, reading files, the method checks ----------------
 
 from transdyn.core.config import _read_yaml, report_config, describe_source  # noqa: E402
-from transdyn.plan import check_methods  # noqa: E402
+from transdyn.plan import check_methods, check_paper_methods  # noqa: E402
 from transdyn.core.grid import results_name  # noqa: E402
 
 
@@ -175,3 +175,22 @@ def test_check_methods_refuses_each_unsupported_setting(default, method, key, va
     config["methods"][method][key] = value
     with pytest.raises(ConfigError, match=rf"^config key 'methods.{method}.{key}': {method} does not support {supported}$"):
         check_methods(config)
+
+
+def test_check_methods_refuses_a_grid_without_two_paper_labels_on_real_data(default):
+    """The report ranks the paper's methods on real data (Figure 5, tau, the
+    findings): a config where they give fewer than two labels is refused
+    before any job, not when aggregate finds nothing to rank at the end."""
+    config = copy.deepcopy(default)
+    from transdyn.evaluation.label_sets import PAPER_METHODS
+
+    for name in PAPER_METHODS:
+        config["methods"][name]["variants"] = ["sim"]
+    with pytest.raises(ConfigError, match=r"^config key 'methods': the paper's methods \(nn, .*\) give 0 label\(s\) "
+                                          r"on real data \(none\)"):
+        check_paper_methods(config)
+    config["methods"]["sysid-cad"]["variants"] = ["real", "sim"]
+    with pytest.raises(ConfigError, match=r"give 1 label\(s\) on real data \(sysid-cad\); .* rank at least 2$"):
+        check_paper_methods(config)
+    config["methods"]["sysid-ls"]["variants"] = ["real"]   # two labels are enough
+    check_paper_methods(config)

@@ -49,7 +49,9 @@ def test_every_rule_has_a_stage_and_every_stage_a_rule():
     assert _rules() | {"train"} == set(stages.STAGES)
     for rule in stages.STAGES:
         assert callable(stages.stage_of(rule)), rule
-    assert stages.stage_of("train_sysid_ls") is stages.train
+    from transdyn.stages import fitting
+
+    assert stages.stage_of("train_sysid_ls") is fitting.train
     with pytest.raises(KeyError, match="rule nope: no stage"):
         stages.stage_of("nope")
 

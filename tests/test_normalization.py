@@ -4,7 +4,7 @@ refuses one computed for another cell, and a file of another format version."""
 import numpy as np
 import pytest
 
-from transdyn import stages
+from transdyn.stages import fitting
 from transdyn.core.formats import FormatError
 from transdyn.core.grid import averaging_tag
 
@@ -31,7 +31,7 @@ def _stats_file(split_files, tmp_path, p, h, avg, name="norm.npz"):
 
 def _train(split_files, norm, tmp_path, p, h, avg):
     out = tmp_path / "model"
-    stages.train("linear", {"max_windows": 2000}, {"seed": 0, "validation_stride": 50},
+    fitting.train("linear", {"max_windows": 2000}, {"seed": 0, "validation_stride": 50},
                  split_files["training"], split_files["validation"], norm, out, {"p": p, "h": h, "avg": averaging_tag(avg)})
     return out
 

@@ -20,7 +20,7 @@ from transdyn.tracking import provenance
 from transdyn.data import recordings
 from transdyn.core.config import load_config
 from transdyn.data.twin import write_twin
-from transdyn.stages import normalize as write_normalization
+from transdyn.stages.data import normalize as write_normalization
 from transdyn.data.splits import split_names, write_splits
 
 LAYOUT = {"n_blocks": 2, "n_test": 1, "n_validation": 1, "n_training": 2,

@@ -12,7 +12,7 @@ import pytest
 
 from transdyn.evaluation import evaluate, tables
 
-from transdyn import stages
+from transdyn.stages import data as data_stages
 
 from transdyn.data import release
 from transdyn.data.acquire import AcquireError
@@ -75,7 +75,7 @@ def test_release_splits_are_copied_unchanged_with_their_origin(release_dir, tmp_
 def test_derived_splits_equal_the_published_ones(release_dir, tmp_path):
     """derive (cut the _full file) and release (the published files) give the same arrays."""
     data = _data(release_dir, splits="derive")
-    stages.split(release_dir / "Sines_full.npz", tmp_path / "derived", "Sines", "real", data, LAYOUT)
+    data_stages.split(release_dir / "Sines_full.npz", tmp_path / "derived", "Sines", "real", data, LAYOUT)
     for split in SPLITS:
         derived = load_recording(tmp_path / "derived" / f"Sines_{split}.npz")
         with np.load(release_dir / f"Sines_{split}.npz") as published:
@@ -107,7 +107,7 @@ def test_missing_release_file_names_it_and_local_dir(release_dir, tmp_path):
 
 def test_release_twin_for_sines_and_simulated_twin_for_gps(release_dir, tmp_path, caplog):
     dest = tmp_path / "sim" / "Sines_full.npz"
-    stages.twin(None, dest, "Sines", _data(release_dir), {"viscous_friction": [0.01] * 3},
+    data_stages.twin(None, dest, "Sines", _data(release_dir), {"viscous_friction": [0.01] * 3},
                                  0.001, LAYOUT)
     assert dest.read_bytes() == (release_dir / "Sim_Sines_full.npz").read_bytes()
     assert load_metadata(dest)["variant"] == "sim" and load_metadata(dest)["file"] == "Sim_Sines_full.npz"
@@ -119,7 +119,7 @@ def test_release_twin_for_sines_and_simulated_twin_for_gps(release_dir, tmp_path
 def test_sim_splits_are_derived_when_the_twin_is_ours(release_dir, tmp_path):
     """splits: release with twin: simulate cuts our twin; the published Sim_ splits are not used."""
     data = _data(release_dir, twin="simulate")
-    stages.split(release_dir / "Sim_Sines_full.npz", tmp_path / "sim", "Sines", "sim", data, LAYOUT)
+    data_stages.split(release_dir / "Sim_Sines_full.npz", tmp_path / "sim", "Sines", "sim", data, LAYOUT)
     meta = load_metadata(tmp_path / "sim" / "Sines_training.npz")
     assert meta["source"] == str(release_dir / "Sim_Sines_full.npz") and meta["rollouts"] == [3, 4, 5]
 

@@ -80,7 +80,7 @@ def test_shift_stage_measures_every_cell_and_split(small_recordings, small_confi
     so its smallest p-value is 1/10, which the transfer set reaches."""
     import pandas as pd
 
-    from transdyn import stages
+    from transdyn.stages import data as data_stages, scoring
     from transdyn.data import recordings, splits
 
     full = tmp_path / "Sines_full.npz"
@@ -88,10 +88,10 @@ def test_shift_stage_measures_every_cell_and_split(small_recordings, small_confi
     paths = splits.write_splits(full, tmp_path / "splits", "Sines", small_config["layout"])
     settings = [[1, 1, "raw"], [10, 10, "avg"]]
     norms = [tmp_path / f"norm_p{p}_h{h}_{avg}.npz" for p, h, avg in settings]
-    stages.normalize(paths["training"], norms, settings)
+    data_stages.normalize(paths["training"], norms, settings)
     tests = {split: path for split, path in paths.items() if split.startswith("test_")}
     out = tmp_path / "shift.csv"
-    stages.shift(paths["training"], tests, norms, settings, out, {"n_samples": 150, "n_permutations": 49},
+    scoring.shift(paths["training"], tests, norms, settings, out, {"n_samples": 150, "n_permutations": 49},
                  stride=5, seed=0, cell={"variant": "real", "dataset": "Sines", "block": 0})
     table = pd.read_csv(out)
     assert list(table.columns) == list(shift.SHIFT_COLUMNS)

@@ -36,7 +36,7 @@ def test_cache_limit_is_respected(small_splits):
 
 
 def test_limit_threads_holds_torch_to_the_jobs_cpus():
-    code = ("from transdyn.stages import limit_threads; limit_threads(1); "
+    code = ("from transdyn.stages.fitting import limit_threads; limit_threads(1); "
             "import torch; print(torch.get_num_threads())")
     env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)

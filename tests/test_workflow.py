@@ -62,7 +62,7 @@ def test_bad_config_is_refused_before_any_job(tmp_path, overlay, message):
     assert not (tmp_path / "results").exists() and "Building DAG" not in proc.stdout + proc.stderr
 
 
-# smoke_data: the whole smoke DAG at -j4, once per session (conftest.py)
+# smoke_data: the whole smoke DAG, once per session (conftest.py)
 
 
 def test_smoke_data_stages_write_release_format(smoke_data):
@@ -156,7 +156,7 @@ def test_smoke_mlflow_has_one_run_per_model(smoke_data):
     runs, client = _model_runs(smoke_data)
     model_runs = [r for r in runs if r.data.tags.get("transdyn.run_type") == "model"]
     keys = sorted(r.data.tags["transdyn.key"] for r in model_runs)
-    assert keys == _expected_errors()  # none lost, none duplicated, after -j4
+    assert keys == _expected_errors()  # none lost, none duplicated
     for run in model_runs:
         assert run.info.status == "FINISHED"
         assert "test_iid.mae.angle" in run.data.metrics and "validation_score" in run.data.metrics
@@ -181,14 +181,15 @@ def test_smoke_mlflow_has_one_run_per_model(smoke_data):
 def test_smoke_rerun_of_one_method_replaces_only_its_runs(smoke_data):
     before = {r.data.tags["transdyn.key"]: r.info.run_id for r in _model_runs(smoke_data)[0]
               if r.data.tags.get("transdyn.run_type") == "model"}
-    proc = snakemake("-j2", "--configfile", str(SMOKE), "--directory", str(smoke_data), "-R", "train_linear")
-    assert "rule train_nn:" not in proc.stdout + proc.stderr
+    proc = snakemake("-j2", "--configfile", str(SMOKE), "--directory", str(smoke_data), "-R", "train_eql")
+    said = proc.stdout + proc.stderr
+    assert "rule train_nn:" not in said and "rule train_linear:" not in said and "rule train_eql:" in said
     after = {r.data.tags["transdyn.key"]: r.info.run_id for r in _model_runs(smoke_data)[0]
              if r.data.tags.get("transdyn.run_type") == "model"}
     assert sorted(after) == sorted(before)
     for key in before:
         changed = before[key] != after[key]
-        assert changed == (_method(key) in ("linear", "rec-linear")), key   # its rollouts too
+        assert changed == (_method(key) in ("eql", "rec-eql")), key   # its rollouts too
 
 
 def test_smoke_rerun_has_nothing_to_do(smoke_data):

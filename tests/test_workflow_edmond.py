@@ -78,12 +78,27 @@ def _run(*args, cwd: Path, check=True) -> subprocess.CompletedProcess:
     return proc
 
 
+#: the methods the run trains: two of the paper's (the report ranks those,
+#: at least two labels), each on one cell. What is tested here is the data's
+#: path (the download, the published splits and twin, the tracking and the
+#: report of the release's results), which every method shares.
+METHODS = ("linear-sgd", "sysid-cad")
+
+
+def _one_cell() -> dict:
+    """The overlay that trains METHODS on one cell (real and sim, p = 1,
+    h = 1, raw), on both datasets and both of the smoke rotation's blocks."""
+    others = [name for name in load_config(SMOKE)["methods"] if name not in METHODS]
+    return {"benchmark": {"horizons": [1], "histories": [1], "averaging": [False]},
+            "methods": {name: {"variants": []} for name in others}}
+
+
 def _overlay(path: Path, server: FakeDataverse, cache: Path, **data) -> Path:
-    """Point real.yaml at the local server; one horizon keeps the run short."""
+    """Point real.yaml at the local server, on one cell of the grid."""
     content = {"data": {"edmond": {"base_url": server.base_url, "allow_http": True, "doi": server.doi,
                                    "cache_dir": str(cache),
                                    "retries": 1}, **data},
-               "benchmark": {"horizons": [1]}}
+               **_one_cell()}
     path.write_text(yaml.safe_dump(content))
     return path
 
@@ -150,6 +165,10 @@ def test_edmond_results_are_tracked_and_reported_apart(edmond_run):
     runs = [r for r in client.search_runs([experiment.experiment_id], max_results=1000)
             if r.data.tags.get("transdyn.run_type") == "model"]
     assert runs and all(r.data.tags["data_source"] == "edmond" for r in runs)
+    # each method on one cell: real and sim, blocks 0 and 3
+    assert sorted(r.data.tags["transdyn.key"] for r in runs) == sorted(
+        f"{variant}/Sines/b{block}/{method}/p1_h1_raw" for variant in ("real", "sim") for block in (0, 3)
+        for method in METHODS)
     from transdyn.data.splits import training_split
 
     for run in runs:   # block 0 on the release's published split, a rotation block on its cut of _full

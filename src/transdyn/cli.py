@@ -22,7 +22,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from transdyn import plan, stages
+from transdyn import plan
+from transdyn.stages import data as data_stages
 from transdyn.core import logs
 from transdyn.core.config import load_config
 from transdyn.core.files import write_atomically
@@ -54,14 +55,14 @@ def _twin(args) -> None:
     if dataset not in DATASETS:
         raise ValueError(f"{args.recording}: cannot tell the dataset from the name (<dataset>_full.npz); "
                          "give --dataset Sines or GPs")
-    stages.twin(args.recording, args.out, dataset, config["data"], config["twin"], config["emulator"]["dt"],
+    data_stages.twin(args.recording, args.out, dataset, config["data"], config["twin"], config["emulator"]["dt"],
                 config["layout"])
 
 
 def _split(args) -> None:
     """The split rule's stage: the release's own splits where data.splits says so, else cut."""
     config = _config(args)
-    stages.split(args.recording, Path(args.out_dir), args.dataset, args.variant, config["data"], config["layout"])
+    data_stages.split(args.recording, Path(args.out_dir), args.dataset, args.variant, config["data"], config["layout"])
 
 
 def _check(args) -> None:

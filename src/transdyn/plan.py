@@ -8,8 +8,9 @@ from __future__ import annotations
 
 from transdyn import methods  # the registry's declarations only: no torch/TensorFlow import
 from transdyn.core.config import ConfigError, check_consistency, train_blocks
-from transdyn.core.grid import model_key
+from transdyn.core.grid import method_label, model_key
 from transdyn.evaluation import metrics
+from transdyn.evaluation.label_sets import PAPER_METHODS
 from transdyn.evaluation.recursive import recursive_name
 
 
@@ -19,6 +20,7 @@ def check(config: dict) -> None:
     check_consistency(config)
     check_metrics(config)
     check_methods(config)
+    check_paper_methods(config)
 
 
 def check_metrics(config: dict) -> None:
@@ -55,6 +57,18 @@ def check_methods(config: dict) -> None:
                     f"config key 'methods.{name}.{key}': {name} does not support {bad} "
                     f"(supported: {list(supported)})"
                 )
+
+
+def check_paper_methods(config: dict) -> None:
+    """The paper's methods give at least two labels on real data: the
+    report's Figure 5, Kendall tau and findings rank those (else aggregate
+    would stop at the end of the run, with no ranking to make)."""
+    labels = sorted({method_label(name, c["h"], c["averaging"]) for name in PAPER_METHODS
+                     if name in config["methods"] for c in method_cells(config, name) if c["variant"] == "real"})
+    if len(labels) < 2:
+        raise ConfigError(f"config key 'methods': the paper's methods ({', '.join(PAPER_METHODS)}) give "
+                          f"{len(labels)} label(s) on real data ({', '.join(labels) or 'none'}); the report's "
+                          "Figure 5, Kendall tau and findings rank at least 2")
 
 
 def _check_hyperparameters(name: str, given: dict, accepted: frozenset[str] | None) -> None:

@@ -31,6 +31,9 @@ methods:
   eql:
     hyperparameters: {epochs_phase1: 20, epochs_phase2: 20}
   svgp:
+    # real data only: the sim variant runs the same code, and each svgp job
+    # spends ~10 s of CPU importing TensorFlow (the smoke DAG's costliest jobs)
+    variants: [real]
     hyperparameters: {n_inducing: 32, batch_size: 256, n_steps: 150}
 
 evaluation:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import sys
+import traceback
 
 
 def setup(log_path: str | None = None, level: int = logging.INFO) -> None:
@@ -21,10 +22,15 @@ def setup(log_path: str | None = None, level: int = logging.INFO) -> None:
 
 def run_logged(main, log_path: str | None) -> None:
     """Run a workflow step with logging; on failure log one clear line and
-    exit non-zero, so the rule's log says what went wrong."""
+    exit non-zero, so the rule's log says what went wrong. The log file
+    gets the traceback too (Snakemake points the user at it): an error the
+    code did not foresee is found from there."""
     setup(log_path)
     try:
         main()
     except Exception as err:  # the message is the user-facing error
         logging.getLogger("transdyn").error("%s: %s", type(err).__name__, err)
+        if log_path:
+            with open(log_path, "a") as log:
+                traceback.print_exc(file=log)
         raise SystemExit(1) from err

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-from scipy import stats
+from scipy.special import ndtri   # the standard normal's quantile function (scipy.stats: a second more per job)
 
 #: the paper's eq. (2); what Figure 4, Figure 5 and the findings use by default
 DEFAULT_METRIC = "mae"
@@ -76,10 +76,20 @@ def names() -> list[str]:
     return list(METRICS)
 
 
+def mean_absolute(residual: np.ndarray) -> np.ndarray:
+    """Eq. (2) of one window: the mean |r| over the joints, (n, 3) -> (n,)."""
+    return np.abs(residual).mean(axis=1)
+
+
+def mean_square(residual: np.ndarray) -> np.ndarray:
+    """The mean r^2 over the joints, (n, 3) -> (n,) (rmse: its rollout mean's root)."""
+    return np.square(residual).mean(axis=1)
+
+
 register(Metric("mae", "mean absolute error over the rollout's windows and the error type's joints (eq. 2)",
-                lambda residual: np.abs(residual).mean(axis=1)))
+                mean_absolute))
 register(Metric("rmse", "root mean square error over the rollout's windows and the error type's joints",
-                lambda residual: np.square(residual).mean(axis=1), finish=np.sqrt))
+                mean_square, finish=np.sqrt))
 
 
 # ---- metrics of a predicted distribution ----------------------------------------------
@@ -97,15 +107,28 @@ def gaussian_nll(residual: np.ndarray, variance: np.ndarray) -> np.ndarray:
 def covered(residual: np.ndarray, variance: np.ndarray, level: float) -> np.ndarray:
     """Share of the joints whose residual lies in the central `level`
     interval of N(0, variance): |r| <= z_{(1+level)/2} sigma, (n, 3) -> (n,)."""
-    z = stats.norm.ppf(0.5 + 0.5 * float(level))
+    z = ndtri(0.5 + 0.5 * float(level))
     return (np.abs(residual) <= z * np.sqrt(variance)).mean(axis=1)
+
+
+def coverage50(residual: np.ndarray, variance: np.ndarray) -> np.ndarray:
+    return covered(residual, variance, 0.5)
+
+
+def coverage90(residual: np.ndarray, variance: np.ndarray) -> np.ndarray:
+    return covered(residual, variance, 0.9)
+
+
+def predicted_std(residual: np.ndarray, variance: np.ndarray) -> np.ndarray:
+    """Sharpness of one window: the mean predicted standard deviation over the joints, (n, 3) -> (n,)."""
+    return np.sqrt(variance).mean(axis=1)
 
 
 register(Metric("nll", "Gaussian negative log-likelihood of the target under the predicted mean and variance "
                 "(nats per joint)", gaussian_nll, needs_variance=True))
 register(Metric("coverage50", "share of targets inside the predicted central 50 % interval (calibrated: 0.5)",
-                lambda r, v: covered(r, v, 0.5), needs_variance=True))
+                coverage50, needs_variance=True))
 register(Metric("coverage90", "share of targets inside the predicted central 90 % interval (calibrated: 0.9)",
-                lambda r, v: covered(r, v, 0.9), needs_variance=True))
+                coverage90, needs_variance=True))
 register(Metric("sharpness", "mean predicted standard deviation (compare with the observed error, mae)",
-                lambda r, v: np.sqrt(v).mean(axis=1), needs_variance=True))
+                predicted_std, needs_variance=True))

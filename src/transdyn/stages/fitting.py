@@ -1,0 +1,67 @@
+"""The training stage: one registered method fitted on one grid cell
+(transdyn.stages.STAGES; the train_<method> rules)."""
+
+from __future__ import annotations
+
+import logging
+import os
+import resource
+import time
+
+from transdyn.core.grid import Cell
+from transdyn.data import windows
+from transdyn.methods import get as method_class   # declarations only: torch loads with the method
+
+log = logging.getLogger(__name__)
+
+
+#: what torch (OpenMP) and TensorFlow read, at import, for their CPU thread pools
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "TF_NUM_INTRAOP_THREADS", "TF_NUM_INTEROP_THREADS")
+
+
+def limit_threads(threads: int | None) -> None:
+    """Hold torch and TensorFlow to the CPUs the scheduler gave this job.
+
+    By default each takes every core: with -j2 on two cores, two jobs of two
+    spinning threads each. Must run before the method's module imports torch
+    or TensorFlow. Where the user set any of these variables, all are left
+    alone (torch reads MKL_NUM_THREADS before OMP_NUM_THREADS: a partial
+    override would contradict the user's choice).
+    """
+    if not threads or any(name in os.environ for name in THREAD_VARIABLES):
+        return
+    for name in THREAD_VARIABLES:
+        os.environ[name] = str(int(threads))
+
+
+def train(method: str, hyperparameters: dict, training_options: dict, training, validation, normalization,
+          model, cell: dict, threads: int | None = None) -> None:
+    """rule train_<method>: fit one registered method on one grid cell (cell:
+    p, h, avg) and save it to the directory model (training_options: the
+    config's training section; threads: CPU threads torch / TensorFlow may
+    use; None = their default)."""
+    limit_threads(threads)   # before the method's module imports torch or TensorFlow
+    horizon, history, averaging = Cell.parse([cell["p"], cell["h"], cell["avg"]])
+    train_windows = windows.windows_from_split(training, horizon, history, averaging)
+    validation_windows = windows.windows_from_split(validation, horizon, history, averaging,
+                                                    stride=int(training_options["validation_stride"]))
+    stats = windows.Standardization.load(normalization)
+    stats.check_cell(horizon, history, averaging, train_windows.input_dim, path=normalization)
+    fitted = method_class(method)(seed=int(training_options["seed"]), **hyperparameters)
+    log.info("%s at p=%d h=%d averaging=%s: %d training / %d validation windows, input dim %d", method,
+             horizon, history, averaging, train_windows.n, validation_windows.n, train_windows.input_dim)
+    fitted.fit_started_at_ = time.time()   # the MLflow run starts here
+    start = time.perf_counter()
+    fitted.fit(train_windows, validation_windows, stats)
+    fitted.fit_seconds_ = time.perf_counter() - start
+    fitted.train_peak_rss_mb_ = process_peak_rss_mb()
+    log.info("fitted in %.1f s; validation mean |error| %.4g", fitted.fit_seconds_, fitted.validation_score_)
+    fitted.save(model)
+
+
+def process_peak_rss_mb() -> float:
+    """This process's peak resident memory so far (MB; Linux reports KiB).
+    Snakemake's benchmark samples a job's memory every few seconds, so a job
+    shorter than that reports only its launcher's few MB: the train job
+    measures itself."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
