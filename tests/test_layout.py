@@ -112,6 +112,26 @@ def _function_imports(path: Path) -> list[tuple[int, str]]:
     return found
 
 
+#: what each stage module's job must not import (it is a fresh process per job:
+#: an unused import costs every one of the smoke DAG's ~250 jobs)
+UNUSED_BY = {
+    "transdyn.stages": ("pandas", "scipy", "torch", "tensorflow", "mlflow", "matplotlib"),
+    "transdyn.stages.fitting": ("pandas", "scipy.stats", "torch", "tensorflow", "mlflow", "matplotlib"),
+    "transdyn.stages.data": ("scipy.stats", "torch", "tensorflow", "mlflow", "matplotlib"),
+    "transdyn.stages.scoring": ("scipy.stats", "torch", "tensorflow", "mlflow", "matplotlib"),
+}
+
+
+@pytest.mark.parametrize("module", sorted(UNUSED_BY))
+def test_a_stage_job_imports_only_what_its_stage_uses(module):
+    import sys
+
+    code = f"import sys, {module}; print(' '.join(sorted(sys.modules)))"
+    loaded = set(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                                check=True).stdout.split())
+    assert [name for name in UNUSED_BY[module] if name in loaded] == []
+
+
 def test_functions_import_only_heavy_optional_dependencies_and_say_so():
     bad = []
     for path in sorted(SRC.rglob("*.py")):
