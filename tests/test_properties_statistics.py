@@ -75,7 +75,9 @@ def test_average_ranks_ignore_the_order_of_rows_and_labels(drawn, seed):
 
 
 @settings(max_examples=40, deadline=None)
-@given(error_tables(), st.floats(1e-3, 1e3), st.floats(0.0, 10.0))
+# allow_subnormal=False: once a test has imported transdyn's torch methods (torch.set_flush_denormal)
+# the CPU flushes subnormals to zero and hypothesis refuses to draw them; ranks never meet one
+@given(error_tables(), st.floats(1e-3, 1e3), st.floats(0.0, 10.0, allow_subnormal=False))
 def test_average_ranks_survive_a_positive_affine_map_of_the_errors(drawn, scale, shift):
     errors, horizons = drawn
     mapped = {label: scale * values + shift for label, values in errors.items()}
@@ -123,7 +125,8 @@ def test_kendall_tau_b_is_symmetric_bounded_and_scipys(pair):
 
 
 @settings(max_examples=100, deadline=None)
-@given(st.lists(st.floats(-1e6, 1e6, allow_nan=False), min_size=2, max_size=15, unique=True))
+@given(st.lists(st.floats(-1e6, 1e6, allow_nan=False, allow_subnormal=False), min_size=2, max_size=15,
+                unique=True))   # no subnormals: see above
 def test_kendall_tau_b_is_one_on_the_same_ordering_and_minus_one_reversed(values):
     a = np.asarray(values)
     assert kendall_tau_b(a[None], a[None])[0] == 1.0
