@@ -1,8 +1,11 @@
-"""Mutants that mutmut cannot make, run by `make mutation` beside it.
+"""Mutants that mutmut does not make, run by `make mutation` beside it.
 
 mutmut 3 mutates the bodies of undecorated functions only: a module-level
 constant (the findings' thresholds, the reliability levels) and a decorated
-member (the ``@property`` sizes of Windows) are never changed by it. Each
+member (the ``@property`` sizes of Windows) are never changed by it; and it
+changes one token at a time, where a realistic slip changes an expression
+(a one-sided interval, a p-value without its +1). The survivors of a
+review's 44 such hand mutations are kept here, so that each stays killed. Each
 mutant here replaces one exact piece of one module's text (it must occur
 exactly once), runs its tests against a copy of src/ holding the change, and
 counts as killed when they fail (or cannot even import).
@@ -32,6 +35,9 @@ SRC = REPO / "src"
 FINDINGS_TESTS = ("tests/test_findings.py", "tests/test_properties_statistics.py")
 WINDOWS_TESTS = ("tests/test_windows.py", "tests/test_properties.py", "tests/test_normalization.py")
 METRICS_TESTS = ("tests/test_metrics.py", "tests/test_calibration.py", "tests/test_evaluate.py")
+RANKINGS_TESTS = ("tests/test_rankings.py", "tests/test_properties_statistics.py", "tests/test_aggregate.py")
+LINEAR_TESTS = ("tests/test_linear.py", "tests/test_convergence.py")
+BASE_TESTS = ("tests/test_save_load.py", "tests/test_evaluate.py", "tests/test_linear.py")
 
 
 @dataclass(frozen=True)
@@ -70,6 +76,39 @@ MUTANTS = {
                                       "return h * N_ACT + h * N_OBS + p * N_ACT"),
     "windows.index": _windows("return np.stack(self._rollout_and_t(np.arange(self.n)), axis=1)",
                               "return np.stack(self._rollout_and_t(np.arange(self.n))[::-1], axis=1)"),
+    # the survivors of the review's hand mutations (each was once missed by every test)
+    "rankings.gap_interval_one_sided": Mutant(
+        "transdyn/evaluation/rankings.py", 'out["interval_excludes_0"] = (out["low"] > 0) | (out["high"] < 0)',
+        'out["interval_excludes_0"] = out["low"] > 0', RANKINGS_TESTS),
+    "rankings.paired_p_without_plus_one": Mutant(
+        "transdyn/evaluation/rankings.py", "p_value=float((reached + 1) / (n_bootstrap + 1))",
+        "p_value=float(reached / n_bootstrap)", RANKINGS_TESTS),
+    "rankings.tie_break_ignores_transfer": Mutant(
+        "transdyn/evaluation/rankings.py", 'return ranks.sort_values(["iid_rank", "transfer_rank"])',
+        'return ranks.sort_values(["iid_rank"])', RANKINGS_TESTS),
+    "findings.a2_worse_half_off_by_one": _findings("half = (len(ranks) + 1) / 2", "half = len(ranks) / 2"),
+    "linear.sgd_keeps_the_last_weights": Mutant(
+        "transdyn/methods/linear.py", "        self.weights_ = best_weights\n",
+        "        self.weights_ = average.weights.copy()\n", LINEAR_TESTS),
+    "linear.jitter_escalates_x100": Mutant(
+        "transdyn/methods/linear.py", "jitter = max(jitter * 10.0, 1e-15)", "jitter = max(jitter * 100.0, 1e-15)",
+        LINEAR_TESTS),
+    "base.validation_score_against_y_t": Mutant(
+        "transdyn/methods/base.py", "- validation.targets(np.arange(validation.n))",
+        "- validation.current(np.arange(validation.n))", BASE_TESTS),
+    "base.predict_windows_skips_rows": Mutant(
+        "transdyn/methods/base.py",
+        "            chunk = rows[lo : lo + batch_size]\n            out[lo : lo + chunk.size]",
+        "            chunk = rows[lo + 1 : lo + batch_size]\n            out[lo : lo + chunk.size]", BASE_TESTS),
+    "evaluate.zero_variance_accepted": Mutant(
+        "transdyn/evaluation/evaluate.py", "bad = ~np.all(np.isfinite(var) & (var > 0), axis=1)",
+        "bad = ~np.all(np.isfinite(var) & (var >= 0), axis=1)", METRICS_TESTS),
+    "metrics.coverage_at_ppf_of_the_level": Mutant(
+        "transdyn/evaluation/metrics.py", "z = ndtri(0.5 + 0.5 * float(level))", "z = ndtri(float(level))",
+        METRICS_TESTS),
+    "metrics.sharpness_as_the_variance": Mutant(
+        "transdyn/evaluation/metrics.py", "return np.sqrt(variance).mean(axis=1)", "return variance.mean(axis=1)",
+        METRICS_TESTS),
     # the reliability diagram's levels (a module-level tuple)
     "metrics.RELIABILITY_LEVELS": Mutant("transdyn/evaluation/metrics.py", "0.45, 0.55,", "0.5, 0.55,",
                                          METRICS_TESTS),

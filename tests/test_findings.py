@@ -432,3 +432,14 @@ def test_the_findings_command_prints_a_runs_table_as_markdown(tmp_path, capsys):
     assert lines[2].startswith("| Sines | a1 | The methods' relative performance") and "| holds |" in lines[2]
     assert "| 1 [1, 1] | holds |" in lines[2]           # tau 1 with a degenerate interval
     assert main(["findings", str(tmp_path / "missing.csv")]) != 0
+
+
+def test_a2_needs_system_identification_within_one_percent_of_the_baseline_on_sim():
+    """a2's "near-perfect on sim": with every sysid label's sim error at 5 %
+    of the no-change baseline (above A2_SIM_MAX = 1 %, below 10 %) the claim
+    does not hold, whatever its real part says."""
+    sim = {("sim", label): {p: (0.05 * 10 * BASE[p], 0.1 * 10 * BASE[p]) for p in PAPER_LIKE[("sim", label)]}
+           for label in QUALITY if label.startswith("sysid-")}
+    found = verdicts({**PAPER_LIKE, **sim})
+    assert found.loc["a2", "verdict"] == FAILS, found.loc["a2", ["value", "note"]].to_dict()
+    assert re.search(r"sim 0\.0[45]\d* x baseline", found.loc["a2", "value"]), found.loc["a2", "value"]
