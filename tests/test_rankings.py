@@ -129,6 +129,19 @@ def test_diverged_labels_tie_with_the_average_rank():
     assert ranks.loc["B", "transfer_rank"] == 3.0
 
 
+def test_the_rank_table_lists_by_iid_rank_and_breaks_its_ties_by_transfer_rank():
+    """Labels in Figure 5's order: iid rank, then (for a tie) transfer rank,
+    whatever order the table's rows came in."""
+    def errors(iid, transfer):
+        return {"test_iid": np.full(3, iid), **{s: np.full(3, transfer) for s in TRANSFER}}
+
+    df = table({"Z": errors(1.0, 3.0), "A": errors(1.0, 5.0), "M": errors(2.0, 1.0), "B": errors(1.0, 4.0)})
+    ranks = average_ranks(df, error_types=("angle",))
+    assert ranks.index.tolist() == ["Z", "B", "A", "M"]
+    assert ranks["iid_rank"].tolist() == [2.0, 2.0, 2.0, 4.0]
+    assert ranks["transfer_rank"].tolist() == [2.0, 3.0, 4.0, 1.0]
+
+
 def test_ranks_average_over_p_and_a_label_only_over_the_groups_it_has():
     at1 = table({"A": {"test_iid": [1.0], "test_transfer_1": [1.0]},
                  "B": {"test_iid": [2.0], "test_transfer_1": [2.0]}}, p=1)
