@@ -443,3 +443,18 @@ def test_a2_needs_system_identification_within_one_percent_of_the_baseline_on_si
     found = verdicts({**PAPER_LIKE, **sim})
     assert found.loc["a2", "verdict"] == FAILS, found.loc["a2", ["value", "note"]].to_dict()
     assert re.search(r"sim 0\.0[45]\d* x baseline", found.loc["a2", "value"]), found.loc["a2", "value"]
+
+
+def test_a2_s_worse_half_is_strictly_above_the_middle_rank():
+    """11 labels: the middle rank is 6, and a2's "rank in the worse half"
+    means above it. System identification's best label at exactly rank 6 at
+    every p (with sim and ratio parts holding) leaves the claim open."""
+    quality = {label: q for label, q in QUALITY.items() if label != "avg-linear-sgd-his1"}
+    quality["nn-his1"] = (0.5, 1.2)   # the best learned label: sysid's real error is 2.9 x its
+    means = _means(quality)
+    # between the 5th (1.4) and 6th (1.5) of the other ten labels' iid errors at every p
+    means[("real", "sysid-ls")] = {p: (1.45 * BASE[p], 3 * 1.45 * BASE[p]) for p in (1, 10, 100)}
+    found = verdicts(means, noise=0.005)
+    value = found.loc["a2", "value"]
+    assert "sysid-ls" in value and "rank 6.00 [6.00, 6.00] of 11 (worse half: > 6)" in value, value
+    assert found.loc["a2", "verdict"] == INCONCLUSIVE, found.loc["a2", ["value", "note"]].to_dict()
