@@ -3,11 +3,13 @@ exact against the closed-form multi-step prediction of a known linear
 system, diverging rollouts reported, and the errors file of a rollout."""
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from transdyn.data import recordings
 from transdyn.data.windows import Windows, compute_standardization
 from transdyn.evaluation.recursive import evaluate_rollouts, rollout
+from transdyn.evaluation.tables import COLUMNS, diverged_table
 from transdyn.core.grid import method_label
 from transdyn.methods import get
 
@@ -142,3 +144,25 @@ def test_rollouts_only_to_horizons_of_the_benchmark_grid():
     narrow = copy.deepcopy(config)
     narrow["benchmark"]["horizons"] = [1]
     assert recursive_horizons(narrow) == [] and recursive_keys(narrow) == []
+
+
+def test_the_diverged_table_counts_per_split_kind_every_recursive_label_and_every_label_that_diverged():
+    def rows(label, split, errors, metric="mae", error_type="angle"):
+        return [dict(variant="real", dataset="Sines", block=0, method=label, label=label, p=10, h=1, averaging=False,
+                     split=split, test_block=int(split[-1]) if "transfer" in split else 0,
+                     split_kind="transfer" if "transfer" in split else "iid", rollout=k, metric=metric,
+                     error_type=error_type, error=e, baseline=1.0) for k, e in enumerate(errors)]
+
+    inf = float("inf")
+    df = pd.DataFrame(
+        rows("rec-a", "test_iid", [1.0, 2.0]) + rows("rec-a", "test_transfer_1", [1.0, 1.0, 3.0])
+        + rows("b", "test_iid", [1.0, 1.0]) + rows("b", "test_transfer_1", [inf, 1.0]) + rows("b", "test_transfer_2", [inf, inf])
+        + rows("c", "test_iid", [1.0, 1.0]) + rows("c", "test_transfer_1", [1.0, 1.0])
+        + rows("c", "test_iid", [inf, inf], metric="rmse") + rows("c", "test_iid", [inf, inf], error_type="velocity"),
+        columns=list(COLUMNS))
+    table = diverged_table(df, "mae")
+    got = {(r.label, r.split_kind): (r.n_rollouts, r.diverged) for r in table.itertuples()}
+    # c diverged only in another metric and another error type: not listed
+    assert got == {("b", "iid"): (2, 0), ("b", "transfer"): (4, 3), ("rec-a", "iid"): (2, 0),
+                   ("rec-a", "transfer"): (3, 0)}
+    assert table["label"].tolist() == ["b", "b", "rec-a", "rec-a"] and table["p"].eq(10).all()
