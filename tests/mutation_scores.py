@@ -17,9 +17,10 @@ from __future__ import annotations
 
 import datetime
 import json
-from collections import Counter
+import os
 import subprocess
 import sys
+from collections import Counter
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -89,10 +90,16 @@ def _commit(root: Path) -> str:
 
 
 def _diff(name: str, root: Path) -> str:
-    """mutmut's diff of one mutant (its changed lines only), asked where root (mutants/) lies."""
-    proc = subprocess.run([sys.executable, "-m", "mutmut", "show", name], cwd=root.resolve().parent,
-                          capture_output=True, text=True)
-    return "\n".join(line for line in proc.stdout.splitlines()
+    """mutmut's diff of one mutant (its changed lines only), read where root (mutants/) lies."""
+    from mutmut.mutation.diff_apply import get_diff_for_mutant
+
+    here = os.getcwd()
+    os.chdir(root.resolve().parent)
+    try:
+        diff = get_diff_for_mutant(name)
+    finally:
+        os.chdir(here)
+    return "\n".join(line for line in diff.splitlines()
                      if line.startswith(("-", "+")) and not line.startswith(("---", "+++")))
 
 

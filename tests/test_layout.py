@@ -150,7 +150,9 @@ def test_nothing_points_outside_the_repository():
     hits = []
     for name in tracked:
         path = ROOT / name
-        if name == "tests/test_layout.py" or not path.is_file() or path.suffix in {".png", ".npz", ".lock"}:
+        # docs/mutation.md lists generated mutants, whose changes upper-case strings ("paper" -> "PAPER")
+        if name in ("tests/test_layout.py", "docs/mutation.md") or not path.is_file() \
+                or path.suffix in {".png", ".npz", ".lock"}:
             continue
         try:
             text = path.read_text()
