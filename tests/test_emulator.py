@@ -15,6 +15,7 @@ import yaml
 
 from transdyn.core.layout import expected_rollouts
 from transdyn.data import emulator, plant, recordings, robot, safety
+from transdyn.data.driver import encoder_resolution
 
 CONFIG_PATH = Path(__file__).resolve().parents[1] / "workflow" / "config" / "config.yaml"
 # 4 blocks x (2 + 1 + 1) = 16 rollouts of 600 steps: about 1 s per recording.
@@ -127,7 +128,7 @@ def test_measured_torque_lags_constrained_by_the_latency(recorded, config):
     measured[t + 1 + latency] is closest to constrained[t]."""
     _, arrays, _ = recorded
     measured, constrained = arrays["measured_torques"], arrays["constrained_torques"]
-    best = 1 + effect(config, "command_latency")["ticks"]
+    best = 1 + int(effect(config, "command_latency")["ticks"])   # the fraction and the current lag add < 1 tick
     lag = {k: _mean_abs_lagged(measured, constrained, k) for k in (best - 1, best, best + 1)}
     # The torque sensor adds i.i.d. N(0, std^2) noise, whose mean absolute value
     # sqrt(2 / pi) * std no alignment can beat; the best lag is strictly below
@@ -147,13 +148,13 @@ def test_measured_torque_lags_constrained_by_the_latency(recorded, config):
 
 def test_angles_are_encoder_counts(recorded, config):
     _, arrays, _ = recorded
-    counts = arrays["measured_angles"] / effect(config, "encoder")["resolution"]
+    counts = arrays["measured_angles"] / encoder_resolution(config["emulator"])
     assert np.abs(counts - np.round(counts)).max() < 1e-6
 
 
 def test_rollouts_start_at_the_initial_position(recorded, config):
     _, arrays, _ = recorded
-    res = effect(config, "encoder")["resolution"]
+    res = encoder_resolution(config["emulator"])
     initial = np.asarray(config["emulator"]["initial_position"])
     first = arrays["measured_angles"][:, 0]
     np.testing.assert_allclose(first, np.broadcast_to(initial, first.shape), rtol=0, atol=res / 2 + 1e-12)
@@ -249,13 +250,14 @@ def test_plant_from_config(config):
     np.testing.assert_allclose(rob.setpoint(np.array([[10.0, -10.0, 0.09]])), [[2.0, -2.0, 0.5]])
     # delivered torque uses the true torque constant (measured uses the driver's):
     # without cogging and droop it is ratio * 0.18 Nm/A * current
-    ideal = dataclasses.replace(rob, cogging_torque=0.0, droop=0.0)
+    ideal = dataclasses.replace(rob, cogging_torque=np.zeros(0), droop=0.0)
     current, q = np.array([[1.0, -2.0, 0.5]]), np.array([[0.3, -0.2, 1.0]])
     np.testing.assert_allclose(ideal.motor_torque(current, q),
                                current * 0.18 * effect(config, "torque_constant")["ratio"])
-    # at zero current only the cogging torque remains, bounded by its amplitude
+    # at zero current only the cogging torque remains, bounded by its harmonics' amplitudes
     cogging = rob.motor_torque(np.zeros((1, 3)), q)
-    assert np.all(np.abs(cogging) <= effect(config, "cogging")["torque"] + 1e-15)
+    settings = effect(config, "cogging")
+    assert np.all(np.abs(cogging) <= settings["torque"] * sum(settings["harmonics"]) + 1e-15)
     assert np.any(cogging != 0)
 
 

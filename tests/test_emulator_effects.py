@@ -106,7 +106,10 @@ def test_torque_constant_droop_and_ratio_at_the_current_cap():
     assert ratio == pytest.approx(2.5 / 12 / 9 / 0.02, rel=1e-3)   # the data sheet's 0.0231 vs 0.02 Nm/A
 
 
-def test_cogging_period_is_72_per_motor_revolution():
+def test_cogging_period_is_72_per_motor_revolution_with_its_harmonics():
+    """The cogging repeats 72 times per motor revolution; its Fourier series
+    over one period has the configured harmonics' amplitudes (0.004 Nm times
+    1, 0.3, 0.1 at 72, 144, 216 per revolution) and a phase per joint."""
     config = _tiny()
     rob = _plant(config)
     cogging = _effects(config)["cogging"]
@@ -114,9 +117,15 @@ def test_cogging_period_is_72_per_motor_revolution():
     q = np.linspace(-1.0, 1.0, 41)[:, None] * np.ones((1, 3))
     zero = np.zeros_like(q)
     np.testing.assert_allclose(rob.motor_torque(zero, q + period), rob.motor_torque(zero, q), atol=1e-12)
-    np.testing.assert_allclose(rob.motor_torque(zero, q + period / 2), -rob.motor_torque(zero, q), atol=1e-12)
-    peak = rob.motor_torque(zero[:1], np.full((1, 3), period / 4))
-    np.testing.assert_allclose(peak, cogging["torque"], rtol=1e-12)
+    n = 512
+    grid = 0.3 + period * np.arange(n)[:, None] / n * np.ones((1, 3))
+    spectrum = np.fft.rfft(rob.motor_torque(np.zeros_like(grid), grid), axis=0) * 2 / n
+    harmonics = np.asarray(cogging["harmonics"])
+    np.testing.assert_allclose(np.abs(spectrum[1:1 + harmonics.size]),
+                               cogging["torque"] * harmonics[:, None] * np.ones((1, 3)), rtol=1e-9)
+    assert np.abs(spectrum[1 + harmonics.size:]).max() < 1e-12
+    phases = np.angle(spectrum[1])
+    assert np.ptp(phases) > 0.1      # the joints' motors are not aligned
 
 
 # ---------------------------------------------------------------- friction
@@ -128,7 +137,7 @@ def test_stiction_raises_the_coulomb_level_near_zero_velocity():
     coulomb = np.asarray(_effects(config)["coulomb_friction"]["torque"])
     stiction = _effects(config)["stiction"]
     v = np.array([[0.02], [0.05], [0.5]]) * np.ones((1, 3))
-    level = (rob.friction(v, np.zeros_like(v)) - rob.viscous * v) / np.tanh(v / rob.velocity_scale)
+    level = rob.friction_level(v, np.zeros_like(v))
     by_hand = coulomb * (1 + (stiction["breakaway_ratio"] - 1) * np.exp(-(v / stiction["stribeck_velocity"]) ** 2))
     np.testing.assert_allclose(level, by_hand, rtol=1e-12)
     assert np.all(level[0] > 1.4 * coulomb) and np.allclose(level[2], coulomb, rtol=1e-12)
@@ -140,12 +149,12 @@ def test_position_dependent_friction_has_the_configured_depth_and_period():
     position = _effects(config)["position_friction"]
     q = np.linspace(0.0, 2 * np.pi, 3601)[:, None] * np.ones((1, 3))
     v = np.full_like(q, 1.0)
-    level = rob.friction(v, q) - rob.viscous * v
+    level = rob.friction_level(v, q)
     ratio = level.max(axis=0) / level.min(axis=0)
     m = position["modulation"]
     np.testing.assert_allclose(ratio, (1 + m) / (1 - m), rtol=1e-4)
     period = 2 * np.pi / position["periods_per_joint_revolution"]
-    np.testing.assert_allclose(rob.friction(v, q + period), rob.friction(v, q), rtol=1e-12)
+    np.testing.assert_allclose(rob.friction_level(v, q + period), level, rtol=1e-12)
 
 
 # ---------------------------------------------------------------- compliance
@@ -206,7 +215,7 @@ def test_encoder_reads_the_motor_not_the_link():
     from transdyn.data.driver import Driver
 
     driver = Driver(config["emulator"], state.qm)
-    angle, _, _ = driver.read(state, np.random.default_rng(0))
+    angle, _, _ = driver.read(state)
     np.testing.assert_array_equal(angle, state.qm)
     assert not np.array_equal(angle, state.ql)
     after = rob.advance(state, np.zeros((1, 3)))
@@ -221,7 +230,7 @@ def _open_loop(**effects) -> dict:
     """GPs (open loop) with a state-independent safety layer: no damping, soft
     limits (and so the stops) far away, no torque noise. The applied torques
     are then the same whatever the robot does."""
-    config = _tiny(400, torque_noise=False, **effects)
+    config = _tiny(400, **{"torque_noise": False, "measurement_latency": False, "loop_jitter": False, **effects})
     config["safety"].update(kd=[0.0, 0.0, 0.0], soft_lower=[-50.0] * 3, soft_upper=[50.0] * 3)
     return config
 
@@ -331,10 +340,11 @@ def test_friction_on_the_bare_tip_link_does_not_chatter():
     """Rigid, without the rotor, the tip link (1e-4 kg m^2) against a Coulomb
     slope of up to 1.1 Nms/rad: one explicit step per tick (dt * slope / J ~ 10)
     would flip the velocity's sign every tick; the plant takes enough
-    substeps that it decays without overshoot."""
-    config = _tiny(rotor_inertia=False, belt_compliance=False, hard_stops=False)
+    substeps that it decays without overshoot. (The smoothed sign is the
+    friction without `presliding`.)"""
+    config = _tiny(rotor_inertia=False, belt_compliance=False, hard_stops=False, presliding=False, cogging=False)
     rob = _plant(config)
-    assert rob.rigid_substeps >= 10 and _plant(_tiny(belt_compliance=False)).rigid_substeps <= 2
+    assert rob.rigid_substeps >= 10 and _plant(_tiny(belt_compliance=False, presliding=False)).rigid_substeps <= 2
     state = State.at_rest(np.zeros((1, 3)))
     state.vm = state.vl = np.full((1, 3), 0.02)
     speeds = []
@@ -396,7 +406,7 @@ def test_ablation_refuses_an_unknown_effect():
     ("stiction", {"breakaway_ratio": 0.5, "stribeck_velocity": 0.05},
      "'emulator.effects.stiction.breakaway_ratio': 0.5 is less than the minimum of 1"),
     ("cogging", True, "'emulator.effects.cogging': True: expected false (the effect off) or a mapping of its settings"),
-    ("encoder", {"resolution": 1e-5, "bits": 3},
+    ("encoder", {"counts_per_motor_revolution": 20000, "bits": 3},
      "'emulator.effects.encoder': Additional properties are not allowed ('bits' was unexpected)"),
     ("hard_stops", {"margin": [0.1, 0.1], "stiffness": 20.0, "damping": 0.05},
      "'emulator.effects.hard_stops.margin': [0.1, 0.1] is too short"),

@@ -77,6 +77,12 @@ emulator:
     # hence the friction, vary with the angle; once per revolution of the
     # intermediate 3:1 shaft, i.e. 3 times per joint revolution, by +-20 %
     position_friction: {modulation: 0.2, periods_per_joint_revolution: 3}
+    # estimate: LuGre bristles (Canudas de Wit et al. 1995), so that a joint
+    # sticks below breakaway and pre-slides (hysteretically) before it slides.
+    # stiffness: the Coulomb level reached over ~1e-4 rad at the joint (3
+    # encoder counts), i.e. coulomb torque / 1e-4; damping: half-critical for
+    # the bristle mode on the 1e-3 kg m^2 rotor, sqrt(stiffness * inertia)
+    presliding: {stiffness: [60.0, 60.0, 40.0], damping: [0.25, 0.25, 0.2]}   # Nm/rad, Nms/rad
     # hardware: field-oriented current control at 10 kHz with about 400 Hz
     # bandwidth, i.e. a first-order lag of about 0.4 ms
     current_loop: {time_constant: 0.0004}                      # s
@@ -87,34 +93,54 @@ emulator:
     # saturation; a few % at most
     torque_constant_droop: {fraction: 0.03}                    # lost at max_current
     # period: the motor's 18 slots and 24 magnets cog lcm(18, 24) = 72 times per
-    # revolution; amplitude: estimate (a few mNm at the motor, ~0.4 mNm x 9 at the joint)
-    cogging: {torque: 0.004, periods_per_motor_revolution: 72}  # Nm at the joint
+    # revolution; amplitude: estimate, ~0.45 mNm at the motor, i.e. 0.004 Nm at
+    # the joint (x 9); harmonics: estimate, the 2nd and 3rd harmonics of the
+    # 72 per revolution at 30 % and 10 % of it, with a random phase per joint
+    cogging: {torque: 0.004, periods_per_motor_revolution: 72, harmonics: [1.0, 0.3, 0.1]}  # Nm at the joint
     # estimate: AT3 steel-cord belts (EA ~1e5 N), two pre-tensioned spans of
     # ~0.1 m on a ~15 mm output pulley give ~450 Nm/rad at the joint, the first
-    # stage and the polyurethane teeth in series bring it to ~300; polyurethane's
+    # stage and the polyurethane teeth in series bring it to ~300; the tip
+    # joint's last belt runs the length of the upper link (~0.16 m against
+    # ~0.1 m), and a span's stiffness goes as 1 / length: ~200. Polyurethane's
     # loss factor ~0.1 gives a damping ratio ~0.05. The encoder is on the motor
     # side, so the reported angle is the motor's. substeps: integration steps per
     # tick (checked against the belt's fastest mode)
-    belt_compliance: {stiffness: [300.0, 300.0, 300.0], damping_ratio: 0.05, substeps: 3}   # Nm/rad
-    # estimate: the driver's soft limits sit inside the mechanical range; the
-    # stops are 0.1 rad beyond them, elastic (a printed-plastic stop,
-    # ~20 Nm/rad: 0.36 Nm pushes it 18 mrad in)
+    belt_compliance: {stiffness: [300.0, 300.0, 200.0], damping_ratio: 0.05, substeps: 3}   # Nm/rad
+    # estimate: elastic stops 0.1 rad beyond the driver's soft limits (the soft
+    # limits themselves lie just outside the URDF's joint limits), a
+    # printed-plastic stop of ~20 Nm/rad: 0.36 Nm pushes it 18 mrad in
     hard_stops: {margin: [0.1, 0.1, 0.1], stiffness: 20.0, damping: 0.05}   # rad, Nm/rad, Nms/rad
     # estimate: commands and measurements share one bus exchange per 1 kHz
     # tick; the frame of tick t has left before the controller's torque is
-    # computed, so that torque rides the frame of t+1 and acts from t+1 on
-    command_latency: {ticks: 1}
-    # estimate: a frame carries the board's latest 10 kHz sample, < 0.1 ms old
-    measurement_latency: {ticks: 0}
+    # computed, so that torque rides the frame of t+1, and the frame itself
+    # takes ~0.15 ms on the bus (a CAN frame of ~130 bits at 1 Mbit/s, plus
+    # the board's handling): it acts from t+1.15 on
+    command_latency: {ticks: 1.15}
+    # estimate: a frame carries the board's latest 10 kHz sample, 0-0.1 ms old
+    measurement_latency: {ticks: 0.05}
+    # estimate: a real-time loop's frames land up to ~50 us late (spread, in
+    # ticks, uniform) and the bus loses about one frame in 10^4 (the motors
+    # then hold the last command for the tick)
+    loop_jitter: {spread: 0.05, missed_fraction: 1.0e-4}
     # data sheet: 20000 counts per motor revolution (AEDT-9810, 5000 pulses x 4),
-    # / 9 at the joint: 2 pi / 180000
-    encoder: {resolution: 3.5e-5}                              # rad per count at the joint
+    # / 9 at the joint: 2 pi / 180000 = 3.4907e-5 rad per count
+    encoder: {counts_per_motor_revolution: 20000}
     # estimate: the board differences successive encoder counts (0.035 rad/s per
     # count at 1 kHz) and low-passes them; a 1 ms time constant keeps the lag at
     # one tick
     velocity_estimate: {filter_time_constant: 0.001}           # s
     # estimate: current-sensor noise
     torque_noise: {std: 0.002}                                 # Nm
+    # The motors warm up over a session of 4 x 50 rollouts (~1 h). Copper loss
+    # R i^2 (winding_resistance: estimate, ~0.3 ohm) heats each motor through
+    # thermal_resistance (estimate, ~6 K/W for a 53 g outrunner in still air)
+    # with thermal_time_constant (estimate: ~22 J/K of copper and iron x 6 K/W);
+    # the torque constant follows the NdFeB magnets' remanence (material fact:
+    # -0.11 to -0.12 %/K), the friction the grease (estimate: -1 %/K); pause:
+    # the reset between rollouts (estimate). The recording order is an
+    # assumption (the release does not state it): in index order, block by block
+    session_drift: {winding_resistance: 0.3, thermal_resistance: 6.0, thermal_time_constant: 130.0,
+                    torque_constant_per_kelvin: -0.0012, friction_per_kelvin: -0.01, pause: 5.0}
 
 safety:
   max_torque: 0.36                           # Nm

@@ -119,9 +119,9 @@ properties:
         type: object
         additionalProperties: false
         required: [link_parameters, rotor_inertia, viscous_friction, coulomb_friction, stiction,
-                   position_friction, current_loop, torque_constant, torque_constant_droop, cogging,
-                   belt_compliance, hard_stops, command_latency, measurement_latency, encoder,
-                   velocity_estimate, torque_noise]
+                   position_friction, presliding, current_loop, torque_constant, torque_constant_droop,
+                   cogging, belt_compliance, hard_stops, command_latency, measurement_latency, loop_jitter,
+                   encoder, velocity_estimate, torque_noise, session_drift]
         properties:
           link_parameters:
             oneOf: [{const: false}, {type: object, additionalProperties: false, required: [scale_std],
@@ -146,6 +146,9 @@ properties:
                     required: [modulation, periods_per_joint_revolution],
                     properties: {modulation: {type: number, minimum: 0, maximum: 1},
                                  periods_per_joint_revolution: {type: number, minimum: 0}}}]
+          presliding:
+            oneOf: [{const: false}, {type: object, additionalProperties: false, required: [stiffness, damping],
+                    properties: {stiffness: {$ref: "#/$defs/positive3"}, damping: {$ref: "#/$defs/nonneg3"}}}]
           current_loop:
             oneOf: [{const: false}, {type: object, additionalProperties: false, required: [time_constant],
                     properties: {time_constant: {type: number, exclusiveMinimum: 0}}}]
@@ -157,9 +160,11 @@ properties:
                     properties: {fraction: {type: number, minimum: 0, maximum: 0.9}}}]
           cogging:
             oneOf: [{const: false}, {type: object, additionalProperties: false,
-                    required: [torque, periods_per_motor_revolution],
+                    required: [torque, periods_per_motor_revolution, harmonics],
                     properties: {torque: {type: number, minimum: 0},
-                                 periods_per_motor_revolution: {type: number, minimum: 0}}}]
+                                 periods_per_motor_revolution: {type: number, minimum: 0},
+                                 harmonics: {type: array, minItems: 1, maxItems: 10,
+                                             items: {type: number, minimum: 0}}}}]
           belt_compliance:
             oneOf: [{const: false}, {type: object, additionalProperties: false,
                     required: [stiffness, damping_ratio, substeps],
@@ -174,19 +179,34 @@ properties:
                                  damping: {type: number, minimum: 0}}}]
           command_latency:
             oneOf: [{const: false}, {type: object, additionalProperties: false, required: [ticks],
-                    properties: {ticks: {type: integer, minimum: 0, maximum: 10}}}]
+                    properties: {ticks: {type: number, minimum: 0, maximum: 10}}}]
           measurement_latency:
             oneOf: [{const: false}, {type: object, additionalProperties: false, required: [ticks],
-                    properties: {ticks: {type: integer, minimum: 0, maximum: 10}}}]
+                    properties: {ticks: {type: number, minimum: 0, maximum: 10}}}]
+          loop_jitter:
+            oneOf: [{const: false}, {type: object, additionalProperties: false, required: [spread, missed_fraction],
+                    properties: {spread: {type: number, minimum: 0, maximum: 1},
+                                 missed_fraction: {type: number, minimum: 0, maximum: 0.5}}}]
           encoder:
-            oneOf: [{const: false}, {type: object, additionalProperties: false, required: [resolution],
-                    properties: {resolution: {type: number, exclusiveMinimum: 0}}}]
+            oneOf: [{const: false}, {type: object, additionalProperties: false,
+                    required: [counts_per_motor_revolution],
+                    properties: {counts_per_motor_revolution: {type: integer, minimum: 1}}}]
           velocity_estimate:
             oneOf: [{const: false}, {type: object, additionalProperties: false, required: [filter_time_constant],
                     properties: {filter_time_constant: {type: number, exclusiveMinimum: 0}}}]
           torque_noise:
             oneOf: [{const: false}, {type: object, additionalProperties: false, required: [std],
                     properties: {std: {type: number, minimum: 0}}}]
+          session_drift:
+            oneOf: [{const: false}, {type: object, additionalProperties: false,
+                    required: [winding_resistance, thermal_resistance, thermal_time_constant,
+                               torque_constant_per_kelvin, friction_per_kelvin, pause],
+                    properties: {winding_resistance: {type: number, minimum: 0},
+                                 thermal_resistance: {type: number, minimum: 0},
+                                 thermal_time_constant: {type: number, exclusiveMinimum: 0},
+                                 torque_constant_per_kelvin: {type: number},
+                                 friction_per_kelvin: {type: number},
+                                 pause: {type: number, minimum: 0}}}]
 
   safety:
     type: object

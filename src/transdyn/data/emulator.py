@@ -20,6 +20,7 @@ All rollouts of a block advance in lockstep, vectorized over rollouts, at
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import zlib
 
@@ -28,10 +29,14 @@ import numpy as np
 from transdyn.core.layout import block_size
 from transdyn.data import controllers, robot, safety
 from transdyn.data.driver import Driver
-from transdyn.data.plant import Plant, State
+from transdyn.data.plant import Plant, State, effect
 from transdyn.data.recordings import CHANNELS as _CHANNELS
 
 log = logging.getLogger(__name__)
+
+#: the recording order session_drift assumes: the release does not say
+SESSION_ORDER = ("assumption (the release does not state its recording order): one session, the rollouts "
+                 "one after another in index order, block by block, starting cold")
 
 
 def _dataset_rng(em: dict, dataset: str) -> np.random.Generator:
@@ -81,13 +86,16 @@ CONTROLLERS = {
 }
 
 
-def _record_rollouts(plant: Plant, desired_fn, q0, config, n_steps, rng):
-    """Run all rollouts in lockstep; returns the five channels (S, n_steps, 3)."""
+def _record_rollouts(plant: Plant, desired_fn, q0, config, n_steps, stream: int, heat=None):
+    """Run all rollouts in lockstep from `heat` (K above ambient, (S, 3));
+    returns the five channels (S, n_steps, 3) and each rollout's mean
+    squared motor current (S, 3), A^2."""
     dt = config["emulator"]["dt"]
     out = {key: np.empty((q0.shape[0], n_steps, 3)) for key in _CHANNELS}
-    state, driver = State.at_rest(q0), Driver(config["emulator"], q0)
+    state, driver = State.at_rest(q0, heat), Driver(config["emulator"], q0, stream)
+    square_current = np.zeros_like(q0)
     for t in range(n_steps):
-        q_meas, qd_meas, tau_meas = driver.read(state, rng)
+        q_meas, qd_meas, tau_meas = driver.read(state)
         tau_desired = desired_fn(t, dt, q_meas, qd_meas)
         tau_constrained = safety.constrain_torques_from_config(
             tau_desired, q_meas, qd_meas, config["safety"]
@@ -95,8 +103,49 @@ def _record_rollouts(plant: Plant, desired_fn, q0, config, n_steps, rng):
         for key, val in zip(_CHANNELS, (q_meas, qd_meas, tau_meas, tau_constrained, tau_desired)):
             out[key][:, t] = val
         # a torque sent at t reaches the observation at t+1 at the earliest
-        state = plant.advance(state, driver.send(tau_constrained))
-    return out
+        state = plant.advance(state, *driver.send(tau_constrained))
+        square_current += np.square(state.current)
+    return out, square_current / n_steps
+
+
+def _record_session(plant: Plant, desired_fn, q0, config, n_steps, stream: int):
+    """The channels, and the session's schedule where `session_drift` is on.
+
+    Drift needs each rollout's temperature at its start, which depends on
+    the power the rollouts before it dissipated, while all rollouts are
+    recorded in lockstep. So a first pass without drift measures each
+    rollout's mean copper loss; the session (rollouts one after another in
+    `session_drift.order`, a pause between them) is then integrated with
+    the motors' first-order thermal model, and the second pass records each
+    rollout from its start temperature towards its own steady state. The
+    drift's effect on the currents themselves (under 1 %) is not fed back."""
+    drift = effect(config["emulator"], "session_drift")
+    if not drift:
+        return _record_rollouts(plant, desired_fn, q0, config, n_steps, stream)[0], None
+    cold = dataclasses.replace(plant, torque_per_kelvin=0.0, friction_per_kelvin=0.0, thermal_time_constant=0.0)
+    _, square_current = _record_rollouts(cold, desired_fn, q0, config, n_steps, stream)
+    schedule = session_schedule(drift, square_current, n_steps * config["emulator"]["dt"])
+    warm = dataclasses.replace(plant, heat_target=schedule["target"])
+    arrays, _ = _record_rollouts(warm, desired_fn, q0, config, n_steps, stream, schedule["start"])
+    return arrays, schedule
+
+
+def session_schedule(drift: dict, square_current: np.ndarray, duration: float) -> dict:
+    """Each rollout's motor temperature above ambient at its start and the
+    steady state its own copper loss heads for, both (S, 3) K, with the
+    rollouts recorded one after another in index order (block by block),
+    `pause` s apart, from a cold start. Exact for a power constant over a
+    rollout: T <- T_ss + (T - T_ss) exp(-t / tau)."""
+    tau, pause = float(drift["thermal_time_constant"]), float(drift["pause"])
+    target = drift["thermal_resistance"] * drift["winding_resistance"] * square_current
+    start = np.empty_like(target)
+    heat = np.zeros(target.shape[1])
+    for k in range(target.shape[0]):
+        start[k] = heat
+        heat = target[k] + (heat - target[k]) * np.exp(-duration / tau)
+        heat = heat * np.exp(-pause / tau)
+    return {"start": start, "target": target, "rollout_seconds": duration, "pause_seconds": pause,
+            "order": SESSION_ORDER}
 
 
 def record(dataset: str, config: dict):
@@ -124,7 +173,7 @@ def record(dataset: str, config: dict):
     log.info("%s: recording %d blocks x %d rollouts x %d steps in lockstep",
              dataset, len(distributions), per_block, n_steps)
     q0 = np.tile(np.asarray(em["initial_position"], dtype=float), (n_rollouts, 1))
-    arrays = _record_rollouts(plant, desired_fn, q0, config, n_steps, rng)
+    arrays, schedule = _record_session(plant, desired_fn, q0, config, n_steps, zlib.crc32(dataset.encode()))
     metadata = {
         "source": "emulator",
         "note": "Recorded by transdyn's lab emulator, not by the real robot.",
@@ -138,5 +187,7 @@ def record(dataset: str, config: dict):
         "cad_parameters": robot.cad_parameters().tolist(),
         "rollout_controller_parameters": {k: np.asarray(v).tolist() for k, v in params.items()},
         "block_distributions": distributions,
+        "session": None if schedule is None else {
+            key: value.tolist() if isinstance(value, np.ndarray) else value for key, value in schedule.items()},
     }
     return arrays, metadata

@@ -16,7 +16,8 @@ set-point held over the tick.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import zlib
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -25,10 +26,19 @@ from transdyn.data import robot
 #: the effects of `emulator.effects`, in the order of the docs' table
 EFFECTS = (
     "link_parameters", "rotor_inertia", "viscous_friction", "coulomb_friction", "stiction",
-    "position_friction", "current_loop", "torque_constant", "torque_constant_droop", "cogging",
-    "belt_compliance", "hard_stops", "command_latency", "measurement_latency", "encoder",
-    "velocity_estimate", "torque_noise",
+    "position_friction", "presliding", "current_loop", "torque_constant", "torque_constant_droop",
+    "cogging", "belt_compliance", "hard_stops", "command_latency", "measurement_latency", "loop_jitter",
+    "encoder", "velocity_estimate", "torque_noise", "session_drift",
 )
+
+#: effect -> the effects it acts through (it does nothing without them)
+NEEDS = {
+    "stiction": ("coulomb_friction",),
+    "position_friction": ("coulomb_friction",),
+    "presliding": ("coulomb_friction",),
+    "belt_compliance": ("rotor_inertia",),
+    "loop_jitter": ("command_latency",),
+}
 
 #: symplectic Euler is stable for omega * h < 2; half that keeps the belt's
 #: resonance within a few percent of its continuous-time frequency
@@ -41,24 +51,36 @@ def effect(em: dict, name: str) -> dict | None:
     return dict(value) if value else None
 
 
+def effect_rng(em: dict, name: str, *stream: int) -> np.random.Generator:
+    """The random stream of effect `name` (and of `stream`, e.g. a dataset):
+    its own, so that switching one effect off or on changes no other
+    effect's draws. crc32 is stable across processes (hash() of a str is not)."""
+    return np.random.default_rng([em["seed"], zlib.crc32(name.encode()), *stream])
+
+
 def _per_joint(value) -> np.ndarray:
     return np.broadcast_to(np.asarray(value, dtype=float), (robot.N_JOINTS,)).copy()
 
 
 @dataclass
 class State:
-    """One tick's physical state, every array (S, 3)."""
+    """One tick's physical state, every array (S, 3): the angles and
+    velocities, the current, the friction's bristle deflection (`presliding`,
+    rad) and the motors' temperature above ambient (`session_drift`, K)."""
 
     qm: np.ndarray
     vm: np.ndarray
     ql: np.ndarray
     vl: np.ndarray
     current: np.ndarray
+    bristle: np.ndarray
+    heat: np.ndarray
 
     @classmethod
-    def at_rest(cls, q0: np.ndarray) -> "State":
+    def at_rest(cls, q0: np.ndarray, heat: np.ndarray | None = None) -> "State":
         zeros = np.zeros_like(q0)
-        return cls(q0.copy(), zeros.copy(), q0.copy(), zeros.copy(), zeros.copy())
+        heat = zeros.copy() if heat is None else np.broadcast_to(heat, q0.shape).copy()
+        return cls(q0.copy(), zeros.copy(), q0.copy(), zeros.copy(), zeros.copy(), zeros.copy(), heat)
 
 
 @dataclass
@@ -69,18 +91,21 @@ class Plant:
     rotor_inertia: np.ndarray         # (3,) kg m^2 at the joint (0 = off)
     viscous: np.ndarray               # (3,) Nms/rad
     coulomb: np.ndarray               # (3,) Nm
-    velocity_scale: float             # rad/s, smooths sign(v) as tanh(v / scale)
+    velocity_scale: float             # rad/s, smooths sign(v) as tanh(v / scale) without bristles
     stiction_ratio: float             # breakaway / Coulomb level (1 = off)
     stribeck_velocity: float          # rad/s
     friction_modulation: float        # relative amplitude of the position-dependent friction
     friction_frequency: float         # periods per joint revolution (multiplies q)
     friction_phase: np.ndarray        # (3,) rad
+    bristle_stiffness: np.ndarray | None   # (3,) Nm/rad, LuGre's sigma_0 (None = no pre-sliding)
+    bristle_damping: np.ndarray       # (3,) Nms/rad, LuGre's sigma_1
     current_time_constant: float      # s (0 = the current follows its set-point at once)
     torque_per_amp: float             # Nm/A at the joint as the driver believes it (0.02 * 9)
     torque_constant_ratio: float      # true / believed torque constant
     droop: float                      # fraction of the constant lost at max current
-    cogging_torque: float             # Nm at the joint, amplitude
-    cogging_frequency: float          # periods per joint revolution (multiplies q)
+    cogging_torque: np.ndarray        # (H,) Nm at the joint, amplitude per harmonic (empty = off)
+    cogging_frequency: np.ndarray     # (H,) periods per joint revolution (multiplies q)
+    cogging_phase: np.ndarray         # (H, 3) rad, per harmonic and joint
     max_current: float                # A
     stiffness: np.ndarray | None      # (3,) Nm/rad of the belts at the joint (None = rigid)
     belt_damping: np.ndarray          # (3,) Nms/rad
@@ -90,15 +115,18 @@ class Plant:
     stop_stiffness: float             # Nm/rad
     stop_damping: float               # Nms/rad
     dt: float
+    torque_per_kelvin: float = 0.0    # relative change of the torque constant per K (session_drift)
+    friction_per_kelvin: float = 0.0  # relative change of the friction per K (session_drift)
+    heat_target: np.ndarray | float = 0.0   # (S, 3) K the motors head for in this rollout
+    thermal_time_constant: float = 0.0      # s (0: the temperature stays where it starts)
     rigid_substeps: int = 1           # integration steps per tick without belts (set by check_step)
 
     @classmethod
     def from_config(cls, em: dict, safety_cfg: dict) -> "Plant":
-        rng = np.random.default_rng([em["seed"], 0])  # the robot is one, shared by datasets
         links = effect(em, "link_parameters")
         inertial = robot.cad_parameters()[:30]
         if links:
-            inertial = perturbed_links(inertial, links["scale_std"], rng)
+            inertial = perturbed_links(inertial, links["scale_std"], effect_rng(em, "link_parameters"))
         rotor = effect(em, "rotor_inertia")
         plant = cls(
             inertial=inertial,
@@ -106,40 +134,63 @@ class Plant:
             dt=float(em["dt"]),
             torque_per_amp=float(em["motor_torque_constant"] * em["gear_ratio"]),
             max_current=float(em["max_current"]),
-            **_friction(em, rng), **_actuator(em), **_compliance(em, rotor), **_stops(em, safety_cfg),
+            **_friction(em), **_actuator(em), **_compliance(em, rotor), **_stops(em, safety_cfg),
+            **_drift(em),
         )
         plant.check_step()
         return plant
 
     # ---- forces ------------------------------------------------------------
 
-    def friction_level(self, v, q):
+    def friction_level(self, v, q, heat=0.0):
         """The Coulomb level (Nm): it rises towards stiction near v = 0
-        (Stribeck) and varies with the angle (belt tension)."""
+        (Stribeck), varies with the angle (belt tension) and with the
+        temperature (session drift)."""
         level = self.coulomb
         if self.stiction_ratio != 1.0:
             level = level * (1.0 + (self.stiction_ratio - 1.0) * np.exp(-np.square(v / self.stribeck_velocity)))
         if self.friction_modulation:
             level = level * (1.0 + self.friction_modulation * np.sin(self.friction_frequency * q
                                                                      + self.friction_phase))
+        if self.friction_per_kelvin:
+            level = level * (1.0 + self.friction_per_kelvin * heat)
         return level
 
-    def friction(self, v, q, level=None):
-        """Joint friction torque (opposes v): viscous + the Coulomb level
-        (`friction_level`, or the one given) times sign(v), smoothed as
-        tanh(v / velocity_scale)."""
-        level = self.friction_level(v, q) if level is None else level
-        return self.viscous * v + level * np.tanh(v / self.velocity_scale)
+    def friction(self, v, q, bristle, h: float, heat=0.0):
+        """Joint friction torque over a step of h at velocity v (it opposes v)
+        and the bristle deflection at the step's end.
 
-    def motor_torque(self, current, qm):
+        Without pre-sliding: viscous + the Coulomb level (`friction_level`)
+        times sign(v), smoothed as tanh(v / velocity_scale). With it, LuGre:
+        the bristles deflect as dz/dt = v - sigma_0 |v| z / level, which is
+        integrated exactly over h at fixed v (its rate sigma_0 |v| / level
+        reaches 1e4 / s, too fast for an explicit step), and the friction is
+        sigma_0 z + sigma_1 dz/dt + viscous v: a spring of sigma_0 while the
+        joint sticks, the Coulomb level once it slides."""
+        viscous = self.viscous * v
+        if self.friction_per_kelvin:
+            viscous = viscous * (1.0 + self.friction_per_kelvin * heat)
+        level = self.friction_level(v, q, heat)
+        if self.bristle_stiffness is None:
+            return viscous + level * np.tanh(v / self.velocity_scale), bristle
+        sigma = self.bristle_stiffness
+        steady = np.sign(v) * level / sigma
+        rate = sigma * np.abs(v) / np.maximum(level, 1e-12)
+        deflection = steady + (bristle - steady) * np.exp(-rate * h)
+        return sigma * deflection + self.bristle_damping * (deflection - bristle) / h + viscous, deflection
+
+    def motor_torque(self, current, qm, heat=0.0):
         """Torque the motor puts on the transmission, at the joint: the current
-        times the true (drooping) constant, plus cogging in the motor angle."""
+        times the true (drooping, temperature-dependent) constant, plus
+        cogging in the motor angle (its harmonics, each with a phase per joint)."""
         constant = self.torque_per_amp * self.torque_constant_ratio
+        if self.torque_per_kelvin:
+            constant = constant * (1.0 + self.torque_per_kelvin * heat)
         motor = current * constant
         if self.droop:
             motor = motor - (constant * self.droop / self.max_current) * current * np.abs(current)
-        if self.cogging_torque:
-            motor = motor + self.cogging_torque * np.sin(self.cogging_frequency * qm)
+        for amplitude, frequency, phase in zip(self.cogging_torque, self.cogging_frequency, self.cogging_phase):
+            motor = motor + amplitude * np.sin(frequency * qm + phase)
         return motor
 
     def stop_torque(self, q, v):
@@ -154,28 +205,38 @@ class Plant:
         push_down = np.minimum(-self.stop_stiffness * above - self.stop_damping * v, 0.0)
         return np.where(below > 0, push_up, 0.0) + np.where(above > 0, push_down, 0.0)
 
-    def _current_factors(self, h: float):
-        """(decay, mean factor) of the current loop over h: under a held
-        set-point s the gap i - s shrinks by `decay` over h, and its mean
-        over h is `mean factor` times its start value."""
+    def current_segment(self, current, setpoint, h):
+        """The first-order current loop over h (s, a scalar or per rollout and
+        joint) under a held set-point, exactly: (the current at the end, its
+        mean over h). The mean is what the motor delivers; the end value
+        would act as a shorter lag."""
         if not self.current_time_constant:
-            return 0.0, 0.0
-        decay = float(np.exp(-h / self.current_time_constant))
-        return decay, self.current_time_constant / h * (1.0 - decay)
-
-    def current_profile(self, current, setpoint, h: float, n: int):
-        """The first-order current loop over n steps of h under a held
-        set-point: each step's mean current (what the motor delivers over the
-        step; the end value would act as a shorter lag) and the current at
-        the end of the last."""
-        decay, mean_factor = self._current_factors(h)
+            return setpoint, setpoint
+        x = np.asarray(h, dtype=float) / self.current_time_constant
+        mean_factor = np.where(x > 0, -np.expm1(-x) / np.maximum(x, 1e-300), 1.0)
         gap = current - setpoint
-        return [setpoint + (mean_factor * decay ** k) * gap for k in range(n)], setpoint + decay ** n * gap
+        return setpoint + np.exp(-x) * gap, setpoint + mean_factor * gap
 
     def current_step(self, current, setpoint, h: float):
-        """current_profile over one step: (the current at its end, its mean)."""
-        (mean,), end = self.current_profile(current, setpoint, h, 1)
-        return end, mean
+        """current_segment over one step: (the current at its end, its mean)."""
+        return self.current_segment(current, setpoint, h)
+
+    def current_profile(self, current, old, new, switch, h: float, n: int):
+        """The current loop over n steps of h when the set-point changes from
+        `old` to `new` at `switch` seconds into the tick (a scalar or per
+        rollout and joint, in [0, n h]): each step's mean current and the
+        current at the end. A step the switch falls in is two exact segments."""
+        means = []
+        for k in range(n):
+            before = np.clip(switch - k * h, 0.0, h)     # the part of step k under the old set-point
+            if np.all(before == 0.0):                   # the common case: one segment
+                current, mean = self.current_segment(current, new, h)
+            else:
+                mid, mean_old = self.current_segment(current, old, before)
+                current, mean_new = self.current_segment(mid, new, h - before)
+                mean = (before * mean_old + (h - before) * mean_new) / h
+            means.append(mean)
+        return means, current
 
     def setpoint(self, tau_command):
         """The current set-point of a joint torque command, saturated at max_current."""
@@ -183,25 +244,36 @@ class Plant:
 
     # ---- one tick ----------------------------------------------------------
 
-    def advance(self, state: State, tau_command) -> State:
-        """One tick under the torque command (held over the tick)."""
-        setpoint = self.setpoint(tau_command)
+    def advance(self, state: State, tau_command, previous=None, switch=0.0) -> State:
+        """One tick under the torque command. The motors take it `switch`
+        seconds into the tick (sub-tick latency); before that they hold
+        `previous` (the command of the tick before)."""
+        new = self.setpoint(tau_command)
+        old = new if previous is None else self.setpoint(previous)
         if self.stiffness is None:
-            return self._rigid_tick(state, setpoint)
-        return self._compliant_tick(state, setpoint)
+            return self._rigid_tick(state, old, new, switch)
+        return self._compliant_tick(state, old, new, switch)
+
+    def _heat(self, heat):
+        """The temperature rise after one tick: first order towards this
+        rollout's target, exactly."""
+        if not self.thermal_time_constant:
+            return heat
+        return self.heat_target + (heat - self.heat_target) * np.exp(-self.dt / self.thermal_time_constant)
 
     def max_friction_slope(self) -> float:
-        """The steepest d friction / d v anywhere (Nms/rad): at v = 0, where
-        the smoothed Coulomb term turns (stiction and the position term at
-        their peaks)."""
+        """The steepest d friction / d v anywhere (Nms/rad): the bristles'
+        damping with pre-sliding; else at v = 0, where the smoothed Coulomb
+        term turns (stiction and the position term at their peaks)."""
+        if self.bristle_stiffness is not None:
+            return float(np.max(self.viscous + self.bristle_damping))
         peak = self.stiction_ratio * (1.0 + self.friction_modulation)
         return float(np.max(self.viscous + peak * self.coulomb / self.velocity_scale))
 
-    def _rigid_tick(self, s: State, setpoint) -> State:
-        """Motor and link as one body: rotor inertia on M's diagonal. M, b and
-        the friction level once per tick; the friction's sign in
-        `rigid_substeps` steps, one unless the bare tip link (no rotor) would
-        make it chatter (see check_step)."""
+    def _rigid_tick(self, s: State, old, new, switch) -> State:
+        """Motor and link as one body: rotor inertia on M's diagonal. M and b
+        once per tick; the friction in `rigid_substeps` steps, one unless the
+        bare tip link (no rotor) would make it chatter (see check_step)."""
         n = self.rigid_substeps
         h = self.dt / n
         mass, bias = robot.mass_matrix_and_bias(s.qm, s.vm, self.inertial.reshape(robot.N_JOINTS, -1))
@@ -209,39 +281,38 @@ class Plant:
         mass[:, joints, joints] += self.rotor_inertia
         h_m_inv = h * inverse_3x3(mass)
         load = (self.stop_torque(s.qm, s.vm) - bias)[..., None]
-        means, current = self.current_profile(s.current, setpoint, h, n)
-        level = self.friction_level(s.vm, s.qm)
-        q, v = s.qm, s.vm
+        means, current = self.current_profile(s.current, old, new, switch, h, n)
+        q, v, bristle = s.qm, s.vm, s.bristle
         for mean in means:
-            tau = self.motor_torque(mean, q) - self.friction(v, q, level)
+            friction, bristle = self.friction(v, q, bristle, h, s.heat)
+            tau = self.motor_torque(mean, q, s.heat) - friction
             v = v + np.matmul(h_m_inv, tau[..., None] + load)[..., 0]
             q = q + h * v
-        return State(q, v, q, v, current)
+        return State(q, v, q, v, current, bristle, self._heat(s.heat))
 
-    def _compliant_tick(self, s: State, setpoint) -> State:
+    def _compliant_tick(self, s: State, old, new, switch) -> State:
         """Two masses per joint joined by the belt: the rotor (with friction and
-        cogging) and the links. The belt's fast mode is integrated in
-        `substeps` symplectic Euler steps, and so is the friction's sign (its
-        smoothed turn is stiff); the slow terms are evaluated once per tick,
-        as the rigid tick does: the links' M and bias, the friction level and
-        the stops (they change little in 1 ms)."""
+        cogging) and the links. The belt's fast mode and the friction (its
+        Stribeck and stick behaviour change within a tick) are integrated in
+        `substeps` symplectic Euler steps; the links' M and bias and the stops
+        once per tick (they change little in 1 ms)."""
         n = self.substeps
         h = self.dt / n
         mass, bias = robot.mass_matrix_and_bias(s.ql, s.vl, self.inertial.reshape(robot.N_JOINTS, -1))
         h_m_inv = h * inverse_3x3(mass)
         link_load = (self.stop_torque(s.ql, s.vl) - bias)[..., None]
         h_rotor = h / self.rotor_inertia
-        means, current = self.current_profile(s.current, setpoint, h, n)
-        level = self.friction_level(s.vm, s.qm)
-        qm, vm, ql, vl = s.qm, s.vm, s.ql, s.vl
+        means, current = self.current_profile(s.current, old, new, switch, h, n)
+        qm, vm, ql, vl, bristle = s.qm, s.vm, s.ql, s.vl, s.bristle
         for mean in means:
-            motor = self.motor_torque(mean, qm)
+            motor = self.motor_torque(mean, qm, s.heat)
+            friction, bristle = self.friction(vm, qm, bristle, h, s.heat)
             belt = self.stiffness * (qm - ql) + self.belt_damping * (vm - vl)
-            vm = vm + h_rotor * (motor - self.friction(vm, qm, level) - belt)
+            vm = vm + h_rotor * (motor - friction - belt)
             vl = vl + np.matmul(h_m_inv, belt[..., None] + link_load)[..., 0]
             qm = qm + h * vm
             ql = ql + h * vl
-        return State(qm, vm, ql, vl, current)
+        return State(qm, vm, ql, vl, current, bristle, self._heat(s.heat))
 
     def check_step(self) -> None:
         """Choose or check the integration steps: an explicit step of length h
@@ -252,8 +323,10 @@ class Plant:
                                              self.inertial.reshape(robot.N_JOINTS, -1))
         lightest_link = np.linalg.eigvalsh(mass[0]).min()
         slope = self.max_friction_slope()
+        bristles = 0.0 if self.bristle_stiffness is None else float(self.bristle_stiffness.max())
         if self.stiffness is None:
-            rate = slope / (lightest_link + self.rotor_inertia.min())
+            body = lightest_link + self.rotor_inertia.min()
+            rate = max(slope / body, np.sqrt(bristles / body))
             self.rigid_substeps = max(1, int(np.ceil(rate * self.dt / MAX_OMEGA_STEP)))
             return
         omega = np.sqrt(self.stiffness.max() * (1.0 / lightest_link + 1.0 / self.rotor_inertia.min()))
@@ -261,7 +334,8 @@ class Plant:
         if self.substeps < needed:
             raise ValueError(f"emulator.effects.belt_compliance.substeps: {self.substeps} is too few for "
                              f"the belt's {omega / (2 * np.pi):.0f} Hz mode; use at least {needed}")
-        needed = int(np.ceil(slope / self.rotor_inertia.min() * self.dt / MAX_OMEGA_STEP))
+        rate = max(slope, np.sqrt(bristles * self.rotor_inertia.min())) / self.rotor_inertia.min()
+        needed = int(np.ceil(rate * self.dt / MAX_OMEGA_STEP))
         if self.substeps < needed:
             raise ValueError(f"emulator.effects.belt_compliance.substeps: {self.substeps} is too few for a "
                              f"friction slope of {slope:.3g} Nms/rad on the rotor; use at least {needed}")
@@ -297,11 +371,10 @@ def perturbed_links(inertial: np.ndarray, scale_std: float, rng) -> np.ndarray:
 
 # ---- config -> Plant fields ------------------------------------------------------
 
-def _friction(em: dict, rng) -> dict:
+def _friction(em: dict) -> dict:
     viscous, coulomb = effect(em, "viscous_friction"), effect(em, "coulomb_friction")
     stiction, position = effect(em, "stiction"), effect(em, "position_friction")
-    # drawn whether or not the effect is on, so switching it does not move the other draws
-    phase = rng.uniform(0.0, 2 * np.pi, robot.N_JOINTS)
+    bristles = effect(em, "presliding") if coulomb else None
     return dict(
         viscous=_per_joint(viscous["coefficient"] if viscous else 0.0),
         coulomb=_per_joint(coulomb["torque"] if coulomb else 0.0),
@@ -310,21 +383,36 @@ def _friction(em: dict, rng) -> dict:
         stribeck_velocity=float(stiction["stribeck_velocity"]) if stiction else 1.0,
         friction_modulation=float(position["modulation"]) if position and coulomb else 0.0,
         friction_frequency=float(position["periods_per_joint_revolution"]) if position else 0.0,
-        friction_phase=phase,
+        friction_phase=effect_rng(em, "position_friction").uniform(0.0, 2 * np.pi, robot.N_JOINTS),
+        bristle_stiffness=_per_joint(bristles["stiffness"]) if bristles else None,
+        bristle_damping=_per_joint(bristles["damping"] if bristles else 0.0),
     )
 
 
 def _actuator(em: dict) -> dict:
     loop, constant = effect(em, "current_loop"), effect(em, "torque_constant")
     droop, cogging = effect(em, "torque_constant_droop"), effect(em, "cogging")
+    harmonics = np.asarray(cogging["harmonics"] if cogging else [], dtype=float)
+    order = np.arange(1, harmonics.size + 1)
     return dict(
         current_time_constant=float(loop["time_constant"]) if loop else 0.0,
         torque_constant_ratio=float(constant["ratio"]) if constant else 1.0,
         droop=float(droop["fraction"]) if droop else 0.0,
-        cogging_torque=float(cogging["torque"]) if cogging else 0.0,
-        # sin(n * motor angle) has n periods per motor revolution; motor angle = gear * q
-        cogging_frequency=float(cogging["periods_per_motor_revolution"] * em["gear_ratio"]) if cogging else 0.0,
+        cogging_torque=float(cogging["torque"]) * harmonics if cogging else harmonics,
+        # harmonic k: sin(k n * motor angle) has k n periods per motor revolution; motor angle = gear * q
+        cogging_frequency=(order * float(cogging["periods_per_motor_revolution"]) * em["gear_ratio"]
+                           if cogging else harmonics),
+        cogging_phase=effect_rng(em, "cogging").uniform(0.0, 2 * np.pi, (harmonics.size, robot.N_JOINTS)),
     )
+
+
+def _drift(em: dict) -> dict:
+    drift = effect(em, "session_drift")
+    if not drift:
+        return {}
+    return dict(torque_per_kelvin=float(drift["torque_constant_per_kelvin"]),
+                friction_per_kelvin=float(drift["friction_per_kelvin"]),
+                thermal_time_constant=float(drift["thermal_time_constant"]))
 
 
 def _compliance(em: dict, rotor: dict | None) -> dict:
