@@ -365,38 +365,70 @@ def test_inverse_3x3_matches_numpy():
     np.testing.assert_allclose(plant.inverse_3x3(spd), np.linalg.inv(spd), rtol=1e-10, atol=1e-12)
 
 
-# ---------------------------------------------------------------- ablation
+
+#: the smallest layout whose test rollouts hold shared start indices at p = 10
+ABLATION_LAYOUT = {"n_test": 2, "n_validation": 1, "n_training": 2, "n_steps_recorded": 2200, "n_prefix": 1000}
 
 
-def test_ablation_table_on_one_effect():
-    """Every effect on, the rotor (with the belt it needs) off, the rotor
-    alone, every effect off. With nothing between the emulator and its CAD
-    twin, system identification is exact and that row carries the whole gap;
-    with the rotor alone, armature columns make it exact again; with every
-    effect on, even armature columns leave sysid far worse on real than on sim."""
-    # the smallest layout whose test rollouts hold shared start indices at p = 10
-    layout = {"n_test": 2, "n_validation": 1, "n_training": 2, "n_steps_recorded": 2200, "n_prefix": 1000}
-    table, sim = ablation.run(small_config(), ["rotor_inertia"], layout)
-    assert list(table["emulator"]) == [ablation.ALL_ON, "without rotor_inertia", "only rotor_inertia",
-                                       ablation.ALL_OFF]
-    assert table.shape == (4, 1 + 2 * len(ablation.MODELS) + 2)
-    full, _, rotor_alone, everything_off = (table.iloc[k] for k in range(4))
-    for p in ablation.HORIZONS:
-        assert everything_off[f"sysid-ls p={p}"] < 1e-6
-        np.testing.assert_allclose(everything_off[f"gap share p={p}"], 1.0, atol=0.01)
-        assert full[f"gap share p={p}"] == 0.0
-        assert full[f"sysid-ls+armature p={p}"] > 10 * sim["sysid-ls+armature", p]
-        assert rotor_alone[f"sysid-ls+armature p={p}"] < 1e-3 * rotor_alone[f"sysid-ls p={p}"]
-    text = ablation.format_table(table, sim)
-    lines = text.splitlines()
-    assert lines[0].startswith("| effect | sysid-ls p=1 | sysid-ls p=10 |")
-    assert lines[2].startswith(f"| {ablation.ALL_ON} |") and lines[3].startswith("| rotor_inertia |")
-    assert "real / sim with every effect on" in text
+def test_ablation_shares_are_the_exact_shapley_values_and_add_up():
+    """Two units, every order: each unit's share is, by hand from the four
+    recordings, 1/2 [f(it) - f(none)] + 1/2 [f(both) - f(the other)], over
+    f(both) - f(none); the shares sum to 1."""
+    config = small_config()
+    units = ["encoder", "velocity_estimate"]
+    table = ablation.run(config, n_orders=None, datasets=("Sines",), models=("linear-his10",), only=units,
+                         layout=ABLATION_LAYOUT, horizons=(1,))
+    reduced = copy.deepcopy(config)
+    reduced["layout"].update(ABLATION_LAYOUT)
+    others = {e for e in EFFECTS if e not in units}
+    f = {}
+    for on in ((), ("encoder",), ("velocity_estimate",), tuple(units)):
+        arrays, _ = emulator.record("Sines", ablation.configured(reduced, others | set(on)))
+        f[on] = ablation.quantities(arrays, reduced, ("linear-his10",), (1,))
+    for kind in ablation.SPLITS:
+        q = ("linear-his10", kind, 1)
+        gap = f[tuple(units)][q] - f[()][q]
+        by_hand = 0.5 * (f[("encoder",)][q] - f[()][q]) + 0.5 * (f[tuple(units)][q] - f[("velocity_estimate",)][q])
+        shares = table[(table.split == kind) & table.share.notna()].set_index("unit").share
+        np.testing.assert_allclose(shares["encoder"], by_hand / gap, rtol=1e-9)
+        np.testing.assert_allclose(shares.sum(), 1.0, rtol=1e-12)
+        ends = table[(table.split == kind) & table.error.notna()].set_index("unit").error
+        np.testing.assert_allclose(ends[ablation.ALL_ON], f[tuple(units)][q], rtol=1e-12)
 
 
-def test_ablation_refuses_an_unknown_effect():
-    with pytest.raises(KeyError, match=r"emulator.effects: no effect 'gravity'"):
-        ablation.ablated_config(small_config(), "gravity")
+def test_ablation_over_the_groups_from_the_cad_model():
+    """One random order of the seven groups: with every effect off the
+    emulator is its CAD twin (sysid exact); the shares add up to 1, and the
+    hard stops, never reached, are marked so."""
+    table = ablation.run(small_config(), units="groups", n_orders=1, datasets=("Sines",), models=("sysid-ls",),
+                         layout=ABLATION_LAYOUT, horizons=(1,))
+    ends = table[table.error.notna()].set_index(["unit", "split"]).error
+    assert ends[ablation.ALL_OFF, "iid"] < 1e-6 and ends[ablation.SIM, "iid"] < 1e-6
+    assert ends[ablation.ALL_ON, "iid"] > 100 * ends[ablation.SIM, "iid"]
+    shares = table[table.share.notna()]
+    assert sorted(shares.unit.unique()) == sorted(ablation.GROUPS)
+    np.testing.assert_allclose(shares.groupby("split").share.sum(), 1.0, rtol=1e-12)
+    assert shares.set_index(["unit", "split"]).not_reached["limits", "iid"]
+    text = ablation.format_table(table)
+    assert text.startswith("**Sines**") and "| sum | 100 | 100 |" in text
+
+
+def test_ablation_orders_respect_what_each_effect_acts_through():
+    members = ablation.unit_effects("effects")
+    for order in ablation.orders(members, set(), n_orders=200, seed=1):
+        assert sorted(order) == sorted(EFFECTS)
+        for effect, needs in plant.NEEDS.items():
+            assert all(order.index(need) < order.index(effect) for need in needs), (effect, order)
+    # two free units: both orders; the belt without the rotor: one
+    assert len(ablation.orders({"a": ("encoder",), "b": ("torque_noise",)}, set(), None)) == 2
+    assert ablation.orders({"a": ("belt_compliance",), "b": ("rotor_inertia",)}, set(), None) == [("b", "a")]
+
+
+def test_ablation_refuses_an_unknown_unit():
+    with pytest.raises(KeyError, match=r"emulator ablation: no effect 'gravity'; effects: link_parameters"):
+        ablation.run(small_config(), only=["gravity"])
+    with pytest.raises(ValueError, match=r"--units 'joints': expected 'effects' or 'groups'"):
+        ablation.unit_effects("joints")
 
 
 # ---------------------------------------------------------------- config

@@ -6,7 +6,7 @@
     transdyn check results/emulator/data/real/Sines_full.npz
     transdyn verify results/emulator/manifest.json
     transdyn config --configfile workflow/config/smoke.yaml
-    transdyn emulator-ablation --out results/emulator_ablation.md
+    transdyn emulator-ablation --units groups --out results/emulator_ablation.md
     transdyn findings results/emulator/tables/findings.csv
     transdyn results-doc results/quick --out docs/results.md
 
@@ -94,8 +94,10 @@ def _verify(args) -> None:
 
 
 def _ablation(args) -> None:
-    table, sim = ablation.run(_config(args), args.effects or None)
-    text = ablation.format_table(table, sim)
+    n_orders = None if args.orders == 0 else args.orders
+    table = ablation.run(_config(args), args.units, n_orders, args.datasets, args.models or None, args.base,
+                         only=args.only or None)
+    text = ablation.format_table(table)
     print(text)
     if args.out:
         out = Path(args.out)
@@ -152,9 +154,18 @@ def _parser() -> argparse.ArgumentParser:
                    help="manifest JSON (default: results/<name>/manifest.json of the config)")
     command("config", _show_config, "print the merged, validated config as JSON")
     p = command("emulator-ablation", _ablation,
-                "each emulator effect switched off in turn: its share of the sim-to-real gap")
-    p.add_argument("--effects", nargs="+", default=[], metavar="EFFECT",
-                   help="effects to switch off (default: every one in emulator.effects)")
+                "each emulator effect's share (Shapley) of the change from the CAD model to the emulator")
+    p.add_argument("--units", default="effects", choices=["effects", "groups"],
+                   help="attribute to each effect, or to groups of them (default: effects)")
+    p.add_argument("--orders", type=int, default=3, help="random orders to average (0: every order, exact)")
+    p.add_argument("--datasets", nargs="+", default=list(DATASETS), choices=DATASETS)
+    p.add_argument("--models", nargs="+", default=[], choices=sorted(ablation.MODELS),
+                   help="default: sysid-ls, sysid-ls+armature, linear-his10 per effect; "
+                        "sysid-ls, linear-his10, nn-his10 per group")
+    p.add_argument("--base", nargs="+", default=[], metavar="EFFECT",
+                   help="effects on in every recording, outside the attribution")
+    p.add_argument("--only", nargs="+", default=[], metavar="UNIT",
+                   help="attribute to these units only (the other effects stay on)")
     p.add_argument("--out", default=None, help="write the Markdown table here (and a .csv beside it)")
     p = command("findings", _findings, "print a run's findings table (tables/findings.csv) as Markdown")
     p.add_argument("table")

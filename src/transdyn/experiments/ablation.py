@@ -1,28 +1,38 @@
-"""Emulator ablation: how much of the sim-to-real gap each emulator effect carries.
+"""Emulator ablation: which emulator effects make the sim-to-real gap, and
+which make transfer hard.
 
-For the full emulator, for each effect of `emulator.effects` switched off in
-turn, for each effect alone, and for every effect off, record a reduced Sines
-dataset, train on its training rollouts and score on its test rollouts
-(eq. (2), angle error):
+Every quantity here is an eq. (2) angle error (rad) of one model, on one
+kind of test split (iid: test_iid; transfer: the mean over the transfer
+sets), at one horizon, on a reduced recording of one dataset. Its change
+from the emulator with every effect off to the emulator with every effect on
+is split among the effects by their Shapley values: the mean, over orders
+in which the effects are switched on one at a time, of the change each
+effect makes when it comes on. An effect comes after the effects it acts
+through (plant.NEEDS: the belt after the rotor, stiction after Coulomb
+friction, ...), so an order is a random one among those. Along one order the
+changes add up to the whole change exactly, so their means do too: the
+shares of a column sum to 100 %.
 
-- sysid-ls, the rigid-body model fitted by least squares, on the real
-  variant (the emulated recording) at each horizon;
-- sysid-ls with armature columns (a rotor inertia per joint in the
-  regressor): if the gap were only the missing rotor inertia, it would close;
-- linear at history 10, its transfer error (mean over the transfer test sets).
+- `units`: the effects one by one, or `GROUPS` of them (fewer units, fewer
+  recordings per order: room for the learned models);
+- `n_orders`: that many random orders (seeded), or None for every order
+  (exact Shapley values; 2^units recordings);
+- `base`: effects on in every recording, outside the attribution (e.g.
+  the rotor inertia, without which system identification's integration
+  diverges and its error says nothing);
+- every other effect of `emulator.effects` not among the units stays on.
 
-The sim variant (the CAD twin of the full emulator's recording) gives the
-gap's other end. An effect's share of the gap, switched off: (real error with
-every effect - real error without it) / (real error with every effect - sim
-error); alone: (real error with it alone - sim error) / (the same
-denominator). Shares need not add to 1: the effects interact.
+Each effect draws its random numbers from its own stream (plant.effect_rng),
+so switching one on changes only that one. The sim variant (the CAD twin of
+the full emulator's recording) gives the errors of the gap's other end.
 
-    transdyn emulator-ablation [--effects cogging belt_compliance] [--out ablation.csv]
+    transdyn emulator-ablation [--units effects|groups] [--orders 3] [--datasets Sines GPs] [--out FILE.md]
 """
 
 from __future__ import annotations
 
 import copy
+import itertools
 import logging
 import time
 
@@ -30,58 +40,102 @@ import numpy as np
 import pandas as pd
 
 from transdyn.data import emulator, recordings, splits, twin
-from transdyn.data.plant import EFFECTS
+from transdyn.data.plant import EFFECTS, NEEDS, Plant
 from transdyn.data.windows import Windows, compute_standardization
 from transdyn.evaluation.evaluate import error_name, evaluate_split
 from transdyn.methods import get
 
 log = logging.getLogger(__name__)
 
-#: reduced Sines: 4 blocks x (3 test + 1 validation + 6 training) rollouts of 2000 steps after the prefix
+#: reduced datasets: 4 blocks x (3 test + 1 validation + 6 training) rollouts of 2000 steps after the prefix
 LAYOUT = {"n_test": 3, "n_validation": 1, "n_training": 6, "n_steps_recorded": 3000, "n_prefix": 1000}
-HORIZONS = (1, 10)
+HORIZONS = (1, 10, 100)
+DATASETS = ("Sines", "GPs")
 STRIDE = 5
-DATASET = "Sines"
-ALL_ON, ALL_OFF = "(all effects on)", "(all effects off)"
-WITHOUT, ONLY = "without", "only"
-#: the belt joins a rotor to a link: without the rotor there is no belt either
-COUPLED = {"rotor_inertia": ("belt_compliance",)}
-NEEDS = {"belt_compliance": ("rotor_inertia",)}
+SPLITS = ("iid", "transfer")
+ALL_ON, ALL_OFF, SIM = "(every unit on)", "(every unit off)", "(sim variant)"
 
-#: (model, its method, history, extra hyper-parameters, the splits it is scored on)
-MODELS = (
-    ("sysid-ls", "sysid-ls", 1, {}, "iid"),
-    ("sysid-ls+armature", "sysid-ls", 1, {"armature": True}, "iid"),
-    ("linear-his10", "linear", 10, {}, "transfer"),
-)
+#: effects grouped by what they are: inertia, friction, actuator, timing, sensing, limits, drift
+GROUPS = {
+    "inertia": ("link_parameters", "rotor_inertia", "belt_compliance"),
+    "friction": ("viscous_friction", "coulomb_friction", "stiction", "position_friction", "presliding"),
+    "actuator": ("current_loop", "torque_constant", "torque_constant_droop", "cogging"),
+    "timing": ("command_latency", "measurement_latency", "loop_jitter"),
+    "sensing": ("encoder", "velocity_estimate", "torque_noise"),
+    "limits": ("hard_stops",),
+    "drift": ("session_drift",),
+}
+
+#: model name -> (its method, history, extra hyper-parameters)
+MODELS = {
+    "sysid-ls": ("sysid-ls", 1, {}),
+    "sysid-ls+armature": ("sysid-ls", 1, {"armature": True}),
+    "linear-his10": ("linear", 10, {}),
+    "nn-his10": ("nn", 10, {}),
+}
+#: the models of each kind of unit: per effect, the cheap ones
+DEFAULT_MODELS = {"effects": ("sysid-ls", "sysid-ls+armature", "linear-his10"),
+                  "groups": ("sysid-ls", "linear-his10", "nn-his10")}
+
+#: a column whose error exceeds this multiple of its ends in some recording diverged there
+DIVERGED_FACTOR = 100.0
 
 
-def ablated_config(config: dict, effect: str | None, mode: str = WITHOUT) -> dict:
-    """The config with `effect` (and what needs it) switched off (mode
-    WITHOUT), or every effect but `effect` (and what it needs) off (mode
-    ONLY); None: unchanged; ALL_OFF: every effect off."""
+def unit_effects(units: str) -> dict[str, tuple[str, ...]]:
+    """{unit: the effects it switches}, for `units` "effects" or "groups"."""
+    if units == "effects":
+        return {name: (name,) for name in EFFECTS}
+    if units == "groups":
+        return dict(GROUPS)
+    raise ValueError(f"--units {units!r}: expected 'effects' or 'groups'")
+
+
+def configured(config: dict, on: set[str]) -> dict:
+    """The config with exactly the effects in `on` switched on."""
     config = copy.deepcopy(config)
     effects = config["emulator"]["effects"]
-    if effect == ALL_OFF:
-        off = EFFECTS
-    elif effect is None:
-        off = ()
-    elif effect not in effects:
-        raise KeyError(f"emulator.effects: no effect {effect!r}; effects: {', '.join(EFFECTS)}")
-    elif mode == ONLY:
-        kept = (effect, *NEEDS.get(effect, ()))
-        off = [name for name in EFFECTS if name not in kept]
-    else:
-        off = (effect, *COUPLED.get(effect, ()))
-    for name in off:
-        effects[name] = False
+    for name in EFFECTS:
+        if name not in on:
+            effects[name] = False
     return config
 
 
-def row_name(effect: str | None, mode: str) -> str:
-    if effect is None or effect == ALL_OFF:
-        return effect or ALL_ON
-    return f"{mode} {effect}"
+def _ready(unit: str, members: dict, on: set[str]) -> bool:
+    """Whether every effect `unit` acts through is on or in the unit itself."""
+    own = set(members[unit])
+    return all(need in on or need in own for name in own for need in NEEDS.get(name, ()))
+
+
+def _valid(order, members: dict, base: set[str]) -> bool:
+    on = set(base)
+    for unit in order:
+        if not _ready(unit, members, on):
+            return False
+        on.update(members[unit])
+    return True
+
+
+def orders(members: dict, base: set[str], n_orders: int | None, seed: int = 0) -> list[tuple[str, ...]]:
+    """Orders of the units that respect NEEDS: `n_orders` random ones (each
+    step picks uniformly among the units whose prerequisites are on), or
+    every one where n_orders is None."""
+    units = list(members)
+    if n_orders is None:
+        return [order for order in itertools.permutations(units) if _valid(order, members, base)]
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n_orders):
+        on, left, order = set(base), list(units), []
+        while left:
+            ready = [u for u in left if _ready(u, members, on)]
+            if not ready:
+                raise ValueError(f"emulator ablation: units {left} need effects that are neither on nor units")
+            pick = ready[int(rng.integers(len(ready)))]
+            order.append(pick)
+            left.remove(pick)
+            on.update(members[pick])
+        out.append(tuple(order))
+    return out
 
 
 def _splits(arrays: dict, layout: dict) -> dict:
@@ -95,60 +149,118 @@ def _windows(data, horizon: int, history: int, starts="all", stride: int = 1) ->
     return Windows(observations, actions, horizon, history, False, starts=starts, stride=stride)
 
 
-def _score(model_spec, data: dict, horizon: int, config: dict) -> float:
-    """Mean eq. (2) angle error (rad) of one model fitted on data's training split."""
-    _, method, history, extra, scored_on = model_spec
+def _errors_of(model: str, data: dict, horizon: int, config: dict) -> dict:
+    """{split kind: mean eq. (2) angle error (rad)} of `model` fitted on data's training split."""
+    method, history, extra = MODELS[model]
     train = _windows(data["training"], horizon, history)
-    validation = _windows(data["validation"], horizon, history, stride=5)
+    validation = _windows(data["validation"], horizon, history, stride=STRIDE)
     hyper = {**config["methods"][method]["hyperparameters"], **extra}
-    model = get(method)(seed=int(config["training"]["seed"]), **hyper)
-    model.fit(train, validation, compute_standardization(train))
-    names = ["test_iid"] if scored_on == "iid" else [s for s in data if s.startswith("test_transfer")]
-    errors = [evaluate_split(model, _windows(data[s], horizon, history, "shared", STRIDE))[error_name("mae", "angle")]
-              for s in names]
-    return float(np.mean(np.concatenate(errors)))
+    fitted = get(method)(seed=int(config["training"]["seed"]), **hyper)
+    fitted.fit(train, validation, compute_standardization(train))
+    names = {"iid": ["test_iid"], "transfer": sorted(s for s in data if s.startswith("test_transfer"))}
+    key = error_name("mae", "angle")
+    return {kind: float(np.mean(np.concatenate(
+        [evaluate_split(fitted, _windows(data[s], horizon, history, "shared", STRIDE))[key] for s in split_names])))
+        for kind, split_names in names.items()}
 
 
-def _errors(data: dict, config: dict) -> dict:
-    return {(spec[0], p): _score(spec, data, p, config) for spec in MODELS for p in HORIZONS}
+def quantities(arrays: dict, config: dict, models, horizons=HORIZONS) -> dict:
+    """{(model, split kind, horizon): rad} on one recording."""
+    data = _splits(arrays, config["layout"])
+    out = {}
+    for model in models:
+        for p in horizons:
+            for kind, value in _errors_of(model, data, p, config).items():
+                out[model, kind, p] = value
+    return out
 
 
-def run(config: dict, effects=None, layout: dict = LAYOUT) -> tuple[pd.DataFrame, dict]:
-    """The ablation table (errors in rad; rows: every effect on, each of
-    `effects` off, each alone, every effect off) and the sim-variant errors
-    of the full emulator {(model, horizon): rad}, on a Sines dataset of
-    `layout` (a partial layout: the rest from the config)."""
+def _stops_reached(arrays: dict, config: dict) -> bool:
+    """Whether any measured angle went beyond a hard stop's edge."""
+    plant = Plant.from_config(config["emulator"], config["safety"])
+    if plant.stop_lower is None:
+        return False
+    q = arrays["measured_angles"]
+    return bool(np.any(q < plant.stop_lower) or np.any(q > plant.stop_upper))
+
+
+def run(config: dict, units: str = "effects", n_orders: int | None = 3, datasets=DATASETS, models=None,
+        base=(), layout: dict = LAYOUT, only=None, horizons=HORIZONS) -> pd.DataFrame:
+    """The attribution table in long form: one row per (dataset, unit or end,
+    model, split kind, horizon) with its share of the change (units) or its
+    error in rad (the ends: every effect on, every effect off, the sim
+    variant). `only`: a subset of the units (the rest stay on)."""
     config = copy.deepcopy(config)
     config["layout"].update(layout)
-    layout = config["layout"]
-    chosen = list(effects or EFFECTS)
-    rows = [(None, WITHOUT), *((e, WITHOUT) for e in chosen), *((e, ONLY) for e in chosen), (ALL_OFF, WITHOUT)]
-    real, sim = {}, None
-    for number, (effect, mode) in enumerate(rows, 1):
-        start = time.perf_counter()
-        arrays, _ = emulator.record(DATASET, ablated_config(config, effect, mode))
-        real[effect, mode] = _errors(_splits(arrays, layout), config)
-        if effect is None:
-            twin_arrays, _ = twin.make_twin(arrays, config["twin"]["viscous_friction"], config["emulator"]["dt"])
-            sim = _errors(_splits(twin_arrays, layout), config)
-        log.info("%d/%d %s: %.0f s", number, len(rows), row_name(effect, mode), time.perf_counter() - start)
-    return _table(real, sim), sim
+    members = unit_effects(units)
+    if only:
+        unknown = sorted(set(only) - set(members))
+        if unknown:
+            raise KeyError(f"emulator ablation: no {units[:-1]} {', '.join(map(repr, unknown))}; "
+                           f"{units}: {', '.join(members)}")
+        members = {u: members[u] for u in only}
+    attributed = {e for m in members.values() for e in m}
+    always = {e for e in EFFECTS if e not in attributed} | set(base)
+    members = {u: tuple(e for e in m if e not in always) for u, m in members.items()}
+    models = tuple(models or DEFAULT_MODELS[units])
+    unit_orders = orders(members, always, n_orders)
+    rows = []
+    for dataset in datasets:
+        rows += _dataset_rows(dataset, config, members, always, unit_orders, models, horizons)
+    return pd.DataFrame.from_records(rows)
 
 
-def _table(real: dict, sim: dict) -> pd.DataFrame:
-    """Errors (rad) per row, and each row's share of sysid-ls's gap."""
-    full = real[None, WITHOUT]
-    records = []
-    for (effect, mode), errors in real.items():
-        record = {"emulator": row_name(effect, mode)}
-        for (model, p), value in errors.items():
-            record[f"{model} p={p}"] = value
-        for p in HORIZONS:
-            gap = full["sysid-ls", p] - sim["sysid-ls", p]
-            carried = errors["sysid-ls", p] - sim["sysid-ls", p] if mode == ONLY else full["sysid-ls", p] - errors["sysid-ls", p]
-            record[f"gap share p={p}"] = carried / gap
-        records.append(record)
-    return pd.DataFrame.from_records(records)
+def _dataset_rows(dataset, config, members, always, unit_orders, models, horizons) -> list[dict]:
+    cache, counter = {}, [0]
+    total = len({frozenset(always | {e for u in order[:k] for e in members[u]})
+                     for order in unit_orders for k in range(len(order) + 1)})
+
+    def value(on: frozenset) -> dict:
+        if on not in cache:
+            start = time.perf_counter()
+            arrays, _ = emulator.record(dataset, configured(config, set(on)))
+            cache[on] = quantities(arrays, config, models, horizons)
+            if on == full:
+                cache["sim"] = quantities(twin.make_twin(arrays, config["twin"]["viscous_friction"],
+                                                         config["emulator"]["dt"])[0], config, models, horizons)
+                cache["stops"] = _stops_reached(arrays, config)
+            counter[0] += 1
+            log.info("%s: recording %d of %d: %.0f s", dataset, counter[0], total, time.perf_counter() - start)
+        return cache[on]
+
+    full = frozenset(always | {e for m in members.values() for e in m})
+    empty = frozenset(always)
+    marginals = {u: [] for u in members}
+    for order in unit_orders:
+        on = set(always)
+        for unit in order:
+            before = value(frozenset(on))
+            on.update(members[unit])
+            after = value(frozenset(on))
+            marginals[unit].append({q: after[q] - before[q] for q in after})
+    top, bottom, sim = value(full), value(empty), cache["sim"]
+    diverged = {q for q in top if any(not np.isfinite(v[q]) or abs(v[q]) > DIVERGED_FACTOR * max(
+        abs(top[q]), abs(bottom[q]), abs(sim[q])) for k, v in cache.items() if isinstance(k, frozenset))}
+    rows = []
+    for name, ends in ((ALL_ON, top), (ALL_OFF, bottom), (SIM, sim)):
+        rows += [_row(dataset, name, q, error=v) for q, v in ends.items()]
+    for unit, changes in marginals.items():
+        never = unit == "limits" or members[unit] == ("hard_stops",)
+        for q in top:
+            gap = top[q] - bottom[q]
+            values = np.array([c[q] for c in changes]) / gap if gap else np.full(len(changes), np.nan)
+            rows.append(_row(dataset, unit, q, share=float(values.mean()),
+                             spread=float(values.std(ddof=1) / np.sqrt(len(values))) if len(values) > 1 else 0.0,
+                             diverged=q in diverged, not_reached=never and not cache["stops"]))
+    return rows
+
+
+def _row(dataset, unit, quantity, **values) -> dict:
+    model, kind, p = quantity
+    return {"dataset": dataset, "unit": unit, "model": model, "split": kind, "p": p, **values}
+
+
+# ---------------------------------------------------------------- Markdown
 
 
 def _mrad(value: float) -> str:
@@ -157,45 +269,33 @@ def _mrad(value: float) -> str:
     return f"{mrad:.3f}" if abs(mrad) < 1e3 else f"{mrad:.3g}"
 
 
-def format_table(table: pd.DataFrame, sim: dict) -> str:
-    """The table as Markdown, one line per effect (errors in mrad, shares in
-    %): sysid-ls and linear-his10 without the effect and the gap share that
-    leaves, then the share of the effect alone and sysid-ls+armature on it;
-    the full emulator, every effect off, and the sim errors below."""
-    rows = table.set_index("emulator")
-    p_lo, p_hi = HORIZONS[0], HORIZONS[-1]
-    header = ["effect", f"sysid-ls p={p_lo}", f"sysid-ls p={p_hi}", f"linear-his10 transfer p={p_lo}",
-              f"linear-his10 transfer p={p_hi}", f"share p={p_lo}", f"share p={p_hi}",
-              f"alone: share p={p_lo}", f"alone: share p={p_hi}", f"alone: sysid-ls+armature p={p_hi}"]
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header),
-             _line(ALL_ON, rows.loc[ALL_ON], None)]
-    effects = [name.split(" ", 1)[1] for name in rows.index if name.startswith(WITHOUT + " ")]
-    for effect in effects:
-        lines.append(_line(effect, rows.loc[f"{WITHOUT} {effect}"], rows.loc[f"{ONLY} {effect}"]))
-    lines.append(_line(ALL_OFF, rows.loc[ALL_OFF], None))
-    full = rows.loc[ALL_ON]
-    lines += ["", "Columns 2-7: the emulator without the effect; share: of sysid-ls's gap between the full "
-              "emulator and the sim variant. alone: every other effect off.",
-              "Sim variant (CAD twin of the full emulator's recording), mrad: " + ", ".join(
-                  f"{model} p={p}: {_mrad(value)}" for (model, p), value in sim.items()),
-              "sysid-ls+armature, real / sim with every effect on: " + ", ".join(
-                  f"p={p}: {full[f'sysid-ls+armature p={p}'] / sim['sysid-ls+armature', p]:.1f}x"
-                  for p in HORIZONS)]
-    return "\n".join(lines)
+def _percent(row) -> str:
+    if row["diverged"]:
+        return "diverged"
+    text = f"{100 * row['share']:.0f}"
+    if row["spread"]:
+        text += f" ± {100 * row['spread']:.0f}"
+    return text + (" (not reached)" if row["not_reached"] else "")
 
 
-def _line(name: str, without, alone) -> str:
-    p_lo, p_hi = HORIZONS[0], HORIZONS[-1]
-    cells = [name] + [_mrad(without[f"{model} p={p}"]) for model in ("sysid-ls", "linear-his10")
-                      for p in (p_lo, p_hi)]
-    cells += [_share(without[f"gap share p={p}"]) for p in (p_lo, p_hi)]
-    if alone is None:
-        cells += ["", "", ""]
-    else:
-        cells += [_share(alone[f"gap share p={p}"]) for p in (p_lo, p_hi)]
-        cells.append(_mrad(alone[f"sysid-ls+armature p={p_hi}"]))
-    return "| " + " | ".join(cells) + " |"
-
-
-def _share(value: float) -> str:
-    return f"{int(round(100 * value))} %" if abs(value) < 100 else "diverged"
+def format_table(table: pd.DataFrame) -> str:
+    """Per dataset, a Markdown table: a row per unit with its share (%, ±
+    the standard error over the orders) of each column's change from every
+    effect off to every effect on, the sum, then the ends' errors (mrad)."""
+    out = []
+    columns = table[["model", "split", "p"]].drop_duplicates().itertuples(index=False)
+    columns = [tuple(c) for c in columns]
+    header = ["unit"] + [f"{m} {s} p={p}" for m, s, p in columns]
+    for dataset, part in table.groupby("dataset", sort=False):
+        cells = {(r.unit, r.model, r.split, r.p): r for r in part.itertuples(index=False)}
+        units = [u for u in dict.fromkeys(part["unit"]) if u not in (ALL_ON, ALL_OFF, SIM)]
+        lines = [f"**{dataset}**", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        for unit in units:
+            lines.append("| " + " | ".join([unit] + [_percent(cells[(unit, *c)]._asdict()) for c in columns]) + " |")
+        sums = [part[(part.model == m) & (part.split == s) & (part.p == p) & part.share.notna()].share.sum()
+                for m, s, p in columns]
+        lines.append("| sum | " + " | ".join(f"{100 * v:.0f}" for v in sums) + " |")
+        for end in (ALL_ON, ALL_OFF, SIM):
+            lines.append(f"| {end}, mrad | " + " | ".join(_mrad(cells[(end, *c)].error) for c in columns) + " |")
+        out.append("\n".join(lines))
+    return "\n\n".join(out)
