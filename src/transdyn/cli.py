@@ -16,6 +16,7 @@ Every subcommand takes --configfile (repeatable overlays over config.yaml).
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import sys
 from pathlib import Path
@@ -29,6 +30,7 @@ from transdyn.core.config import load_config
 from transdyn.core.files import write_atomically
 from transdyn.core.grid import DATASETS, VARIANTS, results_name
 from transdyn.core.layout import expected_rollouts
+from transdyn.core.revision import git_commit
 from transdyn.data.acquire import acquire_recording
 from transdyn.data.recordings import load_recording
 from transdyn.evaluation.findings import markdown
@@ -97,7 +99,9 @@ def _ablation(args) -> None:
     n_orders = None if args.orders == 0 else args.orders
     table = ablation.run(_config(args), args.units, n_orders, args.datasets, args.models or None, args.base,
                          only=args.only or None)
-    text = ablation.format_table(table)
+    command = "transdyn " + " ".join(args.argv)
+    title = f"per {args.units[:-1]}, base: {', '.join(args.base) or 'none'}"
+    text = ablation.page({title: table}, command, git_commit(), datetime.date.today().isoformat())
     print(text)
     if args.out:
         out = Path(args.out)
@@ -178,6 +182,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     try:
         logs.run_logged(lambda: args.func(args), None)
     except SystemExit as stop:
