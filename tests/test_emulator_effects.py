@@ -49,7 +49,7 @@ def test_switching_an_effect_off_changes_the_recording(name):
     if name == "hard_stops":    # soft limits the Sines trajectories cross, so the stops are reached
         on["safety"].update(soft_lower=[-0.2, 0.8, -1.9], soft_upper=[0.2, 1.0, -1.5])
     off = copy.deepcopy(on)
-    for gone in (name, *ablation.COUPLED.get(name, ())):
+    for gone in (name, *(e for e, needs in plant.NEEDS.items() if name in needs)):
         _effects(off)[gone] = False
     with_effect, metadata = emulator.record("Sines", on)
     without, metadata_off = emulator.record("Sines", off)

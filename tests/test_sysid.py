@@ -143,7 +143,7 @@ def test_armature_columns_recover_the_rotor_inertia():
 
     from test_emulator import small_config
 
-    config = ablation.ablated_config(small_config(1200), ablation.ALL_OFF)
+    config = ablation.configured(small_config(1200), set())   # every effect off
     config["emulator"]["effects"]["rotor_inertia"] = {"inertia": [1.0e-3, 2.0e-3, 0.5e-3]}
     arrays, _ = emulator.record("Sines", config)
     data = {name: recordings.observations_actions(split)
