@@ -202,6 +202,7 @@ def run(config: dict, units: str = "effects", n_orders: int | None = 3, datasets
     attributed = {e for m in members.values() for e in m}
     always = {e for e in EFFECTS if e not in attributed} | set(base)
     members = {u: tuple(e for e in m if e not in always) for u, m in members.items()}
+    members = {u: m for u, m in members.items() if m}      # a unit wholly in the base has no share
     models = tuple(models or DEFAULT_MODELS[units])
     unit_orders = orders(members, always, n_orders)
     rows = []
