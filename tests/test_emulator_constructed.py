@@ -5,6 +5,8 @@ session drift, and the random streams that keep effects independent."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -276,3 +278,38 @@ def test_a_push_into_a_hard_stop_at_the_default_settings_settles_at_push_over_st
         _, bias = robot.mass_matrix_and_bias(state.qm, np.zeros((1, 3)), rob.inertial.reshape(3, -1))
         state = rob.advance(state, bias + np.array([[0.1, 0.0, 0.0]]))
     assert state.qm[0, 0] - rob.stop_upper[0] == pytest.approx(0.1 / 20.0, rel=0.01)
+
+
+def test_the_belt_damper_has_its_configured_coefficient():
+    """c = 2 zeta sqrt(k J_r): for the tip joint 2 x 0.05 x sqrt(200 x 1e-3)
+    = 0.0447 Nms/rad. With the belt's spring taken out, a velocity gap
+    between the tip rotor and its link decays through the dampers alone:
+    the rotors by -c gap / J_r, the links by M^-1 c gap, one explicit step
+    per substep. Gravity's pull is taken out as the difference from a run
+    without the gap."""
+    config = _config(**dict(QUIET, belt_compliance=small_config()["emulator"]["effects"]["belt_compliance"]),
+                     viscous_friction=False, coulomb_friction=False, stiction=False, presliding=False)
+    rob = Plant.from_config(config["emulator"], config["safety"])
+    assert rob.belt_damping[2] == pytest.approx(2 * 0.05 * np.sqrt(200.0 * 1e-3), rel=1e-12)
+    damper = dataclasses.replace(rob, stiffness=np.full(3, 1e-9))
+    q = np.zeros((1, 3))
+    mass, _ = robot.mass_matrix_and_bias(q, q, rob.inertial.reshape(3, -1))
+    c = np.diag(rob.belt_damping)
+    rates = np.block([[-np.diag(1 / rob.rotor_inertia) @ c, np.diag(1 / rob.rotor_inertia) @ c],
+                      [np.linalg.inv(mass[0]) @ c, -np.linalg.inv(mass[0]) @ c]])
+    step = np.eye(6) + rob.dt / rob.substeps * rates
+    start = np.array([0.0, 0.0, 0.1, 0.0, 0.0, 0.0])
+    runs = []
+    for kick in (0.1, 0.0):
+        state = State.at_rest(q)
+        state.vm = np.array([[0.0, 0.0, kick]])
+        gaps = []
+        for _ in range(5):
+            state = damper.advance(state, np.zeros((1, 3)))
+            gaps.append(state.vm[0, 2] - state.vl[0, 2])
+        runs.append(np.array(gaps))
+    predicted = [(np.linalg.matrix_power(step, rob.substeps * n) @ start)[[2, 5]] for n in range(1, 6)]
+    predicted = np.array([rotor - link for rotor, link in predicted])
+    # measured: equal to 1e-5 at the first tick, 0.9 % at the fifth (the links move: M changes)
+    np.testing.assert_allclose(runs[0] - runs[1], predicted, rtol=0.015)
+    assert runs[0][-1] - runs[1][-1] < 0.04 * 0.1      # halved every tick: the damper, not the spring
