@@ -313,3 +313,27 @@ def test_the_belt_damper_has_its_configured_coefficient():
     # measured: equal to 1e-5 at the first tick, 0.9 % at the fifth (the links move: M changes)
     np.testing.assert_allclose(runs[0] - runs[1], predicted, rtol=0.015)
     assert runs[0][-1] - runs[1][-1] < 0.04 * 0.1      # halved every tick: the damper, not the spring
+
+
+def test_a_coasting_joint_stops_where_the_stribeck_curve_says():
+    """Joint 0 coasting from 0.1 rad/s against its Coulomb level with
+    Stribeck (the smoothed sign, gravity held by the command, the other
+    joints still): it stops after J * integral of v / level(v) dv (1.44 mrad),
+    not after the Coulomb-only J v0^2 / (2 d_c) (1.59 mrad), the level
+    re-evaluated as it slows. Measured: 2.4 % short (the links' coupling)."""
+    import scipy.integrate
+
+    rob = _plant(**QUIET, viscous_friction=False, presliding=False)
+    mass, _ = robot.mass_matrix_and_bias(Q0, np.zeros((1, 3)), rob.inertial.reshape(3, -1))
+    inertia, v0 = mass[0, 0, 0] + rob.rotor_inertia[0], 0.1
+    level = lambda v: rob.friction_level(np.full((1, 3), v), np.zeros((1, 3)))[0, 0]  # noqa: E731
+    stribeck = inertia * scipy.integrate.quad(lambda v: v / level(v), 0.0, v0, limit=200)[0]
+    coulomb = inertia * v0 ** 2 / (2 * rob.coulomb[0])
+    state = State.at_rest(Q0)
+    state.vm = state.vl = np.array([[v0, 0.0, 0.0]])
+    for _ in range(600):
+        _, bias = robot.mass_matrix_and_bias(state.qm, np.zeros((1, 3)), rob.inertial.reshape(3, -1))
+        state = rob.advance(state, bias)
+    travel = state.qm[0, 0] - Q0[0, 0]
+    assert travel == pytest.approx(stribeck, rel=0.04) and travel < 0.92 * coulomb, (travel, stribeck, coulomb)
+    assert abs(state.vm[0, 0]) < 1e-9
