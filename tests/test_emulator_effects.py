@@ -83,16 +83,16 @@ def test_current_loop_tick_average_is_the_exact_mean():
     end-of-tick value, 0.918, acted like a 0.09 ms lag)."""
     rob = _plant(_tiny())
     tau, dt = rob.current_time_constant, rob.dt
-    end, mean = rob.current_step(np.array([0.2]), np.array([1.0]), dt)
+    end, mean = rob.current_segment(np.array([0.2]), np.array([1.0]), dt)
     fine = np.linspace(0.0, dt, 200_001)
     current = 1.0 + (0.2 - 1.0) * np.exp(-fine / tau)
     np.testing.assert_allclose(end, current[-1], rtol=1e-12)
     np.testing.assert_allclose(mean, np.trapz(current, fine) / dt, rtol=1e-9)
-    _, step_mean = rob.current_step(np.array([0.0]), np.array([1.0]), dt)
+    _, step_mean = rob.current_segment(np.array([0.0]), np.array([1.0]), dt)
     np.testing.assert_allclose(step_mean, 1.0 - tau / dt * (1.0 - np.exp(-dt / tau)))
     assert 0.63 < step_mean[0] < 0.64
     ideal = _plant(_tiny(current_loop=False))
-    assert ideal.current_step(np.array([0.2]), np.array([1.0]), dt) == (1.0, 1.0)
+    assert [float(x[0]) for x in ideal.current_segment(np.array([0.2]), np.array([1.0]), dt)] == [1.0, 1.0]
 
 
 def test_torque_constant_droop_and_ratio_at_the_current_cap():

@@ -217,10 +217,6 @@ class Plant:
         gap = current - setpoint
         return setpoint + np.exp(-x) * gap, setpoint + mean_factor * gap
 
-    def current_step(self, current, setpoint, h: float):
-        """current_segment over one step: (the current at its end, its mean)."""
-        return self.current_segment(current, setpoint, h)
-
     def current_profile(self, current, old, new, switch, h: float, n: int):
         """The current loop over n steps of h when the set-point changes from
         `old` to `new` at `switch` seconds into the tick (a scalar or per
