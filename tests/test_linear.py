@@ -191,7 +191,7 @@ def test_sgd_keeps_the_weights_of_its_best_validation_check(small_splits):
     """The plateau rule stops `patience` checks after the best one: the model
     must hold the best check's weights, not the last check's."""
     train, val = _windows(small_splits, "training"), _windows(small_splits, "validation")
-    model = LinearSGD(max_epochs=30, patience=2, lr_cuts=0, lr=0.05, validation_windows=None, weight_average=None)
+    model = LinearSGD(max_epochs=300, patience=2, lr_cuts=0, lr=0.05, validation_windows=None, weight_average=None)
     model.fit(train, val, compute_standardization(train))
     losses = [entry["val_loss"] for entry in model.training_log_]
     best = int(np.argmin(losses))

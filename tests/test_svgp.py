@@ -143,16 +143,23 @@ def test_same_seed_same_predictions(small_splits):
     assert a.training_log_[-1]["elbo"] == b.training_log_[-1]["elbo"]
 
 
-def test_natural_gradients_and_kmeans_beat_adam_alone_at_equal_steps(small_splits, fitted):
-    """Same 300 steps: natural-gradient steps on q(u) and k-means inducing
-    points reach a lower validation MSE than Adam on everything."""
-    natgrad = _fit(small_splits, False, natgrad_gamma=0.1, init="kmeans")
+def test_natural_gradients_beat_adam_at_equal_steps_and_inducing_points(small_splits, fitted):
+    """Same 300 steps, same random inducing points: natural-gradient steps on
+    q(u) reach a higher ELBO at every check and a lower validation MSE than
+    Adam on everything."""
+    natgrad = _fit(small_splits, False, natgrad_gamma=0.1)
     adam = fitted[False]
-    # best validation check of each: measured 2.77 vs 3.02 here (small data of
-    # the current emulator, 8 % lower; 17 % on the rigid emulator before it);
-    # 0.016 vs 0.065 on the default-size data after 150 steps
+    # measured on the small data of the current emulator: ELBO 8.5k / 39.4k /
+    # 50.0k against -64.3k / -6.6k / 19.4k at steps 100 / 200 / 300; best
+    # validation MSE 2.12 against 2.38 (11 % lower). k-means inducing points
+    # do not help on this small data (2.85 with natural gradients, 3.01 with
+    # Adam), so this test does not claim they do; on the default-size data
+    # natural gradients with k-means reached 0.016 against Adam's 0.065 after
+    # 150 steps (an earlier emulator)
+    elbo = lambda m: [e["elbo"] for e in m.training_log_]
+    assert all(n > a for n, a in zip(elbo(natgrad), elbo(adam))), (elbo(natgrad), elbo(adam))
     best = lambda m: min(e["validation_mse"] for e in m.training_log_)
-    assert best(natgrad) < 0.97 * best(adam), (best(natgrad), best(adam))
+    assert best(natgrad) < 0.95 * best(adam), (best(natgrad), best(adam))
     # q(u) was moved by the natural gradient only: not in Adam's variables
     import gpflow
 
