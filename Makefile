@@ -46,6 +46,7 @@ mutation: venv
 # job runner (its GenAI scorer workers hold ~2.5 GB this project never uses).
 UI_PORT ?= 5000
 ui: venv
+	@$(BIN)/transdyn ui-links --ui http://127.0.0.1:$(UI_PORT)
 	MLFLOW_SERVER_ENABLE_JOB_EXECUTION=false $(BIN)/mlflow ui --backend-store-uri sqlite:///results/mlflow/mlflow.db \
 		--host 127.0.0.1 --port $(UI_PORT) --workers 1
 

@@ -28,7 +28,8 @@ from transdyn.reporting.report import caption_text
 CHROMIUM = shutil.which("chromium")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 MLFLOW_UI_PAGE = 100   # runs the MLflow UI's experiment page loads at first
-KEY = re.compile(r"(?:real|sim)/Sines/b\d+/[a-z-]+/p\d+_h\d+_(?:avg|raw)")   # a model run's name
+RUN_NAME = re.compile(r"[a-z-]+ p\d+ h\d+ (?:avg|raw) · (?:real|sim) b\d+")   # a model run's name
+MODEL_NAME = re.compile(r"[a-z-]+-p\d+-h\d+-(?:avg|raw)-(?:real|sim)-b\d+")   # its logged model's
 # the UI's model-training mode; bare #/experiments/<id> opens the GenAI overview (tracking.UI_MODE_QUERY)
 MODE = "?workflowType=machine_learning"
 
@@ -126,25 +127,43 @@ def mlflow_ui(smoke_data, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def store(smoke_data):
-    """(experiment id, {run name: run}) of the smoke run's Sines experiment, read with MLflow's client."""
+    """(experiment id, {key: run}, {name: logged model}) of the smoke run's Sines experiment, read with MLflow's client."""
     from mlflow.tracking import MlflowClient
 
     client = MlflowClient(f"sqlite:///{smoke_data}/results/mlflow/mlflow.db")
     experiment = client.get_experiment_by_name("transdyn-emulator-Sines")
     runs = client.search_runs([experiment.experiment_id], max_results=5000)
-    return experiment.experiment_id, {run.info.run_name: run for run in runs}
+    models = client.search_logged_models([experiment.experiment_id], max_results=5000)
+    return (experiment.experiment_id, {run.data.tags["transdyn.key"]: run for run in runs},
+            {model.name: model for model in models})
 
 
-def test_mlflow_ui_lists_the_runs_of_the_store(mlflow_ui, store, smoke_data):
-    experiment_id, runs = store
-    url = f"{mlflow_ui}/#/experiments/{experiment_id}{MODE}"
+def _printed_links(smoke_data, ui: str) -> dict[str, str]:
+    """What `make ui` prints before it serves (transdyn ui-links): {"runs table" / "models": URL} of the
+    Sines experiment, and "list": the experiment list's."""
+    cli = Path(sys.executable).with_name("transdyn")
+    out = subprocess.run([str(cli), "ui-links", "--db", str(smoke_data / "results/mlflow/mlflow.db"), "--ui", ui],
+                         capture_output=True, text=True, check=True, timeout=120).stdout
+    assert out.startswith(f"MLflow UI, model training: {ui}/#/experiments{MODE}"), out
+    sines = out[out.index("transdyn-emulator-Sines ("):]
+    links = dict(re.findall(r"^\s+(runs table|models):\s+(\S+)$", sines, flags=re.M)[:2])
+    assert set(links) == {"runs table", "models"}, out
+    return links
+
+
+def test_the_printed_url_opens_the_runs_table(mlflow_ui, store, smoke_data):
+    experiment_id, runs, _ = store
+    url = _printed_links(smoke_data, mlflow_ui)["runs table"]
+    assert url == f"{mlflow_ui}/#/experiments/{experiment_id}/runs{MODE}"
     text = _visible_text(_chromium(url, "--dump-dom"))
     assert "transdyn-emulator-Sines" in text and "Run Name" in text, text[:2000]
-    listed = set(KEY.findall(text))
+    listed = set(RUN_NAME.findall(text))
+    names = {run.info.run_name for run in runs.values()}
     # the table renders the rows in view (virtualized): many, and every one a run of this store
     assert len(listed) >= 10, (sorted(listed), text[:2000])
-    assert listed <= set(runs), sorted(listed - set(runs))
+    assert listed <= names, sorted(listed - names)
     assert "report/Sines" in text    # the newest run, listed first
+    assert "click Columns and add the metrics iid.angle and transfer.angle" in text   # the experiment's description
     # the footer counts the runs loaded: every run of the store up to the UI's
     # first page (100 runs in MLflow 3.18; "Load more" fetches the rest)
     shown = int(re.search(r"(\d+)\s*matching runs", text).group(1))
@@ -152,15 +171,36 @@ def test_mlflow_ui_lists_the_runs_of_the_store(mlflow_ui, store, smoke_data):
     _screenshot(url, smoke_data / "results/screenshots/mlflow-runs.png")
 
 
-def test_mlflow_run_page_shows_datasets_and_training_curve(mlflow_ui, store):
-    experiment_id, runs = store
+def test_mlflow_run_page_shows_logged_model_source_datasets_and_curve(mlflow_ui, store, smoke_data):
+    experiment_id, runs, _ = store
     run = runs["real/Sines/b0/nn/p1_h1_raw"]
-    text = _visible_text(_chromium(f"{mlflow_ui}/#/experiments/{experiment_id}/runs/{run.info.run_id}{MODE}",
-                                   "--dump-dom"))
-    assert "real/Sines/b0/nn/p1_h1_raw" in text and "Finished" in text, text[:2000]
+    url = f"{mlflow_ui}/#/experiments/{experiment_id}/runs/{run.info.run_id}{MODE}"
+    text = _visible_text(_chromium(url, "--dump-dom"))
+    assert "nn p1 h1 raw · real b0" in text and "Finished" in text, text[:2000]
     test_iid = next(i.dataset for i in run.inputs.dataset_inputs if i.dataset.name == "Sines_test_iid")
     assert f"Sines_test_iid ({test_iid.digest})" in text, text[:3000]     # the dataset, with its digest
     assert "training.val_loss" in text and "test_iid.mae.angle" in text   # the curve's metric, a score
+    # MLflow 3's logged model, its source and author, the description
+    assert "Logged models (1)" in text and "nn-p1-h1-raw-real-b0 Ready" in text, text[:3000]
+    commit = run.data.tags["mlflow.source.git.commit"]
+    assert f"Source evaluate.smk: rule evaluate {commit[:7]}" in text, text[:3000]
+    assert f"Created by {run.data.tags['mlflow.user']}" in text
+    assert "Description nn at horizon p = 1, history h = 1, raw actions" in text
+    _screenshot(url, smoke_data / "results/screenshots/mlflow-run.png")
+
+
+def test_the_models_tab_lists_the_logged_models(mlflow_ui, store, smoke_data):
+    experiment_id, runs, models = store
+    assert len(models) == sum(r.data.tags["transdyn.run_type"] == "model" for r in runs.values())
+    url = _printed_links(smoke_data, mlflow_ui)["models"]
+    text = _visible_text(_chromium(url, "--dump-dom"))
+    assert "Model name" in text and "Source run" in text, text[:2000]
+    listed = set(MODEL_NAME.findall(text))
+    assert len(listed) >= 10 and listed <= set(models), (sorted(listed), text[:2000])
+    for name in sorted(listed)[:3]:   # each listed with its status and the run it came from
+        source = next(r for r in runs.values() if r.info.run_id == models[name].source_run_id)
+        assert f"{name} Ready" in text and source.info.run_name in text, name
+    _screenshot(url, smoke_data / "results/screenshots/mlflow-models.png")
 
 
 # ---- report.html ------------------------------------------------------------------------

@@ -128,13 +128,16 @@ def test_the_pyfunc_recipe_loads_and_predicts_a_tracked_model(smoke_data, monkey
     import mlflow.pyfunc
     import pandas as pd
 
+    from transdyn.core.grid import model_name
+
     text = (ROOT / "docs" / "operations.md").read_text()
     block = next(b for b in re.findall(r"```python\n(.*?)```", text, flags=re.S) if "mlflow.pyfunc" in b)
     results = smoke_data / "results"
     runs = json.loads((results / "emulator" / "mlflow" / "runs.json").read_text())
     run_id = runs["runs"]["real/Sines/b0/linear/p10_h1_raw"]
     monkeypatch.setenv("MLFLOW_TRACKING_URI", runs["uri"])
-    columns = mlflow.pyfunc.load_model(f"runs:/{run_id}/mlflow_model").metadata.get_input_schema().input_names()
+    name = model_name("real", 0, "linear", 10, 1, False)
+    columns = mlflow.pyfunc.load_model(f"runs:/{run_id}/{name}").metadata.get_input_schema().input_names()
     namespace = {"frame": pd.DataFrame(np.zeros((3, len(columns))), columns=columns)}
-    exec(block.replace("<run id>", run_id), namespace)
+    exec(block.replace("<run id>", run_id).replace("<model name>", name), namespace)
     assert np.asarray(namespace["y"]).shape == (3, 9)

@@ -116,3 +116,29 @@ def test_every_output_is_declared_once_with_its_caption():
     assert outputs.paths("R", ["Sines"])["ranks"] == "R/tables/average_ranks.csv"
     assert set(outputs.paths("R", ["Sines"], "data_figures")) == {"figure2", "twin_overlay"}
     assert outputs.BY_KEY["figure4"].heading("GPs") == "Figure 4 (GPs)"
+
+
+def test_budget_section_is_a_table_per_method_beside_the_paper_s_values(tmp_path):
+    """The smoke budget against the paper's (config.yaml with paper.yaml over it),
+    row by row for nn: its own value, the paper's, and whether it is trimmed."""
+    from transdyn.core.config import load_config
+    from transdyn.reporting.report import budget_hyperparameters, budget_notes
+
+    config = load_config("workflow/config/smoke.yaml")
+    table = budget_hyperparameters(config)
+    assert list(table["method"].unique()) == list(config["methods"])
+    nn = table[table["method"] == "nn"].set_index("hyper-parameter")
+    assert nn.loc["patience", ["value", "paper", "trimmed"]].tolist() == ["5", "40", "yes"]
+    assert nn.loc["grid.units", ["value", "paper"]].tolist() == ["[128]", "[64, 128, 256, 512]"]
+    assert nn.loc["batch_size", ["value", "paper", "trimmed"]].tolist() == ["512", "512", ""]
+    sgd = table[table["method"] == "linear-sgd"].set_index("hyper-parameter")
+    assert sgd.loc["lr", ["value", "paper"]].tolist() == [str(config["methods"]["linear-sgd"]["hyperparameters"]["lr"]),
+                                                          "0.001"]
+    assert (table["trimmed"] == "yes").equals(table["value"] != table["paper"])
+    context = dict(budget="smoke", data_source="emulator", rank_correlation=None, git_commit="abc",
+                   budget_notes=budget_notes(config), budget_hyperparameters=table)
+    text = write_report(tmp_path / "r.html", {}, {}, context).read_text(encoding="utf-8")
+    section = text[text.index("What this budget trims"):]
+    assert section.index("<h4>linear</h4>") < section.index("<h4>nn</h4>")
+    assert "{&quot;" not in section and '{"' not in section      # no JSON dicts any more
+    assert "<th title='hyper-parameter'>" in section and "<th title='paper'>" in section

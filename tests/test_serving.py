@@ -1,12 +1,15 @@
-"""A trained model as an MLflow pyfunc: logged with its run, loaded back by
-MLflow it predicts bit for bit what the Method predicts, and `mlflow models
-serve` answers a request with the same numbers (to JSON's parsing)."""
+"""A trained model as an MLflow 3 logged model (a pyfunc): logged with its
+run, loaded back by MLflow (``runs:/<run id>/<name>`` and ``models:/<model
+id>``) it predicts bit for bit what the Method predicts, its metrics name it
+and their datasets, replacing its run deletes it, and `mlflow models serve`
+answers a request with the same numbers (to JSON's parsing)."""
 
 from __future__ import annotations
 
 import json
 import os
 import socket
+import sqlite3
 import subprocess
 import sys
 import time
@@ -33,6 +36,24 @@ def _walk(rng, n_rollouts: int, n_steps: int = 400):
     return obs, act
 
 
+KEY, NAME = "real/Walk/b0/linear/p10_h2_raw", "linear-p10-h2-raw-real-b0"
+#: the data the run saw, as records.py hands it over
+DATASETS = [{"name": "Walk_test_iid", "sha256": "ab" * 32, "source": "/data/Walk_test_iid.npz", "context": "test_iid"}]
+METRICS = {"test_iid.mae.angle": 0.25, "validation_score": 0.5}
+
+
+def _frame(test: Windows, rows) -> pd.DataFrame:
+    values = np.hstack([test.inputs(rows), test.current(rows)])
+    return pd.DataFrame(values, columns=serving.input_columns(test.input_dim))
+
+
+def _log(uri, model_dir, test):
+    return tracking.log_model_run(uri, EXPERIMENT, KEY, {"method": "linear"}, METRICS, {}, {"model": model_dir},
+                                  datasets=DATASETS, pyfunc_model=model_dir, model_name=NAME,
+                                  input_example=_frame(test, np.arange(3)).to_numpy().tolist(),
+                                  run_name="linear p10 h2 raw · real b0")
+
+
 @pytest.fixture(scope="module")
 def logged(tmp_path_factory):
     """(model, its directory, run id, store uri, test windows) of a linear model logged with its pyfunc."""
@@ -43,14 +64,16 @@ def logged(tmp_path_factory):
     model.save(root / "model")
     uri = f"sqlite:///{root}/mlflow.db"
     tracking.init_store(uri, tracking.artifact_root(uri), [EXPERIMENT])
-    run_id = tracking.log_model_run(uri, EXPERIMENT, "real/Walk/linear/p10_h2_raw", {"method": "linear"}, {}, {},
-                                    {"model": root / "model"}, pyfunc_model=root / "model")
-    return model, root / "model", run_id, uri, test
+    return model, root / "model", _log(uri, root / "model", test), uri, test
 
 
-def _frame(test: Windows, rows) -> pd.DataFrame:
-    values = np.hstack([test.inputs(rows), test.current(rows)])
-    return pd.DataFrame(values, columns=serving.input_columns(test.input_dim))
+def _logged_model(uri, run_id):
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(uri)
+    run = client.get_run(run_id)
+    [output] = run.outputs.model_outputs          # the run page's "Logged models"
+    return client, run, client.get_logged_model(output.model_id)
 
 
 def test_mlflow_loads_the_run_s_model_and_predicts_bit_for_bit(logged, monkeypatch):
@@ -58,7 +81,7 @@ def test_mlflow_loads_the_run_s_model_and_predicts_bit_for_bit(logged, monkeypat
 
     model, _, run_id, uri, test = logged
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
-    loaded = mlflow.pyfunc.load_model(f"runs:/{run_id}/{serving.ARTIFACT_PATH}")
+    loaded = mlflow.pyfunc.load_model(f"runs:/{run_id}/{NAME}")
     rows = np.arange(test.n)
     predicted = loaded.predict(_frame(test, rows))
     assert list(predicted.columns) == [f"y_t+p.{name}" for name in serving.OBSERVATIONS]
@@ -68,6 +91,51 @@ def test_mlflow_loads_the_run_s_model_and_predicts_bit_for_bit(logged, monkeypat
     assert loaded.metadata.metadata["transdyn.method"] == "linear"
     with pytest.raises(Exception, match="y_t"):   # the signature names what is missing
         loaded.predict(_frame(test, rows).iloc[:, :-1])
+
+
+def test_the_logged_model_is_the_run_s_and_loads_by_its_id(logged, monkeypatch):
+    """MLflow 3's logged model: READY, named, its source the run, listed in
+    the experiment's models; models:/<id> predicts as the Method; the run's
+    metrics name it, a test split's metric also that split's dataset; its
+    input example is the rows given."""
+    import mlflow.pyfunc
+
+    model, _, run_id, uri, test = logged
+    client, run, logged_model = _logged_model(uri, run_id)
+    assert (logged_model.name, logged_model.source_run_id, str(logged_model.status)) == (NAME, run_id, "READY")
+    listed = client.search_logged_models([run.info.experiment_id])
+    assert [m.model_id for m in listed] == [logged_model.model_id]           # the Models tab
+    assert logged_model.params["ridge"] == "0.001"
+    metrics = {m.key: m for m in logged_model.metrics}
+    assert metrics["test_iid.mae.angle"].value == 0.25 and metrics["validation_score"].value == 0.5
+    assert (metrics["test_iid.mae.angle"].dataset_name, metrics["test_iid.mae.angle"].dataset_digest) == \
+        ("Walk_test_iid", "ab" * 6)
+    assert metrics["validation_score"].dataset_name is None
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    loaded = mlflow.pyfunc.load_model(f"models:/{logged_model.model_id}")
+    rows = np.arange(test.n)
+    np.testing.assert_array_equal(loaded.predict(_frame(test, rows)).to_numpy(),
+                                  model.predict(test.inputs(rows), test.current(rows)))
+    np.testing.assert_array_equal(np.asarray(loaded.input_example), _frame(test, np.arange(3)).to_numpy())
+    assert run.info.run_name == "linear p10 h2 raw · real b0" and run.data.tags[tracking.KEY_TAG] == KEY
+
+
+def test_replacing_the_run_deletes_its_logged_model_and_files(tmp_path):
+    """A key logged again keeps one run and one model: the replaced run's
+    logged model is gone from the store (sqlite: purged) with its files."""
+    rng = np.random.default_rng(4)
+    train, val, test = (Windows(*_walk(rng, n), P, H, False) for n in (3, 1, 2))
+    LinearRidge().fit(train, val, compute_standardization(train)).save(tmp_path / "model")
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    tracking.init_store(uri, tracking.artifact_root(uri), [EXPERIMENT])
+    first = _logged_model(uri, _log(uri, tmp_path / "model", test))[2]
+    client, run, second = _logged_model(uri, _log(uri, tmp_path / "model", test))
+    assert second.model_id != first.model_id
+    assert [m.model_id for m in client.search_logged_models([run.info.experiment_id])] == [second.model_id]
+    with sqlite3.connect(tmp_path / "mlflow.db") as db:   # every model row, deleted ones too
+        assert [row[0] for row in db.execute("SELECT model_id FROM logged_models")] == [second.model_id]
+    assert not Path(first.artifact_location.removeprefix("file://")).exists()
+    assert Path(second.artifact_location.removeprefix("file://"), "MLmodel").is_file()
 
 
 def _free_port() -> int:
@@ -82,7 +150,8 @@ def test_mlflow_models_serve_answers_with_the_same_predictions(logged):
     mlflow_cli = Path(sys.executable).with_name("mlflow")
     # the server execs uvicorn by name: the environment's bin directory goes first on PATH
     env = dict(os.environ, MLFLOW_TRACKING_URI=uri, PATH=f"{mlflow_cli.parent}{os.pathsep}{os.environ.get('PATH', '')}")
-    server = subprocess.Popen([str(mlflow_cli), "models", "serve", "-m", f"runs:/{run_id}/{serving.ARTIFACT_PATH}",
+    model_id = _logged_model(uri, run_id)[2].model_id     # as docs/operations.md serves it
+    server = subprocess.Popen([str(mlflow_cli), "models", "serve", "-m", f"models:/{model_id}",
                                "--env-manager", "local", "-h", "127.0.0.1", "-p", str(port)],
                               env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:

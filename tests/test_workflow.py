@@ -169,12 +169,22 @@ def test_smoke_mlflow_has_one_run_per_model(smoke_data):
         block = int(run.data.params["train_block"])
         assert contexts == {"training", "validation", "test_iid"} | {f"test_transfer_{k}" for k in range(4)
                                                                      if k != block}, run.info.run_name
-        assert run.data.tags["train_block"] == f"b{block}" and run.info.run_name.split("/")[2] == f"b{block}"
+        assert run.data.tags["train_block"] == f"b{block}" and run.info.run_name.endswith(f" b{block}")
+        # MLflow's own tags: the rule that made it, the commit, the user, a description naming the cell
+        tags = run.data.tags
+        assert tags["mlflow.source.name"].startswith("workflow/rules/evaluate.smk: rule ")
+        assert re.fullmatch(r"[0-9a-f]{40}", tags["mlflow.source.git.commit"]) and tags["mlflow.user"]
+        assert tags["mlflow.note.content"].startswith(f"{run.data.params['method']} at horizon p = ")
+        assert metrics["iid.angle"] == metrics["test_iid.mae.angle"]
         if run.data.params["method"] in ("nn", "linear-sgd"):   # one grid candidate: one curve, a step per epoch
             curve = client.get_metric_history(run.info.run_id, "training.val_loss")
             assert len(curve) >= 2 and sorted(m.step for m in curve) == list(range(len(curve))), run.info.run_name
         names = {a.path for a in client.list_artifacts(run.info.run_id)}
-        assert {"model", "errors", "training_log", "mlflow_model"} <= names, names   # mlflow_model: the pyfunc
+        assert {"model", "errors", "training_log"} <= names, names
+        [output] = run.outputs.model_outputs    # the MLflow 3 logged model, the pyfunc
+        logged = client.get_logged_model(output.model_id)
+        assert logged.source_run_id == run.info.run_id and str(logged.status) == "READY"
+        assert logged.name == run.info.run_name.replace(" · ", "-").replace(" ", "-"), (logged.name, run.info.run_name)
     assert sum(r.data.tags.get("transdyn.run_type") == "report" for r in runs) == 1
 
 

@@ -36,7 +36,7 @@ from transdyn.data.recordings import load_recording
 from transdyn.evaluation.findings import markdown
 from transdyn.experiments import ablation
 from transdyn.reporting.results_doc import write_results_doc
-from transdyn.tracking import provenance
+from transdyn.tracking import provenance, store
 
 
 def _config(args) -> dict:
@@ -125,6 +125,18 @@ def _results_doc(args) -> None:
     print(write_results_doc(args.run, args.out))
 
 
+def _ui_links(args) -> None:
+    """What `make ui` prints before it serves: where the runs are."""
+    ui = args.ui or _config(args)["tracking"]["ui"]
+    print(f"MLflow UI, model training: {store.experiments_url(ui)}")
+    pages = store.experiment_pages(args.db, ui)
+    if not pages:
+        print(f"  no experiments in {args.db} yet: run the workflow (snakemake -j2) first")
+    for page in pages:
+        print(f"  {page['name']} ({page['runs']} runs)\n    runs table: {page['runs_url']}\n"
+              f"    models:     {page['models_url']}")
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="transdyn", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -177,6 +189,9 @@ def _parser() -> argparse.ArgumentParser:
     p = command("results-doc", _results_doc, "write docs/results.md from one run's tables (results/<name>/)")
     p.add_argument("run", help="the run's results tree, e.g. results/emulator")
     p.add_argument("--out", default="docs/results.md")
+    p = command("ui-links", _ui_links, "print the MLflow UI's links to each experiment's runs table and models")
+    p.add_argument("--db", default=str(store.DEFAULT_DB), help="the sqlite store (default: %(default)s)")
+    p.add_argument("--ui", default=None, help="where the UI serves (default: the config's tracking.ui)")
     return parser
 
 

@@ -91,6 +91,30 @@ def model_key(variant: str, dataset: str, block: int, method: str, horizon: int,
                       h=int(history), avg=averaging_tag(averaging))
 
 
+#: a model run's name in MLflow's runs table: the cell first, short enough not
+#: to be cut; the experiment names the dataset, the tag transdyn.key the key
+RUN_NAME = "{method} p{p} h{h} {avg} · {variant} b{block}"
+#: its MLflow logged model's name (MLflow refuses "/", ":", "." and "%" in one)
+MODEL_NAME = "{method}-p{p}-h{h}-{avg}-{variant}-b{block}"
+
+
+def _short(template: str, variant: str, block: int, method: str, horizon: int, history: int,
+           averaging: bool) -> str:
+    return template.format(variant=variant, block=int(block), method=method, p=int(horizon), h=int(history),
+                           avg=averaging_tag(averaging))
+
+
+def run_name(variant: str, block: int, method: str, horizon: int, history: int, averaging: bool) -> str:
+    """"nn p1 h1 avg · real b3": a model run's name in the MLflow UI."""
+    return _short(RUN_NAME, variant, block, method, horizon, history, averaging)
+
+
+def model_name(variant: str, block: int, method: str, horizon: int, history: int, averaging: bool) -> str:
+    """"nn-p1-h1-avg-real-b3": the run's logged model's name (its
+    ``runs:/<run id>/<name>`` URI) in the experiment's Models tab."""
+    return _short(MODEL_NAME, variant, block, method, horizon, history, averaging)
+
+
 def role_blocks(block: int, n_blocks: int) -> dict[str, int]:
     """{test role: the block whose test rollouts play it} for a model trained
     on `block`: "test_iid" is its own block's, "test_transfer_k" block k's

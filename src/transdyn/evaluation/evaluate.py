@@ -231,7 +231,8 @@ def evaluate_model(model_dir, split_paths: dict, stride: int, metadata: dict | N
     stride and git_commit are filled from the model where not given, and a
     given method/p/h/averaging/stride that contradicts the model is refused.
     Returns {"errors": {split: evaluate_split(...) dict}, "n_windows": {split:
-    int}, "seconds": float (load + predict), "metadata": dict}.
+    int}, "seconds": float (load + predict), "metadata": dict, "input_example":
+    a few test_iid windows as the MLflow model's input rows}.
     """
     start = time.perf_counter()
     model = Method.load(model_dir)
@@ -249,7 +250,19 @@ def evaluate_model(model_dir, split_paths: dict, stride: int, metadata: dict | N
     meta.update(n_windows=n_windows, evaluate_seconds=seconds, metrics=list(metrics),
                 predict_us_per_window=prediction_cost(model, timed), model_bytes=directory_bytes(model_dir),
                 n_parameters=model.n_parameters_, train_peak_rss_mb=model.train_peak_rss_mb_)
-    return dict(errors=errors, n_windows=n_windows, seconds=seconds, metadata=meta)
+    return dict(errors=errors, n_windows=n_windows, seconds=seconds, metadata=meta,
+                input_example=input_example(timed))
+
+
+#: windows a model run's logged model carries as its input example
+EXAMPLE_WINDOWS = 3
+
+
+def input_example(windows: Windows, n: int = EXAMPLE_WINDOWS) -> list[list[float]]:
+    """The first n windows as rows of the MLflow model's input: the eq. (1)
+    input, then y_t (the columns of transdyn.tracking.serving)."""
+    rows = np.arange(min(int(n), windows.n))
+    return np.hstack([windows.inputs(rows), windows.current(rows)]).tolist()
 
 
 #: windows timed for the prediction cost, after as many warm-up windows

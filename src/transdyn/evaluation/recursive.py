@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from transdyn.data.windows import N_ACT, N_OBS, start_indices
+from transdyn.data.windows import N_ACT, N_OBS, Windows, start_indices
 import time
 from transdyn.data.recordings import load_recording, observations_actions
 from transdyn.evaluation import evaluate as scoring
@@ -105,6 +105,7 @@ def evaluate_rollouts(model_dir, split_paths: dict, stride: int, horizons, metad
     horizons = sorted({int(p) for p in horizons})
     errors = {p: {} for p in horizons}
     n_windows, spent = {}, {p: 0.0 for p in horizons}
+    example = None
     for split, path in split_paths.items():
         scoring.check_test_split(split)
         observations, actions = observations_actions(load_recording(path))
@@ -124,7 +125,10 @@ def evaluate_rollouts(model_dir, split_paths: dict, stride: int, horizons, metad
             errors[p][split] = out
             spent[p] += seconds * p / max(horizons)   # the rollout to P is the first P steps of the longest
         n_windows[split] = int(row_t.size)
-    return {p: dict(errors=errors[p], n_windows=n_windows, seconds=spent[p],
+        if example is None:   # the one-step model's input (p = 1), as its MLflow model takes it
+            example = scoring.input_example(Windows(observations, actions, 1, int(model.setting_["history"]),
+                                                    bool(model.setting_["averaging"]), starts="shared"))
+    return {p: dict(errors=errors[p], n_windows=n_windows, seconds=spent[p], input_example=example,
                     metadata=_metadata(model, model_dir, stride, p, metadata or {}, metrics, spent[p], n_windows))
             for p in horizons}
 

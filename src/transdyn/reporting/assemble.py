@@ -155,7 +155,8 @@ def _context(runs, outputs: dict, config: dict, models, found, correlation: dict
     """What report.write_report prints beside the figures and tables."""
     figure_captions, table_captions = _captions(captions, config)
     return {"budget": config["budget"], "data_source": config["data"]["source"], "findings": found,
-            "budget_notes": report.budget_notes(config), "rank_correlation": correlation,
+            "budget_notes": report.budget_notes(config),
+            "budget_hyperparameters": report.budget_hyperparameters(config), "rank_correlation": correlation,
             "mlflow_links": records.links(runs, config["tracking"]["ui"]),
             "tracking_note": records.tracking_note(runs),
             "timings": benchmarks.timings_table(Path(outputs["report"]).parent / "benchmarks"),

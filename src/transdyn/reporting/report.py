@@ -18,8 +18,7 @@ from transdyn.evaluation import metrics
 from transdyn.evaluation.findings import FAILS, HOLDS, INCONCLUSIVE, UNTESTABLE
 from transdyn.core.files import write_atomically
 from transdyn.core.revision import git_commit
-from transdyn.core.config import describe_source
-from transdyn.core.config import train_blocks
+from transdyn.core.config import WORKFLOW_DIR, describe_source, load_config, train_blocks
 from transdyn.core.grid import block_tag
 
 EMULATOR_WARNING = "These data come from the lab emulator, not from the real robot"
@@ -282,11 +281,18 @@ def _how_to_read(context: dict) -> str:
 
 
 def _notes(context: dict) -> list[str]:
-    """Budget notes."""
+    """Budget notes, then one table per method: its hyper-parameters beside the paper's."""
     esc = html.escape
     notes = context.get("budget_notes") or {}
-    return ["<ul>", *[f"<li><b>{esc(str(k))}</b>: {esc(str(v))}</li>" for k, v in notes.items()], "</ul>"] \
+    out = ["<ul>", *[f"<li><b>{esc(str(k))}</b>: {esc(str(v))}</li>" for k, v in notes.items()], "</ul>"] \
         if notes else []
+    table = context.get("budget_hyperparameters")
+    if table is not None and len(table):
+        out.append("<p>Hyper-parameters per method, this budget's beside the paper budget's "
+                   "(<code>paper.yaml</code>); <i>trimmed</i>: they differ.</p>")
+        for method, rows in table.groupby("method", sort=False):
+            out += [f"<h4>{esc(str(method))}</h4>", table_html(rows.drop(columns="method"))]
+    return out
 
 
 def caption_text(rst: str) -> str:
@@ -377,7 +383,7 @@ def _sections(tables: dict, figures: dict, context: dict) -> _Sections:
     found = _findings_html(context.get("findings"))
     if found:
         page.add("Findings: the paper's statements, tested on this run", found)
-    if context.get("budget_notes"):
+    if context.get("budget_notes") or context.get("budget_hyperparameters") is not None:
         page.add("What this budget trims (compared with the paper)", _notes(context))
     page.add("Rank correlation (Kendall \u03c4)", _tau_text(context.get("rank_correlation")))
     captions = context.get("figure_captions") or {}
@@ -541,9 +547,47 @@ def budget_notes(config: dict) -> dict:
         "metrics (tables)": ", ".join(config["evaluation"]["metrics"]),
         "ranked by (Figures 4-5, tau, findings)": _metric_text(config["report"]["rank_metric"]),
     }
-    for name, entry in methods.items():
-        notes[f"{name} hyper-parameters"] = json.dumps(entry["hyperparameters"], sort_keys=True)
+    notes["methods"] = ", ".join(methods)
     return notes
+
+
+#: the paper's budget, an overlay of config.yaml: the "paper" column of the budget tables
+PAPER_OVERLAY = WORKFLOW_DIR / "config" / "paper.yaml"
+#: a hyper-parameter a budget does not set: its method's constructor default applies
+UNSET = "(constructor default)"
+
+
+def _flat(hyperparameters: dict, prefix: str = "") -> dict:
+    """{"grid.lr": [0.003], "batch_size": 512, ...}: nested dicts (a search grid) flattened."""
+    out = {}
+    for name, value in hyperparameters.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{name}."))
+        else:
+            out[f"{prefix}{name}"] = value
+    return out
+
+
+def _value_text(value) -> str:
+    if value is UNSET or isinstance(value, str):
+        return str(value)
+    return "none" if value is None else json.dumps(value)
+
+
+def budget_hyperparameters(config: dict) -> pd.DataFrame:
+    """Every method's hyper-parameters in this budget beside the paper
+    budget's (config.yaml with paper.yaml over it): method, hyper-parameter,
+    value, paper, trimmed ("yes" where they differ)."""
+    paper = load_config(PAPER_OVERLAY)["methods"]
+    rows = []
+    for method, entry in config["methods"].items():
+        mine = _flat(entry.get("hyperparameters") or {})
+        theirs = _flat((paper.get(method) or {}).get("hyperparameters") or {})
+        for name in [*mine, *(n for n in theirs if n not in mine)]:
+            value, reference = mine.get(name, UNSET), theirs.get(name, UNSET)
+            rows.append({"method": method, "hyper-parameter": name, "value": _value_text(value),
+                         "paper": _value_text(reference), "trimmed": "yes" if value != reference else ""})
+    return pd.DataFrame(rows, columns=["method", "hyper-parameter", "value", "paper", "trimmed"])
 
 
 INPUTS_TITLE = "Input data (sha256, size, origin; `transdyn verify` re-checks them)"

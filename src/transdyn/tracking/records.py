@@ -24,7 +24,9 @@ from transdyn.core.revision import git_commit
 from transdyn.tracking import provenance, store
 from transdyn.evaluation.evaluate import errors_by_metric
 from transdyn.core.files import write_json
-from transdyn.core.grid import block_tag, experiment_name, is_averaging, model_key, results_name
+from transdyn.core.grid import (block_tag, experiment_name, is_averaging, model_key, model_name, results_name,
+                                run_name)
+from transdyn.evaluation.metrics import DEFAULT_METRIC
 from transdyn.data.recordings import sha256_of
 
 log = logging.getLogger(__name__)
@@ -50,7 +52,40 @@ def _metrics(result: dict, model_meta: dict) -> dict:
             for error_type, (error, baseline) in per_type.items():
                 metrics[f"{split}.{metric}.{error_type}"] = float(error.mean())
                 metrics[f"{split}.{metric}.baseline_{error_type}"] = float(baseline.mean())
+    metrics.update(_headline(metrics))
     return {k: v for k, v in metrics.items() if v is not None}
+
+
+def _headline(metrics: dict) -> dict:
+    angle = {split: value for split, value in metrics.items() if split.endswith(f".{DEFAULT_METRIC}.angle")}
+    transfer = [v for k, v in angle.items() if k.startswith("test_transfer_")]
+    out = {}
+    if f"test_iid.{DEFAULT_METRIC}.angle" in angle:
+        out[store.HEADLINE["iid"]] = angle[f"test_iid.{DEFAULT_METRIC}.angle"]
+    if transfer:
+        out[store.HEADLINE["transfer"]] = float(np.mean(transfer))
+    return out
+
+
+#: where the rules that write a model run's record live (its mlflow.source.name)
+RULES_FILE = "workflow/rules/evaluate.smk"
+_STATES = {True: "converged", False: "not converged", None: "convergence unknown"}
+
+
+def run_note(cell: dict, context: dict, model_meta: dict, metrics: dict) -> str:
+    """The model run's description (mlflow.note.content): method, cell,
+    data, how training ended, and its headline errors."""
+    convergence = model_meta.get("convergence") or {}
+    how = f" ({convergence['criterion']})" if convergence.get("criterion") else ""
+    data = (f"block {int(cell.get('block', 0))}'s training rollouts of {cell['dataset']} ({cell['variant']} "
+            f"variant, {context['data_source']} data, {context['budget']} budget)")
+    parts = [f"{cell['method']} at horizon p = {cell['p']}, history h = {cell['h']}, "
+             f"{'averaged' if is_averaging(cell['avg']) else 'raw'} actions, trained on {data}.",
+             f"Training: {_STATES[convergence.get('converged')]}{how}."]
+    errors = [f"{1e3 * metrics[name]:.4g} mrad {split}" for split, name in store.HEADLINE.items() if name in metrics]
+    if errors:
+        parts.append(f"Angle error ({DEFAULT_METRIC}, mean over test rollouts): {', '.join(errors)}.")
+    return " ".join(parts)
 
 
 #: training-log fields that index an entry rather than measure it
@@ -103,9 +138,12 @@ def write_model_record(record_path, cell: dict, context: dict, result: dict, mod
               # which block's test rollouts each test role holds (test_iid: the training block's)
               **{f"test_block.{role}": b for role, b in result.get("metadata", {}).get("test_blocks", {}).items()},
               **{f"hp.{k}": v for k, v in model_meta["hyperparameters"].items()}}
+    metrics = _metrics(result, model_meta)
+    recursive = bool(result.get("metadata", {}).get("recursive_of"))
+    source = f"{RULES_FILE}: rule {'rollout' if recursive else 'evaluate'}"
     tags = {"data_source": context["data_source"], "results_name": context["results_name"], "git_commit": git_commit(),
             "budget": context["budget"], "method": cell["method"], "variant": cell["variant"],
-            "train_block": block_tag(block)}
+            "train_block": block_tag(block), **store.standard_tags(source, run_note(cell, context, model_meta, metrics))}
     if context["data_source"] == "emulator":
         tags["note"] = "lab emulator data, not the real robot"
     if result.get("metadata", {}).get("recursive_of"):
@@ -114,7 +152,9 @@ def write_model_record(record_path, cell: dict, context: dict, result: dict, mod
     return write_json(record_path, {
         "key": model_key(cell["variant"], cell["dataset"], block, cell["method"], cell["p"], cell["h"], averaging),
         "experiment": experiment_name(context["results_name"], cell["dataset"]),
-        "params": params, "metrics": _metrics(result, model_meta), "tags": tags,
+        "run_name": run_name(cell["variant"], block, cell["method"], cell["p"], cell["h"], averaging),
+        "model_name": model_name(cell["variant"], block, cell["method"], cell["p"], cell["h"], averaging),
+        "params": params, "metrics": metrics, "tags": tags, "input_example": result.get("input_example"),
         "artifacts": {"model": str(model_dir), "errors": str(errors_path),
                       "training_log": str(Path(model_dir) / "training_log.json")},
         "data": {role: str(path) for role, path in (data or {}).items()},
@@ -207,7 +247,9 @@ def _log_records(uri: str, records: list[dict], names: list[str]) -> tuple[dict,
         runs[record["key"]] = store.log_model_run(
             uri, record["experiment"], record["key"], record["params"], record["metrics"], record["run_tags"],
             record["artifacts"], start_time=record.get("started_at"), end_time=record.get("evaluated_at"),
-            histories=record.get("histories"), datasets=record["datasets"], pyfunc_model=_saved_model(record))
+            histories=record.get("histories"), datasets=record["datasets"], pyfunc_model=_saved_model(record),
+            model_name=record.get("model_name"), input_example=record.get("input_example"),
+            run_name=record.get("run_name"))
         logged += 1
         if logged % 20 == 0:
             log.info("logged %d runs (%d of %d records read)", logged, i, len(records))
@@ -303,6 +345,16 @@ def finding_param(claim: str, label_set: str) -> str:
     return f"finding.{claim}" if label_set == "paper" else f"finding.{claim}.{label_set}"
 
 
+def _report_note(config: dict, correlation: dict) -> str:
+    """The report run's description (mlflow.note.content)."""
+    tau, low, high = (("n/a" if correlation.get(k) is None else f"{float(correlation[k]):.3f}")
+                      for k in ("tau", "low", "high"))
+    return (f"The benchmark's report on {correlation['dataset']} ({config['data']['source']} data, "
+            f"{config['budget']} budget): report.html, its tables and figures, the data manifest; params: "
+            f"Kendall tau of the iid and transfer orderings ({tau}, 95 % interval {low} to {high}) and "
+            f"each finding's verdict (finding.*).")
+
+
 def track_report(outputs: dict, config: dict, correlations: list[dict], found, manifest_path=None) -> None:
     """One report run per dataset: the report, tables, figures and data
     manifest as artifacts; tau and each finding's verdict (finding.a1, ... and finding.a1.all, ...)
@@ -335,7 +387,8 @@ def track_report(outputs: dict, config: dict, correlations: list[dict], found, m
                          in zip(verdicts["id"], verdicts["label_set"], verdicts["verdict"])}}
             runs[corr["dataset"]] = store.log_report_run(
                 uri, experiment_name(results_name(config), corr["dataset"]), f"report/{corr['dataset']}",
-                files, params, {"data_source": config["data"]["source"], "git_commit": git_commit()})
+                files, params, {"data_source": config["data"]["source"], "git_commit": git_commit(),
+                                **store.standard_tags(f"{RULES_FILE}: rule aggregate", _report_note(config, corr))})
             log.info("report run for %s: %s", corr["dataset"], runs[corr["dataset"]])
         return runs
 

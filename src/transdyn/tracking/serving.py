@@ -23,8 +23,6 @@ from transdyn.methods import Method
 
 #: the 9 observations, in the order of every (n, 9) array of the project
 OBSERVATIONS = tuple(f"{quantity}{joint}" for quantity in ("angle", "velocity", "torque") for joint in range(3))
-#: where the pyfunc model lies among a run's artifacts
-ARTIFACT_PATH = "mlflow_model"
 
 try:   # the class is defined only where MLflow is installed (it is, in the lock)
     import mlflow.pyfunc
@@ -67,20 +65,50 @@ def model_input_dim(model_dir) -> int:
         return int(stats["input_mean"].size)
 
 
-def save_pyfunc(model_dir, out_dir) -> Path:
+def save_pyfunc(model_dir, out_dir, input_example=None, mlflow_model=None) -> Path:
     """Write the MLflow model (MLmodel, signature, the saved Method as its
-    artifact) of the model in model_dir to out_dir (which must not exist)."""
+    artifact) of the model in model_dir to out_dir (which must not exist).
+    input_example: rows of the model's input (input_columns), saved with it;
+    mlflow_model: the logged model's MLmodel to fill (its id and run)."""
     import mlflow.pyfunc  # heavy: MLflow, imported where used
 
     meta = json.loads((Path(model_dir) / "method.json").read_text())
+    input_dim = model_input_dim(model_dir)
+    example = None if input_example is None else pd.DataFrame(np.asarray(input_example, dtype=np.float64),
+                                                              columns=input_columns(input_dim))
     mlflow.pyfunc.save_model(
         str(out_dir), python_model=MethodModel(), artifacts={"model": str(model_dir)},
-        signature=_signature(model_input_dim(model_dir)), pip_requirements=[],
+        signature=_signature(input_dim), input_example=example, pip_requirements=[], mlflow_model=mlflow_model,
         metadata={"transdyn.method": meta["method"], "transdyn.setting": meta["setting"]})
     return Path(out_dir)
 
 
-def log_pyfunc(client, run_id: str, model_dir) -> None:
-    """The model in model_dir as a pyfunc under the run's ARTIFACT_PATH."""
+def create_logged_model(client, experiment_id: str, run_id: str, name: str, model_dir, tags=None):
+    """A PENDING MLflow logged model ``name`` of the run, its params the
+    saved model's hyper-parameters, its tags ``tags`` (the run's source)
+    and the method: created before the run's metrics, so that they can name
+    it (Metric.model_id)."""
+    meta = json.loads((Path(model_dir) / "method.json").read_text())
+    params = {str(k): json.dumps(v) if isinstance(v, (dict, list)) else str(v)
+              for k, v in meta["hyperparameters"].items()}
+    return client.create_logged_model(experiment_id, name=name, source_run_id=run_id, params=params,
+                                      tags={**(tags or {}), "transdyn.method": meta["method"]},
+                                      model_type="dynamics model")
+
+
+def log_model_files(client, logged, model_dir, input_example=None) -> None:
+    """Upload the pyfunc of model_dir as the files of the logged model
+    ``logged`` (create_logged_model's), list it among its run's outputs and
+    mark it READY: the run page's "Logged models" and the experiment's
+    Models tab show it, ``models:/<model id>`` and ``runs:/<run id>/<name>``
+    load it."""
+    from mlflow.entities import LoggedModelOutput, LoggedModelStatus  # heavy: MLflow, imported where used
+    from mlflow.models import Model
+
+    mlmodel = Model(artifact_path=logged.artifact_location, model_uuid=logged.model_id,
+                    run_id=logged.source_run_id, model_id=logged.model_id)
     with tempfile.TemporaryDirectory() as tmp:
-        client.log_artifacts(run_id, str(save_pyfunc(model_dir, Path(tmp) / ARTIFACT_PATH)), ARTIFACT_PATH)
+        folder = save_pyfunc(model_dir, Path(tmp) / "model", input_example, mlflow_model=mlmodel)
+        client.log_model_artifacts(logged.model_id, str(folder))
+    client.log_outputs(logged.source_run_id, [LoggedModelOutput(logged.model_id, step=0)])
+    client.finalize_logged_model(logged.model_id, LoggedModelStatus.READY)

@@ -50,6 +50,7 @@ from urllib.parse import urlparse
 import requests
 
 from transdyn.core.files import write_atomically
+from transdyn.core.revision import git_commit
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +66,33 @@ BATCH = 100  # params/tags per log_batch call (MLflow's per-batch limit)
 HISTORY_BATCH = 1000  # metric values per log_batch call (MLflow's limit)
 RETRIES = 5
 BACKOFF_S = 0.5
+#: MLflow's own tags, which its UI shows as a run's Source, Created by and
+#: Description (mlflow.utils.mlflow_tags); "LOCAL": a process on this machine
+SOURCE_TAG, SOURCE_TYPE_TAG, COMMIT_TAG = "mlflow.source.name", "mlflow.source.type", "mlflow.source.git.commit"
+USER_TAG, NOTE_TAG = "mlflow.user", "mlflow.note.content"
+
+
+def standard_tags(source: str, note: str | None = None) -> dict[str, str]:
+    """MLflow's standard tags of a run logged from ``source`` (the rule or
+    script that made it): source name and type, git commit where known, the
+    user, and ``note`` as the run's description."""
+    tags = {SOURCE_TAG: source, SOURCE_TYPE_TAG: "LOCAL", USER_TAG: _user()}
+    commit = git_commit(short=False)
+    if commit != "unknown":
+        tags[COMMIT_TAG] = commit
+    if note:
+        tags[NOTE_TAG] = note
+    return tags
+
+
+def _user() -> str:
+    """The login name, as MLflow's own fluent API finds it; "unknown" without one."""
+    import getpass
+
+    try:
+        return getpass.getuser()
+    except (KeyError, OSError):   # no passwd entry and no LOGNAME/USER (a bare container)
+        return "unknown"
 
 
 class TrackingUnavailable(RuntimeError):
@@ -115,7 +143,9 @@ BACKOFF_MAX_S = 120.0  # urllib3's cap on one backoff sleep
 #: set too within ``bounded_waits``: MLflow's client prints every run's URL,
 #: built from the raw tracking URI (credentials included) to stdout, and
 #: fetches the run once more to do so
-QUIET_ENV = {"MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT": "true"}
+QUIET_ENV = {"MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT": "true",
+             # a progress bar per model: saving one with its input example loads it back
+             "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false"}
 
 
 def _backoff_s(retries: int, factor: float, jitter: float) -> float:
@@ -246,6 +276,30 @@ def run_url(uri: str, experiment_id: str, run_id: str, ui: str = "http://127.0.0
     return f"{without_userinfo(base).rstrip('/')}/#/experiments/{experiment_id}/runs/{run_id}{UI_MODE_QUERY}"
 
 
+def experiments_url(ui: str) -> str:
+    """The UI's experiment list, in its model-training mode."""
+    return f"{without_userinfo(ui).rstrip('/')}/#/experiments{UI_MODE_QUERY}"
+
+
+def experiment_pages(db, ui: str) -> list[dict]:
+    """[{name, runs, runs_url, models_url}] of every active experiment of the
+    sqlite store at db: its number of active runs, and links to its runs
+    table and its Models tab in model-training mode. Read with sqlite3 (no
+    MLflow import); [] where the store does not exist yet."""
+    db = Path(db)
+    if not db.is_file():
+        return []
+    query = ("SELECT e.experiment_id, e.name, COUNT(r.run_uuid) FROM experiments e LEFT JOIN runs r "
+             "ON r.experiment_id = e.experiment_id AND r.lifecycle_stage = 'active' "
+             "WHERE e.lifecycle_stage = 'active' GROUP BY e.experiment_id ORDER BY e.name")
+    with contextlib.closing(sqlite3.connect(f"{db.resolve().as_uri()}?mode=ro", uri=True, timeout=10)) as con:
+        rows = con.execute(query).fetchall()
+    base = without_userinfo(ui).rstrip("/")
+    return [{"name": name, "runs": int(n), "runs_url": f"{base}/#/experiments/{eid}/runs{UI_MODE_QUERY}",
+             "models_url": f"{base}/#/experiments/{eid}/models{UI_MODE_QUERY}"}
+            for eid, name, n in rows if name != "Default" or n]
+
+
 # ------------------------------------------------------------ retries
 
 
@@ -305,18 +359,34 @@ def init_store(uri: str, artifact_root_uri: str | None, experiment_names: list[s
 EXPERIMENT_KIND_TAG, EXPERIMENT_KIND = "mlflow.experimentKind", "custom_model_development"
 
 
+#: a model run's headline metrics, short names that sort before the per-split
+#: ones: eq. (2)'s angle error on test_iid and its mean over the transfer splits
+HEADLINE = {"iid": "iid.angle", "transfer": "transfer.angle"}
+#: the experiment's description (its mlflow.note.content): what a run is and
+#: which of its metrics to show, as the runs table shows none unasked
+EXPERIMENT_NOTE = (
+    "One run per trained model, named like 'nn p10 h1 raw · real b0' (method, horizon p, history h, raw or "
+    "averaged actions, data variant, training block; the stable key is its tag transdyn.key), and one report "
+    "run. To see the errors, click Columns and add the metrics "
+    f"{HEADLINE['iid']} and {HEADLINE['transfer']}: the mean absolute angle error (rad, eq. 2) on the "
+    "training block's test rollouts and its mean over the other blocks' (transfer); the per-split errors are "
+    "test_iid.mae.angle, test_transfer_1.mae.velocity and so on. Each model run's model is in the Models tab, "
+    "loadable by its id as models:/ followed by the id.")
+
+
 def _ensure_experiment(client, name: str, root: str | None) -> str:
-    """The id of experiment ``name``, created (or restored) if need be, and
-    tagged as a model-training experiment."""
+    """The id of experiment ``name``, created (or restored) if need be,
+    tagged as a model-training experiment, with its description."""
+    tags = {EXPERIMENT_KIND_TAG: EXPERIMENT_KIND, NOTE_TAG: EXPERIMENT_NOTE}
     experiment = client.get_experiment_by_name(name)
     if experiment is None:
         location = f"{root.rstrip('/')}/{name}" if root else None
-        return client.create_experiment(name, artifact_location=location,
-                                        tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND})
+        return client.create_experiment(name, artifact_location=location, tags=tags)
     if experiment.lifecycle_stage == "deleted":
         client.restore_experiment(experiment.experiment_id)
-    if experiment.tags.get(EXPERIMENT_KIND_TAG) != EXPERIMENT_KIND:   # a store made before the tag
-        client.set_experiment_tag(experiment.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
+    for key, value in tags.items():
+        if experiment.tags.get(key) != value:   # a store made before the tag
+            client.set_experiment_tag(experiment.experiment_id, key, value)
     return experiment.experiment_id
 
 
@@ -474,27 +544,58 @@ class RunExtras:
     start_time / end_time: unix seconds the run stands for (None: the moment
     of logging); histories: {key: [(step, value, seconds since the run's
     start), ...]}; datasets: [{name, sha256, source, context}, ...];
-    pyfunc_model: a directory written by Method.save, logged as a pyfunc."""
+    pyfunc_model: a directory written by Method.save, logged as the run's
+    MLflow logged model model_name, with input_example (rows of its input)
+    as its example; run_name: the run's name in the UI (None: its key)."""
 
     start_time: float | None = None
     end_time: float | None = None
     histories: Mapping | None = None
     datasets: list | None = None
     pyfunc_model: str | os.PathLike | None = None
+    model_name: str | None = None
+    input_example: list | None = None
+    run_name: str | None = None
 
 
-def _log_contents(client, run_id: str, start_ms: int, params, metrics, tags, artifacts,
-                  extras: RunExtras) -> None:
-    """Log params, metrics, tags, metric histories, dataset inputs and artifacts into an open run."""
-    from mlflow.entities import Metric, Param, RunTag  # heavy: MLflow, imported where used
+def _split_datasets(datasets) -> dict[str, tuple[str, str]]:
+    """{context (test_iid, ...): (dataset name, digest)}, as _dataset_inputs logs them."""
+    return {str(d["context"]): (str(d["name"]), str(d["sha256"])[:DIGEST_CHARS]) for d in datasets or ()}
 
-    now = int(time.time() * 1000)
-    history = _history_metrics(extras.histories, start_ms)
+
+def _final_metrics(metrics: Mapping, now: int, model_id: str | None, datasets) -> list:
+    """The run's metrics at step 0; with a logged model, each names it, and
+    a test split's ("test_iid.mae.angle") names that split's dataset, so
+    that the Models tab shows the model's errors per dataset."""
+    from mlflow.entities import Metric  # heavy: MLflow, imported where used
+
+    by_split = _split_datasets(datasets) if model_id else {}
+    out = []
+    for key, value in metrics.items():
+        name, digest = by_split.get(key.split(".", 1)[0], (None, None))
+        out.append(Metric(key, value, now, 0, model_id=model_id, dataset_name=name, dataset_digest=digest))
+    return out
+
+
+def _log_contents(client, run, params, metrics, tags, artifacts, extras: RunExtras) -> None:
+    """Log params, metrics, tags, metric histories, dataset inputs, the
+    logged model and artifacts into an open run."""
+    from mlflow.entities import Param, RunTag  # heavy: MLflow, imported where used
+
+    run_id, now = run.info.run_id, int(time.time() * 1000)
+    logged = None
+    if extras.pyfunc_model is not None:
+        from transdyn.tracking import serving   # heavy: imports MLflow's pyfunc
+
+        source = {k: v for k, v in tags.items() if k.startswith("mlflow.source.") or k == USER_TAG}
+        logged = serving.create_logged_model(client, run.info.experiment_id, run_id,
+                                             extras.model_name or "model", extras.pyfunc_model, source)
+    history = _history_metrics(extras.histories, run.info.start_time)
     for start in range(0, len(history), HISTORY_BATCH):
         client.log_batch(run_id, metrics=history[start : start + HISTORY_BATCH])
     param_list = [Param(k, v) for k, v in params.items()]
     tag_list = [RunTag(k, v) for k, v in tags.items()]
-    metric_list = [Metric(k, v, now, 0) for k, v in metrics.items()]
+    metric_list = _final_metrics(metrics, now, logged.model_id if logged else None, extras.datasets)
     for start in range(0, max(len(param_list), len(tag_list), len(metric_list), 1), BATCH):
         client.log_batch(
             run_id,
@@ -505,10 +606,8 @@ def _log_contents(client, run_id: str, start_ms: int, params, metrics, tags, art
     inputs = _dataset_inputs(extras.datasets)
     if inputs:
         client.log_inputs(run_id, datasets=inputs)
-    if extras.pyfunc_model is not None:
-        from transdyn.tracking import serving   # heavy: imports MLflow's pyfunc
-
-        serving.log_pyfunc(client, run_id, extras.pyfunc_model)
+    if logged is not None:
+        serving.log_model_files(client, logged, extras.pyfunc_model, extras.input_example)
     for name, path in artifacts.items():
         if path.is_dir():
             client.log_artifacts(run_id, str(path), artifact_path=name)
@@ -522,17 +621,23 @@ def _purge(client, run_id: str) -> None:
     from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository  # heavy: MLflow, imported where used
 
     run = client.get_run(run_id)
+    models = [client.get_logged_model(output.model_id) for output in (run.outputs.model_outputs if run.outputs else ())]
+    for model in models:
+        client.delete_logged_model(model.model_id)
     client.delete_run(run_id)
-    # MLflow exposes hard deletion only to `mlflow gc` (a private store
-    # method); without it (a server), the run stays soft-deleted.
+    # MLflow exposes hard deletion only to `mlflow gc` (private store
+    # methods); without them (a server), run and models stay soft-deleted.
     store = getattr(getattr(client, "_tracking_client", None), "store", None)
     if not hasattr(store, "_hard_delete_run"):
         return
-    try:
-        get_artifact_repository(run.info.artifact_uri).delete_artifacts()
-        _remove_empty_run_dir(run.info.artifact_uri)
-    except Exception as err:  # debris only: the run is already deleted
-        log.warning("could not delete artifacts of replaced run %s: %s", run_id, err)
+    for uri in [run.info.artifact_uri, *(m.artifact_location for m in models)]:
+        try:
+            get_artifact_repository(uri).delete_artifacts()
+            _remove_empty_run_dir(uri)
+        except Exception as err:  # debris only: the run is already deleted
+            log.warning("could not delete artifacts %s of replaced run %s: %s", uri, run_id, err)
+    for model in models:
+        store._hard_delete_logged_model(model.model_id)
     store._hard_delete_run(run_id)
 
 
@@ -558,10 +663,10 @@ def _replace_run(client, uri, experiment_name, key, run_type, params, metrics, t
     experiment_id = _experiment_id(client, uri, experiment_name)
     old = [r.info.run_id for r in _search_all(client, experiment_id, _key_filter(key))]
     run = client.create_run(experiment_id, start_time=_ms(extras.start_time),
-                            tags={KEY_TAG: key, RUN_TYPE_TAG: run_type}, run_name=key)
+                            tags={KEY_TAG: key, RUN_TYPE_TAG: run_type}, run_name=extras.run_name or key)
     run_id = run.info.run_id
     try:
-        _log_contents(client, run_id, run.info.start_time, params, metrics, tags, artifacts, extras)
+        _log_contents(client, run, params, metrics, tags, artifacts, extras)
         client.set_terminated(run_id, RunStatus.to_string(RunStatus.FINISHED), end_time=_ms(extras.end_time))
     except BaseException:
         # Keep the previous result: drop the half-logged run, not the old one.
@@ -605,6 +710,9 @@ def log_model_run(
     histories: Mapping | None = None,
     datasets: list | None = None,
     pyfunc_model: str | os.PathLike | None = None,
+    model_name: str | None = None,
+    input_example: list | None = None,
+    run_name: str | None = None,
 ) -> str:
     """Log one trained model's run (replacing any earlier run with ``key``);
     return its run id. ``artifacts`` maps an artifact directory name to a
@@ -616,9 +724,13 @@ def log_model_run(
     value, seconds since start_time), ...]}, e.g. a training curve.
     datasets: the data the model saw, [{name, sha256, source, context}, ...]
     (context: training, validation, test_iid, test_transfer_k).
-    pyfunc_model: a directory written by Method.save, also logged as an
-    MLflow pyfunc model under ``mlflow_model`` (transdyn.tracking.serving)."""
-    extras = RunExtras(start_time, end_time, histories, datasets, pyfunc_model)
+    pyfunc_model: a directory written by Method.save, also logged as the
+    run's MLflow logged model (a pyfunc, transdyn.tracking.serving) named
+    model_name, with input_example (a few rows of its input) as its example;
+    the run's metrics name that model, a test split's also that split's
+    dataset. run_name: the run's name in the UI (None: the key)."""
+    extras = RunExtras(start_time, end_time, histories, datasets, pyfunc_model, model_name, input_example,
+                       run_name)
     return _log_keyed_run(uri, experiment_name, key, "model", params, metrics, tags, artifacts, extras)
 
 
