@@ -155,6 +155,11 @@ def test_the_printed_url_opens_the_runs_table(mlflow_ui, store, smoke_data):
     experiment_id, runs, _ = store
     url = _printed_links(smoke_data, mlflow_ui)["runs table"]
     assert url == f"{mlflow_ui}/#/experiments/{experiment_id}/runs{MODE}"
+    # what `make ui` runs before it serves, and the URL the README shows first
+    assert "@$(BIN)/transdyn ui-links --ui http://127.0.0.1:$(UI_PORT)\n" in (REPO / "Makefile").read_text()
+    readme = (REPO / "README.md").read_text()
+    shown = re.search(r"^make ui .*\n\s+# (http://\S+)", readme, flags=re.M).group(1)
+    assert shown.replace("http://127.0.0.1:5000", mlflow_ui) == url, shown
     text = _visible_text(_chromium(url, "--dump-dom"))
     assert "transdyn-emulator-Sines" in text and "Run Name" in text, text[:2000]
     listed = set(RUN_NAME.findall(text))

@@ -355,3 +355,54 @@ def test_a_run_lists_the_splits_it_saw_as_datasets(tmp_path, monkeypatch):
         assert tags["transdyn.sha256"] == sha256_of(data[role])
         assert given.dataset.digest == tags["transdyn.sha256"][:12]
         assert json.loads(given.dataset.source)["uri"] == str(data[role].resolve())
+
+
+def test_headline_metrics_and_the_run_s_description_by_hand():
+    metrics = {"test_iid.mae.angle": 0.002, "test_transfer_1.mae.angle": 0.004, "test_transfer_2.mae.angle": 0.008,
+               "test_iid.rmse.angle": 9.0, "test_transfer_1.mae.velocity": 7.0}
+    assert run_records._headline(metrics) == {"iid.angle": 0.002, "transfer.angle": pytest.approx(0.006, rel=1e-15)}
+    metrics.update(run_records._headline(metrics))
+    cell = dict(method="nn", p=10, h=1, avg="raw", block=3, dataset="Sines", variant="real")
+    meta = {"convergence": {"converged": True, "criterion": "early stopping after 12 checks"}}
+    note = run_records.run_note(cell, {"data_source": "emulator", "budget": "default"}, meta, metrics)
+    assert note == ("nn at horizon p = 10, history h = 1, raw actions, trained on block 3's training rollouts of "
+                    "Sines (real variant, emulator data, default budget). Training: converged (early stopping "
+                    "after 12 checks). Angle error (mae, mean over test rollouts): 2 mrad iid, 6 mrad transfer.")
+    unknown = run_records.run_note({**cell, "avg": "avg"}, {"data_source": "edmond", "budget": "paper"}, {}, {})
+    assert unknown.endswith("averaged actions, trained on block 3's training rollouts of Sines (real variant, "
+                            "edmond data, paper budget). Training: convergence unknown.")
+
+
+def test_standard_tags_name_the_source_commit_and_user():
+    import getpass
+    import subprocess
+
+    tags = tracking.standard_tags("workflow/rules/evaluate.smk: rule evaluate", "a note")
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
+                          text=True, check=True).stdout.strip()
+    assert tags == {"mlflow.source.name": "workflow/rules/evaluate.smk: rule evaluate",
+                    "mlflow.source.type": "LOCAL", "mlflow.user": getpass.getuser(),
+                    "mlflow.source.git.commit": head, "mlflow.note.content": "a note"}
+    assert "mlflow.note.content" not in tracking.standard_tags("x")
+
+
+def test_ui_links_name_each_experiment_s_runs_table_and_models(tmp_path, capsys):
+    from transdyn import cli
+
+    db = tmp_path / "mlflow.db"
+    uri = f"sqlite:///{db}"
+    ids = tracking.init_store(uri, tracking.artifact_root(uri), ["transdyn-emulator-Sines", "transdyn-emulator-GPs"])
+    tracking.log_report_run(uri, "transdyn-emulator-Sines", "report/Sines", {}, {"budget": "smoke"}, {})
+    pages = tracking.experiment_pages(db, "http://user:secret@127.0.0.1:5001/")
+    sines = ids["transdyn-emulator-Sines"]
+    assert [(p["name"], p["runs"]) for p in pages] == [("transdyn-emulator-GPs", 0), ("transdyn-emulator-Sines", 1)]
+    assert pages[1]["runs_url"] == f"http://127.0.0.1:5001/#/experiments/{sines}/runs?workflowType=machine_learning"
+    assert pages[1]["models_url"] == f"http://127.0.0.1:5001/#/experiments/{sines}/models?workflowType=machine_learning"
+    assert tracking.experiment_pages(tmp_path / "none.db", "http://x") == []
+    assert cli.main(["ui-links", "--db", str(db), "--ui", "http://127.0.0.1:5001"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == "MLflow UI, model training: http://127.0.0.1:5001/#/experiments?workflowType=machine_learning"
+    assert out[4:7] == ["  transdyn-emulator-Sines (1 run)", f"    runs table: {pages[1]['runs_url']}",
+                        f"    models:     {pages[1]['models_url']}"]
+    assert cli.main(["ui-links", "--db", str(tmp_path / "none.db"), "--ui", "http://127.0.0.1:5001"]) == 0
+    assert "no experiments in" in capsys.readouterr().out

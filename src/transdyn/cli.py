@@ -133,7 +133,7 @@ def _ui_links(args) -> None:
     if not pages:
         print(f"  no experiments in {args.db} yet: run the workflow (snakemake -j2) first")
     for page in pages:
-        print(f"  {page['name']} ({page['runs']} runs)\n    runs table: {page['runs_url']}\n"
+        print(f"  {page['name']} ({page['runs']} run{'' if page['runs'] == 1 else 's'})\n    runs table: {page['runs_url']}\n"
               f"    models:     {page['models_url']}")
 
 
