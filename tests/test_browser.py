@@ -67,9 +67,9 @@ def _visible_text(dom: str) -> str:
     return " ".join(html.unescape(re.sub(r"<[^>]+>", " ", dom)).split())
 
 
-def _screenshot(url: str, path: Path) -> Path:
+def _screenshot(url: str, path: Path, height: int = 1000) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    _chromium(url, f"--screenshot={path}", "--window-size=1600,1000")
+    _chromium(url, f"--screenshot={path}", f"--window-size=1600,{height}")
     data = path.read_bytes()
     # a blank 1600x1000 page compresses to a few kB; a rendered runs table is far more
     assert data.startswith(PNG_MAGIC) and len(data) > 30_000, (path, len(data))
@@ -154,7 +154,7 @@ def _printed_links(smoke_data, ui: str) -> dict[str, str]:
 def test_the_printed_url_opens_the_runs_table(mlflow_ui, store, smoke_data):
     experiment_id, runs, _ = store
     url = _printed_links(smoke_data, mlflow_ui)["runs table"]
-    assert url == f"{mlflow_ui}/#/experiments/{experiment_id}/runs{MODE}"
+    assert url == f"{mlflow_ui}/#/experiments/{experiment_id}/runs{MODE}&viewStateShareKey=transdyn"
     # what `make ui` runs before it serves, and the URL the README shows first
     assert "@$(BIN)/transdyn ui-links --ui http://127.0.0.1:$(UI_PORT)\n" in (REPO / "Makefile").read_text()
     readme = (REPO / "README.md").read_text()
@@ -168,7 +168,9 @@ def test_the_printed_url_opens_the_runs_table(mlflow_ui, store, smoke_data):
     assert len(listed) >= 10, (sorted(listed), text[:2000])
     assert listed <= names, sorted(listed - names)
     assert "report/Sines" in text    # the newest run, listed first
-    assert "click Columns and add the metrics iid.angle and transfer.angle" in text   # the experiment's description
+    assert "open the runs table with the metrics iid.angle and transfer.angle" in text   # the experiment's description
+    # the shared view: the headline metrics are columns, beside the run name, with values
+    assert re.search(r"Metrics iid\.angle transfer\.angle Dataset", text), text[:3000]
     # the footer counts the runs loaded: every run of the store up to the UI's
     # first page (100 runs in MLflow 3.18; "Load more" fetches the rest)
     shown = int(re.search(r"(\d+)\s*matching runs", text).group(1))
@@ -191,7 +193,7 @@ def test_mlflow_run_page_shows_logged_model_source_datasets_and_curve(mlflow_ui,
     assert f"Source evaluate.smk: rule evaluate {commit[:7]}" in text, text[:3000]
     assert f"Created by {run.data.tags['mlflow.user']}" in text
     assert "Description nn at horizon p = 1, history h = 1, raw actions" in text
-    _screenshot(url, smoke_data / "results/screenshots/mlflow-run.png")
+    _screenshot(url, smoke_data / "results/screenshots/mlflow-run.png", height=2000)   # down to its logged model
 
 
 def test_the_models_tab_lists_the_logged_models(mlflow_ui, store, smoke_data):

@@ -396,7 +396,8 @@ def test_ui_links_name_each_experiment_s_runs_table_and_models(tmp_path, capsys)
     pages = tracking.experiment_pages(db, "http://user:secret@127.0.0.1:5001/")
     sines = ids["transdyn-emulator-Sines"]
     assert [(p["name"], p["runs"]) for p in pages] == [("transdyn-emulator-GPs", 0), ("transdyn-emulator-Sines", 1)]
-    assert pages[1]["runs_url"] == f"http://127.0.0.1:5001/#/experiments/{sines}/runs?workflowType=machine_learning"
+    assert pages[1]["runs_url"] == (f"http://127.0.0.1:5001/#/experiments/{sines}/runs"
+                                    "?workflowType=machine_learning&viewStateShareKey=transdyn")
     assert pages[1]["models_url"] == f"http://127.0.0.1:5001/#/experiments/{sines}/models?workflowType=machine_learning"
     assert tracking.experiment_pages(tmp_path / "none.db", "http://x") == []
     assert cli.main(["ui-links", "--db", str(db), "--ui", "http://127.0.0.1:5001"]) == 0

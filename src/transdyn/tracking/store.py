@@ -284,8 +284,9 @@ def experiments_url(ui: str) -> str:
 def experiment_pages(db, ui: str) -> list[dict]:
     """[{name, runs, runs_url, models_url}] of every active experiment of the
     sqlite store at db: its number of active runs, and links to its runs
-    table and its Models tab in model-training mode. Read with sqlite3 (no
-    MLflow import); [] where the store does not exist yet."""
+    table (in the view RUNS_VIEW) and its Models tab in model-training
+    mode. Read with sqlite3 (no MLflow import); [] where the store does not
+    exist yet."""
     db = Path(db)
     if not db.is_file():
         return []
@@ -295,7 +296,8 @@ def experiment_pages(db, ui: str) -> list[dict]:
     with contextlib.closing(sqlite3.connect(f"{db.resolve().as_uri()}?mode=ro", uri=True, timeout=10)) as con:
         rows = con.execute(query).fetchall()
     base = without_userinfo(ui).rstrip("/")
-    return [{"name": name, "runs": int(n), "runs_url": f"{base}/#/experiments/{eid}/runs{UI_MODE_QUERY}",
+    view = f"{UI_MODE_QUERY}&viewStateShareKey={VIEW_KEY}"
+    return [{"name": name, "runs": int(n), "runs_url": f"{base}/#/experiments/{eid}/runs{view}",
              "models_url": f"{base}/#/experiments/{eid}/models{UI_MODE_QUERY}"}
             for eid, name, n in rows if name != "Default" or n]
 
@@ -367,17 +369,35 @@ HEADLINE = {"iid": "iid.angle", "transfer": "transfer.angle"}
 EXPERIMENT_NOTE = (
     "One run per trained model, named like 'nn p10 h1 raw · real b0' (method, horizon p, history h, raw or "
     "averaged actions, data variant, training block; the stable key is its tag transdyn.key), and one report "
-    "run. To see the errors, click Columns and add the metrics "
-    f"{HEADLINE['iid']} and {HEADLINE['transfer']}: the mean absolute angle error (rad, eq. 2) on the "
-    "training block's test rollouts and its mean over the other blocks' (transfer); the per-split errors are "
-    "test_iid.mae.angle, test_transfer_1.mae.velocity and so on. Each model run's model is in the Models tab, "
-    "loadable by its id as models:/ followed by the id.")
+    "run. The links `make ui` prints open the runs table with the metrics "
+    f"{HEADLINE['iid']} and {HEADLINE['transfer']} (else add them under Columns): the mean absolute angle "
+    "error (rad, eq. 2) on the training block's test rollouts and its mean over the other blocks' (transfer); "
+    "the per-split errors are test_iid.mae.angle, test_transfer_1.mae.velocity and so on. Each model run's "
+    "model is in the Models tab, loadable by its id as models:/ followed by the id.")
+
+
+#: the runs table as the printed links open it: a view MLflow's UI shares
+#: through an experiment tag mlflow.sharedViewState.<key> and the URL's
+#: viewStateShareKey=<key> (its "Share" button writes the same; the state's
+#: names are MLflow 3.18's UI's, checked by tests/test_browser.py): the run
+#: name wide enough for the longest ("rec-linear-sgd p1000 h10 avg · real b3"),
+#: the headline metrics beside it
+VIEW_KEY = "transdyn"
+VIEW_TAG = f"mlflow.sharedViewState.{VIEW_KEY}"
+_HEADLINE_COLUMNS = [f"metrics.`{name}`" for name in HEADLINE.values()]
+RUNS_VIEW = {
+    "selectedColumns": ["attributes.`Source`", "attributes.`Models`", "attributes.`Dataset`", *_HEADLINE_COLUMNS],
+    "columnOrder": ["attributes.`Run Name`", *_HEADLINE_COLUMNS, "runDateAndNestInfo", "attributes.`Dataset`",
+                    "attributes.`Duration`", "attributes.`Source`", "attributes.`Models`"],
+    "columnWidths": {"attributes.`Run Name`": 320, **{column: 130 for column in _HEADLINE_COLUMNS}},
+}
 
 
 def _ensure_experiment(client, name: str, root: str | None) -> str:
     """The id of experiment ``name``, created (or restored) if need be,
-    tagged as a model-training experiment, with its description."""
-    tags = {EXPERIMENT_KIND_TAG: EXPERIMENT_KIND, NOTE_TAG: EXPERIMENT_NOTE}
+    tagged as a model-training experiment, with its description and the
+    runs table's view."""
+    tags = {EXPERIMENT_KIND_TAG: EXPERIMENT_KIND, NOTE_TAG: EXPERIMENT_NOTE, VIEW_TAG: json.dumps(RUNS_VIEW)}
     experiment = client.get_experiment_by_name(name)
     if experiment is None:
         location = f"{root.rstrip('/')}/{name}" if root else None

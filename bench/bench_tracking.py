@@ -1,0 +1,94 @@
+"""Benchmark: the track job's cost per model run, this checkout against another one.
+
+Not a test: prints a table. Logs `--runs` model runs of one saved linear
+model (p = 10, h = 10) into a fresh sqlite store, as the track job does
+(params, ~60 metrics, a 50-point training curve, 6 datasets, the model and
+its artifacts), with this checkout's code and with another checkout's
+(`--before`, e.g. `git worktree add /tmp/before <rev>`), one fresh
+subprocess each, alternating, `--repeats` times. Reports the best seconds
+per run of each and the ratio after / before. Keyword arguments the other
+checkout's `log_model_run` lacks (model_name, input_example, run_name) are
+left out there.
+
+Run: .venv/bin/python bench/bench_tracking.py --before /tmp/before [--runs 20] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+CHILD = """
+import inspect, json, os, sys, time
+os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+import numpy as np
+from pathlib import Path
+from transdyn.data.windows import Windows, compute_standardization
+from transdyn.methods.linear import LinearRidge
+from transdyn.tracking import store
+root, n_runs = Path(sys.argv[1]), int(sys.argv[2])
+rng = np.random.default_rng(0)
+def walk(n, steps=600):
+    act = rng.normal(size=(n, steps, 3))
+    obs = np.cumsum(0.01 * np.concatenate([act] * 3, axis=2) + 0.001 * rng.normal(size=(n, steps, 9)), axis=1)
+    return obs, act
+train, val, test = (Windows(*walk(n), 10, 10, False) for n in (3, 1, 2))
+LinearRidge().fit(train, val, compute_standardization(train)).save(root / "model")
+uri = f"sqlite:///{root}/mlflow.db"
+store.init_store(uri, store.artifact_root(uri), ["bench"])
+splits = ["training", "validation", "test_iid", "test_transfer_1", "test_transfer_2", "test_transfer_3"]
+datasets = [{"name": f"Sines_{s}", "sha256": f"{i:02d}" * 32, "source": str(root / f"{s}.npz"), "context": s}
+            for i, s in enumerate(splits)]
+metrics = {f"{s}.{m}.{t}": float(rng.random()) for s in splits[2:] for m in ("mae", "rmse")
+           for t in ("angle", "velocity", "torque", "baseline_angle", "baseline_velocity", "baseline_torque")}
+curve = {"training.val_loss": [(k, 1.0 / (k + 1), 0.1 * k) for k in range(50)]}
+rows = np.arange(3)
+extra = {"model_name": "linear-p10-h10-raw-real-b0", "run_name": "linear p10 h10 raw · real b0",
+         "input_example": np.hstack([test.inputs(rows), test.current(rows)]).tolist()}
+accepted = inspect.signature(store.log_model_run).parameters
+extra = {k: v for k, v in extra.items() if k in accepted}
+wall = time.perf_counter()
+for i in range(n_runs):
+    store.log_model_run(uri, "bench", f"real/Sines/b0/linear/p10_h10_raw{i}", {"method": "linear"}, metrics, {},
+                        {"model": root / "model"}, histories=curve, datasets=datasets,
+                        pyfunc_model=root / "model", **extra)
+print(json.dumps({"per_run": (time.perf_counter() - wall) / n_runs}))
+"""
+
+
+def log_once(checkout: Path, runs: int) -> float:
+    """Seconds per logged run with `checkout`'s code."""
+    env = dict(os.environ, PYTHONPATH=str(checkout / "src"), OMP_NUM_THREADS="1")
+    with tempfile.TemporaryDirectory() as root:
+        out = subprocess.run([sys.executable, "-c", CHILD, root, str(runs)], env=env, check=True,
+                             capture_output=True, text=True).stdout
+    return float(json.loads(out.strip().splitlines()[-1])["per_run"])
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--before", type=Path, required=True, help="the other checkout")
+    parser.add_argument("--runs", type=int, default=20)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args(argv)
+    trees = {"before": args.before.resolve(), "after": ROOT}
+    best = {name: float("inf") for name in trees}
+    for _ in range(args.repeats):
+        for name, tree in trees.items():
+            best[name] = min(best[name], log_once(tree, args.runs))
+    print(f"| checkout | s per model run (best of {args.repeats}, {args.runs} runs each) |")
+    print("|---|---|")
+    for name, tree in trees.items():
+        print(f"| {name} ({tree}) | {best[name]:.3f} |")
+    print(f"after / before: {best['after'] / best['before']:.2f}x")
+
+
+if __name__ == "__main__":
+    main()
