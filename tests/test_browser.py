@@ -169,8 +169,8 @@ def test_the_printed_url_opens_the_runs_table(mlflow_ui, store, smoke_data):
     assert listed <= names, sorted(listed - names)
     assert "report/Sines" in text    # the newest run, listed first
     assert "open the runs table with the metrics iid.angle and transfer.angle" in text   # the experiment's description
-    # the shared view: the headline metrics are columns, beside the run name, with values
-    assert re.search(r"Metrics iid\.angle transfer\.angle Dataset", text), text[:3000]
+    # the shared view: the headline metrics are columns beside the run name
+    assert re.search(r"Run Name (Created )?Metrics iid\.angle transfer\.angle ", text), text[:3000]
     # the footer counts the runs loaded: every run of the store up to the UI's
     # first page (100 runs in MLflow 3.18; "Load more" fetches the rest)
     shown = int(re.search(r"(\d+)\s*matching runs", text).group(1))
