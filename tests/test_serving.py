@@ -120,6 +120,23 @@ def test_the_logged_model_is_the_run_s_and_loads_by_its_id(logged, monkeypatch):
     assert run.info.run_name == "linear p10 h2 raw · real b0" and run.data.tags[tracking.KEY_TAG] == KEY
 
 
+def test_the_logged_model_registers_and_loads_by_its_registered_name(logged, monkeypatch):
+    """What the UI's "Register model" does: mlflow.register_model on the
+    logged model; version 1 loads and predicts as the Method."""
+    import mlflow
+    import mlflow.pyfunc
+
+    model, _, run_id, uri, test = logged
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    logged_model = _logged_model(uri, run_id)[2]
+    version = mlflow.register_model(f"models:/{logged_model.model_id}", "transdyn-walk-linear")
+    assert int(version.version) == 1 and version.source == f"models:/{logged_model.model_id}"
+    rows = np.arange(5)
+    np.testing.assert_array_equal(
+        mlflow.pyfunc.load_model("models:/transdyn-walk-linear/1").predict(_frame(test, rows)).to_numpy(),
+        model.predict(test.inputs(rows), test.current(rows)))
+
+
 def test_replacing_the_run_deletes_its_logged_model_and_files(tmp_path):
     """A key logged again keeps one run and one model: the replaced run's
     logged model is gone from the store (sqlite: purged) with its files."""
