@@ -193,7 +193,7 @@ def test_mlflow_run_page_shows_logged_model_source_datasets_and_curve(mlflow_ui,
     assert f"Source evaluate.smk: rule evaluate {commit[:7]}" in text, text[:3000]
     assert f"Created by {run.data.tags['mlflow.user']}" in text
     assert "Description nn at horizon p = 1, history h = 1, raw actions" in text
-    _screenshot(url, smoke_data / "results/screenshots/mlflow-run.png", height=2000)   # down to its logged model
+    _screenshot(url, smoke_data / "results/screenshots/mlflow-run.png", height=2800)   # down to its logged model
 
 
 def test_the_models_tab_lists_the_logged_models(mlflow_ui, store, smoke_data):
