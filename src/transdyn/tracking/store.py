@@ -34,6 +34,7 @@ Contract (docs/architecture.md, "Tracking"):
 from __future__ import annotations
 
 import contextlib
+import getpass
 import json
 import logging
 import math
@@ -87,8 +88,6 @@ def standard_tags(source: str, note: str | None = None) -> dict[str, str]:
 
 def _user() -> str:
     """The login name, as MLflow's own fluent API finds it; "unknown" without one."""
-    import getpass
-
     try:
         return getpass.getuser()
     except (KeyError, OSError):   # no passwd entry and no LOGNAME/USER (a bare container)
