@@ -133,8 +133,8 @@ def _ui_links(args) -> None:
     if not pages:
         print(f"  no experiments in {args.db} yet: run the workflow (snakemake -j2) first")
     for page in pages:
-        print(f"  {page['name']} ({page['runs']} run{'' if page['runs'] == 1 else 's'})\n    runs table: {page['runs_url']}\n"
-              f"    models:     {page['models_url']}")
+        runs = f"{page['runs']} run{'' if page['runs'] == 1 else 's'}"
+        print(f"  {page['name']} ({runs})\n    runs table: {page['runs_url']}\n    models:     {page['models_url']}")
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -10,8 +10,8 @@ def git_commit(short: bool = True) -> str:
     """Hash (short, else the full 40 digits) of the checkout this library runs
     from, or "unknown" (no git, not a repository, e.g. an installed wheel)."""
     try:
-        done = subprocess.run(["git", "rev-parse", *(["--short"] if short else []), "HEAD"], cwd=Path(__file__).parent,
-                              capture_output=True, text=True, timeout=10)
+        done = subprocess.run(["git", "rev-parse", *(["--short"] if short else []), "HEAD"],
+                              cwd=Path(__file__).parent, capture_output=True, text=True, timeout=10)
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     commit = done.stdout.strip()

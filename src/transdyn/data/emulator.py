@@ -115,7 +115,7 @@ def _record_session(plant: Plant, desired_fn, q0, config, n_steps, stream: int):
     the power the rollouts before it dissipated, while all rollouts are
     recorded in lockstep. So a first pass without drift measures each
     rollout's mean copper loss; the session (rollouts one after another in
-    `session_drift.order`, a pause between them) is then integrated with
+    index order, SESSION_ORDER, a pause between them) is then integrated with
     the motors' first-order thermal model, and the second pass records each
     rollout from its start temperature towards its own steady state. The
     drift's effect on the currents themselves (under 1 %) is not fed back."""

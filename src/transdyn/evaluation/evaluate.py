@@ -220,6 +220,12 @@ def check_test_split(split: str) -> None:
         raise ValueError(f"split {split!r}: only test splits (test_iid, test_transfer_k) are evaluated")
 
 
+def split_kind(split: str) -> str:
+    """"iid" for test_iid, "transfer" for test_transfer_k."""
+    check_test_split(split)
+    return "iid" if split == "test_iid" else "transfer"
+
+
 def evaluate_model(model_dir, split_paths: dict, stride: int, metadata: dict | None = None,
                    batch_size: int = 4096, metrics=(DEFAULT_METRIC,)) -> dict:
     """Errors (each of `metrics`) of the model saved in `model_dir` on every given test split.

@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 
 from transdyn.core.grid import method_label
-from transdyn.evaluation.evaluate import ERROR_TYPES, RELIABILITY, check_test_split, errors_by_metric, load_errors
+from transdyn.evaluation.evaluate import ERROR_TYPES, RELIABILITY, errors_by_metric, load_errors, split_kind
 from transdyn.evaluation.metrics import RELIABILITY_LEVELS
 from scipy import stats
 import hashlib
@@ -23,12 +23,6 @@ import json
 COLUMNS = ("variant", "dataset", "block", "method", "label", "p", "h", "averaging", "split", "split_kind",
            "test_block", "rollout", "metric", "error_type", "error", "baseline")
 _MODEL_KEYS = ("variant", "dataset", "method", "p", "h", "averaging")
-
-
-def split_kind(split: str) -> str:
-    """"iid" for test_iid, "transfer" for test_transfer_k."""
-    check_test_split(split)
-    return "iid" if split == "test_iid" else "transfer"
 
 
 #: what every errors file's metadata names (evaluate writes them all)

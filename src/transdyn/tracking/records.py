@@ -22,7 +22,7 @@ import numpy as np
 
 from transdyn.core.revision import git_commit
 from transdyn.tracking import provenance, store
-from transdyn.evaluation.evaluate import errors_by_metric
+from transdyn.evaluation.evaluate import errors_by_metric, split_kind
 from transdyn.core.files import write_json
 from transdyn.core.grid import (block_tag, experiment_name, is_averaging, model_key, model_name, results_name,
                                 run_name)
@@ -57,14 +57,14 @@ def _metrics(result: dict, model_meta: dict) -> dict:
 
 
 def _headline(metrics: dict) -> dict:
-    angle = {split: value for split, value in metrics.items() if split.endswith(f".{DEFAULT_METRIC}.angle")}
-    transfer = [v for k, v in angle.items() if k.startswith("test_transfer_")]
-    out = {}
-    if f"test_iid.{DEFAULT_METRIC}.angle" in angle:
-        out[store.HEADLINE["iid"]] = angle[f"test_iid.{DEFAULT_METRIC}.angle"]
-    if transfer:
-        out[store.HEADLINE["transfer"]] = float(np.mean(transfer))
-    return out
+    """store.HEADLINE's metrics: eq. (2)'s angle error per split kind (iid,
+    transfer), the mean over the kind's test splits."""
+    suffix = f".{DEFAULT_METRIC}.angle"
+    by_kind: dict[str, list[float]] = {}
+    for name, value in metrics.items():
+        if name.endswith(suffix):
+            by_kind.setdefault(split_kind(name[: -len(suffix)]), []).append(value)
+    return {store.HEADLINE[kind]: float(np.mean(values)) for kind, values in by_kind.items()}
 
 
 #: where the rules that write a model run's record live (its mlflow.source.name)
@@ -146,7 +146,7 @@ def write_model_record(record_path, cell: dict, context: dict, result: dict, mod
             "train_block": block_tag(block), **store.standard_tags(source, run_note(cell, context, model_meta, metrics))}
     if context["data_source"] == "emulator":
         tags["note"] = "lab emulator data, not the real robot"
-    if result.get("metadata", {}).get("recursive_of"):
+    if recursive:
         # a recursive rollout: its model artifact is the one-step model it feeds back
         tags["recursive_of"] = str(result["metadata"]["recursive_of"])
     return write_json(record_path, {

@@ -272,12 +272,18 @@ def run_url(uri: str, experiment_id: str, run_id: str, ui: str = "http://127.0.0
     itself is the UI. Any credentials in either URI are dropped (the browser
     asks for them)."""
     base = uri if urlparse(uri).scheme in ("http", "https") else ui
-    return f"{without_userinfo(base).rstrip('/')}/#/experiments/{experiment_id}/runs/{run_id}{UI_MODE_QUERY}"
+    return _ui_page(base, f"experiments/{experiment_id}/runs/{run_id}")
+
+
+def _ui_page(ui: str, route: str, query: str = UI_MODE_QUERY) -> str:
+    """The URL of one of the UI's pages (``route``, e.g. "experiments"),
+    without credentials, in model-training mode."""
+    return f"{without_userinfo(ui).rstrip('/')}/#/{route}{query}"
 
 
 def experiments_url(ui: str) -> str:
     """The UI's experiment list, in its model-training mode."""
-    return f"{without_userinfo(ui).rstrip('/')}/#/experiments{UI_MODE_QUERY}"
+    return _ui_page(ui, "experiments")
 
 
 def experiment_pages(db, ui: str) -> list[dict]:
@@ -294,10 +300,9 @@ def experiment_pages(db, ui: str) -> list[dict]:
              "WHERE e.lifecycle_stage = 'active' GROUP BY e.experiment_id ORDER BY e.name")
     with contextlib.closing(sqlite3.connect(f"{db.resolve().as_uri()}?mode=ro", uri=True, timeout=10)) as con:
         rows = con.execute(query).fetchall()
-    base = without_userinfo(ui).rstrip("/")
     view = f"{UI_MODE_QUERY}&viewStateShareKey={VIEW_KEY}"
-    return [{"name": name, "runs": int(n), "runs_url": f"{base}/#/experiments/{eid}/runs{view}",
-             "models_url": f"{base}/#/experiments/{eid}/models{UI_MODE_QUERY}"}
+    return [{"name": name, "runs": int(n), "runs_url": _ui_page(ui, f"experiments/{eid}/runs", view),
+             "models_url": _ui_page(ui, f"experiments/{eid}/models")}
             for eid, name, n in rows if name != "Default" or n]
 
 
