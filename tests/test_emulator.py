@@ -123,12 +123,17 @@ def _mean_abs_lagged(measured, constrained, lag):
 
 
 def test_measured_torque_lags_constrained_by_the_latency(recorded, config):
-    """A torque sent at t reaches the current loop command_latency ticks later
-    and shows up one tick after that (through the loop's 0.4 ms lag), so
-    measured[t + 1 + latency] is closest to constrained[t]."""
+    """A torque sent at t acts over the tick from t + command_latency (its
+    middle half a tick later), the current follows it with the loop's 0.4 ms
+    lag, and the driver reads the current of `measurement_latency` ticks ago
+    (its mean age): so measured[t + k] is closest to constrained[t] for k the
+    sum, rounded (1.75 ticks at the defaults)."""
     _, arrays, _ = recorded
     measured, constrained = arrays["measured_torques"], arrays["constrained_torques"]
-    best = 1 + int(effect(config, "command_latency")["ticks"])   # the fraction and the current lag add < 1 tick
+    age = effect(config, "measurement_latency")
+    delay = (effect(config, "command_latency")["ticks"] + 0.5 + effect(config, "current_loop")["time_constant"]
+             / config["emulator"]["dt"] + (age["min_ticks"] + age["max_ticks"]) / 2)
+    best = int(round(delay))
     lag = {k: _mean_abs_lagged(measured, constrained, k) for k in (best - 1, best, best + 1)}
     # The torque sensor adds i.i.d. N(0, std^2) noise, whose mean absolute value
     # sqrt(2 / pi) * std no alignment can beat; the best lag is strictly below
@@ -137,10 +142,9 @@ def test_measured_torque_lags_constrained_by_the_latency(recorded, config):
     noise_floor = np.sqrt(2 / np.pi) * effect(config, "torque_noise")["std"]
     assert lag[best] > 0.95 * noise_floor        # 5 %: the sampling error of a mean over ~29k samples is < 1 %
     assert lag[best] < lag[best - 1] and lag[best] < lag[best + 1]
-    # The first torques measured are those of the resting motor: the current starts at 0.
-    np.testing.assert_allclose(
-        measured[:, :best], 0.0, atol=6 * effect(config, "torque_noise")["std"]
-    )
+    # The first torque measured is the resting motor's: the current starts at 0,
+    # and the first command acts from command_latency into the first tick.
+    np.testing.assert_allclose(measured[:, 0], 0.0, atol=6 * effect(config, "torque_noise")["std"])
 
 
 # ---------------------------------------------------------------- sensing

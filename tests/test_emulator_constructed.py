@@ -1,6 +1,8 @@
 """The emulator's effects on constructed cases, against numbers: friction
 that sticks below breakaway and slides above it, pre-sliding hysteresis,
-command and measurement latency below a tick, loop jitter and lost frames,
+friction that stays passive at speed, the driver's timing (a torque acts
+within the tick it was computed for, measurements of a random age), loop
+jitter and lost frames per board,
 session drift, and the random streams that keep effects independent."""
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+import scipy.stats
 
 from transdyn.data import emulator, robot
 from transdyn.data.driver import Driver, encoder_resolution
@@ -20,6 +23,12 @@ Q0 = np.array([[0.0, 0.9, -1.7]])
 #: everything that would blur a hand-computed number off; friction and the rotor stay
 QUIET = dict(belt_compliance=False, cogging=False, current_loop=False, torque_constant=False,
              torque_constant_droop=False, position_friction=False, hard_stops=False, session_drift=False)
+
+
+#: the driver's timing alone: a rigid, frictionless, ideal actuator and exact sensing
+TIMING_ONLY = dict(QUIET, viscous_friction=False, coulomb_friction=False, stiction=False, presliding=False,
+                   loop_jitter=False, encoder=False, velocity_estimate=False, torque_noise=False)
+
 
 
 def _config(**effects) -> dict:
@@ -101,10 +110,45 @@ def test_presliding_is_a_spring_below_its_range_and_a_hysteresis_loop_beyond():
     x, force, _ = _prescribed(10 * span)
     assert np.abs(force).max() == pytest.approx(coulomb, rel=1e-3)
     assert _loop_area(x, force) == pytest.approx(4 * coulomb * 10 * span, rel=0.1)
-    x, force, _ = _prescribed(10 * span, presliding={"stiffness": [60.0, 60.0, 40.0], "damping": [0.0] * 3})
+    x, force, _ = _prescribed(10 * span, presliding={"stiffness": [60.0, 60.0, 40.0], "damping": [0.0] * 3,
+                                                              "damping_velocity": 0.05})
     turn = np.argmax(x)
     local = np.polyfit(x[turn + 1:turn + 200], force[turn + 1:turn + 200], 1)[0]
     assert local == pytest.approx(2 * stiffness, rel=0.02)
+
+
+def _reversal_peaks(rob: Plant, amplitude: float, omega: float) -> np.ndarray:
+    """Under a prescribed sine displacement of `amplitude` rad at `omega`
+    rad/s (two periods, at the default plant's substep: the belts' 3 per
+    tick), the largest |friction| around each velocity reversal: (4, 3), Nm."""
+    h = rob.dt / 3
+    t = np.arange(int(round(4 * np.pi / omega / h))) * h
+    v = np.repeat((amplitude * omega * np.cos(omega * t))[:, None], 3, axis=1)
+    bristle, force = np.zeros((1, 3)), np.empty_like(v)
+    for k in range(t.size):
+        f, bristle = rob.friction(v[k:k + 1], np.zeros((1, 3)), bristle, h)
+        force[k] = f[0]
+    # around reversal k: from the speed peak before it to the one after it
+    edges = np.searchsorted(t, np.arange(5) * np.pi / omega)     # the speed peaks, the last at the end
+    return np.array([np.abs(force[lo:hi]).max(axis=0) for lo, hi in zip(edges[:-1], edges[1:])])
+
+
+@pytest.mark.parametrize("omega", [20.0, 40.0])
+def test_lugre_friction_stays_within_breakaway_at_every_reversal(omega):
+    """A 0.5 rad sine at 20 and 40 rad/s (viscous friction off): with the
+    bristles' damping fading over damping_velocity, friction never exceeds
+    1.05 x the breakaway level (9, 9, 6 mNm) at any of the four reversals.
+    The constant damping it replaces peaks above 4x breakaway there (~43
+    mNm), and the plant now refuses it as not passive."""
+    rob = _plant(**QUIET, viscous_friction=False)
+    breakaway = rob.coulomb * rob.stiction_ratio
+    peaks = _reversal_peaks(rob, 0.5, omega)
+    assert peaks.shape == (4, 3)
+    assert np.all(peaks <= 1.05 * breakaway), peaks / breakaway
+    constant = dataclasses.replace(rob, damping_velocity=1e12)
+    assert np.all(_reversal_peaks(constant, 0.5, omega) > 4 * breakaway)
+    with pytest.raises(ValueError, match="presliding.*not passive"):
+        constant.check_passive()
 
 
 def test_viscous_friction_adds_its_coefficient_times_the_velocity():
@@ -143,14 +187,12 @@ def test_the_current_loop_across_a_set_point_switch_is_exact(switch):
         np.testing.assert_allclose(mean, np.trapz(current[part], t[part]) / h, rtol=1e-4, atol=1e-6)
 
 
-@pytest.mark.parametrize("ticks", [1.0, 1.25, 1.5, 2.0])
+@pytest.mark.parametrize("ticks", [0.0, 0.2, 1.0, 1.25, 1.5, 2.0])
 def test_a_torque_step_acts_from_exactly_the_configured_latency(ticks):
     """Through the driver and an ideal rigid plant (no friction), a torque
     step sent at tick 0 has moved the joints' velocity by a dt (T - ticks) at
     tick T: the step acts from `ticks` ticks on, a fraction included."""
-    effects = dict(QUIET, viscous_friction=False, coulomb_friction=False, stiction=False, presliding=False,
-                   loop_jitter=False, command_latency={"ticks": ticks})
-    config = _config(**effects)
+    config = _config(**TIMING_ONLY, command_latency={"ticks": ticks})
     rob = Plant.from_config(config["emulator"], config["safety"])
     driver = Driver(config["emulator"], Q0)
     mass, bias = robot.mass_matrix_and_bias(Q0, np.zeros((1, 3)), rob.inertial.reshape(3, -1))
@@ -169,34 +211,102 @@ def test_a_torque_step_acts_from_exactly_the_configured_latency(ticks):
 
 
 def test_a_measurement_is_interpolated_a_fraction_of_a_tick_back():
-    """A motor angle ramping at 1 rad/s, exact sensing: the driver reports
-    the angle 1.25 ticks ago, exactly (linear interpolation is exact on a ramp)."""
+    """A motor angle ramping at 1 rad/s, exact sensing, a fixed age of 1.25
+    ticks: the driver reports the angle 1.25 ticks ago, exactly (linear
+    interpolation is exact on a ramp)."""
     config = _config(encoder=False, velocity_estimate=False, torque_noise=False,
-                     measurement_latency={"ticks": 1.25})
+                     measurement_latency={"min_ticks": 1.25, "max_ticks": 1.25})
     driver = Driver(config["emulator"], np.zeros((1, 3)))
     for t in range(6):
-        angle = np.full((1, 3), t * 1e-3)
-        state = State(angle, np.ones((1, 3)), angle, np.ones((1, 3)), np.zeros((1, 3)),
-                      np.zeros((1, 3)), np.zeros((1, 3)))
-        reported, _, _ = driver.read(state)
+        reported, _, _ = driver.read(_ramp(t, 1))
     np.testing.assert_allclose(reported, (5 - 1.25) * 1e-3, rtol=1e-12)
 
 
-def test_loop_jitter_delays_frames_by_its_spread_and_loses_its_fraction():
-    config = _config(loop_jitter={"spread": 0.2, "missed_fraction": 0.1}, command_latency={"ticks": 1.15})
+def _ramp(t: int, n: int) -> State:
+    """The state at tick t of motors ramping at 1 rad/s from 0 (n rollouts)."""
+    angle = np.full((n, 3), t * 1e-3)
+    ones, zeros = np.ones((n, 3)), np.zeros((n, 3))
+    return State(angle, ones, angle, ones, zeros, zeros, zeros)
+
+
+def test_the_measurements_age_follows_its_distribution_per_board():
+    """On a 1 rad/s ramp the reported angle tells its sample's age exactly:
+    (t - angle / (1 rad/s)) / dt ticks. With the default settings it is
+    uniform over [min_ticks, max_ticks) (Kolmogorov-Smirnov against that
+    uniform, and its mean), the same for the two joints of board 0, and
+    independent of the tip joint's own board."""
+    config = _config(encoder=False, velocity_estimate=False, torque_noise=False)
+    latency = config["emulator"]["effects"]["measurement_latency"]
+    low, high = latency["min_ticks"], latency["max_ticks"]
+    assert config["emulator"]["boards"] == [0, 0, 1]
+    driver = Driver(config["emulator"], np.zeros((500, 3)))
+    ages = []
+    for t in range(60):
+        reported, _, _ = driver.read(_ramp(t, 500))
+        if t >= 3:      # the history is long enough from then on
+            ages.append(t - reported / 1e-3)
+    ages = np.concatenate(ages)                      # (57 x 500, 3)
+    assert ages.min() >= low - 1e-9 and ages.max() < high + 1e-9
+    for joint in range(3):
+        assert scipy.stats.kstest(ages[:, joint], "uniform", args=(low, high - low)).pvalue > 1e-3
+        assert ages[:, joint].mean() == pytest.approx((low + high) / 2, abs=0.01)   # std of the mean 0.004
+    np.testing.assert_array_equal(ages[:, 0], ages[:, 1])
+    assert abs(np.corrcoef(ages[:, 0], ages[:, 2])[0, 1]) < 0.03                   # 28500 pairs: std 0.006
+
+
+@pytest.mark.parametrize("age", [0.0, 0.3, 0.9, 1.1])
+def test_a_torque_computed_at_tick_t_changes_the_observation_of_t_plus_1(age):
+    """The recording loop's order: read o_t, send a_t, advance, read o_{t+1}.
+    A torque step in a_t (the default command timing, d = 0.2 ticks) acts
+    from t + d to t + 1, so the velocity at t + 1 changes by M^-1 step dt
+    (1 - d), by hand from the mass matrix. A sample `age` ticks old is
+    interpolated between the ticks around it: o_{t+1} shows (1 - age) of that
+    change, with its sign, for an age below a tick, and none beyond."""
+    config = _config(**TIMING_ONLY, measurement_latency={"min_ticks": age, "max_ticks": age})
+    d = config["emulator"]["effects"]["command_latency"]["ticks"]
+    assert d == 0.2
+    rob = Plant.from_config(config["emulator"], config["safety"])
+    mass, bias = robot.mass_matrix_and_bias(Q0, np.zeros((1, 3)), rob.inertial.reshape(3, -1))
+    mass[0, np.arange(3), np.arange(3)] += rob.rotor_inertia
+    step = np.array([[2e-3, -1e-3, 5e-4]])
+    observed = []
+    for command in (bias + step, bias):
+        driver, state = Driver(config["emulator"], Q0), State.at_rest(Q0)
+        for _ in range(3):                     # the motors hold gravity's torque from the start
+            driver.read(state)
+            state = rob.advance(state, *driver.send(bias))
+        driver.read(state)                     # o_t
+        state = rob.advance(state, *driver.send(command))   # a_t
+        _, next_velocity, _ = driver.read(state)             # o_{t+1}
+        observed.append(next_velocity[0])
+    change = observed[0] - observed[1]
+    expected = np.linalg.solve(mass[0], step[0]) * rob.dt * (1.0 - d) * max(0.0, 1.0 - age)
+    np.testing.assert_allclose(change, expected, rtol=2e-3, atol=1e-12)
+    if age < 1.0:
+        assert np.all(np.sign(change) == np.sign(np.linalg.solve(mass[0], step[0])))
+
+
+def test_loop_jitter_delays_frames_by_its_spread_and_loses_its_fraction_per_board():
+    """Each board's frame lands U(0, spread) ticks after d and is lost with
+    probability missed_fraction; one lost frame drops both joints of board 0
+    together, and board 1's frames are drawn on their own."""
+    config = _config(loop_jitter={"spread": 0.2, "missed_fraction": 0.1}, command_latency={"ticks": 0.15})
     driver = Driver(config["emulator"], np.zeros((2000, 3)))
-    commands = np.arange(1, 41)
     switches, lost = [], []
-    for k in commands:
+    for k in range(1, 41):
         new, held, switch = driver.send(np.full((2000, 3), float(k)))
         switches.append(switch)
         lost.append(new == held)
-    switches, lost = np.array(switches[2:]) / 1e-3, np.array(lost[2:])
+    switches, lost = np.array(switches[1:]) / 1e-3, np.array(lost[1:])   # (39, 2000, 3)
     # uniform in [0.15, 0.35) ticks into the tick
     assert switches.min() >= 0.15 and switches.max() < 0.35
     assert switches.mean() == pytest.approx(0.25, abs=0.002)
-    # 38 x 6000 frames, 10 % lost: the binomial std of the share is 0.06 %
-    assert lost.mean() == pytest.approx(0.1, abs=0.003)
+    # 39 x 2000 frames per board, 10 % lost: the binomial std of the share is 0.1 %
+    assert lost.mean() == pytest.approx(0.1, abs=0.004)
+    np.testing.assert_array_equal(lost[..., 0], lost[..., 1])
+    np.testing.assert_array_equal(switches[..., 0], switches[..., 1])
+    both = np.mean(lost[..., 0] & lost[..., 2])
+    assert both == pytest.approx(0.01, abs=0.002)                 # independent boards: 0.1 x 0.1
 
 
 # ---------------------------------------------------------------- drift over a session

@@ -55,6 +55,10 @@ emulator:
   max_current: 2.0                           # A, the driver's software cap
   motor_torque_constant: 0.02                # Nm/A, the value the driver assumes
   gear_ratio: 9.0                            # two 3:1 timing-belt stages
+  # hardware: a motor board drives two motors and the driver numbers them
+  # in order (joint i on board i // 2), so joints 0 and 1 share board 0 and
+  # the tip joint has board 1 to itself; one CAN frame per board and tick
+  boards: [0, 0, 1]
   # How the emulated robot differs from its CAD model: one entry per effect,
   # each switched off by `false` (docs/robot-and-emulator.md, "Emulator
   # effects", has the formulas). Each comment says where the number comes from.
@@ -81,8 +85,12 @@ emulator:
     # sticks below breakaway and pre-slides (hysteretically) before it slides.
     # stiffness: the Coulomb level reached over ~1e-4 rad at the joint (3
     # encoder counts), i.e. coulomb torque / 1e-4; damping: half-critical for
-    # the bristle mode on the 1e-3 kg m^2 rotor, sqrt(stiffness * inertia)
-    presliding: {stiffness: [60.0, 60.0, 40.0], damping: [0.25, 0.25, 0.2]}   # Nm/rad, Nms/rad
+    # the bristle mode on the 1e-3 kg m^2 rotor, sqrt(stiffness * inertia);
+    # damping_velocity: the damping fades with speed as exp(-(v / v_d)^2)
+    # (Canudas de Wit et al. 1995), v_d at the Stribeck velocity, so that it
+    # keeps LuGre passive (sigma_1 |v| exp(-(v / v_d)^2) <= 4 x the friction
+    # level at every speed: the plant checks it)
+    presliding: {stiffness: [60.0, 60.0, 40.0], damping: [0.25, 0.25, 0.2], damping_velocity: 0.05}   # Nm/rad, Nms/rad, rad/s
     # hardware: field-oriented current control at 10 kHz with about 400 Hz
     # bandwidth, i.e. a first-order lag of about 0.4 ms
     current_loop: {time_constant: 0.0004}                      # s
@@ -110,17 +118,22 @@ emulator:
     # limits themselves lie just outside the URDF's joint limits), a
     # printed-plastic stop of ~20 Nm/rad: 0.36 Nm pushes it 18 mrad in
     hard_stops: {margin: [0.1, 0.1, 0.1], stiffness: 20.0, damping: 0.05}   # rad, Nm/rad, Nms/rad
-    # estimate: commands and measurements share one bus exchange per 1 kHz
-    # tick; the frame of tick t has left before the controller's torque is
-    # computed, so that torque rides the frame of t+1, and the frame itself
-    # takes ~0.15 ms on the bus (a CAN frame of ~130 bits at 1 Mbit/s, plus
-    # the board's handling): it acts from t+1.15 on
-    command_latency: {ticks: 1.15}
-    # estimate: a frame carries the board's latest 10 kHz sample, 0-0.1 ms old
-    measurement_latency: {ticks: 0.05}
+    # estimate: as the finger's driver does it (robot_fingers / blmc_robots,
+    # apply_action), the torque computed from the observation of tick t (the
+    # safety layer applied) is sent at once, and acts until the next one: a
+    # CAN frame of ~130 bits at 1 Mbit/s (0.13 ms) plus the board's handling
+    # (~0.02 ms) bring it to the board, whose 10 kHz current loop takes the
+    # new set-point at its next cycle (0-0.1 ms, 0.05 on average): it acts
+    # from t + 0.2 ticks on, and so shapes the observation of t+1
+    command_latency: {ticks: 0.2}
+    # estimate: the boards sample and send on their own 1 kHz clock, whose
+    # phase against the driver's loop is arbitrary (uniform over a tick), and
+    # the sample's frame takes ~0.15 ms to reach the driver (as above): the
+    # latest sample is 0.15-1.15 ticks old, drawn per board and tick
+    measurement_latency: {min_ticks: 0.15, max_ticks: 1.15}
     # estimate: a real-time loop's frames land up to ~50 us late (spread, in
     # ticks, uniform) and the bus loses about one frame in 10^4 (the motors
-    # then hold the last command for the tick)
+    # of that board then hold their last command for the tick)
     loop_jitter: {spread: 0.05, missed_fraction: 1.0e-4}
     # data sheet: 20000 counts per motor revolution (AEDT-9810, 5000 pulses x 4),
     # / 9 at the joint: 2 pi / 180000 = 3.4907e-5 rad per count

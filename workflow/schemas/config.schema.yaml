@@ -106,7 +106,7 @@ properties:
   emulator:
     type: object
     additionalProperties: false
-    required: [seed, dt, initial_position, max_current, motor_torque_constant, gear_ratio, effects]
+    required: [seed, dt, initial_position, max_current, motor_torque_constant, gear_ratio, boards, effects]
     properties:
       seed: {type: integer, minimum: 0}
       dt: {type: number, exclusiveMinimum: 0}
@@ -114,6 +114,12 @@ properties:
       max_current: {type: number, exclusiveMinimum: 0}
       motor_torque_constant: {type: number, exclusiveMinimum: 0}
       gear_ratio: {type: number, exclusiveMinimum: 0}
+      boards:
+        description: the motor board of each joint (one bus frame per board and tick)
+        type: array
+        minItems: 3
+        maxItems: 3
+        items: {type: integer, minimum: 0}
       effects:
         description: one entry per effect (docs/robot-and-emulator.md); false switches it off
         type: object
@@ -147,8 +153,10 @@ properties:
                     properties: {modulation: {type: number, minimum: 0, maximum: 1},
                                  periods_per_joint_revolution: {type: number, minimum: 0}}}]
           presliding:
-            oneOf: [{const: false}, {type: object, additionalProperties: false, required: [stiffness, damping],
-                    properties: {stiffness: {$ref: "#/$defs/positive3"}, damping: {$ref: "#/$defs/nonneg3"}}}]
+            oneOf: [{const: false}, {type: object, additionalProperties: false,
+                    required: [stiffness, damping, damping_velocity],
+                    properties: {stiffness: {$ref: "#/$defs/positive3"}, damping: {$ref: "#/$defs/nonneg3"},
+                                 damping_velocity: {type: number, exclusiveMinimum: 0}}}]
           current_loop:
             oneOf: [{const: false}, {type: object, additionalProperties: false, required: [time_constant],
                     properties: {time_constant: {type: number, exclusiveMinimum: 0}}}]
@@ -181,8 +189,9 @@ properties:
             oneOf: [{const: false}, {type: object, additionalProperties: false, required: [ticks],
                     properties: {ticks: {type: number, minimum: 0, maximum: 10}}}]
           measurement_latency:
-            oneOf: [{const: false}, {type: object, additionalProperties: false, required: [ticks],
-                    properties: {ticks: {type: number, minimum: 0, maximum: 10}}}]
+            oneOf: [{const: false}, {type: object, additionalProperties: false, required: [min_ticks, max_ticks],
+                    properties: {min_ticks: {type: number, minimum: 0, maximum: 10},
+                                 max_ticks: {type: number, minimum: 0, maximum: 10}}}]
           loop_jitter:
             oneOf: [{const: false}, {type: object, additionalProperties: false, required: [spread, missed_fraction],
                     properties: {spread: {type: number, minimum: 0, maximum: 1},

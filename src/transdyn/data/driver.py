@@ -8,12 +8,18 @@ and when a command reaches the motors.
   successive encoder readings, low-pass filtered (`velocity_estimate`);
 - the torque is not sensed either: it is the measured current times the
   driver's believed torque constant, with sensor noise (`torque_noise`);
-- commands and measurements travel over a bus once per tick. A command takes
-  effect `command_latency.ticks` ticks (a real number: a bus frame lands
-  part-way through a tick) after the structural one; `loop_jitter` makes
-  each frame a little later still, at random, and loses a few; a
-  measurement is reported `measurement_latency.ticks` ticks after it was
-  taken (a fraction of a tick: interpolated between the ticks' states).
+- commands and measurements travel over a bus once per tick, one frame per
+  motor board (`emulator.boards` maps each joint to its board). As the
+  real driver does, the torque computed from the observation of tick t is
+  sent at once and acts from t + `command_latency.ticks` (a fraction of a
+  tick: the frame and the board's handling; whole ticks queue) until the
+  next command takes over; `loop_jitter` makes each board's frame a little
+  later still, at random, and loses a few (a lost frame drops every joint
+  of its board, which then holds its last command for the tick);
+- the boards sample and stream on their own clock, so the latest sample the
+  driver reads is a random age old: drawn per board and tick, uniform over
+  [`measurement_latency.min_ticks`, `max_ticks`), and interpolated between
+  the ticks' states.
 """
 
 from __future__ import annotations
@@ -39,6 +45,26 @@ def _whole_and_fraction(settings: dict | None) -> tuple[int, float]:
     return whole, ticks - whole
 
 
+def board_map(em: dict) -> np.ndarray:
+    """(3,) the motor board of each joint, numbered 0, 1, ..."""
+    boards = np.asarray(em["boards"], dtype=int)
+    if boards.shape != (3,) or boards.min() < 0:
+        raise ValueError(f"emulator.boards: {em['boards']!r}: expected a board number >= 0 per joint")
+    return np.unique(boards, return_inverse=True)[1]
+
+
+def _age_range(em: dict) -> tuple[float, float]:
+    """[min, max) of the measurements' age in ticks ((0, 0) when switched off)."""
+    age = effect(em, "measurement_latency")
+    if not age:
+        return 0.0, 0.0
+    low, high = float(age["min_ticks"]), float(age["max_ticks"])
+    if not 0.0 <= low <= high:
+        raise ValueError(f"emulator.effects.measurement_latency: min_ticks {low} and max_ticks {high}: "
+                         "expected 0 <= min_ticks <= max_ticks")
+    return low, high
+
+
 class Driver:
     """Sensing and transport of one batch of rollouts (arrays (S, 3)).
     `stream` (e.g. the dataset's number) seeds the noise and the jitter."""
@@ -56,12 +82,16 @@ class Driver:
         self.jitter_spread = float(jitter["spread"]) if jitter else 0.0
         self.missed_fraction = float(jitter["missed_fraction"]) if jitter else 0.0
         self._jitter_rng = effect_rng(em, "loop_jitter", stream)
+        self.boards = board_map(em)
+        self.n_boards = int(self.boards.max()) + 1
         zeros = np.zeros_like(q0)
         whole, self.command_fraction = _whole_and_fraction(effect(em, "command_latency"))
         self._commands = deque(zeros.copy() for _ in range(whole))
         self._held = zeros.copy()        # the command the motors run on
-        whole, self.measurement_fraction = _whole_and_fraction(effect(em, "measurement_latency"))
-        self._states = deque(maxlen=whole + 2)   # (qm, vm, current) of the last ticks, newest last
+        self.age_range = _age_range(em)
+        self._age_rng = effect_rng(em, "measurement_latency", stream)
+        # the boards' samples (true motor angle, velocity estimate, current) of the last ticks, newest last
+        self._samples = deque(maxlen=int(np.floor(self.age_range[1])) + 2)
         self._last_angle = self.encode(q0)
         self._velocity = zeros.copy()
 
@@ -71,48 +101,73 @@ class Driver:
             return angle.copy()
         return np.round(angle / self.resolution) * self.resolution
 
+    def per_board(self, values: np.ndarray) -> np.ndarray:
+        """(..., boards) draws -> (..., 3): each joint takes its board's."""
+        return values[..., self.boards]
+
     def _estimate_velocity(self, angle: np.ndarray, true_velocity: np.ndarray) -> np.ndarray:
         """The board's estimate: first-order low-pass of the count difference
-        (the true motor velocity where the estimate is switched off)."""
+        between its successive samples (the true motor velocity where the
+        estimate is switched off)."""
         if self.velocity_gain is None:
             return true_velocity.copy()
         raw = (angle - self._last_angle) / self.dt
+        self._last_angle = angle
         self._velocity = self._velocity + self.velocity_gain * (raw - self._velocity)
         return self._velocity.copy()
 
+    def ages(self, shape) -> np.ndarray | float:
+        """This tick's age of each joint's latest sample, in ticks: one draw per
+        board (its clock's phase against the loop's), or the fixed age."""
+        low, high = self.age_range
+        if low == high:
+            return low
+        return self.per_board(self._age_rng.uniform(low, high, (shape[0], self.n_boards)))
+
     def _sample(self, state: State):
-        """(motor angle, velocity, current) as they were measurement_latency
-        ticks ago: the oldest kept tick before the history is that long."""
-        self._states.append((state.qm, state.vm, state.current))
-        kept = list(self._states)
-        late = kept[0] if len(kept) == self._states.maxlen else None
-        recent = kept[-self._states.maxlen + 1] if len(kept) >= self._states.maxlen - 1 else kept[0]
-        if late is None or not self.measurement_fraction:
-            return recent
-        f = self.measurement_fraction
-        return tuple((1.0 - f) * a + f * b for a, b in zip(recent, late))
+        """The boards sample the motor (angle, velocity estimate, current) on
+        each tick; the driver reads the latest samples, each `ages` ticks old,
+        interpolated between the two ticks around it (the oldest kept tick
+        while the history is shorter)."""
+        estimate = self._estimate_velocity(self.encode(state.qm), state.vm)
+        self._samples.append((state.qm, estimate, state.current))
+        age = self.ages(state.qm.shape)
+        if np.all(age == 0.0):
+            return self._samples[-1]
+        whole = np.floor(age).astype(int)
+        newest = len(self._samples) - 1
+        later = np.clip(newest - whole, 0, newest)
+        earlier = np.clip(newest - whole - 1, 0, newest)
+        fraction = age - whole
+        out = []
+        for channel in zip(*self._samples):
+            stacked = np.stack(channel)                  # (ticks kept, S, 3)
+            a = np.take_along_axis(stacked, np.broadcast_to(later, channel[0].shape)[None], 0)[0]
+            b = np.take_along_axis(stacked, np.broadcast_to(earlier, channel[0].shape)[None], 0)[0]
+            out.append((1.0 - fraction) * a + fraction * b)
+        return tuple(out)
 
     def read(self, state: State):
         """Measure the state; report (angles, velocities, torques) as the
-        driver sees them this tick, i.e. measurement_latency ticks old."""
-        qm, vm, current = self._sample(state)
+        driver sees them this tick: the boards' latest samples."""
+        qm, velocity, current = self._sample(state)
         angle = self.encode(qm)
-        velocity = self._estimate_velocity(angle, vm)
-        self._last_angle = angle
         torque = current * self.torque_per_amp
         if self.torque_noise_std:
             torque = torque + self.torque_noise_std * self._noise_rng.standard_normal(torque.shape)
         return angle, velocity, torque
 
     def send(self, tau: np.ndarray):
-        """Queue a constrained torque. Returns what the motors do this tick:
+        """Send a constrained torque (computed from this tick's reading).
+        Returns what the motors do this tick:
         (the command they take, the one they hold until then, the time into
         the tick in s at which they take it)."""
         self._commands.append(tau)
         arriving = self._commands.popleft()
         switch = self.command_fraction
         if self.jitter_spread or self.missed_fraction:
-            late, lost = self._jitter_rng.random((2, *tau.shape))
+            # one frame per board: its joints are late, or lost, together
+            late, lost = self.per_board(self._jitter_rng.random((2, tau.shape[0], self.n_boards)))
             switch = np.minimum(switch + self.jitter_spread * late, 1.0)
             arriving = np.where(lost < self.missed_fraction, self._held, arriving)
         held, self._held = self._held, arriving

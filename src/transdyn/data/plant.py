@@ -98,7 +98,8 @@ class Plant:
     friction_frequency: float         # periods per joint revolution (multiplies q)
     friction_phase: np.ndarray        # (3,) rad
     bristle_stiffness: np.ndarray | None   # (3,) Nm/rad, LuGre's sigma_0 (None = no pre-sliding)
-    bristle_damping: np.ndarray       # (3,) Nms/rad, LuGre's sigma_1
+    bristle_damping: np.ndarray       # (3,) Nms/rad, LuGre's sigma_1 at rest
+    damping_velocity: float           # rad/s, over which sigma_1 fades: sigma_1 exp(-(v / v_d)^2)
     current_time_constant: float      # s (0 = the current follows its set-point at once)
     torque_per_amp: float             # Nm/A at the joint as the driver believes it (0.02 * 9)
     torque_constant_ratio: float      # true / believed torque constant
@@ -137,6 +138,7 @@ class Plant:
             **_friction(em), **_actuator(em), **_compliance(em, rotor), **_stops(em, safety_cfg),
             **_drift(em),
         )
+        plant.check_passive()
         plant.check_step()
         return plant
 
@@ -165,8 +167,11 @@ class Plant:
         the bristles deflect as dz/dt = v - sigma_0 |v| z / level, which is
         integrated exactly over h at fixed v (its rate sigma_0 |v| / level
         reaches 1e4 / s, too fast for an explicit step), and the friction is
-        sigma_0 z + sigma_1 dz/dt + viscous v: a spring of sigma_0 while the
-        joint sticks, the Coulomb level once it slides."""
+        sigma_0 z + sigma_1(v) dz/dt + viscous v: a spring of sigma_0 while the
+        joint sticks, the Coulomb level once it slides. The bristles' damping
+        fades with speed, sigma_1(v) = sigma_1 exp(-(v / v_d)^2) (Canudas de
+        Wit et al. 1995): a constant sigma_1 would dissipate more than the
+        bristles hold at speed and make friction peak at each reversal."""
         viscous = self.viscous * v
         if self.friction_per_kelvin:
             viscous = viscous * (1.0 + self.friction_per_kelvin * heat)
@@ -177,7 +182,8 @@ class Plant:
         steady = np.sign(v) * level / sigma
         rate = sigma * np.abs(v) / np.maximum(level, 1e-12)
         deflection = steady + (bristle - steady) * np.exp(-rate * h)
-        return sigma * deflection + self.bristle_damping * (deflection - bristle) / h + viscous, deflection
+        damping = self.bristle_damping * np.exp(-np.square(v / self.damping_velocity))
+        return sigma * deflection + damping * (deflection - bristle) / h + viscous, deflection
 
     def motor_torque(self, current, qm, heat=0.0):
         """Torque the motor puts on the transmission, at the joint: the current
@@ -310,6 +316,24 @@ class Plant:
             ql = ql + h * vl
         return State(qm, vm, ql, vl, current, bristle, self._heat(s.heat))
 
+    def check_passive(self) -> None:
+        """LuGre stays passive where sigma_1(v) |v| <= 4 g(v) at every speed
+        (the bristles' damping dissipates no more than they can hold). The
+        left side peaks at |v| = v_d / sqrt(2), at sigma_1 v_d exp(-1/2) /
+        sqrt(2); the lowest level g is the Coulomb one at the belt tension's
+        trough (stiction only raises it)."""
+        if self.bristle_stiffness is None:
+            return
+        peak = self.bristle_damping * self.damping_velocity * np.exp(-0.5) / np.sqrt(2.0)
+        lowest = self.coulomb * (1.0 - self.friction_modulation)
+        if np.any(peak > 4.0 * lowest):
+            joint = int(np.argmax(peak - 4.0 * lowest))
+            raise ValueError(
+                f"emulator.effects.presliding: damping {self.bristle_damping[joint]:g} Nms/rad fading over "
+                f"damping_velocity {self.damping_velocity:g} rad/s is not passive at joint {joint}: "
+                f"sigma_1 |v| exp(-(v / v_d)^2) reaches {peak[joint]:.3g} Nm, above 4 x its lowest friction "
+                f"level {lowest[joint]:.3g} Nm; lower the damping or damping_velocity")
+
     def check_step(self) -> None:
         """Choose or check the integration steps: an explicit step of length h
         is stable and accurate for a mode omega (or a friction rate slope / J)
@@ -382,6 +406,7 @@ def _friction(em: dict) -> dict:
         friction_phase=effect_rng(em, "position_friction").uniform(0.0, 2 * np.pi, robot.N_JOINTS),
         bristle_stiffness=_per_joint(bristles["stiffness"]) if bristles else None,
         bristle_damping=_per_joint(bristles["damping"] if bristles else 0.0),
+        damping_velocity=float(bristles["damping_velocity"]) if bristles else 1.0,
     )
 
 
