@@ -39,6 +39,8 @@ import numpy as np
 BUDGET_KEYS = {"nn": ("max_epochs", "patience"),   # nn-ensemble: its members are nn fits
                "eql": ("epochs_phase1", "epochs_phase2", "patience"),
                "linear-sgd": ("max_epochs", "patience"), "svgp": ("n_steps", "patience")}
+#: svgp's collapsed optimizer has no plateau: its check is 4x the subsample of the bound and 4x the iterations
+COLLAPSED_KEYS = ("n_subsample", "max_iterations")
 DEFAULT_CELLS = ["1,1,raw", "10,10,raw", "100,1,avg", "1000,10,avg", "1000,1,raw"]
 TOLERANCE = 0.05
 #: where the check is kept for the report's convergence table (report.convergence_check)
@@ -48,7 +50,8 @@ RECORD = "docs/convergence_check.csv"
 def scaled(hyperparameters: dict, method: str, factor: float) -> dict:
     """The hyper-parameters with the maximum and the patience multiplied by factor."""
     hp = copy.deepcopy(hyperparameters)
-    for key in BUDGET_KEYS[method]:
+    keys = COLLAPSED_KEYS if method == "svgp" and hp.get("optimizer") == "collapsed" else BUDGET_KEYS[method]
+    for key in keys:
         hp[key] = int(round(hp[key] * factor))
     return hp
 
@@ -73,7 +76,7 @@ def _fit(cache: Path, method: str, hp: dict, p: int, h: int, avg: bool, stride: 
     target = stats.scale_change(validation.targets(rows) - validation.current(rows))
     return dict(score=model.validation_score_, mse=float(np.mean((change - target) ** 2)), fit_s=fit_s,
                 converged=model.convergence_["converged"], tail=model.convergence_["tail_improvement"],
-                checks=model.convergence_.get("checks"))
+                checks=model.convergence_.get("checks", model.convergence_.get("iterations")))
 
 
 def _child(args) -> None:
@@ -125,7 +128,7 @@ def main() -> None:
     from transdyn.core.revision import git_commit
 
     args.cache.mkdir(parents=True, exist_ok=True)
-    _record_split(args.cache)
+    data_digest = _record_split(args.cache)
     config = load_config(*(args.config or []))
     stride = int(config["training"]["validation_stride"])
     # the code measured: the commit at the start, marked when src/ differs from it
@@ -154,6 +157,7 @@ def main() -> None:
                   f"{100 * mse_gap:9.1f} {one['fit_s']:9.1f} {big['fit_s']:9.1f}  "
                   f"{'yes' if gap <= TOLERANCE else 'NO':10s} {verdict}", flush=True)
             rows.append(dict(method=method, cell=cell, hyperparameters_digest=hyperparameters_digest(base),
+                             data_digest=data_digest,
                              git_commit=commit, date=time.strftime("%Y-%m-%d"),
                              score_1x=one["score"], score_4x=big["score"], gap=gap,
                              mse_1x=one["mse"], mse_4x=big["mse"], mse_gap=mse_gap,
@@ -180,13 +184,15 @@ def record_markdown(record) -> str:
 
 
 def _update_record(path: Path, new) -> None:
-    """Merge this run's rows into the record, replacing the same (method, cell, hyper-parameters)."""
+    """Merge this run's rows into the record, replacing the same (method, cell, hyper-parameters, data)."""
     import pandas as pd
 
     from transdyn.core.files import write_atomically
 
-    keys = ["method", "cell", "hyperparameters_digest"]
+    keys = ["method", "cell", "hyperparameters_digest", "data_digest"]
     old = pd.read_csv(path) if path.exists() else new.iloc[:0]
+    if "data_digest" not in old:        # a record from before data digests: measured on unknown data
+        old = old.assign(data_digest=None)
     kept = old[~old.set_index(keys).index.isin(new.set_index(keys).index)]
     merged = (pd.concat([kept, new], ignore_index=True) if len(kept) else new).sort_values(keys)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -26,18 +26,29 @@ SETTINGS = [(10, 1), (1000, 10)]
 METHODS = ["linear", "linear-sgd", "nn", "svgp", "eql", "sysid-ls", "sysid-lmi"]
 
 
-def _record_split(cache: Path) -> None:
-    """Record the default layout's Sines once and write its training/validation splits."""
+def _record_split(cache: Path) -> str:
+    """Record the default layout's Sines once and write its training/validation
+    splits; a cache recorded by other emulator settings or code (its
+    recording digest, stamped beside it) is recorded anew. Returns the digest."""
     from transdyn.data import emulator, recordings, splits
+    from transdyn.data.fingerprint import recording_digest
     from transdyn.core.config import load_config
 
     config = load_config()
+    digest = recording_digest(config)
+    stamp = cache / "recording_digest.txt"
+    if not stamp.exists() or stamp.read_text().strip() != digest:
+        for old in cache.glob("Sines_*.npz"):
+            old.unlink()
+        stamp.unlink(missing_ok=True)
     full = cache / "Sines_full.npz"
     if not full.exists():
         arrays, metadata = emulator.record("Sines", config)
         recordings.save_recording(full, arrays, metadata)
     if not (cache / "Sines_training.npz").exists():
         splits.write_splits(full, cache, "Sines", config["layout"])
+    stamp.write_text(digest + "\n")
+    return digest
 
 
 def _fit_one(cache: Path, method: str, p: int, h: int) -> dict:

@@ -109,7 +109,7 @@ def _models(rows):
     return pd.DataFrame([dict(dict.fromkeys(MODEL_COLUMNS), **r) for r in rows], columns=list(MODEL_COLUMNS))
 
 
-def test_convergence_table_joins_the_check_measured_at_the_run_hyperparameters():
+def test_convergence_table_joins_the_check_measured_at_the_run_hyperparameters_and_data():
     import pandas as pd
 
     from transdyn.evaluation.tables import convergence_table, hyperparameters_digest
@@ -118,22 +118,56 @@ def test_convergence_table_joins_the_check_measured_at_the_run_hyperparameters()
                       dict(method="nn", label="nn-his10", converged=False, tail_improvement=0.2),
                       dict(method="nn-ensemble", label="nn-ensemble-his10", converged=True),
                       dict(method="svgp", label="svgp-his1", converged=None),
+                      dict(method="eql", label="eql-his1", converged=True),
                       dict(method="linear", label="linear-his1", converged=True)])
-    nn_hp, svgp_hp = dict(max_epochs=10, patience=3), dict(n_steps=100, patience=2)
+    nn_hp, svgp_hp, eql_hp = dict(max_epochs=10, patience=3), dict(n_steps=100, patience=2), dict(lr=0.01)
+    data = "a1b2c3d4e5f6"
     check = pd.DataFrame([
-        dict(method="nn", cell="1,1,raw", hyperparameters_digest=hyperparameters_digest(nn_hp), gap=0.02, git_commit="abc"),
-        dict(method="nn", cell="10,10,raw", hyperparameters_digest=hyperparameters_digest(nn_hp), gap=0.04, git_commit="abc"),
+        dict(method="nn", cell="1,1,raw", hyperparameters_digest=hyperparameters_digest(nn_hp), data_digest=data,
+             gap=0.02, git_commit="abc"),
+        dict(method="nn", cell="10,10,raw", hyperparameters_digest=hyperparameters_digest(nn_hp),
+             data_digest=data, gap=0.04, git_commit="abc"),
         # measured at other hyper-parameters: not this run's check
-        dict(method="nn", cell="100,1,avg", hyperparameters_digest="000000000000", gap=0.5, git_commit="old"),
-        dict(method="svgp", cell="1,1,raw", hyperparameters_digest="111111111111", gap=0.3, git_commit="old")])
-    table = convergence_table(models, check, {"nn": nn_hp, "nn-ensemble": dict(nn_hp, n_members=5),
-                                              "svgp": svgp_hp, "linear": {}}).set_index("method")
+        dict(method="nn", cell="100,1,avg", hyperparameters_digest="000000000000", data_digest=data, gap=0.5,
+             git_commit="old"),
+        dict(method="svgp", cell="1,1,raw", hyperparameters_digest="111111111111", data_digest=data, gap=0.3,
+             git_commit="old"),
+        # at the run's hyper-parameters, but on other data (an older emulator): not checked, never a pass
+        dict(method="eql", cell="100,1,avg", hyperparameters_digest=hyperparameters_digest(eql_hp),
+             data_digest="ffffffffffff", gap=0.01, git_commit="old")])
+    hyperparameters = {"nn": nn_hp, "nn-ensemble": dict(nn_hp, n_members=5), "svgp": svgp_hp, "eql": eql_hp,
+                       "linear": {}}
+    table = convergence_table(models, check, hyperparameters, data).set_index("method")
     assert table.loc["nn", ["models", "converged", "not_converged", "unknown"]].tolist() == [2, 1, 1, 0]
     assert table.loc["nn", "check_cells"] == 2 and table.loc["nn", "worst_gap_4x"] == 0.04
     # the ensemble's members are nn fits at nn's settings: nn's check speaks for them
     assert table.loc["nn-ensemble", "check_cells"] == 2 and table.loc["nn-ensemble", "worst_gap_4x"] == 0.04
     assert table.loc["svgp", "check_cells"] == 0 and np.isnan(table.loc["svgp", "worst_gap_4x"])
     assert table.loc["svgp", "unknown"] == 1
+    assert table.loc["eql", "check_cells"] == 0 and np.isnan(table.loc["eql", "worst_gap_4x"])
+    # a run without a data digest (the real release), or a record without one, matches nothing
+    for digest, record in ((None, check), (data, check.drop(columns="data_digest"))):
+        assert convergence_table(models, record, hyperparameters, digest)["check_cells"].sum() == 0
+
+
+def test_the_recording_digest_changes_with_the_emulator_config_and_is_none_off_the_emulator():
+    import copy
+
+    from transdyn.core.config import load_config
+    from transdyn.data.fingerprint import recording_digest
+
+    config = load_config()
+    digest = recording_digest(config)
+    assert len(digest) == 12 and digest == recording_digest(copy.deepcopy(config))
+    other = copy.deepcopy(config)
+    other["emulator"]["effects"]["command_latency"]["ticks"] = 0.25
+    assert recording_digest(other) != digest
+    unrelated = copy.deepcopy(config)
+    unrelated["training"]["seed"] = 1          # not what the data depend on
+    assert recording_digest(unrelated) == digest
+    real = copy.deepcopy(config)
+    real["data"]["source"] = "edmond"
+    assert recording_digest(real) is None
 
 
 def test_the_report_opens_with_a_preview_line_when_a_learner_did_not_converge():

@@ -215,7 +215,7 @@ def test_a_measurement_is_interpolated_a_fraction_of_a_tick_back():
     ticks: the driver reports the angle 1.25 ticks ago, exactly (linear
     interpolation is exact on a ramp)."""
     config = _config(encoder=False, velocity_estimate=False, torque_noise=False,
-                     measurement_latency={"min_ticks": 1.25, "max_ticks": 1.25})
+                     measurement_latency={"min_ticks": 1.25, "max_ticks": 1.25, "clock_drift": 0.0})
     driver = Driver(config["emulator"], np.zeros((1, 3)))
     for t in range(6):
         reported, _, _ = driver.read(_ramp(t, 1))
@@ -231,27 +231,33 @@ def _ramp(t: int, n: int) -> State:
 
 def test_the_measurements_age_follows_its_distribution_per_board():
     """On a 1 rad/s ramp the reported angle tells its sample's age exactly:
-    (t - angle / (1 rad/s)) / dt ticks. With the default settings it is
-    uniform over [min_ticks, max_ticks) (Kolmogorov-Smirnov against that
-    uniform, and its mean), the same for the two joints of board 0, and
-    independent of the tip joint's own board."""
+    (t - angle / (1 rad/s)) / dt ticks. With the default settings, over 500
+    rollouts, it is uniform over [min_ticks, max_ticks) at every tick
+    (Kolmogorov-Smirnov against that uniform, and its mean), the same for
+    the two joints of board 0 and independent of the tip joint's board; each
+    board's clock walks by at most clock_drift per tick (wraps aside)."""
     config = _config(encoder=False, velocity_estimate=False, torque_noise=False)
     latency = config["emulator"]["effects"]["measurement_latency"]
-    low, high = latency["min_ticks"], latency["max_ticks"]
+    low, high, drift = latency["min_ticks"], latency["max_ticks"], latency["clock_drift"]
     assert config["emulator"]["boards"] == [0, 0, 1]
     driver = Driver(config["emulator"], np.zeros((500, 3)))
     ages = []
-    for t in range(60):
+    for t in range(400):
         reported, _, _ = driver.read(_ramp(t, 500))
         if t >= 3:      # the history is long enough from then on
             ages.append(t - reported / 1e-3)
-    ages = np.concatenate(ages)                      # (57 x 500, 3)
+    ages = np.array(ages)                                  # (397 ticks, 500, 3)
     assert ages.min() >= low - 1e-9 and ages.max() < high + 1e-9
     for joint in range(3):
-        assert scipy.stats.kstest(ages[:, joint], "uniform", args=(low, high - low)).pvalue > 1e-3
-        assert ages[:, joint].mean() == pytest.approx((low + high) / 2, abs=0.01)   # std of the mean 0.004
-    np.testing.assert_array_equal(ages[:, 0], ages[:, 1])
-    assert abs(np.corrcoef(ages[:, 0], ages[:, 2])[0, 1]) < 0.03                   # 28500 pairs: std 0.006
+        for tick in (0, -1):
+            assert scipy.stats.kstest(ages[tick, :, joint], "uniform", args=(low, high - low)).pvalue > 1e-3
+        assert ages[:, :, joint].mean() == pytest.approx((low + high) / 2, abs=0.04)   # 500 phases: std 0.013
+    np.testing.assert_array_equal(ages[..., 0], ages[..., 1])
+    assert abs(np.corrcoef(ages[0, :, 0], ages[0, :, 2])[0, 1]) < 0.15            # 500 pairs: std 0.045
+    steps = np.abs(np.diff(ages, axis=0))
+    walking = steps[steps < 0.5 * (high - low)]            # not a wrap around the span
+    assert walking.max() <= drift * (1 + 1e-6) and walking.max() > 0.5 * drift
+    assert 0 < np.mean(steps >= 0.5 * (high - low)) < 0.01      # a few wraps over 400 ticks
 
 
 @pytest.mark.parametrize("age", [0.0, 0.3, 0.9, 1.1])
@@ -262,7 +268,7 @@ def test_a_torque_computed_at_tick_t_changes_the_observation_of_t_plus_1(age):
     (1 - d), by hand from the mass matrix. A sample `age` ticks old is
     interpolated between the ticks around it: o_{t+1} shows (1 - age) of that
     change, with its sign, for an age below a tick, and none beyond."""
-    config = _config(**TIMING_ONLY, measurement_latency={"min_ticks": age, "max_ticks": age})
+    config = _config(**TIMING_ONLY, measurement_latency={"min_ticks": age, "max_ticks": age, "clock_drift": 0.0})
     d = config["emulator"]["effects"]["command_latency"]["ticks"]
     assert d == 0.2
     rob = Plant.from_config(config["emulator"], config["safety"])

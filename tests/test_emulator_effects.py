@@ -247,7 +247,7 @@ def test_command_latency_shifts_the_measured_torque_by_exactly_k_ticks(ticks):
 @pytest.mark.parametrize("ticks", [1, 2])
 def test_measurement_latency_shifts_every_measurement_by_exactly_k_ticks(ticks):
     base, _ = emulator.record("GPs", _open_loop(measurement_latency=False))
-    late, _ = emulator.record("GPs", _open_loop(measurement_latency={"min_ticks": ticks, "max_ticks": ticks}))
+    late, _ = emulator.record("GPs", _open_loop(measurement_latency={"min_ticks": ticks, "max_ticks": ticks, "clock_drift": 0.0}))
     for key in ("measured_angles", "measured_velocities", "measured_torques"):
         np.testing.assert_array_equal(late[key][:, ticks:], base[key][:, :-ticks], err_msg=key)
         np.testing.assert_array_equal(late[key][:, :ticks], base[key][:, :1].repeat(ticks, axis=1), err_msg=key)
@@ -257,7 +257,7 @@ def test_velocity_is_the_filtered_encoder_difference():
     """The board filters the difference of its own successive counts; with
     samples read whole ticks old (here 1) the recording shows that relation
     between the reported angles and velocities exactly."""
-    config = _tiny(measurement_latency={"min_ticks": 1.0, "max_ticks": 1.0})
+    config = _tiny(measurement_latency={"min_ticks": 1.0, "max_ticks": 1.0, "clock_drift": 0.0})
     arrays, _ = emulator.record("Sines", config)
     q, v = arrays["measured_angles"], arrays["measured_velocities"]
     gain = 1 - np.exp(-config["emulator"]["dt"] / _effects(config)["velocity_estimate"]["filter_time_constant"])

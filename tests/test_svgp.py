@@ -205,3 +205,85 @@ def test_predictive_distribution_is_the_graphs_latent_plus_noise(small_splits, f
     np.testing.assert_array_equal(again[0], mean)
     np.testing.assert_allclose(again[1], variance, rtol=1e-12)
     assert loaded._model is None                                  # no TensorFlow model was rebuilt
+
+
+# ---------------------------------------------------------------- collapsed: SVGP at its optimum
+
+
+def _small_gp_problem(n=240, d=3, m=12, n_out=2, seed=0):
+    """A random SVGP (shared Z, a kernel and noise per output) and data."""
+    from transdyn.methods.svgp import build_model
+
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(n, d))
+    y = np.stack([np.sin(x[:, 0] + k) + 0.3 * x[:, 1] * x[:, 2] for k in range(n_out)], axis=1)
+    y += 0.1 * rng.normal(size=y.shape)
+    model = build_model(d, n_out, x[rng.choice(n, m, replace=False)], n, 1.0, 0.05)
+    for k, kernel in enumerate(model.kernel.kernels):
+        kernel.lengthscales.assign(rng.uniform(0.6, 2.0, d))
+        kernel.variance.assign(0.5 + k)
+    model.likelihood.variance.assign(np.array([0.02, 0.05]))
+    return model, x, y
+
+
+def test_the_optimal_q_is_sgprs_compute_qu_whitened_and_makes_the_elbo_the_collapsed_bound():
+    """On a small problem: the streamed optimal q(u) (3 batches) equals, per
+    output, GPflow's SGPR.compute_qu with that output's kernel and noise,
+    whitened by Lmm, to 1e-8; the SVGP ELBO at that q equals our collapsed
+    bound, which equals the sum of the outputs' SGPR.elbo."""
+    import gpflow
+    from transdyn.methods.svgp import (kernel_arrays, negative_collapsed_bound, optimal_whitened_q,
+                                       se_ard)
+
+    model, x, y = _small_gp_problem()
+    arrays = kernel_arrays(model)
+    noise = model.likelihood.variance.numpy()
+    q_mu, q_sqrt = optimal_whitened_q(arrays, noise, [(x[lo:lo + 100], y[lo:lo + 100]) for lo in (0, 100, 200)])
+    z = arrays["z"]
+    sgpr_elbo = 0.0
+    for l, kernel in enumerate(model.kernel.kernels):
+        sgpr = gpflow.models.SGPR((x, y[:, l:l + 1]), kernel=gpflow.kernels.SquaredExponential(
+            variance=kernel.variance.numpy(), lengthscales=kernel.lengthscales.numpy()),
+            inducing_variable=z, noise_variance=noise[l])
+        mu, cov = (t.numpy() for t in sgpr.compute_qu())
+        chol = np.linalg.cholesky(se_ard(arrays, l, z) + gpflow.config.default_jitter() * np.eye(len(z)))
+        whitened_mu = np.linalg.solve(chol, mu[:, 0])
+        whitened_cov = np.linalg.solve(chol, np.linalg.solve(chol, cov).T)
+        np.testing.assert_allclose(q_mu[:, l], whitened_mu, rtol=1e-8, atol=1e-8)
+        np.testing.assert_allclose(q_sqrt[l] @ q_sqrt[l].T, whitened_cov, rtol=1e-8, atol=1e-8)
+        sgpr_elbo += float(sgpr.elbo())
+    model.q_mu.assign(q_mu)
+    model.q_sqrt.assign(q_sqrt)
+    bound = -float(negative_collapsed_bound(model, x, y))
+    assert bound == pytest.approx(sgpr_elbo, rel=1e-10)
+    assert float(model.elbo((x, y))) == pytest.approx(bound, rel=1e-8)
+    # any other q is worse: the optimum is a maximum
+    model.q_mu.assign(q_mu + 0.05)
+    assert float(model.elbo((x, y))) < bound
+
+
+@pytest.fixture(scope="module")
+def collapsed(small_splits):
+    return _fit(small_splits, False, optimizer="collapsed", n_subsample=1024, max_iterations=300)
+
+
+def test_collapsed_fit_converges_and_beats_no_change(small_splits, collapsed):
+    """The collapsed fit ends at L-BFGS-B's own tolerance (converged), and
+    predicts better than "no change" by at least the stochastic fit's margin."""
+    assert collapsed.convergence_["converged"] is True, collapsed.convergence_
+    assert collapsed.convergence_["iterations"] < 300
+    test = _windows(small_splits, "test_iid", False)
+    rows = np.arange(test.n)
+    target = test.targets(rows)
+    error = np.abs(collapsed.predict_windows(test) - target)[:, :3].mean()
+    baseline = np.abs(test.current(rows) - target)[:, :3].mean()
+    assert error <= 0.7 * baseline, (error, baseline)
+    # the same SVGP: one shared Z, q(u) whitened, and the numpy mean equals the graph's
+    val = _windows(small_splits, "validation", False)
+    x = collapsed.stats_.scale_inputs(val.inputs(np.arange(0, val.n, 7)))
+    np.testing.assert_allclose(collapsed._predict_z(x), collapsed._graph_predict_z(x), rtol=1e-9, atol=1e-10)
+
+
+def test_an_unknown_optimizer_is_refused():
+    with pytest.raises(ValueError, match="optimizer must be one of"):
+        SparseVariationalGP(optimizer="bfgs")

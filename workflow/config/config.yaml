@@ -127,10 +127,12 @@ emulator:
     # from t + 0.2 ticks on, and so shapes the observation of t+1
     command_latency: {ticks: 0.2}
     # estimate: the boards sample and send on their own 1 kHz clock, whose
-    # phase against the driver's loop is arbitrary (uniform over a tick), and
-    # the sample's frame takes ~0.15 ms to reach the driver (as above): the
-    # latest sample is 0.15-1.15 ticks old, drawn per board and tick
-    measurement_latency: {min_ticks: 0.15, max_ticks: 1.15}
+    # phase against the driver's loop is arbitrary (uniform over a tick, per
+    # board and rollout), and the sample's frame takes ~0.15 ms to reach the
+    # driver (as above): the latest sample is 0.15-1.15 ticks old. The two
+    # clocks are crystals of ~+-50 ppm each, so the phase walks at up to
+    # 1e-4 ticks per tick (about a tick over a 15 s rollout), wrapping around
+    measurement_latency: {min_ticks: 0.15, max_ticks: 1.15, clock_drift: 1.0e-4}
     # estimate: a real-time loop's frames land up to ~50 us late (spread, in
     # ticks, uniform) and the bus loses about one frame in 10^4 (the motors
     # of that board then hold their last command for the tick)
@@ -268,12 +270,13 @@ methods:
       device: auto
   svgp:
     variants: [real, sim]
-    # natural-gradient steps on q(u), k-means inducing points, a validation
-    # check every 50 steps and the plateau rule. NOT converged at this cap:
-    # a step costs ~0.3 s at 128 inducing points and batch 1000 (float64, one
-    # thread), so training every svgp cell to its plateau is hours on 2 cores
-    # (docs/convergence.md); n_steps caps it and the report says so.
-    hyperparameters: {n_inducing: 64, batch_size: 500, n_steps: 400, learning_rate: 0.03,
+    # collapsed: Z and the hyper-parameters by L-BFGS-B on the collapsed bound
+    # (Titsias 2009) of n_subsample training windows, to its own tolerance,
+    # then the optimal q(u) over every training window (methods/svgp.py);
+    # the paper's Adam on the minibatch ELBO is optimizer: stochastic
+    # (paper.yaml), whose n_steps ... natgrad_gamma settings are kept below
+    hyperparameters: {optimizer: collapsed, n_subsample: 4096, max_iterations: 2000, tolerance: 1.0e-7,
+                      n_inducing: 128, batch_size: 500, n_steps: 400, learning_rate: 0.03,
                       eval_every: 50, patience: 5, lr_factor: 0.3, lr_cuts: 2, min_delta: 0.002,
                       n_eval: 2048, lengthscale: 1.0, noise_variance: 0.1, predict_batch: 1024,
                       natgrad_gamma: 0.1, init: kmeans, device: auto}   # paper: 1000 inducing points, batch 1000

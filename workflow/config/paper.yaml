@@ -57,6 +57,7 @@ methods:
       device: auto
   svgp:
     hyperparameters:
+      optimizer: stochastic  # the paper's Adam on the minibatch ELBO
       n_inducing: 1000
       batch_size: 1000
       n_steps: 20000        # about 40 epochs of ~494k windows; the paper states none

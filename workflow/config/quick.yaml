@@ -18,7 +18,8 @@ methods:
     hyperparameters: {n_members: 3, max_epochs: 10, max_batches_per_epoch: 100, patience: 3,
                       weight_average: null}
   svgp:
-    hyperparameters: {n_inducing: 50, n_steps: 150, eval_every: 50, patience: 3}
+    hyperparameters: {n_inducing: 50, n_steps: 150, eval_every: 50, patience: 3, n_subsample: 1024,
+                      max_iterations: 100}
   eql:
     hyperparameters: {epochs_phase1: 10, epochs_phase2: 10, patience: 3, weight_average: null}
 

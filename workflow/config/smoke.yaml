@@ -34,7 +34,7 @@ methods:
     # real data only: the sim variant runs the same code, and each svgp job
     # spends ~10 s of CPU importing TensorFlow (the smoke DAG's costliest jobs)
     variants: [real]
-    hyperparameters: {n_inducing: 32, batch_size: 256, n_steps: 150}
+    hyperparameters: {n_inducing: 32, batch_size: 256, n_steps: 150, n_subsample: 512, max_iterations: 60}
 
 evaluation:
   stride: 2

@@ -7,6 +7,7 @@ from transdyn.core.grid import CELL, DATASETS, VARIANTS, cells, experiment_name,
 from transdyn.data.splits import SPLITS, rotation_splits, test_split, training_split, validation_split
 from transdyn.core import paths
 from transdyn.data.recordings import metadata_path
+from transdyn.data.fingerprint import recording_digest
 from transdyn.reporting import outputs
 from transdyn.tracking.store import check_store
 

@@ -90,6 +90,8 @@ rule aggregate:
         outputs=report_outputs(),
         captions=report_captions(),
         config=report_config(config),
+        # the data the convergence check must have been measured on
+        data_digest=recording_digest(config),
     conda:
         "../../envs/transdyn.yaml"
     log:

@@ -189,9 +189,11 @@ properties:
             oneOf: [{const: false}, {type: object, additionalProperties: false, required: [ticks],
                     properties: {ticks: {type: number, minimum: 0, maximum: 10}}}]
           measurement_latency:
-            oneOf: [{const: false}, {type: object, additionalProperties: false, required: [min_ticks, max_ticks],
+            oneOf: [{const: false}, {type: object, additionalProperties: false,
+                    required: [min_ticks, max_ticks, clock_drift],
                     properties: {min_ticks: {type: number, minimum: 0, maximum: 10},
-                                 max_ticks: {type: number, minimum: 0, maximum: 10}}}]
+                                 max_ticks: {type: number, minimum: 0, maximum: 10},
+                                 clock_drift: {type: number, minimum: 0, maximum: 0.1}}}]
           loop_jitter:
             oneOf: [{const: false}, {type: object, additionalProperties: false, required: [spread, missed_fraction],
                     properties: {spread: {type: number, minimum: 0, maximum: 1},

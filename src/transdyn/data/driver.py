@@ -17,9 +17,12 @@ and when a command reaches the motors.
   later still, at random, and loses a few (a lost frame drops every joint
   of its board, which then holds its last command for the tick);
 - the boards sample and stream on their own clock, so the latest sample the
-  driver reads is a random age old: drawn per board and tick, uniform over
-  [`measurement_latency.min_ticks`, `max_ticks`), and interpolated between
-  the ticks' states.
+  driver reads is some age old: `measurement_latency.min_ticks` plus the
+  board clock's phase against the loop's, which starts anywhere in the span
+  up to `max_ticks` (uniform, per board and rollout) and walks at a rate
+  drawn from U(-`clock_drift`, `clock_drift`) ticks per tick (two crystals'
+  tolerances), wrapping around the span; the samples are interpolated
+  between the ticks' states.
 """
 
 from __future__ import annotations
@@ -53,16 +56,16 @@ def board_map(em: dict) -> np.ndarray:
     return np.unique(boards, return_inverse=True)[1]
 
 
-def _age_range(em: dict) -> tuple[float, float]:
-    """[min, max) of the measurements' age in ticks ((0, 0) when switched off)."""
+def _age_settings(em: dict) -> tuple[float, float, float]:
+    """(min, max, clock drift) of the measurements' age in ticks ((0, 0, 0) when switched off)."""
     age = effect(em, "measurement_latency")
     if not age:
-        return 0.0, 0.0
+        return 0.0, 0.0, 0.0
     low, high = float(age["min_ticks"]), float(age["max_ticks"])
     if not 0.0 <= low <= high:
         raise ValueError(f"emulator.effects.measurement_latency: min_ticks {low} and max_ticks {high}: "
                          "expected 0 <= min_ticks <= max_ticks")
-    return low, high
+    return low, high, float(age["clock_drift"])
 
 
 class Driver:
@@ -88,8 +91,13 @@ class Driver:
         whole, self.command_fraction = _whole_and_fraction(effect(em, "command_latency"))
         self._commands = deque(zeros.copy() for _ in range(whole))
         self._held = zeros.copy()        # the command the motors run on
-        self.age_range = _age_range(em)
-        self._age_rng = effect_rng(em, "measurement_latency", stream)
+        low, high, drift = _age_settings(em)
+        self.age_range = (low, high)
+        clocks = effect_rng(em, "measurement_latency", stream)
+        # each board's clock: its phase (ticks into the age span) at the start, and its rate against the loop's
+        self._clock_phase = clocks.uniform(0.0, high - low, (q0.shape[0], self.n_boards))
+        self._clock_rate = clocks.uniform(-drift, drift, (q0.shape[0], self.n_boards))
+        self._tick = 0
         # the boards' samples (true motor angle, velocity estimate, current) of the last ticks, newest last
         self._samples = deque(maxlen=int(np.floor(self.age_range[1])) + 2)
         self._last_angle = self.encode(q0)
@@ -116,13 +124,15 @@ class Driver:
         self._velocity = self._velocity + self.velocity_gain * (raw - self._velocity)
         return self._velocity.copy()
 
-    def ages(self, shape) -> np.ndarray | float:
-        """This tick's age of each joint's latest sample, in ticks: one draw per
-        board (its clock's phase against the loop's), or the fixed age."""
+    def ages(self) -> np.ndarray | float:
+        """This tick's age of each joint's latest sample, in ticks: min_ticks
+        plus its board clock's phase against the loop's (wrapping around the
+        span), or the fixed age."""
         low, high = self.age_range
         if low == high:
             return low
-        return self.per_board(self._age_rng.uniform(low, high, (shape[0], self.n_boards)))
+        phase = np.mod(self._clock_phase + self._clock_rate * self._tick, high - low)
+        return self.per_board(low + phase)
 
     def _sample(self, state: State):
         """The boards sample the motor (angle, velocity estimate, current) on
@@ -131,7 +141,8 @@ class Driver:
         while the history is shorter)."""
         estimate = self._estimate_velocity(self.encode(state.qm), state.vm)
         self._samples.append((state.qm, estimate, state.current))
-        age = self.ages(state.qm.shape)
+        age = self.ages()
+        self._tick += 1
         if np.all(age == 0.0):
             return self._samples[-1]
         whole = np.floor(age).astype(int)

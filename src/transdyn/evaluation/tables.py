@@ -346,18 +346,20 @@ def hyperparameters_digest(hyperparameters: dict) -> str:
 
 
 #: the columns of a convergence check (bench/bench_convergence.py --record)
-CHECK_COLUMNS = ("method", "cell", "hyperparameters_digest", "score_1x", "score_4x", "gap", "mse_gap",
+CHECK_COLUMNS = ("method", "cell", "hyperparameters_digest", "data_digest", "score_1x", "score_4x", "gap", "mse_gap",
                  "fit_s_1x", "fit_s_4x", "converged_1x", "git_commit", "date")
 
 
 def convergence_table(models: pd.DataFrame, check: pd.DataFrame | None = None,
-                      hyperparameters: dict | None = None) -> pd.DataFrame:
+                      hyperparameters: dict | None = None, data_digest: str | None = None) -> pd.DataFrame:
     """Per method: models, converged, not_converged, unknown, max_tail_improvement;
     with a convergence check (bench_convergence's record) and the run's
     {method: hyper-parameters}, also check_cells and worst_gap_4x: how many
     sample cells 4x the maximum and the patience were measured on at exactly
-    these hyper-parameters, and the largest relative score gap among them
-    (NaN: not checked at these hyper-parameters)."""
+    these hyper-parameters and on this run's data (`data_digest`,
+    fingerprint.recording_digest), and the largest relative score gap among
+    them (NaN: not checked at these hyper-parameters on these data; a record
+    without a data digest, or a run whose data have none, is never a match)."""
     flags = models["converged"]
     frame = models.assign(is_true=flags.map(lambda v: _is_known(v) and bool(v)), is_false=flags.map(is_unconverged),
                           tail=pd.to_numeric(models["tail_improvement"], errors="coerce"))
@@ -372,7 +374,9 @@ def convergence_table(models: pd.DataFrame, check: pd.DataFrame | None = None,
         # an ensemble's members are nn fits: nn's check speaks for them when their settings are nn's
         checked, hp = ("nn", {k: v for k, v in hp.items() if k != "n_members"}) if method == "nn-ensemble" \
             else (method, hp)
-        mine = check[(check["method"] == checked) & (check["hyperparameters_digest"] == hyperparameters_digest(hp))]
+        same_data = check["data_digest"] == data_digest if "data_digest" in check and data_digest else False
+        mine = check[(check["method"] == checked) & (check["hyperparameters_digest"] == hyperparameters_digest(hp))
+                     & same_data]
         if len(mine):
             rows.append(dict(method=method, check_cells=len(mine), worst_gap_4x=float(mine["gap"].max()),
                              check_commit=mine["git_commit"].iloc[0]))

@@ -10,10 +10,23 @@ variational posterior over u = f(Z) is whitened, q_mu (M, 9) and full
 q_sqrt (9, M, M). Gaussian likelihood with one noise variance per output,
 as independent per-output GPs would have.
 
-Training: Adam on the minibatch ELBO; every minibatch of windows is gathered
-from `Windows.inputs(rows)`, because at p = 1000 the window matrix (input_dim
-3012) does not fit in memory. Learners predict the standardized change
-z = scale_change(y_{t+p} - y_t) from x = scale_inputs(inputs).
+Training, two ways (`optimizer`):
+
+- "collapsed": for a Gaussian likelihood the ELBO's maximum over q(u), given
+  Z and the hyper-parameters, is analytic (Titsias 2009; Hensman, Fusi and
+  Lawrence 2013): the collapsed bound that GPflow's SGPR optimizes, here one
+  per output over the shared Z. Z and the hyper-parameters are fitted on
+  that bound over a seeded subsample of `n_subsample` training windows by
+  L-BFGS-B (GPflow's Scipy optimizer) to its own tolerance; then the optimal
+  whitened q(u) follows over *all* training windows in one streamed pass. The
+  model is the same SVGP (q_mu, q_sqrt, the same predictions).
+- "stochastic": Adam (and optionally natural gradients on q(u)) on the
+  minibatch ELBO, checked on validation data by the plateau rule: the paper's.
+
+Every batch of windows is gathered from `Windows.inputs(rows)`, because at
+p = 1000 the window matrix (input_dim 3012) does not fit in memory. Learners
+predict the standardized change z = scale_change(y_{t+p} - y_t) from
+x = scale_inputs(inputs).
 
 Prediction: the posterior mean is a fixed linear map of kernel values,
 mean_l(x) = k_l(x, Z) alpha_l with alpha_l = Lmm_l^-T q_mu_l, so after fitting
@@ -136,6 +149,64 @@ def negative_elbo(model, x, z):
     return model.prior_kl() - scale * expected
 
 
+def negative_collapsed_bound(model, x, z):
+    """-(sum over outputs of the collapsed bound): x (N, D), z (N, L) tensors -> scalar.
+
+    Per output l, with Q = K_nm K_mm^-1 K_mn and noise s_l (Titsias 2009;
+    GPflow's SGPR.elbo, one kernel and noise per output over the shared Z):
+    log N(z_l | 0, Q + s_l I) - tr(K_nn - Q) / (2 s_l). Computed through
+    A = L_mm^-1 K_mn / sqrt(s) and B = I + A A^T, batched over the outputs.
+    """
+    import tensorflow as tf  # heavy: TensorFlow, imported where used
+
+    kmm, kmn, knn = se_ard_covariances(model, x)
+    noise = tf.broadcast_to(model.likelihood.variance, [tf.shape(kmm)[0]])       # (L,)
+    root = tf.sqrt(noise)[:, None, None]
+    a = tf.linalg.triangular_solve(tf.linalg.cholesky(kmm), kmn, lower=True) / root   # (L, M, N)
+    m = tf.shape(kmm)[1]
+    chol_b = tf.linalg.cholesky(tf.eye(m, dtype=a.dtype)[None] + tf.matmul(a, a, transpose_b=True))
+    y = tf.transpose(z)                                                          # (L, N)
+    c = tf.linalg.triangular_solve(chol_b, tf.einsum("lmn,ln->lm", a, y)[:, :, None], lower=True)[:, :, 0]
+    c = c / tf.sqrt(noise)[:, None]
+    n = tf.cast(tf.shape(x)[0], a.dtype)
+    bound = (-0.5 * n * np.log(2 * np.pi) * tf.cast(tf.shape(kmm)[0], a.dtype)
+             - tf.reduce_sum(tf.math.log(tf.linalg.diag_part(chol_b)))
+             - 0.5 * n * tf.reduce_sum(tf.math.log(noise))
+             - 0.5 * tf.reduce_sum(tf.square(y) / noise[:, None])
+             + 0.5 * tf.reduce_sum(tf.square(c))
+             - 0.5 * tf.reduce_sum(knn / noise[:, None])
+             + 0.5 * tf.reduce_sum(tf.square(a)))
+    return -bound
+
+
+def optimal_whitened_q(arrays: dict, noise: np.ndarray, batches) -> tuple[np.ndarray, np.ndarray]:
+    """The q(v) that maximizes the ELBO for fixed Z and hyper-parameters, over
+    every (x (b, D), z (b, L)) batch of `batches`, streamed: with
+    A = L_mm^-1 K_mn per output, S^-1 = I + A A^T / s and q_mu = S A z / s.
+    -> q_mu (M, L), q_sqrt (L, M, M) (lower Cholesky factors of S)."""
+    m, n_out = arrays["z"].shape[0], arrays["variance"].shape[0]
+    chol = np.stack([np.linalg.cholesky(se_ard(arrays, l, arrays["z"]) + _jitter() * np.eye(m))
+                     for l in range(n_out)])
+    gram, moment = np.zeros((n_out, m, m)), np.zeros((n_out, m))
+    for x, z in batches:
+        k = se_ard_all(arrays, x).transpose(1, 2, 0)                            # (L, M, b)
+        for l in range(n_out):
+            a = solve_triangular(chol[l], k[l], lower=True, check_finite=False)
+            gram[l] += a @ a.T
+            moment[l] += a @ z[:, l]
+    q_mu, q_sqrt = np.empty((m, n_out)), np.empty((n_out, m, m))
+    for l in range(n_out):
+        precision = np.eye(m) + gram[l] / noise[l]
+        q_mu[:, l] = np.linalg.solve(precision, moment[l] / noise[l])
+        q_sqrt[l] = np.linalg.cholesky(np.linalg.inv(precision))
+    return q_mu, q_sqrt
+
+
+def _jitter() -> float:
+    import gpflow  # heavy: GPflow (TensorFlow), imported where used
+    return float(gpflow.config.default_jitter())
+
+
 def unconstrained_values(model) -> dict[str, np.ndarray]:
     """{parameter path: unconstrained value} of every parameter, in a fixed order.
 
@@ -159,6 +230,14 @@ def assign_unconstrained(model, values: dict[str, np.ndarray]) -> None:
         param.unconstrained_variable.assign(values[name])
 
 
+def kernel_arrays(model) -> dict[str, np.ndarray]:
+    """The kernels and Z as numpy arrays: z (M, D), inv_lengthscale (L, D), variance (L,)."""
+    kernels = model.kernel.kernels
+    return dict(z=model.inducing_variable.inducing_variable.Z.numpy(),
+                inv_lengthscale=np.stack([1.0 / k.lengthscales.numpy() for k in kernels]),
+                variance=np.array([float(k.variance.numpy()) for k in kernels]))
+
+
 def posterior_mean_arrays(model) -> dict[str, np.ndarray]:
     """The posterior mean of a whitened shared-Z SVGP as numpy arrays:
     z (M, D), inv_lengthscale (L, D), variance (L,), alpha (L, M), where
@@ -166,13 +245,11 @@ def posterior_mean_arrays(model) -> dict[str, np.ndarray]:
     import gpflow  # heavy: GPflow (TensorFlow), imported where used
     if not isinstance(model.mean_function, gpflow.mean_functions.Zero):
         raise ValueError("posterior_mean_arrays assumes GPflow's zero mean function")
-    kernels = model.kernel.kernels
-    z = model.inducing_variable.inducing_variable.Z.numpy()
-    arrays = dict(z=z, inv_lengthscale=np.stack([1.0 / k.lengthscales.numpy() for k in kernels]),
-                  variance=np.array([float(k.variance.numpy()) for k in kernels]))
+    arrays = kernel_arrays(model)
+    z = arrays["z"]
     q_mu, jitter = model.q_mu.numpy(), gpflow.config.default_jitter()
-    alpha = np.empty((len(kernels), z.shape[0]))
-    for l in range(len(kernels)):
+    alpha = np.empty((len(arrays["variance"]), z.shape[0]))
+    for l in range(len(arrays["variance"])):
         kmm = se_ard(arrays, l, z) + jitter * np.eye(z.shape[0])
         chol = np.linalg.cholesky(kmm)
         alpha[l] = solve_triangular(chol.T, q_mu[:, l], lower=False)
@@ -201,12 +278,7 @@ def posterior_variance_arrays(model) -> dict[str, np.ndarray]:
 def posterior_variance(arrays: dict, x: np.ndarray) -> np.ndarray:
     """Latent variance (n, L) of q(f(x)) from posterior_mean_arrays plus
     posterior_variance_arrays' q, for x (n, D)."""
-    z, w = arrays["z"], arrays["inv_lengthscale"] ** 2
-    n_out, m = arrays["alpha"].shape
-    cross = (x @ (z[None] * w[:, None, :]).reshape(n_out * m, -1).T).reshape(x.shape[0], n_out, m)
-    sq = np.maximum(((x * x) @ w.T)[:, :, None] + ((z * z) @ w.T).T[None] - 2.0 * cross, 0.0)
-    k = arrays["variance"][None, :, None] * np.exp(-0.5 * sq)            # (n, L, M)
-    k = k.transpose(1, 0, 2)                                              # (L, n, M)
+    k = se_ard_all(arrays, x).transpose(1, 0, 2)                         # (L, n, M)
     return arrays["variance"][None, :] + ((k @ arrays["q"]) * k).sum(axis=2).T
 
 
@@ -225,18 +297,24 @@ def posterior_mean(arrays: dict, x: np.ndarray) -> np.ndarray:
     with w = 1 / lengthscale^2: |x - z|^2_w = x^2 w - 2 x (z w)^T + z^2 w, so
     the work is one (n, D) x (D, L M) product and nothing (n, D)-sized is
     built per output (D is about 3000 at p = 1000)."""
-    z, w, alpha = arrays["z"], arrays["inv_lengthscale"] ** 2, arrays["alpha"]
-    n_out, m = alpha.shape
+    return np.einsum("nlm,lm->nl", se_ard_all(arrays, x), arrays["alpha"])
+
+
+def se_ard_all(arrays: dict, x: np.ndarray) -> np.ndarray:
+    """k_l(x, Z) of every output at once: (n, D) -> (n, L, M), the ARD squared
+    distance expanded into products with w = 1 / lengthscale^2:
+    |x - z|^2_w = x^2 w - 2 x (z w)^T + z^2 w."""
+    z, w = arrays["z"], arrays["inv_lengthscale"] ** 2
+    n_out, m = w.shape[0], z.shape[0]
     zw = (z[None] * w[:, None, :]).reshape(n_out * m, -1)               # (L M, D)
     cross = (x @ zw.T).reshape(x.shape[0], n_out, m)                     # (n, L, M)
-    sq = (x * x) @ w.T                                                   # (n, L)
-    sq = np.maximum(sq[:, :, None] + ((z * z) @ w.T).T[None] - 2.0 * cross, 0.0)
-    k = arrays["variance"][None, :, None] * np.exp(-0.5 * sq)            # (n, L, M)
-    return np.einsum("nlm,lm->nl", k, alpha)
+    sq = np.maximum(((x * x) @ w.T)[:, :, None] + ((z * z) @ w.T).T[None] - 2.0 * cross, 0.0)
+    return arrays["variance"][None, :, None] * np.exp(-0.5 * sq)
 
 
 INITS = ("random", "kmeans")
 DEVICES = ("auto", "cpu", "cuda")
+OPTIMIZERS = ("collapsed", "stochastic")
 
 
 def tf_device(name: str, gpus: list) -> str:
@@ -289,6 +367,17 @@ class SparseVariationalGP(Method):
     predicts a distribution (the latent variance plus the likelihood's noise).
 
     Hyper-parameters:
+      optimizer      "stochastic": minibatch ELBO by Adam (the paper's) and
+                     the plateau rule; "collapsed": Z and the hyper-parameters
+                     by L-BFGS-B on the collapsed bound of a subsample, then
+                     the optimal q(u) over every training window (module doc).
+      n_subsample    collapsed: training windows of the bound (seeded subset).
+      max_iterations collapsed: the most L-BFGS-B iterations (it stops at its
+                     own tolerance first; reaching this is "not converged").
+      tolerance      collapsed: L-BFGS-B stops when an iteration changes the
+                     bound by less than this fraction (scipy's ftol).
+      train_inducing collapsed: optimize Z with the hyper-parameters (True),
+                     or keep it at its initial points (`init`).
       n_inducing     inducing points M (paper 1000), initialized at a seeded
                      random subset of the standardized training inputs.
       batch_size     minibatch of the ELBO (paper 1000).
@@ -323,10 +412,16 @@ class SparseVariationalGP(Method):
                  learning_rate: float = 0.01, eval_every: int = 100, patience: int = 5,
                  n_eval: int = 4096, lengthscale: float = 1.0, noise_variance: float = 0.1,
                  predict_batch: int = 1024, natgrad_gamma: float | None = None, init: str = "random",
-                 lr_factor: float = 0.3, lr_cuts: int = 2, min_delta: float = 0.002, device: str = "auto"):
+                 lr_factor: float = 0.3, lr_cuts: int = 2, min_delta: float = 0.002, device: str = "auto",
+                 optimizer: str = "stochastic", n_subsample: int = 4096, max_iterations: int = 1000,
+                 tolerance: float = 1e-7, train_inducing: bool = True):
         if init not in INITS:
             raise ValueError(f"svgp: init must be one of {INITS}, got {init!r}")
-        super().__init__(seed, n_inducing=n_inducing, batch_size=batch_size, n_steps=n_steps,
+        if optimizer not in OPTIMIZERS:
+            raise ValueError(f"svgp: optimizer must be one of {OPTIMIZERS}, got {optimizer!r}")
+        super().__init__(seed, optimizer=optimizer, n_subsample=n_subsample, max_iterations=max_iterations,
+                         tolerance=tolerance, train_inducing=train_inducing,
+                         n_inducing=n_inducing, batch_size=batch_size, n_steps=n_steps,
                          learning_rate=learning_rate, eval_every=eval_every, patience=patience,
                          n_eval=n_eval, lengthscale=lengthscale, noise_variance=noise_variance,
                          predict_batch=predict_batch, natgrad_gamma=natgrad_gamma, init=init,
@@ -366,7 +461,10 @@ class SparseVariationalGP(Method):
         self.model_ = self._new_model(initial_inducing(train, self.stats_, m, hp["init"], rng))
         eval_rows = np.sort(rng.choice(validation.n, size=min(int(hp["n_eval"]), validation.n), replace=False))
         with tf.device(tf_device(hp["device"], tf.config.list_physical_devices("GPU"))):
-            self._optimize(train, validation, eval_rows, rng)
+            if hp["optimizer"] == "collapsed":
+                self._collapse(train, validation, eval_rows, rng)
+            else:
+                self._optimize(train, validation, eval_rows, rng)
         self.posterior_ = posterior_mean_arrays(self.model_)
 
     def _new_model(self, inducing: np.ndarray):
@@ -450,6 +548,48 @@ class SparseVariationalGP(Method):
         if best is not None:
             assign_unconstrained(self.model_, best)
         self.convergence_ = plateau.convergence()
+
+    def _collapse(self, train: Windows, validation: Windows, eval_rows: np.ndarray,
+                  rng: np.random.Generator) -> None:
+        """L-BFGS-B on the collapsed bound of a seeded subsample (Z, kernels,
+        noise), to scipy's own tolerance or max_iterations; then q(u) at its
+        optimum over every training window (optimal_whitened_q)."""
+        import gpflow  # heavy: GPflow (TensorFlow), imported where used
+        import tensorflow as tf
+
+        hp, model = self.hyperparameters, self.model_
+        rows = np.sort(rng.choice(train.n, size=min(int(hp["n_subsample"]), train.n), replace=False))
+        x = tf.constant(self.stats_.scale_inputs(train.inputs(rows)))
+        z = tf.constant(self.stats_.scale_change(train.targets(rows) - train.current(rows)))
+        gpflow.set_trainable(model.q_mu, False)
+        gpflow.set_trainable(model.q_sqrt, False)
+        gpflow.set_trainable(model.inducing_variable, bool(hp["train_inducing"]))
+        start = time.perf_counter()
+        result = gpflow.optimizers.Scipy().minimize(
+            lambda: negative_collapsed_bound(model, x, z), model.trainable_variables, method="L-BFGS-B",
+            options=dict(maxiter=int(hp["max_iterations"]), ftol=float(hp["tolerance"])),
+            tf_fun_args=dict(autograph=False))
+        noise = np.broadcast_to(np.asarray(model.likelihood.variance.numpy(), float), (train.output_dim,))
+        q_mu, q_sqrt = optimal_whitened_q(kernel_arrays(model), noise, self._scaled_batches(train))
+        model.q_mu.assign(q_mu)
+        model.q_sqrt.assign(q_sqrt)
+        self._mean_fn = None
+        self.training_log_.append(dict(step=int(result.nit), elbo=-float(result.fun),
+                                       validation_mse=self._validation_mse(validation, eval_rows),
+                                       seconds=time.perf_counter() - start))
+        self.convergence_ = dict(
+            converged=bool(result.success), tail_improvement=None, iterations=int(result.nit),
+            max_iterations=int(hp["max_iterations"]), n_subsample=int(rows.size),
+            criterion=(f"L-BFGS-B on the collapsed bound of {rows.size} windows: {str(result.message)} after "
+                       f"{result.nit} iterations; q(u) optimal over all {train.n} training windows"))
+
+    def _scaled_batches(self, train: Windows):
+        """(x, z) of every training window, standardized, in predict_batch rows."""
+        size = int(self.hyperparameters["predict_batch"])
+        for lo in range(0, train.n, size):
+            rows = np.arange(lo, min(lo + size, train.n))
+            yield (self.stats_.scale_inputs(train.inputs(rows)),
+                   self.stats_.scale_change(train.targets(rows) - train.current(rows)))
 
     def _validation_mse(self, validation: Windows, rows: np.ndarray) -> float:
         """Mean squared error of the standardized change on the given validation rows."""

@@ -62,7 +62,7 @@ def _per_dataset_figures(key: str, draw, outputs: dict, config: dict) -> None:
         draw(outputs[key][dataset], f"{dataset}, {report.caption(config)}", dataset)
 
 
-def _csv_tables(every_df, every_model, shift_paths, config: dict, check_path) -> tuple[dict, dict]:
+def _csv_tables(every_df, every_model, shift_paths, config: dict, check_path, data_digest=None) -> tuple[dict, dict]:
     """({table key: DataFrame} of every table the rule writes but the per-dataset
     ones, {table key: the DataFrame report.html shows instead} where that differs)."""
     metric = config["report"]["rank_metric"]
@@ -73,7 +73,7 @@ def _csv_tables(every_df, every_model, shift_paths, config: dict, check_path) ->
     check = pd.read_csv(check_path) if check_path else None
     hyperparameters = {name: entry["hyperparameters"] for name, entry in config["methods"].items()}
     csv = {"summary": long_tables.summary_table(every_df), "transfer_gap": long_tables.transfer_gap(every_df),
-           "convergence": long_tables.convergence_table(every_model, check, hyperparameters),
+           "convergence": long_tables.convergence_table(every_model, check, hyperparameters, data_digest),
            "diverged": long_tables.diverged_table(every_df, metric),
            "calibration": long_tables.calibration_table(every_df),
            "cost": long_tables.cost_table(every_df, every_model, metric), "shift": shift,
@@ -115,7 +115,8 @@ def _captions(captions: dict | None, config: dict) -> tuple[dict, dict]:
     return figure, table
 
 
-def aggregate(errors, runs, outputs: dict, config: dict, manifest=None, captions=None, shift=(), check=()) -> None:
+def aggregate(errors, runs, outputs: dict, config: dict, manifest=None, captions=None, shift=(), check=(),
+              data_digest=None) -> None:
     """rule aggregate: every output of reporting.outputs' aggregate entries,
     report.html last, then the report's MLflow run.
 
@@ -124,13 +125,15 @@ def aggregate(errors, runs, outputs: dict, config: dict, manifest=None, captions
     sections; manifest: the data manifest, whose input hashes the report
     prints; captions: {output key: reStructuredText} (workflow/report/);
     shift: the shift CSVs (rule shift); check: [bench_convergence's record]
-    or [], whose 4x checks at this run's hyper-parameters join the
-    convergence table."""
+    or [], whose 4x checks at this run's hyper-parameters and on its data
+    (data_digest: fingerprint.recording_digest of the run's config) join
+    the convergence table."""
     every_df, every_model, reliability = long_tables.result_tables(errors)
     block = primary_block(config)
     df, models = every_df[every_df["block"] == block], every_model[every_model["block"] == block]
     results = [_dataset_results(df, models, d, outputs, config) for d in config["benchmark"]["datasets"]]
-    tables, shown = _csv_tables(every_df, every_model, list(shift), config, (list(check) or [None])[0])
+    tables, shown = _csv_tables(every_df, every_model, list(shift), config, (list(check) or [None])[0],
+                                data_digest)
     for key in ("ranks", "findings", "gap_intervals", "best_pair"):
         tables[key] = pd.concat([r[key] for r in results], ignore_index=True)
     correlations = [r["rank_correlation"] for r in results]
