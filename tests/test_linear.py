@@ -138,18 +138,25 @@ def test_linear_is_least_squares_at_history_10(medium_splits, p, h, avg):
         np.testing.assert_array_less(np.abs(ours / exact - 1.0), 0.02, err_msg=f"{split}: {ours} vs {exact}")
 
 
-def test_ridge_scaled_by_windows_is_what_failed(medium_splits):
+def test_a_ridge_scaled_by_windows_shrinks_and_moves_the_error_little(medium_splits):
     # The former default, a ridge of 1e-6 per window, shrinks the directions
-    # that carry velocity in a 10-step history. How much that costs depends on
-    # the data: +19 % angle error on the rigid emulator this test was written
-    # on, +0.5 % on the current one (belts, latency, a filtered velocity
-    # estimate). It never beats least squares on the iid test set.
+    # that carry velocity in a 10-step history. What that costs depends on the
+    # data: +19 % angle error against least squares on the rigid emulator this
+    # test was written on, +0.5 % on the one with belts, latency and a filtered
+    # velocity estimate, and -1.9 % (a small gain) on the current one, whose
+    # history columns are nearly, not exactly, collinear. So least squares
+    # (ridge 0) is the default for being the estimator the paper names, not
+    # for a score; the scaled ridge is a real shrinkage that moves the iid
+    # angle error by a few % at most.
     train = _windows(medium_splits, "training", p=10, h=10)
     stats = compute_standardization(train)
-    old = LinearRidge(ridge=1e-6 * train.n).fit(train, _windows(medium_splits, "validation", p=10, h=10), stats)
+    validation = _windows(medium_splits, "validation", p=10, h=10)
+    old = LinearRidge(ridge=1e-6 * train.n).fit(train, validation, stats)
+    plain = LinearRidge().fit(train, validation, stats)
     test = _windows(medium_splits, "test_iid", p=10, h=10)
     angle = _channel_errors(old.predict_windows(test), test)[0] / _lstsq_errors(train, stats, test)[0]
-    assert angle > 1.0, angle
+    assert 0.9 < angle < 1.25, angle
+    assert np.linalg.norm(old.weights_) < np.linalg.norm(plain.weights_)
 
 
 def test_ridge_is_absolute_and_jitter_escalates(small_splits):
@@ -251,6 +258,11 @@ def test_linear_equals_least_squares_on_a_design_built_by_hand(small_splits):
     by_hand = np.array([test_obs[r, t] + row(test_obs[r], test_act[r], t) @ weights for r, t in zip(rollouts, starts)])
     predicted = model.predict_windows(test)
     scale = np.abs(by_hand - test.current(np.arange(test.n))).mean(axis=0)   # the change being predicted
-    # measured: 1.1e-6 of the mean predicted change at worst (the Cholesky solve of the normal
-    # equations against lstsq's SVD on correlated history columns); a wrong window or column is O(1)
-    assert np.max(np.abs(predicted - by_hand) / scale) < 1e-5
+    # measured: 3.4e-3 of the mean predicted change at worst, on a velocity (1.1e-6 on the
+    # emulator before its driver timing was corrected, whose reported velocity was an exact
+    # linear filter of the reported angles, so that the history columns were exactly collinear
+    # and every solver agreed on the test windows; the board now filters its own samples,
+    # which are then aged and encoded, so the columns are nearly collinear and the Cholesky
+    # solve of the normal equations and lstsq's SVD part along the weak direction; the 99.9th
+    # percentile is 1.1e-4); a wrong window or column is O(1)
+    assert np.max(np.abs(predicted - by_hand) / scale) < 1e-2
