@@ -170,16 +170,19 @@ def main() -> None:
 
 
 def record_markdown(record) -> str:
-    """The record as the README shows it: one row per (method, cell), in the record's order."""
+    """The record as the README shows it: one row per (method, cell, data), in the record's order;
+    `data` is the recording digest it was measured on ("older" for rows from before digests)."""
     lines = ["| learner | cell (p, h, inputs) | score 1x | score 4x | gap | MSE gap | fit 1x / 4x [s] "
-             "| checks 1x / 4x | in-run verdict (1x) | within 5 % | commit |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in record.itertuples():
+             "| checks 1x / 4x | in-run verdict (1x) | within 5 % | data | commit |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    digests = record["data_digest"] if "data_digest" in record else [None] * len(record)
+    for r, digest in zip(record.itertuples(), digests):
         verdict = "converged" if r.converged_1x is True or str(r.converged_1x) == "True" else "**not converged**"
+        data = digest if isinstance(digest, str) and digest else "older"
         lines.append(f"| {r.method} | {r.cell.replace(',', ', ')} | {r.score_1x:.4g} | {r.score_4x:.4g} "
                      f"| {100 * r.gap:.1f} % | {100 * r.mse_gap:.1f} % | {r.fit_s_1x:.0f} / {r.fit_s_4x:.0f} "
                      f"| {r.checks_1x} / {r.checks_4x} | {verdict} | {'yes' if r.gap <= TOLERANCE else '**no**'} "
-                     f"| {r.git_commit} |")
+                     f"| {data} | {r.git_commit} |")
     return "\n".join(lines)
 
 

@@ -90,7 +90,8 @@ def test_learners_report_and_persist_convergence(small_splits, tmp_path):
     assert sgd.convergence_["converged"] is False
     # the kept weights are the best check's: the validation loss of the saved model is the curve's minimum
     rows = np.arange(val.n)
-    assert sgd._validation_loss(val, rows[:20000]) == pytest.approx(min(losses), rel=1e-9) or val.n > 20000
+    assert sgd._validation_loss(sgd._validation_set(val, rows[:20000]), sgd.weights_) == pytest.approx(
+        min(losses), rel=1e-9) or val.n > 20000
     sgd.save(tmp_path / "m")
     assert Method.load(tmp_path / "m").convergence_ == sgd.convergence_
     # long enough to plateau: early stopping ends it and it counts as converged

@@ -204,7 +204,20 @@ def test_sgd_keeps_the_weights_of_its_best_validation_check(small_splits):
     best = int(np.argmin(losses))
     assert best < len(losses) - 1 and losses[-1] > losses[best]     # it ran past its best check
     rows = np.arange(val.n)
-    assert model._validation_loss(val, rows) == pytest.approx(losses[best], rel=1e-12)
+    assert model._validation_loss(model._validation_set(val, rows), model.weights_) == pytest.approx(
+        losses[best], rel=1e-12)
+
+
+def test_sgd_validation_gathered_once_or_at_every_check_gives_the_same_fit(small_splits):
+    """cache_mb only decides whether the validation design is gathered once:
+    with it 0 (gathered at every check) the fit is the same, bit for bit."""
+    train, val = _windows(small_splits, "training"), _windows(small_splits, "validation")
+    stats = compute_standardization(train)
+    settings = dict(max_epochs=20, patience=2, lr=0.05, max_batches_per_epoch=20)
+    cached = LinearSGD(**settings).fit(train, val, stats)
+    gathered = LinearSGD(cache_mb=0, **settings).fit(train, val, stats)
+    assert np.array_equal(cached.weights_, gathered.weights_)
+    assert [e["val_loss"] for e in cached.training_log_] == [e["val_loss"] for e in gathered.training_log_]
 
 
 def test_validation_score_is_the_mean_error_against_the_target(small_splits):

@@ -151,17 +151,18 @@ class LinearSGD(_LinearBase):
     validation loss plateaus. Hyper-parameters: lr, batch_size, max_epochs
     (the most epochs, i.e. validation checks), max_batches_per_epoch (None = a
     full pass), validation_windows, the plateau rule's patience, lr_factor,
-    lr_cuts, min_delta (methods/plateau.py), and weight_average: the decay of
+    lr_cuts, min_delta (methods/plateau.py), weight_average: the decay of
     the moving average of the weights that is validated and kept (as nn's;
-    null: the iterate itself)."""
+    null: the iterate itself), and cache_mb: the validation design is
+    gathered once where it fits in that many MB (else at every check)."""
 
     def __init__(self, seed=0, lr=1e-3, batch_size=512, max_epochs=20, patience=3,
                  max_batches_per_epoch=None, validation_windows=20000, lr_factor=0.3, lr_cuts=2,
-                 min_delta=0.002, weight_average=None):
+                 min_delta=0.002, weight_average=None, cache_mb=1024):
         super().__init__(seed=seed, lr=lr, batch_size=batch_size, max_epochs=max_epochs,
                          patience=patience, max_batches_per_epoch=max_batches_per_epoch,
                          validation_windows=validation_windows, lr_factor=lr_factor, lr_cuts=lr_cuts,
-                         min_delta=min_delta, weight_average=weight_average)
+                         min_delta=min_delta, weight_average=weight_average, cache_mb=cache_mb)
         if not 0.0 <= float(weight_average or 0.0) < 1.0:
             raise ValueError(f"linear-sgd: weight_average must be in [0, 1), got {weight_average}")
         self._plateau()   # a bad plateau setting is refused at construction
@@ -169,10 +170,23 @@ class LinearSGD(_LinearBase):
     def _plateau(self) -> Plateau:
         return Plateau.from_hyperparameters(self.hyperparameters, self.hyperparameters["max_epochs"])
 
-    def _validation_loss(self, validation: Windows, rows, weights=None) -> float:
-        x = _design(self.stats_, validation.inputs(rows))
-        weights = self.weights_ if weights is None else weights
-        return float(np.mean((x @ weights - self._scaled_target(validation, rows)) ** 2))
+    def _validation_set(self, validation: Windows, rows):
+        """() -> (design, scaled target) of the validation rows: gathered once
+        where both fit in cache_mb (the checks then cost a product), else anew
+        at each call (p = 1000 raw windows are ~3,000 wide)."""
+        def gather():
+            return _design(self.stats_, validation.inputs(rows)), self._scaled_target(validation, rows)
+
+        megabytes = rows.size * (validation.input_dim + 1 + validation.output_dim) * 8 / 2**20
+        if megabytes > float(self.hyperparameters["cache_mb"]):
+            return gather
+        cached = gather()
+        return lambda: cached
+
+    @staticmethod
+    def _validation_loss(validation_set, weights) -> float:
+        x, target = validation_set()
+        return float(np.mean((x @ weights - target) ** 2))
 
     def _epoch(self, train: Windows, rng, adam: "_Adam", average: "_Average") -> float:
         hp, losses = self.hyperparameters, []
@@ -190,6 +204,7 @@ class LinearSGD(_LinearBase):
         hp = self.hyperparameters
         self.weights_ = np.zeros((train.input_dim + 1, 9))
         val_rows = _training_rows(validation, hp["validation_windows"], rng)
+        validation_set = self._validation_set(validation, val_rows)
         lr = float(hp["lr"])
         adam, plateau = _Adam(self.weights_.shape, lr), self._plateau()
         average = _Average(self.weights_, hp["weight_average"])
@@ -197,7 +212,7 @@ class LinearSGD(_LinearBase):
         for epoch in range(int(hp["max_epochs"])):
             start = time.perf_counter()
             train_loss = self._epoch(train, rng, adam, average)
-            val_loss = self._validation_loss(validation, val_rows, average.weights)
+            val_loss = self._validation_loss(validation_set, average.weights)
             self.training_log_.append(dict(epoch=epoch, train_loss=train_loss, val_loss=val_loss,
                                            learning_rate=adam.lr, seconds=time.perf_counter() - start))
             step = plateau.observe(val_loss)
