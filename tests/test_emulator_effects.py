@@ -247,7 +247,8 @@ def test_command_latency_shifts_the_measured_torque_by_exactly_k_ticks(ticks):
 @pytest.mark.parametrize("ticks", [1, 2])
 def test_measurement_latency_shifts_every_measurement_by_exactly_k_ticks(ticks):
     base, _ = emulator.record("GPs", _open_loop(measurement_latency=False))
-    late, _ = emulator.record("GPs", _open_loop(measurement_latency={"min_ticks": ticks, "max_ticks": ticks, "clock_drift": 0.0}))
+    fixed_age = {"min_ticks": ticks, "max_ticks": ticks, "clock_drift": 0.0}
+    late, _ = emulator.record("GPs", _open_loop(measurement_latency=fixed_age))
     for key in ("measured_angles", "measured_velocities", "measured_torques"):
         np.testing.assert_array_equal(late[key][:, ticks:], base[key][:, :-ticks], err_msg=key)
         np.testing.assert_array_equal(late[key][:, :ticks], base[key][:, :1].repeat(ticks, axis=1), err_msg=key)

@@ -185,8 +185,7 @@ def optimal_whitened_q(arrays: dict, noise: np.ndarray, batches) -> tuple[np.nda
     A = L_mm^-1 K_mn per output, S^-1 = I + A A^T / s and q_mu = S A z / s.
     -> q_mu (M, L), q_sqrt (L, M, M) (lower Cholesky factors of S)."""
     m, n_out = arrays["z"].shape[0], arrays["variance"].shape[0]
-    chol = np.stack([np.linalg.cholesky(se_ard(arrays, l, arrays["z"]) + _jitter() * np.eye(m))
-                     for l in range(n_out)])
+    chol = kmm_choleskies(arrays)
     gram, moment = np.zeros((n_out, m, m)), np.zeros((n_out, m))
     for x, z in batches:
         k = se_ard_all(arrays, x).transpose(1, 2, 0)                            # (L, M, b)
@@ -202,9 +201,13 @@ def optimal_whitened_q(arrays: dict, noise: np.ndarray, batches) -> tuple[np.nda
     return q_mu, q_sqrt
 
 
-def _jitter() -> float:
+def kmm_choleskies(arrays: dict) -> np.ndarray:
+    """(L, M, M) lower Cholesky factors Lmm of each output's K(Z, Z) plus
+    GPflow's default jitter (as its Kuu)."""
     import gpflow  # heavy: GPflow (TensorFlow), imported where used
-    return float(gpflow.config.default_jitter())
+    z, jitter = arrays["z"], gpflow.config.default_jitter()
+    return np.stack([np.linalg.cholesky(se_ard(arrays, l, z) + jitter * np.eye(z.shape[0]))
+                     for l in range(arrays["variance"].shape[0])])
 
 
 def unconstrained_values(model) -> dict[str, np.ndarray]:
@@ -246,14 +249,9 @@ def posterior_mean_arrays(model) -> dict[str, np.ndarray]:
     if not isinstance(model.mean_function, gpflow.mean_functions.Zero):
         raise ValueError("posterior_mean_arrays assumes GPflow's zero mean function")
     arrays = kernel_arrays(model)
-    z = arrays["z"]
-    q_mu, jitter = model.q_mu.numpy(), gpflow.config.default_jitter()
-    alpha = np.empty((len(arrays["variance"]), z.shape[0]))
-    for l in range(len(arrays["variance"])):
-        kmm = se_ard(arrays, l, z) + jitter * np.eye(z.shape[0])
-        chol = np.linalg.cholesky(kmm)
-        alpha[l] = solve_triangular(chol.T, q_mu[:, l], lower=False)
-    arrays["alpha"] = alpha
+    q_mu = model.q_mu.numpy()
+    arrays["alpha"] = np.stack([solve_triangular(chol.T, q_mu[:, l], lower=False)
+                                for l, chol in enumerate(kmm_choleskies(arrays))])
     return arrays
 
 
@@ -262,13 +260,11 @@ def posterior_variance_arrays(model) -> dict[str, np.ndarray]:
     with var_l(x) = variance_l + k_l(x, Z) q_l k_l(Z, x), i.e. q_l = Lmm^-T
     (S S^T - I) Lmm^-1 for the whitened q(v) = N(q_mu, S S^T) (the variance
     of posterior_marginals), and noise (L,), the likelihood's variances."""
-    import gpflow  # heavy: GPflow (TensorFlow), imported where used
     arrays = posterior_mean_arrays(model)
-    q_sqrt, jitter = model.q_sqrt.numpy(), gpflow.config.default_jitter()
+    q_sqrt = model.q_sqrt.numpy()
     m = arrays["z"].shape[0]
     q = np.empty((q_sqrt.shape[0], m, m))
-    for l in range(q_sqrt.shape[0]):
-        chol = np.linalg.cholesky(se_ard(arrays, l, arrays["z"]) + jitter * np.eye(m))
+    for l, chol in enumerate(kmm_choleskies(arrays)):
         inv = solve_triangular(chol, np.eye(m), lower=True)                       # Lmm^-1
         q[l] = inv.T @ (q_sqrt[l] @ q_sqrt[l].T - np.eye(m)) @ inv
     noise = np.broadcast_to(np.asarray(model.likelihood.variance.numpy(), dtype=np.float64), (q.shape[0],))
@@ -525,9 +521,7 @@ class SparseVariationalGP(Method):
         step, rows = self._train_step(optimizer, gamma), row_stream(train.n, int(hp["batch_size"]), rng)
         best, losses, start = None, [], time.perf_counter()
         for k in range(1, n_steps + 1):
-            batch = next(rows)
-            x = self.stats_.scale_inputs(train.inputs(batch))
-            z = self.stats_.scale_change(train.targets(batch) - train.current(batch))
+            x, z = self._scaled(train, next(rows))
             losses.append(float(step(x, z)))
             if k % every and k != n_steps:
                 continue
@@ -559,8 +553,7 @@ class SparseVariationalGP(Method):
 
         hp, model = self.hyperparameters, self.model_
         rows = np.sort(rng.choice(train.n, size=min(int(hp["n_subsample"]), train.n), replace=False))
-        x = tf.constant(self.stats_.scale_inputs(train.inputs(rows)))
-        z = tf.constant(self.stats_.scale_change(train.targets(rows) - train.current(rows)))
+        x, z = (tf.constant(a) for a in self._scaled(train, rows))
         gpflow.set_trainable(model.q_mu, False)
         gpflow.set_trainable(model.q_sqrt, False)
         gpflow.set_trainable(model.inducing_variable, bool(hp["train_inducing"]))
@@ -583,18 +576,21 @@ class SparseVariationalGP(Method):
             criterion=(f"L-BFGS-B on the collapsed bound of {rows.size} windows: {str(result.message)} after "
                        f"{result.nit} iterations; q(u) optimal over all {train.n} training windows"))
 
+    def _scaled(self, windows: Windows, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(x, z) of the rows: the standardized inputs and change, what the GP models."""
+        return (self.stats_.scale_inputs(windows.inputs(rows)),
+                self.stats_.scale_change(windows.targets(rows) - windows.current(rows)))
+
     def _scaled_batches(self, train: Windows):
-        """(x, z) of every training window, standardized, in predict_batch rows."""
+        """(x, z) of every training window, in predict_batch rows."""
         size = int(self.hyperparameters["predict_batch"])
         for lo in range(0, train.n, size):
-            rows = np.arange(lo, min(lo + size, train.n))
-            yield (self.stats_.scale_inputs(train.inputs(rows)),
-                   self.stats_.scale_change(train.targets(rows) - train.current(rows)))
+            yield self._scaled(train, np.arange(lo, min(lo + size, train.n)))
 
     def _validation_mse(self, validation: Windows, rows: np.ndarray) -> float:
         """Mean squared error of the standardized change on the given validation rows."""
-        z = self.stats_.scale_change(validation.targets(rows) - validation.current(rows))
-        return float(np.mean(np.square(self._graph_predict_z(self.stats_.scale_inputs(validation.inputs(rows))) - z)))
+        x, z = self._scaled(validation, rows)
+        return float(np.mean(np.square(self._graph_predict_z(x) - z)))
 
     # ---- prediction -----------------------------------------------------------
     def _mean_function(self):
