@@ -39,8 +39,8 @@ import numpy as np
 BUDGET_KEYS = {"nn": ("max_epochs", "patience"),   # nn-ensemble: its members are nn fits
                "eql": ("epochs_phase1", "epochs_phase2", "patience"),
                "linear-sgd": ("max_epochs", "patience"), "svgp": ("n_steps", "patience")}
-#: svgp's collapsed optimizer has no plateau: its check is 4x the subsample of the bound and 4x the iterations
-COLLAPSED_KEYS = ("n_subsample", "max_iterations")
+#: svgp's collapsed optimizer: its check is 4x the subsample of the bound, the iterations and the patience
+COLLAPSED_KEYS = ("n_subsample", "max_iterations", "patience")
 DEFAULT_CELLS = ["1,1,raw", "10,10,raw", "100,1,avg", "1000,10,avg", "1000,1,raw"]
 TOLERANCE = 0.05
 #: where the check is kept for the report's convergence table (report.convergence_check)

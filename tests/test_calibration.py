@@ -97,6 +97,32 @@ def test_ensemble_is_its_members_mean_and_variance(ensemble):
     assert {e["member"] for e in model.training_log_} == {0, 1, 2}
 
 
+def test_member_zero_is_the_cells_nn_model_taken_over(ensemble, small_splits):
+    """An ensemble given the cell's nn model (the same seed and member
+    hyper-parameters) keeps it as member 0 untrained and predicts exactly as
+    the ensemble that trained all its members; another seed is refused."""
+    model, test = ensemble
+    train = Windows(*small_splits["real"]["training"], 10, 1, False)
+    validation = Windows(*small_splits["real"]["validation"], 10, 1, False)
+    stats = compute_standardization(train)
+    member = {k: v for k, v in BUDGET.items() if k != "n_members"}
+    nn_model = get("nn")(seed=0, **member).fit(train, validation, stats)
+    reused = get("nn-ensemble")(seed=0, **BUDGET)
+    reused.reuse_member(nn_model)
+    reused.fit(train, validation, stats)
+    assert reused.members_[0] is nn_model and [m.seed for m in reused.members_] == [0, 1, 2]
+    rows = np.arange(0, test.n, 5)
+    for a, b in zip(model.predict_windows_distribution(test, rows), reused.predict_windows_distribution(test, rows)):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="member 0 can only be an nn model of seed 0"):
+        get("nn-ensemble")(seed=0, **BUDGET).reuse_member(get("nn")(seed=1, **member))
+    other_stats = compute_standardization(Windows(*small_splits["real"]["validation"], 10, 1, False))
+    with pytest.raises(ValueError, match="standardized differently"):
+        stale = get("nn-ensemble")(seed=0, **BUDGET)
+        stale.reuse_member(nn_model)
+        stale.fit(train, validation, other_stats)
+
+
 def test_ensemble_save_load_and_refusals(ensemble, tmp_path):
     model, test = ensemble
     model.save(tmp_path / "ensemble")

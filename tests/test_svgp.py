@@ -264,18 +264,20 @@ def test_the_optimal_q_is_sgprs_compute_qu_whitened_and_makes_the_elbo_the_colla
 
 @pytest.fixture(scope="module")
 def collapsed(small_splits):
-    # a small bound (256 windows, 20 fixed k-means points) that L-BFGS-B finishes in seconds
-    # (164 iterations); from lengthscale 1 its line search ends ABNORMAL after ~30, which
-    # the fit reports as not converged
+    # a small bound (256 windows, 20 k-means points trained with the kernels), checked every 10 iterations
     return _fit(small_splits, False, optimizer="collapsed", n_subsample=256, n_inducing=20, init="kmeans",
-                train_inducing=False, tolerance=1e-6, max_iterations=3000, lengthscale=2.0)
+                train_inducing=True, tolerance=1e-9, max_iterations=3000, eval_every=10, patience=5)
 
 
 def test_collapsed_fit_converges_and_beats_no_change(small_splits, collapsed):
-    """The collapsed fit ends at L-BFGS-B's own tolerance (converged), and
-    predicts better than "no change" by at least the stochastic fit's margin."""
-    assert collapsed.convergence_["converged"] is True, collapsed.convergence_
-    assert collapsed.convergence_["iterations"] < 3000
+    """The collapsed fit ends by the plateau rule or L-BFGS-B's own tolerance
+    (converged), checked on validation every 10 iterations, and predicts
+    better than "no change" by at least the stochastic fit's margin."""
+    convergence = collapsed.convergence_
+    assert convergence["converged"] is True, convergence
+    assert convergence["iterations"] < 3000 and convergence["n_subsample"] == 256
+    steps = [entry["step"] for entry in collapsed.training_log_]
+    assert steps[:-1] == list(range(10, 10 * len(steps), 10)) and len(steps) == convergence["checks"] >= 6
     test = _windows(small_splits, "test_iid", False)
     rows = np.arange(test.n)
     target = test.targets(rows)
@@ -285,8 +287,20 @@ def test_collapsed_fit_converges_and_beats_no_change(small_splits, collapsed):
     # the same SVGP: one shared Z, q(u) whitened, and the numpy mean equals the graph's
     val = _windows(small_splits, "validation", False)
     x = collapsed.stats_.scale_inputs(val.inputs(np.arange(0, val.n, 7)))
-    # (float64 round-off of two operation orders, amplified by Kmm's conditioning at fixed Z)
+    # (float64 round-off of two operation orders, amplified by Kmm's conditioning)
     np.testing.assert_allclose(collapsed._predict_z(x), collapsed._graph_predict_z(x), rtol=1e-6, atol=1e-8)
+
+
+def test_the_collapsed_fit_stops_at_its_plateau(small_splits):
+    """patience 1 and min_delta 0.5: the second check does not improve by
+    half, so the plateau rule stops L-BFGS-B there (20 iterations, converged)."""
+    model = _fit(small_splits, False, optimizer="collapsed", n_subsample=128, n_inducing=10, init="kmeans",
+                 train_inducing=True, max_iterations=500, eval_every=10, patience=1, min_delta=0.5)
+    convergence = model.convergence_
+    assert convergence["iterations"] == 20 and convergence["converged"] is True
+    assert "plateau rule" in convergence["criterion"], convergence["criterion"]
+    first, second = (entry["validation_mse"] for entry in model.training_log_)
+    assert len(model.training_log_) == 2 and second > 0.5 * first
 
 
 def test_an_unknown_optimizer_is_refused():

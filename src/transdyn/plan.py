@@ -9,6 +9,7 @@ from __future__ import annotations
 from transdyn import methods  # the registry's declarations only: no torch/TensorFlow import
 from transdyn.core.config import ConfigError, check_consistency, train_blocks
 from transdyn.core.grid import method_label, model_key
+from transdyn.data.windows import input_width
 from transdyn.evaluation import metrics
 from transdyn.evaluation.label_sets import PAPER_METHODS
 from transdyn.evaluation.recursive import recursive_name
@@ -130,3 +131,36 @@ def recursive_keys(config: dict, method: str | None = None) -> list[tuple[str, s
              model_key(c["variant"], c["dataset"], c["block"], m, 1, c["h"], c["averaging"]))
             for m in names for c in method_cells(config, m) if c["p"] == 1
             for p in recursive_horizons(config)]
+
+
+def train_priority(config: dict, method: str, horizon: int, history: int, averaging: bool) -> int:
+    """Snakemake's priority of a train job: the longest jobs start first, so a
+    run does not end on one long job started last. A job's cost grows with
+    the width of its inputs (raw action windows grow with p) and with the
+    models it fits (n_members of an ensemble; one otherwise), so that product
+    is the priority. Evaluation and rollout jobs keep priority 0: they are
+    short and wait on models anyway."""
+    hyperparameters = config["methods"][method].get("hyperparameters") or {}
+    return input_width(int(horizon), int(history), bool(averaging)) * int(hyperparameters.get("n_members", 1))
+
+
+#: method -> the method whose model of the same cell is its first member, where configured alike
+REUSES = {"nn-ensemble": "nn"}
+
+
+def reused_model(config: dict, method: str, variant: str, dataset: str, block: int, horizon: int, history: int,
+                 averaging: bool) -> str | None:
+    """The key of the model whose fit a train job of `method` takes over
+    (nn-ensemble's member 0 is the cell's nn model: the same seed and, where
+    the config gives both the same hyper-parameters, the same fit), or None:
+    no such method, the other method not configured alike, or that cell not
+    trained by it. The train job checks the model again before it uses it."""
+    other = REUSES.get(method)
+    entries = config["methods"]
+    if other not in entries:
+        return None
+    own = {k: v for k, v in (entries[method].get("hyperparameters") or {}).items() if k != "n_members"}
+    if own != (entries[other].get("hyperparameters") or {}):
+        return None
+    key = model_key(variant, dataset, block, other, horizon, history, averaging)
+    return key if key in model_keys(config, other) else None

@@ -270,20 +270,17 @@ methods:
       device: auto
   svgp:
     variants: [real, sim]
-    # natural-gradient steps on q(u), k-means inducing points, a validation
-    # check every 50 steps and the plateau rule. NOT converged at this cap:
-    # a step costs ~0.3 s at 128 inducing points and batch 1000 (float64, one
-    # thread), so training every svgp cell to its plateau is hours on 2 cores
-    # (docs/convergence.md); n_steps caps it and the report says so.
-    # optimizer: collapsed (L-BFGS-B on the collapsed bound of n_subsample
-    # windows, then the optimal q(u) over all of them; methods/svgp.py) is
-    # not the default yet: on small data it needed ~4000 iterations to reach
-    # its tolerance (docs/convergence.md)
-    hyperparameters: {optimizer: stochastic, n_subsample: 4096, max_iterations: 5000, tolerance: 1.0e-7,
-                      train_inducing: false, n_inducing: 64, batch_size: 500, n_steps: 400, learning_rate: 0.03,
-                      eval_every: 50, patience: 5, lr_factor: 0.3, lr_cuts: 2, min_delta: 0.002,
+    # optimizer collapsed: Z, the kernels and the noise by L-BFGS-B on the
+    # collapsed bound of n_subsample training windows, checked on validation
+    # every eval_every iterations and stopped by the plateau rule; then the
+    # optimal q(u) over all training windows (methods/svgp.py). The 4x check
+    # (4x n_subsample, max_iterations and patience) is docs/convergence.md.
+    # Minibatch natural gradients (optimizer: stochastic, paper.yaml's Adam)
+    # needed thousands of 0.1-0.3 s steps per cell to converge.
+    hyperparameters: {optimizer: collapsed, n_subsample: 2048, max_iterations: 5000, tolerance: 1.0e-7,
+                      train_inducing: true, n_inducing: 64, eval_every: 20, patience: 5, min_delta: 0.002,
                       n_eval: 2048, lengthscale: 1.0, noise_variance: 0.1, predict_batch: 1024,
-                      natgrad_gamma: 0.1, init: kmeans, device: auto}   # paper: 1000 inducing points, batch 1000
+                      init: kmeans, device: auto}   # paper: 1000 inducing points
   eql:
     variants: [real]                  # the paper ran EQL on real data only
     averaging: [true]

@@ -2,8 +2,9 @@
 from snakemake.logging import logger
 
 from transdyn.core.config import report_config, train_blocks
-from transdyn.plan import check, model_keys, recursive_horizons, recursive_keys
-from transdyn.core.grid import CELL, DATASETS, VARIANTS, cells, experiment_name, results_name, role_blocks
+from transdyn.plan import check, model_keys, recursive_horizons, recursive_keys, reused_model, train_priority
+from transdyn.core.grid import (CELL, DATASETS, VARIANTS, cells, experiment_name, is_averaging, results_name,
+                                role_blocks, typed_wildcards)
 from transdyn.data.splits import SPLITS, rotation_splits, test_split, training_split, validation_split
 from transdyn.core import paths
 from transdyn.data.recordings import metadata_path
@@ -109,6 +110,15 @@ def rule_name(method):
     return f"train_{method.replace('-', '_')}"
 
 
+def train_priority_of(method):
+    """The priority function of train_<method>'s jobs: longest first (plan.train_priority)."""
+
+    def priority(wildcards):
+        return train_priority(config, method, wildcards.p, wildcards.h, is_averaging(wildcards.avg))
+
+    return priority
+
+
 def model_dirs(method=None):
     """Model directories of every (method, cell) the protocol allows."""
     return [paths.under(R, f"models/{key}") for key in model_keys(config, method)]
@@ -136,6 +146,23 @@ def cell_training_inputs(cell):
 
 def training_inputs(wildcards):
     return cell_training_inputs(dict(wildcards.items()))
+
+
+def training_inputs_of(method):
+    """The input function of train_<method>: the cell's splits and
+    normalization, and the model whose fit it takes over where there is one
+    (reuse: nn-ensemble's member 0, plan.reused_model)."""
+
+    def inputs(wildcards):
+        found = training_inputs(wildcards)
+        cell = typed_wildcards(dict(wildcards.items()))
+        key = reused_model(config, method, cell["variant"], cell["dataset"], cell["block"], cell["p"], cell["h"],
+                           is_averaging(cell["avg"]))
+        if key:
+            found["reuse"] = paths.under(R, f"models/{key}")
+        return found
+
+    return inputs
 
 
 def training_split_file(wildcards):

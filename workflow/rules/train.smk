@@ -7,9 +7,10 @@ for _method in config["methods"]:
         name:
             rule_name(_method)
         input:
-            unpack(training_inputs),
+            unpack(training_inputs_of(_method)),
         output:
             model=directory(MODEL.replace("{method}", _method)),
+        priority: train_priority_of(_method)
         params:
             method=_method,
             hyperparameters=config["methods"][_method]["hyperparameters"],

@@ -36,6 +36,13 @@ SHARED_MAX_HISTORY = 10
 SHARED_MAX_HORIZON = 1000
 
 
+def input_width(horizon: int, history: int, averaging: bool) -> int:
+    """The numbers in one model input of cell (p, h, averaging) (the module doc's layout)."""
+    if averaging:
+        return N_ACT + N_OBS + (N_ACT if horizon > 1 else 0)
+    return history * N_ACT + history * N_OBS + (horizon - 1) * N_ACT
+
+
 def start_indices(n_steps: int, horizon: int, history: int, starts="all", stride: int = 1) -> np.ndarray:
     """Start indices t (int64, ascending) shared by every rollout.
 
@@ -140,10 +147,7 @@ class Windows:
 
     @property
     def input_dim(self) -> int:
-        p, h = self.horizon, self.history
-        if self.averaging:
-            return N_ACT + N_OBS + (N_ACT if p > 1 else 0)
-        return h * N_ACT + h * N_OBS + (p - 1) * N_ACT
+        return input_width(self.horizon, self.history, self.averaging)
 
     @property
     def output_dim(self) -> int:
@@ -270,6 +274,11 @@ class Standardization:
 
     _ARRAYS = ("input_mean", "input_std", "target_mean", "target_std")
     _CELL = ("horizon", "history", "averaging")
+
+    def equals(self, other: "Standardization") -> bool:
+        """The same statistics, bit for bit, of the same cell."""
+        return all(np.array_equal(getattr(self, a), getattr(other, a)) for a in self._ARRAYS) \
+            and all(getattr(self, c) == getattr(other, c) for c in self._CELL)
 
     def check_cell(self, horizon: int, history: int, averaging: bool, input_dim: int | None = None,
                    path=None) -> None:

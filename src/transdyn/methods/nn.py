@@ -16,6 +16,7 @@ validation MSE, the grid-search fit) are shared with the equation learner
 
 from __future__ import annotations
 
+import logging
 import time
 
 import numpy as np
@@ -26,6 +27,8 @@ from transdyn.methods._torch import (BatchSource, TorchGridMethod, WeightAverage
                                      grid_candidates, seed_torch, set_learning_rate, validation_mse)
 from transdyn.methods.base import Method
 from transdyn.methods.registry import register
+
+log = logging.getLogger(__name__)
 
 def build_mlp(input_dim: int, layers: int, units: int, output_dim: int) -> nn.Sequential:
     """`layers` hidden ReLU layers of `units` each, then a linear output layer."""
@@ -199,12 +202,38 @@ class NeuralNetworkEnsemble(Method):
         super().__init__(seed, n_members=n_members, **member)
         self.member_hyperparameters = member
         self.members_: list[NeuralNetwork] = []
+        self.reused_member_: NeuralNetwork | None = None   # member 0, already fitted (reuse_member)
+
+    def reuse_member(self, fitted: Method) -> None:
+        """Take a fitted `nn` model as member 0 instead of training it again:
+        member 0 has the ensemble's seed and nn's hyper-parameters, so the
+        cell's nn model *is* member 0 when both were configured alike. Refused
+        (ValueError) when its method, seed or hyper-parameters differ; its
+        standardization must equal the one this fit gets (checked in _fit)."""
+        expected = NeuralNetwork(seed=self.seed, **self.member_hyperparameters)
+        if not isinstance(fitted, NeuralNetwork) or fitted.seed != self.seed \
+                or fitted.hyperparameters != expected.hyperparameters:
+            raise ValueError(f"nn-ensemble: member 0 can only be an nn model of seed {self.seed} with the "
+                             f"members' hyper-parameters; got {fitted.name} of seed {fitted.seed} with "
+                             f"{fitted.hyperparameters}")
+        self.reused_member_ = fitted
+
+    def _member(self, k: int, train, validation) -> "NeuralNetwork":
+        """Member k fitted: the reused model for k = 0 where there is one, else a fresh fit."""
+        reused = self.reused_member_
+        if k == 0 and reused is not None:
+            if not reused.stats_.equals(self.stats_):
+                raise ValueError("nn-ensemble: the reused member 0 was standardized differently from this fit")
+            log.info("member 0: the cell's nn model, reused (fitted in %.1f s)", reused.fit_seconds_ or 0.0)
+            return reused
+        member = NeuralNetwork(seed=self.seed + k, **self.member_hyperparameters)
+        member.fit(train, validation, self.stats_)
+        return member
 
     def _fit(self, train, validation, rng) -> None:
         self.members_ = []
         for k in range(int(self.hyperparameters["n_members"])):
-            member = NeuralNetwork(seed=self.seed + k, **self.member_hyperparameters)
-            member.fit(train, validation, self.stats_)
+            member = self._member(k, train, validation)
             self.members_.append(member)
             # one curve per member (MLflow's charts): the member is the candidate index
             self.training_log_ += [dict(e, member=k, candidate=f"{k}.{e.get('candidate', 0)}")

@@ -183,22 +183,44 @@ def optimal_whitened_q(arrays: dict, noise: np.ndarray, batches) -> tuple[np.nda
     """The q(v) that maximizes the ELBO for fixed Z and hyper-parameters, over
     every (x (b, D), z (b, L)) batch of `batches`, streamed: with
     A = L_mm^-1 K_mn per output, S^-1 = I + A A^T / s and q_mu = S A z / s.
-    -> q_mu (M, L), q_sqrt (L, M, M) (lower Cholesky factors of S)."""
+    -> q_mu (M, L), q_sqrt (L, M, M) (lower Cholesky factors of S).
+
+    The batches only add up K_mn K_nm (L, M, M) and K_mn z (L, M), one
+    batched product each; the triangular solves by L_mm happen once at the
+    end on M x M matrices (A A^T = L_mm^-1 K_mn K_nm L_mm^-T). Solving every
+    batch's (M, b) block instead took 45 of a 64 s fit at p = 10, h = 10
+    raw (530k training windows)."""
     m, n_out = arrays["z"].shape[0], arrays["variance"].shape[0]
-    chol = kmm_choleskies(arrays)
     gram, moment = np.zeros((n_out, m, m)), np.zeros((n_out, m))
     for x, z in batches:
-        k = se_ard_all(arrays, x).transpose(1, 2, 0)                            # (L, M, b)
-        for l in range(n_out):
-            a = solve_triangular(chol[l], k[l], lower=True, check_finite=False)
-            gram[l] += a @ a.T
-            moment[l] += a @ z[:, l]
+        k = np.ascontiguousarray(se_ard_all(arrays, x).transpose(1, 2, 0))     # (L, M, b)
+        gram += k @ k.transpose(0, 2, 1)
+        moment += np.einsum("lmb,bl->lm", k, z)
     q_mu, q_sqrt = np.empty((m, n_out)), np.empty((n_out, m, m))
-    for l in range(n_out):
-        precision = np.eye(m) + gram[l] / noise[l]
-        q_mu[:, l] = np.linalg.solve(precision, moment[l] / noise[l])
+    for l, chol in enumerate(kmm_choleskies(arrays)):
+        left = solve_triangular(chol, gram[l], lower=True, check_finite=False)          # L^-1 G
+        a_gram = solve_triangular(chol, left.T, lower=True, check_finite=False)         # L^-1 G L^-T
+        precision = np.eye(m) + 0.5 * (a_gram + a_gram.T) / noise[l]
+        a_moment = solve_triangular(chol, moment[l], lower=True, check_finite=False)
+        q_mu[:, l] = np.linalg.solve(precision, a_moment / noise[l])
         q_sqrt[l] = np.linalg.cholesky(np.linalg.inv(precision))
     return q_mu, q_sqrt
+
+
+def subsample_validation_mse(arrays: dict, noise: np.ndarray, sub: tuple, checked: tuple) -> float:
+    """The validation MSE of the collapsed fit's current parameters: q(u)
+    optimal over the subsample sub = (x, z), the posterior mean on checked =
+    (x, z), the standardized change (what the collapsed check scores)."""
+    q_mu, _ = optimal_whitened_q(arrays, noise, [sub])
+    mean = posterior_mean(dict(arrays, alpha=whitened_alpha(arrays, q_mu)), checked[0])
+    return float(np.mean(np.square(mean - checked[1])))
+
+
+def whitened_alpha(arrays: dict, q_mu: np.ndarray) -> np.ndarray:
+    """alpha (L, M) of the posterior mean k_l(x, Z) alpha_l for whitened q_mu
+    (M, L): alpha_l = Lmm_l^-T q_mu_l."""
+    return np.stack([solve_triangular(chol.T, q_mu[:, l], lower=False)
+                     for l, chol in enumerate(kmm_choleskies(arrays))])
 
 
 def kmm_choleskies(arrays: dict) -> np.ndarray:
@@ -249,9 +271,7 @@ def posterior_mean_arrays(model) -> dict[str, np.ndarray]:
     if not isinstance(model.mean_function, gpflow.mean_functions.Zero):
         raise ValueError("posterior_mean_arrays assumes GPflow's zero mean function")
     arrays = kernel_arrays(model)
-    q_mu = model.q_mu.numpy()
-    arrays["alpha"] = np.stack([solve_triangular(chol.T, q_mu[:, l], lower=False)
-                                for l, chol in enumerate(kmm_choleskies(arrays))])
+    arrays["alpha"] = whitened_alpha(arrays, model.q_mu.numpy())
     return arrays
 
 
@@ -311,6 +331,8 @@ def se_ard_all(arrays: dict, x: np.ndarray) -> np.ndarray:
 INITS = ("random", "kmeans")
 DEVICES = ("auto", "cpu", "cuda")
 OPTIMIZERS = ("collapsed", "stochastic")
+#: collapsed: how often L-BFGS-B may start again after an abnormal end of its line search
+MAX_RESTARTS = 5
 
 
 def tf_device(name: str, gpus: list) -> str:
@@ -372,6 +394,12 @@ class SparseVariationalGP(Method):
                      own tolerance first; reaching this is "not converged").
       tolerance      collapsed: L-BFGS-B stops when an iteration changes the
                      bound by less than this fraction (scipy's ftol).
+                     eval_every, patience and min_delta check a collapsed fit
+                     too: every eval_every iterations the validation MSE (q(u)
+                     optimal on the subsample) goes to the plateau rule, which
+                     stops L-BFGS-B after `patience` checks without an
+                     improvement (no learning rate to cut); the best checked
+                     parameters are kept.
       train_inducing collapsed: optimize Z with the hyper-parameters (True),
                      or keep it at its initial points (`init`).
       n_inducing     inducing points M (paper 1000), initialized at a seeded
@@ -546,35 +574,96 @@ class SparseVariationalGP(Method):
     def _collapse(self, train: Windows, validation: Windows, eval_rows: np.ndarray,
                   rng: np.random.Generator) -> None:
         """L-BFGS-B on the collapsed bound of a seeded subsample (Z, kernels,
-        noise), to scipy's own tolerance or max_iterations; then q(u) at its
-        optimum over every training window (optimal_whitened_q)."""
+        noise), checked on validation every eval_every iterations and stopped
+        by the plateau rule (or scipy's own tolerance, or max_iterations); the
+        best checked parameters are kept, then q(u) at its optimum over every
+        training window (optimal_whitened_q).
+
+        Why a validation check: L-BFGS-B creeps along the bound for thousands
+        of iterations (input_dim ARD lengthscales per output) after the
+        predictions stopped changing; the plateau rule stops it there, as it
+        stops every other learner, and the 4x check (4x the subsample, the
+        iterations and the patience) shows what the rest would have bought."""
         import gpflow  # heavy: GPflow (TensorFlow), imported where used
         import tensorflow as tf
 
         hp, model = self.hyperparameters, self.model_
         rows = np.sort(rng.choice(train.n, size=min(int(hp["n_subsample"]), train.n), replace=False))
-        x, z = (tf.constant(a) for a in self._scaled(train, rows))
+        sub = self._scaled(train, rows)
+        x, z = (tf.constant(a) for a in sub)
+        checked = self._scaled(validation, eval_rows)
         gpflow.set_trainable(model.q_mu, False)
         gpflow.set_trainable(model.q_sqrt, False)
         gpflow.set_trainable(model.inducing_variable, bool(hp["train_inducing"]))
+        max_iterations, every = int(hp["max_iterations"]), int(hp["eval_every"]) or int(hp["max_iterations"])
+        # no learning rate to cut: the rule only stops (after `patience` checks without an improvement)
+        plateau = Plateau(patience=int(hp["patience"]), max_checks=-(-max_iterations // every) + 1, lr_cuts=0,
+                          min_delta=float(hp["min_delta"]))
+        snapshot = dict(best=None)
         start = time.perf_counter()
-        result = gpflow.optimizers.Scipy().minimize(
-            lambda: negative_collapsed_bound(model, x, z), model.trainable_variables, method="L-BFGS-B",
-            options=dict(maxiter=int(hp["max_iterations"]), ftol=float(hp["tolerance"])),
-            tf_fun_args=dict(autograph=False))
-        noise = np.broadcast_to(np.asarray(model.likelihood.variance.numpy(), float), (train.output_dim,))
-        q_mu, q_sqrt = optimal_whitened_q(kernel_arrays(model), noise, self._scaled_batches(train))
+
+        def check(iteration: int) -> bool:
+            """Score the current parameters (q(u) optimal on the subsample); True: stop."""
+            mse = subsample_validation_mse(kernel_arrays(model), self._noise(), sub, checked)
+            self.training_log_.append(dict(step=iteration, validation_mse=mse, seconds=time.perf_counter() - start))
+            verdict = plateau.observe(mse)
+            if verdict.is_best:
+                snapshot["best"] = unconstrained_values(model)
+            return verdict.stop and plateau.stopped_early
+
+        done = dict(iterations=0, restarts=0)
+
+        def step_callback(step, variables, values):
+            iteration = done["iterations"] + step + 1
+            if iteration % every == 0:
+                gpflow.optimizers.Scipy.assign_tensors(variables, values)   # the accepted iterate
+                if check(iteration):
+                    raise StopIteration   # scipy ends the fit with status 99
+
+        while True:
+            result = gpflow.optimizers.Scipy().minimize(
+                lambda: negative_collapsed_bound(model, x, z), model.trainable_variables, method="L-BFGS-B",
+                step_callback=step_callback, tf_fun_args=dict(autograph=False),
+                options=dict(maxiter=max_iterations - done["iterations"], ftol=float(hp["tolerance"])))
+            done["iterations"] += int(result.nit)
+            # an abnormal line search (round-off in the bound, far from its optimum) ends scipy's run
+            # but not the fit: L-BFGS-B starts again from there with a fresh curvature memory
+            if plateau.stopped_early or result.success or result.nit == 0 \
+                    or done["iterations"] >= max_iterations or done["restarts"] >= MAX_RESTARTS:
+                break
+            done["restarts"] += 1
+        if not plateau.stopped_early and (not plateau.losses or done["iterations"] % every):
+            check(done["iterations"])   # where L-BFGS-B ended between checks
+        assign_unconstrained(model, snapshot["best"])
+        q_mu, q_sqrt = optimal_whitened_q(kernel_arrays(model), self._noise(), self._scaled_batches(train))
         model.q_mu.assign(q_mu)
         model.q_sqrt.assign(q_sqrt)
         self._mean_fn = None
-        self.training_log_.append(dict(step=int(result.nit), elbo=-float(result.fun),
-                                       validation_mse=self._validation_mse(validation, eval_rows),
-                                       seconds=time.perf_counter() - start))
-        self.convergence_ = dict(
-            converged=bool(result.success), tail_improvement=None, iterations=int(result.nit),
-            max_iterations=int(hp["max_iterations"]), n_subsample=int(rows.size),
-            criterion=(f"L-BFGS-B on the collapsed bound of {rows.size} windows: {str(result.message)} after "
-                       f"{result.nit} iterations; q(u) optimal over all {train.n} training windows"))
+        self.convergence_ = self._collapsed_convergence(plateau, result, done, rows.size, train.n)
+
+    def _collapsed_convergence(self, plateau: Plateau, result, done: dict, n_subsample: int,
+                               n_train: int) -> dict:
+        """How the collapsed fit ended: by the plateau rule or at L-BFGS-B's
+        tolerance (converged), or at max_iterations or after MAX_RESTARTS
+        abnormal ends (converged only with a flat tail, as
+        Plateau.convergence judges a capped fit)."""
+        hp, facts = self.hyperparameters, plateau.convergence()
+        tolerance = bool(result.success) and not plateau.stopped_early
+        how = ("the plateau rule" if plateau.stopped_early else
+               f"L-BFGS-B's tolerance ({result.message})" if tolerance else
+               f"{result.message}: {facts['criterion']}")
+        facts.update(converged=True if tolerance else facts["converged"], iterations=done["iterations"],
+                     restarts=done["restarts"], max_iterations=int(hp["max_iterations"]),
+                     n_subsample=int(n_subsample),
+                     criterion=(f"collapsed bound of {n_subsample} windows, {done['iterations']} L-BFGS-B "
+                                f"iterations ({done['restarts']} restarts), ended by {how}; q(u) optimal over "
+                                f"all {n_train} training windows"))
+        return facts
+
+    def _noise(self) -> np.ndarray:
+        """The likelihood's noise variance per output, (L,)."""
+        return np.broadcast_to(np.asarray(self.model_.likelihood.variance.numpy(), float),
+                               (self.shape_["n_outputs"],)).copy()
 
     def _scaled(self, windows: Windows, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(x, z) of the rows: the standardized inputs and change, what the GP models."""

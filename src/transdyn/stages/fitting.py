@@ -11,6 +11,7 @@ import time
 from transdyn.core.grid import Cell
 from transdyn.data import windows
 from transdyn.methods import get as method_class   # declarations only: torch loads with the method
+from transdyn.methods.base import Method
 
 log = logging.getLogger(__name__)
 
@@ -35,11 +36,12 @@ def limit_threads(threads: int | None) -> None:
 
 
 def train(method: str, hyperparameters: dict, training_options: dict, training, validation, normalization,
-          model, cell: dict, threads: int | None = None) -> None:
+          model, cell: dict, threads: int | None = None, reuse: str | None = None) -> None:
     """rule train_<method>: fit one registered method on one grid cell (cell:
     p, h, avg) and save it to the directory model (training_options: the
     config's training section; threads: CPU threads torch / TensorFlow may
-    use; None = their default)."""
+    use; None = their default; reuse: a fitted model of the same cell whose
+    fit this one takes over, nn-ensemble's member 0, plan.reused_model)."""
     limit_threads(threads)   # before the method's module imports torch or TensorFlow
     horizon, history, averaging = Cell.parse([cell["p"], cell["h"], cell["avg"]])
     train_windows = windows.windows_from_split(training, horizon, history, averaging)
@@ -48,6 +50,8 @@ def train(method: str, hyperparameters: dict, training_options: dict, training, 
     stats = windows.Standardization.load(normalization)
     stats.check_cell(horizon, history, averaging, train_windows.input_dim, path=normalization)
     fitted = method_class(method)(seed=int(training_options["seed"]), **hyperparameters)
+    if reuse:
+        fitted.reuse_member(Method.load(reuse))
     log.info("%s at p=%d h=%d averaging=%s: %d training / %d validation windows, input dim %d", method,
              horizon, history, averaging, train_windows.n, validation_windows.n, train_windows.input_dim)
     fitted.fit_started_at_ = time.time()   # the MLflow run starts here
