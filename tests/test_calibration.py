@@ -97,6 +97,46 @@ def test_ensemble_is_its_members_mean_and_variance(ensemble):
     assert {e["member"] for e in model.training_log_} == {0, 1, 2}
 
 
+def test_stacked_members_equal_their_separate_fits(ensemble, small_splits):
+    """The ensemble's members, trained side by side as one stacked network,
+    equal `nn` fitted alone with the same seeds, to float32 round-off: the
+    same epochs (each member's plateau rule), validation losses and
+    predictions; an nn alone is no stack, so the sums run in another order."""
+    model, test = ensemble
+    train = Windows(*small_splits["real"]["training"], 10, 1, False)
+    validation = Windows(*small_splits["real"]["validation"], 10, 1, False)
+    stats = compute_standardization(train)
+    member = {k: v for k, v in BUDGET.items() if k != "n_members"}
+    rows = np.arange(0, test.n, 5)
+    for k, stacked in enumerate(model.members_):
+        alone = get("nn")(seed=k, **member).fit(train, validation, stats)
+        assert [e["epoch"] for e in stacked.training_log_] == [e["epoch"] for e in alone.training_log_]
+        np.testing.assert_allclose([e["val_loss"] for e in stacked.training_log_],
+                                   [e["val_loss"] for e in alone.training_log_], rtol=1e-4)
+        np.testing.assert_allclose(stacked.predict_windows(test, rows), alone.predict_windows(test, rows),
+                                   rtol=1e-4, atol=1e-5)
+        assert stacked.validation_score_ == pytest.approx(alone.validation_score_, rel=1e-4)
+        assert stacked.convergence_["checks"] == alone.convergence_["checks"]
+
+
+def test_a_member_stopped_by_its_plateau_leaves_the_stack(small_splits):
+    """patience 1, min_delta 5 %: the members stop after different numbers of
+    epochs; those still in the stack train on exactly as alone."""
+    train = Windows(*small_splits["real"]["training"], 10, 1, False)
+    validation = Windows(*small_splits["real"]["validation"], 10, 1, False)
+    stats = compute_standardization(train)
+    member = dict(BUDGET, max_epochs=15, patience=1, lr_cuts=0, min_delta=0.05)
+    member.pop("n_members")
+    model = get("nn-ensemble")(seed=0, n_members=3, **member).fit(train, validation, stats)
+    epochs = [len(m.training_log_) for m in model.members_]
+    assert len(set(epochs)) > 1 and max(epochs) < 15, epochs
+    for k, stacked in enumerate(model.members_):
+        alone = get("nn")(seed=k, **member).fit(train, validation, stats)
+        assert len(alone.training_log_) == epochs[k] and alone.convergence_["converged"] is True
+        np.testing.assert_allclose([e["val_loss"] for e in stacked.training_log_],
+                                   [e["val_loss"] for e in alone.training_log_], rtol=1e-4)
+
+
 def test_member_zero_is_the_cells_nn_model_taken_over(ensemble, small_splits):
     """An ensemble given the cell's nn model (the same seed and member
     hyper-parameters) keeps it as member 0 untrained and predicts exactly as
@@ -112,8 +152,9 @@ def test_member_zero_is_the_cells_nn_model_taken_over(ensemble, small_splits):
     reused.fit(train, validation, stats)
     assert reused.members_[0] is nn_model and [m.seed for m in reused.members_] == [0, 1, 2]
     rows = np.arange(0, test.n, 5)
-    for a, b in zip(model.predict_windows_distribution(test, rows), reused.predict_windows_distribution(test, rows)):
-        np.testing.assert_array_equal(a, b)
+    for k in (1, 2):    # stacked two by two instead of three: the same members
+        np.testing.assert_allclose(reused.members_[k].predict_windows(test, rows),
+                                   model.members_[k].predict_windows(test, rows), rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="member 0 can only be an nn model of seed 0"):
         get("nn-ensemble")(seed=0, **BUDGET).reuse_member(get("nn")(seed=1, **member))
     other_stats = compute_standardization(Windows(*small_splits["real"]["validation"], 10, 1, False))

@@ -144,8 +144,9 @@ def train_priority(config: dict, method: str, horizon: int, history: int, averag
     return input_width(int(horizon), int(history), bool(averaging)) * int(hyperparameters.get("n_members", 1))
 
 
-#: method -> the method whose model of the same cell is its first member, where configured alike
-REUSES = {"nn-ensemble": "nn"}
+#: method -> (the method whose model of the same cell is its first member where configured
+#: alike, the hyper-parameters that are the method's own and not that member's)
+REUSES = {"nn-ensemble": ("nn", ("n_members", "stacked"))}
 
 
 def reused_model(config: dict, method: str, variant: str, dataset: str, block: int, horizon: int, history: int,
@@ -155,11 +156,11 @@ def reused_model(config: dict, method: str, variant: str, dataset: str, block: i
     the config gives both the same hyper-parameters, the same fit), or None:
     no such method, the other method not configured alike, or that cell not
     trained by it. The train job checks the model again before it uses it."""
-    other = REUSES.get(method)
+    other, own_keys = REUSES.get(method, (None, ()))
     entries = config["methods"]
     if other not in entries:
         return None
-    own = {k: v for k, v in (entries[method].get("hyperparameters") or {}).items() if k != "n_members"}
+    own = {k: v for k, v in (entries[method].get("hyperparameters") or {}).items() if k not in own_keys}
     if own != (entries[other].get("hyperparameters") or {}):
         return None
     key = model_key(variant, dataset, block, other, horizon, history, averaging)

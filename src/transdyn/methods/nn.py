@@ -23,8 +23,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from transdyn.methods._torch import (BatchSource, TorchGridMethod, WeightAverage, adam, clone_state, epoch_rows,
-                                     grid_candidates, seed_torch, set_learning_rate, validation_mse)
+from transdyn.methods._torch import (BatchSource, TorchGridMethod, WeightAverage, adam, batch_sources, clone_state,
+                                     epoch_rows, grid_candidates, resolve_device, seed_torch, set_learning_rate,
+                                     validation_mse, validation_rows)
 from transdyn.methods.base import Method
 from transdyn.methods.registry import register
 
@@ -165,6 +166,123 @@ class NeuralNetwork(TorchGridMethod):
                          architecture["output_dim"])
 
 
+class _MemberRun:
+    """One member's training state in a stacked fit (train_stacked): its net,
+    seeded as `nn` seeds its own, its batch order, Adam parameter group,
+    weight average and plateau rule."""
+
+    def __init__(self, member: "NeuralNetwork", index: int, params: dict, dims: tuple[int, int],
+                 device: torch.device):
+        seed_torch(member.seed)                     # the weights `nn` of this seed starts from
+        self.member, self.index, self.params = member, index, params
+        self.rng = np.random.default_rng(member.seed)   # nn's batch order of this seed
+        self.net = build_mlp(dims[0], params["layers"], params["units"], dims[1]).to(device)
+        self.average = WeightAverage(self.net, member.hyperparameters["weight_average"])
+        self.plateau = member._plateau(member.max_epochs)
+        self.best_state = clone_state(self.average.average)
+        self.lr, self.l2 = float(params["lr"]), float(params["l2"])
+        self.group = dict(params=list(self.net.parameters()), lr=self.lr)
+
+
+def stacked_forward(runs: list[_MemberRun], x: torch.Tensor) -> torch.Tensor:
+    """The members' nets on their own batches at once: x (K, b, D) -> (K, b, 9),
+    each Linear as one batched product over the K members' weights."""
+    for position, layer in enumerate(runs[0].net):
+        if isinstance(layer, nn.Linear):
+            weight = torch.stack([run.net[position].weight for run in runs])          # (K, out, in)
+            bias = torch.stack([run.net[position].bias for run in runs])              # (K, out)
+            x = torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
+        else:
+            x = layer(x)
+    return x
+
+
+def train_stacked(runs: list[_MemberRun], train: BatchSource, validation: BatchSource,
+                  val_rows: list[np.ndarray], stats, device: torch.device) -> None:
+    """Train the members of one grid candidate side by side, each as `nn`
+    trains alone: its own batches, Adam state and learning rate (a parameter
+    group each), weight average and plateau rule; a member whose plateau
+    rule stops it leaves the stack. Each ends with its best weights loaded."""
+    optimizer = adam([run.group for run in runs], runs[0].lr)
+    active = list(runs)
+    member = runs[0].member
+    for epoch in range(member.max_epochs):
+        started = time.perf_counter()
+        batches = [epoch_rows(train.windows, member.batch_size, member.max_batches_per_epoch, run.rng)
+                   for run in active]
+        losses = _stacked_epoch(active, optimizer, train, batches)
+        seconds = (time.perf_counter() - started) / len(active)
+        for run, train_loss, rows in zip(list(active), losses, [val_rows[runs.index(r)] for r in active]):
+            val_loss = validation_mse(run.average.average, validation, rows, stats, device)
+            run.member.training_log_.append(dict(candidate=run.index, epoch=epoch, train_loss=train_loss,
+                                                 val_loss=val_loss, learning_rate=run.lr * run.plateau.lr_scale,
+                                                 seconds=seconds, **run.params))
+            step = run.plateau.observe(val_loss)
+            if step.is_best:
+                run.best_state = clone_state(run.average.average)
+            if step.lr_cut:
+                optimizer.param_groups[runs.index(run)]["lr"] = run.lr * run.plateau.lr_scale
+            if step.stop:
+                active.remove(run)
+        if not active:
+            break
+    for run in runs:
+        run.net.load_state_dict(run.best_state)
+
+
+def _stacked_epoch(active: list[_MemberRun], optimizer, train: BatchSource, batches: list[list]) -> list[float]:
+    """One epoch of stacked Adam steps; batches[k]: member k's row batches -> mean MSE per member."""
+    for run in active:
+        run.net.train()
+    losses = []
+    for step_rows in zip(*batches):
+        xs, zs = zip(*(train.batch(rows) for rows in step_rows))
+        out = stacked_forward(active, torch.stack(xs))
+        mse = torch.mean(torch.square(out - torch.stack(zs)), dim=(1, 2))                  # (K,)
+        loss = torch.sum(mse)
+        for run in active:
+            if run.l2 > 0:
+                loss = loss + run.l2 * hidden_kernel_l2(run.net)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        for run in active:
+            run.average.update()
+        losses.append(mse.detach())
+    return [float(v) for v in torch.stack(losses).mean(dim=0)]
+
+
+def fit_stacked(members: list["NeuralNetwork"], train, validation, stats) -> None:
+    """Fit `nn` members of one configuration and different seeds as one
+    stacked network, grid candidate by grid candidate; each member ends as
+    its own fit would (`NeuralNetwork.fit`): the best candidate's net, its
+    convergence, validation score and parameter count. The windows are
+    gathered once for all members."""
+    first = members[0]
+    device = resolve_device(first.device)
+    train_batches, val_batches = batch_sources(train, validation, stats, device, first.hyperparameters["cache_mb"])
+    setting = dict(horizon=train.horizon, history=train.history, averaging=train.averaging)
+    results = {id(m): [] for m in members}
+    val_rows = [validation_rows(validation, m.max_validation_windows, np.random.default_rng(m.seed)) for m in members]
+    for m in members:
+        m.setting_, m.stats_, m.device_, m.plateaus_, m.training_log_ = setting, stats, device, {}, []
+    for index, params in enumerate(first.candidates):
+        runs = [_MemberRun(m, index, params, (train.input_dim, train.output_dim), device) for m in members]
+        train_stacked(runs, train_batches, val_batches, val_rows, stats, device)
+        for run in runs:
+            run.member.plateaus_[index] = run.plateau
+            results[id(run.member)].append((run.net, float(run.plateau.best), index, params))
+    for m in members:
+        net, val_loss, index, params = min(results[id(m)], key=lambda r: (r[1], r[2]))   # the first of equals
+        m.net_ = net
+        m.architecture_ = dict(input_dim=train.input_dim, output_dim=train.output_dim, **m._architecture(params),
+                               selected=dict(candidate=index, val_loss=val_loss, **params))
+        m.convergence_ = m.plateaus_[index].convergence()
+        m.n_parameters_ = m._n_parameters()
+        m.validation_score_ = float(np.mean(np.abs(m.predict_windows(validation)
+                                                   - validation.targets(np.arange(validation.n)))))
+
+
 def members_convergence(members: list[dict]) -> dict:
     """An ensemble is converged when every member is (unknown if any is);
     its tail improvement is the members' largest."""
@@ -183,7 +301,13 @@ class NeuralNetworkEnsemble(Method):
     the spread of models that fit the training data equally well (no noise
     term: the members are trained on the mean squared error).
 
-    Hyper-parameters: n_members (default 5) and every one of `nn`'s.
+    Hyper-parameters: n_members (default 5), stacked, and every one of `nn`'s.
+    stacked (default true): the members are trained side by side as one
+    network (fit_stacked: batched products, each member with its own seed,
+    batches, Adam state, learning rate and plateau rule, leaving the stack
+    when it stops), on windows gathered once; false: one `nn` fit after the
+    other. Member 0 is the cell's nn model where the train job hands it over
+    (reuse_member).
     """
 
     predicts_distribution = True
@@ -192,14 +316,14 @@ class NeuralNetworkEnsemble(Method):
                  max_epochs: int = 20, patience: int = 3, max_batches_per_epoch: int | None = None,
                  max_validation_windows: int | None = None, device: str = "auto",
                  lr_factor: float = 0.3, lr_cuts: int = 2, min_delta: float = 0.002, cache_mb: float = 1024,
-                 weight_average: float | None = None):
+                 weight_average: float | None = None, stacked: bool = True):
         if int(n_members) < 2:
             raise ValueError(f"nn-ensemble: n_members must be >= 2 (a variance needs two), got {n_members}")
         member = dict(grid=grid, batch_size=batch_size, max_epochs=max_epochs, patience=patience,
                       max_batches_per_epoch=max_batches_per_epoch, max_validation_windows=max_validation_windows,
                       device=device, lr_factor=lr_factor, lr_cuts=lr_cuts, min_delta=min_delta,
                       cache_mb=cache_mb, weight_average=weight_average)
-        super().__init__(seed, n_members=n_members, **member)
+        super().__init__(seed, n_members=n_members, stacked=bool(stacked), **member)
         self.member_hyperparameters = member
         self.members_: list[NeuralNetwork] = []
         self.reused_member_: NeuralNetwork | None = None   # member 0, already fitted (reuse_member)
@@ -218,23 +342,22 @@ class NeuralNetworkEnsemble(Method):
                              f"{fitted.hyperparameters}")
         self.reused_member_ = fitted
 
-    def _member(self, k: int, train, validation) -> "NeuralNetwork":
-        """Member k fitted: the reused model for k = 0 where there is one, else a fresh fit."""
-        reused = self.reused_member_
-        if k == 0 and reused is not None:
-            if not reused.stats_.equals(self.stats_):
-                raise ValueError("nn-ensemble: the reused member 0 was standardized differently from this fit")
-            log.info("member 0: the cell's nn model, reused (fitted in %.1f s)", reused.fit_seconds_ or 0.0)
-            return reused
-        member = NeuralNetwork(seed=self.seed + k, **self.member_hyperparameters)
-        member.fit(train, validation, self.stats_)
-        return member
-
     def _fit(self, train, validation, rng) -> None:
-        self.members_ = []
-        for k in range(int(self.hyperparameters["n_members"])):
-            member = self._member(k, train, validation)
-            self.members_.append(member)
+        n_members = int(self.hyperparameters["n_members"])
+        members = [NeuralNetwork(seed=self.seed + k, **self.member_hyperparameters) for k in range(n_members)]
+        if self.reused_member_ is not None:
+            if not self.reused_member_.stats_.equals(self.stats_):
+                raise ValueError("nn-ensemble: the reused member 0 was standardized differently from this fit")
+            log.info("member 0: the cell's nn model, reused (fitted in %.1f s)", self.reused_member_.fit_seconds_ or 0.0)
+            members[0] = self.reused_member_
+        fresh = members[1:] if self.reused_member_ is not None else members
+        if self.hyperparameters["stacked"]:
+            fit_stacked(fresh, train, validation, self.stats_)
+        else:
+            for member in fresh:
+                member.fit(train, validation, self.stats_)
+        self.members_ = members
+        for k, member in enumerate(members):
             # one curve per member (MLflow's charts): the member is the candidate index
             self.training_log_ += [dict(e, member=k, candidate=f"{k}.{e.get('candidate', 0)}")
                                    for e in member.training_log_]

@@ -185,26 +185,39 @@ def optimal_whitened_q(arrays: dict, noise: np.ndarray, batches) -> tuple[np.nda
     A = L_mm^-1 K_mn per output, S^-1 = I + A A^T / s and q_mu = S A z / s.
     -> q_mu (M, L), q_sqrt (L, M, M) (lower Cholesky factors of S).
 
-    The batches only add up K_mn K_nm (L, M, M) and K_mn z (L, M), one
-    batched product each; the triangular solves by L_mm happen once at the
-    end on M x M matrices (A A^T = L_mm^-1 K_mn K_nm L_mm^-T). Solving every
-    batch's (M, b) block instead took 45 of a 64 s fit at p = 10, h = 10
-    raw (530k training windows)."""
+    Each batch is one batched product by the (L, M, M) inverses of L_mm,
+    made once: solving every batch's (M, b) block output by output took 45
+    of a 64 s fit at p = 10, h = 10 raw (530k training windows). A A^T is
+    summed, not L_mm^-1 (K_mn K_nm) L_mm^-T: that one loses positive
+    definiteness in round-off when Kmm is ill-conditioned (trained Z) and
+    the noise tiny (p = 1)."""
     m, n_out = arrays["z"].shape[0], arrays["variance"].shape[0]
+    eye = np.eye(m)
+    inverse = np.stack([solve_triangular(chol, eye, lower=True, check_finite=False)
+                        for chol in kmm_choleskies(arrays)])                           # (L, M, M) L_mm^-1
     gram, moment = np.zeros((n_out, m, m)), np.zeros((n_out, m))
     for x, z in batches:
-        k = np.ascontiguousarray(se_ard_all(arrays, x).transpose(1, 2, 0))     # (L, M, b)
-        gram += k @ k.transpose(0, 2, 1)
-        moment += np.einsum("lmb,bl->lm", k, z)
+        a = inverse @ se_ard_all(arrays, x).transpose(1, 2, 0)                          # (L, M, b)
+        gram += a @ a.transpose(0, 2, 1)
+        moment += np.einsum("lmb,bl->lm", a, z)
     q_mu, q_sqrt = np.empty((m, n_out)), np.empty((n_out, m, m))
-    for l, chol in enumerate(kmm_choleskies(arrays)):
-        left = solve_triangular(chol, gram[l], lower=True, check_finite=False)          # L^-1 G
-        a_gram = solve_triangular(chol, left.T, lower=True, check_finite=False)         # L^-1 G L^-T
-        precision = np.eye(m) + 0.5 * (a_gram + a_gram.T) / noise[l]
-        a_moment = solve_triangular(chol, moment[l], lower=True, check_finite=False)
-        q_mu[:, l] = np.linalg.solve(precision, a_moment / noise[l])
-        q_sqrt[l] = np.linalg.cholesky(np.linalg.inv(precision))
+    for l in range(n_out):
+        precision = eye + 0.5 * (gram[l] + gram[l].T) / noise[l]
+        q_mu[:, l], q_sqrt[l] = gaussian_from_precision(precision, moment[l] / noise[l])
     return q_mu, q_sqrt
+
+
+def gaussian_from_precision(precision: np.ndarray, shift: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """mean = P^-1 shift and the *lower* Cholesky factor of S = P^-1, without
+    forming P^-1: with J the reversal, J P J = U U^T gives P = R R^T for the
+    upper R = J U J, so S = R^-T R^-1 and R^-T = J U^-T J is lower. When the
+    noise is tiny (p = 1) P's entries reach 1e10 and the Cholesky factor of
+    an explicit inverse fails (not positive definite in round-off)."""
+    upper = np.linalg.cholesky(precision[::-1, ::-1])[::-1, ::-1]                  # R, with P = R R^T
+    mean = solve_triangular(upper.T, solve_triangular(upper, shift, lower=False, check_finite=False),
+                            lower=True, check_finite=False)                            # R^-T R^-1 shift
+    eye = np.eye(precision.shape[0])
+    return mean, solve_triangular(upper, eye, lower=False, check_finite=False).T   # R^-T, lower
 
 
 def subsample_validation_mse(arrays: dict, noise: np.ndarray, sub: tuple, checked: tuple) -> float:
