@@ -251,6 +251,8 @@ methods:
     # variance, a distribution whose calibration the report scores. Each
     # member costs one nn fit, so the default budget runs one history and
     # raw inputs (the nn cells of the paper's best labels, nn-his10).
+    # Member 0 is the cell's nn model, taken over (the same seed and
+    # hyper-parameters); the other members train stacked, as one network.
     variants: [real]
     histories: [10]
     averaging: [false]

@@ -197,7 +197,8 @@ def optimal_whitened_q(arrays: dict, noise: np.ndarray, batches) -> tuple[np.nda
                         for chol in kmm_choleskies(arrays)])                           # (L, M, M) L_mm^-1
     gram, moment = np.zeros((n_out, m, m)), np.zeros((n_out, m))
     for x, z in batches:
-        a = inverse @ se_ard_all(arrays, x).transpose(1, 2, 0)                          # (L, M, b)
+        # contiguous, or numpy's matmul takes its slow non-BLAS loop on the transposed view
+        a = inverse @ np.ascontiguousarray(se_ard_all(arrays, x).transpose(1, 2, 0))    # (L, M, b)
         gram += a @ a.transpose(0, 2, 1)
         moment += np.einsum("lmb,bl->lm", a, z)
     q_mu, q_sqrt = np.empty((m, n_out)), np.empty((n_out, m, m))
