@@ -35,12 +35,11 @@ def main() -> None:
     parser.add_argument("--max-epochs", type=int, default=5)
     parser.add_argument("--cache", type=Path, default=Path("/tmp/transdyn-bench-training"))
     args = parser.parse_args()
-    from bench_training import _record_split
+    from bench_training import _record_split, cell_windows
 
     import torch
 
     from transdyn.core.config import load_config
-    from transdyn.data.windows import compute_standardization, windows_from_split
     from transdyn.methods.nn import NeuralNetwork, fit_stacked
 
     torch.set_num_threads(1)
@@ -54,11 +53,7 @@ def main() -> None:
     print(f"{'cell':12s} {'members':>7s} {'one after another [s]':>22s} {'stacked [s]':>12s} {'ratio':>6s} "
           f"{'max score difference':>21s}")
     for cell in args.cells:
-        p, h, kind = cell.split(",")
-        train = windows_from_split(args.cache / "Sines_training.npz", int(p), int(h), kind == "avg")
-        validation = windows_from_split(args.cache / "Sines_validation.npz", int(p), int(h), kind == "avg",
-                                        stride=stride)
-        stats = compute_standardization(train)
+        train, validation, stats = cell_windows(args.cache, cell, stride)
         seeds = range(1, 1 + args.members)
         start = time.perf_counter()
         alone = [NeuralNetwork(seed=s, **hp).fit(train, validation, stats) for s in seeds]

@@ -28,10 +28,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--cache", type=Path, default=Path("/tmp/transdyn-bench-training"))
     args = parser.parse_args()
-    from bench_training import _record_split
+    from bench_training import _record_split, cell_windows
 
     from transdyn.core.config import load_config
-    from transdyn.data.windows import compute_standardization, windows_from_split
     from transdyn.methods import get
 
     args.cache.mkdir(parents=True, exist_ok=True)
@@ -41,11 +40,7 @@ def main() -> None:
     stride = config["training"]["validation_stride"]
     print(f"{'cell':12s} {'gathered each check [s]':>24s} {'gathered once [s]':>18s} {'ratio':>6s}")
     for cell in args.cells:
-        p, h, kind = cell.split(",")
-        train = windows_from_split(args.cache / "Sines_training.npz", int(p), int(h), kind == "avg")
-        validation = windows_from_split(args.cache / "Sines_validation.npz", int(p), int(h), kind == "avg",
-                                        stride=stride)
-        stats = compute_standardization(train)
+        train, validation, stats = cell_windows(args.cache, cell, stride)
         times = {0: [], 1024: []}
         for _ in range(args.repeats):
             for cache_mb in times:

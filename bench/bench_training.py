@@ -51,6 +51,17 @@ def _record_split(cache: Path) -> str:
     return digest
 
 
+def cell_windows(cache: Path, cell: str, stride: int):
+    """(training windows, validation windows at `stride`, standardization) of
+    cell "p,h,avg|raw" from the cached splits."""
+    from transdyn.data.windows import compute_standardization, windows_from_split
+
+    p, h, kind = cell.split(",")
+    train = windows_from_split(cache / "Sines_training.npz", int(p), int(h), kind == "avg")
+    validation = windows_from_split(cache / "Sines_validation.npz", int(p), int(h), kind == "avg", stride=stride)
+    return train, validation, compute_standardization(train)
+
+
 def _fit_one(cache: Path, method: str, p: int, h: int) -> dict:
     """Runs in the child: load, standardize, fit; report seconds and RSS."""
     from transdyn.core.config import load_config

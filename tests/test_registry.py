@@ -220,3 +220,38 @@ def test_method_cells_stay_inside_the_benchmark_grid(default_config):
     assert keys and all(key.endswith("p1_h1_raw") for key in keys)
     assert len(keys) == sum(len(config["methods"][m]["variants"]) for m in config["methods"]
                             if m not in ("eql", "nn-ensemble"))
+
+
+def test_train_priority_is_the_input_width_times_the_models_fitted():
+    """Longest first: nn at p = 1000, h = 10 raw reads 10 * 12 + 999 * 3 = 3117
+    numbers, an ensemble of 5 five times that; averaged inputs are 15 wide."""
+    from transdyn.core.config import load_config
+    from transdyn.plan import train_priority
+
+    config = load_config()
+    assert train_priority(config, "nn", 1000, 10, False) == 3117
+    assert train_priority(config, "nn-ensemble", 1000, 10, False) == 5 * 3117
+    assert train_priority(config, "svgp", 100, 1, True) == 15
+    assert train_priority(config, "linear", 1, 1, False) == 12
+
+
+def test_the_ensemble_takes_over_the_cells_nn_model_only_when_configured_alike():
+    """nn-ensemble's member 0 is the nn model of its cell where the two are
+    configured alike (n_members and stacked are the ensemble's own), and
+    nothing where nn trains no such cell or differs in any other setting."""
+    import copy
+
+    from transdyn.core.config import load_config
+    from transdyn.plan import reused_model
+
+    config = load_config()
+    assert reused_model(config, "nn-ensemble", "real", "Sines", 0, 100, 10, False) == "real/Sines/b0/nn/p100_h10_raw"
+    assert reused_model(config, "nn", "real", "Sines", 0, 100, 10, False) is None
+    other = copy.deepcopy(config)
+    other["methods"]["nn-ensemble"]["hyperparameters"]["stacked"] = False
+    assert reused_model(other, "nn-ensemble", "real", "Sines", 0, 100, 10, False) is not None
+    other["methods"]["nn-ensemble"]["hyperparameters"]["patience"] = 7
+    assert reused_model(other, "nn-ensemble", "real", "Sines", 0, 100, 10, False) is None
+    other = copy.deepcopy(config)
+    other["methods"]["nn"]["variants"] = ["sim"]
+    assert reused_model(other, "nn-ensemble", "real", "Sines", 0, 100, 10, False) is None

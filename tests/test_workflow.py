@@ -219,10 +219,15 @@ def _planned_jobs(smoke_data: Path, tmp_path: Path, overlay: dict) -> dict[str, 
 
 def test_editing_one_methods_hyperparameters_reruns_only_that_method(smoke_data, tmp_path):
     counts = _planned_jobs(smoke_data, tmp_path, {"methods": {"nn": {"hyperparameters": {"max_epochs": 9}}}})
+    # nn-ensemble took the nn model of its cell over as member 0 (configured alike); now the two
+    # differ, so it trains its own member 0 and reruns too
+    methods = ("nn", "nn-ensemble")
     n_nn = sum(_method(key) == "nn" for key in _expected_models())
-    n_rollouts = sum(_method(key) == "nn" and "/p1_" in key for key in _expected_models())   # one per one-step model
-    assert counts == {"train_nn": n_nn, "evaluate": n_nn, "rollout": n_rollouts, "track": 1, "aggregate": 1,
-                      "all": 1}
+    n_ensemble = sum(_method(key) == "nn-ensemble" for key in _expected_models())
+    n_rollouts = sum(_method(key) in methods and "/p1_" in key for key in _expected_models())   # one per one-step model
+    assert n_ensemble > 0
+    assert counts == {"train_nn": n_nn, "train_nn_ensemble": n_ensemble, "evaluate": n_nn + n_ensemble,
+                      "rollout": n_rollouts, "track": 1, "aggregate": 1, "all": 1}
 
 
 def test_editing_the_data_config_reruns_the_data_stages_and_everything_downstream(smoke_data, tmp_path):
