@@ -35,17 +35,14 @@ def main() -> None:
     parser.add_argument("--max-epochs", type=int, default=5)
     parser.add_argument("--cache", type=Path, default=Path("/tmp/transdyn-bench-training"))
     args = parser.parse_args()
-    from bench_training import _record_split, cell_windows
+    from bench_training import cell_windows, prepared
 
     import torch
 
-    from transdyn.core.config import load_config
     from transdyn.methods.nn import NeuralNetwork, fit_stacked
 
     torch.set_num_threads(1)
-    args.cache.mkdir(parents=True, exist_ok=True)
-    _record_split(args.cache)
-    config = load_config()
+    config = prepared(args.cache)
     hp = {k: v for k, v in config["methods"]["nn-ensemble"]["hyperparameters"].items()
           if k not in ("n_members", "stacked")}
     hp["max_epochs"] = args.max_epochs

@@ -28,14 +28,11 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--cache", type=Path, default=Path("/tmp/transdyn-bench-training"))
     args = parser.parse_args()
-    from bench_training import _record_split, cell_windows
+    from bench_training import cell_windows, prepared
 
-    from transdyn.core.config import load_config
     from transdyn.methods import get
 
-    args.cache.mkdir(parents=True, exist_ok=True)
-    _record_split(args.cache)
-    config = load_config()
+    config = prepared(args.cache)
     hp = config["methods"]["linear-sgd"]["hyperparameters"]
     stride = config["training"]["validation_stride"]
     print(f"{'cell':12s} {'gathered each check [s]':>24s} {'gathered once [s]':>18s} {'ratio':>6s}")

@@ -35,19 +35,16 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=30)
     parser.add_argument("--cache", type=Path, default=Path("/tmp/transdyn-bench-training"))
     args = parser.parse_args()
-    from bench_training import _record_split, cell_windows
+    from bench_training import cell_windows, prepared
 
     import numpy as np
     import torch
 
-    from transdyn.core.config import load_config
     from transdyn.methods._torch import BatchSource, adam
     from transdyn.methods.nn import build_mlp
 
     torch.set_num_threads(1)
-    args.cache.mkdir(parents=True, exist_ok=True)
-    _record_split(args.cache)
-    config = load_config()
+    config = prepared(args.cache)
     hp = config["methods"]["nn"]["hyperparameters"]
     size, grid = int(hp["batch_size"]), hp["grid"]
     print(f"{'cell':12s} {'gather [ms]':>12s} {'+ standardize [ms]':>19s} {'step [ms]':>10s} "

@@ -28,13 +28,9 @@ def main() -> None:
     parser.add_argument("--cache", type=Path, default=Path("/tmp/transdyn-bench-training"))
     args = parser.parse_args()
     from bench_convergence import _run
-    from bench_training import _record_split
+    from bench_training import prepared
 
-    from transdyn.core.config import load_config
-
-    args.cache.mkdir(parents=True, exist_ok=True)
-    _record_split(args.cache)
-    config = load_config()
+    config = prepared(args.cache)
     base = config["methods"]["svgp"]["hyperparameters"]
     stride = int(config["training"]["validation_stride"])
     print(f"{'cell':12s} {'M':>5s} {'score':>10s} {'doubling buys':>14s} {'fit [s]':>8s}  ended", flush=True)

@@ -51,6 +51,15 @@ def _record_split(cache: Path) -> str:
     return digest
 
 
+def prepared(cache: Path) -> dict:
+    """The default config, with cache holding its recorded Sines splits (recorded if missing or stale)."""
+    from transdyn.core.config import load_config
+
+    cache.mkdir(parents=True, exist_ok=True)
+    _record_split(cache)
+    return load_config()
+
+
 def cell_windows(cache: Path, cell: str, stride: int):
     """(training windows, validation windows at `stride`, standardization) of
     cell "p,h,avg|raw" from the cached splits."""

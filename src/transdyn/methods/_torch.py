@@ -266,6 +266,10 @@ class TorchGridMethod(Method):
                                                    self.hyperparameters["cache_mb"])
         net, val_loss, index, params = best_candidate(
             self.candidates, lambda i, cand: self._train_candidate(i, cand, train_batches, val_batches, val_rows))
+        self._keep(train, net, val_loss, index, params)
+
+    def _keep(self, train: Windows, net: nn.Module, val_loss: float, index: int, params: dict) -> None:
+        """Keep the selected grid candidate: its net, its facts beside the weights, its plateau's verdict."""
         self.net_ = net
         self.architecture_ = dict(input_dim=train.input_dim, output_dim=train.output_dim,
                                   **self._architecture(params),

@@ -53,14 +53,22 @@ class Method:
     # ---- public API ---------------------------------------------------------
     def fit(self, train: Windows, validation: Windows, stats: Standardization) -> "Method":
         """Learn from the training windows; select/early-stop on validation."""
+        self._start_fit(train, stats)
+        self._fit(train, validation, np.random.default_rng(self.seed))
+        self._finish_fit(validation)
+        return self
+
+    def _start_fit(self, train: Windows, stats: Standardization) -> None:
+        """What every fit sets first: the cell (refused where unsupported) and the standardization."""
         setting = dict(horizon=train.horizon, history=train.history, averaging=train.averaging)
         if not self.support.allows(**setting):
             raise ValueError(f"method {self.name!r} does not support {setting}")
         self.setting_, self.stats_ = setting, stats
-        self._fit(train, validation, np.random.default_rng(self.seed))
+
+    def _finish_fit(self, validation: Windows) -> None:
+        """What every fit ends with: the parameter count and the validation score."""
         self.n_parameters_ = self._n_parameters()
         self.validation_score_ = float(np.mean(np.abs(self.predict_windows(validation) - validation.targets(np.arange(validation.n)))))
-        return self
 
     def predict(self, inputs: np.ndarray, current: np.ndarray) -> np.ndarray:
         """inputs (n, input_dim) physical units, eq. (1) order (docs/protocol.md); current y_t (n, 9)

@@ -171,10 +171,11 @@ class _MemberRun:
     seeded as `nn` seeds its own, its batch order, Adam parameter group,
     weight average and plateau rule."""
 
-    def __init__(self, member: "NeuralNetwork", index: int, params: dict, dims: tuple[int, int],
-                 device: torch.device):
+    def __init__(self, member: "NeuralNetwork", position: int, index: int, params: dict, dims: tuple[int, int],
+                 val_rows: np.ndarray, device: torch.device):
         seed_torch(member.seed)                     # the weights `nn` of this seed starts from
-        self.member, self.index, self.params = member, index, params
+        self.member, self.index, self.params, self.val_rows = member, index, params, val_rows
+        self.position = position                    # its place in the stack: its Adam parameter group
         self.rng = np.random.default_rng(member.seed)   # nn's batch order of this seed
         self.net = build_mlp(dims[0], params["layers"], params["units"], dims[1]).to(device)
         self.average = WeightAverage(self.net, member.hyperparameters["weight_average"])
@@ -197,8 +198,8 @@ def stacked_forward(runs: list[_MemberRun], x: torch.Tensor) -> torch.Tensor:
     return x
 
 
-def train_stacked(runs: list[_MemberRun], train: BatchSource, validation: BatchSource,
-                  val_rows: list[np.ndarray], stats, device: torch.device) -> None:
+def train_stacked(runs: list[_MemberRun], train: BatchSource, validation: BatchSource, stats,
+                  device: torch.device) -> None:
     """Train the members of one grid candidate side by side, each as `nn`
     trains alone: its own batches, Adam state and learning rate (a parameter
     group each), weight average and plateau rule; a member whose plateau
@@ -212,8 +213,8 @@ def train_stacked(runs: list[_MemberRun], train: BatchSource, validation: BatchS
                    for run in active]
         losses = _stacked_epoch(active, optimizer, train, batches)
         seconds = (time.perf_counter() - started) / len(active)
-        for run, train_loss, rows in zip(list(active), losses, [val_rows[runs.index(r)] for r in active]):
-            val_loss = validation_mse(run.average.average, validation, rows, stats, device)
+        for run, train_loss in zip(list(active), losses):
+            val_loss = validation_mse(run.average.average, validation, run.val_rows, stats, device)
             run.member.training_log_.append(dict(candidate=run.index, epoch=epoch, train_loss=train_loss,
                                                  val_loss=val_loss, learning_rate=run.lr * run.plateau.lr_scale,
                                                  seconds=seconds, **run.params))
@@ -221,7 +222,7 @@ def train_stacked(runs: list[_MemberRun], train: BatchSource, validation: BatchS
             if step.is_best:
                 run.best_state = clone_state(run.average.average)
             if step.lr_cut:
-                optimizer.param_groups[runs.index(run)]["lr"] = run.lr * run.plateau.lr_scale
+                optimizer.param_groups[run.position]["lr"] = run.lr * run.plateau.lr_scale
             if step.stop:
                 active.remove(run)
         if not active:
@@ -261,26 +262,21 @@ def fit_stacked(members: list["NeuralNetwork"], train, validation, stats) -> Non
     first = members[0]
     device = resolve_device(first.device)
     train_batches, val_batches = batch_sources(train, validation, stats, device, first.hyperparameters["cache_mb"])
-    setting = dict(horizon=train.horizon, history=train.history, averaging=train.averaging)
-    results = {id(m): [] for m in members}
     val_rows = [validation_rows(validation, m.max_validation_windows, np.random.default_rng(m.seed)) for m in members]
     for m in members:
-        m.setting_, m.stats_, m.device_, m.plateaus_, m.training_log_ = setting, stats, device, {}, []
+        m._start_fit(train, stats)
+        m.device_, m.plateaus_, m.training_log_ = device, {}, []
+    results = [[] for _ in members]
     for index, params in enumerate(first.candidates):
-        runs = [_MemberRun(m, index, params, (train.input_dim, train.output_dim), device) for m in members]
-        train_stacked(runs, train_batches, val_batches, val_rows, stats, device)
-        for run in runs:
+        runs = [_MemberRun(m, k, index, params, (train.input_dim, train.output_dim), val_rows[k], device)
+                for k, m in enumerate(members)]
+        train_stacked(runs, train_batches, val_batches, stats, device)
+        for run, found in zip(runs, results):
             run.member.plateaus_[index] = run.plateau
-            results[id(run.member)].append((run.net, float(run.plateau.best), index, params))
-    for m in members:
-        net, val_loss, index, params = min(results[id(m)], key=lambda r: (r[1], r[2]))   # the first of equals
-        m.net_ = net
-        m.architecture_ = dict(input_dim=train.input_dim, output_dim=train.output_dim, **m._architecture(params),
-                               selected=dict(candidate=index, val_loss=val_loss, **params))
-        m.convergence_ = m.plateaus_[index].convergence()
-        m.n_parameters_ = m._n_parameters()
-        m.validation_score_ = float(np.mean(np.abs(m.predict_windows(validation)
-                                                   - validation.targets(np.arange(validation.n)))))
+            found.append((run.net, float(run.plateau.best), index, params))
+    for m, found in zip(members, results):
+        m._keep(train, *min(found, key=lambda r: (r[1], r[2])))   # the lowest loss, the first of equals
+        m._finish_fit(validation)
 
 
 def members_convergence(members: list[dict]) -> dict:
