@@ -191,8 +191,8 @@ def _averaging(factor: float) -> dict:
 
 _FLAT_SYSID = {f"sysid_{m}": {p: (q * BASE[p], 3 * q * BASE[p]) for p in (1, 10, 100)}
                for m, q in (("ls", 3.0), ("cad", 3.5))}
-# sysid growing 150x from p = 1 to 100 against the others' 100x: near a tie under 20 % noise
-_CLOSE_SYSID = {f"sysid_{m}": {p: (q * BASE[p] * g, 3 * q * BASE[p]) for p, g in ((1, 1.0), (10, 1.5 ** 0.5), (100, 1.5))}
+# sysid growing 110x from p = 1 to 100 against the others' 100x: near a tie under 20 % noise
+_CLOSE_SYSID = {f"sysid_{m}": {p: (q * BASE[p] * g, 3 * q * BASE[p]) for p, g in ((1, 1.0), (10, 1.1 ** 0.5), (100, 1.1))}
                 for m, q in (("ls", 3.0), ("cad", 3.5))}
 _SAME_ORDER = {label.replace("-", "_"): {p: (a, 3 * a) for p, (a, _) in PAPER_LIKE[("real", label)].items()}
                for label in QUALITY}
@@ -249,11 +249,12 @@ def test_a_claim_whose_interval_contains_the_threshold_is_inconclusive(claim):
 
 
 def test_d3_fails_on_identical_orderings_and_is_inconclusive_when_only_unconverged_pairs_reverse():
-    """d3's verdict is its test's: "differ significantly" does not hold
-    without a significant reversal, so it has no interval case."""
+    """d3 holds by a significant reversal and fails only on evidence that the
+    orderings agree (tau's interval at or above 0.9)."""
     same = verdicts(_with(**_SAME_ORDER))
-    assert same.loc["d3", "verdict"] == FAILS
+    assert same.loc["d3", "verdict"] == FAILS and same.loc["d3", "low"] >= 0.9
     assert same.loc["d3", "value"].startswith("0 of 66 label pairs reverse significantly")
+    assert "best: nn-his1 on iid and on transfer;" in same.loc["d3", "value"]
     # only nn-his1 moves: from best on iid to worst learned on transfer
     moved = _with(**{**_SAME_ORDER, "nn_his1": {p: (a, 3 * 2.5 * BASE[p])
                                                 for p, (a, _) in PAPER_LIKE[("real", "nn-his1")].items()}})
@@ -261,6 +262,34 @@ def test_d3_fails_on_identical_orderings_and_is_inconclusive_when_only_unconverg
     assert alone.loc["d3", "verdict"] == HOLDS and "nn-his1" in alone.loc["d3", "note"]
     blamed = verdicts(moved, unconverged=("nn-his1",))
     assert blamed.loc["d3", "verdict"] == INCONCLUSIVE and "nn-his1" in blamed.loc["d3", "note"]
+
+
+def test_d3_without_a_reversal_is_inconclusive_unless_the_orderings_are_shown_to_agree():
+    """The same true ordering under 30 % rollout noise: no pair reverses
+    significantly, but tau's interval reaches below 0.9, so the absence of
+    a reversal is not evidence that the orderings agree."""
+    noisy = verdicts(_with(**_SAME_ORDER), noise=0.3)
+    assert noisy.loc["d3", "value"].startswith("0 of 66 label pairs reverse significantly")
+    assert noisy.loc["d3", "low"] < 0.9
+    assert noisy.loc["d3", "verdict"] == INCONCLUSIVE
+    assert "the orderings are not shown to agree" in noisy.loc["d3", "note"]
+    # PAPER_LIKE: nn-his1 best on iid, linear-sgd-his10 (q 0.7) on transfer
+    assert "best: nn-his1 on iid, linear-sgd-his10 on transfer (changes)" in verdicts(PAPER_LIKE).loc["d3", "value"]
+
+
+def test_b2_compares_the_sysid_family_with_each_other_method_not_extremes():
+    """sysid-cad grows 100x from p = 1 to 100 like the learners, sysid-ls
+    10,000x, and one nn label 300x: extremes (the least-growing sysid label
+    against the most-growing other label) would say "does not hold"; the
+    family's mean growth, sqrt(100 x 10,000) = 1,000x, against nn's mean over
+    its 4 labels, (300 x 100^3)^(1/4) = 132x, holds."""
+    means = _with(sysid_cad={p: (3.5 * BASE[p], 3 * 3.5 * BASE[p]) for p in (1, 10, 100)},
+                  sysid_ls={p: (3.0 * BASE[p] * g, 3 * 3.0 * BASE[p]) for p, g in ((1, 1), (10, 10), (100, 100))},
+                  nn_his1=_real("nn-his1", iid=3.0, horizons=(10, 100, 1000)))
+    found = verdicts(means)
+    assert found.loc["b2", "verdict"] == HOLDS, found.loc["b2", ["value", "note"]].to_dict()
+    assert found.loc["b2", "estimate"] == pytest.approx(np.log(1000) - np.log(300 * 100 ** 3) / 4, abs=0.03)
+    assert "fastest other method nn x13" in found.loc["b2", "value"]   # 132, up to the 2 % rollout noise
 
 
 def test_a_model_that_lost_while_not_converged_leaves_c1_inconclusive():
@@ -380,24 +409,27 @@ def test_reversal_test_is_two_t_tests_by_hand():
         assert pairs[("a", second)]["p_value"] < 0.01
 
 
-def test_the_orderings_test_keeps_its_level_under_identical_orderings():
-    """The simulation of bench/bench_orderings_test.py (identical true
-    orderings, labels 2 % apart, either set's noise doubled): the reversal
-    test's false-positive rate is at most its nominal 5 % in every scenario,
-    where the former bootstrap rule's is not; and it finds a 6 % reversal."""
+def test_d3_keeps_its_level_and_finds_the_papers_kind_of_swap():
+    """The simulation of bench/bench_orderings_test.py: under identical true
+    orderings d3 never says "differ" (at most its nominal 5 %, whichever set
+    is the noisier), and says "agree" only where the noise lets tau's
+    interval stay above 0.9; a 20 % swap of the best label is found and never
+    called an agreement."""
     import sys
     from pathlib import Path
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-    from bench_orderings_test import SCENARIOS, false_positive_rates
+    from bench_orderings_test import SCENARIOS, rates
 
-    for name, (iid_noise, transfer_noise, swap) in SCENARIOS.items():
-        rates = false_positive_rates(60, iid_noise, transfer_noise, swap=swap)
+    found = {name: rates(40, group, shared, swap, 100) for name, group, shared, swap in SCENARIOS}
+    for name, group, shared, swap in SCENARIOS:
         if swap:
-            assert rates["reversal"] >= 0.6, name
+            assert found[name][FAILS] <= 0.05, name
         else:
-            assert rates["reversal"] <= 0.05, name
-    assert false_positive_rates(60, 0.05, 0.10)["bootstrap"] > 0.5
+            assert found[name][HOLDS] <= 0.05, name
+    assert found["identical, group 0.05"][FAILS] >= 0.9          # low noise: the agreement is shown
+    assert found["identical, group 0.1"][INCONCLUSIVE] >= 0.9    # labels 2 % apart under 10 % noise: it is not
+    assert found["swap 20 %, group 0.1 + shared 0.05"][HOLDS] >= 0.8
 
 
 def test_report_shows_the_paper_rows_first_then_the_sensitivity_rows(tmp_path):

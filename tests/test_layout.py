@@ -238,3 +238,20 @@ def test_no_import_circles():
     assert "transdyn.methods.registry" in graph["transdyn.methods.base"]     # the graph is read
     assert _cycles(graph) == []
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]   # and would be seen
+
+
+def test_the_licence_and_the_citation_agree():
+    """BSD 3-Clause in LICENSE, CITATION.cff and pyproject; the citation names
+    the paper the benchmark reproduces."""
+    import tomllib
+
+    import yaml
+
+    assert (ROOT / "LICENSE").read_text().startswith("BSD 3-Clause License\n")
+    citation = yaml.safe_load((ROOT / "CITATION.cff").read_text(encoding="utf-8"))
+    assert citation["cff-version"] == "1.2.0" and citation["license"] == "BSD-3-Clause"
+    paper = citation["references"][0]
+    assert paper["title"] == "A Real-Robot Dataset for Assessing Transferability of Learned Dynamics Models"
+    assert paper["year"] == 2020 and len(paper["authors"]) == 14
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert project["license"] == "BSD-3-Clause" and project["license-files"] == ["LICENSE"] and project["version"] == citation["version"]

@@ -2,7 +2,9 @@
 smoke run the page states that run's data, budget and commits and repeats
 its findings table exactly; the committed page was made by the same code."""
 
+import json
 import re
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -11,7 +13,9 @@ import pytest
 
 from transdyn.cli import main
 from transdyn.evaluation.findings import markdown
-from transdyn.reporting.results_doc import results_markdown
+from transdyn.data.fingerprint import MODULES
+from transdyn.reporting import results_doc
+from transdyn.reporting.results_doc import answer, digests, git_reader, results_markdown, stale_digests
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -21,11 +25,15 @@ def test_the_page_of_the_smoke_run_is_its_tables(smoke_data, tmp_path):
     text = results_markdown(run)
     found = pd.read_csv(run / "tables" / "findings.csv")
     assert markdown(found, "paper") in text and markdown(found, "all") in text
+    ranks = pd.read_csv(run / "tables" / "average_ranks.csv")
+    assert text.index("## The answer\n\n" + "\n".join(answer(found, ranks))) < text.index("- **Data:**")
     assert "- **Budget:** smoke" in text
     assert "These results come from the lab emulator, not the real robot." in text
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
                             text=True).stdout.strip()
     assert f"**Tables built at commit** {commit}" in text
+    # what the numbers rest on, as the models' commit had it
+    assert f"<!-- digests: {json.dumps(digests(git_reader(commit)), sort_keys=True)} -->" in text
     out = tmp_path / "docs" / "results.md"
     assert main(["results-doc", str(run), "--out", str(out)]) == 0
     assert out.read_text() == text
@@ -46,3 +54,58 @@ def test_the_committed_page_names_commits_of_this_repository():
         assert subprocess.run(["git", "cat-file", "-e", f"{commit}^{{commit}}"], cwd=ROOT).returncode == 0, commit
     # the findings block has one row per claim and label set
     assert len(re.findall(r"^\| \w+ \| [abcd]\d \| ", text, flags=re.M)) == 2 * 11
+
+
+def test_a_page_goes_stale_on_a_one_line_emulator_change_or_a_new_default(tmp_path, monkeypatch):
+    """stale_digests compares the page's record with the checkout: here a
+    copy of the default config and the emulator's modules, then each edited."""
+    for path in [results_doc.CONFIG_FILE, *[f"src/transdyn/data/{name}.py" for name in MODULES]]:
+        (tmp_path / path).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(ROOT / path, tmp_path / path)
+    page = tmp_path / "results.md"
+    page.write_text(f"# Results of one run\n<!-- digests: {json.dumps(digests(), sort_keys=True)} -->\n")
+    monkeypatch.setattr(results_doc, "REPO_ROOT", tmp_path)
+    assert stale_digests(page) == []
+    config = tmp_path / results_doc.CONFIG_FILE
+    config.write_text(config.read_text() + "# a comment changes nothing\n")
+    assert stale_digests(page) == []
+    plant = tmp_path / "src/transdyn/data/plant.py"
+    plant.write_text(plant.read_text() + "FRICTION_FUDGE = 1.0\n")      # one line of emulator code
+    stale = stale_digests(page)
+    assert [line.split(": ")[1].split(" digest")[0] for line in stale] == ["emulator code", "data"]
+    assert all("rerun the default (make reproduce) and regenerate the page" in line for line in stale)
+    config.write_text(config.read_text().replace("budget: default", "budget: other"))
+    assert len(stale_digests(page)) == 3
+    page.write_text("# Results of one run\n")
+    with pytest.raises(ValueError, match="records no digests"):
+        stale_digests(page)
+
+
+def test_the_committed_page_is_current():
+    """docs/results.md was made from a run of this checkout's default config,
+    emulator code and data: a change to any of them needs a new run."""
+    page = ROOT / "docs" / "results.md"
+    if "<!-- digests:" not in page.read_text():
+        pytest.skip("docs/results.md predates the digest record: regenerate it from the default run")
+    assert stale_digests(page) == []
+
+
+def test_the_answer_is_read_off_the_tables():
+    """Two labels; nn-his1 best on iid, linear-sgd-his10 on transfer; d3's
+    tau and the verdict counts, with the reasons of the inconclusive ones."""
+    ranks = pd.DataFrame(dict(dataset="Sines", label_set=["paper", "paper", "all"],
+                              label=["nn-his1", "linear-sgd-his10", "linear-his10"],
+                              iid_rank=[1.25, 1.75, 1.0], p_best_iid=[0.985, 0.015, 1.0],
+                              transfer_rank=[1.9, 1.1, 1.0], p_best_transfer=[0.04, 0.96, 1.0]))
+    found = pd.DataFrame(dict(dataset="Sines", label_set="paper", id=["a2", "c1", "c2", "d1", "d3"],
+                              verdict=["holds", "inconclusive", "inconclusive", "does not hold", "holds"],
+                              note=["", "would be 'holds', but decided with models not shown converged: svgp-his1",
+                                    "the interval [0.2, 0.9] contains 0.95", "", ""],
+                              estimate=[2.0, 0.9, 0.6, 0.1, 0.4], low=[1.5, 0.8, 0.2, 0.0, 0.12],
+                              high=[3.0, 1.0, 0.9, 0.2, 0.61]))
+    assert answer(found, ranks) == [
+        "On Sines (real robot data, the paper's methods), **nn-his1** ranks best on iid data (average rank 1.25, "
+        "best in 98% of the bootstrap resamples) and **linear-sgd-his10** on transfer data (1.10, 96%). Kendall's "
+        "tau between the iid and transfer orderings is 0.40 [0.12, 0.61]. Of the paper's 5 claims, 2 hold, 1 does "
+        "not hold and 2 are inconclusive (1 because a model not shown converged decides them, 1 because an "
+        "interval contains the threshold)."]

@@ -233,7 +233,7 @@ methods:
     hyperparameters:
       grid: {lr: [0.003], l2: [0.0001], layers: [2], units: [128]}   # one point; paper grid in paper.yaml
       batch_size: 512
-      # an "epoch" of 100 batches (51,200 of ~530k training windows), each
+      # an "epoch" of 200 batches (102,400 of ~530k training windows), each
       # followed by a validation check; training ends by the plateau rule
       # (methods/plateau.py), max_epochs is the rarely reached cap
       max_batches_per_epoch: 200

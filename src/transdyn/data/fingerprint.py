@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 #: the config sections a recording and its splits read
@@ -19,13 +20,28 @@ SECTIONS = ("emulator", "safety", "controllers", "layout")
 MODULES = ("emulator", "plant", "driver", "safety", "controllers", "robot", "tape", "recordings", "splits")
 
 
-def recording_digest(config: dict) -> str | None:
+def _module_bytes(name: str) -> bytes:
+    return (Path(__file__).parent / f"{name}.py").read_bytes()
+
+
+def _hashed(digest, read: Callable[[str], bytes] | None) -> str:
+    """digest updated with the MODULES' sources in order, as 12 hex digits."""
+    for name in MODULES:
+        digest.update((read or _module_bytes)(name))
+    return digest.hexdigest()[:12]
+
+
+def emulator_code_digest(read: Callable[[str], bytes] | None = None) -> str:
+    """sha256 (12 hex digits) of the emulator's code (MODULES in order).
+    read(module name) -> its source bytes; default: this package's files
+    (another, e.g., reads them at a git commit)."""
+    return _hashed(hashlib.sha256(), read)
+
+
+def recording_digest(config: dict, read: Callable[[str], bytes] | None = None) -> str | None:
     """sha256 (12 hex digits) of the emulator's config sections and code, or
-    None where the data are not the emulator's (a release has its own checksums)."""
+    None where the data are not the emulator's (a release has its own
+    checksums). read: as emulator_code_digest's."""
     if config["data"]["source"] != "emulator":
         return None
-    digest = hashlib.sha256(json.dumps({key: config[key] for key in SECTIONS}, sort_keys=True).encode())
-    here = Path(__file__).parent
-    for name in MODULES:
-        digest.update((here / f"{name}.py").read_bytes())
-    return digest.hexdigest()[:12]
+    return _hashed(hashlib.sha256(json.dumps({key: config[key] for key in SECTIONS}, sort_keys=True).encode()), read)

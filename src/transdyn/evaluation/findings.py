@@ -46,6 +46,10 @@ BEST_MIN_PROBABILITY = 0.95
 #: d1 "substantially higher": transfer error at least 1.2 x iid, in at least 90 % of the cells
 D1_MIN_RATIO = 1.2
 D1_MIN_FRACTION = 0.9
+#: d3 "does not hold" needs evidence that the orderings agree: Figure 5's tau between
+#: the iid and transfer orderings at least 0.9 (at most 5 % of the label pairs
+#: discordant) by its interval's lower end
+D3_TAU_AGREE = 0.9
 #: sign-flip and permutation samples of the per-cell tests (Holm needs small p-values)
 N_PERMUTATIONS = 9999
 
@@ -74,8 +78,9 @@ CLAIMS = {
            f"holds: >= {TREND_MIN_FRACTION:g} of the series grow significantly; does not hold: "
            f"fewer even counting the undecided ones"),
     "b2": ("System identification degrades the most with p",
-           "log growth of the real mean iid angle error from the smallest to the largest p sysid has: the "
-           "least-growing sysid label's minus the most-growing other label's; 95 % bootstrap interval",
+           "log growth of the real mean iid angle error from the smallest to the largest p sysid has, "
+           "averaged over a method's labels (every sysid method together): system identification's minus "
+           "the fastest-growing other method's; 95 % bootstrap interval",
            "holds: interval above 0; does not hold: below 0"),
     "b3": ("At the largest p, averaging the actions degrades accuracy against the full action input",
            "per (method, history) with both inputs at the largest p: avg minus raw real mean iid angle error, "
@@ -108,7 +113,8 @@ CLAIMS = {
            "label pairs ordered one way on iid and the other on transfer: per pair and set a one-sided t-test "
            "of the per-rollout mean log error ratio, both sets significant in opposite directions "
            "(intersection-union), Holm across pairs; Figure 5's tau with its bootstrap interval beside it",
-           f"holds: at least one reversal at Holm-adjusted p < {ALPHA:g}; does not hold: none"),
+           f"holds: at least one reversal at Holm-adjusted p < {ALPHA:g}; does not hold: none, and tau's "
+           f"interval at or above {D3_TAU_AGREE:g} (the orderings agree)"),
 }
 
 
@@ -410,6 +416,22 @@ def claim_b1(ev: Evidence, label_set: str) -> Row:
     return Row(value, verdict, support / n, (support + undecided) / n, note, support / n)
 
 
+def _method_growth(sample: _Sample, ev: Evidence, labels, lo_p: int, hi_p: int) -> dict[str, np.ndarray]:
+    """Per method (every sysid method together as "system identification"):
+    the mean over its labels of the log growth of the mean angle error from
+    lo_p to hi_p, (1 + B,) point then resamples; labels without both p are left out."""
+    groups: dict[str, list] = {}
+    for label in labels:
+        if len(sample.rows([label], ["angle"], lo_p)) and len(sample.rows([label], ["angle"], hi_p)):
+            method = ev.methods[label]
+            groups.setdefault(SYSID if is_sysid(method) else method, []).append(
+                np.log(sample.value(label, hi_p) / sample.value(label, lo_p)))
+    return {name: np.mean(values, axis=0) for name, values in groups.items()}
+
+
+SYSID = "system identification"
+
+
 def claim_b2(ev: Evidence, label_set: str) -> Row:
     sample, labels = ev.sample("real", "iid"), ev.labels(label_set)
     sysid = [lab for lab in labels if is_sysid(ev.methods[lab])]
@@ -419,22 +441,22 @@ def claim_b2(ev: Evidence, label_set: str) -> Row:
     if len(horizons) < 2:
         return _untestable("needs sysid errors at two or more horizons")
     lo_p, hi_p = horizons[0], horizons[-1]
-    growth = {}
-    for label in labels:
-        if len(sample.rows([label], ["angle"], lo_p)) and len(sample.rows([label], ["angle"], hi_p)):
-            growth[label] = np.log(sample.value(label, hi_p) / sample.value(label, lo_p))
-    others = [lab for lab in growth if lab not in sysid]
+    growth = _method_growth(sample, ev, labels, lo_p, hi_p)
+    others = [name for name in growth if name != SYSID]
     if not others:
-        return _untestable(f"needs another label at p = {lo_p} and {hi_p}")
-    slowest = min(sysid, key=lambda lab: growth[lab][0])
-    fastest = max(others, key=lambda lab: growth[lab][0])
-    stat = np.min([growth[lab] for lab in sysid], axis=0) - np.max([growth[lab] for lab in others], axis=0)
+        return _untestable(f"needs another method at p = {lo_p} and {hi_p}")
+    # the claim is about the family: its mean growth against every other method's
+    fastest = max(others, key=lambda name: growth[name][0])
+    stat = growth[SYSID] - np.max([growth[name] for name in others], axis=0)
     low, high = _percentiles(stat[1:])
     verdict = _by_interval(low, high, 0.0)
-    value = (f"p {lo_p} -> {hi_p}: {slowest} x{np.exp(growth[slowest][0]):.3g}, fastest other {fastest} "
-             f"x{np.exp(growth[fastest][0]):.3g}; log difference {stat[0]:.3g}")
-    row = Row(value, verdict, low, high, _interval_note(verdict, low, high, 0.0), stat[0])
-    return _guarded(row, ev, [slowest, fastest])
+    value = (f"p {lo_p} -> {hi_p} (mean over a method's labels): system identification "
+             f"x{np.exp(growth[SYSID][0]):.3g}, fastest other method {fastest} x{np.exp(growth[fastest][0]):.3g}; "
+             f"log difference {stat[0]:.3g}")
+    per_method = ", ".join(f"{name} x{np.exp(growth[name][0]):.3g}" for name in sorted(growth))
+    note = "; ".join(n for n in (_interval_note(verdict, low, high, 0.0), f"per method: {per_method}") if n)
+    deciding = sysid + [lab for lab in labels if ev.methods[lab] == fastest]
+    return _guarded(Row(value, verdict, low, high, note, stat[0]), ev, deciding)
 
 
 def _input_pairs(ev: Evidence, labels, p: int) -> list[tuple[str, str]]:
@@ -642,6 +664,23 @@ def _rollout_cube(sample: _Sample, labels) -> np.ndarray:
     return cube
 
 
+def d3_verdict(n_reversed: int, tau_low: float) -> str:
+    """d3 decided on evidence both ways: "differ" by a significant reversal,
+    "agree" by tau's interval at or above D3_TAU_AGREE, else inconclusive."""
+    if n_reversed:
+        return HOLDS
+    return FAILS if np.isfinite(tau_low) and tau_low >= D3_TAU_AGREE else INCONCLUSIVE
+
+
+def _best_labels(iid_ranks: pd.DataFrame, transfer_ranks: pd.DataFrame) -> str:
+    """"best: a on iid and on transfer" or "best: a on iid, b on transfer" (point ranks)."""
+    iid_best = min(iid_ranks.index, key=lambda lab: (iid_ranks.loc[lab, 0], lab))
+    transfer_best = min(transfer_ranks.index, key=lambda lab: (transfer_ranks.loc[lab, 0], lab))
+    if iid_best == transfer_best:
+        return f"best: {iid_best} on iid and on transfer"
+    return f"best: {iid_best} on iid, {transfer_best} on transfer (changes)"
+
+
 def claim_d3(ev: Evidence, label_set: str) -> Row:
     labels = ev.labels(label_set)
     iid, transfer = ev.sample("real", "iid"), ev.sample("real", "transfer")
@@ -657,13 +696,17 @@ def claim_d3(ev: Evidence, label_set: str) -> Row:
     # involve an unconverged model leave the claim open (by _guarded).
     converged = [(pair, p) for pair, p in reversed_
                  if not ev.unconverged([pair["first"], pair["second"]])]
-    verdict = HOLDS if reversed_ else FAILS
+    verdict = d3_verdict(len(reversed_), low)
     smallest = float(min(adjusted)) if len(adjusted) else np.nan
     value = (f"{len(reversed_)} of {len(pairs)} label pairs reverse significantly (Holm; smallest adjusted p "
-             f"{smallest:.2g}); Figure 5 tau {taus[0]:.3f} [{low:.3f}, {high:.3f}]")
+             f"{smallest:.2g}); {_best_labels(iid_ranks, transfer_ranks)}; Figure 5 tau {taus[0]:.3f} "
+             f"[{low:.3f}, {high:.3f}]")
     shown = sorted(converged or reversed_, key=lambda item: item[1])[:6]
     note = "; ".join(f"{_better(pair, 'iid')} on iid, {_better(pair, 'transfer')} on transfer (p {p:.2g})"
                      for pair, p in shown)
+    if verdict == INCONCLUSIVE:
+        note = (f"no significant reversal, and tau's interval [{low:.3g}, {high:.3g}] reaches below "
+                f"{D3_TAU_AGREE:g}: the orderings are not shown to agree")
     deciding = [] if converged else {lab for pair, _ in reversed_ for lab in (pair["first"], pair["second"])}
     deciding = deciding if reversed_ else labels
     return _guarded(Row(value, verdict, low, high, note, taus[0]), ev, sorted(deciding))
