@@ -24,6 +24,9 @@ def snakemake(*args, cwd=REPO, check=True) -> subprocess.CompletedProcess:
     return proc
 
 
+#: the smoke run's terminal output, under its workdir
+SNAKEMAKE_LOG = "snakemake-output.log"
+
 #: wall seconds of each whole smoke DAG this session ran (the suite's summary prints them)
 SMOKE_SECONDS: list[float] = []
 
@@ -35,6 +38,8 @@ JOBS = os.cpu_count() or 1
 def run_smoke(workdir: Path) -> Path:
     """The whole smoke DAG in workdir, JOBS jobs at a time."""
     start = time.perf_counter()
-    snakemake(f"-j{JOBS}", "--configfile", str(SMOKE), "--directory", str(workdir))
+    proc = snakemake(f"-j{JOBS}", "--configfile", str(SMOKE), "--directory", str(workdir))
     SMOKE_SECONDS.append(time.perf_counter() - start)
+    # what the user's terminal shows (the jobs' stderr among it), for the quiet-log test
+    (workdir / SNAKEMAKE_LOG).write_text(proc.stdout + proc.stderr, encoding="utf-8")
     return workdir

@@ -306,3 +306,21 @@ def test_the_collapsed_fit_stops_at_its_plateau(small_splits):
 def test_an_unknown_optimizer_is_refused():
     with pytest.raises(ValueError, match="optimizer must be one of"):
         SparseVariationalGP(optimizer="bfgs")
+
+
+def test_tensorflow_is_imported_without_error_lines_where_no_gpu_is_used():
+    """import_tensorflow("cpu") in a fresh process: TensorFlow imports and
+    probes its devices, and stderr holds none of its error-level lines."""
+    import os
+    import re
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "TF_CPP_MIN_LOG_LEVEL"}
+    code = ("from transdyn.methods.svgp import import_tensorflow\n"
+            "tf = import_tensorflow('cpu')\n"
+            "print('devices', len(tf.config.list_physical_devices('CPU')))\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() == "devices 1"
+    assert re.findall(r"^E\d{4} |^\S+ \S+: E |cuInit|Unable to register", done.stderr, re.M) == [], done.stderr

@@ -99,6 +99,25 @@ def test_smoke_normalization_and_figures(smoke_data):
         assert any((smoke_data / "results/emulator/benchmarks" / rule).iterdir()), rule
 
 
+#: error-level lines of TensorFlow's C++ and absl logs (glog "E1223 ..." / "E0000 ...", "... E external/...")
+TF_ERROR_LINE = re.compile(r"^E\d{4} |^\S+ \S+: E |failed call to cuInit")
+
+
+def test_a_clean_smoke_run_logs_no_line_at_error_level(smoke_data):
+    """Neither the terminal (every job's stderr) nor a job log of the smoke
+    run holds an error-level line: TensorFlow's CUDA probing on a machine
+    without a GPU is silenced (svgp.import_tensorflow)."""
+    from smoke_run import SNAKEMAKE_LOG
+
+    terminal = (smoke_data / SNAKEMAKE_LOG).read_text(encoding="utf-8")
+    assert "steps (100%) done" in terminal
+    assert [line for line in terminal.splitlines() if TF_ERROR_LINE.search(line)] == []
+    logs = sorted((smoke_data / "results/emulator/logs").rglob("*.log"))
+    assert any("train_svgp" in str(path) for path in logs)
+    assert [f"{path.name}: {line}" for path in logs for line in path.read_text(encoding="utf-8").splitlines()
+            if " ERROR " in line or " CRITICAL " in line or TF_ERROR_LINE.search(line)] == []
+
+
 def _expected_models() -> list[str]:
     """Model keys the smoke config must produce, from the library's own grid."""
     from transdyn.core.config import load_config

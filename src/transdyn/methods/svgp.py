@@ -349,6 +349,47 @@ OPTIMIZERS = ("collapsed", "stochastic")
 MAX_RESTARTS = 5
 
 
+def _no_gpu_wanted(device: str) -> bool:
+    """True where a fit will not use a GPU: device cpu, or auto on a machine
+    without a CUDA device (torch's probe is silent; TensorFlow's is not)."""
+    if device == "cpu":
+        return True
+    import torch  # heavy: torch, imported where used
+
+    return device == "auto" and not torch.cuda.is_available()
+
+
+def import_tensorflow(device: str):
+    """TensorFlow, imported quietly where no GPU will be used.
+
+    Importing it and probing for GPUs writes error-level lines to stderr on
+    a machine without one (its CUDA plugins' "Unable to register ...
+    factory", then "failed call to cuInit"), some before its own log level
+    applies, so a clean run would look failed. There the import and the
+    probe run with the process's stderr (fd 2) sent to /dev/null and
+    TF_CPP_MIN_LOG_LEVEL 3 (unless the user set it); an exception still
+    propagates. Where a GPU may be used, TensorFlow speaks as usual."""
+    import sys
+
+    if "tensorflow" in sys.modules or not _no_gpu_wanted(device):
+        import tensorflow as tf  # heavy: TensorFlow, imported where used
+
+        return tf
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+    sys.stderr.flush()
+    saved, null = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 2)
+        import tensorflow as tf  # heavy: TensorFlow, imported where used
+
+        tf.config.list_physical_devices("GPU")   # the CUDA probe, which logs at error level
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(null)
+    return tf
+
+
 def tf_device(name: str, gpus: list) -> str:
     """The TensorFlow device a fit runs on: "auto" -> the first GPU when
     TensorFlow sees one (gpus: tf.config.list_physical_devices("GPU")), else
@@ -487,9 +528,8 @@ class SparseVariationalGP(Method):
 
     # ---- fitting ------------------------------------------------------------
     def _fit(self, train: Windows, validation: Windows, rng: np.random.Generator) -> None:
-        import tensorflow as tf
-
         hp = self.hyperparameters
+        tf = import_tensorflow(hp["device"])
         tf.random.set_seed(self.seed)           # nothing here draws from TF, but cheap insurance
         # the same config gives the same bits, on a GPU too (reductions in a fixed order)
         tf.config.experimental.enable_op_determinism()
