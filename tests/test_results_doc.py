@@ -107,5 +107,5 @@ def test_the_answer_is_read_off_the_tables():
         "On Sines (real robot data, the paper's methods), **nn-his1** ranks best on iid data (average rank 1.25, "
         "best in 98% of the bootstrap resamples) and **linear-sgd-his10** on transfer data (1.10, 96%). Kendall's "
         "tau between the iid and transfer orderings is 0.40 [0.12, 0.61]. Of the paper's 5 claims, 2 hold, 1 does "
-        "not hold and 2 are inconclusive (1 because a model not shown converged decides them, 1 because an "
-        "interval contains the threshold)."]
+        "not hold and 2 are inconclusive (1 because a model not shown converged decides them, 1 because the "
+        "evidence clears its threshold neither way)."]

@@ -180,6 +180,8 @@ def test_smoke_mlflow_has_one_run_per_model(smoke_data):
         assert run.info.status == "FINISHED"
         assert "test_iid.mae.angle" in run.data.metrics and "validation_score" in run.data.metrics
         assert run.data.params["data_source"] == "emulator"
+        # the training seed: the config's (recursive rollouts: their one-step model's)
+        assert run.data.params["seed"] == str(load_config(SMOKE)["training"]["seed"])
         # Duration spans training and evaluation: at least the fit, plus the evaluation
         duration_s = (run.info.end_time - run.info.start_time) / 1000
         metrics = run.data.metrics

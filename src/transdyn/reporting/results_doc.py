@@ -24,9 +24,9 @@ import yaml
 from transdyn.core.config import DEFAULT_CONFIG, REPO_ROOT
 from transdyn.core.files import write_atomically
 from transdyn.data.fingerprint import emulator_code_digest, recording_digest
-from transdyn.evaluation.findings import markdown as findings_markdown
 from transdyn.core.paths import MANIFEST
 from transdyn.evaluation.findings import FAILS, HOLDS, INCONCLUSIVE, UNTESTABLE
+from transdyn.evaluation.findings import markdown as findings_markdown
 from transdyn.reporting.outputs import BY_KEY
 from transdyn.reporting.report import report_commit
 
@@ -154,7 +154,7 @@ def _verdict_counts(rows: pd.DataFrame) -> str:
     open_ = rows[rows["verdict"] == INCONCLUSIVE]
     by_convergence = int(open_["note"].fillna("").str.contains("not shown converged").sum())
     why = (f" ({by_convergence} because a model not shown converged decides them, "
-           f"{len(open_) - by_convergence} because an interval contains the threshold)") if len(open_) else ""
+           f"{len(open_) - by_convergence} because the evidence clears its threshold neither way)") if len(open_) else ""
     untestable = f"; {counts[UNTESTABLE]} are not testable on this run" if counts.get(UNTESTABLE) else ""
     holds, fails, open_n = (int(counts.get(v, 0)) for v in (HOLDS, FAILS, INCONCLUSIVE))
     return (f"{holds} {'holds' if holds == 1 else 'hold'}, {fails} {'does' if fails == 1 else 'do'} not hold "

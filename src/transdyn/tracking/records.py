@@ -135,6 +135,7 @@ def write_model_record(record_path, cell: dict, context: dict, result: dict, mod
               "train_block": block, "horizon": cell["p"], "history": cell["h"], "averaging": averaging,
               "budget": context["budget"], "data_source": context["data_source"],
               "results_name": context["results_name"], "evaluation_stride": context["stride"],
+              "seed": model_meta["seed"],   # the training seed: the method's generators start from it
               # which block's test rollouts each test role holds (test_iid: the training block's)
               **{f"test_block.{role}": b for role, b in result.get("metadata", {}).get("test_blocks", {}).items()},
               **{f"hp.{k}": v for k, v in model_meta["hyperparameters"].items()}}
