@@ -409,6 +409,25 @@ def test_reversal_test_is_two_t_tests_by_hand():
         assert pairs[("a", second)]["p_value"] < 0.01
 
 
+def test_the_one_sided_t_tests_are_scipys_and_a_pair_without_spread_is_certain_or_undecided():
+    """_t_one_sided: scipy's ttest_1samp per pair; where a pair has no spread
+    (scipy: NaN) its sign decides (p 0 or 1), and no difference gives 0.5."""
+    from scipy import stats
+
+    from transdyn.evaluation.inference import _t_one_sided
+
+    rng = np.random.default_rng(3)
+    ratios = rng.normal(0.05, 0.2, size=(9, 4, 4))
+    ratios[:, 0, 1], ratios[:, 1, 0], ratios[:, 2, 3] = 0.25, -0.25, 0.0
+    less, greater = _t_one_sided(ratios)
+    for i, j in ((0, 2), (3, 1), (2, 0)):
+        assert less[i, j] == pytest.approx(stats.ttest_1samp(ratios[:, i, j], 0, alternative="less").pvalue, rel=1e-12)
+        assert greater[i, j] == pytest.approx(stats.ttest_1samp(ratios[:, i, j], 0, alternative="greater").pvalue,
+                                              rel=1e-12)
+    assert (less[0, 1], greater[0, 1]) == (1.0, 0.0) and (less[1, 0], greater[1, 0]) == (0.0, 1.0)
+    assert (less[2, 3], greater[2, 3]) == (0.5, 0.5)
+
+
 def test_d3_keeps_its_level_and_finds_the_papers_kind_of_swap():
     """The simulation of bench/bench_orderings_test.py: under identical true
     orderings d3 never says "differ" (at most its nominal 5 %, whichever set

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import warnings
 
 import numpy as np
 from scipy import stats
@@ -133,14 +134,17 @@ def _pair_log_ratios(errors: np.ndarray) -> np.ndarray:
 
 
 def _t_one_sided(ratios: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(p of "mean < 0", p of "mean > 0") per pair: one-sample t-tests over
-    the rollouts (axis 0); without spread the sign of the mean is certain."""
-    n = ratios.shape[0]
-    mean, sd = ratios.mean(axis=0), ratios.std(axis=0, ddof=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(sd > 0, mean / (sd / np.sqrt(n)), np.sign(mean) * np.inf)
-    t = np.nan_to_num(t, nan=0.0)   # no spread and no difference: no evidence either way
-    return stats.t.cdf(t, n - 1), stats.t.sf(t, n - 1)
+    """(p of "mean < 0", p of "mean > 0") per pair: scipy's one-sample
+    t-tests over the rollouts (axis 0). Without spread scipy has no t (NaN),
+    but the sign of the mean is then certain (p 0 or 1), and no difference is
+    no evidence either way (0.5 each)."""
+    with np.errstate(divide="ignore", invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)   # scipy's "catastrophic cancellation" on flat pairs
+        less, greater = (stats.ttest_1samp(ratios, 0.0, axis=0, alternative=side).pvalue
+                         for side in ("less", "greater"))
+        sign = np.sign(np.nan_to_num(ratios.mean(axis=0)))
+    flat = ~np.isfinite(less)
+    return np.where(flat, (1 + sign) / 2, less), np.where(flat, (1 - sign) / 2, greater)
 
 
 def reversal_test(iid: np.ndarray, transfer: np.ndarray, labels) -> list[dict]:
