@@ -255,3 +255,20 @@ def test_the_licence_and_the_citation_agree():
     assert paper["year"] == 2020 and len(paper["authors"]) == 14
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     assert project["license"] == "BSD-3-Clause" and project["license-files"] == ["LICENSE"] and project["version"] == citation["version"]
+
+
+def test_make_clean_keeps_the_download_cache(tmp_path):
+    """`make clean` removes the results but not the default download cache
+    (data.edmond.cache_dir), the 1.5 GB a real-release run fetched."""
+    import shutil
+
+    import yaml
+
+    cache = yaml.safe_load((ROOT / "workflow" / "config" / "config.yaml").read_text())["data"]["edmond"]["cache_dir"]
+    shutil.copy(ROOT / "Makefile", tmp_path / "Makefile")
+    (tmp_path / cache).mkdir(parents=True)
+    (tmp_path / cache / "Sines_full.npz").write_bytes(b"release")
+    (tmp_path / "results" / "emulator").mkdir(parents=True)
+    subprocess.run(["make", "clean"], cwd=tmp_path, check=True, capture_output=True)
+    assert not (tmp_path / "results").exists()
+    assert (tmp_path / cache / "Sines_full.npz").read_bytes() == b"release"

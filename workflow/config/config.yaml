@@ -32,7 +32,8 @@ data:
     # None is pinned yet: the release publishes none and nobody here could
     # reach Edmond; workflow/config/real.yaml has the place for them.
     sha256: {}
-    cache_dir: results/cache/edmond
+    # outside results/ (Snakemake's resources/ convention), so that `make clean` keeps it
+    cache_dir: resources/cache/edmond
     timeout_s: 60        # seconds to connect or to wait for the next bytes
     retries: 3           # further tries after a 5xx answer or a dropped connection
     allow_http: false    # refuse a plain-http base_url unless set (the tests' local server)

@@ -48,7 +48,7 @@ def _edmond_download(data: Mapping, filename: str) -> Path:
             edmond.get("base_url", DEFAULT_BASE_URL),
             doi,
             filename,
-            Path(edmond.get("cache_dir", "results/cache/edmond")),
+            Path(edmond.get("cache_dir", "resources/cache/edmond")),
             sha256=(edmond.get("sha256") or {}).get(filename),
             timeout_s=edmond.get("timeout_s", 60),
             retries=edmond.get("retries", 3),
