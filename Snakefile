@@ -24,6 +24,18 @@ include: "workflow/rules/train.smk"
 include: "workflow/rules/evaluate.smk"
 
 
+# The jobs that only gather and talk to the MLflow store run beside snakemake
+# itself, never on a cluster node: one place reaches the store, and it is the
+# one the user started the run from.
+localrules:
+    all,
+    data,
+    models,
+    manifest,
+    track,
+    aggregate,
+
+
 rule all:
     default_target: True
     input:

@@ -272,3 +272,20 @@ def test_make_clean_keeps_the_download_cache(tmp_path):
     subprocess.run(["make", "clean"], cwd=tmp_path, check=True, capture_output=True)
     assert not (tmp_path / "results").exists()
     assert (tmp_path / cache / "Sines_full.npz").read_bytes() == b"release"
+
+
+def test_every_rule_declares_its_threads_and_memory():
+    """threads: and resources: mem_mb on every rule, from the one MEM_MB table,
+    which names every rule of the workflow and of every registered method."""
+    from transdyn.methods import registry
+
+    text = {path.name: path.read_text() for path in RULES.glob("*.smk")}
+    for name, body in text.items():
+        blocks = re.split(r"^\s*rule(?: \w+)?:\n", body, flags=re.M)[1:]
+        for block in blocks:
+            assert "threads: 1\n" in block and "mem_mb=mem_mb_of(" in block, (name, block[:200])
+    table = re.search(r"^MEM_MB = (\{.*?\n\})", text["common.smk"], flags=re.M | re.S).group(1)
+    mem_mb = ast.literal_eval(table)
+    train_rules = {f"train_{method.replace('-', '_')}" for method in registry.names()}
+    assert set(mem_mb) == (_rules() - {"all", "data", "models"}) | train_rules
+    assert all(isinstance(value, int) and 200 <= value <= 16000 for value in mem_mb.values())

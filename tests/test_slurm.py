@@ -47,6 +47,8 @@ SERVER_TIMEOUT_S = 300  # mlflow server takes ~20 s idle, minutes on a loaded ma
 RULES = ["acquire", "twin", "split", "split_block", "normalize", "data_figures", "manifest", "track", "evaluate",
          "rollout", "shift", "aggregate", "train_linear", "train_linear_sgd", "train_nn", "train_nn_ensemble", "train_svgp",
          "train_eql", "train_sysid_cad", "train_sysid_ls", "train_sysid_lmi"]
+#: the Snakefile's localrules that run jobs: beside snakemake, never submitted (one job each)
+LOCAL_RULES = ["manifest", "track", "aggregate"]
 SUBMITTED = re.compile(r"Job \d+ has been submitted with SLURM jobid (\d+) \(log: (\S+)\)")
 
 pytestmark = [pytest.mark.slurm, pytest.mark.workflow]
@@ -229,11 +231,12 @@ def test_every_job_went_through_slurm(slurm_smoke):
     jobs = _submissions(text)
     stats = re.search(r"^total\s+(\d+)$", text, re.MULTILINE)
     assert stats, "no job stats in snakemake's log"
-    # every job but the target rule `all` (which runs nothing) was an sbatch submission
-    assert len(jobs) == int(stats.group(1)) - 1, (len(jobs), stats.group(1))
-    assert sorted(set(jobs.values())) == sorted(RULES)
+    # every job but the target rule `all` (which runs nothing) and the localrules was an sbatch submission
+    assert len(jobs) == int(stats.group(1)) - 1 - len(LOCAL_RULES), (len(jobs), stats.group(1))
+    submitted = sorted(set(RULES) - set(LOCAL_RULES))
+    assert sorted(set(jobs.values())) == submitted
     logs = workdir / ".snakemake" / "slurm_logs"
-    for rule in RULES:
+    for rule in submitted:
         files = list((logs / f"rule_{rule}").rglob("*.log"))
         assert files, rule
     for job_id, rule in jobs.items():
@@ -264,7 +267,7 @@ def test_profile_resources_reach_sbatch(slurm_smoke):
         assert _minutes(limit) == want["runtime"], (rule, limit)
         assert per_rule.get(rule, {}).get("gpu", 0) == 0  # no GPU asked of a CPU-only cluster
         checked.add(rule)
-    assert {"aggregate", "evaluate"} <= checked, checked
+    assert {"train_nn", "evaluate"} <= checked, checked
 
 
 def test_outputs_match_the_local_smoke_run(slurm_smoke):

@@ -35,8 +35,23 @@ def test_cache_limit_is_respected(small_splits):
     assert BatchSource(train, stats, torch.device("cpu"), cache_mb=size_mb * 1.01).cached is not None
 
 
+def test_a_job_limits_its_threads_before_any_numerical_import_and_resizes_what_had_loaded():
+    """run_job's module imports no numerical library, so the variables
+    limit_threads sets come first; a library already loaded is resized
+    (threadpoolctl), not left at every core."""
+    code = ("import sys; import transdyn.stages; "
+            "print(sorted(m for m in ('numpy', 'scipy', 'torch', 'tensorflow') if m in sys.modules)); "
+            "import numpy; from threadpoolctl import threadpool_info; "
+            "from transdyn.core.threads import limit_threads; limit_threads(1); "
+            "print(sorted({pool['num_threads'] for pool in threadpool_info()}))")
+    env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+    lines = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                           check=True).stdout.split("\n")
+    assert lines[0] == "[]" and lines[1] == "[1]"
+
+
 def test_limit_threads_holds_torch_to_the_jobs_cpus():
-    code = ("from transdyn.stages.fitting import limit_threads; limit_threads(1); "
+    code = ("from transdyn.core.threads import limit_threads; limit_threads(1); "
             "import torch; print(torch.get_num_threads())")
     env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)

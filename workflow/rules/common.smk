@@ -110,6 +110,28 @@ def rule_name(method):
     return f"train_{method.replace('-', '_')}"
 
 
+# Every job runs on one thread (rules' threads: 1; --set-threads or Slurm's
+# cpus_per_task give it more, and transdyn.core.threads holds numpy, torch and
+# TensorFlow to it) and declares the memory it peaks at, so that
+# `snakemake -j2 --resources mem_mb=N` keeps the jobs running at once within N.
+# The peaks are the largest max_rss of each rule's benchmark files in a default
+# run on the emulator (2 cores), rounded up with a third to spare; docs/operations.md
+# ("Memory") says which run measured each.
+MEM_MB = {
+    "acquire": 1200, "twin": 1200, "split": 800, "split_block": 800, "normalize": 400, "data_figures": 1200,
+    "manifest": 400, "train_linear": 1300, "train_linear_sgd": 1000, "train_nn": 1800, "train_nn_ensemble": 1800,
+    "train_svgp": 1700, "train_eql": 700, "train_sysid_cad": 800, "train_sysid_ls": 800, "train_sysid_lmi": 800,
+    "evaluate": 1000, "rollout": 700, "shift": 800, "track": 1000, "aggregate": 1500,
+}
+#: a rule MEM_MB does not list (a method a user added)
+DEFAULT_MEM_MB = 2000
+
+
+def mem_mb_of(rule):
+    """The resources.mem_mb rule `rule` declares (MEM_MB)."""
+    return MEM_MB.get(rule, DEFAULT_MEM_MB)
+
+
 def train_priority_of(method):
     """The priority function of train_<method>'s jobs: longest first (plan.train_priority)."""
 

@@ -7,6 +7,9 @@ rule acquire:
         meta=sidecar(fill(RECORDING, variant="real")),
     params:
         config=data_params,
+    threads: 1
+    resources:
+        mem_mb=mem_mb_of("acquire"),
     conda:
         "../../envs/transdyn.yaml"
     log:
@@ -28,6 +31,9 @@ rule twin:
         dt=config["emulator"]["dt"],
         data=config["data"],
         layout=config["layout"],
+    threads: 1
+    resources:
+        mem_mb=mem_mb_of("twin"),
     conda:
         "../../envs/transdyn.yaml"
     log:
@@ -47,6 +53,9 @@ rule split:
         out_dir=splits_dir,
         layout=config["layout"],
         data=config["data"],
+    threads: 1
+    resources:
+        mem_mb=mem_mb_of("split"),
     conda:
         "../../envs/transdyn.yaml"
     log:
@@ -72,6 +81,9 @@ rule split_block:
         out_dir=splits_dir,
         layout=config["layout"],
         data=config["data"],
+    threads: 1
+    resources:
+        mem_mb=mem_mb_of("split_block"),
     conda:
         "../../envs/transdyn.yaml"
     log:
@@ -89,6 +101,9 @@ rule normalize:
         normalization=normalization_outputs(),
     params:
         cells=normalization_cells(),
+    threads: 1
+    resources:
+        mem_mb=mem_mb_of("normalize"),
     conda:
         "../../envs/transdyn.yaml"
     log:
@@ -113,6 +128,9 @@ rule data_figures:
         distributions=config["controllers"]["Sines"]["distributions"],
         rollout=config["figures"]["rollout"],
         source=config["data"]["source"],
+    threads: 1
+    resources:
+        mem_mb=mem_mb_of("data_figures"),
     conda:
         "../../envs/transdyn.yaml"
     log:
@@ -133,6 +151,9 @@ rule manifest:
     params:
         # the sections data files depend on: a method's settings do not touch it
         config={key: config[key] for key in DATA_CONFIG_SECTIONS + ("twin", "benchmark")},
+    threads: 1
+    resources:
+        mem_mb=mem_mb_of("manifest"),
     conda:
         "../../envs/transdyn.yaml"
     log:

@@ -15,6 +15,9 @@ for _method in config["methods"]:
             method=_method,
             hyperparameters=config["methods"][_method]["hyperparameters"],
             training_options=config["training"],
+        threads: 1
+        resources:
+            mem_mb=mem_mb_of(rule_name(_method)),
         conda:
             "../../envs/transdyn.yaml"
         log:

@@ -43,6 +43,7 @@ GPflow gets the Keras 2 optimizers it was written for.
 from __future__ import annotations
 
 import os
+import sys
 
 os.environ.setdefault("TF_USE_LEGACY_KERAS", "1")
 
@@ -369,8 +370,6 @@ def import_tensorflow(device: str):
     probe run with the process's stderr (fd 2) sent to /dev/null and
     TF_CPP_MIN_LOG_LEVEL 3 (unless the user set it); an exception still
     propagates. Where a GPU may be used, TensorFlow speaks as usual."""
-    import sys
-
     if "tensorflow" in sys.modules or not _no_gpu_wanted(device):
         import tensorflow as tf  # heavy: TensorFlow, imported where used
 

@@ -27,6 +27,7 @@ import inspect
 
 from transdyn.core.grid import typed_wildcards
 from transdyn.core.logs import run_logged
+from transdyn.core.threads import limit_threads
 
 #: rule name -> "module:function" it runs (train_<method> rules run "train").
 #: Imported by name, so a job imports only its own stage's module.
@@ -63,6 +64,12 @@ def _named(fields) -> dict:
     return dict(fields.items())
 
 
+def job_threads(job) -> int:
+    """The CPU threads a job may use: Slurm's cpus_per_task where the profile
+    sets it, else the rule's threads."""
+    return int(job.resources.get("cpus_per_task", 0) or job.threads)
+
+
 def job_arguments(rule: str, function, job) -> dict:
     """The keyword arguments of function from a Snakemake job: its named
     wildcards, inputs, outputs and params, and four derived ones: ``cell``
@@ -79,7 +86,7 @@ def job_arguments(rule: str, function, job) -> dict:
     inputs = _named(job.input)
     offered.update(cell=typed_wildcards(_named(job.wildcards)), inputs=inputs,
                    test_splits={role: path for role, path in inputs.items() if role.startswith("test_")},
-                   threads=int(job.resources.get("cpus_per_task", 0) or job.threads))
+                   threads=job_threads(job))
     parameters = inspect.signature(function).parameters
     missing = [name for name, p in parameters.items() if p.default is p.empty and name not in offered]
     if missing:
@@ -90,6 +97,7 @@ def job_arguments(rule: str, function, job) -> dict:
 
 def run_job(job) -> None:
     """The stage of job's rule, with its log file (workflow/scripts/stage.py)."""
+    limit_threads(job_threads(job))   # before the stage's module imports numpy, torch or TensorFlow
     function = stage_of(job.rule)
     arguments = job_arguments(job.rule, function, job)
     run_logged(lambda: function(**arguments), job.log[0] if job.log else None)

@@ -4,35 +4,16 @@
 from __future__ import annotations
 
 import logging
-import os
 import resource
 import time
 
 from transdyn.core.grid import Cell
+from transdyn.core.threads import limit_threads
 from transdyn.data import windows
 from transdyn.methods import get as method_class   # declarations only: torch loads with the method
 from transdyn.methods.base import Method
 
 log = logging.getLogger(__name__)
-
-
-#: what torch (OpenMP) and TensorFlow read, at import, for their CPU thread pools
-THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "TF_NUM_INTRAOP_THREADS", "TF_NUM_INTEROP_THREADS")
-
-
-def limit_threads(threads: int | None) -> None:
-    """Hold torch and TensorFlow to the CPUs the scheduler gave this job.
-
-    By default each takes every core: with -j2 on two cores, two jobs of two
-    spinning threads each. Must run before the method's module imports torch
-    or TensorFlow. Where the user set any of these variables, all are left
-    alone (torch reads MKL_NUM_THREADS before OMP_NUM_THREADS: a partial
-    override would contradict the user's choice).
-    """
-    if not threads or any(name in os.environ for name in THREAD_VARIABLES):
-        return
-    for name in THREAD_VARIABLES:
-        os.environ[name] = str(int(threads))
 
 
 def train(method: str, hyperparameters: dict, training_options: dict, training, validation, normalization,

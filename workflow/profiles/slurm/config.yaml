@@ -32,14 +32,14 @@
 # `mlflow server`. Only the track and aggregate jobs talk to it. Never run an
 # unauthenticated server on 0.0.0.0 (whoever reaches the port can read, change
 # and delete every run). Either
-#   - your own server, bound to 127.0.0.1 on the head node:
+#   - your own server, bound to 127.0.0.1 on the login node:
 #       mlflow server --host 127.0.0.1 --port 5000 --workers 1 \
 #           --backend-store-uri sqlite:///$PWD/results/mlflow/server.db \
 #           --artifacts-destination $PWD/results/mlflow/server-artifacts
-#     pin track and aggregate to one node (add  slurm_extra: "'--nodelist=<node>'"
-#     under both below) and open a tunnel there once:
-#       ssh -fN -o ExitOnForwardFailure=yes -L 5000:127.0.0.1:5000 <head>
-#     (the same from a laptop shows the UI at http://127.0.0.1:5000); every
+#     track and aggregate are localrules: they run beside snakemake on the
+#     login node, so they reach it there (from a laptop, a tunnel shows the UI:
+#       ssh -fN -o ExitOnForwardFailure=yes -L 5000:127.0.0.1:5000 <login node>
+#     then http://127.0.0.1:5000); every
 #     user of a shared login node still reaches 127.0.0.1, so there too use
 #   - a shared server with MLflow's basic-auth app (needs Flask-WTF, mlflow[auth]):
 #       MLFLOW_AUTH_CONFIG_PATH=<auth.ini with admin_password, mode 600> \
@@ -122,9 +122,6 @@ set-resources:
   data_figures:
     mem_mb: "2000 * attempt"
     runtime: 30
-  track:                       # logs every model's MLflow run (paper grid: 154)
-    mem_mb: "2000 * attempt"
-    runtime: 60
   # training, one job per (method, variant, dataset, horizon, history, averaging)
   train_linear:
     mem_mb: "8000 * attempt"
@@ -189,6 +186,3 @@ set-resources:
   shift:                       # MMD^2 with permutations per (cell, test split)
     mem_mb: "4000 * attempt"
     runtime: 120
-  aggregate:
-    mem_mb: "4000 * attempt"
-    runtime: 60
