@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from transdyn import methods
-from transdyn.core.config import WORKFLOW_DIR, ConfigError, load_config, validate
+from transdyn.core.config import CONFIG_DIR, ConfigError, load_config, validate
 from transdyn.plan import check, check_methods
 from transdyn.methods import BUILTIN, Method, Support, register
 
@@ -124,7 +124,7 @@ def test_declared_hyperparameters_are_the_constructor_parameters(name):
 
 @pytest.mark.parametrize("overlay", [None, "smoke.yaml", "paper.yaml", "real.yaml"])
 def test_every_configured_hyperparameter_is_accepted(overlay):
-    config = load_config(*([WORKFLOW_DIR / "config" / overlay] if overlay else []))
+    config = load_config(*([CONFIG_DIR / overlay] if overlay else []))
     for name, entry in config["methods"].items():
         given = set(entry["hyperparameters"])
         assert given <= methods.hyperparameters(name), (overlay, name, given - methods.hyperparameters(name))

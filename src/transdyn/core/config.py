@@ -14,10 +14,15 @@ import yaml
 
 from transdyn.core.layout import block_size
 
+#: the workflow's config files and schema, shipped in the package (package
+#: data): in a checkout, links to workflow/config/ and workflow/schemas/, the
+#: files users edit, so that the library finds them wherever it is installed
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+DEFAULT_CONFIG = CONFIG_DIR / "config.yaml"
+SCHEMA = CONFIG_DIR / "config.schema.yaml"
+#: the checkout's root, for what only a checkout has (its git history:
+#: transdyn.reporting.results_doc); an installed package does not use it
 REPO_ROOT = Path(__file__).resolve().parents[3]
-WORKFLOW_DIR = REPO_ROOT / "workflow"
-DEFAULT_CONFIG = WORKFLOW_DIR / "config" / "config.yaml"
-SCHEMA = WORKFLOW_DIR / "schemas" / "config.schema.yaml"
 
 
 class ConfigError(ValueError):

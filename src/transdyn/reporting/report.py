@@ -18,7 +18,7 @@ from transdyn.evaluation import metrics
 from transdyn.evaluation.findings import FAILS, HOLDS, INCONCLUSIVE, UNTESTABLE
 from transdyn.core.files import write_atomically
 from transdyn.core.revision import git_commit
-from transdyn.core.config import WORKFLOW_DIR, describe_source, load_config, train_blocks
+from transdyn.core.config import CONFIG_DIR, describe_source, load_config, train_blocks
 from transdyn.core.grid import block_tag
 
 EMULATOR_WARNING = "These data come from the lab emulator, not from the real robot"
@@ -552,7 +552,7 @@ def budget_notes(config: dict) -> dict:
 
 
 #: the paper's budget, an overlay of config.yaml: the "paper" column of the budget tables
-PAPER_OVERLAY = WORKFLOW_DIR / "config" / "paper.yaml"
+PAPER_OVERLAY = CONFIG_DIR / "paper.yaml"
 #: a hyper-parameter a budget does not set: its method's constructor default applies
 UNSET = "(constructor default)"
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import pandas as pd
 import yaml
 
-from transdyn.core.config import DEFAULT_CONFIG, REPO_ROOT
+from transdyn.core.config import REPO_ROOT
 from transdyn.core.files import write_atomically
 from transdyn.data.fingerprint import emulator_code_digest, recording_digest
 from transdyn.core.paths import MANIFEST
@@ -40,7 +40,7 @@ RANK_SHOWN = ("label", "iid_rank", "iid_low", "iid_high", "p_best_iid", "transfe
 #: what the page's numbers rest on, besides the commit: a page whose digests
 #: differ from the checkout's is stale (stale_digests)
 DIGEST_NAMES = ("default config", "emulator code", "data")
-CONFIG_FILE = DEFAULT_CONFIG.relative_to(REPO_ROOT).as_posix()
+CONFIG_FILE = "workflow/config/config.yaml"   # in git: the file DEFAULT_CONFIG links to
 _STAMP = re.compile(r"<!-- digests: (\{.*?\}) -->")
 
 

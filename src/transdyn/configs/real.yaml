@@ -1,0 +1,1 @@
+../../../workflow/config/real.yaml
