@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 JOBS ?= 2
 
-.PHONY: venv reproduce quick data test test-slurm mutation lint ui clean
+.PHONY: venv reproduce quick data test test-slurm mutation lint ui clean conda-env
 
 $(BIN)/snakemake: envs/requirements.lock pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (transdyn needs Python 3.11; set PYTHON=...)"; exit 1; }
@@ -55,3 +55,9 @@ lint: venv
 
 clean:
 	rm -rf results .snakemake mutants
+
+# envs/transdyn.yaml's pip pins, rewritten from the lock (its header kept)
+conda-env:
+	sed '/^  - pip:$$/q' envs/transdyn.yaml > envs/transdyn.yaml.new
+	sed 's/^/      - /' envs/requirements.lock >> envs/transdyn.yaml.new
+	mv envs/transdyn.yaml.new envs/transdyn.yaml

@@ -11,10 +11,21 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _venv_with_the_lock(path: Path) -> tuple[Path, Path]:
+    """A fresh venv whose packages are the lock's, without transdyn: the
+    checkout venv's site-packages as a plain path (so its .pth files, the
+    editable install among them, are not processed). (python, site-packages)"""
+    subprocess.run([sys.executable, "-m", "venv", str(path)], check=True, timeout=120)
+    python = path / "bin" / "python"
+    site = Path(subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                               capture_output=True, text=True, check=True).stdout.strip())
+    (site / "lock_packages.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    return python, site
+
+
 def test_the_wheel_installs_and_runs_outside_the_checkout(tmp_path):
     """Build the wheel, install it into a fresh venv whose other packages are
-    the lock's (the checkout venv's site-packages as a plain path: its .pth
-    files, the editable install among them, are not processed), then from
+    the lock's, then from
     outside the checkout run `transdyn --help` and load the default config,
     which must come from the installed package data."""
     wheels = tmp_path / "wheels"
@@ -25,11 +36,7 @@ def test_the_wheel_installs_and_runs_outside_the_checkout(tmp_path):
     assert {"transdyn/configs/config.yaml", "transdyn/configs/config.schema.yaml"} <= set(names)
 
     venv = tmp_path / "venv"
-    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
-    python = venv / "bin" / "python"
-    site = Path(subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                               capture_output=True, text=True, check=True).stdout.strip())
-    (site / "lock_packages.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    python, site = _venv_with_the_lock(venv)
     subprocess.run([str(python), "-m", "pip", "install", "--quiet", "--no-deps", "--no-index", str(wheel)],
                    check=True, capture_output=True, timeout=300)
     # the declared dependency ranges hold for the lock's versions
@@ -48,3 +55,32 @@ def test_the_wheel_installs_and_runs_outside_the_checkout(tmp_path):
     assert lines[0].startswith(str(site)) and lines[1].startswith(str(site)), lines
     assert not Path(lines[1]).is_symlink()
     assert lines[2] == "default 9"
+
+
+def test_a_job_in_an_environment_without_the_package_imports_the_checkouts(tmp_path):
+    """What Snakemake's conda env (the lock's packages, not transdyn) gives a
+    job: workflow/scripts/stage.py falls back to the checkout's src/. The
+    job stand-in names no rule with a stage, so the imported run_job refuses it."""
+    python, _ = _venv_with_the_lock(tmp_path / "venv")
+    code = ("import types; job = types.SimpleNamespace(rule='no_such_rule', resources={}, threads=1, "
+            f"scriptdir={str(ROOT / 'workflow' / 'scripts')!r}); "
+            f"source = open({str(ROOT / 'workflow' / 'scripts' / 'stage.py')!r}).read(); "
+            "exec(compile(source, 'stage.py', 'exec'), {'snakemake': job, '__name__': '__main__'})")
+    done = subprocess.run([str(python), "-c", code], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 1
+    assert 'KeyError: "rule no_such_rule: no stage' in done.stderr, done.stderr[-2000:]
+    assert f"{ROOT / 'src' / 'transdyn' / 'stages'}" in done.stderr   # the traceback runs through the checkout
+
+
+def test_the_conda_environment_pins_exactly_the_lock():
+    """envs/transdyn.yaml writes the lock out (make conda-env); a lock change
+    without it fails here."""
+    import yaml
+
+    environment = yaml.safe_load((ROOT / "envs" / "transdyn.yaml").read_text())
+    assert environment["dependencies"][:2] == ["python=3.11", "pip"]
+    pins = environment["dependencies"][2]["pip"]
+    lock = [line.strip() for line in (ROOT / "envs" / "requirements.lock").read_text().splitlines()
+            if line.strip() and not line.startswith("#")]
+    assert pins == lock and len(pins) > 100
