@@ -120,6 +120,23 @@ def test_the_logged_model_is_the_run_s_and_loads_by_its_id(logged, monkeypatch):
     assert run.info.run_name == "linear p10 h2 raw · real b0" and run.data.tags[tracking.KEY_TAG] == KEY
 
 
+def test_the_logged_model_carries_its_code_and_pinned_requirements(logged):
+    """Served in an environment MLflow builds, the model needs transdyn's code
+    (code_paths) and its dependencies at this environment's versions."""
+    from importlib import metadata
+    from urllib.parse import urlparse
+
+    _, _, run_id, uri, _ = logged
+    _, _, model = _logged_model(uri, run_id)
+    folder = Path(urlparse(model.artifact_location).path)
+    copied = folder / "code" / "transdyn"
+    assert (copied / "methods" / "linear.py").read_bytes() == Path(sys.modules[LinearRidge.__module__].__file__).read_bytes()
+    assert not list(copied.rglob("__pycache__")) and (copied / "configs" / "config.yaml").is_file()
+    pins = (folder / "requirements.txt").read_text().split()
+    assert f"numpy=={metadata.version('numpy')}" in pins and f"mlflow=={metadata.version('mlflow')}" in pins
+    assert f"torch=={metadata.version('torch').split('+')[0]}" in pins and len(pins) >= 15
+
+
 def test_the_logged_model_registers_and_loads_by_its_registered_name(logged, monkeypatch):
     """What the UI's "Register model" does: mlflow.register_model on the
     logged model; version 1 loads and predicts as the Method."""

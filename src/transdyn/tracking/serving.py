@@ -13,7 +13,10 @@ predictions bit for bit.
 from __future__ import annotations
 
 import json
+import re
+import shutil
 import tempfile
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -65,6 +68,24 @@ def model_input_dim(model_dir) -> int:
         return int(stats["input_mean"].size)
 
 
+def requirements() -> list[str]:
+    """transdyn's declared runtime dependencies, each pinned to the version
+    installed here: the environment the pyfunc needs where MLflow builds one
+    (`mlflow models serve` without --env-manager local)."""
+    declared = [r for r in metadata.requires("transdyn") or [] if "extra ==" not in r]
+    names = [re.split(r"[<>=!~ ;\[]", requirement, maxsplit=1)[0] for requirement in declared]
+    # a local label (torch's "+cpu") names a wheel index PyPI does not have
+    return [f"{name}=={metadata.version(name).split('+')[0]}" for name in names]
+
+
+def _code_copy(folder: Path) -> Path:
+    """The transdyn package without bytecode, in folder: the pyfunc's
+    code_paths, which MLflow puts on sys.path where it loads the model, so
+    that serving needs no install of transdyn itself."""
+    return Path(shutil.copytree(Path(__file__).resolve().parents[1], folder / "transdyn",
+                                ignore=shutil.ignore_patterns("__pycache__", "*.pyc")))
+
+
 def save_pyfunc(model_dir, out_dir, input_example=None, mlflow_model=None) -> Path:
     """Write the MLflow model (MLmodel, signature, the saved Method as its
     artifact) of the model in model_dir to out_dir (which must not exist).
@@ -76,10 +97,12 @@ def save_pyfunc(model_dir, out_dir, input_example=None, mlflow_model=None) -> Pa
     input_dim = model_input_dim(model_dir)
     example = None if input_example is None else pd.DataFrame(np.asarray(input_example, dtype=np.float64),
                                                               columns=input_columns(input_dim))
-    mlflow.pyfunc.save_model(
-        str(out_dir), python_model=MethodModel(), artifacts={"model": str(model_dir)},
-        signature=_signature(input_dim), input_example=example, pip_requirements=[], mlflow_model=mlflow_model,
-        metadata={"transdyn.method": meta["method"], "transdyn.setting": meta["setting"]})
+    with tempfile.TemporaryDirectory() as tmp:
+        mlflow.pyfunc.save_model(
+            str(out_dir), python_model=MethodModel(), artifacts={"model": str(model_dir)},
+            signature=_signature(input_dim), input_example=example, pip_requirements=requirements(),
+            code_paths=[str(_code_copy(Path(tmp)))], mlflow_model=mlflow_model,
+            metadata={"transdyn.method": meta["method"], "transdyn.setting": meta["setting"]})
     return Path(out_dir)
 
 
