@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 JOBS ?= 2
 
-.PHONY: venv reproduce quick data test test-slurm mutation lint ui clean conda-env
+.PHONY: venv reproduce quick data test test-faults test-slurm mutation lint ui clean conda-env
 
 $(BIN)/snakemake: envs/requirements.lock pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (transdyn needs Python 3.11; set PYTHON=...)"; exit 1; }
@@ -28,7 +28,12 @@ data: venv
 	$(BIN)/snakemake -j$(JOBS) data
 
 test: venv
-	$(BIN)/python -m pytest -ra --durations=25 -m "not slurm"
+	$(BIN)/python -m pytest -ra --durations=25 -m "not slurm and not faults"
+
+# The end-to-end fault scenarios: kill -9 in training, track and aggregate,
+# tracking outages, killed reruns (each runs snakemake several times).
+test-faults: venv
+	$(BIN)/python -m pytest -ra --durations=10 -m faults
 
 # Needs root: installs slurm-wlm + munge (apt) and starts a one-node cluster.
 test-slurm: venv

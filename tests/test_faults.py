@@ -261,6 +261,7 @@ TRAINING_LOG = "results/emulator/logs/train_svgp/real_Sines_b0_p1_h1_raw.log"
 
 
 @pytest.mark.workflow
+@pytest.mark.faults
 def test_kill_9_in_training_then_unlock_and_rerun_incomplete_equals_an_uninterrupted_run(tmp_path, reference):
     """A copy of the uninterrupted run, its svgp models trained again
     (--forcerun train_svgp) and the run killed a second into a training job.
@@ -312,6 +313,7 @@ def outage_run(tmp_path_factory) -> dict:
 
 
 @pytest.mark.workflow
+@pytest.mark.faults
 def test_same_config_twice_gives_the_same_bits(outage_run, reference):
     """A second whole run in fresh processes (the outage run): identical error
     arrays, tables, model files and figures."""
@@ -332,6 +334,7 @@ def test_same_config_twice_gives_the_same_bits(outage_run, reference):
 
 
 @pytest.mark.workflow
+@pytest.mark.faults
 def test_a_tracking_outage_costs_no_result_and_the_next_run_logs_everything(outage_run, reference):
     """The whole run against an MLflow URI where nothing listens: every result
     is produced and the report says tracking failed; pointing the config back
@@ -466,6 +469,7 @@ def _resume_told(workdir: Path, options: list[str] = ()) -> str:
 
 
 @pytest.mark.workflow
+@pytest.mark.faults
 @pytest.mark.parametrize("rerun,point", [
     ("track", "first runs"),      # the store gone (removed, or an outage's): killed once it holds 5 runs
     ("track", "report run"),      # the same, killed while aggregate logs the report's run
@@ -509,6 +513,7 @@ def test_a_killed_rerun_of_track_or_aggregate_is_finished_by_the_next_run(tmp_pa
 
 
 @pytest.mark.workflow
+@pytest.mark.faults
 def test_the_next_plain_run_relogs_what_the_store_lost(tmp_path, reference):
     """The store edited behind the workflow's back while runs.json stays: a
     run deleted (in the UI, say) and a RUNNING run beside a key's FINISHED one

@@ -376,6 +376,7 @@ def _login(monkeypatch, password: str | None) -> None:
 
 
 @pytest.mark.workflow
+@pytest.mark.faults
 def test_basic_auth_server_login_refusal_outage_and_recovery(auth_server, tmp_path, monkeypatch, caplog, capsys):
     server = auth_server
     started_s = server.start()
