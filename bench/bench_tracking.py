@@ -8,7 +8,8 @@ its artifacts), with this checkout's code and with another checkout's
 subprocess each, alternating, `--repeats` times. Reports the best seconds
 per run of each and the ratio after / before. Keyword arguments the other
 checkout's `log_model_run` lacks (model_name, input_example, run_name) are
-left out there.
+left out there, and one from before `tracking.store` was split (into
+connection, store, run_log, ...) has `log_model_run` in `store`.
 
 Run: .venv/bin/python bench/bench_tracking.py --before /tmp/before [--runs 20] [--repeats 3]
 """
@@ -32,7 +33,12 @@ import numpy as np
 from pathlib import Path
 from transdyn.data.windows import Windows, compute_standardization
 from transdyn.methods.linear import LinearRidge
-from transdyn.tracking import store
+try:   # this checkout: the store, its URIs and the logging of runs are three modules
+    from transdyn.tracking import connection, run_log, store
+    artifact_root, log_model_run = connection.artifact_root, run_log.log_model_run
+except ImportError:   # a checkout from before tracking.store was split: all in store
+    from transdyn.tracking import store
+    artifact_root, log_model_run = store.artifact_root, store.log_model_run
 root, n_runs = Path(sys.argv[1]), int(sys.argv[2])
 rng = np.random.default_rng(0)
 def walk(n, steps=600):
@@ -42,7 +48,7 @@ def walk(n, steps=600):
 train, val, test = (Windows(*walk(n), 10, 10, False) for n in (3, 1, 2))
 LinearRidge().fit(train, val, compute_standardization(train)).save(root / "model")
 uri = f"sqlite:///{root}/mlflow.db"
-store.init_store(uri, store.artifact_root(uri), ["bench"])
+store.init_store(uri, artifact_root(uri), ["bench"])
 splits = ["training", "validation", "test_iid", "test_transfer_1", "test_transfer_2", "test_transfer_3"]
 datasets = [{"name": f"Sines_{s}", "sha256": f"{i:02d}" * 32, "source": str(root / f"{s}.npz"), "context": s}
             for i, s in enumerate(splits)]
@@ -52,13 +58,13 @@ curve = {"training.val_loss": [(k, 1.0 / (k + 1), 0.1 * k) for k in range(50)]}
 rows = np.arange(3)
 extra = {"model_name": "linear-p10-h10-raw-real-b0", "run_name": "linear p10 h10 raw · real b0",
          "input_example": np.hstack([test.inputs(rows), test.current(rows)]).tolist()}
-accepted = inspect.signature(store.log_model_run).parameters
+accepted = inspect.signature(log_model_run).parameters
 extra = {k: v for k, v in extra.items() if k in accepted}
 wall = time.perf_counter()
 for i in range(n_runs):
-    store.log_model_run(uri, "bench", f"real/Sines/b0/linear/p10_h10_raw{i}", {"method": "linear"}, metrics, {},
-                        {"model": root / "model"}, histories=curve, datasets=datasets,
-                        pyfunc_model=root / "model", **extra)
+    log_model_run(uri, "bench", f"real/Sines/b0/linear/p10_h10_raw{i}", {"method": "linear"}, metrics, {},
+                  {"model": root / "model"}, histories=curve, datasets=datasets,
+                  pyfunc_model=root / "model", **extra)
 print(json.dumps({"per_run": (time.perf_counter() - wall) / n_runs}))
 """
 

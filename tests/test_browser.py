@@ -30,7 +30,7 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 MLFLOW_UI_PAGE = 100   # runs the MLflow UI's experiment page loads at first
 RUN_NAME = re.compile(r"[a-z-]+ p\d+ h\d+ (?:avg|raw) · (?:real|sim) b\d+")   # a model run's name
 MODEL_NAME = re.compile(r"[a-z-]+-p\d+-h\d+-(?:avg|raw)-(?:real|sim)-b\d+")   # its logged model's
-# the UI's model-training mode; bare #/experiments/<id> opens the GenAI overview (tracking.UI_MODE_QUERY)
+# the UI's model-training mode; bare #/experiments/<id> opens the GenAI overview (ui_links.UI_MODE_QUERY)
 MODE = "?workflowType=machine_learning"
 
 MISSING = ("chromium not installed: apt-get install chromium (Debian's package, /usr/bin/chromium) to run "

@@ -15,7 +15,7 @@ from transdyn.evaluation.findings import FINDING_COLUMNS
 
 from transdyn.reporting import assemble, outputs
 from transdyn.core import grid
-from transdyn.tracking import store as tracking
+from transdyn.tracking import connection, run_log, store, ui_links
 from transdyn.tracking import records as run_records
 
 
@@ -57,7 +57,7 @@ def tracked(tmp_path, monkeypatch):
 
 
 def _store_runs(cfg) -> dict:
-    return tracking.runs_by_key(tracking.tracking_uri(cfg["uri"]), "transdyn-emulator-Sines")
+    return store.runs_by_key(connection.tracking_uri(cfg["uri"]), "transdyn-emulator-Sines")
 
 
 def test_one_finished_run_per_record(tracked):
@@ -238,18 +238,18 @@ def test_a_run_left_running_by_a_killed_job_is_replaced(tracked):
     from mlflow.tracking import MlflowClient
 
     cfg, records, runs_path = tracked
-    uri = tracking.tracking_uri(cfg["uri"])
+    uri = connection.tracking_uri(cfg["uri"])
     key = "real/Sines/nn/p10_h1_avg"
     finished = _store_runs(cfg)[key]
     client = MlflowClient(uri)
     # Exactly what a track job killed during the artifact upload leaves: the
     # key's only run RUNNING, already tagged with its record's digest.
-    tracking._purge(client, finished.info.run_id)
+    store._purge(client, finished.info.run_id)
     half = client.create_run(finished.info.experiment_id, tags={
-        tracking.KEY_TAG: key, tracking.RUN_TYPE_TAG: "model",
+        store.KEY_TAG: key, store.RUN_TYPE_TAG: "model",
         run_records.RECORD_TAG: finished.data.tags[run_records.RECORD_TAG]}).info.run_id
     run_records.track_models(records, runs_path, cfg, "emulator", ["Sines"])
-    runs = client.search_runs([finished.info.experiment_id], tracking._key_filter(key), run_view_type=ViewType.ALL)
+    runs = client.search_runs([finished.info.experiment_id], store._key_filter(key), run_view_type=ViewType.ALL)
     assert [r.info.status for r in runs] == ["FINISHED"] and runs[0].info.run_id != half
     assert json.loads(runs_path.read_text())["runs"][key] == runs[0].info.run_id
     assert [a.path for a in client.list_artifacts(runs[0].info.run_id)] == ["errors", "model", "training_log"]
@@ -324,7 +324,7 @@ def test_a_record_s_training_curve_becomes_a_metric_history(tmp_path, monkeypatc
     cfg = {"uri": f"sqlite:///{tmp_path}/mlflow/mlflow.db"}
     run_records.track_models([path], tmp_path / "runs.json", cfg, "emulator", ["Sines"])
     run = _store_runs(cfg)["real/Sines/nn/p1_h1_raw"]
-    history = tracking._client(tracking.tracking_uri(cfg["uri"])).get_metric_history(run.info.run_id, "training.val_loss")
+    history = connection._client(connection.tracking_uri(cfg["uri"])).get_metric_history(run.info.run_id, "training.val_loss")
     points = sorted((m.step, m.value, m.timestamp - run.info.start_time) for m in history)
     assert points == [(0, 3.0, 250), (1, 2.0, 500), (3, 1.5, 1000)]   # the NaN epoch left out
 
@@ -377,13 +377,13 @@ def test_standard_tags_name_the_source_commit_and_user():
     import getpass
     import subprocess
 
-    tags = tracking.standard_tags("workflow/rules/evaluate.smk: rule evaluate", "a note")
+    tags = run_log.standard_tags("workflow/rules/evaluate.smk: rule evaluate", "a note")
     head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
                           text=True, check=True).stdout.strip()
     assert tags == {"mlflow.source.name": "workflow/rules/evaluate.smk: rule evaluate",
                     "mlflow.source.type": "LOCAL", "mlflow.user": getpass.getuser(),
                     "mlflow.source.git.commit": head, "mlflow.note.content": "a note"}
-    assert "mlflow.note.content" not in tracking.standard_tags("x")
+    assert "mlflow.note.content" not in run_log.standard_tags("x")
 
 
 def test_ui_links_name_each_experiment_s_runs_table_and_models(tmp_path, capsys):
@@ -391,15 +391,15 @@ def test_ui_links_name_each_experiment_s_runs_table_and_models(tmp_path, capsys)
 
     db = tmp_path / "mlflow.db"
     uri = f"sqlite:///{db}"
-    ids = tracking.init_store(uri, tracking.artifact_root(uri), ["transdyn-emulator-Sines", "transdyn-emulator-GPs"])
-    tracking.log_report_run(uri, "transdyn-emulator-Sines", "report/Sines", {}, {"budget": "smoke"}, {})
-    pages = tracking.experiment_pages(db, "http://user:secret@127.0.0.1:5001/")
+    ids = store.init_store(uri, connection.artifact_root(uri), ["transdyn-emulator-Sines", "transdyn-emulator-GPs"])
+    run_log.log_report_run(uri, "transdyn-emulator-Sines", "report/Sines", {}, {"budget": "smoke"}, {})
+    pages = ui_links.experiment_pages(db, "http://user:secret@127.0.0.1:5001/")
     sines = ids["transdyn-emulator-Sines"]
     assert [(p["name"], p["runs"]) for p in pages] == [("transdyn-emulator-GPs", 0), ("transdyn-emulator-Sines", 1)]
     assert pages[1]["runs_url"] == (f"http://127.0.0.1:5001/#/experiments/{sines}/runs"
                                     "?workflowType=machine_learning&viewStateShareKey=transdyn")
     assert pages[1]["models_url"] == f"http://127.0.0.1:5001/#/experiments/{sines}/models?workflowType=machine_learning"
-    assert tracking.experiment_pages(tmp_path / "none.db", "http://x") == []
+    assert ui_links.experiment_pages(tmp_path / "none.db", "http://x") == []
     assert cli.main(["ui-links", "--db", str(db), "--ui", "http://127.0.0.1:5001"]) == 0
     out = capsys.readouterr().out.splitlines()
     assert out[0] == "MLflow UI, model training: http://127.0.0.1:5001/#/experiments?workflowType=machine_learning"

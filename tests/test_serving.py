@@ -20,8 +20,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from transdyn.tracking import serving
-from transdyn.tracking import store as tracking
+from transdyn.tracking import connection, run_log, serving, store
 from transdyn.data.windows import Windows, compute_standardization
 from transdyn.methods.linear import LinearRidge
 
@@ -48,10 +47,10 @@ def _frame(test: Windows, rows) -> pd.DataFrame:
 
 
 def _log(uri, model_dir, test):
-    return tracking.log_model_run(uri, EXPERIMENT, KEY, {"method": "linear"}, METRICS, {}, {"model": model_dir},
-                                  datasets=DATASETS, pyfunc_model=model_dir, model_name=NAME,
-                                  input_example=_frame(test, np.arange(3)).to_numpy().tolist(),
-                                  run_name="linear p10 h2 raw · real b0")
+    return run_log.log_model_run(uri, EXPERIMENT, KEY, {"method": "linear"}, METRICS, {}, {"model": model_dir},
+                                 datasets=DATASETS, pyfunc_model=model_dir, model_name=NAME,
+                                 input_example=_frame(test, np.arange(3)).to_numpy().tolist(),
+                                 run_name="linear p10 h2 raw · real b0")
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +62,7 @@ def logged(tmp_path_factory):
     model = LinearRidge(ridge=1e-3).fit(train, val, compute_standardization(train))
     model.save(root / "model")
     uri = f"sqlite:///{root}/mlflow.db"
-    tracking.init_store(uri, tracking.artifact_root(uri), [EXPERIMENT])
+    store.init_store(uri, connection.artifact_root(uri), [EXPERIMENT])
     return model, root / "model", _log(uri, root / "model", test), uri, test
 
 
@@ -117,7 +116,7 @@ def test_the_logged_model_is_the_run_s_and_loads_by_its_id(logged, monkeypatch):
     np.testing.assert_array_equal(loaded.predict(_frame(test, rows)).to_numpy(),
                                   model.predict(test.inputs(rows), test.current(rows)))
     np.testing.assert_array_equal(np.asarray(loaded.input_example), _frame(test, np.arange(3)).to_numpy())
-    assert run.info.run_name == "linear p10 h2 raw · real b0" and run.data.tags[tracking.KEY_TAG] == KEY
+    assert run.info.run_name == "linear p10 h2 raw · real b0" and run.data.tags[store.KEY_TAG] == KEY
 
 
 def test_the_logged_model_carries_its_code_and_pinned_requirements(logged):
@@ -161,7 +160,7 @@ def test_replacing_the_run_deletes_its_logged_model_and_files(tmp_path):
     train, val, test = (Windows(*_walk(rng, n), P, H, False) for n in (3, 1, 2))
     LinearRidge().fit(train, val, compute_standardization(train)).save(tmp_path / "model")
     uri = f"sqlite:///{tmp_path}/mlflow.db"
-    tracking.init_store(uri, tracking.artifact_root(uri), [EXPERIMENT])
+    store.init_store(uri, connection.artifact_root(uri), [EXPERIMENT])
     first = _logged_model(uri, _log(uri, tmp_path / "model", test))[2]
     client, run, second = _logged_model(uri, _log(uri, tmp_path / "model", test))
     assert second.model_id != first.model_id

@@ -26,7 +26,7 @@ from pathlib import Path
 import pytest
 
 from transdyn.core import grid
-from transdyn.tracking import store as tracking
+from transdyn.tracking import connection, run_log, store
 from transdyn.tracking import records as run_records
 
 mlflow = pytest.importorskip("mlflow")
@@ -102,7 +102,7 @@ def _assert_failed(tracked: dict, caplog, what: str) -> None:
 def _clean_env(monkeypatch, tmp_path):
     monkeypatch.chdir(tmp_path)   # an http store's lock file goes to ./results/mlflow
     for name in ("MLFLOW_TRACKING_URI", "MLFLOW_TRACKING_USERNAME", "MLFLOW_TRACKING_PASSWORD",
-                 *tracking.HTTP_DEFAULTS, *tracking.QUIET_ENV):
+                 *connection.HTTP_DEFAULTS, *connection.QUIET_ENV):
         monkeypatch.delenv(name, raising=False)
 
 
@@ -111,7 +111,7 @@ def template_db(tmp_path_factory) -> Path:
     """A migrated sqlite store, made once (a fresh one takes 10-20 s); no
     experiment, since its artifact location would point into the template."""
     db = tmp_path_factory.mktemp("template") / "mlflow.db"
-    tracking.init_store(tracking._sqlite_uri(db), None, [])
+    store.init_store(connection._sqlite_uri(db), None, [])
     return db
 
 
@@ -120,8 +120,8 @@ def _sqlite_store(template_db: Path, root: Path) -> str:
     db = root / "store" / "mlflow.db"
     db.parent.mkdir(parents=True, exist_ok=True)
     shutil.copy(template_db, db)
-    uri = tracking._sqlite_uri(db)
-    tracking.init_store(uri, tracking.artifact_root(uri), [EXPERIMENT])
+    uri = connection._sqlite_uri(db)
+    store.init_store(uri, connection.artifact_root(uri), [EXPERIMENT])
     return uri
 
 
@@ -140,7 +140,7 @@ def test_closed_port_the_track_job_gives_up_in_seconds(tmp_path, caplog):
     tracked, elapsed = _track(records, tmp_path / "runs.json", f"http://127.0.0.1:{_free_port()}")
     _assert_failed(tracked, caplog, "no MLflow server answers")
     assert elapsed < MAX_WAIT_S
-    assert not any(name in os.environ for name in [*tracking.HTTP_DEFAULTS, *tracking.QUIET_ENV])   # restored
+    assert not any(name in os.environ for name in [*connection.HTTP_DEFAULTS, *connection.QUIET_ENV])   # restored
     assert all(path.exists() for path in records)                            # nothing lost
     print(f"closed port: track gave up after {elapsed:.2f} s (max_wait_s {MAX_WAIT_S})")
 
@@ -164,7 +164,7 @@ def test_a_server_that_never_answers_costs_at_most_max_wait_s(tmp_path, caplog):
         assert elapsed < MAX_WAIT_S
         # past the pre-flight (a server that hangs mid-way), MLflow's own
         # client gives up within the bound too: 2 attempts x 1 s read timeout
-        with tracking.bounded_waits(MAX_WAIT_S) as worst:
+        with connection.bounded_waits(MAX_WAIT_S) as worst:
             start = time.monotonic()
             with pytest.raises(Exception):
                 MlflowClient(uri).search_experiments(max_results=1)
@@ -180,7 +180,7 @@ def test_a_server_that_never_answers_costs_at_most_max_wait_s(tmp_path, caplog):
 def test_a_corrupt_store_fails_nothing_and_a_repaired_one_logs_every_record(tmp_path, template_db, caplog):
     records = _records(tmp_path, 3)
     uri = _sqlite_store(template_db, tmp_path)
-    db = tracking.sqlite_path(uri)
+    db = connection.sqlite_path(uri)
     db.write_bytes(os.urandom(8192))   # garbage where the database was
     caplog.set_level(logging.INFO)
     tracked, elapsed = _track(records, tmp_path / "runs.json", uri)
@@ -227,7 +227,7 @@ def _artifact_dir(db: Path, run_id: str) -> Path:
 
 def test_a_track_job_killed_mid_upload_leaves_no_run_that_counts(tmp_path, template_db):
     uri = _sqlite_store(template_db, tmp_path)
-    db = tracking.sqlite_path(uri)
+    db = connection.sqlite_path(uri)
     records = [_record(tmp_path, "real/Sines/nn/p1_h1_raw", 0.1, n_files=40000)]
     child = subprocess.Popen([sys.executable, "-c", KILLED_TRACK, uri, str(tmp_path / "killed.json"),
                               *map(str, records)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -385,10 +385,10 @@ def test_basic_auth_server_login_refusal_outage_and_recovery(auth_server, tmp_pa
 
     # the right credentials, by environment: the store and a run with artifacts
     _login(monkeypatch, server.password)
-    experiments = tracking.init_store(server.uri, None, [EXPERIMENT])
+    experiments = store.init_store(server.uri, None, [EXPERIMENT])
     artifact = tmp_path / "model.pt"
     artifact.write_text("weights")
-    run_id = tracking.log_model_run(server.uri, EXPERIMENT, "probe", {"p": 1}, {"rmse": 0.5}, {}, {"model": artifact})
+    run_id = run_log.log_model_run(server.uri, EXPERIMENT, "probe", {"p": 1}, {"rmse": 0.5}, {}, {"model": artifact})
     client = MlflowClient(server.uri)
     assert client.get_run(run_id).info.status == "FINISHED"
     assert [a.path for a in client.list_artifacts(run_id, "model")] == ["model/model.pt"]
@@ -412,7 +412,7 @@ def test_basic_auth_server_login_refusal_outage_and_recovery(auth_server, tmp_pa
     job = threading.Thread(target=lambda: outcome.append(_track(records, tmp_path / "runs.json", server.uri)))
     job.start()
     deadline = time.monotonic() + 120
-    while not [r for r in _runs_of(server.uri) if r.data.tags.get(tracking.KEY_TAG, "").startswith("real/")]:
+    while not [r for r in _runs_of(server.uri) if r.data.tags.get(store.KEY_TAG, "").startswith("real/")]:
         assert job.is_alive() and time.monotonic() < deadline, "no model run logged before the stop"
         time.sleep(0.05)
     server.stop()
@@ -437,7 +437,7 @@ def test_basic_auth_server_login_refusal_outage_and_recovery(auth_server, tmp_pa
     restarted_s = server.start()
     tracked, elapsed = _track(records, tmp_path / "runs.json", server.uri)
     assert "failed" not in tracked and tracked["experiments"] == experiments and len(tracked["runs"]) == N_SERVER_RECORDS
-    runs = [r for r in _runs_of(server.uri, ViewType.ACTIVE_ONLY) if r.data.tags[tracking.KEY_TAG] != "probe"]
+    runs = [r for r in _runs_of(server.uri, ViewType.ACTIVE_ONLY) if r.data.tags[store.KEY_TAG] != "probe"]
     assert sorted(r.info.run_id for r in runs) == sorted(tracked["runs"].values())
     assert all(r.info.status == "FINISHED" for r in runs)
     timings.append(f"server up in {started_s:.1f} s, again in {restarted_s:.1f} s; re-logged {N_SERVER_RECORDS} records "

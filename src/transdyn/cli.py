@@ -36,7 +36,7 @@ from transdyn.data.recordings import load_recording
 from transdyn.evaluation.findings import markdown
 from transdyn.experiments import ablation
 from transdyn.reporting.results_doc import write_results_doc
-from transdyn.tracking import provenance, store
+from transdyn.tracking import connection, provenance, ui_links
 
 
 def _config(args) -> dict:
@@ -128,8 +128,8 @@ def _results_doc(args) -> None:
 def _ui_links(args) -> None:
     """What `make ui` prints before it serves: where the runs are."""
     ui = args.ui or _config(args)["tracking"]["ui"]
-    print(f"MLflow UI, model training: {store.experiments_url(ui)}")
-    pages = store.experiment_pages(args.db, ui)
+    print(f"MLflow UI, model training: {ui_links.experiments_url(ui)}")
+    pages = ui_links.experiment_pages(args.db, ui)
     if not pages:
         print(f"  no experiments in {args.db} yet: run the workflow (snakemake -j2) first")
     for page in pages:
@@ -190,7 +190,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("run", help="the run's results tree, e.g. results/emulator")
     p.add_argument("--out", default="docs/results.md")
     p = command("ui-links", _ui_links, "print the MLflow UI's links to each experiment's runs table and models")
-    p.add_argument("--db", default=str(store.DEFAULT_DB), help="the sqlite store (default: %(default)s)")
+    p.add_argument("--db", default=str(connection.DEFAULT_DB), help="the sqlite store (default: %(default)s)")
     p.add_argument("--ui", default=None, help="where the UI serves (default: the config's tracking.ui)")
     return parser
 

@@ -10,7 +10,7 @@ from transdyn.core import paths
 from transdyn.data.recordings import metadata_path
 from transdyn.data.fingerprint import recording_digest
 from transdyn.reporting import outputs
-from transdyn.tracking.store import check_store
+from transdyn.tracking.store_check import check_store
 
 check(config)
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from transdyn.core.revision import git_commit
-from transdyn.tracking import provenance, store
+from transdyn.tracking import connection, provenance, run_log, store, ui_links
 from transdyn.evaluation.evaluate import errors_by_metric, split_kind
 from transdyn.core.files import write_json
 from transdyn.core.grid import (block_tag, experiment_name, is_averaging, model_key, model_name, results_name,
@@ -144,7 +144,7 @@ def write_model_record(record_path, cell: dict, context: dict, result: dict, mod
     source = f"{RULES_FILE}: rule {'rollout' if recursive else 'evaluate'}"
     tags = {"data_source": context["data_source"], "results_name": context["results_name"], "git_commit": git_commit(),
             "budget": context["budget"], "method": cell["method"], "variant": cell["variant"],
-            "train_block": block_tag(block), **store.standard_tags(source, run_note(cell, context, model_meta, metrics))}
+            "train_block": block_tag(block), **run_log.standard_tags(source, run_note(cell, context, model_meta, metrics))}
     if context["data_source"] == "emulator":
         tags["note"] = "lab emulator data, not the real robot"
     if recursive:
@@ -190,7 +190,7 @@ def _read_records(record_paths, manifest) -> list[dict]:
         text = Path(path).read_text()
         record, digest = json.loads(text), hashlib.sha256(text.encode()).hexdigest()
         store.validate_key(record["key"])
-        store.check_artifacts(record["artifacts"])
+        run_log.check_artifacts(record["artifacts"])
         tags = {**record["tags"], RECORD_TAG: digest}
         if manifest is not None and record.get("data"):
             tags.update(provenance.data_tags(manifest, record["data"]))
@@ -228,8 +228,8 @@ def _saved_model(record: dict) -> str | None:
 def _log_records(uri: str, records: list[dict], names: list[str]) -> tuple[dict, dict]:
     """Create the store and experiments, then log every record whose run is
     not already there: ({experiment: id}, {key: run_id})."""
-    experiments = store.init_store(uri, store.artifact_root(uri), names)
-    log.info("MLflow store %s ready: %s", store.redact(uri), experiments)
+    experiments = store.init_store(uri, connection.artifact_root(uri), names)
+    log.info("MLflow store %s ready: %s", connection.redact(uri), experiments)
     existing = {name: store.keyed_runs(uri, name) for name in experiments}
     runs, logged = {}, 0
     for i, record in enumerate(records, 1):
@@ -245,7 +245,7 @@ def _log_records(uri: str, records: list[dict], names: list[str]) -> tuple[dict,
                 log.info("%s: kept run %s, deleted %d other runs of the key", record["key"], old.info.run_id,
                          len(others))
             continue
-        runs[record["key"]] = store.log_model_run(
+        runs[record["key"]] = run_log.log_model_run(
             uri, record["experiment"], record["key"], record["params"], record["metrics"], record["run_tags"],
             record["artifacts"], start_time=record.get("started_at"), end_time=record.get("evaluated_at"),
             histories=record.get("histories"), datasets=record["datasets"], pyfunc_model=_saved_model(record),
@@ -259,9 +259,9 @@ def _log_records(uri: str, records: list[dict], names: list[str]) -> tuple[dict,
 
 
 def _warn_credentials(uri: str) -> None:
-    if store.has_userinfo(uri):
+    if connection.has_userinfo(uri):
         log.warning("the tracking URI %s carries credentials: they are never written here, but give them "
-                    "as MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD instead", store.redact(uri))
+                    "as MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD instead", connection.redact(uri))
 
 
 def _tracked(uri: str, tracking_cfg: dict, what: str, action):
@@ -271,15 +271,15 @@ def _tracked(uri: str, tracking_cfg: dict, what: str, action):
     started = time.monotonic()
     per_request = math.nan
     try:
-        with store.bounded_waits(_max_wait_s(tracking_cfg)) as per_request:
-            store.preflight(uri, min(5.0, max(1.0, _max_wait_s(tracking_cfg) / 2)))
+        with connection.bounded_waits(_max_wait_s(tracking_cfg)) as per_request:
+            connection.preflight(uri, min(5.0, max(1.0, _max_wait_s(tracking_cfg) / 2)))
             return action(), None
     except Exception as err:  # an outage must never fail the science
-        failed = store.describe_failure(err)
+        failed = connection.describe_failure(err)
         hint = (" (check MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD)"
                 if re.search(r"error code 40[13]\b", failed) else "")
         log.warning("MLflow tracking failed (%s) after %.1f s (store %s, at most %.0f s per request): %s%s; %s",
-                    what, time.monotonic() - started, store.redact(uri), per_request, failed, hint, RELOG_ADVICE)
+                    what, time.monotonic() - started, connection.redact(uri), per_request, failed, hint, RELOG_ADVICE)
         return None, failed
 
 
@@ -305,12 +305,12 @@ def track_models(records, runs, tracking: dict, results_name: str, datasets: lis
         log.info("tracking is off (tracking.enabled: false): %d records not logged to MLflow", len(loaded))
         write_json(runs, {"uri": None, "results_name": results_name, "disabled": True, "experiments": {}, "runs": {}})
         return
-    uri = store.tracking_uri(tracking.get("uri"))
+    uri = connection.tracking_uri(tracking.get("uri"))
     _warn_credentials(uri)
     names = [experiment_name(results_name, d) for d in datasets]
     result, failed = _tracked(uri, tracking, f"{len(loaded)} model records",
                               lambda: _log_records(uri, loaded, names))
-    content = {"uri": store.redact(uri), "results_name": results_name}
+    content = {"uri": connection.redact(uri), "results_name": results_name}
     if failed is not None:
         content.update(failed=failed, experiments={}, runs={})
     else:
@@ -325,7 +325,7 @@ def links(runs_path, ui: str) -> list[tuple[str, str]]:
     links = []
     for key, run_id in sorted(tracked.get("runs", {}).items()):
         experiment_id = tracked["experiments"][experiment_name(tracked["results_name"], key.split("/")[1])]
-        links.append((key, store.run_url(tracked["uri"] or ui, experiment_id, run_id, ui)))
+        links.append((key, ui_links.run_url(tracked["uri"] or ui, experiment_id, run_id, ui)))
     return links
 
 
@@ -369,7 +369,7 @@ def track_report(outputs: dict, config: dict, correlations: list[dict], found, m
         log.info("tracking is off (tracking.enabled: false): no report run logged")
         write_json(outputs["run"], {"uri": None, "disabled": True, "datasets": datasets, "runs": {}})
         return
-    uri = store.tracking_uri(tracking_cfg.get("uri"))
+    uri = connection.tracking_uri(tracking_cfg.get("uri"))
     files = {"report": outputs["report"], "tables": Path(outputs["summary"]).parent}
     if manifest_path:
         files["manifest"] = manifest_path
@@ -386,15 +386,15 @@ def track_report(outputs: dict, config: dict, correlations: list[dict], found, m
                       "kendall_tau_low": corr["low"], "kendall_tau_high": corr["high"],
                       **{finding_param(key, label_set): verdict for key, label_set, verdict
                          in zip(verdicts["id"], verdicts["label_set"], verdicts["verdict"])}}
-            runs[corr["dataset"]] = store.log_report_run(
+            runs[corr["dataset"]] = run_log.log_report_run(
                 uri, experiment_name(results_name(config), corr["dataset"]), f"report/{corr['dataset']}",
                 files, params, {"data_source": config["data"]["source"], "git_commit": git_commit(),
-                                **store.standard_tags(f"{RULES_FILE}: rule aggregate", _report_note(config, corr))})
+                                **run_log.standard_tags(f"{RULES_FILE}: rule aggregate", _report_note(config, corr))})
             log.info("report run for %s: %s", corr["dataset"], runs[corr["dataset"]])
         return runs
 
     runs, failed = _tracked(uri, tracking_cfg, "the report run", log_runs)
-    content = {"uri": store.redact(uri), "datasets": datasets, "runs": runs or {}}
+    content = {"uri": connection.redact(uri), "datasets": datasets, "runs": runs or {}}
     if failed is not None:
         content["failed"] = failed
     write_json(outputs["run"], content)
