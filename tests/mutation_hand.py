@@ -80,9 +80,9 @@ MUTANTS = {
     "rankings.gap_interval_one_sided": Mutant(
         "transdyn/evaluation/rankings.py", 'out["interval_excludes_0"] = (out["low"] > 0) | (out["high"] < 0)',
         'out["interval_excludes_0"] = out["low"] > 0', RANKINGS_TESTS),
-    "rankings.paired_p_without_plus_one": Mutant(
-        "transdyn/evaluation/rankings.py", "p_value=float((reached + 1) / (n_bootstrap + 1))",
-        "p_value=float(reached / n_bootstrap)", RANKINGS_TESTS),
+    "inference.sampled_p_without_plus_one": Mutant(   # the paired difference's p-value (rankings)
+        "transdyn/evaluation/inference.py", "return (reached + 1) / (int(n_samples) + 1)",
+        "return reached / int(n_samples)", RANKINGS_TESTS),
     "rankings.tie_break_ignores_transfer": Mutant(
         "transdyn/evaluation/rankings.py", 'return ranks.sort_values(["iid_rank", "transfer_rank"])',
         'return ranks.sort_values(["iid_rank"])', RANKINGS_TESTS),

@@ -381,13 +381,67 @@ def test_scaled_mean_test_compares_against_the_factor():
     assert scaled_mean_test(iid, transfer, 5.0, 999, rng)["p_less"] == pytest.approx(1 / 1000)
 
 
+def _enumerated_sign_flip(d) -> float:
+    """The exact sign-flip p in exact arithmetic: the share of the 2^n
+    patterns whose |sum| reaches the observed one."""
+    import itertools
+    from fractions import Fraction
+
+    values = [Fraction(v) for v in d]
+    observed = abs(sum(values))
+    patterns = list(itertools.product((1, -1), repeat=len(values)))
+    return sum(abs(sum(s * v for s, v in zip(signs, values))) >= observed for signs in patterns) / len(patterns)
+
+
+SIGN_FLIP_DATA = [np.random.default_rng(0).normal(size=9), np.array([1.0] * 8 + [-1.0]), np.ones(9),
+                  np.array([0.0, 0.0, 1.5, -2.0, 0.25, 3.0, -0.5]),                  # zeros and ties
+                  np.random.default_rng(1).lognormal(size=12) - 1.2,                  # 2^12, the largest exact
+                  np.array([2.0, -2.0, 2.0, -2.0, 1.0]), np.array([0.3, -0.1]), np.array([-0.7]),
+                  # exactly 0, but not as a float sum; nearly 0: a float mean can miss the observed pattern
+                  0.3 * np.array([1.0, 0.5, -1.0, -0.5]), np.array([0.1, 0.2, 0.4, -0.7])]
+
+
+@pytest.mark.parametrize("d", SIGN_FLIP_DATA, ids=range(len(SIGN_FLIP_DATA)))
+def test_the_exact_sign_flip_is_the_enumeration_in_exact_arithmetic(d):
+    result = sign_flip_test(d)
+    assert result["exact"] and result["n_rollouts"] == d.size
+    assert result["p_value"] == pytest.approx(_enumerated_sign_flip(d), rel=0, abs=1e-12)
+
+
+@pytest.mark.parametrize("d", [[np.inf, 1.0, 2.0], [np.inf, np.inf, 1.0, -2.0], [-np.inf] * 3 + [0.5] * 6,
+                               [np.inf, -np.inf, 1.0], [np.nan, 1.0], [np.inf]])
+def test_a_diverged_rollouts_sign_flip_is_the_floating_point_enumeration(d):
+    """An infinite difference (a diverged rollout): the share of patterns whose
+    |sum|, in floating point, reaches the observed one; none reach a NaN."""
+    import itertools
+
+    d = np.array(d)
+    patterns = np.array(list(itertools.product((1.0, -1.0), repeat=d.size)))
+    with np.errstate(invalid="ignore"):
+        expected = np.mean(np.abs(patterns @ d) >= abs(d.sum()))
+    assert sign_flip_test(d)["p_value"] == expected
+
+
+def test_the_sampled_sign_flip_counts_random_patterns_by_hand():
+    d = np.random.default_rng(2).normal(0.2, 1.0, 20)
+    result = sign_flip_test(d, 999, np.random.default_rng(3))
+    flips = np.random.default_rng(3).choice([-1.0, 1.0], size=(999, 20))   # the same draws
+    reached = np.sum(np.abs((flips * d).mean(axis=1)) >= abs(d.mean()) * (1 - 1e-12))
+    assert not result["exact"] and result["p_value"] == (reached + 1) / 1000
+
+
 def test_kendall_tau_b_is_scipys():
+    """To 1e-12 with ties and with all-ties rows (NaN in both)."""
     from scipy import stats
 
     rng = np.random.default_rng(1)
-    a, b = rng.normal(size=(6, 9)), rng.normal(size=(6, 9))
-    a[1], b[2] = np.round(a[1]), np.round(b[2])     # ties
-    np.testing.assert_allclose(kendall_tau_b(a, b), [stats.kendalltau(x, y)[0] for x, y in zip(a, b)])
+    a, b = rng.integers(0, 4, size=(200, 8)).astype(float), rng.normal(size=(200, 8))
+    a[1], b[2] = np.round(a[1]), np.round(b[2])     # more ties
+    a[3], b[5], a[7], b[7] = 1.0, 2.0, 0.0, 0.0     # all ties: tau-b is 0 / 0
+    reference = np.array([stats.kendalltau(x, y).statistic for x, y in zip(a, b)])
+    ours = kendall_tau_b(a, b)
+    assert np.array_equal(np.isnan(ours), np.isnan(reference)) and np.isnan(ours[[3, 5, 7]]).all()
+    np.testing.assert_allclose(ours, reference, rtol=0, atol=1e-12)
 
 
 def test_reversal_test_is_two_t_tests_by_hand():

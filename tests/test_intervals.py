@@ -38,6 +38,29 @@ def test_paired_difference_without_a_difference():
     assert out["low"] < 0 < out["high"] and out["p_value"] > 0.5
 
 
+def test_paired_difference_is_scipys_percentile_bootstrap_and_a_sampled_sign_flip():
+    """The same generator calls: scipy's bootstrap draws the same B
+    resamples of the rollouts, then B sign patterns are drawn."""
+    from scipy import stats
+
+    first, second = np.random.default_rng(3).lognormal(size=(2, 15))
+    out = rankings.paired_difference(first, second, 999, np.random.default_rng(7))
+    diff, rng = second - first, np.random.default_rng(7)
+    interval = stats.bootstrap((diff,), np.mean, n_resamples=999, vectorized=True, method="percentile",
+                               rng=rng).confidence_interval
+    flips = rng.choice([-1.0, 1.0], size=(999, 15))
+    reached = np.sum(np.abs((flips * diff).mean(axis=1)) >= abs(diff.mean()) * (1 - 1e-12))
+    np.testing.assert_allclose([out["low"], out["high"]], [interval.low, interval.high], rtol=1e-12, atol=0)
+    assert out["p_value"] == (reached + 1) / 1000 and out["difference"] == diff.mean()
+
+
+def test_paired_difference_of_one_rollout():
+    # every resample is the one rollout, and both sign patterns reach it: p = (B + 1) / (B + 1)
+    out = rankings.paired_difference(np.array([1.0]), np.array([1.25]), 99, np.random.default_rng(0))
+    assert (out["difference"], out["low"], out["high"]) == (0.25, 0.25, 0.25)
+    assert out["p_value"] == 1.0 and out["n_rollouts"] == 1
+
+
 def test_transfer_gap_interval_by_hand():
     df = _df({("linear-his1", "test_iid"): [1.0, 1.0], ("linear-his1", "test_transfer_1"): [3.0, 3.0],
               ("nn-his1", "test_iid"): [1.0, 2.0], ("nn-his1", "test_transfer_1"): [1.0, 2.0]})

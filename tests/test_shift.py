@@ -24,6 +24,21 @@ def test_median_bandwidth_by_hand():
     assert shift.median_bandwidth(np.array([[0.0], [1.0]]), np.array([[3.0], [3.0]])) == 2.0
 
 
+def test_the_kernel_and_the_median_heuristic_are_sklearns():
+    pairwise = pytest.importorskip("sklearn.metrics.pairwise")   # mlflow's dependency, not transdyn's
+
+    rng = np.random.default_rng(4)
+    x, y = rng.standard_normal((60, 12)), rng.standard_normal((50, 12)) + 0.3
+    bandwidth = shift.median_bandwidth(x, y)
+    gamma = 1 / (2 * bandwidth ** 2)
+    kernel = pairwise.rbf_kernel(x, y, gamma=gamma)
+    np.testing.assert_allclose(shift._kernel(x, y, bandwidth), kernel, rtol=1e-12, atol=0)
+    pooled = np.concatenate([x, y])
+    distinct = np.triu_indices(len(pooled), k=1)   # each pair once, no point with itself
+    median = np.median(pairwise.euclidean_distances(pooled)[distinct])
+    np.testing.assert_allclose(bandwidth, median, rtol=1e-12, atol=0)
+
+
 def test_identical_distributions_give_zero_in_expectation_and_uniform_p_values():
     rng = np.random.default_rng(0)
     values, p_values = [], []

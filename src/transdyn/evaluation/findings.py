@@ -298,6 +298,8 @@ def _untestable(why: str) -> Row:
 
 
 def _percentiles(draws: np.ndarray) -> tuple[float, float]:
+    # By hand: the draws share Evidence's split-by-split column draws (resampled_columns), and
+    # non-finite ones are left out; scipy.stats.bootstrap resamples anew and keeps them.
     finite = draws[np.isfinite(draws)]
     return tuple(np.percentile(finite, [2.5, 97.5])) if finite.size else (np.nan, np.nan)
 

@@ -9,8 +9,8 @@ split are independent draws of its controller distribution.
 
 from __future__ import annotations
 
-import functools
 import itertools
+import math
 import warnings
 
 import numpy as np
@@ -25,6 +25,7 @@ EXACT_SIGN_FLIPS = 4096
 def holm(p_values) -> np.ndarray:
     """Holm's step-down adjusted p-values (family-wise error rate), in the
     input's order: the k-th smallest p times (m - k + 1), made monotone, at most 1."""
+    # By hand: scipy has Benjamini-Hochberg/-Yekutieli (false_discovery_control), no Holm.
     p = np.asarray(p_values, dtype=float)
     if p.size == 0:
         return p
@@ -35,20 +36,47 @@ def holm(p_values) -> np.ndarray:
     return adjusted
 
 
-@functools.lru_cache(maxsize=None)
-def _all_sign_patterns(n: int) -> np.ndarray:
-    """Every +-1 pattern of length n (read-only: shared by every call)."""
-    patterns = np.array(list(itertools.product((1.0, -1.0), repeat=n)))
-    patterns.setflags(write=False)
-    return patterns
+def _exact_mean(x: np.ndarray, axis: int = -1) -> np.ndarray:
+    """Means along axis from exactly rounded sums (math.fsum): sign patterns
+    whose means tie in exact arithmetic tie here too, whatever the order
+    scipy lays the flipped values out in (a plain mean can miss the observed
+    pattern itself where the differences nearly cancel)."""
+    x = np.moveaxis(np.asarray(x, dtype=float), axis, -1)
+    sums = [math.fsum(row) for row in x.reshape(-1, x.shape[-1]).tolist()]
+    return np.reshape(sums, x.shape[:-1]) / x.shape[-1]
 
 
-def _sign_patterns(n: int, n_samples: int, rng) -> tuple[np.ndarray, bool]:
-    """(patterns, exact): every +-1 pattern of length n where there are at
-    most EXACT_SIGN_FLIPS, else n_samples random ones."""
-    if 2 ** n <= EXACT_SIGN_FLIPS:
-        return _all_sign_patterns(n), True
-    return rng.choice([-1.0, 1.0], size=(int(n_samples), n)), False
+def _exact_sign_flip(d: np.ndarray) -> float:
+    """Two-sided p over all 2^n sign patterns: scipy's "samples" permutation
+    test of one sample flips signs, and on a symmetric null its 2 x the
+    smaller one-sided share is the share of patterns whose |mean| reaches the
+    observed one."""
+    if not np.isfinite(d).all():
+        return _diverged_sign_flip(d)
+    if d.size == 1:
+        return 1.0   # both patterns reach |d|; scipy refuses a single observation
+    return float(stats.permutation_test((d,), _exact_mean, permutation_type="samples", n_resamples=np.inf,
+                                        vectorized=True).pvalue)
+
+
+def _diverged_sign_flip(d: np.ndarray) -> float:
+    """The enumeration's p in floating point where a rollout diverged (an
+    infinite difference), which scipy cannot give (its tie tolerance, 100 eps
+    x |observed|, is then NaN): an infinite mean is reached by the patterns
+    that give all k infinities one sign, 2 / 2^k of them; a NaN mean (infinities
+    of both signs) by none."""
+    return 0.0 if np.isnan(d.mean()) else 2.0 / 2 ** int(np.isinf(d).sum())
+
+
+def sampled_sign_flip(d: np.ndarray, n_samples: int, rng) -> float:
+    """Two-sided sign-flip p, (k + 1) / (B + 1) over n_samples random +-1
+    patterns. By hand: scipy's sampled "samples" test draws its patterns from
+    the generator differently, so seeded p-values would change."""
+    d = np.asarray(d, dtype=float)
+    flips = rng.choice([-1.0, 1.0], size=(int(n_samples), d.size))
+    # A relative tolerance keeps the observed pattern itself counted despite round-off.
+    reached = int(np.sum(np.abs(flips @ d) / d.size >= abs(d.mean()) * (1 - 1e-12)))
+    return (reached + 1) / (int(n_samples) + 1)
 
 
 def sign_flip_test(differences, n_samples: int = 9999, rng=None) -> dict:
@@ -57,15 +85,13 @@ def sign_flip_test(differences, n_samples: int = 9999, rng=None) -> dict:
 
     Exact where the 2^n patterns are few enough (9 rollouts: 512), the
     p-value then being the share of patterns whose |mean| reaches the
-    observed one; otherwise (k + 1) / (B + 1) over n_samples random patterns.
+    observed one (scipy.stats.permutation_test); otherwise (k + 1) / (B + 1)
+    over n_samples random patterns (sampled_sign_flip).
     Returns difference (the mean), p_value, exact, n_rollouts."""
     d = np.asarray(differences, dtype=float)
     rng = np.random.default_rng(0) if rng is None else rng
-    patterns, exact = _sign_patterns(d.size, n_samples, rng)
-    observed = abs(d.mean())
-    # A relative tolerance keeps the observed pattern itself counted despite round-off.
-    reached = int(np.sum(np.abs(patterns @ d) / d.size >= observed * (1 - 1e-12)))
-    p_value = reached / len(patterns) if exact else (reached + 1) / (len(patterns) + 1)
+    exact = 2 ** d.size <= EXACT_SIGN_FLIPS
+    p_value = _exact_sign_flip(d) if exact else sampled_sign_flip(d, n_samples, rng)
     return dict(difference=float(d.mean()), p_value=float(p_value), exact=exact, n_rollouts=int(d.size))
 
 
@@ -112,7 +138,10 @@ def scaled_mean_test(first, second, factor: float = 1.0, n_samples: int = 9999, 
 
 def kendall_tau_b(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Kendall's tau-b between the rows of a and b, (B, n) each: (B,), NaN
-    where one row is all ties. Equal to scipy.stats.kendalltau per row."""
+    where one row is all ties. Equal to scipy.stats.kendalltau per row (to
+    1e-12, tests/test_findings.py)."""
+    # Vectorized over the rows, not scipy: at (1001, 16), the findings' size, 20-30x faster than
+    # kendalltau(axis=1) and 50x than a loop over it (timeit), and bench/bench_orderings_test.py calls it per run.
     a, b = np.atleast_2d(a), np.atleast_2d(b)
     i, j = np.triu_indices(a.shape[1], k=1)
     sa, sb = np.sign(a[:, i] - a[:, j]), np.sign(b[:, i] - b[:, j])

@@ -10,6 +10,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
+from transdyn.evaluation.inference import sampled_sign_flip
 from transdyn.evaluation.metrics import DEFAULT_METRIC
 from transdyn.evaluation.tables import select
 
@@ -108,8 +109,8 @@ def rank_correlation(df: pd.DataFrame, n_bootstrap: int = 1000, seed: int = 0, v
         cells, values, blocks = kind_matrix(df, kind)
         means = values[:, resampled_columns(blocks, n_bootstrap, rng)].mean(axis=2)                         # (n_cells, B)
         resampled[kind] = _average_ranks(cells, means).reindex(point.index)
-    taus = np.array([stats.kendalltau(resampled["iid"][b], resampled["transfer"][b])[0]
-                     for b in range(n_bootstrap)])
+    # scipy's per-row tau, as the point estimate's (so that a zero-spread interval holds it to the last bit)
+    taus = stats.kendalltau(resampled["iid"].to_numpy().T, resampled["transfer"].to_numpy().T, axis=1).statistic
     # tau is undefined (NaN) for a resample where every label ties.
     low, high = np.nanpercentile(taus, [2.5, 97.5]) if np.isfinite(taus).any() else (np.nan, np.nan)
     return dict(tau=float(tau), p_value=float(p_value), low=float(low), high=float(high),
@@ -121,6 +122,8 @@ def rank_correlation(df: pd.DataFrame, n_bootstrap: int = 1000, seed: int = 0, v
 
 def resampled_columns(blocks, n_bootstrap: int, rng) -> np.ndarray:
     """(n_bootstrap, n_columns) column draws: each split's rollouts with replacement."""
+    # By hand: scipy.stats.bootstrap resamples a sample whole, not split by
+    # split, and cannot share one set of draws across the many cells that use it.
     return np.concatenate([rng.choice(block, size=(n_bootstrap, block.size)) for block in blocks], axis=1)
 
 
@@ -151,14 +154,15 @@ def transfer_gap_intervals(df: pd.DataFrame, n_bootstrap: int = 1000, seed: int 
 def paired_difference(first: np.ndarray, second: np.ndarray, n_bootstrap: int, rng) -> dict:
     """Mean of second - first over paired rollouts, its 95 % paired percentile
     bootstrap interval, and the two-sided sign-flip permutation p-value of
-    "no difference" ((k + 1) / (B + 1))."""
+    "no difference" ((k + 1) / (B + 1), inference.sampled_sign_flip), drawn
+    from rng in that order."""
     diff = np.asarray(second, float) - np.asarray(first, float)
+    # By hand: scipy.stats.bootstrap(method="percentile") draws these resamples and agrees to 1e-12
+    # (tests/test_intervals.py), but refuses one rollout, and gives inf where a diverged rollout gives NaN here.
     draws = diff[rng.integers(0, diff.size, size=(n_bootstrap, diff.size))].mean(axis=1)
-    flips = rng.choice([-1.0, 1.0], size=(n_bootstrap, diff.size))
-    reached = np.sum(np.abs((flips * diff).mean(axis=1)) >= abs(diff.mean()) - 1e-15)
     low, high = np.percentile(draws, [2.5, 97.5])
     return dict(difference=float(diff.mean()), low=float(low), high=float(high),
-                p_value=float((reached + 1) / (n_bootstrap + 1)), n_rollouts=int(diff.size))
+                p_value=float(sampled_sign_flip(diff, n_bootstrap, rng)), n_rollouts=int(diff.size))
 
 
 def best_pair_differences(df: pd.DataFrame, ranks: pd.DataFrame, n_bootstrap: int = 1000, seed: int = 0,

@@ -33,6 +33,8 @@ def median_bandwidth(x: np.ndarray, y: np.ndarray) -> float:
 
 
 def _kernel(a: np.ndarray, b: np.ndarray, bandwidth: float) -> np.ndarray:
+    """The Gaussian kernel matrix, sklearn's rbf_kernel at gamma = 1 / (2 bandwidth^2) (to 1e-12)."""
+    # scipy's cdist, not sklearn (mlflow's dependency): sklearn.metrics loads scipy.stats and ~1 s into a shift job.
     return np.exp(-cdist(a, b, "sqeuclidean") / (2.0 * bandwidth ** 2))
 
 
@@ -99,6 +101,7 @@ def _p_value(sums: _GroupSums, n_groups_x: int, observed: float, n_permutations:
     """(p-value, exact) of the observed MMD^2 among assignments of n_groups_x
     groups to x: all of them where they are at most n_permutations, else that
     many random ones plus the observed."""
+    # By hand: scipy's permutation_test reassigns single observations, not whole groups of rows.
     n_groups = sums.sizes.size
     if math.comb(n_groups, n_groups_x) <= n_permutations:
         # combinations() yields sorted tuples, the observed (0 .. n_groups_x - 1) among them
