@@ -264,8 +264,9 @@ def test_report_html_script_sorts_filters_and_the_contents_link(smoke_data, tmp_
 # ---- snakemake --report -----------------------------------------------------------------
 
 #: appended to a copy of Snakemake's report (a React app without URLs per
-#: page): open the Tables category and record its files, then Results, then
-#: figure 4's details (its "i" button), whose caption must render
+#: page): open the categories Findings, Report and Tables in turn and record
+#: their files (back to the categories through the breadcrumb each time),
+#: then Results, then figure 4's details (its "i" button), whose caption must render
 _NAVIGATE = """<script>
 function leaf(text) {
   var all = Array.prototype.slice.call(document.querySelectorAll('a, td, span, div, li'));
@@ -275,15 +276,22 @@ function details(file) {
   var buttons = leaf(file).closest('tr').querySelectorAll('a');
   buttons[buttons.length - 1].click();
 }
-setTimeout(function () { leaf('Tables').click(); }, 1000);
-setTimeout(function () {
-  var files = Array.prototype.map.call(document.querySelectorAll('td'),
+function files() {
+  var cells = Array.prototype.map.call(document.querySelectorAll('td'),
       function (td) { return td.textContent.trim(); });
-  document.body.setAttribute('data-tables', files.filter(function (f) { return /\\.csv$/.test(f); }).join(' '));
-  leaf('Results').click();   // the breadcrumb: back to the categories
-}, 2000);
-setTimeout(function () { leaf('Results').click(); }, 3000);   // the category
-setTimeout(function () { details('results/emulator/figures/figure4_Sines.png'); }, 4000);
+  return cells.filter(function (f) { return /\\.(csv|html)$/.test(f); });
+}
+var steps = [];
+['Findings', 'Report', 'Tables'].forEach(function (category) {
+  steps.push(function () { leaf(category).click(); });
+  steps.push(function () {
+    document.body.setAttribute('data-' + category.toLowerCase(), files().join(' '));
+    leaf('Results').click();   // the breadcrumb: back to the categories
+  });
+});
+steps.push(function () { leaf('Results').click(); });   // the category
+steps.push(function () { details('results/emulator/figures/figure4_Sines.png'); });
+steps.forEach(function (step, i) { setTimeout(step, 1000 * (i + 1)); });
 </script>"""
 
 
@@ -294,10 +302,12 @@ def test_snakemake_report_bundles_figures_tables_and_captions(smoke_data, tmp_pa
     probe = tmp_path / "report_probe.html"
     probe.write_text(page[:page.rindex("</body>")] + _NAVIGATE + page[page.rindex("</body>"):], encoding="utf-8")
     dom = _chromium(probe.as_uri(), "--dump-dom")
-    tables = re.search(r"data-tables=\"([^\"]*)\"", dom).group(1).split()
-    assert sorted(Path(t).name for t in tables) == ["average_ranks.csv", "best_pair.csv", "calibration.csv", "convergence.csv", "cost.csv", "diverged.csv",
-                                                    "findings.csv", "rank_correlation.csv", "rotation.csv", "shift.csv", "summary.csv",
-                                                    "transfer_gap.csv", "transfer_gap_intervals.csv"]
+    shown = {category: sorted(Path(f).name for f in re.search(rf"data-{category}=\"([^\"]*)\"", dom).group(1).split())
+             for category in ("findings", "report", "tables")}
+    assert shown["findings"] == ["findings.csv"] and shown["report"] == ["report.html"]
+    assert shown["tables"] == ["average_ranks.csv", "best_pair.csv", "calibration.csv", "convergence.csv", "cost.csv",
+                               "diverged.csv", "rank_correlation.csv", "rotation.csv", "shift.csv", "summary.csv",
+                               "transfer_gap.csv", "transfer_gap_intervals.csv"]
     text = _visible_text(dom)
     caption = " ".join((REPO / "workflow/report/figure4.rst").read_text().split())
     assert f"Description {caption[:80]}" in text, text[:3000]   # figure 4's caption, rendered

@@ -33,7 +33,8 @@ def test_the_wheel_installs_and_runs_outside_the_checkout(tmp_path):
                     "-w", str(wheels), str(ROOT)], check=True, capture_output=True, timeout=300)
     (wheel,) = wheels.glob("transdyn-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
-    assert {"transdyn/configs/config.yaml", "transdyn/configs/config.schema.yaml"} <= set(names)
+    assert {"transdyn/configs/config.yaml", "transdyn/configs/config.schema.yaml",
+            "transdyn/reporting/templates/report.html.j2", "transdyn/reporting/templates/report.js"} <= set(names)
 
     venv = tmp_path / "venv"
     python, site = _venv_with_the_lock(venv)
@@ -49,12 +50,14 @@ def test_the_wheel_installs_and_runs_outside_the_checkout(tmp_path):
                             text=True, timeout=120)
     assert helped.returncode == 0 and "results-doc" in helped.stdout, helped.stderr
     code = ("import transdyn, transdyn.core.config as c; cfg = c.load_config(); "
-            "print(transdyn.__file__); print(c.DEFAULT_CONFIG); print(cfg['budget'], cfg['layout']['n_test'])")
+            "print(transdyn.__file__); print(c.DEFAULT_CONFIG); print(cfg['budget'], cfg['layout']['n_test']); "
+            "import pandas, transdyn.reporting.report as r; print(r.table_html(pandas.DataFrame({'a': [1]})))")
     lines = subprocess.run([str(python), "-c", code], cwd=outside, capture_output=True, text=True,
                            check=True, timeout=120).stdout.splitlines()
     assert lines[0].startswith(str(site)) and lines[1].startswith(str(site)), lines
     assert not Path(lines[1]).is_symlink()
     assert lines[2] == "default 9"
+    assert lines[3].startswith("<table class='data' data-rows='1'>")   # report.html's templates, installed
 
 
 def test_a_job_in_an_environment_without_the_package_imports_the_checkouts(tmp_path):

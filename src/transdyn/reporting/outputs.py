@@ -25,7 +25,7 @@ class Output:
     title: str | None = None
     #: file name of its caption in workflow/report/; None: no caption
     caption: str | None = None
-    #: its category in Snakemake's report (Data, Results, Tables); None: not in that report
+    #: its category in Snakemake's report (Data, Results, Findings, Tables, Report); None: not in that report
     category: str | None = None
     #: the rule that writes it
     rule: str = "aggregate"
@@ -54,8 +54,8 @@ def _figure(key: str, name: str, title: str, category: str = "Results", rule: st
     return Output(key, f"figures/{name}_{{dataset}}.png", title, f"{key}.rst", category, rule)
 
 
-def _table(key: str, name: str, title: str | None) -> Output:
-    return Output(key, f"tables/{name}.csv", title, f"{name}.rst", "Tables")
+def _table(key: str, name: str, title: str | None, category: str = "Tables") -> Output:
+    return Output(key, f"tables/{name}.csv", title, f"{name}.rst", category)
 
 
 #: in the order report.html shows them (figures, then tables)
@@ -67,7 +67,8 @@ OUTPUTS: tuple[Output, ...] = (
     _figure("reliability_figure", "reliability", "Reliability of predicted distributions ({dataset})"),
     _figure("cost_figure", "cost", "Error vs cost ({dataset})"),
     _figure("shift_figure", "shift", "Error growth with shift ({dataset})"),
-    _table("findings", "findings", None),   # report.html shows it first, in its own section
+    # report.html shows it first, in its own section; Snakemake's report in its own category
+    _table("findings", "findings", None, "Findings"),
     _table("rank_correlation", "rank_correlation", None),   # and this one as a sentence
     _table("rotation", "rotation",
            "Rotation over training blocks (real, the paper's methods): per training block, the best labels, "
@@ -101,7 +102,7 @@ OUTPUTS: tuple[Output, ...] = (
     _table("shift", "shift",
            "Error growth with covariate shift (per method and horizon: slope of log(error / iid error) on "
            "MMD^2, Spearman's rho)"),
-    Output("report", "report.html"),
+    Output("report", "report.html", caption="report.rst", category="Report"),
     Output("run", "mlflow/report_run.json"),
 )
 BY_KEY = {output.key: output for output in OUTPUTS}

@@ -1,9 +1,12 @@
 """The HTML report and the CSV tables: one self-contained page (figures
-embedded) that says first what the run does and does not confirm."""
+embedded) that says first what the run does and does not confirm. This
+module decides what the page shows; the Jinja2 templates of templates/
+(package data) write its markup, style sheet and script."""
 
 from __future__ import annotations
 
 import base64
+import functools
 import html
 import json
 import math
@@ -13,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from jinja2 import Environment, PackageLoader, StrictUndefined, select_autoescape
+from markupsafe import Markup
 
 from transdyn.evaluation import metrics
 from transdyn.evaluation.findings import FAILS, HOLDS, INCONCLUSIVE, UNTESTABLE
@@ -25,20 +30,32 @@ EMULATOR_WARNING = "These data come from the lab emulator, not from the real rob
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
+def _escape(value) -> Markup:
+    """What every {{ value }} of a template writes: the value as html.escape
+    writes it (quotes as &#x27; and &quot;, as the page has always had them;
+    markupsafe's own escape writes &#39; and &#34;), Markup as it is."""
+    return value if hasattr(value, "__html__") else Markup(html.escape(str(value)))
+
+
+@functools.cache
+def _templates() -> Environment:
+    # autoescape keeps what a template builds ({% set %} blocks, macros) Markup, so _escape leaves it
+    # alone; StrictUndefined: a misspelt name fails the page instead of leaving a blank
+    return Environment(loader=PackageLoader("transdyn.reporting", "templates"),
+                       autoescape=select_autoescape(["html.j2"]), finalize=_escape, undefined=StrictUndefined,
+                       trim_blocks=True, lstrip_blocks=True, keep_trailing_newline=True)
+
+
+def _render(template: str, **values) -> str:
+    return _templates().get_template(template).render(**values)
+
+
 def _png_data_uri(path) -> str:
     """A PNG file as a data: URI, so the report works when moved alone."""
     data = Path(path).read_bytes()
     if not data.startswith(_PNG_MAGIC):
         raise ValueError(f"{path}: not a PNG file; the report embeds PNG figures only")
     return "data:image/png;base64," + base64.b64encode(data).decode("ascii")
-
-
-def _tau_text(corr: dict | None) -> str:
-    if not corr:
-        return "<p>Rank correlation: not computed.</p>"
-    return (f"<p class='tau'>Kendall &tau; between iid and transfer average-rank orderings: "
-            f"<b>{corr['tau']:.3f}</b> (95% bootstrap interval [{corr['low']:.3f}, {corr['high']:.3f}], "
-            f"{corr['n_bootstrap']} resamples of the test rollouts, {corr['n_labels']} methods).</p>")
 
 
 def _described(source: str) -> str:
@@ -49,21 +66,14 @@ def _described(source: str) -> str:
         return source
 
 
-def _header(context: dict) -> list[str]:
-    """Title, budget, data source (with the emulator box)."""
-    esc = html.escape
+def _header(context: dict) -> dict:
+    """Title, budget, data source (with the emulator box), commit, checksums (header.html.j2)."""
     source = str(context.get("data_source", "unknown"))
-    # first line of the page: a run whose learners did not converge gives previews, not answers
-    parts = [f"<div class='warning preview'>{esc(context['preview_note'])}</div>"] if context.get("preview_note") else []
-    parts += [f"<h1>{esc(context.get('title', 'transdyn report'))}</h1>",
-             f"<p><b>Budget:</b> {esc(str(context.get('budget', 'unknown')))} &nbsp; "
-             f"<b>Data source:</b> {esc(_described(source))} &nbsp; "
-             f"{COMMIT_LABEL} {esc(str(context.get('git_commit') or git_commit()))}</p>"]
-    if source == "emulator":
-        parts.append(f"<div class='warning'>{EMULATOR_WARNING}.</div>")
-    if context.get("provenance_note"):
-        parts.append(f"<p class='note'><b>Data checksums:</b> {esc(str(context['provenance_note']))}</p>")
-    return parts
+    return dict(preview=context.get("preview_note"), title=context.get("title", "transdyn report"),
+                budget=context.get("budget", "unknown"), source=_described(source),
+                emulator=EMULATOR_WARNING if source == "emulator" else None,
+                commit_label=Markup(COMMIT_LABEL), commit=context.get("git_commit") or git_commit(),
+                provenance=context.get("provenance_note"))
 
 
 _VERDICT_CLASS = {HOLDS: "holds", FAILS: "fails", INCONCLUSIVE: "inconclusive", UNTESTABLE: "untestable"}
@@ -160,16 +170,50 @@ def _sort_key(value) -> str | None:
     return None
 
 
-def _cell(value, factor: float, css: str = "") -> str:
+@dataclass(frozen=True)
+class _Cell:
+    """A table cell as table.html.j2 writes it."""
+
+    text: str
+    #: the raw number it sorts by (data-sort); None: sorted by its text
+    sort: str | None = None
+    css: str = ""
+    #: a link's target, the text its label
+    href: str | None = None
+
+
+@dataclass(frozen=True)
+class _Header:
+    """A column header as table.html.j2 writes it."""
+
+    text: str
+    #: the column's name as a tooltip; None: none
+    title: str | None = None
+    unit: str = ""
+
+
+@dataclass(frozen=True)
+class _Table:
+    """What table.html.j2 needs of a table; `noun` counts its rows."""
+
+    headers: list[_Header]
+    rows: list[list[_Cell]]
+    noun: str = "rows"
+
+    @property
+    def collapsed(self) -> bool:
+        return len(self.rows) > COLLAPSE_ROWS
+
+
+def _cell(value, factor: float, css: str = "") -> _Cell:
     key = _sort_key(value)
-    attributes = (f" data-sort='{key}'" if key is not None else "") + (f" class='{css}'" if css else "")
     if key is None:
-        text = html.escape("" if value is None or value is pd.NA else str(value))
+        text = "" if value is None or value is pd.NA else str(value)
     elif key == "NaN":
         text = "\u2013"   # not reported (e.g. no tail improvement of a closed-form fit)
     else:
         text = format_number(value * factor if factor != 1.0 else value)
-    return f"<td{attributes}>{text}</td>"
+    return _Cell(text, key, css)
 
 
 def _verdict_class(column: str, value) -> str:
@@ -180,31 +224,25 @@ def _verdict_class(column: str, value) -> str:
 COLLAPSE_ROWS = 15
 
 
-def table_html(df: pd.DataFrame, error_unit: str | None = None, cell_class=_verdict_class) -> str:
-    """A DataFrame as an HTML table the page's script makes sortable and
-    filterable: no index, units in the headers, numbers formatted with the
-    raw value kept in data-sort. error_unit: the SI unit of ERROR_COLUMNS
-    (their prefix chosen per column); collapsed in <details> past COLLAPSE_ROWS."""
-    esc = html.escape
+def _table(df: pd.DataFrame, error_unit: str | None = None, cell_class=_verdict_class) -> _Table:
+    """A DataFrame's headers (units in them) and formatted cells, no index."""
     shown = {name: _column(name, error_unit) for name in df.columns}
     factors, headers = {}, []
     for name, column in shown.items():
         factor, unit = (si_scale(df[name], column.unit) if column.factor is None else (column.factor, column.unit))
         factors[name] = factor
-        headers.append(f"<th title='{esc(str(name))}'>{esc(column.header)}{f' [{esc(unit)}]' if unit else ''}</th>")
-    rows = ["<tr>" + "".join(_cell(v, factors[c], cell_class(c, v)) for c, v in zip(df.columns, record)) + "</tr>"
+        headers.append(_Header(column.header, str(name), unit))
+    rows = [[_cell(v, factors[c], cell_class(c, v)) for c, v in zip(df.columns, record)]
             for record in df.itertuples(index=False, name=None)]
-    return _table_markup(headers, rows)
+    return _Table(headers, rows)
 
 
-def _table_markup(headers: list[str], rows: list[str], noun: str = "rows") -> str:
-    """<table class='data'> (what the script makes interactive), in a closed
-    <details> when longer than COLLAPSE_ROWS."""
-    table = (f"<table class='data' data-rows='{len(rows)}'><thead><tr>{''.join(headers)}</tr></thead>"
-             f"<tbody>{''.join(rows)}</tbody></table>")
-    if len(rows) > COLLAPSE_ROWS:
-        return f"<details><summary>{len(rows)} {noun} (click to show or hide)</summary>{table}</details>"
-    return table
+def table_html(df: pd.DataFrame, error_unit: str | None = None, cell_class=_verdict_class) -> str:
+    """A DataFrame as an HTML table the page's script makes sortable and
+    filterable: no index, units in the headers, numbers formatted with the
+    raw value kept in data-sort. error_unit: the SI unit of ERROR_COLUMNS
+    (their prefix chosen per column); collapsed in <details> past COLLAPSE_ROWS."""
+    return _render("table.html.j2", table=_table(df, error_unit, cell_class))
 
 
 def split_by_error_type(df: pd.DataFrame) -> list[tuple[str | None, pd.DataFrame, str | None]]:
@@ -231,7 +269,7 @@ PAPER_FINDING_COLUMNS = ("dataset", "id", "claim", "statistic", "threshold", "es
 SENSITIVITY_FINDING_COLUMNS = ("dataset", "id", "claim", "estimate", "low", "high", "value", "verdict", "note")
 
 
-def _findings_html(found: pd.DataFrame | None) -> list[str]:
+def _findings(found: pd.DataFrame | None) -> list[tuple[str, _Table]]:
     """findings() rows (any datasets) as two tables, the verdict colour-coded:
     the paper's label set first (the first result a reader sees is what this
     run does and does not confirm), then every label (the sensitivity rows)."""
@@ -244,55 +282,16 @@ def _findings_html(found: pd.DataFrame | None) -> list[str]:
                                                  "the ensemble, recursive rollouts, added methods)")):
         rows = found[found["label_set"] == label_set]
         if not rows.empty:
-            out.append(f"<h3>{html.escape(heading)}</h3>")
-            out.append(table_html(rows[[c for c in columns if c in rows.columns]]))
+            out.append((heading, _table(rows[[c for c in columns if c in rows.columns]])))
     return out
 
 
-def _how_to_read(context: dict) -> str:
-    """What the numbers are: eq. (2), the ranks and the tau interval (docs/protocol.md)."""
-    metric = (context.get("rank_metric") or metrics.DEFAULT_METRIC)
-    ranked_by = "eq. (2)" if metric == metrics.DEFAULT_METRIC else f"the metric {html.escape(metric)}"
-    return (
-        "<p><b>Error (the paper's eq. (2), metric <code>mae</code>).</b> A model predicts the state "
-        "y<sub>t+p</sub> p steps ahead (1 step = 1 ms) from the last h steps and the actions in between. "
-        "For one test rollout, the error of an error type is the mean absolute difference "
-        "|y<sub>t+p,j</sub> &minus; &ycirc;<sub>t+p,j</sub>| between observed and predicted values, averaged "
-        "over the rollout's evaluated windows t (the same start indices for every method, horizon and "
-        "history) and over the 3 joints j, in physical units: angles in rad, velocities in rad/s, torques "
-        "in Nm (the paper averages all 9 together; here they are kept apart). Lower is better; "
-        "<i>inf</i> means the prediction diverged. The <i>no-change baseline</i> predicts "
-        "y<sub>t+p</sub> = y<sub>t</sub> on the same windows. <i>iid</i> is the test set drawn like the "
-        "training data; <i>transfer</i> pools the three test sets from other controller distributions. "
-        "Tables give the mean and median over test rollouts; each column's unit is in its header.</p>"
-        f"<p><b>Rank (Figure 5).</b> Within each group of one horizon p and one error type (angle, "
-        f"velocity), the method labels are ranked by their mean error ({ranked_by}) over the real data's "
-        "test rollouts: 1 is the best, ties share the mean of their ranks; iid and transfer are ranked "
-        "separately. A label's average rank is the mean over the groups it appears in (system "
-        "identification has no p = 1000). Labels: <code>avg-</code> = averaged inputs, "
-        "<code>-his10</code> = history h = 10.</p>"
-        "<p><b>Kendall &tau; and its interval.</b> &tau; compares the iid and the transfer orderings of the "
-        "average ranks: 1 = the same order, 0 = unrelated, &minus;1 = reversed. The 95% interval is a "
-        "percentile bootstrap over test rollouts: each resample draws every split's test rollouts with "
-        "replacement (the same draw for every model), recomputes the means, ranks and &tau;; the interval "
-        "spans the 2.5th to 97.5th percentile of the resampled &tau;.</p>"
-        "<p>Click a column header to sort, type in the box above a table to filter its rows (every word "
-        "must occur in the row), click a figure to enlarge it.</p>")
-
-
-def _notes(context: dict) -> list[str]:
+def _budget(context: dict) -> dict:
     """Budget notes, then one table per method: its hyper-parameters beside the paper's."""
-    esc = html.escape
-    notes = context.get("budget_notes") or {}
-    out = ["<ul>", *[f"<li><b>{esc(str(k))}</b>: {esc(str(v))}</li>" for k, v in notes.items()], "</ul>"] \
-        if notes else []
     table = context.get("budget_hyperparameters")
-    if table is not None and len(table):
-        out.append("<p>Hyper-parameters per method, this budget's beside the paper budget's "
-                   "(<code>paper.yaml</code>); <i>trimmed</i>: they differ.</p>")
-        for method, rows in table.groupby("method", sort=False):
-            out += [f"<h4>{esc(str(method))}</h4>", table_html(rows.drop(columns="method"))]
-    return out
+    methods = [] if table is None or not len(table) else [
+        (method, _table(rows.drop(columns="method"))) for method, rows in table.groupby("method", sort=False)]
+    return dict(notes=context.get("budget_notes") or {}, methods=methods)
 
 
 def caption_text(rst: str) -> str:
@@ -307,187 +306,99 @@ def _anchor(text: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
 
 
-def _figure_html(anchor: str, name: str, path, caption: str) -> str:
-    esc = html.escape
-    return (f"<figure class='zoomable' id='{anchor}' title='click to enlarge'>"
-            f"<img src=\"{_png_data_uri(path)}\" alt=\"{esc(name)}\">"
-            f"<figcaption><b>{esc(name)}.</b> {esc(caption)}</figcaption></figure>")
-
-
-def _links_html(links) -> str:
+def _links(links) -> _Table:
     """The MLflow run links as a table: the key's four parts, then the link."""
     rows = []
     for label, url in links:
         parts = str(label).split("/")
         parts = parts if len(parts) == 4 else [str(label), "", "", ""]   # every row as many cells: sortable
-        cells = "".join(f"<td>{html.escape(part)}</td>" for part in parts)
-        rows.append(f"<tr>{cells}<td><a href=\"{html.escape(str(url))}\">open in MLflow</a></td></tr>")
-    headers = [f"<th>{h}</th>" for h in ("variant", "dataset", "method", "cell", "run")]
-    return _table_markup(headers, rows, noun="runs")
+        rows.append([_Cell(part) for part in parts] + [_Cell("open in MLflow", href=str(url))])
+    return _Table([_Header(h) for h in ("variant", "dataset", "method", "cell", "run")], rows, noun="runs")
+
+
+@dataclass(frozen=True)
+class _Part:
+    """One part of the page: a <section> with its heading, or a bare element
+    (a figure) with id=anchor; `partial` (a template) draws its body from `data`."""
+
+    anchor: str
+    title: str
+    level: int
+    partial: str | None = None
+    data: object = None
+    section: bool = True
 
 
 class _Sections:
-    """The page's parts in order, and the anchors of the table of contents
-    (level 3 entries nest under the level 2 entry before them)."""
+    """The page's parts in order, and its table of contents (level 3 entries
+    nest under the level 2 entry before them)."""
 
     def __init__(self):
-        self.parts, self.toc = [], []
+        self.parts: list[_Part] = []
 
-    def add(self, title: str, body: list[str] | str, level: int = 2) -> None:
+    def add(self, title: str, partial: str | None = None, data=None, level: int = 2) -> None:
         """A <section> with a heading; its anchor from the title, made unique."""
         anchor = _anchor(title)
-        while anchor in {a for _, a, _ in self.toc}:
+        while anchor in {part.anchor for part in self.parts}:
             anchor += "-2"
-        tag = f"h{level}"
-        self.add_part(anchor, title, f"<section id='{anchor}'><{tag}>{html.escape(title)}</{tag}>"
-                      + ("".join(body) if isinstance(body, list) else body) + "</section>", level)
+        self.parts.append(_Part(anchor, title, level, partial, data))
 
-    def add_part(self, anchor: str, title: str, part: str, level: int) -> None:
-        """Any element with id=anchor (a figure), listed in the contents."""
-        self.toc.append((level, anchor, title))
-        self.parts.append(part)
+    def add_figure(self, name: str, uri: str, caption: str) -> None:
+        self.parts.append(_Part(_anchor(name), name, 3, "figure.html.j2", dict(uri=uri, caption=caption),
+                                section=False))
 
-    def toc_html(self) -> str:
+    def contents(self) -> list[tuple[_Part, list[_Part]]]:
         tree = []
-        for level, anchor, title in self.toc:
-            link = f"<a href='#{anchor}'>{html.escape(title)}</a>"
-            if level > 2 and tree:
-                tree[-1][1].append(link)
+        for part in self.parts:
+            if part.level > 2 and tree:
+                tree[-1][1].append(part)
             else:
-                tree.append((link, []))
-        items = "".join(f"<li>{link}" + (f"<ul>{''.join(f'<li>{c}</li>' for c in children)}</ul>" if children
-                                          else "") + "</li>" for link, children in tree)
-        return f"<nav class='toc' id='contents'><b>Contents</b><ul>{items}</ul></nav>"
+                tree.append((part, []))
+        return tree
 
 
-def _add_tables(page: _Sections, tables: dict, captions: dict) -> None:
-    """One section per table, its caption first; a table with several error
-    types as one sub-table per type (one unit per column)."""
-    esc = html.escape
+def _tables_of(table: pd.DataFrame, caption: str | None = None) -> dict:
+    """A section's body for tables.html.j2: its caption, then the table, as
+    one table per error type where it has several (one unit per column)."""
+    parts = split_by_error_type(table)
+    return dict(caption=caption, tables=[(f"{error_type} errors" if len(parts) > 1 else None, _table(rows, unit))
+                                         for error_type, rows, unit in parts])
+
+
+def _add_results(page: _Sections, tables: dict, figures: dict, context: dict) -> None:
+    """The figures, then the tables, each under its heading with its caption."""
+    captions = context.get("figure_captions") or {}
+    if figures:
+        page.add("Figures")
+    for name, path in figures.items():
+        page.add_figure(name, _png_data_uri(path), captions.get(name, ""))
+    captions = context.get("table_captions") or {}
     if tables:
-        page.add("Tables", "")
+        page.add("Tables")
     for name, table in tables.items():
-        body = [f"<p class='caption'>{esc(captions[name])}</p>"] if name in captions else []
-        parts = split_by_error_type(table)
-        for error_type, rows, unit in parts:
-            if len(parts) > 1:
-                body.append(f"<h4>{esc(error_type)} errors</h4>")
-            body.append(table_html(rows, unit))
-        page.add(name, body, level=3)
+        page.add(name, "tables.html.j2", _tables_of(table, captions.get(name)), level=3)
 
 
 def _sections(tables: dict, figures: dict, context: dict) -> _Sections:
     """How to read, findings, budget, tau, figures, tables, MLflow links, timings."""
     page = _Sections()
-    page.add("How to read this report", _how_to_read(context))
-    found = _findings_html(context.get("findings"))
+    page.add("How to read this report", "how_to_read.html.j2",
+             dict(metric=context.get("rank_metric") or metrics.DEFAULT_METRIC, default=metrics.DEFAULT_METRIC))
+    found = _findings(context.get("findings"))
     if found:
-        page.add("Findings: the paper's statements, tested on this run", found)
+        page.add("Findings: the paper's statements, tested on this run", "findings.html.j2", found)
     if context.get("budget_notes") or context.get("budget_hyperparameters") is not None:
-        page.add("What this budget trims (compared with the paper)", _notes(context))
-    page.add("Rank correlation (Kendall \u03c4)", _tau_text(context.get("rank_correlation")))
-    captions = context.get("figure_captions") or {}
-    if figures:
-        page.add("Figures", "")
-    for name, path in figures.items():
-        page.add_part(_anchor(name), name, _figure_html(_anchor(name), name, path, captions.get(name, "")), level=3)
-    _add_tables(page, tables, context.get("table_captions") or {})
+        page.add("What this budget trims (compared with the paper)", "budget.html.j2", _budget(context))
+    page.add("Rank correlation (Kendall \u03c4)", "tau.html.j2", context.get("rank_correlation"))
+    _add_results(page, tables, figures, context)
     links, note = context.get("mlflow_links") or [], context.get("tracking_note")
     if note:   # tracking failed or was off: one line instead of the links
-        page.add("MLflow runs", f"<p class='note tracking'>{html.escape(str(note))}</p>")
+        page.add("MLflow runs", "tracking_note.html.j2", str(note))
     elif links:
-        page.add("MLflow runs", _links_html(links))
+        page.add("MLflow runs", "tables.html.j2", dict(caption=None, tables=[(None, _links(links))]))
     if context.get("timings") is not None:
-        page.add("Per-rule timings", table_html(context["timings"]))
+        page.add("Per-rule timings", "tables.html.j2", dict(caption=None, tables=[(None, _table(context["timings"]))]))
     return page
-
-
-_STYLE = ("body{font-family:sans-serif;max-width:1400px;margin:auto;padding:1em;line-height:1.4}"
-          "table{border-collapse:collapse;font-size:0.85em}td,th{padding:2px 8px;border-bottom:1px solid #ddd}"
-          "td[data-sort]{text-align:right;font-variant-numeric:tabular-nums}"
-          "table.interactive th{cursor:pointer;user-select:none;background:#f4f4f4}"
-          "th[aria-sort=ascending]::after{content:' \\25b2'}th[aria-sort=descending]::after{content:' \\25bc'}"
-          "input.filter{margin:0.3em 0;padding:2px 6px;width:22em}.filter-count{color:#666;margin-left:0.5em}"
-          "summary{cursor:pointer;color:#036}"
-          ".warning{border:3px solid #c00;background:#fee;padding:0.8em;font-weight:bold;font-size:1.2em}"
-          "nav.toc{background:#f7f7f7;border:1px solid #ddd;padding:0.5em 1em;columns:2 24em}"
-          "nav.toc ul{margin:0.2em 0}nav.toc>ul>li{break-inside:avoid}"
-          "figure{margin:1em 0}figure img{max-width:100%;cursor:zoom-in;border:1px solid #eee}"
-          "figure.zoomed{position:fixed;inset:0;margin:0;background:rgba(20,20,20,0.95);overflow:auto;z-index:10;"
-          "padding:1em;cursor:zoom-out}figure.zoomed img{max-width:none;width:100%;height:auto;cursor:zoom-out}"
-          "figure.zoomed figcaption{color:#fff}"
-          ".verdict{font-weight:bold;white-space:nowrap}"
-          ".holds{background:#d4edda;color:#155724}.fails{background:#f8d7da;color:#721c24}"
-          ".inconclusive{background:#fff3cd;color:#856404}.untestable{color:#666}")
-
-#: The page's only script, inline so that the file works offline and alone:
-#: sortable headers (numeric by data-sort), one filter box per table,
-#: click-to-enlarge figures. It marks <html data-report-js="ready"> when done
-#: (the browser test's evidence that it ran).
-_SCRIPT = r"""
-(function () {
-  function key(cell) {
-    var raw = cell.getAttribute('data-sort');
-    return raw === null ? cell.textContent.trim() : Number(raw);
-  }
-  function compare(a, b) {
-    if (typeof a === 'number' && typeof b === 'number') {
-      if (isNaN(a) || isNaN(b)) { return isNaN(a) - isNaN(b); }  // NaN last
-      return a - b;
-    }
-    return String(a).localeCompare(String(b), undefined, {numeric: true});
-  }
-  function sortBy(table, column, header) {
-    var ascending = header.getAttribute('aria-sort') !== 'ascending';
-    var body = table.tBodies[0];
-    var rows = Array.prototype.slice.call(body.rows);
-    rows.sort(function (r, s) {
-      var order = compare(key(r.cells[column]), key(s.cells[column]));
-      return ascending ? order : -order;
-    });
-    rows.forEach(function (row) { body.appendChild(row); });
-    Array.prototype.forEach.call(table.tHead.rows[0].cells, function (th) { th.removeAttribute('aria-sort'); });
-    header.setAttribute('aria-sort', ascending ? 'ascending' : 'descending');
-  }
-  function filter(table, text, count) {
-    var words = text.toLowerCase().split(/\s+/).filter(Boolean);
-    var shown = 0;
-    Array.prototype.forEach.call(table.tBodies[0].rows, function (row) {
-      var content = row.textContent.toLowerCase();
-      var keep = words.every(function (w) { return content.indexOf(w) >= 0; });
-      row.style.display = keep ? '' : 'none';
-      shown += keep ? 1 : 0;
-    });
-    count.textContent = words.length ? shown + ' of ' + table.tBodies[0].rows.length + ' rows' : '';
-  }
-  function makeInteractive(table) {
-    Array.prototype.forEach.call(table.tHead.rows[0].cells, function (th, column) {
-      th.title = 'click to sort';
-      th.addEventListener('click', function () { sortBy(table, column, th); });
-    });
-    var box = document.createElement('input');
-    box.type = 'search';
-    box.className = 'filter';
-    box.placeholder = 'filter rows (every word must match)';
-    var count = document.createElement('span');
-    count.className = 'filter-count';
-    box.addEventListener('input', function () { filter(table, box.value, count); });
-    table.parentNode.insertBefore(box, table);
-    table.parentNode.insertBefore(count, table);
-    table.classList.add('interactive');
-  }
-  document.querySelectorAll('table.data').forEach(makeInteractive);
-  document.querySelectorAll('figure.zoomable').forEach(function (figure) {
-    figure.addEventListener('click', function () { figure.classList.toggle('zoomed'); });
-  });
-  document.addEventListener('keydown', function (event) {
-    if (event.key === 'Escape') {
-      document.querySelectorAll('figure.zoomed').forEach(function (f) { f.classList.remove('zoomed'); });
-    }
-  });
-  document.documentElement.setAttribute('data-report-js', 'ready');
-})();
-"""
 
 
 def write_report(path, tables: dict, figures: dict, context: dict) -> Path:
@@ -506,13 +417,7 @@ def write_report(path, tables: dict, figures: dict, context: dict) -> Path:
     under the header, e.g. files with no pinned checksum).
     """
     sections = _sections(tables, figures, context)
-    page = ["<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>",
-            "<meta name='viewport' content='width=device-width, initial-scale=1'>",
-            f"<title>{html.escape(context.get('title', 'transdyn report'))}</title>",
-            f"<style>{_STYLE}</style></head><body>",
-            *_header(context), sections.toc_html(), *sections.parts,
-            f"<script>{_SCRIPT}</script>", "</body></html>"]
-    text = "\n".join(page) + "\n"
+    text = _render("report.html.j2", header=_header(context), contents=sections.contents(), parts=sections.parts)
     path = Path(path)
     write_atomically({path: lambda temp: temp.write_text(text, encoding="utf-8")})
     return path
