@@ -173,7 +173,9 @@ def _parser() -> argparse.ArgumentParser:
                 "each emulator effect's share (Shapley) of the change from the CAD model to the emulator")
     p.add_argument("--units", default="effects", choices=["effects", "groups"],
                    help="attribute to each effect, or to groups of them (default: effects)")
-    p.add_argument("--orders", type=int, default=3, help="random orders to average (0: every order, exact)")
+    p.add_argument("--orders", type=int, default=ablation.N_ORDERS,
+                   help=f"random orders to average, uniform among the valid ones (default: {ablation.N_ORDERS}; "
+                        "0: every order, exact)")
     p.add_argument("--datasets", nargs="+", default=list(DATASETS), choices=DATASETS)
     p.add_argument("--models", nargs="+", default=[], choices=sorted(ablation.MODELS),
                    help="default: sysid-ls, sysid-ls+armature, linear-his10 per effect; "

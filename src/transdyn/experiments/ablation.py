@@ -9,14 +9,23 @@ is split among the effects by their Shapley values: the mean, over orders
 in which the effects are switched on one at a time, of the change each
 effect makes when it comes on. An effect comes after the effects it acts
 through (plant.NEEDS: the belt after the rotor, stiction after Coulomb
-friction, ...), so an order is a random one among those. Along one order the
-changes add up to the whole change exactly, so their means do too: the
-shares of a column sum to 100 %.
+friction, ...), so the orders are drawn uniformly among the valid ones (the
+linear extensions of those constraints). Along one order the changes add up
+to the whole change exactly, so their means do too: the shares of a column
+sum to 100 %. Each share comes with a 95 % interval over the orders (t); one
+whose interval holds 0 is printed as not distinguishable from 0.
+
+A column whose ends lose to the no-change prediction (the errors of
+predicting y_{t+p} = y_t on the same windows) by more than the stated
+factors diverged: its shares are left out and it is printed as diverged. A
+unit whose share of a model's error is 0 by construction (BY_CONSTRUCTION:
+the torque noise for system identification, which reads the constrained
+torque) is printed so, with the reason.
 
 - `units`: the effects one by one, or `GROUPS` of them (fewer units, fewer
   recordings per order: room for the learned models);
-- `n_orders`: that many random orders (seeded), or None for every order
-  (exact Shapley values; 2^units recordings);
+- `n_orders`: that many random orders (seeded, uniform over the valid
+  ones), or None for every order (exact Shapley values; 2^units recordings);
 - `base`: effects on in every recording, outside the attribution (e.g.
   the rotor inertia, without which system identification's integration
   diverges and its error says nothing);
@@ -26,7 +35,7 @@ Each effect draws its random numbers from its own stream (plant.effect_rng),
 so switching one on changes only that one. The sim variant (the CAD twin of
 the full emulator's recording) gives the errors of the gap's other end.
 
-    transdyn emulator-ablation [--units effects|groups] [--orders 3] [--datasets Sines GPs] [--out FILE.md]
+    transdyn emulator-ablation [--units effects|groups] [--orders 10] [--datasets Sines GPs] [--out FILE.md]
 """
 
 from __future__ import annotations
@@ -38,6 +47,7 @@ import time
 
 import numpy as np
 import pandas as pd
+import scipy.stats
 
 from transdyn.data import emulator, recordings, splits, twin
 from transdyn.data.plant import EFFECTS, NEEDS, Plant
@@ -54,6 +64,13 @@ DATASETS = ("Sines", "GPs")
 STRIDE = 5
 SPLITS = ("iid", "transfer")
 ALL_ON, ALL_OFF, SIM = "(every unit on)", "(every unit off)", "(sim variant)"
+#: the no-change prediction's key in `quantities` (as a model's name: the same windows for every model)
+NO_CHANGE = "no-change"
+#: random orders per run: 3 gave a standard error over 2-3 samples (issue 43); at 10 the 95 % t factor is
+#: 2.26 (4.30 at 3, 1.96 for many), so an interval is no longer mostly the small-sample penalty
+N_ORDERS = 10
+#: tries of one random permutation before giving up on a valid one (see _uniform_order)
+MAX_TRIES = 100_000
 
 #: effects grouped by what they are: inertia, friction, actuator, timing, sensing, limits, drift
 GROUPS = {
@@ -79,6 +96,23 @@ DEFAULT_MODELS = {"effects": ("sysid-ls", "sysid-ls+armature", "linear-his10"),
 
 #: a column whose error exceeds this multiple of its ends in some recording diverged there
 DIVERGED_FACTOR = 100.0
+#: a column diverged where an end's error exceeds this multiple of that end's no-change error: 1 is where a
+#: model starts losing to predicting no motion at all, and one decade (a round order of magnitude) above
+#: that break-even leaves room for a model that is merely poor, e.g. on a transfer set
+DIVERGED_BASELINE_FACTOR = 10.0
+#: ... or where its ends differ by more than this multiple of the larger end's no-change error: the
+#: effects perturb one robot, so swinging a model's error by more than the whole no-change error (the
+#: break-even, 1) means one end lost to predicting no motion by more than the other end's error. Not a
+#: ratio of the ends: a model exact on the CAD model (sysid with armature: 0.000 mrad) has a finite gap
+#: to the emulator and an infinite ratio. Both factors come from what the baseline means, not from a
+#: table; checked afterwards on the committed tables (3f77c3c, base rotor_inertia) with no-change errors
+#: measured on the same reduced layout by today's emulator: they flag only linear-his10 on GPs transfer at p = 100 (ends
+#: 6.0 x and 17 x, change 10 x the no-change's 98 and 93 mrad); every other column's ends are at most
+#: 0.66 x and its change 0.50 x
+DIVERGED_CHANGE_FACTOR = 1.0
+#: (effect, method) -> why that effect's share of the method's angle errors is 0 by construction
+BY_CONSTRUCTION = {("torque_noise", method): "sysid reads the constrained torque"
+                   for method in ("sysid-cad", "sysid-ls", "sysid-lmi")}
 
 
 def unit_effects(units: str) -> dict[str, tuple[str, ...]]:
@@ -116,26 +150,47 @@ def _valid(order, members: dict, base: set[str]) -> bool:
 
 
 def orders(members: dict, base: set[str], n_orders: int | None, seed: int = 0) -> list[tuple[str, ...]]:
-    """Orders of the units that respect NEEDS: `n_orders` random ones (each
-    step picks uniformly among the units whose prerequisites are on), or
-    every one where n_orders is None."""
-    units = list(members)
+    """Orders of the units that respect NEEDS: `n_orders` drawn independently
+    and uniformly among the valid ones, or every valid one where n_orders is None."""
+    stuck = _never_ready(members, base)
+    if stuck:
+        raise ValueError(f"emulator ablation: units {stuck} need effects that are neither on nor units")
+    units = tuple(members)
     if n_orders is None:
         return [order for order in itertools.permutations(units) if _valid(order, members, base)]
     rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(n_orders):
-        on, left, order = set(base), list(units), []
-        while left:
-            ready = [u for u in left if _ready(u, members, on)]
-            if not ready:
-                raise ValueError(f"emulator ablation: units {left} need effects that are neither on nor units")
-            pick = ready[int(rng.integers(len(ready)))]
-            order.append(pick)
-            left.remove(pick)
-            on.update(members[pick])
-        out.append(tuple(order))
-    return out
+    return [_uniform_order(units, members, base, rng) for _ in range(n_orders)]
+
+
+def _never_ready(members: dict, base: set[str]) -> list[str]:
+    """The units that no order reaches. Switching a unit on only makes others
+    readier, so taking every ready unit at once reaches all that any order does."""
+    on, left = set(base), list(members)
+    while ready := [u for u in left if _ready(u, members, on)]:
+        for unit in ready:
+            on.update(members[unit])
+            left.remove(unit)
+    return left
+
+
+def _uniform_order(units: tuple, members: dict, base: set[str], rng) -> tuple[str, ...]:
+    """One valid order, uniform among the valid ones: a uniform permutation,
+    kept if valid (every valid order is equally likely on every try). Picking
+    a ready unit at each step instead favours orders that run through the
+    steps with few ready units (a free unit comes first 1/2 of the time beside
+    Coulomb friction and its three followers, 1/5 among their valid orders).
+    Measured on 2 cores: 19 effects (base rotor_inertia; 19!/8 = 1.5e16 valid
+    orders) accept 12 % of the permutations, 1000 orders in 0.11 s; all 20
+    effects (20!/16 = 1.5e17) 6 %, 0.13 s; the 7 groups have no constraint between
+    them (7! = 5040 valid orders), every permutation is valid. An exact
+    sampler counting linear extensions over the placed subsets took 1.2 s
+    (221184 subsets) before its first draw for the 19 effects, so rejection it is."""
+    for _ in range(MAX_TRIES):
+        order = tuple(units[i] for i in rng.permutation(len(units)))
+        if _valid(order, members, base):
+            return order
+    raise RuntimeError(f"emulator ablation: no valid order in {MAX_TRIES} random permutations of {list(units)}; "
+                       "NEEDS constrains them too tightly for rejection sampling")
 
 
 def _splits(arrays: dict, layout: dict) -> dict:
@@ -150,7 +205,8 @@ def _windows(data, horizon: int, history: int, starts="all", stride: int = 1) ->
 
 
 def _errors_of(model: str, data: dict, horizon: int, config: dict) -> dict:
-    """{split kind: mean eq. (2) angle error (rad)} of `model` fitted on data's training split."""
+    """{split kind: (mean eq. (2) angle error (rad) of `model` fitted on data's
+    training split, the no-change prediction's on the same windows)}."""
     method, history, extra = MODELS[model]
     train = _windows(data["training"], horizon, history)
     validation = _windows(data["validation"], horizon, history, stride=STRIDE)
@@ -158,20 +214,23 @@ def _errors_of(model: str, data: dict, horizon: int, config: dict) -> dict:
     fitted = get(method)(seed=int(config["training"]["seed"]), **hyper)
     fitted.fit(train, validation, compute_standardization(train))
     names = {"iid": ["test_iid"], "transfer": sorted(s for s in data if s.startswith("test_transfer"))}
-    key = error_name("mae", "angle")
-    return {kind: float(np.mean(np.concatenate(
-        [evaluate_split(fitted, _windows(data[s], horizon, history, "shared", STRIDE))[key] for s in split_names])))
-        for kind, split_names in names.items()}
+    keys = (error_name("mae", "angle"), error_name("mae", "angle", baseline=True))
+    scored = {kind: [evaluate_split(fitted, _windows(data[s], horizon, history, "shared", STRIDE)) for s in split_names]
+              for kind, split_names in names.items()}
+    return {kind: tuple(float(np.mean(np.concatenate([r[key] for r in results]))) for key in keys)
+            for kind, results in scored.items()}
 
 
 def quantities(arrays: dict, config: dict, models, horizons=HORIZONS) -> dict:
-    """{(model, split kind, horizon): rad} on one recording."""
+    """{(model, split kind, horizon): rad} on one recording, and the same of
+    the no-change prediction under the model name NO_CHANGE."""
     data = _splits(arrays, config["layout"])
     out = {}
     for model in models:
         for p in horizons:
-            for kind, value in _errors_of(model, data, p, config).items():
+            for kind, (value, baseline) in _errors_of(model, data, p, config).items():
                 out[model, kind, p] = value
+                out[NO_CHANGE, kind, p] = baseline     # shared starts: the same windows for every model
     return out
 
 
@@ -184,12 +243,13 @@ def _stops_reached(arrays: dict, config: dict) -> bool:
     return bool(np.any(q < plant.stop_lower) or np.any(q > plant.stop_upper))
 
 
-def run(config: dict, units: str = "effects", n_orders: int | None = 3, datasets=DATASETS, models=None,
+def run(config: dict, units: str = "effects", n_orders: int | None = N_ORDERS, datasets=DATASETS, models=None,
         base=(), layout: dict = LAYOUT, only=None, horizons=HORIZONS) -> pd.DataFrame:
     """The attribution table in long form: one row per (dataset, unit or end,
-    model, split kind, horizon) with its share of the change (units) or its
-    error in rad (the ends: every effect on, every effect off, the sim
-    variant). `only`: a subset of the units (the rest stay on)."""
+    model, split kind, horizon) with its share of the change and its 95 %
+    interval (units) or its error and the no-change prediction's in rad (the
+    ends: every effect on, every effect off, the sim variant). `only`: a
+    subset of the units (the rest stay on)."""
     config = copy.deepcopy(config)
     config["layout"].update(layout)
     members = unit_effects(units)
@@ -207,14 +267,45 @@ def run(config: dict, units: str = "effects", n_orders: int | None = 3, datasets
     unit_orders = orders(members, always, n_orders)
     rows = []
     for dataset in datasets:
-        rows += _dataset_rows(dataset, config, members, always, unit_orders, models, horizons)
+        rows += _dataset_rows(dataset, config, members, always, unit_orders, models, horizons, n_orders is None)
     return pd.DataFrame.from_records(rows)
 
 
-def _dataset_rows(dataset, config, members, always, unit_orders, models, horizons) -> list[dict]:
+def _dataset_rows(dataset, config, members, always, unit_orders, models, horizons, exact) -> list[dict]:
+    value, cache = _recorder(dataset, config, members, always, unit_orders, models, horizons)
+    full = frozenset(always | {e for m in members.values() for e in m})
+    marginals = {u: [] for u in members}
+    for order in unit_orders:
+        on = set(always)
+        for unit in order:
+            before = value(frozenset(on))
+            on.update(members[unit])
+            after = value(frozenset(on))
+            marginals[unit].append({q: after[q] - before[q] for q in after})
+    top, bottom, sim = value(full), value(frozenset(always)), cache["sim"]
+    recordings = [v for k, v in cache.items() if isinstance(k, frozenset)]
+    diverged = diverged_columns(top, bottom) | _diverged_between(recordings, top, bottom, sim)
+    rows = []
+    for name, ends in ((ALL_ON, top), (ALL_OFF, bottom), (SIM, sim)):
+        rows += [_row(dataset, name, q, error=v, baseline=ends[_no_change(q)]) for q, v in ends.items()
+                 if q[0] != NO_CHANGE]
+    for unit, changes in marginals.items():
+        never = unit == "limits" or members[unit] == ("hard_stops",)
+        rows += [_share_row(dataset, unit, q, [c[q] for c in changes], top[q] - bottom[q], exact,
+                            diverged=q in diverged, not_reached=never and not cache["stops"],
+                            by_construction=zero_by_construction(members[unit], q[0]))
+                 for q in top if q[0] != NO_CHANGE]
+    return rows
+
+
+def _recorder(dataset, config, members, always, unit_orders, models, horizons):
+    """(value: the quantities of the recording with effects `on`, recorded
+    once; the cache, where the full recording also leaves its sim variant's
+    quantities, "sim", and whether it reached a hard stop, "stops")."""
     cache, counter = {}, [0]
+    full = frozenset(always | {e for m in members.values() for e in m})
     total = len({frozenset(always | {e for u in order[:k] for e in members[u]})
-                     for order in unit_orders for k in range(len(order) + 1)})
+                 for order in unit_orders for k in range(len(order) + 1)})
 
     def value(on: frozenset) -> dict:
         if on not in cache:
@@ -229,31 +320,75 @@ def _dataset_rows(dataset, config, members, always, unit_orders, models, horizon
             log.info("%s: recording %d of %d: %.0f s", dataset, counter[0], total, time.perf_counter() - start)
         return cache[on]
 
-    full = frozenset(always | {e for m in members.values() for e in m})
-    empty = frozenset(always)
-    marginals = {u: [] for u in members}
-    for order in unit_orders:
-        on = set(always)
-        for unit in order:
-            before = value(frozenset(on))
-            on.update(members[unit])
-            after = value(frozenset(on))
-            marginals[unit].append({q: after[q] - before[q] for q in after})
-    top, bottom, sim = value(full), value(empty), cache["sim"]
-    diverged = {q for q in top if any(not np.isfinite(v[q]) or abs(v[q]) > DIVERGED_FACTOR * max(
-        abs(top[q]), abs(bottom[q]), abs(sim[q])) for k, v in cache.items() if isinstance(k, frozenset))}
-    rows = []
-    for name, ends in ((ALL_ON, top), (ALL_OFF, bottom), (SIM, sim)):
-        rows += [_row(dataset, name, q, error=v) for q, v in ends.items()]
-    for unit, changes in marginals.items():
-        never = unit == "limits" or members[unit] == ("hard_stops",)
-        for q in top:
-            gap = top[q] - bottom[q]
-            values = np.array([c[q] for c in changes]) / gap if gap else np.full(len(changes), np.nan)
-            rows.append(_row(dataset, unit, q, share=float(values.mean()),
-                             spread=float(values.std(ddof=1) / np.sqrt(len(values))) if len(values) > 1 else 0.0,
-                             diverged=q in diverged, not_reached=never and not cache["stops"]))
-    return rows
+    return value, cache
+
+
+def _no_change(quantity: tuple) -> tuple:
+    """The no-change prediction's key of the same split kind and horizon."""
+    return (NO_CHANGE, *quantity[1:])
+
+
+def diverged_columns(top: dict, bottom: dict) -> set[tuple]:
+    """The columns (model, split kind, p) of `quantities` whose ends (every
+    unit on, every unit off) lose to the no-change prediction: an end above
+    DIVERGED_BASELINE_FACTOR x its no-change error, or ends that differ by
+    more than DIVERGED_CHANGE_FACTOR x the larger one's (or an end not finite)."""
+    out = set()
+    for q in top:
+        if q[0] == NO_CHANGE:
+            continue
+        ends, baselines = (top[q], bottom[q]), (top[_no_change(q)], bottom[_no_change(q)])
+        if (not np.all(np.isfinite(ends))
+                or any(e > DIVERGED_BASELINE_FACTOR * b for e, b in zip(ends, baselines))
+                or abs(ends[0] - ends[1]) > DIVERGED_CHANGE_FACTOR * max(baselines)):
+            out.add(q)
+    return out
+
+
+def _diverged_between(recordings: list[dict], top: dict, bottom: dict, sim: dict) -> set[tuple]:
+    """The columns that blow up in a recording between the ends (not finite,
+    or DIVERGED_FACTOR beyond every end): their changes there are noise."""
+    return {q for q in top if q[0] != NO_CHANGE and any(
+        not np.isfinite(v[q]) or abs(v[q]) > DIVERGED_FACTOR * max(abs(top[q]), abs(bottom[q]), abs(sim[q]))
+        for v in recordings)}
+
+
+def zero_by_construction(effects: tuple, model: str) -> str | None:
+    """Why a unit of `effects` has a share of 0 by construction in `model`'s
+    errors (every effect has a BY_CONSTRUCTION reason for its method), or None."""
+    method = MODELS[model][0]
+    reasons = [BY_CONSTRUCTION.get((effect, method)) for effect in effects]
+    return "; ".join(dict.fromkeys(reasons)) if reasons and None not in reasons else None
+
+
+def share_interval(values, exact: bool = False) -> tuple[float, float, float]:
+    """(mean, low, high) of the per-order shares: the 95 % interval of the
+    mean, mean -+ t_{0.975, n-1} x the standard error. The orders are drawn
+    independently and uniformly, so the mean is that of n iid draws and the
+    interval is for the Shapley value itself; a percentile over the orders
+    would instead say where one order's share falls (and at 10 orders be the
+    extremes). t, not normal: n is small. Exact (every order): no sampling
+    error, low = high = mean; one order: no interval (NaN)."""
+    values = np.asarray(values, dtype=np.float64)
+    mean = float(values.mean())
+    if exact:
+        return mean, mean, mean
+    if values.size < 2:
+        return mean, np.nan, np.nan
+    half = float(scipy.stats.t.ppf(0.975, values.size - 1) * values.std(ddof=1) / np.sqrt(values.size))
+    return mean, mean - half, mean + half
+
+
+def _share_row(dataset, unit, q, changes, gap, exact, diverged, not_reached, by_construction) -> dict:
+    """A unit's share of one column: NaN where the column diverged (left out)
+    or did not change; a by-construction reason only where the measured
+    changes are all 0, as the construction says (else a warning and the measure)."""
+    if by_construction and any(changes):
+        log.warning("%s %s %s: 0 by construction (%s), but measured %s", dataset, unit, q, by_construction, changes)
+        by_construction = None
+    share, low, high = (np.nan,) * 3 if diverged or not gap else share_interval(np.divide(changes, gap), exact)
+    return _row(dataset, unit, q, share=share, low=low, high=high, diverged=diverged, not_reached=not_reached,
+                by_construction=by_construction)
 
 
 def _row(dataset, unit, quantity, **values) -> dict:
@@ -271,18 +406,34 @@ def _mrad(value: float) -> str:
 
 
 def _percent(row) -> str:
+    """A unit's cell: its share (%) ± half its 95 % interval, as "~0 (...)"
+    where the interval holds 0 (not distinguishable from 0)."""
     if row["diverged"]:
         return "diverged"
-    text = f"{100 * row['share']:.0f}"
-    if row["spread"]:
-        text += f" ± {100 * row['spread']:.0f}"
+    if isinstance(row["by_construction"], str):
+        return f"0 by construction ({row['by_construction']})"
+    share, low, high = (100 * row[key] for key in ("share", "low", "high"))
+    if not np.isfinite(share):
+        return "no change"
+    text = f"{share:.0f}"
+    if np.isfinite(low) and high > low:      # no interval: one order, or every order (exact)
+        text += f" ± {(high - low) / 2:.0f}"
+        text = f"~0 ({text})" if low <= 0 <= high else text
     return text + (" (not reached)" if row["not_reached"] else "")
+
+
+def _sum(part: pd.DataFrame, column: tuple) -> str:
+    """A column's sum of shares (100 %), or "diverged" (its shares left out)."""
+    model, kind, p = column
+    units = part[(part.model == model) & (part.split == kind) & (part.p == p) & ~part.unit.isin((ALL_ON, ALL_OFF, SIM))]
+    return "diverged" if units.diverged.astype(bool).any() else f"{100 * units.share.sum():.0f}"
 
 
 def format_table(table: pd.DataFrame) -> str:
     """Per dataset, a Markdown table: a row per unit with its share (%, ±
-    the standard error over the orders) of each column's change from every
-    effect off to every effect on, the sum, then the ends' errors (mrad)."""
+    half its 95 % interval over the orders; ~0 where that holds 0) of each
+    column's change from every effect off to every effect on, the sum, then
+    the ends' errors and the no-change prediction's at the two ends (mrad)."""
     out = []
     columns = table[["model", "split", "p"]].drop_duplicates().itertuples(index=False)
     columns = [tuple(c) for c in columns]
@@ -293,11 +444,12 @@ def format_table(table: pd.DataFrame) -> str:
         lines = [f"**{dataset}**", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         for unit in units:
             lines.append("| " + " | ".join([unit] + [_percent(cells[(unit, *c)]._asdict()) for c in columns]) + " |")
-        sums = [part[(part.model == m) & (part.split == s) & (part.p == p) & part.share.notna()].share.sum()
-                for m, s, p in columns]
-        lines.append("| sum | " + " | ".join(f"{100 * v:.0f}" for v in sums) + " |")
+        lines.append("| sum | " + " | ".join(_sum(part, c) for c in columns) + " |")
         for end in (ALL_ON, ALL_OFF, SIM):
             lines.append(f"| {end}, mrad | " + " | ".join(_mrad(cells[(end, *c)].error) for c in columns) + " |")
+        for end in (ALL_ON, ALL_OFF):
+            lines.append(f"| {end}, {NO_CHANGE}, mrad | "
+                         + " | ".join(_mrad(cells[(end, *c)].baseline) for c in columns) + " |")
         out.append("\n".join(lines))
     return "\n\n".join(out)
 
@@ -306,7 +458,12 @@ def page(tables: dict[str, pd.DataFrame], command: str, commit: str, date: str) 
     """A generated Markdown page: what made it, then each table ({title: table})."""
     lines = [f"<!-- generated by `{command}`; do not edit by hand -->", "",
              f"Measured {date} at commit {commit}: `{command}`. Shares in % of each column's change from "
-             f"{ALL_OFF} to {ALL_ON} (Shapley values, ± the standard error over the orders); errors in mrad.", ""]
+             f"{ALL_OFF} to {ALL_ON} (Shapley values over orders drawn uniformly among the valid ones), ± half "
+             f"the 95 % interval over the orders (mean ± t x standard error); \"~0 (...)\": the interval holds 0, "
+             f"the share is not distinguishable from 0. \"diverged\": an end's error above "
+             f"{DIVERGED_BASELINE_FACTOR:g} x the {NO_CHANGE} prediction's, or the ends more than "
+             f"{DIVERGED_CHANGE_FACTOR:g} x its error apart; its shares are left out. \"0 by construction\": "
+             f"the unit cannot change that model's angle error (why in brackets). Errors in mrad.", ""]
     for title, table in tables.items():
         lines += [f"## {title}", "", format_table(table), ""]
     return "\n".join(lines)
