@@ -74,7 +74,7 @@ def test_job_arguments_passes_the_named_fields_and_the_derived_ones():
         return None
 
     job = _Job(wildcards={"variant": "real", "block": "3", "p": "10", "h": "1", "avg": "raw"},
-               input={"model": "m", "test_iid": "a", "test_transfer_0": "b", "training": "t"},
+               input={"model": "m", "test_iid": "a", "test_transfer_0": "b"},
                output={"errors": "e"}, params={"context": {"k": 1}})
     arguments = stages.job_arguments("evaluate", stage, job)
     assert arguments == {"model": "m", "errors": "e", "context": {"k": 1}, "threads": 3,
@@ -289,3 +289,51 @@ def test_every_rule_declares_its_threads_and_memory():
     train_rules = {f"train_{method.replace('-', '_')}" for method in registry.names()}
     assert set(mem_mb) == (_rules() - {"all", "data", "models"}) | train_rules
     assert all(isinstance(value, int) and 200 <= value <= 16000 for value in mem_mb.values())
+
+
+def _one_job_per_rule(configfile: Path, workdir: Path) -> dict:
+    """{rule: one of its jobs} of the whole DAG of a config, as Snakemake builds it."""
+    from snakemake.api import SnakemakeApi
+    from snakemake.settings.types import ConfigSettings, DAGSettings, OutputSettings, ResourceSettings
+
+    with SnakemakeApi(OutputSettings(quiet={"all"})) as api:
+        workflow_api = api.workflow(snakefile=ROOT / "Snakefile", workdir=workdir,
+                                    config_settings=ConfigSettings(configfiles=[configfile]),
+                                    resource_settings=ResourceSettings(cores=1))
+        workflow_api.dag(DAGSettings(forceall=True))
+        workflow = workflow_api._workflow   # the DAG's jobs: no public API lists them
+        workflow._prepare_dag(forceall=True, ignore_incomplete=True, lock_warn_only=True)
+        workflow._build_dag()
+        jobs = {}
+        for job in workflow.dag.jobs:
+            jobs.setdefault(job.rule.name, job)
+        return jobs
+
+
+@pytest.mark.parametrize("configfile", ["smoke.yaml", "config.yaml"])
+def test_every_rules_job_passes_the_strict_adapter(configfile, tmp_path):
+    """Every rule's real job, read from the workflow, through stages.job_arguments
+    against its function's signature: nothing the rule declares goes unused,
+    nothing the function needs is missing (the smoke DAG reaches every rule)."""
+    from transdyn import stages
+
+    jobs = _one_job_per_rule(ROOT / "workflow" / "config" / configfile, tmp_path)
+    targets = {"all", "data", "models"}
+    if configfile == "smoke.yaml":
+        assert set(jobs) - targets == (_rules() - targets) | {name for name in jobs if name.startswith("train_")}
+        assert "split_block" in jobs and len([name for name in jobs if name.startswith("train_")]) == 9
+    for rule, job in jobs.items():
+        if rule not in targets:
+            stages.job_arguments(rule, stages.stage_of(rule), job)
+
+
+def test_the_adapter_refuses_a_field_the_function_does_not_take():
+    from transdyn import stages
+
+    def stage(model, errors, inputs=None):
+        return None
+
+    stages.job_arguments("evaluate", stage, _Job(input={"model": "m", "training": "t"}, output={"errors": "e"}))
+    with pytest.raises(TypeError, match=r"rule evaluate: .* does not take \['context'\], which the rule declares"):
+        stages.job_arguments("evaluate", stage, _Job(input={"model": "m"}, output={"errors": "e"},
+                                                     params={"context": {}}))

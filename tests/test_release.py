@@ -72,10 +72,24 @@ def test_release_splits_are_copied_unchanged_with_their_origin(release_dir, tmp_
     assert sim["training"].read_bytes() == (release_dir / "Sim_Sines_training.npz").read_bytes()
 
 
+def _split_files(folder: Path) -> list[Path]:
+    """What the split rule declares: every split of Sines in folder."""
+    return [folder / f"Sines_{split}.npz" for split in SPLITS]
+
+
+def test_the_split_stage_refuses_outputs_it_would_not_write(release_dir, tmp_path):
+    files = _split_files(tmp_path / "derived")
+    files[0] = tmp_path / "derived" / "Sines_train.npz"
+    with pytest.raises(ValueError, match=r"output splits: the rule declares .*Sines_train.npz.*but the stage writes"):
+        data_stages.split(release_dir / "Sines_full.npz", files, "Sines", "real", _data(release_dir, splits="derive"),
+                          LAYOUT)
+    assert not (tmp_path / "derived").exists()   # refused before anything was written
+
+
 def test_derived_splits_equal_the_published_ones(release_dir, tmp_path):
     """derive (cut the _full file) and release (the published files) give the same arrays."""
     data = _data(release_dir, splits="derive")
-    data_stages.split(release_dir / "Sines_full.npz", tmp_path / "derived", "Sines", "real", data, LAYOUT)
+    data_stages.split(release_dir / "Sines_full.npz", _split_files(tmp_path / "derived"), "Sines", "real", data, LAYOUT)
     for split in SPLITS:
         derived = load_recording(tmp_path / "derived" / f"Sines_{split}.npz")
         with np.load(release_dir / f"Sines_{split}.npz") as published:
@@ -119,7 +133,7 @@ def test_release_twin_for_sines_and_simulated_twin_for_gps(release_dir, tmp_path
 def test_sim_splits_are_derived_when_the_twin_is_ours(release_dir, tmp_path):
     """splits: release with twin: simulate cuts our twin; the published Sim_ splits are not used."""
     data = _data(release_dir, twin="simulate")
-    data_stages.split(release_dir / "Sim_Sines_full.npz", tmp_path / "sim", "Sines", "sim", data, LAYOUT)
+    data_stages.split(release_dir / "Sim_Sines_full.npz", _split_files(tmp_path / "sim"), "Sines", "sim", data, LAYOUT)
     meta = load_metadata(tmp_path / "sim" / "Sines_training.npz")
     assert meta["source"] == str(release_dir / "Sim_Sines_full.npz") and meta["rollouts"] == [3, 4, 5]
 

@@ -33,6 +33,7 @@ from transdyn.core.layout import expected_rollouts
 from transdyn.core.revision import git_commit
 from transdyn.data.acquire import acquire_recording
 from transdyn.data.recordings import load_recording
+from transdyn.data.splits import split_file, split_names
 from transdyn.evaluation.findings import markdown
 from transdyn.experiments import ablation
 from transdyn.reporting.results_doc import write_results_doc
@@ -64,7 +65,8 @@ def _twin(args) -> None:
 def _split(args) -> None:
     """The split rule's stage: the release's own splits where data.splits says so, else cut."""
     config = _config(args)
-    data_stages.split(args.recording, Path(args.out_dir), args.dataset, args.variant, config["data"], config["layout"])
+    files = [split_file(args.out_dir, args.dataset, name) for name in split_names(config["layout"])]
+    data_stages.split(args.recording, files, args.dataset, args.variant, config["data"], config["layout"])
 
 
 def _check(args) -> None:

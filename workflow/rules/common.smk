@@ -146,11 +146,6 @@ def model_dirs(method=None):
     return [paths.under(R, f"models/{key}") for key in model_keys(config, method)]
 
 
-def splits_dir(wildcards):
-    """The folder of a variant's split files (rules split, split_block)."""
-    return fill(paths.under(R, paths.SPLITS_DIR), variant=wildcards.variant)
-
-
 def split_path(wildcards, split):
     return fill(SPLIT, variant=wildcards.variant, dataset=wildcards.dataset, split=split)
 

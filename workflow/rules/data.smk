@@ -50,7 +50,6 @@ rule split:
     output:
         splits=[fill(SPLIT, split=split) for split in SPLITS],
     params:
-        out_dir=splits_dir,
         layout=config["layout"],
         data=config["data"],
     threads: 1
@@ -78,7 +77,6 @@ rule split_block:
         training=fill(SPLIT, split="training_b{block}"),
         validation=fill(SPLIT, split="validation_b{block}"),
     params:
-        out_dir=splits_dir,
         layout=config["layout"],
         data=config["data"],
     threads: 1

@@ -61,3 +61,12 @@ def parse(template: str, path) -> dict | None:
     """{wildcard: value} of a path that template describes (at its end), else None."""
     match = _regex(template).search(Path(path).as_posix())
     return match.groupdict() if match else None
+
+
+def declared_as_written(declared, written, output: str) -> None:
+    """Refuse before writing anything where a rule's declared outputs are not
+    the files this stage writes (one name of each file: the rule's)."""
+    declared, written = sorted(map(Path, declared)), sorted(map(Path, written))
+    if declared != written:
+        raise ValueError(f"output {output}: the rule declares {[str(p) for p in declared]}, "
+                         f"but the stage writes {[str(p) for p in written]}")

@@ -17,6 +17,7 @@ from typing import Mapping
 from transdyn.data import dataverse, recordings
 from transdyn.core.files import write_atomically
 from transdyn.core.layout import expected_rollouts
+from transdyn.core.paths import declared_as_written
 from transdyn.data.recordings import RecordingError, RecordingTooLarge, check_arrays, load_recording
 from transdyn.data import emulator
 
@@ -191,15 +192,19 @@ def _acquire_emulator(config: Mapping, dataset: str, dest: Path) -> Path:
     return recordings.save_recording(dest, arrays, metadata)
 
 
-def acquire_recording(config: Mapping, dataset: str, dest: str | os.PathLike) -> Path:
+def acquire_recording(config: Mapping, dataset: str, dest: str | os.PathLike, meta=None) -> Path:
     """Produce dest = ``<dataset>_full.npz`` from the source named by ``data.source``.
 
     config: the workflow config (``data`` and ``layout`` sections are used;
     ``data.max_bytes`` bounds the size of an edmond or local recording,
-    ``data.edmond.allow_http`` must be true for a plain-http ``data.edmond.base_url``).
+    ``data.edmond.allow_http`` must be true for a plain-http ``data.edmond.base_url``);
+    meta: where the rule declares dest's sidecar, which must be
+    recordings.metadata_path(dest) (written with dest, atomically).
     Returns dest. On any failure dest is not written (an older dest is untouched).
     """
     dest = Path(dest)
+    if meta is not None:
+        declared_as_written([meta], [recordings.metadata_path(dest)], "meta")
     data = config["data"]
     source = data.get("source")
     if source == "emulator":

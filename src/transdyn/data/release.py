@@ -19,7 +19,7 @@ from typing import Mapping
 from transdyn.core.layout import expected_rollouts
 from transdyn.data import acquire
 from transdyn.data.recordings import DEFAULT_MAX_BYTES, RecordingError, load_recording
-from transdyn.data.splits import split_names
+from transdyn.data.splits import split_file, split_names
 
 log = logging.getLogger(__name__)
 
@@ -83,6 +83,6 @@ def install_release_splits(data: Mapping, dataset: str, variant: str, out_dir, l
     written = {}
     for split, (path, origin) in checked.items():
         metadata = {**origin, "dataset": dataset, "split": split, "variant": variant}
-        written[split] = acquire.install(path, out_dir / f"{dataset}_{split}.npz", metadata)
+        written[split] = acquire.install(path, split_file(out_dir, dataset, split), metadata)
     log.info("%s (%s): the release's split files, %d steps per rollout", dataset, variant, steps["training"])
     return written

@@ -88,11 +88,28 @@ def job_arguments(rule: str, function, job) -> dict:
                    test_splits={role: path for role, path in inputs.items() if role.startswith("test_")},
                    threads=job_threads(job))
     parameters = inspect.signature(function).parameters
+    where = f"rule {rule}: {function.__module__}.{function.__name__}"
     missing = [name for name, p in parameters.items() if p.default is p.empty and name not in offered]
     if missing:
-        raise TypeError(f"rule {rule}: {function.__module__}.{function.__name__} needs {missing}, "
-                        "which the rule does not name")
+        raise TypeError(f"{where} needs {missing}, which the rule does not name")
+    unused = _unused(job, parameters)
+    if unused:
+        raise TypeError(f"{where} does not take {unused}, which the rule declares")
     return {name: offered[name] for name in parameters if name in offered}
+
+
+def _unused(job, parameters) -> list[str]:
+    """The inputs, outputs and params a job names that its function does not
+    take: an input counts as taken through ``inputs`` (every named input) or,
+    for a test split, ``test_splits``. Wildcards need not be taken: they
+    name the files, which the function gets."""
+    declared = [*_named(job.input), *_named(job.output), *_named(job.params)]
+    taken = set(parameters)
+    if "inputs" in taken:
+        taken |= set(_named(job.input))
+    if "test_splits" in taken:
+        taken |= {name for name in _named(job.input) if name.startswith("test_")}
+    return sorted(set(declared) - taken)
 
 
 def run_job(job) -> None:

@@ -283,7 +283,8 @@ def _tracked(uri: str, tracking_cfg: dict, what: str, action):
         return None, failed
 
 
-def track_models(records, runs, tracking: dict, results_name: str, datasets: list[str], manifest=None) -> None:
+def track_models(records, runs, tracking: dict, results_name: str, datasets: list[str], manifest=None,
+                 store_check=None) -> None:
     """The one job that writes model runs: create and migrate the store and
     its experiments (transdyn.tracking.store.init_store), then log a run
     per record, replacing the run of the same key. A record already logged
@@ -291,7 +292,8 @@ def track_models(records, runs, tracking: dict, results_name: str, datasets: lis
     a partial rerun replaces only the runs of the models it re-evaluated.
     Writes {uri (redacted), results_name, experiments, runs: {key: run_id}} to
     `runs`. With a manifest, each run is tagged with the sha256 of
-    every data file its record names.
+    every data file its record names. store_check: the start check's
+    finding (common.smk), present only when the store lacked runs; logged.
 
     The records are checked first (a bad one fails the job). After that no
     tracking error fails it: unreachable server, corrupt store, HTTP 401,
@@ -299,6 +301,8 @@ def track_models(records, runs, tracking: dict, results_name: str, datasets: lis
     with no runs, and one warning line says how to re-log
     (``RELOG_ADVICE``). With tracking.enabled false, MLflow is not even
     imported and runs.json says {"disabled": true}."""
+    for finding in [store_check] if isinstance(store_check, str) else store_check or ():   # why this job reruns
+        log.info("%s", Path(finding).read_text().strip())
     data_manifest = provenance.load_manifest(manifest) if manifest else None
     loaded = _read_records(records, data_manifest)
     if not _tracking_enabled(tracking):
