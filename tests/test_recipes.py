@@ -141,3 +141,33 @@ def test_the_pyfunc_recipe_loads_and_predicts_a_tracked_model(smoke_data, monkey
     namespace = {"frame": pd.DataFrame(np.zeros((3, len(columns))), columns=columns)}
     exec(block.replace("<run id>", run_id).replace("<model name>", name), namespace)
     assert np.asarray(namespace["y"]).shape == (3, 9)
+
+
+def test_the_search_runs_recipe_tabulates_one_methods_errors_across_cells(smoke_data, monkeypatch):
+    """docs/operations.md's mlflow.search_runs recipe: one row per nn model of
+    the smoke run (none of its rollouts, no other method), each iid value the
+    mean absolute angle error of the model's own errors file."""
+    import json
+
+    from transdyn.evaluation.evaluate import load_errors
+
+    text = (ROOT / "docs" / "operations.md").read_text()
+    block = next(b for b in re.findall(r"```python\n(.*?)```", text, flags=re.S) if "search_runs" in b)
+    results = smoke_data / "results" / "emulator"
+    runs = json.loads((results / "mlflow" / "runs.json").read_text())
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", runs["uri"])
+    namespace = {}
+    exec(block, namespace)
+    table = namespace["table"]
+    nn_keys = sorted(key for key in runs["runs"] if key.split("/")[3] == "nn" and key.startswith(("real/Sines", "sim/Sines")))
+    assert len(table) == len(nn_keys) > 0
+    assert list(table.columns) == ["p", "h", "averaging", "variant", "iid", "transfer"]
+    for key in nn_keys:
+        variant, _, block_name, _, cell = key.split("/")
+        p, h, avg = cell.split("_")
+        row = table[(table.variant == variant) & (table.p == p[1:]) & (table.h == h[1:])
+                    & (table.averaging == str(avg == "avg"))]
+        if block_name != "b0":
+            continue   # the smoke grid's rotation block: the same cells again, checked through b0
+        errors, _ = load_errors(results / "errors" / f"{key}.npz")
+        assert any(abs(value - errors["test_iid"]["mae/angle"].mean()) < 1e-9 for value in row["iid"]), key
