@@ -23,15 +23,10 @@ TRAIN_BLOCKS = train_blocks(config)
 ALL_SPLITS = SPLITS + rotation_splits(TRAIN_BLOCKS)
 
 
+# core.paths.WILDCARDS (what paths.parse reads back), narrowed to this run's
+# splits and methods
 wildcard_constraints:
-    variant="|".join(VARIANTS),
-    dataset="|".join(DATASETS),
-    split="|".join(ALL_SPLITS),
-    block=r"\d+",
-    p=r"\d+",
-    h=r"\d+",
-    avg="avg|raw",
-    method="|".join(config["methods"]),
+    **{**paths.WILDCARDS, "split": "|".join(ALL_SPLITS), "method": "|".join(config["methods"])},
 
 
 DATA_CONFIG_SECTIONS = ("data", "layout", "emulator", "safety", "controllers")
