@@ -277,7 +277,8 @@ def test_credentials_never_reach_runs_json_the_report_or_the_log(tmp_path, caplo
     config = {"tracking": {"uri": uri, "max_wait_s": MAX_WAIT_S}, "benchmark": {"datasets": ["Sines"]},
               "budget": "smoke", "data": {"source": LABEL}}
     found = pd.DataFrame({"dataset": ["Sines"], "id": ["a"], "verdict": ["holds"]})
-    run_records.track_report(outputs, config, [{"dataset": "Sines", "tau": 1.0, "low": 1.0, "high": 1.0}], found)
+    run_records.track_report(outputs, config, [{"dataset": "Sines", "tau": 1.0, "low": 1.0, "high": 1.0}], found,
+                             figures={"figure4": outputs["figure4"], "figure5": outputs["figure5"]})
     # links, even from a runs.json written with the raw URI
     raw = tmp_path / "raw_runs.json"
     raw.write_text(json.dumps({"uri": uri, "results_name": LABEL, "experiments": {EXPERIMENT: "1"},

@@ -13,6 +13,7 @@ import pytest
 import yaml
 
 from smoke_run import SMOKE, snakemake  # tests/ is on pytest's sys.path
+from transdyn.reporting import outputs as declared
 from test_registry import _expected_model_count
 
 from transdyn.core.config import load_config
@@ -206,7 +207,10 @@ def test_smoke_mlflow_has_one_run_per_model(smoke_data):
         logged = client.get_logged_model(output.model_id)
         assert logged.source_run_id == run.info.run_id and str(logged.status) == "READY"
         assert logged.name == run.info.run_name.replace(" · ", "-").replace(" ", "-"), (logged.name, run.info.run_name)
-    assert sum(r.data.tags.get("transdyn.run_type") == "report" for r in runs) == 1
+    [report] = [r for r in runs if r.data.tags.get("transdyn.run_type") == "report"]
+    # every figure the aggregate rule declares reaches the report run (outputs.py, read by track_report)
+    figures = {a.path for a in client.list_artifacts(report.info.run_id, "figures/Sines")}
+    assert figures == {f"figures/Sines/{output.key}" for output in declared.figures()}, figures
 
 
 def test_smoke_rerun_of_one_method_replaces_only_its_runs(smoke_data):

@@ -151,7 +151,8 @@ def aggregate(errors, runs, outputs: dict, config: dict, manifest=None, captions
         if context["provenance_note"]:
             log.warning("%s", context["provenance_note"])
     report.write_report(outputs["report"], table_frames, figure_files, context)
-    records.track_report(outputs, config, correlations, tables["findings"], manifest)
+    records.track_report(outputs, config, correlations, tables["findings"], manifest,
+                         figures={output.key: outputs[output.key] for output in declared.figures()})
 
 
 def _context(runs, outputs: dict, config: dict, models, found, correlation: dict, captions) -> dict:

@@ -360,8 +360,10 @@ def _report_note(config: dict, correlation: dict) -> str:
             f"each finding's verdict (finding.*).")
 
 
-def track_report(outputs: dict, config: dict, correlations: list[dict], found, manifest_path=None) -> None:
-    """One report run per dataset: the report, tables, figures and data
+def track_report(outputs: dict, config: dict, correlations: list[dict], found, manifest_path=None,
+                 figures: dict | None = None) -> None:
+    """One report run per dataset: the report, tables, figures ({key:
+    {dataset: path}}, every figure the aggregate rule declares) and data
     manifest as artifacts; tau and each finding's verdict (finding.a1, ... and finding.a1.all, ...)
     as params. Writes outputs["run"] ({uri (redacted), datasets, runs}) in
     any case: a tracking failure adds {"failed": "<one line>"} and logs one
@@ -377,9 +379,8 @@ def track_report(outputs: dict, config: dict, correlations: list[dict], found, m
     files = {"report": outputs["report"], "tables": Path(outputs["summary"]).parent}
     if manifest_path:
         files["manifest"] = manifest_path
-    for dataset in config["benchmark"]["datasets"]:
-        files[f"figures/{dataset}/figure4"] = outputs["figure4"][dataset]
-        files[f"figures/{dataset}/figure5"] = outputs["figure5"][dataset]
+    for key, per_dataset in (figures or {}).items():
+        files.update({f"figures/{dataset}/{key}": path for dataset, path in per_dataset.items()})
 
     def log_runs() -> dict:
         runs = {}
