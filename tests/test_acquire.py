@@ -306,3 +306,13 @@ def test_acquire_unknown_source(tmp_path):
     assert "data.source" in message and "'ftp'" in message
     assert "emulator, edmond, local" in message
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_sidecar_declared_elsewhere_than_the_recordings_is_refused_before_any_write(tmp_path):
+    """acquire writes dest and its sidecar together; a rule declaring the
+    sidecar under another name is refused, with nothing written."""
+    dest = tmp_path / "out" / "Sines_full.npz"
+    with pytest.raises(ValueError, match=r"output meta: the rule declares .*Sines.json'\], but the stage writes "
+                                         r".*Sines_full.meta.json"):
+        acq.acquire_recording({}, "Sines", dest, meta=tmp_path / "out" / "Sines.json")
+    assert not (tmp_path / "out").exists()
