@@ -115,7 +115,7 @@ def rule_name(method):
 MEM_MB = {
     "acquire": 1200, "twin": 1200, "split": 800, "split_block": 800, "normalize": 400, "data_figures": 1200,
     "manifest": 400, "train_linear": 1300, "train_linear_sgd": 1000, "train_nn": 1800, "train_nn_ensemble": 1800,
-    "train_svgp": 1700, "train_eql": 700, "train_sysid_cad": 800, "train_sysid_ls": 800, "train_sysid_lmi": 800,
+    "train_svgp": 2200, "train_eql": 700, "train_sysid_cad": 800, "train_sysid_ls": 800, "train_sysid_lmi": 800,
     "evaluate": 1000, "rollout": 700, "shift": 800, "track": 1000, "aggregate": 1500,
 }
 #: a rule MEM_MB does not list (a method a user added)
