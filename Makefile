@@ -42,10 +42,14 @@ test-slurm: venv
 # Mutation testing of the modules that decide the numbers ([tool.mutmut] in
 # pyproject.toml; resumable) and the hand-written mutants mutmut cannot make,
 # then the share killed per module, written to docs/mutation.md.
+# MODULES="src/transdyn/evaluation/recursive.py ...": only those modules' mutants
+# (mutmut's names match transdyn.evaluation.recursive.*), and only their rows
+# of docs/mutation.md are replaced; the others keep their own commit and date.
+MODULES ?=
 mutation: venv
-	$(BIN)/mutmut run --max-children $(JOBS) || true
+	$(BIN)/mutmut run --max-children $(JOBS) $(foreach m,$(MODULES),"$(subst /,.,$(patsubst src/%.py,%,$(m))).*") || true
 	$(BIN)/python tests/mutation_hand.py mutants/hand.json
-	$(BIN)/python tests/mutation_scores.py mutants --write docs/mutation.md
+	$(BIN)/python tests/mutation_scores.py mutants --write docs/mutation.md $(if $(MODULES),--modules $(MODULES))
 
 # The MLflow UI on the default store, on this machine only, without MLflow 3's
 # job runner (its GenAI scorer workers hold ~2.5 GB this project never uses).
