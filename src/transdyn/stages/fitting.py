@@ -8,7 +8,6 @@ import resource
 import time
 
 from transdyn.core.grid import Cell
-from transdyn.core.threads import limit_threads
 from transdyn.data import windows
 from transdyn.methods import get as method_class   # declarations only: torch loads with the method
 from transdyn.methods.base import Method
@@ -17,13 +16,11 @@ log = logging.getLogger(__name__)
 
 
 def train(method: str, hyperparameters: dict, training_options: dict, training, validation, normalization,
-          model, cell: dict, threads: int | None = None, reuse: str | None = None) -> None:
+          model, cell: dict, reuse: str | None = None) -> None:
     """rule train_<method>: fit one registered method on one grid cell (cell:
     p, h, avg) and save it to the directory model (training_options: the
-    config's training section; threads: CPU threads torch / TensorFlow may
-    use; None = their default; reuse: a fitted model of the same cell whose
+    config's training section; reuse: a fitted model of the same cell whose
     fit this one takes over, nn-ensemble's member 0, plan.reused_model)."""
-    limit_threads(threads)   # before the method's module imports torch or TensorFlow
     horizon, history, averaging = Cell.parse([cell["p"], cell["h"], cell["avg"]])
     train_windows = windows.windows_from_split(training, horizon, history, averaging)
     validation_windows = windows.windows_from_split(validation, horizon, history, averaging,
