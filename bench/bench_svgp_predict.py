@@ -23,11 +23,10 @@ import numpy as np
 from transdyn.data.windows import windows_from_split
 from transdyn.methods import Method
 model = Method.load(sys.argv[1])
-setting = model.setting_
 n = 0
 for split in ("test_iid", "test_transfer_1", "test_transfer_2", "test_transfer_3"):
-    windows = windows_from_split(f"{sys.argv[2]}/Sines_{split}.npz", setting["horizon"], setting["history"],
-                                 setting["averaging"], starts="shared", stride=int(sys.argv[3]))
+    windows = windows_from_split(f"{sys.argv[2]}/Sines_{split}.npz", *model.cell_, starts="shared",
+                                 stride=int(sys.argv[3]))
     for lo in range(0, windows.n, 4096):   # as evaluate_split: batches of 4096 windows
         x = model.stats_.scale_inputs(windows.inputs(np.arange(lo, min(lo + 4096, windows.n))))
         z = model._graph_predict_z(x) if sys.argv[4] == "graph" else model._predict_z(x)

@@ -320,7 +320,7 @@ def test_figures_are_png(figures):
 def _report(tmp_path, table, figures, source):
     corr = rank_correlation(table, n_bootstrap=50)
     context = dict(budget="smoke", data_source=source, budget_notes={"nn": "20 epochs instead of 1000"},
-                   rank_correlation=corr, mlflow_links=[("linear-his1 p1", "http://mlflow.local/runs/abc")],
+                   rank_correlation=corr, mlflow_links=[("real/Sines/b0/linear/p1_h1_raw", "http://mlflow.local/runs/abc")],
                    timings=pd.DataFrame({"rule": ["train_linear"], "seconds": [1.5]}))
     path = write_report(tmp_path / f"report_{source}.html", {"summary": summary_table(table)}, figures, context)
     return path.read_text(encoding="utf-8"), corr

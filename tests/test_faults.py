@@ -499,7 +499,7 @@ def test_a_killed_rerun_of_track_or_aggregate_is_finished_by_the_next_run(tmp_pa
     if rerun == "track":
         assert not (workdir / RUNS_JSON).exists() or point == "report run"
     told = _resume_told(workdir)
-    # the store lacks runs or holds a RUNNING one: the start check says so (-R aggregate
+    # the store lacks runs or holds a RUNNING one: the store check says so (-R aggregate
     # killed early leaves it whole, and aggregate reruns as incomplete)
     assert ("track reruns (then aggregate)" in told) == (point != "start"), told[-3000:]
     if point == "report run":
@@ -517,7 +517,7 @@ def test_a_killed_rerun_of_track_or_aggregate_is_finished_by_the_next_run(tmp_pa
 def test_the_next_plain_run_relogs_what_the_store_lost(tmp_path, reference):
     """The store edited behind the workflow's back while runs.json stays: a
     run deleted (in the UI, say) and a RUNNING run beside a key's FINISHED one
-    (a killed writer's). The start check says so in one line, a dry run lists
+    (a killed writer's). The store check says so in one line, a dry run lists
     track and aggregate, and the plain run repairs the store."""
     from mlflow.tracking import MlflowClient
 

@@ -70,20 +70,26 @@ class _Job:
 def test_job_arguments_passes_the_named_fields_and_the_derived_ones():
     from transdyn import stages
 
-    def stage(model, errors, cell, test_splits, threads, context=None, unused=None):
+    from transdyn.core.grid import ModelKey
+
+    def stage(model, errors, key, block, test_splits, threads, context=None, unused=None):
         return None
 
-    job = _Job(wildcards={"variant": "real", "block": "3", "p": "10", "h": "1", "avg": "raw"},
-               input={"model": "m", "test_iid": "a", "test_transfer_0": "b"},
+    model = "results/emulator/models/real/Sines/b3/nn/p10_h1_raw"
+    job = _Job(wildcards={"variant": "real", "dataset": "Sines", "block": "3", "p": "10", "h": "1", "avg": "raw"},
+               input={"model": model, "test_iid": "a", "test_transfer_0": "b"},
                output={"errors": "e"}, params={"context": {"k": 1}})
     arguments = stages.job_arguments("evaluate", stage, job)
-    assert arguments == {"model": "m", "errors": "e", "context": {"k": 1}, "threads": 3,
-                         "cell": {"variant": "real", "block": 3, "p": 10, "h": 1, "avg": "raw"},
+    assert arguments == {"model": model, "errors": "e", "context": {"k": 1}, "threads": 3, "block": 3,
+                         "key": ModelKey.parse("real/Sines/b3/nn/p10_h1_raw"),
                          "test_splits": {"test_iid": "a", "test_transfer_0": "b"}}
     with pytest.raises(TypeError, match=r"rule evaluate: .*needs \['errors'\], which the rule does not name"):
-        stages.job_arguments("evaluate", stage, _Job(input={"model": "m"}))
+        stages.job_arguments("evaluate", stage, _Job(wildcards={"block": "3"}, input={"model": model}))
     with pytest.raises(ValueError, match="'model' is named twice"):
-        stages.job_arguments("evaluate", stage, _Job(input={"model": "m"}, params={"model": "x"}))
+        stages.job_arguments("evaluate", stage, _Job(input={"model": model}, params={"model": "x"}))
+    with pytest.raises(ValueError, match=r"^m: not a model directory \(expected \.\.\./models/\{variant\}"):
+        stages.job_arguments("evaluate", stage, _Job(wildcards={"block": "3"}, input={"model": "m"},
+                                                     output={"errors": "e"}))
 
 
 LAYERS = ("core", "data", "methods", "evaluation", "tracking", "reporting", "experiments")
@@ -337,3 +343,44 @@ def test_the_adapter_refuses_a_field_the_function_does_not_take():
     with pytest.raises(TypeError, match=r"rule evaluate: .* does not take \['context'\], which the rule declares"):
         stages.job_arguments("evaluate", stage, _Job(input={"model": "m"}, output={"errors": "e"},
                                                      params={"context": {}}))
+
+
+#: spellings retired for one meaning per word (docs/architecture.md, "Vocabulary"): regex -> what to say instead
+RETIRED = {
+    r"\bsetting_\b": "a fitted method's cell_ (grid.Cell)",
+    r"\bmethod settings?\b": "a label (the paper's name) or a cell",
+    r"\btransdyn\.setting\b": "the logged model's transdyn.cell",
+    r"[\"']setting[\"']": "the model file's 'cell' field",
+    r"\b(?:horizon, history, averaging|p, h, averaging)\) settings?\b": "cells",
+    r"\bmethod_cells\b": "plan.method_keys",
+    r"\bgrid\.(?:model_key|run_name|model_name)\b": "grid.ModelKey (.path, .run_name, .model_name)",
+    r"\bstart check\b": "the store check",
+    r"\bplan\.check\b": "plan.validate",
+    r"\bformats\.check\b": "formats.require_version",
+    r"results/<label>": "results/<name> (a results tree's name)",
+    r"\bresults label\b": "a results tree's name",
+}
+#: generated pages that quote old code (mutation survivors) or an old run
+GENERATED = ("docs/mutation.md", "docs/results.md", "docs/emulator_ablation.md")
+
+
+def test_retired_spellings_appear_nowhere_in_src_workflow_or_docs():
+    """Every retired spelling of RETIRED, in src/, workflow/, docs/ and the README
+    (the generated pages excepted): a hit names the file, line and the word to use."""
+    files = [*ROOT.glob("src/**/*.py"), *ROOT.glob("src/**/*.j2"), *ROOT.glob("workflow/**/*.smk"),
+             *ROOT.glob("workflow/**/*.yaml"), ROOT / "Snakefile", ROOT / "README.md",
+             *(p for p in ROOT.glob("docs/**/*.md") if p.relative_to(ROOT).as_posix() not in GENERATED)]
+    assert len(files) > 60
+    hits = [f"{path.relative_to(ROOT)}:{number}: {match.group(0)!r} -> {instead}"
+            for path in files for number, line in enumerate(path.read_text().splitlines(), 1)
+            for pattern, instead in RETIRED.items() for match in re.finditer(pattern, line, flags=re.I)]
+    assert not hits, "\n".join(hits)
+
+
+def test_the_retired_spellings_test_finds_a_planted_one(tmp_path):
+    """The patterns match what they retire (a test that cannot fail is no test)."""
+    planted = ["model.setting_", "a method setting", "(p, h, averaging) settings", "the start check",
+               "plan.check(config)", "formats.check(path)", "results/<label>/", "grid.run_name"]
+    for text in planted:
+        assert any(re.search(pattern, text, flags=re.I) for pattern in RETIRED), text
+    assert not any(re.search(pattern, "the emulator's settings; a check; a label", flags=re.I) for pattern in RETIRED)

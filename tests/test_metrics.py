@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from transdyn.core.config import ConfigError, load_config, report_config
-from transdyn.plan import check
+from transdyn.plan import validate
 from transdyn.evaluation import metrics
 from transdyn.evaluation.evaluate import (error_name, errors_by_metric, load_errors, parse_error_name,
                                           rollout_errors, save_errors)
@@ -129,12 +129,12 @@ def test_config_refuses_an_unknown_metric_or_a_rank_metric_not_computed():
     config = load_config()
     config["evaluation"]["metrics"] = ["mae", "r2"]
     with pytest.raises(ConfigError, match=r"'evaluation.metrics': \['r2'\] not registered"):
-        check(config)
+        validate(config)
     config = load_config()
     config["evaluation"]["metrics"] = ["mae"]
     config["report"]["rank_metric"] = "rmse"
     with pytest.raises(ConfigError, match=r"'report.rank_metric': 'rmse' is not in evaluation.metrics"):
-        check(config)
+        validate(config)
 
 
 def test_the_aggregate_rule_sees_only_the_sections_it_reads():

@@ -6,7 +6,7 @@ import pytest
 
 from transdyn.stages import fitting
 from transdyn.core.formats import FormatError
-from transdyn.core.grid import averaging_tag
+from transdyn.core.grid import Cell, ModelKey
 
 from transdyn.data import recordings, splits
 from transdyn.data.windows import Standardization, Windows, compute_standardization, windows_from_split
@@ -31,8 +31,9 @@ def _stats_file(split_files, tmp_path, p, h, avg, name="norm.npz"):
 
 def _train(split_files, norm, tmp_path, p, h, avg):
     out = tmp_path / "model"
-    fitting.train("linear", {"max_windows": 2000}, {"seed": 0, "validation_stride": 50},
-                 split_files["training"], split_files["validation"], norm, out, {"p": p, "h": h, "avg": averaging_tag(avg)})
+    key = ModelKey("real", "Sines", 0, "linear", Cell(p, h, avg))
+    fitting.train(key, {"max_windows": 2000}, {"seed": 0, "validation_stride": 50},
+                  split_files["training"], split_files["validation"], norm, out)
     return out
 
 
@@ -43,7 +44,7 @@ def test_the_cell_is_stored_and_the_right_cell_trains(split_files, tmp_path):
     out = _train(split_files, norm, tmp_path, 10, 2, True)
     # "trains": the saved model is of this cell, standardized by this file, and predicts finite values
     model = Method.load(out)
-    assert model.setting_ == dict(horizon=10, history=2, averaging=True)
+    assert model.cell_ == Cell(10, 2, True) and model.cell_.name == "p10_h2_avg"
     np.testing.assert_array_equal(model.stats_.input_mean, stats.input_mean)
     test = windows_from_split(split_files["test_iid"], 10, 2, True, starts="shared")
     assert np.isfinite(model.predict_windows(test, rows=np.arange(50))).all()

@@ -128,7 +128,7 @@ def test_the_pyfunc_recipe_loads_and_predicts_a_tracked_model(smoke_data, monkey
     import mlflow.pyfunc
     import pandas as pd
 
-    from transdyn.core.grid import model_name
+    from transdyn.core.grid import ModelKey
 
     text = (ROOT / "docs" / "operations.md").read_text()
     block = next(b for b in re.findall(r"```python\n(.*?)```", text, flags=re.S) if "mlflow.pyfunc" in b)
@@ -136,7 +136,7 @@ def test_the_pyfunc_recipe_loads_and_predicts_a_tracked_model(smoke_data, monkey
     runs = json.loads((results / "emulator" / "mlflow" / "runs.json").read_text())
     run_id = runs["runs"]["real/Sines/b0/linear/p10_h1_raw"]
     monkeypatch.setenv("MLFLOW_TRACKING_URI", runs["uri"])
-    name = model_name("real", 0, "linear", 10, 1, False)
+    name = ModelKey.parse("real/Sines/b0/linear/p10_h1_raw").model_name
     columns = mlflow.pyfunc.load_model(f"runs:/{run_id}/{name}").metadata.get_input_schema().input_names()
     namespace = {"frame": pd.DataFrame(np.zeros((3, len(columns))), columns=columns)}
     exec(block.replace("<run id>", run_id).replace("<model name>", name), namespace)

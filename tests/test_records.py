@@ -15,6 +15,7 @@ from transdyn.evaluation.findings import FINDING_COLUMNS
 
 from transdyn.reporting import assemble, outputs
 from transdyn.core import grid
+from transdyn.core.grid import ModelKey
 from transdyn.tracking import connection, run_log, store, ui_links
 from transdyn.tracking import records as run_records
 
@@ -362,13 +363,13 @@ def test_headline_metrics_and_the_run_s_description_by_hand():
                "test_iid.rmse.angle": 9.0, "test_transfer_1.mae.velocity": 7.0}
     assert run_records._headline(metrics) == {"iid.angle": 0.002, "transfer.angle": pytest.approx(0.006, rel=1e-15)}
     metrics.update(run_records._headline(metrics))
-    cell = dict(method="nn", p=10, h=1, avg="raw", block=3, dataset="Sines", variant="real")
+    key = ModelKey.parse("real/Sines/b3/nn/p10_h1_raw")
     meta = {"convergence": {"converged": True, "criterion": "early stopping after 12 checks"}}
-    note = run_records.run_note(cell, {"data_source": "emulator", "budget": "default"}, meta, metrics)
+    note = run_records.run_note(key, {"data_source": "emulator", "budget": "default"}, meta, metrics)
     assert note == ("nn at horizon p = 10, history h = 1, raw actions, trained on block 3's training rollouts of "
                     "Sines (real variant, emulator data, default budget). Training: converged (early stopping "
                     "after 12 checks). Angle error (mae, mean over test rollouts): 2 mrad iid, 6 mrad transfer.")
-    unknown = run_records.run_note({**cell, "avg": "avg"}, {"data_source": "edmond", "budget": "paper"}, {}, {})
+    unknown = run_records.run_note(key.replace(cell=key.cell._replace(averaging=True)), {"data_source": "edmond", "budget": "paper"}, {}, {})
     assert unknown.endswith("averaged actions, trained on block 3's training rollouts of Sines (real variant, "
                             "edmond data, paper budget). Training: convergence unknown.")
 

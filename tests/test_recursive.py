@@ -10,7 +10,7 @@ from transdyn.data import recordings
 from transdyn.data.windows import Windows, compute_standardization
 from transdyn.evaluation.recursive import evaluate_rollouts, rollout
 from transdyn.evaluation.tables import COLUMNS, diverged_table
-from transdyn.core.grid import method_label
+from transdyn.core.grid import Cell, method_label
 from transdyn.methods import get
 
 
@@ -91,7 +91,7 @@ def test_rollout_refuses_a_multi_step_model_and_late_starts(system_and_model):
     with pytest.raises(ValueError, match="start indices must lie in"):
         rollout(model, y, u, np.array([y.shape[1] - 5]), [10])
     direct = get("linear")(seed=0)
-    direct.setting_ = dict(horizon=10, history=1, averaging=False)
+    direct.cell_ = Cell(10, 1, False)
     with pytest.raises(ValueError, match="one-step model"):
         rollout(direct, y, u, np.array([9]), [10])
 
@@ -140,7 +140,8 @@ def test_rollouts_only_to_horizons_of_the_benchmark_grid():
     config = load_config(SMOKE)
     assert recursive_horizons(config) == [10]
     keys = recursive_keys(config, "linear")
-    assert ("real/Sines/b0/rec-linear/p10_h1_raw", "real/Sines/b0/linear/p1_h1_raw") in keys
+    assert ("real/Sines/b0/rec-linear/p10_h1_raw", "real/Sines/b0/linear/p1_h1_raw") in [
+        (rolled.path, one_step.path) for rolled, one_step in keys]
     narrow = copy.deepcopy(config)
     narrow["benchmark"]["horizons"] = [1]
     assert recursive_horizons(narrow) == [] and recursive_keys(narrow) == []

@@ -8,7 +8,7 @@ import pytest
 
 from transdyn import methods
 from transdyn.core.config import CONFIG_DIR, ConfigError, load_config, validate
-from transdyn.plan import check, check_methods
+from transdyn.plan import check_methods, validate
 from transdyn.methods import BUILTIN, Method, Support, register
 
 
@@ -16,9 +16,9 @@ def test_config_validation_imports_no_heavy_library():
     """Snakemake validates the config at every start: that must not import
     torch, TensorFlow, cvxpy or MLflow (seconds each, per start)."""
     code = ("import sys\n"
-            "from transdyn.core.config import load_config\nfrom transdyn.plan import method_cells\n"
+            "from transdyn.core.config import load_config\nfrom transdyn.plan import model_keys\n"
             "config = load_config()\n"
-            "cells = sum(len(method_cells(config, m)) for m in config['methods'])\n"
+            "cells = len(model_keys(config))\n"
             "heavy = [m for m in ('torch', 'tensorflow', 'gpflow', 'cvxpy', 'mlflow', 'pinocchio') if m in sys.modules]\n"
             "print(cells, heavy)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
@@ -139,7 +139,7 @@ def test_a_misspelled_hyperparameter_is_refused_at_start(default_config):
     assert "'methods.linear.hyperparameters.max_windws'" in message and "\n" not in message
     assert str(sorted(methods.hyperparameters("linear"))) in message  # the accepted keys
     with pytest.raises(ConfigError, match=r"methods\.linear\.hyperparameters\.max_windws"):
-        check(config)   # the start-up check of the workflow and the CLI
+        validate(config)   # the start-up validation of the workflow and the CLI
 
 
 def test_seed_is_not_a_hyperparameter(default_config):
@@ -207,17 +207,17 @@ def test_duplicate_grid_values_are_refused_by_the_schema(default_config, path, v
     assert f"config key '{path}'" in message and "non-unique" in message and "\n" not in message
 
 
-def test_method_cells_stay_inside_the_benchmark_grid(default_config):
+def test_method_keys_stay_inside_the_benchmark_grid(default_config):
     """eql asks for averaging [true]; with benchmark.averaging [false] it gets no
     cell (it once got p1_h1_avg, whose normalization nothing produced); the
     default nn-ensemble asks for histories [10], outside a grid of h = 1."""
-    from transdyn.plan import method_cells, model_keys
+    from transdyn.plan import method_keys, model_keys
 
     config = copy.deepcopy(default_config)
     config["benchmark"].update(horizons=[1], histories=[1], averaging=[False])
-    assert method_cells(config, "eql") == [] and method_cells(config, "nn-ensemble") == []
+    assert method_keys(config, "eql") == [] and method_keys(config, "nn-ensemble") == []
     keys = model_keys(config)
-    assert keys and all(key.endswith("p1_h1_raw") for key in keys)
+    assert keys and all(key.path.endswith("p1_h1_raw") for key in keys)
     assert len(keys) == sum(len(config["methods"][m]["variants"]) for m in config["methods"]
                             if m not in ("eql", "nn-ensemble"))
 
@@ -226,13 +226,15 @@ def test_train_priority_is_the_input_width_times_the_models_fitted():
     """Longest first: nn at p = 1000, h = 10 raw reads 10 * 12 + 999 * 3 = 3117
     numbers, an ensemble of 5 five times that; averaged inputs are 15 wide."""
     from transdyn.core.config import load_config
+    from transdyn.core.grid import ModelKey
     from transdyn.plan import train_priority
 
     config = load_config()
-    assert train_priority(config, "nn", 1000, 10, False) == 3117
-    assert train_priority(config, "nn-ensemble", 1000, 10, False) == 5 * 3117
-    assert train_priority(config, "svgp", 100, 1, True) == 15
-    assert train_priority(config, "linear", 1, 1, False) == 12
+    key = ModelKey.parse("real/Sines/b0/nn/p1000_h10_raw")
+    assert train_priority(config, key) == 3117
+    assert train_priority(config, key.replace(method="nn-ensemble")) == 5 * 3117
+    assert train_priority(config, ModelKey.parse("sim/GPs/b0/svgp/p100_h1_avg")) == 15
+    assert train_priority(config, ModelKey.parse("real/GPs/b0/linear/p1_h1_raw")) == 12
 
 
 def test_the_ensemble_takes_over_the_cells_nn_model_only_when_configured_alike():
@@ -242,16 +244,18 @@ def test_the_ensemble_takes_over_the_cells_nn_model_only_when_configured_alike()
     import copy
 
     from transdyn.core.config import load_config
+    from transdyn.core.grid import ModelKey
     from transdyn.plan import reused_model
 
     config = load_config()
-    assert reused_model(config, "nn-ensemble", "real", "Sines", 0, 100, 10, False) == "real/Sines/b0/nn/p100_h10_raw"
-    assert reused_model(config, "nn", "real", "Sines", 0, 100, 10, False) is None
+    ensemble = ModelKey.parse("real/Sines/b0/nn-ensemble/p100_h10_raw")
+    assert reused_model(config, ensemble) == ModelKey.parse("real/Sines/b0/nn/p100_h10_raw")
+    assert reused_model(config, ensemble.replace(method="nn")) is None
     other = copy.deepcopy(config)
     other["methods"]["nn-ensemble"]["hyperparameters"]["stacked"] = False
-    assert reused_model(other, "nn-ensemble", "real", "Sines", 0, 100, 10, False) is not None
+    assert reused_model(other, ensemble) is not None
     other["methods"]["nn-ensemble"]["hyperparameters"]["patience"] = 7
-    assert reused_model(other, "nn-ensemble", "real", "Sines", 0, 100, 10, False) is None
+    assert reused_model(other, ensemble) is None
     other = copy.deepcopy(config)
     other["methods"]["nn"]["variants"] = ["sim"]
-    assert reused_model(other, "nn-ensemble", "real", "Sines", 0, 100, 10, False) is None
+    assert reused_model(other, ensemble) is None

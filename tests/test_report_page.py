@@ -119,7 +119,7 @@ def full_page(tmp_path: Path) -> Path:
         rank_correlation={"tau": 0.4666, "low": -0.1, "high": 0.9, "n_bootstrap": 200, "n_labels": 6},
         rank_metric="nll & co", figure_captions={"Figure 4 (Sines)": "Mean error per label <and> horizon."},
         table_captions={"Summary": "Mean per label & horizon.", "Odd cells <&>": "Cells 'of every kind'."},
-        mlflow_links=[("real/Sines/nn/p10_h1_raw", "http://mlflow.local/#/runs/abc?x=1&y=2"),
+        mlflow_links=[("real/Sines/b0/nn/p10_h1_raw", "http://mlflow.local/#/runs/abc?x=1&y=2"),
                       ("report <run>", "http://mlflow.local/\"r\"")],
         timings=pd.DataFrame({"rule": ["train_nn", "aggregate"], "seconds": [12.5, 0.75],
                               "max_rss_mb": [812.0, 300.25]}))
@@ -131,7 +131,7 @@ def minimal_page(tmp_path: Path) -> Path:
     empty budget table, the tracking note instead of links."""
     context = dict(data_source="lab-x", git_commit="fedcba9", findings=pd.DataFrame(),
                    budget_hyperparameters=pd.DataFrame(), rank_correlation=None,
-                   mlflow_links=[("a/b/c/d", "http://x")], tracking_note="tracking was off: <no store>")
+                   mlflow_links=[("sim/GPs/b2/linear/p1_h1_avg", "http://x")], tracking_note="tracking was off: <no store>")
     return write_report(tmp_path / "minimal.html", {}, {}, context)
 
 

@@ -20,7 +20,7 @@ from transdyn.data.splits import rotation_splits, split_indices, write_splits
 from transdyn.evaluation.findings import HOLDS, INCONCLUSIVE
 from transdyn.evaluation.label_sets import family
 from transdyn.evaluation.rotation import ROTATION_COLUMNS, rotation_summary
-from transdyn.core.grid import model_key, role_blocks
+from transdyn.core.grid import ModelKey, role_blocks
 
 
 def test_role_blocks_are_the_papers_for_block_0_and_relative_otherwise():
@@ -69,9 +69,9 @@ def test_model_keys_carry_the_block(default):
     config = copy.deepcopy(default)
     config["benchmark"]["train_blocks"] = [0, 2]
     keys = model_keys(config, "linear")
-    assert model_key("real", "Sines", 2, "linear", 10, 10, True) in keys
+    assert ModelKey.parse("real/Sines/b2/linear/p10_h10_avg") in keys
     assert len(keys) == 2 * len(model_keys(default, "linear"))
-    assert {k.split("/")[2] for k in keys} == {"b0", "b2"}
+    assert {k.path.split("/")[2] for k in keys} == {"b0", "b2"} == {f"b{k.block}" for k in keys}
 
 
 def test_bad_train_blocks_are_refused_naming_the_key(default):

@@ -101,13 +101,13 @@ def test_shift_stage_measures_every_cell_and_split(small_recordings, small_confi
     full = tmp_path / "Sines_full.npz"
     recordings.save_recording(full, small_recordings["real"])
     paths = splits.write_splits(full, tmp_path / "splits", "Sines", small_config["layout"])
-    settings = [[1, 1, "raw"], [10, 10, "avg"]]
-    norms = [tmp_path / f"norm_p{p}_h{h}_{avg}.npz" for p, h, avg in settings]
-    data_stages.normalize(paths["training"], norms, settings)
+    cells = [[1, 1, "raw"], [10, 10, "avg"]]
+    norms = [tmp_path / f"norm_p{p}_h{h}_{avg}.npz" for p, h, avg in cells]
+    data_stages.normalize(paths["training"], norms, cells)
     tests = {split: path for split, path in paths.items() if split.startswith("test_")}
     out = tmp_path / "shift.csv"
-    scoring.shift(paths["training"], tests, norms, settings, out, {"n_samples": 150, "n_permutations": 49},
-                 stride=5, seed=0, cell={"variant": "real", "dataset": "Sines", "block": 0})
+    scoring.shift(paths["training"], tests, norms, cells, out, {"n_samples": 150, "n_permutations": 49},
+                  stride=5, seed=0, variant="real", dataset="Sines", block=0)
     table = pd.read_csv(out)
     assert list(table.columns) == list(shift.SHIFT_COLUMNS)
     assert len(table) == 2 * 4 and set(table["split"]) == set(tests)

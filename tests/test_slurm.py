@@ -174,7 +174,7 @@ def _expected_models() -> list[str]:
     from transdyn.core.config import load_config
     from transdyn.plan import model_keys
 
-    return sorted(model_keys(load_config(SMOKE)))
+    return sorted(key.path for key in model_keys(load_config(SMOKE)))
 
 
 def _expected_errors() -> list[str]:
@@ -182,7 +182,7 @@ def _expected_errors() -> list[str]:
     from transdyn.core.config import load_config
     from transdyn.plan import recursive_keys
 
-    return sorted(_expected_models() + [key for key, _ in recursive_keys(load_config(SMOKE))])
+    return sorted(_expected_models() + [key.path for key, _ in recursive_keys(load_config(SMOKE))])
 
 
 def _submissions(text: str) -> dict[str, str]:

@@ -365,7 +365,7 @@ def test_runs_by_key_prefers_the_finished_run(store):
     assert [r.info.run_id for r in _all_runs(uri, experiment_id, "k")] == [again]
 
 
-# ------------------------------------------------- the workflow-start check
+# ------------------------------------------------- the workflow-store check
 
 
 def _check(uri, tmp_path, records, **cfg):

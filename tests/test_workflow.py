@@ -124,7 +124,7 @@ def _expected_models() -> list[str]:
     from transdyn.core.config import load_config
     from transdyn.plan import model_keys
 
-    return sorted(model_keys(load_config(SMOKE)))
+    return sorted(key.path for key in model_keys(load_config(SMOKE)))
 
 
 def _expected_errors() -> list[str]:
@@ -132,7 +132,7 @@ def _expected_errors() -> list[str]:
     recursive rollouts' of every one-step model."""
     from transdyn.plan import recursive_keys
 
-    return sorted(_expected_models() + [key for key, _ in recursive_keys(load_config(SMOKE))])
+    return sorted(_expected_models() + [key.path for key, _ in recursive_keys(load_config(SMOKE))])
 
 
 def _method(key: str) -> str:
@@ -382,7 +382,7 @@ def test_smoke_recursive_rollouts_of_every_one_step_model(smoke_data):
     from transdyn.evaluation.evaluate import load_errors
 
     root = smoke_data / "results/emulator"
-    pairs = recursive_keys(load_config(SMOKE))
+    pairs = [(key.path, one_step.path) for key, one_step in recursive_keys(load_config(SMOKE))]
     assert pairs and all("/p1_" in one_step for _, one_step in pairs)
     for key, one_step in pairs:
         assert (root / "errors" / f"{key}.npz").exists() and (root / "errors" / f"{key}.record.json").exists(), key

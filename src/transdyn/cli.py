@@ -43,7 +43,7 @@ from transdyn.tracking import connection, provenance, ui_links
 def _config(args) -> dict:
     """The merged config, checked as the workflow checks it at start-up."""
     config = load_config(*args.configfile)
-    plan.check(config)
+    plan.validate(config)
     return config
 
 

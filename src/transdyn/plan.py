@@ -1,5 +1,5 @@
 """What a config asks the workflow to run: the cells each method trains on,
-the keys of its models and of their recursive rollouts, and the checks that
+the keys of its models and of their recursive rollouts, and the validation that
 the methods and metrics it names are registered and supported. The rules
 (common.smk) read it; it reads the registries, so it sits above methods and
 evaluation (core.config only loads and validates)."""
@@ -8,14 +8,14 @@ from __future__ import annotations
 
 from transdyn import methods  # the registry's declarations only: no torch/TensorFlow import
 from transdyn.core.config import ConfigError, check_consistency, train_blocks
-from transdyn.core.grid import method_label, model_key
+from transdyn.core.grid import Cell, ModelKey, method_label
 from transdyn.data.windows import input_width
 from transdyn.evaluation import metrics
 from transdyn.evaluation.label_sets import PAPER_METHODS
 from transdyn.evaluation.recursive import recursive_name
 
 
-def check(config: dict) -> None:
+def validate(config: dict) -> None:
     """Every rule the schema cannot express (core.config.check_consistency),
     and the methods and metrics the config names."""
     check_consistency(config)
@@ -64,8 +64,8 @@ def check_paper_methods(config: dict) -> None:
     """The paper's methods give at least two labels on real data: the
     report's Figure 5, Kendall tau and findings rank those (else aggregate
     would stop at the end of the run, with no ranking to make)."""
-    labels = sorted({method_label(name, c["h"], c["averaging"]) for name in PAPER_METHODS
-                     if name in config["methods"] for c in method_cells(config, name) if c["variant"] == "real"})
+    labels = sorted({key.label for name in PAPER_METHODS if name in config["methods"]
+                     for key in model_keys(config, name) if key.variant == "real"})
     if len(labels) < 2:
         raise ConfigError(f"config key 'methods': the paper's methods ({', '.join(PAPER_METHODS)}) give "
                           f"{len(labels)} label(s) on real data ({', '.join(labels) or 'none'}); the report's "
@@ -85,13 +85,13 @@ def _check_hyperparameters(name: str, given: dict, accepted: frozenset[str] | No
         )
 
 
-def method_cells(config: dict, name: str) -> list[dict]:
-    """The (variant, dataset, block, p, h, averaging) cells method `name`
-    trains on: the benchmark grid, narrowed by its config entry and by its
-    support, for every training block."""
+def method_keys(config: dict, name: str) -> list[ModelKey]:
+    """The key of every model method `name` trains: the benchmark grid's cells,
+    narrowed by its config entry and by its support, for every variant,
+    dataset and training block."""
     entry, bench = config["methods"][name], config["benchmark"]
     support = methods.support(name)
-    cells = []
+    keys = []
     for variant in bench["variants"]:
         if variant not in entry["variants"]:
             continue
@@ -101,17 +101,15 @@ def method_cells(config: dict, name: str) -> list[dict]:
                     for avg in entry.get("averaging", bench["averaging"]):
                         in_grid = p in bench["horizons"] and h in bench["histories"] and avg in bench["averaging"]
                         if in_grid and support.allows(p, h, avg):
-                            cells.append(dict(variant=variant, dataset=dataset, block=train, p=p, h=h,
-                                                      averaging=avg))
-    return cells
+                            keys.append(ModelKey(variant, dataset, train, name, Cell(int(p), int(h), bool(avg))))
+    return keys
 
 
-def model_keys(config: dict, method: str | None = None) -> list[str]:
-    """transdyn.core.grid.model_key of every model the protocol trains (of one
-    method, if given): paths and MLflow runs use it."""
+def model_keys(config: dict, method: str | None = None) -> list[ModelKey]:
+    """The key of every model the protocol trains (of one method, if given):
+    paths and MLflow runs use it."""
     names = [method] if method else list(config["methods"])
-    return [model_key(c["variant"], c["dataset"], c["block"], m, c["p"], c["h"], c["averaging"])
-            for m in names for c in method_cells(config, m)]
+    return [key for name in names for key in method_keys(config, name)]
 
 
 def recursive_horizons(config: dict) -> list[int]:
@@ -122,26 +120,23 @@ def recursive_horizons(config: dict) -> list[int]:
     return [int(p) for p in config["evaluation"].get("recursive", {}).get("horizons", []) if int(p) in grid]
 
 
-def recursive_keys(config: dict, method: str | None = None) -> list[tuple[str, str]]:
+def recursive_keys(config: dict, method: str | None = None) -> list[tuple[ModelKey, ModelKey]]:
     """(key of the rollout's errors, key of the one-step model it rolls out)
     for every p = 1 model of the protocol (of one method, if given) and every
-    recursive horizon: ("real/Sines/b0/rec-linear/p10_h1_raw", "real/Sines/b0/linear/p1_h1_raw")."""
-    names = [method] if method else list(config["methods"])
-    return [(model_key(c["variant"], c["dataset"], c["block"], recursive_name(m), p, c["h"], c["averaging"]),
-             model_key(c["variant"], c["dataset"], c["block"], m, 1, c["h"], c["averaging"]))
-            for m in names for c in method_cells(config, m) if c["p"] == 1
-            for p in recursive_horizons(config)]
+    recursive horizon: (real/Sines/b0/rec-linear/p10_h1_raw, real/Sines/b0/linear/p1_h1_raw)."""
+    return [(key.replace(method=recursive_name(key.method), cell=key.cell._replace(p=p)), key)
+            for key in model_keys(config, method) if key.cell.p == 1 for p in recursive_horizons(config)]
 
 
-def train_priority(config: dict, method: str, horizon: int, history: int, averaging: bool) -> int:
+def train_priority(config: dict, key: ModelKey) -> int:
     """Snakemake's priority of a train job: the longest jobs start first, so a
     run does not end on one long job started last. A job's cost grows with
     the width of its inputs (raw action windows grow with p) and with the
     models it fits (n_members of an ensemble; one otherwise), so that product
     is the priority. Evaluation and rollout jobs keep priority 0: they are
     short and wait on models anyway."""
-    hyperparameters = config["methods"][method].get("hyperparameters") or {}
-    return input_width(int(horizon), int(history), bool(averaging)) * int(hyperparameters.get("n_members", 1))
+    hyperparameters = config["methods"][key.method].get("hyperparameters") or {}
+    return input_width(*key.cell) * int(hyperparameters.get("n_members", 1))
 
 
 #: method -> (the method whose model of the same cell is its first member where configured
@@ -149,19 +144,18 @@ def train_priority(config: dict, method: str, horizon: int, history: int, averag
 REUSES = {"nn-ensemble": ("nn", ("n_members", "stacked"))}
 
 
-def reused_model(config: dict, method: str, variant: str, dataset: str, block: int, horizon: int, history: int,
-                 averaging: bool) -> str | None:
-    """The key of the model whose fit a train job of `method` takes over
+def reused_model(config: dict, key: ModelKey) -> ModelKey | None:
+    """The key of the model whose fit the train job of `key` takes over
     (nn-ensemble's member 0 is the cell's nn model: the same seed and, where
     the config gives both the same hyper-parameters, the same fit), or None:
     no such method, the other method not configured alike, or that cell not
     trained by it. The train job checks the model again before it uses it."""
-    other, own_keys = REUSES.get(method, (None, ()))
+    other, own_keys = REUSES.get(key.method, (None, ()))
     entries = config["methods"]
     if other not in entries:
         return None
-    own = {k: v for k, v in (entries[method].get("hyperparameters") or {}).items() if k not in own_keys}
+    own = {k: v for k, v in (entries[key.method].get("hyperparameters") or {}).items() if k not in own_keys}
     if own != (entries[other].get("hyperparameters") or {}):
         return None
-    key = model_key(variant, dataset, block, other, horizon, history, averaging)
-    return key if key in model_keys(config, other) else None
+    reused = key.replace(method=other)
+    return reused if reused in model_keys(config, other) else None

@@ -1,10 +1,9 @@
-# Input functions, wildcard constraints, cross-key config checks and the start check of the MLflow store.
+# Input functions, wildcard constraints, the config's validation beyond its schema and the store check (the MLflow store at the start of a run).
 from snakemake.logging import logger
 
 from transdyn.core.config import report_config, train_blocks
-from transdyn.plan import check, model_keys, recursive_horizons, recursive_keys, reused_model, train_priority
-from transdyn.core.grid import (CELL, DATASETS, VARIANTS, cells, experiment_name, is_averaging, results_name,
-                                role_blocks, typed_wildcards)
+from transdyn.plan import model_keys, recursive_horizons, recursive_keys, reused_model, train_priority, validate
+from transdyn.core.grid import CELL, DATASETS, VARIANTS, ModelKey, cells, experiment_name, results_name, role_blocks
 from transdyn.data.splits import SPLITS, rotation_splits, test_split, training_split, validation_split
 from transdyn.core import paths
 from transdyn.data.recordings import metadata_path
@@ -12,7 +11,7 @@ from transdyn.data.fingerprint import recording_digest
 from transdyn.reporting import outputs
 from transdyn.tracking.store_check import check_store
 
-check(config)
+validate(config)
 
 # Every output lives under R: results of different data (emulator, the real
 # release, a local copy) never share a tree, so they can never mix.
@@ -127,18 +126,23 @@ def mem_mb_of(rule):
     return MEM_MB.get(rule, DEFAULT_MEM_MB)
 
 
+def train_key(method, wildcards):
+    """The key of a train_<method> job's model (its rule fixes the method, the wildcards give the rest)."""
+    return ModelKey.from_wildcards({**dict(wildcards.items()), "method": method})
+
+
 def train_priority_of(method):
     """The priority function of train_<method>'s jobs: longest first (plan.train_priority)."""
 
     def priority(wildcards):
-        return train_priority(config, method, wildcards.p, wildcards.h, is_averaging(wildcards.avg))
+        return train_priority(config, train_key(method, wildcards))
 
     return priority
 
 
 def model_dirs(method=None):
     """Model directories of every (method, cell) the protocol allows."""
-    return [paths.under(R, f"models/{key}") for key in model_keys(config, method)]
+    return [MODEL.format(**key.wildcards) for key in model_keys(config, method)]
 
 
 def split_path(wildcards, split):
@@ -167,11 +171,9 @@ def training_inputs_of(method):
 
     def inputs(wildcards):
         found = training_inputs(wildcards)
-        cell = typed_wildcards(dict(wildcards.items()))
-        key = reused_model(config, method, cell["variant"], cell["dataset"], cell["block"], cell["p"], cell["h"],
-                           is_averaging(cell["avg"]))
-        if key:
-            found["reuse"] = paths.under(R, f"models/{key}")
+        reused = reused_model(config, train_key(method, wildcards))
+        if reused:
+            found["reuse"] = MODEL.format(**reused.wildcards)
         return found
 
     return inputs
@@ -181,17 +183,20 @@ def training_split_file(wildcards):
     return split_path(wildcards, training_split(int(wildcards.block)))
 
 
+def scored_keys():
+    """The key of every model and of every one-step model's recursive rollouts to a horizon."""
+    return model_keys(config) + [key for key, _ in recursive_keys(config)]
+
+
 def errors_files(suffix=".npz"):
     """Errors file (or its MLflow run record, suffix .record.json) of every
     model and of every one-step model's recursive rollouts."""
-    keys = model_keys(config) + [key for key, _ in recursive_keys(config)]
-    return [paths.under(R, f"errors/{key}{suffix}") for key in keys]
+    return [ERRORS.format(**key.wildcards) + suffix for key in scored_keys()]
 
 
 def records_by_key():
     """{run key: its record} of every model and rollout (errors_files' records)."""
-    keys = model_keys(config) + [key for key, _ in recursive_keys(config)]
-    return {key: paths.under(R, f"errors/{key}.record.json") for key in keys}
+    return {key.path: ERRORS.format(**key.wildcards) + ".record.json" for key in scored_keys()}
 
 
 # a one-step model's rollouts to every recursive horizon P, one job: errors
@@ -228,13 +233,13 @@ def test_split_files(wildcards):
 # forced track that is killed leaves it missing beside aggregate's complete
 # outputs, and Snakemake does not rerun a job for a missing intermediate file.
 RUNS = paths.under(R, paths.RUNS)
-# Written by the start check below when the store lacks what runs.json and
+# Written by the store check below when the store lacks what runs.json and
 # report_run.json say it holds; newer than runs.json, it reruns track.
 STORE_CHECK = paths.under(R, paths.STORE_CHECK)
 
 
 def store_check_input(wildcards):
-    """[STORE_CHECK] once the start check has written it, else []."""
+    """[STORE_CHECK] once the store check has written it, else []."""
     return [STORE_CHECK] if os.path.exists(STORE_CHECK) else []
 
 

@@ -38,7 +38,7 @@ rule track:
     input:
         records=errors_files(".record.json"),
         manifest=MANIFEST,
-        # the start check's finding that the store lacks runs (common.smk)
+        # the store check's finding that the store lacks runs (common.smk)
         store_check=store_check_input,
     output:
         runs=RUNS,

@@ -12,7 +12,6 @@ for _method in config["methods"]:
             model=directory(MODEL.replace("{method}", _method)),
         priority: train_priority_of(_method)
         params:
-            method=_method,
             hyperparameters=config["methods"][_method]["hyperparameters"],
             training_options=config["training"],
         threads: 1

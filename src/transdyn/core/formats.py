@@ -8,7 +8,7 @@ from __future__ import annotations
 #: kind -> (version, what rewrites a file of that kind)
 FORMATS = {
     "errors": (1, "rerun the evaluate and rollout jobs: snakemake -j2 -R evaluate rollout"),
-    "model": (1, "retrain it: snakemake -j2 -R train_<method>"),
+    "model": (2, "retrain it: snakemake -j2 -R train_<method>"),
     "normalization": (1, "rerun the normalize jobs: snakemake -j2 -R normalize"),
 }
 
@@ -22,7 +22,7 @@ def version(kind: str) -> int:
     return FORMATS[kind][0]
 
 
-def check(path, kind: str, found) -> None:
+def require_version(path, kind: str, found) -> None:
     """Refuse a `kind` file whose stored version `found` (None: none stored) is not ours."""
     expected, remedy = FORMATS[kind]
     if found is None or int(found) != expected:

@@ -1,13 +1,17 @@
-"""The benchmark grid's names, defined once: a model's cell is (variant,
-dataset, training block, method, horizon, history, averaging); paths and
-MLflow keys write it in the short form
-``{variant}/{dataset}/b{block}/{method}/p{horizon}_h{history}_{avg|raw}``
-(p and h as in the paper's eq. (1); block: the controller distribution whose
-training rollouts the model saw, b0 the paper's); labels name a method setting
-as the paper's figures do ("avg-nn-his10")."""
+"""The benchmark grid's names, defined once. A cell is one (horizon p,
+history h, averaging) of the grid (`Cell`, short form ``p{p}_h{h}_{avg|raw}``,
+p and h as in the paper's eq. (1)); a model key is a trained model's place:
+(variant, dataset, training block, method, cell) (`ModelKey`, path
+``{variant}/{dataset}/b{block}/{method}/p{p}_h{h}_{avg|raw}``; block: the
+controller distribution whose training rollouts the model saw, b0 the
+paper's); a label names a method at a history and averaging as the paper's
+figures do ("avg-nn-his10")."""
 
 from __future__ import annotations
 
+import dataclasses
+import re
+from dataclasses import dataclass
 from typing import NamedTuple
 
 #: the data variants: the robot's recordings and their simulated twin
@@ -53,6 +57,14 @@ class Cell(NamedTuple):
         p, h, tag = values
         return cls(int(p), int(h), is_averaging(tag))
 
+    @classmethod
+    def from_name(cls, name: str) -> "Cell":
+        """The inverse of `name`: "p10_h1_raw"."""
+        match = re.fullmatch(r"p(\d+)_h(\d+)_(\w+)", str(name))
+        if not match:
+            raise ValueError(f"cell {name!r}: expected {CELL}")
+        return cls.parse(match.groups())
+
     @property
     def name(self) -> str:
         return cell_name(self.p, self.h, self.averaging)
@@ -84,13 +96,6 @@ def block_tag(block: int) -> str:
     return f"b{int(block)}"
 
 
-def model_key(variant: str, dataset: str, block: int, method: str, horizon: int, history: int,
-              averaging: bool) -> str:
-    """The stable key of one trained model: its place in the grid."""
-    return KEY.format(variant=variant, dataset=dataset, block=int(block), method=method, p=int(horizon),
-                      h=int(history), avg=averaging_tag(averaging))
-
-
 #: a model run's name in MLflow's runs table: the cell first, short enough not
 #: to be cut; the experiment names the dataset, the tag transdyn.key the key
 RUN_NAME = "{method} p{p} h{h} {avg} · {variant} b{block}"
@@ -98,21 +103,74 @@ RUN_NAME = "{method} p{p} h{h} {avg} · {variant} b{block}"
 MODEL_NAME = "{method}-p{p}-h{h}-{avg}-{variant}-b{block}"
 
 
-def _short(template: str, variant: str, block: int, method: str, horizon: int, history: int,
-           averaging: bool) -> str:
-    return template.format(variant=variant, block=int(block), method=method, p=int(horizon), h=int(history),
-                           avg=averaging_tag(averaging))
+@dataclass(frozen=True, order=True)
+class ModelKey:
+    """One trained model's place in the grid (or one recursive rollout's:
+    method "rec-<method>"): its path below models/ and errors/, its MLflow
+    tag, run name and logged model's name, and its jobs' wildcards, all
+    spelled from these five fields."""
 
+    variant: str
+    dataset: str
+    block: int
+    method: str
+    cell: Cell
 
-def run_name(variant: str, block: int, method: str, horizon: int, history: int, averaging: bool) -> str:
-    """"nn p1 h1 avg · real b3": a model run's name in the MLflow UI."""
-    return _short(RUN_NAME, variant, block, method, horizon, history, averaging)
+    def __post_init__(self):
+        if not isinstance(self.cell, Cell):
+            raise TypeError(f"ModelKey.cell: a grid.Cell expected, got {self.cell!r}")
+        object.__setattr__(self, "block", int(self.block))
 
+    @classmethod
+    def from_wildcards(cls, wildcards) -> "ModelKey":
+        """From a job's wildcards (or any mapping with variant, dataset, block,
+        method, p, h and avg, as strings or typed)."""
+        return cls(str(wildcards["variant"]), str(wildcards["dataset"]), int(wildcards["block"]),
+                   str(wildcards["method"]), Cell.parse([wildcards["p"], wildcards["h"], wildcards["avg"]]))
 
-def model_name(variant: str, block: int, method: str, horizon: int, history: int, averaging: bool) -> str:
-    """"nn-p1-h1-avg-real-b3": the run's logged model's name (its
-    ``runs:/<run id>/<name>`` URI) in the experiment's Models tab."""
-    return _short(MODEL_NAME, variant, block, method, horizon, history, averaging)
+    @classmethod
+    def parse(cls, text: str) -> "ModelKey":
+        """The inverse of `path`: "real/Sines/b0/nn/p10_h1_raw"."""
+        parts = str(text).split("/")
+        block = parts[2][1:] if len(parts) == 5 and parts[2].startswith("b") else ""
+        if not block.isdigit():
+            raise ValueError(f"model key {text!r}: expected {KEY}")
+        return cls(parts[0], parts[1], int(block), parts[3], Cell.from_name(parts[4]))
+
+    @property
+    def wildcards(self) -> dict:
+        """{variant, dataset, block, method, p, h, avg} as the rules name them
+        (block, p and h ints), in the order of the key's path."""
+        return {"variant": self.variant, "dataset": self.dataset, "block": self.block, "method": self.method,
+                **self.cell.wildcards}
+
+    @property
+    def path(self) -> str:
+        """"real/Sines/b0/nn/p10_h1_raw": below models/ and errors/, and the run's MLflow tag."""
+        return KEY.format(**self.wildcards)
+
+    def __str__(self) -> str:
+        return self.path
+
+    @property
+    def run_name(self) -> str:
+        """"nn p1 h1 avg · real b3": the model run's name in the MLflow UI."""
+        return RUN_NAME.format(**self.wildcards)
+
+    @property
+    def model_name(self) -> str:
+        """"nn-p1-h1-avg-real-b3": the run's logged model's name (its
+        ``runs:/<run id>/<name>`` URI) in the experiment's Models tab."""
+        return MODEL_NAME.format(**self.wildcards)
+
+    @property
+    def label(self) -> str:
+        """The paper's name of the model's method and cell (method_label)."""
+        return method_label(self.method, self.cell.h, self.cell.averaging)
+
+    def replace(self, **changes) -> "ModelKey":
+        """This key with some fields changed: key.replace(method="rec-nn", cell=Cell(10, 1, False))."""
+        return dataclasses.replace(self, **changes)
 
 
 def role_blocks(block: int, n_blocks: int) -> dict[str, int]:
@@ -136,7 +194,7 @@ def experiment_name(results_name: str, dataset: str) -> str:
 
 
 def method_label(method: str, history: int, averaging: bool) -> str:
-    """The paper's name of a method setting, e.g. "avg-nn-his10", "linear-his1".
+    """The paper's name of a method at a history and averaging, e.g. "avg-nn-his10", "linear-his1".
 
     System identification methods ("sysid-*") only take h = 1, so they carry
     no history suffix (the paper's Figure 4 names them plainly). A one-step

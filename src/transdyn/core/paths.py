@@ -1,4 +1,4 @@
-"""Every path template of a results tree (results/<label>/), declared once.
+"""Every path template of a results tree (results/<name>/), declared once.
 The rules build their paths from them (the braces are Snakemake's
 wildcards) and `parse` reads the fields back out of a path (the data
 manifest classifies files with it), so building and parsing cannot drift
@@ -9,7 +9,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from transdyn.core.grid import AVERAGING_TAGS, CELL, DATASETS, KEY, VARIANTS
+from transdyn.core.grid import AVERAGING_TAGS, CELL, DATASETS, KEY, VARIANTS, ModelKey
 
 RECORDING = "data/{variant}/{dataset}_full.npz"
 SPLITS_DIR = "data/{variant}/splits"
@@ -21,7 +21,7 @@ ERRORS = "errors/" + KEY
 SHIFT = "shift/{variant}_{dataset}_b{block}.csv"
 MANIFEST = "manifest.json"
 RUNS = "mlflow/runs.json"
-#: written by the start check when the store lacks runs that runs.json names
+#: written by the store check when the store lacks runs that runs.json names
 STORE_CHECK = "mlflow/store_check.txt"
 
 #: what each wildcard may hold, as a regular expression (the rules' wildcard_constraints too)
@@ -61,6 +61,14 @@ def parse(template: str, path) -> dict | None:
     """{wildcard: value} of a path that template describes (at its end), else None."""
     match = _regex(template).search(Path(path).as_posix())
     return match.groupdict() if match else None
+
+
+def model_dir_key(model_dir) -> ModelKey:
+    """The key of a model directory (MODEL below any results tree)."""
+    fields = parse(MODEL, model_dir)
+    if fields is None:
+        raise ValueError(f"{model_dir}: not a model directory (expected .../{MODEL})")
+    return ModelKey.from_wildcards(fields)
 
 
 def declared_as_written(declared, written, output: str) -> None:

@@ -324,7 +324,7 @@ class Standardization:
         """Read a file written by save(); names the file and key if one is missing,
         and refuses a file of another format version or with only part of the cell."""
         with np.load(path) as data:
-            formats.check(path, "normalization", data["format"] if "format" in data.files else None)
+            formats.require_version(path, "normalization", data["format"] if "format" in data.files else None)
             missing = [k for k in cls._ARRAYS if k not in data.files]
             if missing:
                 raise KeyError(f"{path}: not a standardization file, missing {missing}")

@@ -242,12 +242,10 @@ def evaluate_model(model_dir, split_paths: dict, stride: int, metadata: dict | N
     """
     start = time.perf_counter()
     model = Method.load(model_dir)
-    setting = model.setting_
     errors, n_windows, timed = {}, {}, None
     for split, path in split_paths.items():
         check_test_split(split)
-        windows = windows_from_split(path, setting["horizon"], setting["history"],
-                                     setting["averaging"], starts="shared", stride=stride)
+        windows = windows_from_split(path, *model.cell_, starts="shared", stride=stride)
         errors[split] = evaluate_split(model, windows, batch_size, tuple(metrics))
         n_windows[split] = int(windows.n)
         timed = windows if split == "test_iid" or timed is None else timed
@@ -293,9 +291,8 @@ def directory_bytes(directory) -> int:
 
 def _run_metadata(model: Method, model_dir, stride: int, given: dict) -> dict:
     """The model's own facts, overlaid with the caller's provenance."""
-    setting = model.setting_
-    meta = dict(method=model.name, p=int(setting["horizon"]), h=int(setting["history"]),
-                averaging=bool(setting["averaging"]), stride=int(stride),
+    meta = dict(method=model.name, p=model.cell_.p, h=model.cell_.h, averaging=model.cell_.averaging,
+                stride=int(stride),
                 validation_score=model.validation_score_, fit_seconds=model.fit_seconds_,
                 convergence=model.convergence_,
                 seeds=dict(model=model.seed), git_commit=git_commit())
@@ -339,7 +336,7 @@ def load_errors(path) -> tuple[dict[str, dict[str, np.ndarray]], dict]:
     with np.load(path, allow_pickle=False) as data:
         if _METADATA_KEY not in data.files:
             raise KeyError(f"{path}: not an errors file, no key {_METADATA_KEY!r}")
-        formats.check(path, "errors", data[_FORMAT_KEY] if _FORMAT_KEY in data.files else None)
+        formats.require_version(path, "errors", data[_FORMAT_KEY] if _FORMAT_KEY in data.files else None)
         metadata = json.loads(str(data[_METADATA_KEY]))
         errors: dict[str, dict[str, np.ndarray]] = {}
         for key in data.files:

@@ -59,13 +59,12 @@ def rollout(model, observations: np.ndarray, actions: np.ndarray, starts: np.nda
     indices t; horizons: the P to keep. Returns {P: (S * m, 9) predicted
     y_{t+P}}, rows rollout-major like transdyn.data.windows.Windows (row =
     rollout * m + k for the k-th start)."""
-    setting = model.setting_
     if observations.ndim != 3 or observations.shape[2] != N_OBS or actions.shape != observations.shape[:2] + (N_ACT,):
         raise ValueError(f"observations (S, T, {N_OBS}) and actions (S, T, {N_ACT}) expected, "
                          f"got {observations.shape} and {actions.shape}")
-    if int(setting["horizon"]) != 1:
-        raise ValueError(f"recursive rollouts need a one-step model (p = 1), got p = {setting['horizon']}")
-    h, averaging = int(setting["history"]), bool(setting["averaging"])
+    if model.cell_.p != 1:
+        raise ValueError(f"recursive rollouts need a one-step model (p = 1), got p = {model.cell_.p}")
+    h, averaging = model.cell_.h, model.cell_.averaging
     horizons = sorted({int(p) for p in horizons})
     starts = start_indices(observations.shape[1], max(horizons), h, starts)   # refuses starts too late for P
     n_rollouts = observations.shape[0]
@@ -109,7 +108,7 @@ def evaluate_rollouts(model_dir, split_paths: dict, stride: int, horizons, metad
     for split, path in split_paths.items():
         scoring.check_test_split(split)
         observations, actions = observations_actions(load_recording(path))
-        starts = start_indices(observations.shape[1], max(horizons), int(model.setting_["history"]), "shared", stride)
+        starts = start_indices(observations.shape[1], max(horizons), model.cell_.h, "shared", stride)
         begin = time.perf_counter()
         predicted = rollout(model, observations, actions, starts, horizons, batch_size)
         seconds = time.perf_counter() - begin
@@ -126,17 +125,16 @@ def evaluate_rollouts(model_dir, split_paths: dict, stride: int, horizons, metad
             spent[p] += seconds * p / max(horizons)   # the rollout to P is the first P steps of the longest
         n_windows[split] = int(row_t.size)
         if example is None:   # the one-step model's input (p = 1), as its MLflow model takes it
-            example = scoring.input_example(Windows(observations, actions, 1, int(model.setting_["history"]),
-                                                    bool(model.setting_["averaging"]), starts="shared"))
+            example = scoring.input_example(Windows(observations, actions, 1, model.cell_.h,
+                                                    model.cell_.averaging, starts="shared"))
     return {p: dict(errors=errors[p], n_windows=n_windows, seconds=spent[p], input_example=example,
                     metadata=_metadata(model, model_dir, stride, p, metadata or {}, metrics, spent[p], n_windows))
             for p in horizons}
 
 
 def _metadata(model, model_dir, stride, horizon, given, metrics, seconds, n_windows) -> dict:
-    setting = model.setting_
-    meta = dict(method=recursive_name(model.name), p=int(horizon), h=int(setting["history"]),
-                averaging=bool(setting["averaging"]), stride=int(stride), recursive_of=str(model_dir),
+    meta = dict(method=recursive_name(model.name), p=int(horizon), h=model.cell_.h,
+                averaging=model.cell_.averaging, stride=int(stride), recursive_of=str(model_dir),
                 validation_score=model.validation_score_, fit_seconds=model.fit_seconds_,
                 convergence=model.convergence_, seeds=dict(model=model.seed), git_commit=git_commit())
     meta.update({k: v for k, v in given.items() if k not in ("method", "p")})

@@ -371,7 +371,7 @@ def convergence_table(models: pd.DataFrame, check: pd.DataFrame | None = None,
         return out
     rows = []
     for method, hp in hyperparameters.items():
-        # an ensemble's members are nn fits: nn's check speaks for them when their settings are nn's
+        # an ensemble's members are nn fits: nn's check speaks for them when their hyper-parameters are nn's
         checked, hp = ("nn", {k: v for k, v in hp.items() if k != "n_members"}) if method == "nn-ensemble" \
             else (method, hp)
         same_data = check["data_digest"] == data_digest if "data_digest" in check and data_digest else False

@@ -22,6 +22,7 @@ from typing import ClassVar
 import numpy as np
 
 from transdyn.core import formats
+from transdyn.core.grid import Cell
 from transdyn.core.files import json_text, make_temp_dir, replace_directory
 from transdyn.data.windows import Standardization, Windows
 from transdyn.methods.registry import Support, get
@@ -39,7 +40,7 @@ class Method:
     def __init__(self, seed: int = 0, **hyperparameters):
         self.seed = seed
         self.hyperparameters = hyperparameters
-        self.setting_: dict | None = None  # horizon, history, averaging
+        self.cell_: Cell | None = None  # the grid cell (horizon, history, averaging) it was fitted on
         self.stats_: Standardization | None = None
         self.validation_score_: float | None = None  # mean |error| per dim, physical units
         self.training_log_: list[dict] = []
@@ -60,10 +61,10 @@ class Method:
 
     def _start_fit(self, train: Windows, stats: Standardization) -> None:
         """What every fit sets first: the cell (refused where unsupported) and the standardization."""
-        setting = dict(horizon=train.horizon, history=train.history, averaging=train.averaging)
-        if not self.support.allows(**setting):
-            raise ValueError(f"method {self.name!r} does not support {setting}")
-        self.setting_, self.stats_ = setting, stats
+        cell = Cell(train.horizon, train.history, train.averaging)
+        if not self.support.allows(*cell):
+            raise ValueError(f"method {self.name!r} does not support the cell {cell.name}")
+        self.cell_, self.stats_ = cell, stats
 
     def _finish_fit(self, validation: Windows) -> None:
         """What every fit ends with: the parameter count and the validation score."""
@@ -113,7 +114,7 @@ class Method:
         tmp = make_temp_dir(directory)
         try:
             meta = dict(format=formats.version("model"), method=self.name, seed=self.seed, hyperparameters=self.hyperparameters,
-                        setting=self.setting_, validation_score=self.validation_score_,
+                        cell=self.cell_.name, validation_score=self.validation_score_,
                         fit_seconds=self.fit_seconds_, fit_started_at=self.fit_started_at_,
                         n_parameters=self.n_parameters_, train_peak_rss_mb=self.train_peak_rss_mb_,
                         convergence=self.convergence_)
@@ -131,10 +132,10 @@ class Method:
         """Load any registered method from a directory written by save()."""
         directory = Path(directory)
         meta = json.loads((directory / "method.json").read_text())
-        formats.check(directory, "model", meta.get("format"))
+        formats.require_version(directory, "model", meta.get("format"))
         impl = get(meta["method"])
         model = impl(seed=meta["seed"], **meta["hyperparameters"])
-        model.setting_ = meta["setting"]
+        model.cell_ = Cell.from_name(meta["cell"])
         model.validation_score_ = meta["validation_score"]
         model.fit_seconds_ = meta["fit_seconds"]
         model.fit_started_at_ = meta["fit_started_at"]

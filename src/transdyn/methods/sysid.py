@@ -260,7 +260,7 @@ class _SystemIdentification(Method):
                                    "torque_rmse_fit": torque_rmse(theta, a, b, c), **extra})
 
     def _predict(self, inputs, current):
-        horizon = self.setting_["horizon"]
+        horizon = self.cell_.p
         q, qd, torques = split_inputs(inputs, current)
         if torques.shape[1] != horizon:
             raise ValueError(f"sysid: inputs hold {torques.shape[1]} torques, "

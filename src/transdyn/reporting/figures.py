@@ -166,7 +166,7 @@ def _box_panel(ax, panel: pd.DataFrame, labels: list[str], zero_level: float) ->
         if baseline.size:  # the same windows for every label: one line per kind
             ax.axhline(baseline.median(), color=KIND_COLORS[kind], ls="--", lw=0.8)
     if panel.empty:
-        ax.text(0.5, 0.5, "no models at this setting", transform=ax.transAxes, ha="center", color="gray")
+        ax.text(0.5, 0.5, "no models in this panel", transform=ax.transAxes, ha="center", color="gray")
     diverged = set(panel.loc[~np.isfinite(panel["error"]), "label"])
     ax.set_xlim(-0.6, len(labels) - 0.4)   # room for the outer boxes and ticks
     ax.set_xticks(range(len(labels)))

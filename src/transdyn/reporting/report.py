@@ -24,7 +24,7 @@ from transdyn.evaluation.findings import FAILS, HOLDS, INCONCLUSIVE, UNTESTABLE
 from transdyn.core.files import write_atomically
 from transdyn.core.revision import git_commit
 from transdyn.core.config import CONFIG_DIR, describe_source, load_config, train_blocks
-from transdyn.core.grid import block_tag
+from transdyn.core.grid import ModelKey, block_tag
 
 EMULATOR_WARNING = "These data come from the lab emulator, not from the real robot"
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -307,13 +307,16 @@ def _anchor(text: str) -> str:
 
 
 def _links(links) -> _Table:
-    """The MLflow run links as a table: the key's four parts, then the link."""
+    """The MLflow run links as a table: a model run's key in its five fields, then the link."""
     rows = []
     for label, url in links:
-        parts = str(label).split("/")
-        parts = parts if len(parts) == 4 else [str(label), "", "", ""]   # every row as many cells: sortable
+        try:
+            key = ModelKey.parse(label)
+            parts = [key.variant, key.dataset, block_tag(key.block), key.method, key.cell.name]
+        except ValueError:   # the report run's link: its label, every row as many cells (sortable)
+            parts = [str(label), "", "", "", ""]
         rows.append([_Cell(part) for part in parts] + [_Cell("open in MLflow", href=str(url))])
-    return _Table([_Header(h) for h in ("variant", "dataset", "method", "cell", "run")], rows, noun="runs")
+    return _Table([_Header(h) for h in ("variant", "dataset", "block", "method", "cell", "run")], rows, noun="runs")
 
 
 @dataclass(frozen=True)
@@ -409,7 +412,7 @@ def write_report(path, tables: dict, figures: dict, context: dict) -> Path:
     error_type column); figures: {name: PNG path} (embedded as base64);
     context: budget, data_source ("emulator" adds a warning box), findings
     (findings() rows, any datasets, shown first of the results), budget_notes
-    {setting: what is trimmed}, rank_correlation (rank_correlation()'s dict),
+    {what is trimmed: its value}, rank_correlation (rank_correlation()'s dict),
     rank_metric (the metric ranks use; default eq. (2)), figure_captions
     {figure name: text}, table_captions {table name: text}, mlflow_links [(label, url)], tracking_note (one line
     shown instead of the links when tracking failed or was off), timings

@@ -26,6 +26,7 @@ import importlib
 import inspect
 
 from transdyn.core.grid import typed_wildcards
+from transdyn.core.paths import model_dir_key
 from transdyn.core.logs import run_logged
 from transdyn.core.threads import limit_threads
 
@@ -72,22 +73,26 @@ def job_threads(job) -> int:
 
 def job_arguments(rule: str, function, job) -> dict:
     """The keyword arguments of function from a Snakemake job: its named
-    wildcards, inputs, outputs and params, and four derived ones: ``cell``
-    (the wildcards, block, p and h as ints), ``test_splits`` ({test role:
+    wildcards (block, p and h as ints), inputs, outputs and params, and four
+    derived ones: ``key`` (the grid.ModelKey of the model directory the job
+    names ``model``, its input or output), ``test_splits`` ({test role:
     path} of the inputs named test_*), ``inputs`` (every named input) and
     ``threads`` (Slurm's cpus_per_task where the profile sets it, else the
     rule's threads). A required parameter the job does not name is an error."""
     offered = {}
-    for fields in (job.wildcards, job.input, job.output, job.params):
-        for name, value in _named(fields).items():
+    wildcards = typed_wildcards(_named(job.wildcards))
+    for fields in (wildcards, _named(job.input), _named(job.output), _named(job.params)):
+        for name, value in fields.items():
             if name in offered:
                 raise ValueError(f"rule {rule}: {name!r} is named twice (wildcard, input, output or param)")
             offered[name] = value
     inputs = _named(job.input)
-    offered.update(cell=typed_wildcards(_named(job.wildcards)), inputs=inputs,
+    offered.update(inputs=inputs,
                    test_splits={role: path for role, path in inputs.items() if role.startswith("test_")},
                    threads=job_threads(job))
     parameters = inspect.signature(function).parameters
+    if "key" in parameters and "model" in offered:
+        offered["key"] = model_dir_key(offered["model"])
     where = f"rule {rule}: {function.__module__}.{function.__name__}"
     missing = [name for name, p in parameters.items() if p.default is p.empty and name not in offered]
     if missing:

@@ -7,7 +7,7 @@ import logging
 import resource
 import time
 
-from transdyn.core.grid import Cell
+from transdyn.core.grid import ModelKey
 from transdyn.data import windows
 from transdyn.methods import get as method_class   # declarations only: torch loads with the method
 from transdyn.methods.base import Method
@@ -15,13 +15,13 @@ from transdyn.methods.base import Method
 log = logging.getLogger(__name__)
 
 
-def train(method: str, hyperparameters: dict, training_options: dict, training, validation, normalization,
-          model, cell: dict, reuse: str | None = None) -> None:
-    """rule train_<method>: fit one registered method on one grid cell (cell:
-    p, h, avg) and save it to the directory model (training_options: the
-    config's training section; reuse: a fitted model of the same cell whose
-    fit this one takes over, nn-ensemble's member 0, plan.reused_model)."""
-    horizon, history, averaging = Cell.parse([cell["p"], cell["h"], cell["avg"]])
+def train(key: ModelKey, hyperparameters: dict, training_options: dict, training, validation, normalization,
+          model, reuse: str | None = None) -> None:
+    """rule train_<method>: fit the registered method key.method on key.cell
+    and save it to the directory model, whose key is `key` (training_options:
+    the config's training section; reuse: a fitted model of the same cell
+    whose fit this one takes over, nn-ensemble's member 0, plan.reused_model)."""
+    method, (horizon, history, averaging) = key.method, key.cell
     train_windows = windows.windows_from_split(training, horizon, history, averaging)
     validation_windows = windows.windows_from_split(validation, horizon, history, averaging,
                                                     stride=int(training_options["validation_stride"]))

@@ -24,8 +24,7 @@ from transdyn.core.revision import git_commit
 from transdyn.tracking import connection, provenance, run_log, store, ui_links
 from transdyn.evaluation.evaluate import errors_by_metric, split_kind
 from transdyn.core.files import write_json
-from transdyn.core.grid import (block_tag, experiment_name, is_averaging, model_key, model_name, results_name,
-                                run_name)
+from transdyn.core.grid import ModelKey, block_tag, experiment_name, results_name
 from transdyn.evaluation.metrics import DEFAULT_METRIC
 from transdyn.data.recordings import sha256_of
 
@@ -72,15 +71,15 @@ RULES_FILE = "workflow/rules/evaluate.smk"
 _STATES = {True: "converged", False: "not converged", None: "convergence unknown"}
 
 
-def run_note(cell: dict, context: dict, model_meta: dict, metrics: dict) -> str:
+def run_note(key: ModelKey, context: dict, model_meta: dict, metrics: dict) -> str:
     """The model run's description (mlflow.note.content): method, cell,
     data, how training ended, and its headline errors."""
     convergence = model_meta.get("convergence") or {}
     how = f" ({convergence['criterion']})" if convergence.get("criterion") else ""
-    data = (f"block {int(cell.get('block', 0))}'s training rollouts of {cell['dataset']} ({cell['variant']} "
+    data = (f"block {key.block}'s training rollouts of {key.dataset} ({key.variant} "
             f"variant, {context['data_source']} data, {context['budget']} budget)")
-    parts = [f"{cell['method']} at horizon p = {cell['p']}, history h = {cell['h']}, "
-             f"{'averaged' if is_averaging(cell['avg']) else 'raw'} actions, trained on {data}.",
+    parts = [f"{key.method} at horizon p = {key.cell.p}, history h = {key.cell.h}, "
+             f"{'averaged' if key.cell.averaging else 'raw'} actions, trained on {data}.",
              f"Training: {_STATES[convergence.get('converged')]}{how}."]
     errors = [f"{1e3 * metrics[name]:.4g} mrad {split}" for split, name in store.HEADLINE.items() if name in metrics]
     if errors:
@@ -120,19 +119,18 @@ def training_curves(training_log: list) -> dict[str, list[tuple[int, float, floa
     return curves
 
 
-def write_model_record(record_path, cell: dict, context: dict, result: dict, model_dir, errors_path,
+def write_model_record(record_path, key: ModelKey, context: dict, result: dict, model_dir, errors_path,
                        data: dict | None = None) -> Path:
     """The record of one evaluated model's run, for `track_models`.
 
-    cell: variant, dataset, block (training; default 0), method, p, h, avg ("avg" | "raw"); context:
+    key: the run's (a rollout's: method rec-<method>, p its horizon); context:
     budget, data_source, results_name (the results tree's), stride; result:
     evaluate_model's; data: {role: path} of every data file the model saw
     (training, validation, normalization, test splits), whose hashes the
     tracking job tags its run with."""
-    averaging, block = is_averaging(cell["avg"]), int(cell.get("block", 0))
     model_meta = json.loads((Path(model_dir) / "method.json").read_text())
-    params = {"method": cell["method"], "variant": cell["variant"], "dataset": cell["dataset"],
-              "train_block": block, "horizon": cell["p"], "history": cell["h"], "averaging": averaging,
+    params = {"method": key.method, "variant": key.variant, "dataset": key.dataset,
+              "train_block": key.block, "horizon": key.cell.p, "history": key.cell.h, "averaging": key.cell.averaging,
               "budget": context["budget"], "data_source": context["data_source"],
               "results_name": context["results_name"], "evaluation_stride": context["stride"],
               "seed": model_meta["seed"],   # the training seed: the method's generators start from it
@@ -143,18 +141,18 @@ def write_model_record(record_path, cell: dict, context: dict, result: dict, mod
     recursive = bool(result.get("metadata", {}).get("recursive_of"))
     source = f"{RULES_FILE}: rule {'rollout' if recursive else 'evaluate'}"
     tags = {"data_source": context["data_source"], "results_name": context["results_name"], "git_commit": git_commit(),
-            "budget": context["budget"], "method": cell["method"], "variant": cell["variant"],
-            "train_block": block_tag(block), **run_log.standard_tags(source, run_note(cell, context, model_meta, metrics))}
+            "budget": context["budget"], "method": key.method, "variant": key.variant,
+            "train_block": block_tag(key.block), **run_log.standard_tags(source, run_note(key, context, model_meta, metrics))}
     if context["data_source"] == "emulator":
         tags["note"] = "lab emulator data, not the real robot"
     if recursive:
         # a recursive rollout: its model artifact is the one-step model it feeds back
         tags["recursive_of"] = str(result["metadata"]["recursive_of"])
     return write_json(record_path, {
-        "key": model_key(cell["variant"], cell["dataset"], block, cell["method"], cell["p"], cell["h"], averaging),
-        "experiment": experiment_name(context["results_name"], cell["dataset"]),
-        "run_name": run_name(cell["variant"], block, cell["method"], cell["p"], cell["h"], averaging),
-        "model_name": model_name(cell["variant"], block, cell["method"], cell["p"], cell["h"], averaging),
+        "key": key.path,
+        "experiment": experiment_name(context["results_name"], key.dataset),
+        "run_name": key.run_name,
+        "model_name": key.model_name,
         "params": params, "metrics": metrics, "tags": tags, "input_example": result.get("input_example"),
         "artifacts": {"model": str(model_dir), "errors": str(errors_path),
                       "training_log": str(Path(model_dir) / "training_log.json")},
@@ -292,7 +290,7 @@ def track_models(records, runs, tracking: dict, results_name: str, datasets: lis
     a partial rerun replaces only the runs of the models it re-evaluated.
     Writes {uri (redacted), results_name, experiments, runs: {key: run_id}} to
     `runs`. With a manifest, each run is tagged with the sha256 of
-    every data file its record names. store_check: the start check's
+    every data file its record names. store_check: the store check's
     finding (common.smk), present only when the store lacked runs; logged.
 
     The records are checked first (a bad one fails the job). After that no
@@ -328,7 +326,7 @@ def links(runs_path, ui: str) -> list[tuple[str, str]]:
     tracked = json.loads(Path(runs_path).read_text())
     links = []
     for key, run_id in sorted(tracked.get("runs", {}).items()):
-        experiment_id = tracked["experiments"][experiment_name(tracked["results_name"], key.split("/")[1])]
+        experiment_id = tracked["experiments"][experiment_name(tracked["results_name"], ModelKey.parse(key).dataset)]
         links.append((key, ui_links.run_url(tracked["uri"] or ui, experiment_id, run_id, ui)))
     return links
 

@@ -102,7 +102,7 @@ def save_pyfunc(model_dir, out_dir, input_example=None, mlflow_model=None) -> Pa
             str(out_dir), python_model=MethodModel(), artifacts={"model": str(model_dir)},
             signature=_signature(input_dim), input_example=example, pip_requirements=requirements(),
             code_paths=[str(_code_copy(Path(tmp)))], mlflow_model=mlflow_model,
-            metadata={"transdyn.method": meta["method"], "transdyn.setting": meta["setting"]})
+            metadata={"transdyn.method": meta["method"], "transdyn.cell": meta["cell"]})
     return Path(out_dir)
 
 

@@ -1,4 +1,4 @@
-"""The workflow's start check of the MLflow store (``check_store``, called by
+"""The workflow's store check, at the start of a run (``check_store``, called by
 workflow/rules/common.smk in the main Snakemake process): does a sqlite store
 hold the runs that runs.json, report_run.json and the records on disk say it
 should? Read with sqlite3 alone (no MLflow import: it runs at every start,
@@ -86,7 +86,7 @@ def _what_lacks(rows, considered: list[str], skipped: set[str], named: dict[str,
 
 def check_store(tracking_cfg: Mapping, records: Mapping[str, str | os.PathLike], experiments: list[str],
                 datasets: list[str], runs_path, report_run_path, trigger_path) -> str | None:
-    """The workflow's start check: does the store hold what should be there?
+    """The workflow's store check: does the store hold what should be there?
     One line saying what it lacks (None when all is well, or when it cannot
     tell), after writing it to ``trigger_path``, an input of the track rule
     while it exists: being newer than runs.json, it makes Snakemake rerun
