@@ -1,6 +1,6 @@
 """Compare two results trees file by file: did a change keep every number?
 
-    .venv/bin/python bench/compare_results.py BEFORE/results/emulator AFTER/results/emulator
+    .venv/bin/python bench/compare_results.py BEFORE/results/emulator AFTER/results/emulator [--ignore FIELD ...]
 
 Each file of either tree (logs, benchmarks and the MLflow store aside: they
 hold times and ids) is one of
@@ -9,10 +9,13 @@ hold times and ids) is one of
              fields VOLATILE names: times, sizes of processes, the commit):
              npz arrays equal bit for bit, JSON and errors-file metadata equal,
              CSV tables equal in every other column;
+  timed      a file that draws or lists times (TIMED): not compared;
   differs    anything else (the first difference is printed);
   only in    one tree has it.
-Prints one line per file that is not identical and a count per kind; exits 1
-when a file differs or is in one tree only.
+--ignore names JSON fields a change renamed or dropped on purpose (e.g. a
+format change: --ignore format setting cell). Prints one line per file that
+is not identical and a count per kind; exits 1 when a file differs or is in
+one tree only.
 """
 
 from __future__ import annotations
@@ -29,17 +32,31 @@ import pandas as pd
 #: below a results tree: what a rerun cannot repeat by construction
 SKIPPED = ("logs/", "benchmarks/", "mlflow/")
 #: field and column names whose values are times, memory or the commit
-VOLATILE = re.compile(r"seconds|_s$|_s_|us_per|rss|_at$|git_commit|^commit$|^date$|time|duration|elapsed|"
-                      r"model_bytes|^run_id$|^url$|hostname|user", re.I)
+VOLATILE = re.compile(r"seconds|_s$|_s_|us_per|rss|_at$|git_commit|git\.commit|^commit$|^date$|time|duration|"
+                      r"elapsed|model_bytes|^run_id$|^url$|hostname|user|^created$", re.I)
+#: files that draw or list times (the cost figure, the report's timings table)
+TIMED = re.compile(r"^figures/cost_|^report\.html$")
+#: a record's training curves: [step, value, seconds since the fit began] points; the seconds are volatile
+CURVES = "histories"
+
+
+#: JSON fields left out of the comparison besides VOLATILE (--ignore)
+IGNORED: set[str] = set()
 
 
 def _drop_volatile(value):
-    """value with every VOLATILE field removed, at any depth."""
+    """value with every VOLATILE and IGNORED field removed, at any depth."""
     if isinstance(value, dict):
-        return {k: _drop_volatile(v) for k, v in value.items() if not VOLATILE.search(str(k))}
+        return {k: _untimed(v) if k == CURVES else _drop_volatile(v) for k, v in value.items()
+                if not VOLATILE.search(str(k)) and k not in IGNORED}
     if isinstance(value, list):
         return [_drop_volatile(v) for v in value]
     return value
+
+
+def _untimed(curves: dict) -> dict:
+    """Training curves without their points' seconds."""
+    return {name: [point[:2] for point in points] for name, points in curves.items()}
 
 
 def _first_difference(a, b, where="") -> str:
@@ -101,7 +118,7 @@ def compare(before: Path, after: Path) -> dict[str, list[tuple[str, str]]]:
                 if p.is_file() and not p.relative_to(root).as_posix().startswith(SKIPPED)}
 
     mine, theirs = files(before), files(after)
-    out: dict[str, list[tuple[str, str]]] = {"identical": [], "same": [], "differs": [], "only in": []}
+    out: dict[str, list[tuple[str, str]]] = {"identical": [], "same": [], "timed": [], "differs": [], "only in": []}
     for name in sorted(mine | theirs):
         if name not in mine or name not in theirs:
             out["only in"].append((name, "after" if name in theirs else "before"))
@@ -109,6 +126,9 @@ def compare(before: Path, after: Path) -> dict[str, list[tuple[str, str]]]:
         a, b = before / name, after / name
         if a.read_bytes() == b.read_bytes():
             out["identical"].append((name, ""))
+            continue
+        if TIMED.search(name):
+            out["timed"].append((name, "draws or lists times: not compared"))
             continue
         comparer = COMPARERS.get(a.suffix)
         why = comparer(a, b) if comparer else "bytes differ"
@@ -120,12 +140,16 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("before", type=Path)
     parser.add_argument("after", type=Path)
+    parser.add_argument("--ignore", nargs="*", default=[], metavar="FIELD",
+                        help="JSON fields renamed or dropped on purpose")
     args = parser.parse_args(argv)
+    IGNORED.clear()
+    IGNORED.update(args.ignore)
     for root in (args.before, args.after):
         if not root.is_dir():
             parser.error(f"{root}: not a directory (a results tree, e.g. results/emulator)")
     result = compare(args.before, args.after)
-    for kind in ("differs", "only in", "same"):
+    for kind in ("differs", "only in", "timed", "same"):
         for name, why in result[kind]:
             print(f"{kind:9s} {name}: {why}")
     print(", ".join(f"{len(v)} {k}" for k, v in result.items()))

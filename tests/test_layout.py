@@ -17,7 +17,7 @@ RULES = ROOT / "workflow" / "rules"
 SRC = ROOT / "src" / "transdyn"
 #: what a function may import inside its body (each such import says why): heavy, optional at run time
 HEAVY = ("torch", "tensorflow", "gpflow", "matplotlib", "cvxpy", "mlflow", "pinocchio", "robot_properties_fingers",
-         "transdyn.tracking.serving")
+         "transdyn.tracking.serving", "transdyn.methods._eql_network")   # the last two import mlflow, torch
 
 
 def _imports(path: Path) -> set[str]:

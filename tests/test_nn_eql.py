@@ -13,8 +13,8 @@ import pytest
 import torch
 
 from transdyn.methods.base import Method, no_change_prediction
-from transdyn.methods.eql import (BETA, GAMMA, LOG_ALPHA_INIT, ZETA, EquationLearner, deterministic_gate,
-                                  division, expected_l0, sampled_gate)
+from transdyn.methods.eql import LOG_ALPHA_INIT, EquationLearner
+from transdyn.methods._eql_network import BETA, GAMMA, ZETA, deterministic_gate, division, expected_l0, sampled_gate
 from transdyn.methods._torch import epoch_rows, grid_candidates, validation_mse
 from transdyn.methods.nn import NeuralNetwork
 from transdyn.data.windows import Windows, compute_standardization

@@ -75,7 +75,7 @@ def test_average_ranks_ignore_the_order_of_rows_and_labels(drawn, seed):
 
 
 @settings(max_examples=40, deadline=None)
-# allow_subnormal=False: once a test has imported transdyn's torch methods (torch.set_flush_denormal)
+# allow_subnormal=False: once a test has fitted or loaded a torch method (torch.set_flush_denormal)
 # the CPU flushes subnormals to zero and hypothesis refuses to draw them; ranks never meet one
 @given(error_tables(), st.floats(1e-3, 1e3), st.floats(0.0, 10.0, allow_subnormal=False))
 def test_average_ranks_survive_a_positive_affine_map_of_the_errors(drawn, scale, shift):

@@ -1,5 +1,5 @@
 """The recipes of docs/extending.md, executed as written: a method added in
-its three places (module, registry entry, config entry) trains, evaluates
+its two places (its module, a config entry) trains, evaluates
 and is scheduled in a smoke run of a copy of this checkout; the metric
 computes what its formula says; the data-source overlay validates."""
 
@@ -36,22 +36,23 @@ def _copy_of_the_checkout(target: Path) -> Path:
 
 @pytest.mark.workflow
 def test_the_method_recipe_runs_end_to_end(tmp_path):
-    module, entry = _blocks("python")[:2]
+    module = _blocks("python")[0]
     config_block = yaml.safe_load(_blocks("yaml")[0])
     repo = _copy_of_the_checkout(tmp_path / "repo")
     path = module.splitlines()[0].removeprefix("# ").strip()
     assert path == "src/transdyn/methods/mean_change.py"
     (repo / path).write_text(module)
-    registry = repo / "src/transdyn/methods/registry.py"
-    text = registry.read_text()
-    assert "BUILTIN = {\n" in text
-    registry.write_text(text.replace("BUILTIN = {\n", "BUILTIN = {\n" + entry, 1))
     overlay = tmp_path / "mean_change.yaml"
     overlay.write_text(yaml.safe_dump(config_block))
     env = {**os.environ, "PYTHONPATH": str(repo / "src")}
     snakemake = [str(Path(sys.executable).parent / "snakemake"), "--configfile", str(SMOKE), str(overlay)]
     # the whole DAG schedules the new method's rule: one job per cell of the smoke grid
     # (2 variants x 2 p x 2 inputs x 2 training blocks)
+    # the class is the whole description: registered, its family on claim d2's rigid side
+    probe = ("from transdyn import methods; from transdyn.evaluation.label_sets import family; "
+             "print(methods.get('mean-change').__name__, family('mean-change'), methods.hyperparameters('mean-change'))")
+    described = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
+    assert described.stdout == "MeanChange rigid None\n"   # no constructor of its own: Method's, any keyword
     dry = subprocess.run(snakemake + ["-n", "--quiet", "rules"], cwd=repo, env=env, capture_output=True, text=True)
     assert dry.returncode == 0, dry.stdout[-2000:] + dry.stderr[-2000:]
     assert re.search(r"^train_mean_change\s+16$", dry.stdout, flags=re.M), dry.stdout
@@ -75,7 +76,7 @@ def maxjoint():
     from transdyn.evaluation import metrics
 
     namespace = {"register": metrics.register, "Metric": metrics.Metric, "np": np}
-    exec(_blocks("python")[2], namespace)      # the recipe's own line
+    exec(_blocks("python")[1], namespace)      # the recipe's own line
     yield metrics.get("maxjoint")
     metrics.METRICS.pop("maxjoint")
 
@@ -110,7 +111,7 @@ def test_the_data_source_recipe_validates(tmp_path):
 
 
 def test_the_library_recipe_fits_and_predicts_on_a_runs_splits(smoke_data, monkeypatch):
-    block = _blocks("python")[3]
+    block = _blocks("python")[2]
     assert "windows_from_split" in block
     monkeypatch.chdir(smoke_data)            # the recipe's paths are relative to the checkout
     namespace = {}

@@ -8,18 +8,24 @@ import pytest
 
 from transdyn import methods
 from transdyn.core.config import CONFIG_DIR, ConfigError, load_config, validate
-from transdyn.plan import check_methods, validate
-from transdyn.methods import BUILTIN, Method, Support, register
+from transdyn import plan
+from transdyn.plan import check_methods
+from transdyn.methods import Method, Support, register
+
+BUILTIN = methods.names()   # every public module of transdyn.methods, imported
 
 
 def test_config_validation_imports_no_heavy_library():
     """Snakemake validates the config at every start: that must not import
-    torch, TensorFlow, cvxpy or MLflow (seconds each, per start)."""
+    torch, TensorFlow, cvxpy or MLflow (seconds each, per start). It reads
+    every method's class: torch is only registered to load at its first use
+    (core.lazy), never run."""
     code = ("import sys\n"
             "from transdyn.core.config import load_config\nfrom transdyn.plan import model_keys\n"
             "config = load_config()\n"
             "cells = len(model_keys(config))\n"
-            "heavy = [m for m in ('torch', 'tensorflow', 'gpflow', 'cvxpy', 'mlflow', 'pinocchio') if m in sys.modules]\n"
+            "from transdyn.core.lazy import is_loaded\n"
+            "heavy = [m for m in ('torch', 'tensorflow', 'gpflow', 'cvxpy', 'mlflow', 'pinocchio') if is_loaded(m)]\n"
             "print(cells, heavy)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     # every model of the default grid, nothing heavy
@@ -58,11 +64,19 @@ def test_model_keys_count_follows_the_config():
     assert len(model_keys(config)) == _expected_model_count(config) < len(keys)
 
 
-@pytest.mark.parametrize("name", sorted(BUILTIN))
-def test_registered_class_carries_the_declared_support(name):
+@pytest.mark.parametrize("name", BUILTIN)
+def test_the_class_is_the_one_description_of_its_method(name):
     cls = methods.get(name)
     assert cls.name == name and issubclass(cls, Method)
-    assert cls.support == BUILTIN[name].support == methods.support(name)
+    assert cls.support == methods.support(name) and cls.family == methods.family(name) in methods.FAMILIES
+    assert methods.hyperparameters(name) == methods.constructor_hyperparameters(cls)
+
+
+def test_the_families_are_the_papers_reading():
+    families = {name: methods.family(name) for name in BUILTIN}
+    assert families == {"nn": "flexible", "nn-ensemble": "flexible", "svgp": "flexible", "linear": "rigid",
+                        "linear-sgd": "rigid", "eql": "rigid", "sysid-cad": "sysid", "sysid-ls": "sysid",
+                        "sysid-lmi": "sysid"}
 
 
 def test_declared_support_matches_the_paper():
@@ -75,12 +89,12 @@ def test_declared_support_matches_the_paper():
         assert all(methods.support(name).allows(p, h, a) for p in (1, 1000) for h in (1, 10) for a in (True, False))
 
 
-def test_a_builtin_class_contradicting_its_declaration_is_refused(monkeypatch):
-    monkeypatch.setitem(BUILTIN, "test-contradiction", methods.Builtin("nowhere", Support(histories=(1,))))
-    with pytest.raises(ValueError, match="test-contradiction"):
-        @register("test-contradiction")
-        class Contradicting(Method):
-            support = Support(histories=(10,))
+def test_a_family_outside_the_known_ones_is_refused():
+    with pytest.raises(ValueError, match="method 'test-family': family 'wild', expected one of flexible, rigid"):
+        @register("test-family")
+        class Wild(Method):
+            family = "wild"
+    assert "test-family" not in methods.REGISTRY
 
 
 def test_a_runtime_method_declares_its_own_support(monkeypatch):
@@ -109,17 +123,24 @@ def test_unknown_method_names_the_known_ones():
 # --- hyper-parameters -------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", sorted(BUILTIN))
-def test_declared_hyperparameters_are_the_constructor_parameters(name):
-    """The registry's declaration (read at workflow start, no import) matches the
-    class: every constructor parameter but seed, and no **kwargs that would
-    swallow a misspelled key."""
+@pytest.mark.parametrize("name", BUILTIN)
+def test_the_hyperparameters_are_the_constructor_parameters(name):
+    """Every constructor parameter but seed, read from the signature, and no
+    **kwargs that would swallow a misspelled key."""
     cls = methods.get(name)
-    assert methods.constructor_hyperparameters(cls) is not None, f"{cls.__name__}.__init__ takes **kwargs"
-    # read from the module's source without importing it, equal to the imported class's signature
-    assert methods.registry.declared_hyperparameters(name) == methods.constructor_hyperparameters(cls)
-    assert methods.hyperparameters(name) == methods.constructor_hyperparameters(cls)
+    assert methods.hyperparameters(name) is not None, f"{cls.__name__}.__init__ takes **kwargs"
     assert "seed" not in methods.hyperparameters(name)
+
+
+def test_the_ensemble_takes_nns_hyperparameters_by_construction():
+    """nn-ensemble's hyper-parameters are its own two and nn's, from nn's
+    signature: the same names, and nn's defaults where none is given."""
+    nn, ensemble = methods.get("nn"), methods.get("nn-ensemble")
+    assert methods.hyperparameters("nn-ensemble") == methods.hyperparameters("nn") | {"n_members", "stacked"}
+    fitted = ensemble(seed=3, max_epochs=7)
+    assert fitted.member_hyperparameters == nn(seed=3, max_epochs=7).hyperparameters | {"grid": None}
+    with pytest.raises(TypeError, match="'max_epoch' is not a hyper-parameter of nn"):
+        ensemble(max_epoch=7)
 
 
 @pytest.mark.parametrize("overlay", [None, "smoke.yaml", "paper.yaml", "real.yaml"])
@@ -139,7 +160,7 @@ def test_a_misspelled_hyperparameter_is_refused_at_start(default_config):
     assert "'methods.linear.hyperparameters.max_windws'" in message and "\n" not in message
     assert str(sorted(methods.hyperparameters("linear"))) in message  # the accepted keys
     with pytest.raises(ConfigError, match=r"methods\.linear\.hyperparameters\.max_windws"):
-        validate(config)   # the start-up validation of the workflow and the CLI
+        plan.validate(config)   # the start-up validation of the workflow and the CLI
 
 
 def test_seed_is_not_a_hyperparameter(default_config):
@@ -159,7 +180,8 @@ def test_misspelled_hyperparameter_refused_without_importing_heavy_libraries():
             "    check_methods(config)\n"
             "except ConfigError as error:\n"
             "    print(error)\n"
-            "print([m for m in ('torch', 'tensorflow', 'gpflow', 'cvxpy') if m in sys.modules])\n")
+            "from transdyn.core.lazy import is_loaded\n"
+            "print([m for m in ('torch', 'tensorflow', 'gpflow', 'cvxpy') if is_loaded(m)])\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert "'methods.nn.hyperparameters.max_epoch'" in out and out.endswith("[]\n"), out
 
@@ -259,3 +281,18 @@ def test_the_ensemble_takes_over_the_cells_nn_model_only_when_configured_alike()
     other = copy.deepcopy(config)
     other["methods"]["nn"]["variants"] = ["sim"]
     assert reused_model(other, ensemble) is None
+
+
+def test_a_lazy_module_loads_at_its_first_attribute_only():
+    """core.lazy on a module nobody imported yet: registered, not run, until used."""
+    code = ("import sys\nfrom transdyn.core.lazy import is_loaded, lazy_module\n"
+            "m = lazy_module('fractions')\nbefore = is_loaded('fractions')\n"
+            "half = m.Fraction(1, 2)\nprint(before, is_loaded('fractions'), half, sys.modules['fractions'] is m)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out == "False True 1/2 True\n"
+    from transdyn.core.lazy import lazy_module
+
+    with pytest.raises(ValueError, match="top-level module only"):
+        lazy_module("torch.nn")
+    with pytest.raises(ModuleNotFoundError, match="no_such_module_here"):
+        lazy_module("no_such_module_here")

@@ -10,7 +10,10 @@ os.environ.setdefault("TF_USE_LEGACY_KERAS", "1")   # before anything imports Te
 import numpy as np
 import pytest
 
-from transdyn.methods import BUILTIN, Method, get
+from transdyn import methods
+from transdyn.methods import Method, get
+
+BUILTIN = methods.names()
 from transdyn.data.windows import Windows, compute_standardization
 
 # Tiny budgets: each fit takes a second or two on 2 cores; quality is not the point.
@@ -35,10 +38,10 @@ P = 1
 
 def _cases():
     cases = []
-    for name, builtin in sorted(BUILTIN.items()):
+    for name in BUILTIN:
         for avg in (False, True):
             h = 1 if name.startswith("sysid-") else 2
-            if builtin.support.allows(P, h, avg):
+            if methods.support(name).allows(P, h, avg):
                 cases.append(pytest.param(name, h, avg, id=f"{name}-h{h}-{'avg' if avg else 'raw'}"))
     return cases
 

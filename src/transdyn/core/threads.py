@@ -15,6 +15,8 @@ import sys
 
 from threadpoolctl import threadpool_limits   # inspects loaded libraries only: imports none
 
+from transdyn.core.lazy import is_loaded
+
 #: what OpenBLAS, MKL, OpenMP (torch) and TensorFlow read at load for their CPU thread pools
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "TF_NUM_INTRAOP_THREADS",
                     "TF_NUM_INTEROP_THREADS")
@@ -31,5 +33,5 @@ def limit_threads(threads: int | None) -> None:
         os.environ[name] = str(int(threads))
     if "numpy" in sys.modules:   # loaded already: its pools are sized, so resize them
         threadpool_limits(int(threads))
-    if "torch" in sys.modules:
+    if is_loaded("torch"):   # a lazily registered torch reads the variables when it loads
         sys.modules["torch"].set_num_threads(int(threads))

@@ -4,7 +4,8 @@ method belongs to.
 The paper's claims are decided on the paper's own methods (`PAPER_METHODS`);
 everything else this benchmark adds (the closed-form `linear`, `nn-ensemble`,
 recursive rollouts, a user's method) is ranked beside them in the "all"
-label set, a sensitivity check of the same claims. The families follow the
+label set, a sensitivity check of the same claims. A method's family is
+its class's (`Method.family`, methods.family); the families follow the
 paper's reading of its Figure 5: neural networks and Gaussian processes are
 flexible learners that lose rank on transfer, the linear model and EQL are
 rigid ones that gain.
@@ -12,12 +13,10 @@ rigid ones that gain.
 
 from __future__ import annotations
 
+from transdyn import methods
+
 #: the methods of the paper (its linear model was trained by SGD: linear-sgd)
 PAPER_METHODS = ("nn", "svgp", "eql", "linear-sgd", "sysid-cad", "sysid-ls", "sysid-lmi")
-#: black boxes that can fit anything they are shown
-FLEXIBLE_METHODS = ("nn", "nn-ensemble", "svgp")
-#: models with a fixed, simple structure
-RIGID_METHODS = ("linear", "linear-sgd", "eql")
 #: the label sets a claim is computed on: the paper's decides, "all" is the sensitivity row
 LABEL_SETS = ("paper", "all")
 #: the paper's "linear-his10", per label set
@@ -34,16 +33,14 @@ def in_label_set(method: str, label_set: str) -> bool:
 
 
 def is_sysid(method: str) -> bool:
-    return method.startswith("sysid-")
+    return family(method) == "sysid"
 
 
 def family(method: str) -> str:
-    """"flexible", "rigid", "sysid" or "other" (a method the paper has no word for)."""
-    if method in FLEXIBLE_METHODS:
-        return "flexible"
-    if method in RIGID_METHODS:
-        return "rigid"
-    return "sysid" if is_sysid(method) else "other"
+    """A registered method's family ("flexible", "rigid", "sysid", "other");
+    "other" for a name no class is registered under (a recursive rollout's
+    rec-<method>, a method of another checkout)."""
+    return methods.family(method) if method in methods.names() else "other"
 
 
 def paper_rows(frame):

@@ -1,10 +1,10 @@
 """Dynamics-learning methods behind one interface (base.py) and a registry
-(registry.py): `get(name)` gives a method's class, importing its module on
-first use."""
+(registry.py): `get(name)` gives a method's class; each public module of
+this package registers its methods when imported."""
 
 from transdyn.methods.base import Method, no_change_prediction
-from transdyn.methods.registry import (BUILTIN, REGISTRY, Builtin, Support, constructor_hyperparameters, get,
-                                       hyperparameters, names, register, support)
+from transdyn.methods.registry import (FAMILIES, REGISTRY, Support, constructor_hyperparameters, family, get,
+                                       hyperparameters, import_builtins, names, register, support)
 
-__all__ = ["BUILTIN", "REGISTRY", "Builtin", "Method", "Support", "constructor_hyperparameters", "get",
-           "hyperparameters", "names", "no_change_prediction", "register", "support"]
+__all__ = ["FAMILIES", "REGISTRY", "Method", "Support", "constructor_hyperparameters", "family", "get",
+           "hyperparameters", "import_builtins", "names", "no_change_prediction", "register", "support"]

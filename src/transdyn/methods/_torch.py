@@ -5,31 +5,47 @@ fit of TorchGridMethod."""
 
 from __future__ import annotations
 
+import functools
 import itertools
 import json
 import os
 from pathlib import Path
 
 import numpy as np
-import torch
-from torch import nn
 
+from transdyn.core.lazy import lazy_module
 from transdyn.data.windows import Standardization, Windows
 from transdyn.methods.base import Method
 from transdyn.methods.plateau import Plateau, average_decay
 import copy
 
-# Denormal floats take the CPU's slow path: as Adam's second moments and the
-# gradients of nearly settled units fall below ~1e-38, a step at p = 100
-# averaged grew 0.7 -> 3 s per 200-step epoch over 60 epochs; flushed to zero,
-# it stays at 0.7 s (bench/bench_learner_speed.py). Set for the whole process
-# (fit and prediction alike, so a loaded model computes what the fitted one
-# did); a denormal is below float32's resolution of anything this code adds it to.
-torch.set_flush_denormal(True)
+#: loads at the first fit, predict or load: the registry imports this module's
+#: methods without it (core.lazy)
+torch = lazy_module("torch")
+
+
+def without_gradients(function):
+    """function run under torch.no_grad(), entered at each call (a decorator
+    @torch.no_grad() would load torch when the module is imported)."""
+    @functools.wraps(function)
+    def run(*args, **kwargs):
+        with torch.no_grad():
+            return function(*args, **kwargs)
+
+    return run
 
 
 def resolve_device(name: str) -> torch.device:
-    """"auto" -> cuda when available else cpu; "cpu" / "cuda" as given."""
+    """"auto" -> cuda when available else cpu; "cpu" / "cuda" as given.
+    Every fit and load resolves its device first, so this also flushes
+    denormals for the process."""
+    # Denormal floats take the CPU's slow path: as Adam's second moments and the
+    # gradients of nearly settled units fall below ~1e-38, a step at p = 100
+    # averaged grew 0.7 -> 3 s per 200-step epoch over 60 epochs; flushed to zero,
+    # it stays at 0.7 s (bench/bench_learner_speed.py). Set for the whole process
+    # (fit and prediction alike, so a loaded model computes what the fitted one
+    # did); a denormal is below float32's resolution of anything this code adds it to.
+    torch.set_flush_denormal(True)
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name not in ("cpu", "cuda"):
@@ -138,7 +154,7 @@ class BatchSource:
         return torch.from_numpy(x).to(self.device), torch.from_numpy(z).to(self.device)
 
 
-@torch.no_grad()
+@without_gradients
 def validation_mse(net, windows: "Windows | BatchSource", rows: np.ndarray, stats: Standardization,
                    device: torch.device, chunk: int = 8192) -> float:
     """Mean squared error of net (eval mode) on standardized targets, over rows x 9."""
@@ -178,14 +194,14 @@ class WeightAverage:
     decay 0 or None: no average, the net itself; the decay warms up
     (plateau.average_decay)."""
 
-    def __init__(self, net: nn.Module, decay: float | None):
+    def __init__(self, net: torch.nn.Module, decay: float | None):
         self.net, self.decay, self.steps = net, float(decay or 0.0), 0
         if not 0.0 <= self.decay < 1.0:
             raise ValueError(f"weight_average must be in [0, 1), got {decay}")
         self.average = copy.deepcopy(net) if self.decay else net
         self._pairs = ([p for p in self.average.parameters()], [p for p in net.parameters()]) if self.decay else None
 
-    @torch.no_grad()
+    @without_gradients
     def update(self) -> None:
         """After each optimizer step: average <- average + (1 - decay_t) (net - average)."""
         if not self.decay:
@@ -200,13 +216,13 @@ def set_learning_rate(optimizer: torch.optim.Optimizer, lr: float) -> None:
         group["lr"] = float(lr)
 
 
-def clone_state(net: nn.Module) -> dict:
+def clone_state(net: torch.nn.Module) -> dict:
     """A detached copy of the state dict (the best weights so far)."""
     return {key: value.detach().clone() for key, value in net.state_dict().items()}
 
 
-@torch.no_grad()
-def predict_change(net: nn.Module, stats: Standardization, inputs: np.ndarray,
+@without_gradients
+def predict_change(net: torch.nn.Module, stats: Standardization, inputs: np.ndarray,
                    current: np.ndarray, device: torch.device) -> np.ndarray:
     """inputs (n, input_dim), current (n, 9) physical -> y_{t+p} (n, 9) float64."""
     net.eval()
@@ -214,7 +230,7 @@ def predict_change(net: nn.Module, stats: Standardization, inputs: np.ndarray,
     return current + stats.unscale_change(z)
 
 
-def save_torch_state(directory: Path, net: nn.Module, architecture: dict) -> None:
+def save_torch_state(directory: Path, net: torch.nn.Module, architecture: dict) -> None:
     """state_dict.pt (CPU tensors) + architecture.json, enough to rebuild net."""
     state = {key: value.detach().cpu() for key, value in net.state_dict().items()}
     torch.save(state, directory / "state_dict.pt")
@@ -250,7 +266,7 @@ class TorchGridMethod(Method):
     ended its training in plateaus_[index], whose verdict becomes the
     model's convergence_."""
 
-    net_: nn.Module | None
+    net_: torch.nn.Module | None
     architecture_: dict | None
     device_: torch.device | None
 
@@ -268,7 +284,7 @@ class TorchGridMethod(Method):
             self.candidates, lambda i, cand: self._train_candidate(i, cand, train_batches, val_batches, val_rows))
         self._keep(train, net, val_loss, index, params)
 
-    def _keep(self, train: Windows, net: nn.Module, val_loss: float, index: int, params: dict) -> None:
+    def _keep(self, train: Windows, net: torch.nn.Module, val_loss: float, index: int, params: dict) -> None:
         """Keep the selected grid candidate: its net, its facts beside the weights, its plateau's verdict."""
         self.net_ = net
         self.architecture_ = dict(input_dim=train.input_dim, output_dim=train.output_dim,
@@ -277,13 +293,13 @@ class TorchGridMethod(Method):
         self.convergence_ = self.plateaus_[index].convergence()
 
     def _train_candidate(self, index: int, params: dict, train: BatchSource, validation: BatchSource,
-                         val_rows: np.ndarray) -> tuple[nn.Module, float]:
+                         val_rows: np.ndarray) -> tuple[torch.nn.Module, float]:
         raise NotImplementedError
 
     def _architecture(self, params: dict) -> dict:
         raise NotImplementedError
 
-    def _build_net(self, architecture: dict) -> nn.Module:
+    def _build_net(self, architecture: dict) -> torch.nn.Module:
         raise NotImplementedError
 
     def _predict(self, inputs: np.ndarray, current: np.ndarray) -> np.ndarray:

@@ -5,11 +5,11 @@ learns state kept in attributes ending in `_`, `predict` maps a batch of
 windows to y_{t+p}. A method sees windows (transdyn.data.windows.Windows), never
 the full window matrix, so it must train from minibatches or streamed sums.
 
-Adding a method: subclass `Method`, implement `_fit`, `_predict`,
-`_save_state`, `_load_state`, decorate with `@register("name")`, add the
-module and the cells it supports to `BUILTIN` in `transdyn.methods.registry`, and
-add a config entry under `methods:` (see docs/extending.md, "Adding a method"). A class
-registered at run time, outside `BUILTIN`, declares `support` itself.
+Adding a method: a module of this package with a `Method` subclass that
+implements `_fit`, `_predict`, `_save_state`, `_load_state`, declares the
+cells it supports (`support`) and its family (`family`), and is decorated
+with `@register("name")`; then a config entry under `methods:` (see
+docs/extending.md, "Adding a method").
 """
 
 from __future__ import annotations
@@ -31,8 +31,12 @@ from transdyn.methods.registry import Support, get
 class Method:
     """Base class. Subclasses implement the four underscored hooks."""
 
-    name: ClassVar[str] = ""
+    name: ClassVar[str] = ""   # set by @register(name)
+    #: the (p, h, averaging) cells the method can be fitted on
     support: ClassVar[Support] = Support()
+    #: how the paper's reading groups it: "flexible" (learns anything it is shown),
+    #: "rigid" (a fixed, simple structure), "sysid" (physics, identified) or "other"
+    family: ClassVar[str] = "other"
     #: True where the method predicts a Gaussian per output (_predict_distribution):
     #: evaluate then scores its calibration too (metrics with needs_variance)
     predicts_distribution: ClassVar[bool] = False

@@ -58,6 +58,8 @@ def gram_windows(input_dim: int, max_windows, gram_budget_gflop) -> int | None:
 class _LinearBase(Method):
     """Shared state: weights_ (d+1, 9) mapping the design to the scaled change."""
 
+    family = "rigid"
+
     weights_: np.ndarray
 
     def _scaled_target(self, train: Windows, rows) -> np.ndarray:

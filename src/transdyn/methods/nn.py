@@ -16,14 +16,13 @@ validation MSE, the grid-search fit) are shared with the equation learner
 
 from __future__ import annotations
 
+import inspect
 import logging
 import time
 
 import numpy as np
-import torch
-from torch import nn
 
-from transdyn.methods._torch import (BatchSource, TorchGridMethod, WeightAverage, adam, batch_sources, clone_state,
+from transdyn.methods._torch import (torch, BatchSource, TorchGridMethod, WeightAverage, adam, batch_sources, clone_state,
                                      epoch_rows, grid_candidates, resolve_device, seed_torch, set_learning_rate,
                                      validation_mse, validation_rows)
 from transdyn.methods.base import Method
@@ -31,26 +30,26 @@ from transdyn.methods.registry import register
 
 log = logging.getLogger(__name__)
 
-def build_mlp(input_dim: int, layers: int, units: int, output_dim: int) -> nn.Sequential:
+def build_mlp(input_dim: int, layers: int, units: int, output_dim: int) -> torch.nn.Sequential:
     """`layers` hidden ReLU layers of `units` each, then a linear output layer."""
     if int(layers) < 1 or int(units) < 1:
         raise ValueError(f"need layers >= 1 and units >= 1, got layers={layers}, units={units}")
     modules, width = [], input_dim
     for _ in range(int(layers)):
-        modules += [nn.Linear(width, int(units)), nn.ReLU()]
+        modules += [torch.nn.Linear(width, int(units)), torch.nn.ReLU()]
         width = int(units)
-    modules.append(nn.Linear(width, output_dim))
-    return nn.Sequential(*modules)
+    modules.append(torch.nn.Linear(width, output_dim))
+    return torch.nn.Sequential(*modules)
 
 
-def hidden_kernel_l2(net: nn.Sequential) -> torch.Tensor:
+def hidden_kernel_l2(net: torch.nn.Sequential) -> torch.Tensor:
     """sum ||W||^2 over the hidden layers' kernels (not biases, not the output layer).
 
     Keras' kernel_regularizer=l2(c) form, as in the reference implementation:
     loss = MSE + c * sum ||W||^2. With Adam this equals coupled weight decay
     of 2c on those kernels.
     """
-    linears = [m for m in net if isinstance(m, nn.Linear)][:-1]
+    linears = [m for m in net if isinstance(m, torch.nn.Linear)][:-1]
     return sum(torch.sum(torch.square(m.weight)) for m in linears)
 
 
@@ -86,6 +85,8 @@ class NeuralNetwork(TorchGridMethod):
         weights themselves, as the paper's.
     """
 
+    family = "flexible"
+
     def __init__(self, seed: int = 0, grid: dict | None = None, batch_size: int = 512,
                  max_epochs: int = 20, patience: int = 3, max_batches_per_epoch: int | None = None,
                  max_validation_windows: int | None = None, device: str = "auto",
@@ -103,7 +104,7 @@ class NeuralNetwork(TorchGridMethod):
         self.max_validation_windows = max_validation_windows
         self.device = device
         self._plateau(self.max_epochs)   # a bad plateau setting is refused at construction
-        self.net_: nn.Sequential | None = None
+        self.net_: torch.nn.Sequential | None = None
         self.architecture_: dict | None = None
         self.device_: torch.device | None = None
 
@@ -112,7 +113,7 @@ class NeuralNetwork(TorchGridMethod):
         return dict(layers=int(params["layers"]), units=int(params["units"]))
 
     def _train_candidate(self, index: int, params: dict, train: BatchSource, validation: BatchSource,
-                         val_rows: np.ndarray) -> tuple[nn.Sequential, float]:
+                         val_rows: np.ndarray) -> tuple[torch.nn.Sequential, float]:
         """One candidate trained until its validation MSE plateaus (methods/plateau.py)
         -> (net with its best weights, best val MSE)."""
         # Re-seeding per candidate makes a candidate's result independent of
@@ -144,7 +145,7 @@ class NeuralNetwork(TorchGridMethod):
         net.load_state_dict(best_state)
         return net, float(plateau.best)
 
-    def _train_epoch(self, net: nn.Sequential, optimizer, average: WeightAverage, l2: float, train: BatchSource,
+    def _train_epoch(self, net: torch.nn.Sequential, optimizer, average: WeightAverage, l2: float, train: BatchSource,
                      rng: np.random.Generator) -> float:
         """One (possibly capped) epoch of Adam steps -> mean minibatch MSE (standardized)."""
         net.train()
@@ -161,7 +162,7 @@ class NeuralNetwork(TorchGridMethod):
         return float(torch.stack(losses).mean())
 
     # ---- persistence -------------------------------------------------------------
-    def _build_net(self, architecture: dict) -> nn.Sequential:
+    def _build_net(self, architecture: dict) -> torch.nn.Sequential:
         return build_mlp(architecture["input_dim"], architecture["layers"], architecture["units"],
                          architecture["output_dim"])
 
@@ -189,7 +190,7 @@ def stacked_forward(runs: list[_MemberRun], x: torch.Tensor) -> torch.Tensor:
     """The members' nets on their own batches at once: x (K, b, D) -> (K, b, 9),
     each Linear as one batched product over the K members' weights."""
     for position, layer in enumerate(runs[0].net):
-        if isinstance(layer, nn.Linear):
+        if isinstance(layer, torch.nn.Linear):
             weight = torch.stack([run.net[position].weight for run in runs])          # (K, out, in)
             bias = torch.stack([run.net[position].bias for run in runs])              # (K, out)
             x = torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
@@ -306,19 +307,17 @@ class NeuralNetworkEnsemble(Method):
     (reuse_member).
     """
 
+    family = "flexible"
+
     predicts_distribution = True
 
-    def __init__(self, seed: int = 0, n_members: int = 5, grid: dict | None = None, batch_size: int = 512,
-                 max_epochs: int = 20, patience: int = 3, max_batches_per_epoch: int | None = None,
-                 max_validation_windows: int | None = None, device: str = "auto",
-                 lr_factor: float = 0.3, lr_cuts: int = 2, min_delta: float = 0.002, cache_mb: float = 1024,
-                 weight_average: float | None = None, stacked: bool = True):
+    def __init__(self, seed: int = 0, n_members: int = 5, stacked: bool = True, **member):
+        # **member: nn's hyper-parameters, by nn's own signature (the class's
+        # __signature__ below names them, so that the registry and the
+        # config validation see every one)
         if int(n_members) < 2:
             raise ValueError(f"nn-ensemble: n_members must be >= 2 (a variance needs two), got {n_members}")
-        member = dict(grid=grid, batch_size=batch_size, max_epochs=max_epochs, patience=patience,
-                      max_batches_per_epoch=max_batches_per_epoch, max_validation_windows=max_validation_windows,
-                      device=device, lr_factor=lr_factor, lr_cuts=lr_cuts, min_delta=min_delta,
-                      cache_mb=cache_mb, weight_average=weight_average)
+        member = member_hyperparameters(member)
         super().__init__(seed, n_members=n_members, stacked=bool(stacked), **member)
         self.member_hyperparameters = member
         self.members_: list[NeuralNetwork] = []
@@ -378,3 +377,26 @@ class NeuralNetworkEnsemble(Method):
 
     def _load_state(self, directory) -> None:
         self.members_ = [Method.load(directory / f"member_{k}") for k in range(int(self.hyperparameters["n_members"]))]
+
+
+def member_hyperparameters(given: dict) -> dict:
+    """An ensemble member's hyper-parameters: `given`, and nn's defaults for
+    the others (a name nn does not take is refused, naming it)."""
+    parameters = inspect.signature(NeuralNetwork.__init__).parameters
+    unknown = sorted(set(given) - set(parameters) | set(given) & {"self", "seed"})
+    if unknown:
+        raise TypeError(f"nn-ensemble: {unknown[0]!r} is not a hyper-parameter of nn (nor n_members, stacked)")
+    return {name: given.get(name, p.default) for name, p in parameters.items() if name not in ("self", "seed")}
+
+
+def _ensemble_signature() -> inspect.Signature:
+    """NeuralNetworkEnsemble.__init__'s own parameters, then nn's as keywords:
+    what inspect.signature (the registry, the config validation) reads."""
+    own = [p for p in inspect.signature(NeuralNetworkEnsemble.__init__).parameters.values()
+           if p.kind is not inspect.Parameter.VAR_KEYWORD]
+    members = [p.replace(kind=inspect.Parameter.KEYWORD_ONLY)
+               for name, p in inspect.signature(NeuralNetwork.__init__).parameters.items() if name not in ("self", "seed")]
+    return inspect.Signature(own + members)
+
+
+NeuralNetworkEnsemble.__init__.__signature__ = _ensemble_signature()

@@ -1,26 +1,27 @@
-"""The method registry: which methods exist, where each built-in lives and
-the (p, h, averaging) cells it supports; the hyper-parameters a method
-accepts are its constructor's, as in scikit-learn.
+"""The method registry: which methods exist. A method is described in one
+place, its class: its name (`@register("nn")`, the one line that registers
+it), the (p, h, averaging) cells it supports (`support`), its family
+(`family`: flexible or rigid, for claim d2 and the rotation; sysid;
+"other" by default) and its hyper-parameters, its constructor's keyword
+arguments (read from the signature, as scikit-learn does).
 
-Built-in methods are imported on first use (`get`), so a job that trains or
-evaluates the linear model never pays for importing torch or TensorFlow. The
-support declarations sit here, next to each module's name, and the
-constructor's parameters are read from the module's source, so the config
-validation (run at every Snakemake start) needs neither torch, TensorFlow
-nor cvxpy; `register` hands the support declaration to the class. A leaf
-of the methods package: base.py imports it, never the other way round.
+The built-ins are the public modules of this package (names without a
+leading underscore), imported on the first lookup: none of them imports
+torch, TensorFlow or cvxpy before it fits, predicts or loads (core.lazy;
+their heavy code lives in underscored modules), so the config validation
+at every Snakemake start reads every class cheaply. A leaf of the methods
+package at import time: base.py imports it, and it imports the method
+modules only when asked.
 """
 
 from __future__ import annotations
 
-import ast
 import functools
 import importlib
-import importlib.util
 import inspect
+import pkgutil
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
 
 #: name -> the registered class (a Method subclass), filled by `register`
 REGISTRY: dict[str, type] = {}
@@ -43,16 +44,15 @@ class Support:
 
 
 def register(name: str):
-    """Class decorator: add a method to the registry under `name`."""
+    """Class decorator: add a method to the registry under `name`, which
+    becomes the class's `name`; its support, family and hyper-parameters are
+    the class's own."""
 
     def add(cls):
         if name in REGISTRY:
             raise ValueError(f"method {name!r} is registered twice")
-        if name in BUILTIN:
-            declared = BUILTIN[name].support
-            if "support" in vars(cls) and cls.support != declared:
-                raise ValueError(f"method {name!r}: class declares {cls.support}, BUILTIN {declared}")
-            cls.support = declared
+        if getattr(cls, "family", "other") not in FAMILIES:
+            raise ValueError(f"method {name!r}: family {cls.family!r}, expected one of {', '.join(FAMILIES)}")
         cls.name = name
         REGISTRY[name] = cls
         return cls
@@ -60,34 +60,26 @@ def register(name: str):
     return add
 
 
-class Builtin(NamedTuple):
-    module: str        # imported by `get` on first use; it registers the class
-    support: Support   # the (p, h, averaging) cells the method can run at
+#: the families a method can belong to (`Method.family`)
+FAMILIES = ("flexible", "rigid", "sysid", "other")
 
 
-#: system identification: history 1 only (the model takes one state), no
-#: averaging (it needs every torque), no p = 1000 (forward integration too
-#: costly, as in the paper)
-SYSID = Support(horizons=(1, 10, 100), histories=(1,), averaging=(False,))
-
-#: registry name -> where it lives and what it supports; its hyper-parameters
-#: are its constructor's (read from the module's source, `hyperparameters`)
-BUILTIN = {
-    "linear": Builtin("transdyn.methods.linear", Support()),
-    "linear-sgd": Builtin("transdyn.methods.linear", Support()),
-    "nn": Builtin("transdyn.methods.nn", Support()),
-    "nn-ensemble": Builtin("transdyn.methods.nn", Support()),
-    "svgp": Builtin("transdyn.methods.svgp", Support()),
-    "eql": Builtin("transdyn.methods.eql", Support(averaging=(True,))),   # the paper's EQL averages
-    "sysid-cad": Builtin("transdyn.methods.sysid", SYSID),
-    "sysid-ls": Builtin("transdyn.methods.sysid", SYSID),
-    "sysid-lmi": Builtin("transdyn.methods.sysid", SYSID),
-}
+@functools.cache
+def import_builtins() -> tuple[str, ...]:
+    """Import every public module of this package, which registers its
+    methods; returns the modules' names."""
+    package = Path(__file__).parent
+    found = tuple(f"transdyn.methods.{info.name}" for info in pkgutil.iter_modules([str(package)])
+                  if not info.name.startswith("_"))
+    for module in found:
+        importlib.import_module(module)
+    return found
 
 
 def names() -> list[str]:
     """Every method name: the built-ins and any registered at run time."""
-    return sorted(set(BUILTIN) | set(REGISTRY))
+    import_builtins()
+    return sorted(REGISTRY)
 
 
 def _unknown(name: str) -> KeyError:
@@ -95,9 +87,8 @@ def _unknown(name: str) -> KeyError:
 
 
 def get(name: str) -> type:
-    """The registered class of method `name`, importing its module if needed."""
-    if name not in REGISTRY and name in BUILTIN:
-        importlib.import_module(BUILTIN[name].module)
+    """The registered class of method `name`."""
+    import_builtins()
     try:
         return REGISTRY[name]
     except KeyError:
@@ -105,12 +96,13 @@ def get(name: str) -> type:
 
 
 def support(name: str) -> Support:
-    """The cells method `name` supports, without importing a built-in's module."""
-    if name in REGISTRY:
-        return REGISTRY[name].support
-    if name in BUILTIN:
-        return BUILTIN[name].support
-    raise _unknown(name)
+    """The cells method `name` supports (its class's `support`)."""
+    return get(name).support
+
+
+def family(name: str) -> str:
+    """Method `name`'s family (its class's `family`): "flexible", "rigid", "sysid" or "other"."""
+    return get(name).family
 
 
 def constructor_hyperparameters(cls: type) -> frozenset[str] | None:
@@ -123,37 +115,7 @@ def constructor_hyperparameters(cls: type) -> frozenset[str] | None:
     return frozenset(p.name for p in parameters if p.kind in kinds and p.name != "seed")
 
 
-def _registered_under(node: ast.ClassDef, name: str) -> bool:
-    """Is the class decorated @register(name)?"""
-    return any(isinstance(d, ast.Call) and getattr(d.func, "id", getattr(d.func, "attr", None)) == "register"
-               and d.args and isinstance(d.args[0], ast.Constant) and d.args[0].value == name
-               for d in node.decorator_list)
-
-
-@functools.lru_cache(maxsize=None)
-def declared_hyperparameters(name: str) -> frozenset[str] | None:
-    """A built-in's hyper-parameters, its constructor's keyword arguments
-    (seed aside), read from the module's source: the config check runs at
-    every Snakemake start and must not import torch, TensorFlow or cvxpy.
-    None where the constructor takes **kwargs or the class is not found."""
-    origin = importlib.util.find_spec(BUILTIN[name].module).origin
-    for node in ast.walk(ast.parse(Path(origin).read_text(encoding="utf-8"))):
-        if isinstance(node, ast.ClassDef) and _registered_under(node, name):
-            init = next((f for f in node.body if isinstance(f, ast.FunctionDef) and f.name == "__init__"), None)
-            if init is None or init.args.kwarg is not None:
-                return None
-            arguments = [a.arg for a in init.args.args[1:] + init.args.kwonlyargs]
-            return frozenset(a for a in arguments if a != "seed")
-    return None
-
-
 def hyperparameters(name: str) -> frozenset[str] | None:
-    """The hyper-parameter names method `name` accepts, without importing a
-    built-in's module: its constructor's parameters, read from the source
-    for a built-in, from the signature for a class registered at run time;
-    None when it accepts any."""
-    if name in REGISTRY and name not in BUILTIN:
-        return constructor_hyperparameters(REGISTRY[name])
-    if name in BUILTIN:
-        return declared_hyperparameters(name)
-    raise _unknown(name)
+    """The hyper-parameter names method `name` accepts: its constructor's
+    parameters; None when it accepts any."""
+    return constructor_hyperparameters(get(name))

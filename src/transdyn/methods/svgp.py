@@ -484,6 +484,8 @@ class SparseVariationalGP(Method):
       device         auto (the first GPU TensorFlow sees, else the CPU) | cpu | cuda.
     """
 
+    family = "flexible"
+
     predicts_distribution = True
 
     def __init__(self, seed: int = 0, n_inducing: int = 1000, batch_size: int = 1000, n_steps: int = 1000,

@@ -50,7 +50,7 @@ from scipy.ndimage import gaussian_filter1d
 
 from transdyn.data import robot
 from transdyn.methods.base import Method
-from transdyn.methods.registry import register
+from transdyn.methods.registry import Support, register
 from transdyn.data.windows import N_ACT, N_OBS, Windows
 
 #: Time steps per regressor chunk: (CHUNK, 3, 36) float64 is 8.6 MB.
@@ -223,6 +223,11 @@ def integrate(theta, q, qd, torques, dt: float):
 
 class _SystemIdentification(Method):
     """Shared: theta_ (36,) identified parameters; prediction by integration."""
+
+    #: history 1 only (the model takes one state), no averaging (it needs every
+    #: torque), no p = 1000 (forward integration too costly, as in the paper)
+    support = Support(horizons=(1, 10, 100), histories=(1,), averaging=(False,))
+    family = "sysid"
 
     theta_: np.ndarray
 
