@@ -134,6 +134,7 @@ dependencies:
       - pillow==13.0.0
       - pin==2.7.0
       - platformdirs==4.14.10
+      - playwright==1.65.2
       - pluggy==1.7.0
       - pooch==1.9.0
       - prettytable==3.19.0

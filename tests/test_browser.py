@@ -67,6 +67,30 @@ def _visible_text(dom: str) -> str:
     return " ".join(html.unescape(re.sub(r"<[^>]+>", " ", dom)).split())
 
 
+def _expanded_run_names(url: str, parent: str, screenshot: Path) -> list[str]:
+    """The run names the runs table at url lists once the parent run's row is
+    expanded by a click on its toggle (playwright driving the same chromium:
+    --dump-dom cannot click), the parent first; a screenshot of the expanded table."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as driver:
+        browser = driver.chromium.launch(executable_path=CHROMIUM, headless=True, args=["--no-sandbox"])
+        try:
+            page = browser.new_page(viewport={"width": 1600, "height": 1000})
+            page.goto(url)
+            row = page.locator(".ag-cell-value", has_text=parent)
+            row.wait_for(timeout=60_000)
+            before = page.locator(".ag-cell-value a").count()
+            row.locator("button").first.click()     # the row's expand toggle, left of its name
+            page.wait_for_function(f"document.querySelectorAll('.ag-cell-value a').length > {before}",
+                                   timeout=30_000)
+            screenshot.parent.mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(screenshot))
+            return page.locator(".ag-cell-value a").all_inner_texts()
+        finally:
+            browser.close()
+
+
 def _screenshot(url: str, path: Path, height: int = 1000) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     _chromium(url, f"--screenshot={path}", f"--window-size=1600,{height}")
@@ -162,12 +186,21 @@ def test_the_printed_url_opens_the_runs_table(mlflow_ui, store, smoke_data):
     assert shown.replace("http://127.0.0.1:5000", mlflow_ui) == url, shown
     text = _visible_text(_chromium(url, "--dump-dom"))
     assert "transdyn-emulator-Sines" in text and "Run Name" in text, text[:2000]
-    listed = set(RUN_NAME.findall(text))
-    names = {run.info.run_name for run in runs.values()}
-    # the table renders the rows in view (virtualized): many, and every one a run of this store
-    assert len(listed) >= 10, (sorted(listed), text[:2000])
-    assert listed <= names, sorted(listed - names)
-    assert "report/Sines" in text    # the newest run, listed first
+    # one parent run per results tree and dataset, its children (every model
+    # run, the report run) collapsed under it
+    parent = runs["results/Sines"]
+    assert parent.info.run_name == "emulator · Sines" and parent.info.run_name in text, text[:2000]
+    assert RUN_NAME.findall(text) == ["nn p10 h1 raw · real b0"], text[:2000]   # the description's example only
+    children = {run.info.run_name for key, run in runs.items() if key != "results/Sines"}
+    assert all(run.data.tags["mlflow.parentRunId"] == parent.info.run_id for key, run in runs.items()
+               if key != "results/Sines")
+    # expanded by a click: the table renders the rows in view (virtualized): many, each a child of this store
+    listed = _expanded_run_names(url, parent.info.run_name, smoke_data / "results/screenshots/mlflow-runs.png")
+    assert listed[0] == parent.info.run_name and len(listed) >= 11, listed
+    assert set(listed[1:]) <= children, sorted(set(listed[1:]) - children)
+    assert sum(bool(RUN_NAME.fullmatch(name)) for name in listed) >= 10, listed
+    assert "report/Sines" in listed    # the newest child, listed first
+    assert (smoke_data / "results/screenshots/mlflow-runs.png").read_bytes().startswith(PNG_MAGIC)
     assert "open the runs table with the metrics iid.angle and transfer.angle" in text   # the experiment's description
     # the shared view: the headline metrics are columns beside the run name
     assert re.search(r"Run Name (Created )?Metrics iid\.angle transfer\.angle ", text), text[:3000]
@@ -175,7 +208,6 @@ def test_the_printed_url_opens_the_runs_table(mlflow_ui, store, smoke_data):
     # first page (100 runs in MLflow 3.18; "Load more" fetches the rest)
     shown = int(re.search(r"(\d+)\s*matching runs", text).group(1))
     assert shown == min(len(runs), MLFLOW_UI_PAGE), (shown, len(runs))
-    _screenshot(url, smoke_data / "results/screenshots/mlflow-runs.png")
 
 
 def test_mlflow_run_page_shows_logged_model_source_datasets_and_curve(mlflow_ui, store, smoke_data):

@@ -358,7 +358,7 @@ RETIRED = {
     r"\bplan\.check\b": "plan.validate",
     r"\bformats\.check\b": "formats.require_version",
     r"results/<label>": "results/<name> (a results tree's name)",
-    r"\bresults label\b": "a results tree's name",
+    r"\b(?:results|data) label\b": "a results tree's name",
 }
 #: generated pages that quote old code (mutation survivors) or an old run
 GENERATED = ("docs/mutation.md", "docs/results.md", "docs/emulator_ablation.md")
@@ -380,7 +380,8 @@ def test_retired_spellings_appear_nowhere_in_src_workflow_or_docs():
 def test_the_retired_spellings_test_finds_a_planted_one(tmp_path):
     """The patterns match what they retire (a test that cannot fail is no test)."""
     planted = ["model.setting_", "a method setting", "(p, h, averaging) settings", "the start check",
-               "plan.check(config)", "formats.check(path)", "results/<label>/", "grid.run_name"]
+               "plan.check(config)", "formats.check(path)", "results/<label>/", "grid.run_name",
+               "one experiment per data label"]
     for text in planted:
         assert any(re.search(pattern, text, flags=re.I) for pattern in RETIRED), text
     assert not any(re.search(pattern, "the emulator's settings; a check; a label", flags=re.I) for pattern in RETIRED)

@@ -25,7 +25,7 @@ STARTED = 1_765_000_000.0   # a unix time in December 2025
 
 def _record(root: Path, key: str, angle: float) -> Path:
     """A model run record as the evaluate job writes it, with real artifact files."""
-    variant, dataset, method, cell = key.split("/")
+    variant, dataset, _, method, cell = key.split("/")
     model = root / "models" / key
     model.mkdir(parents=True)
     (model / "method.json").write_text("{}")
@@ -50,21 +50,30 @@ def _record(root: Path, key: str, angle: float) -> Path:
 def tracked(tmp_path, monkeypatch):
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     cfg = {"uri": f"sqlite:///{tmp_path}/mlflow/mlflow.db"}
-    keys = ["real/Sines/linear/p1_h1_raw", "real/Sines/nn/p10_h1_avg", "sim/Sines/linear/p1_h1_raw"]
+    keys = ["real/Sines/b0/linear/p1_h1_raw", "real/Sines/b0/nn/p10_h1_avg", "sim/Sines/b0/linear/p1_h1_raw"]
     records = [_record(tmp_path, key, 0.1 * (i + 1)) for i, key in enumerate(keys)]
     runs_path = tmp_path / "mlflow" / "runs.json"
     run_records.track_models(records, runs_path, cfg, "emulator", ["Sines"])
     return cfg, records, runs_path
 
 
-def _store_runs(cfg) -> dict:
-    return store.runs_by_key(connection.tracking_uri(cfg["uri"]), "transdyn-emulator-Sines")
+def _store_runs(cfg, parents: bool = False) -> dict:
+    """{key: run} of the experiment's keyed runs: the model runs (and the parent run, with parents)."""
+    runs = store.runs_by_key(connection.tracking_uri(cfg["uri"]), "transdyn-emulator-Sines")
+    return runs if parents else {k: r for k, r in runs.items()
+                                 if r.data.tags[store.RUN_TYPE_TAG] not in ("results", "candidate")}
 
 
 def test_one_finished_run_per_record(tracked):
     cfg, records, runs_path = tracked
     tracked_runs = json.loads(runs_path.read_text())
-    runs = _store_runs(cfg)
+    runs = _store_runs(cfg, parents=True)
+    # one parent run per results tree and dataset, every model run its child
+    parent = runs.pop(store.PARENT_KEY.format(dataset="Sines"))
+    assert tracked_runs["parents"] == {"Sines": parent.info.run_id} and parent.info.status == "FINISHED"
+    assert parent.data.tags[store.RUN_TYPE_TAG] == "results" and parent.info.run_name == "emulator · Sines"
+    assert store.PARENT_TAG not in parent.data.tags
+    assert {run.data.tags[store.PARENT_TAG] for run in runs.values()} == {parent.info.run_id}
     assert sorted(runs) == sorted(tracked_runs["runs"]) and len(runs) == 3
     for key, run in runs.items():
         assert run.info.run_id == tracked_runs["runs"][key]
@@ -73,7 +82,7 @@ def test_one_finished_run_per_record(tracked):
         # the run spans the model's training start to its evaluation's end: MLflow's Duration is its cost
         assert run.info.start_time == STARTED * 1000
         assert run.info.end_time - run.info.start_time == pytest.approx(1000 * (12.5 + run.data.metrics["test_iid.mae.angle"]), abs=1)
-    assert runs["real/Sines/nn/p10_h1_avg"].data.metrics["test_iid.mae.angle"] == pytest.approx(0.2)
+    assert runs["real/Sines/b0/nn/p10_h1_avg"].data.metrics["test_iid.mae.angle"] == pytest.approx(0.2)
     assert set(tracked_runs["experiments"]) == {"transdyn-emulator-Sines"}
 
 
@@ -88,7 +97,7 @@ def test_unchanged_records_keep_their_runs_and_a_changed_one_is_replaced(tracked
     run_records.track_models(records, runs_path, cfg, "emulator", ["Sines"])
     after = json.loads(runs_path.read_text())["runs"]
     changed = sorted(k for k in before if before[k] != after[k])
-    assert changed == ["real/Sines/nn/p10_h1_avg"]
+    assert changed == ["real/Sines/b0/nn/p10_h1_avg"]
     assert sorted(_store_runs(cfg)) == sorted(before)            # replaced, not duplicated
 
 
@@ -97,8 +106,8 @@ def test_report_links_point_at_the_tracked_runs(tracked):
     tracked_runs = json.loads(runs_path.read_text())
     links = dict(run_records.links(runs_path, "http://127.0.0.1:5000"))
     experiment = tracked_runs["experiments"]["transdyn-emulator-Sines"]
-    run_id = tracked_runs["runs"]["sim/Sines/linear/p1_h1_raw"]
-    assert links["sim/Sines/linear/p1_h1_raw"] == f"http://127.0.0.1:5000/#/experiments/{experiment}/runs/{run_id}?workflowType=machine_learning"
+    run_id = tracked_runs["runs"]["sim/Sines/b0/linear/p1_h1_raw"]
+    assert links["sim/Sines/b0/linear/p1_h1_raw"] == f"http://127.0.0.1:5000/#/experiments/{experiment}/runs/{run_id}?workflowType=machine_learning"
 
 
 def test_a_record_naming_a_missing_artifact_is_refused(tracked, tmp_path):
@@ -240,7 +249,7 @@ def test_a_run_left_running_by_a_killed_job_is_replaced(tracked):
 
     cfg, records, runs_path = tracked
     uri = connection.tracking_uri(cfg["uri"])
-    key = "real/Sines/nn/p10_h1_avg"
+    key = "real/Sines/b0/nn/p10_h1_avg"
     finished = _store_runs(cfg)[key]
     client = MlflowClient(uri)
     # Exactly what a track job killed during the artifact upload leaves: the
@@ -265,7 +274,7 @@ def test_aggregate_all_writes_everything_when_tracking_fails(tmp_path, monkeypat
     outputs = _outputs(tmp_path / "results")
     start = time.monotonic()
     with caplog.at_level(logging.INFO):
-        run_records.track_models([_record(tmp_path, "real/Sines/nn/p1_h1_raw", 0.1)], runs_path, config["tracking"],
+        run_records.track_models([_record(tmp_path, "real/Sines/b0/nn/p1_h1_raw", 0.1)], runs_path, config["tracking"],
                                "emulator", ["Sines"])
         assemble.aggregate(_errors_files(tmp_path), runs_path, outputs, config)
     elapsed = time.monotonic() - start
@@ -293,7 +302,7 @@ def test_tracking_off_imports_no_mlflow_and_the_report_says_so(tmp_path, monkeyp
     config["tracking"]["enabled"] = False
     runs_path = tmp_path / "mlflow" / "runs.json"
     outputs = _outputs(tmp_path / "results")
-    run_records.track_models([_record(tmp_path, "real/Sines/nn/p1_h1_raw", 0.1)], runs_path, config["tracking"],
+    run_records.track_models([_record(tmp_path, "real/Sines/b0/nn/p1_h1_raw", 0.1)], runs_path, config["tracking"],
                            "emulator", ["Sines"])
     assemble.aggregate(_errors_files(tmp_path), runs_path, outputs, config)
     assert json.loads(runs_path.read_text()) == {"uri": None, "results_name": "emulator", "disabled": True,
@@ -318,13 +327,13 @@ def test_training_curves_from_a_grid_search_log():
 
 def test_a_record_s_training_curve_becomes_a_metric_history(tmp_path, monkeypatch):
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    path = _record(tmp_path, "real/Sines/nn/p1_h1_raw", 0.1)
+    path = _record(tmp_path, "real/Sines/b0/nn/p1_h1_raw", 0.1)
     record = json.loads(path.read_text())
     record["histories"] = {"training.val_loss": [[0, 3.0, 0.25], [1, 2.0, 0.5], [2, float("nan"), 0.75], [3, 1.5, 1.0]]}
     path.write_text(json.dumps(record))
     cfg = {"uri": f"sqlite:///{tmp_path}/mlflow/mlflow.db"}
     run_records.track_models([path], tmp_path / "runs.json", cfg, "emulator", ["Sines"])
-    run = _store_runs(cfg)["real/Sines/nn/p1_h1_raw"]
+    run = _store_runs(cfg)["real/Sines/b0/nn/p1_h1_raw"]
     history = connection._client(connection.tracking_uri(cfg["uri"])).get_metric_history(run.info.run_id, "training.val_loss")
     points = sorted((m.step, m.value, m.timestamp - run.info.start_time) for m in history)
     assert points == [(0, 3.0, 250), (1, 2.0, 500), (3, 1.5, 1000)]   # the NaN epoch left out
@@ -334,7 +343,7 @@ def test_a_run_lists_the_splits_it_saw_as_datasets(tmp_path, monkeypatch):
     from transdyn.data.recordings import sha256_of
 
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    path = _record(tmp_path, "real/Sines/nn/p1_h1_raw", 0.1)
+    path = _record(tmp_path, "real/Sines/b0/nn/p1_h1_raw", 0.1)
     data = {}
     for role in ("training", "validation", "normalization", "test_iid", "test_transfer_2"):
         data[role] = tmp_path / "splits" / f"Sines_{role}.npz"
@@ -345,7 +354,7 @@ def test_a_run_lists_the_splits_it_saw_as_datasets(tmp_path, monkeypatch):
     path.write_text(json.dumps(record))
     cfg = {"uri": f"sqlite:///{tmp_path}/mlflow/mlflow.db"}
     run_records.track_models([path], tmp_path / "runs.json", cfg, "emulator", ["Sines"])
-    run = _store_runs(cfg)["real/Sines/nn/p1_h1_raw"]
+    run = _store_runs(cfg)["real/Sines/b0/nn/p1_h1_raw"]
     inputs = {i.tags[0].value if i.tags[0].key == "mlflow.data.context" else None: i
               for i in run.inputs.dataset_inputs}
     # the normalization file is not a dataset; each split is, with its role as context
@@ -408,3 +417,61 @@ def test_ui_links_name_each_experiment_s_runs_table_and_models(tmp_path, capsys)
                         f"    models:     {pages[1]['models_url']}"]
     assert cli.main(["ui-links", "--db", str(tmp_path / "none.db"), "--ui", "http://127.0.0.1:5001"]) == 0
     assert "no experiments in" in capsys.readouterr().out
+
+
+def test_a_lost_parent_run_is_logged_anew_and_the_kept_runs_follow_it(tracked):
+    """The parent run deleted (say, in the UI): the next track logs a new one
+    and makes the unchanged model runs, kept as they were, its children."""
+    cfg, records, runs_path = tracked
+    uri = connection.tracking_uri(cfg["uri"])
+    before = json.loads(runs_path.read_text())
+    store.purge_runs(uri, [before["parents"]["Sines"]])
+    run_records.track_models(records, runs_path, cfg, "emulator", ["Sines"])
+    after = json.loads(runs_path.read_text())
+    assert after["runs"] == before["runs"]                              # the model runs are kept
+    assert after["parents"]["Sines"] != before["parents"]["Sines"]
+    runs = _store_runs(cfg)
+    assert {run.data.tags[store.PARENT_TAG] for run in runs.values()} == {after["parents"]["Sines"]}
+    assert _store_runs(cfg, parents=True)[store.PARENT_KEY.format(dataset="Sines")].info.run_id \
+        == after["parents"]["Sines"]
+
+
+def test_grid_candidates_are_child_runs_of_their_model_run(tmp_path, monkeypatch):
+    """A grid search's candidates (or an ensemble's members): one child run
+    each, with its own curves and constant fields as params; the model run
+    holds no curves of its own. Unchanged, they are kept; a re-evaluated
+    model's new run gets new children."""
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    log = [dict(candidate=c, epoch=e, val_loss=2.0 / (e + 1 + c), seconds=0.5, lr=1e-3 * (c + 1))
+           for c in (0, 1) for e in range(3)]
+    assert run_records.candidate_runs(log[:3]) == {}          # one candidate: the model run's own curves
+    candidates = run_records.candidate_runs(log)
+    assert candidates["1"] == {"histories": {"training.val_loss": [(0, 1.0, 0.5), (1, 2.0 / 3, 1.0), (2, 0.5, 1.5)]},
+                               "params": {"candidate": "1", "lr": 0.002}}
+    path = _record(tmp_path, "real/Sines/b0/nn/p1_h1_raw", 0.1)
+    record = json.loads(path.read_text())
+    path.write_text(json.dumps({**record, "histories": {}, "run_name": "nn p1 h1 raw · real b0",
+                                "candidates": json.loads(json.dumps(candidates))}))
+    cfg = {"uri": f"sqlite:///{tmp_path}/mlflow/mlflow.db"}
+    uri = connection.tracking_uri(cfg["uri"])
+    run_records.track_models([path], tmp_path / "runs.json", cfg, "emulator", ["Sines"])
+
+    def children():
+        runs = _store_runs(cfg, parents=True)
+        return runs["real/Sines/b0/nn/p1_h1_raw"], {k: r for k, r in runs.items() if "#candidate" in k}
+
+    model, kids = children()
+    assert sorted(kids) == ["real/Sines/b0/nn/p1_h1_raw#candidate0", "real/Sines/b0/nn/p1_h1_raw#candidate1"]
+    one = kids["real/Sines/b0/nn/p1_h1_raw#candidate1"]
+    assert one.data.tags[store.PARENT_TAG] == model.info.run_id and one.data.params == {"candidate": "1", "lr": "0.002"}
+    assert one.info.run_name == "nn p1 h1 raw · real b0 · candidate 1" and one.info.status == "FINISHED"
+    history = connection._client(uri).get_metric_history(one.info.run_id, "training.val_loss")
+    assert sorted((m.step, m.value) for m in history) == [(0, 1.0), (1, 2.0 / 3), (2, 0.5)]
+    assert one.info.end_time - one.info.start_time == 1500
+    run_records.track_models([path], tmp_path / "runs.json", cfg, "emulator", ["Sines"])   # unchanged: kept
+    assert {k: r.info.run_id for k, r in children()[1].items()} == {k: r.info.run_id for k, r in kids.items()}
+    path.write_text(json.dumps({**json.loads(path.read_text()), "metrics": {"test_iid.mae.angle": 0.3}}))
+    run_records.track_models([path], tmp_path / "runs.json", cfg, "emulator", ["Sines"])   # re-evaluated
+    model, again = children()
+    assert sorted(again) == sorted(kids) and {r.data.tags[store.PARENT_TAG] for r in again.values()} == {model.info.run_id}
+    assert not {r.info.run_id for r in again.values()} & {r.info.run_id for r in kids.values()}

@@ -452,3 +452,21 @@ def test_check_store_imports_no_mlflow(store, tmp_path):
         assert not [m for m in sys.modules if m.split(".")[0] == "mlflow"], "mlflow imported"
     """)
     subprocess.run([sys.executable, "-c", script, uri], check=True, cwd=tmp_path)
+
+
+def test_check_store_names_a_lost_parent_run(store, tmp_path):
+    """runs.json's parent run (one per dataset, every model run its child)
+    gone from the store: the check says so, and track reruns to log it anew."""
+    uri, experiment_id = store
+    key = "real/Sines/b0/nn/p1_h1_raw"
+    records = {key: tmp_path / "errors" / f"{key}.record.json"}
+    _write(records[key], {"key": key})
+    state = tmp_path / "state"
+    parent = run_log.log_parent_run(uri, EXPERIMENT, "results/Sines", {}, {}, run_name="x · Sines")
+    run_id = _log(uri, key, 1.0)
+    _write(state / "runs.json", {"uri": uri, "results_name": "x", "experiments": {EXPERIMENT: experiment_id},
+                                 "runs": {key: run_id}, "parents": {"Sines": parent}})
+    _write(state / "report_run.json", {"uri": uri, "datasets": ["Sines"], "runs": {}})
+    assert _check(uri, tmp_path, records) is None
+    tracking_store.purge_runs(uri, [parent])
+    assert "lacks 1 run (results/Sines) named in runs.json or report_run.json" in _check(uri, tmp_path, records)

@@ -152,7 +152,8 @@ def aggregate(errors, runs, outputs: dict, config: dict, manifest=None, captions
             log.warning("%s", context["provenance_note"])
     report.write_report(outputs["report"], table_frames, figure_files, context)
     records.track_report(outputs, config, correlations, tables["findings"], manifest,
-                         figures={output.key: outputs[output.key] for output in declared.figures()})
+                         figures={output.key: outputs[output.key] for output in declared.figures()},
+                         parents=records.parent_runs(runs))
 
 
 def _context(runs, outputs: dict, config: dict, models, found, correlation: dict, captions) -> dict:

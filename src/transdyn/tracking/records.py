@@ -3,8 +3,10 @@
 Each evaluate job writes a JSON record (params, metrics, tags, artifact
 paths, the data files it saw) instead of talking to MLflow: importing MLflow
 costs seconds per job, and one tracking job logging every record is also the
-simplest way to serialize the writes. ``track_models`` logs them; the
-aggregate job logs one report run per dataset (``track_report``). A tracking
+simplest way to serialize the writes. ``track_models`` logs them, each a
+child of its experiment's parent run (one per results tree and dataset);
+the aggregate job logs one report run per dataset (``track_report``), a
+child of the same parent. A tracking
 outage never fails the science: the records stay on disk to be logged later.
 """
 
@@ -91,6 +93,35 @@ def run_note(key: ModelKey, context: dict, model_meta: dict, metrics: dict) -> s
 _CURVE_INDEX = ("candidate", "member", "epoch", "step", "phase", "seconds")
 
 
+def _candidate_groups(training_log: list) -> dict:
+    """{grid candidate (None: the only one): its log entries with an int "epoch" or "step"}, in log order."""
+    groups: dict = {}
+    for entry in training_log:
+        step = entry.get("epoch", entry.get("step"))
+        if isinstance(step, int):
+            groups.setdefault(entry.get("candidate"), []).append(entry)
+    return groups
+
+
+def _curves(entries: list) -> tuple[dict, dict]:
+    """({"training.<field>": [(step, value, seconds since the fit began), ...]}, {field: value})
+    of one candidate's entries: a numeric field that changes along them is a
+    curve, one that stays constant a hyper-parameter of the candidate."""
+    elapsed = np.cumsum([float(e.get("seconds", 0.0)) for e in entries])
+    curves, constants = {}, {}
+    for field in entries[0]:
+        values = [e.get(field) for e in entries]
+        numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+        if field in _CURVE_INDEX or not numeric:
+            continue
+        if len(set(values)) < 2:
+            constants[field] = values[0]
+            continue
+        curves[f"training.{field}"] = [(int(e.get("epoch", e.get("step"))), float(v), float(t))
+                                       for e, v, t in zip(entries, values, elapsed)]
+    return curves, constants
+
+
 def training_curves(training_log: list) -> dict[str, list[tuple[int, float, float]]]:
     """A method's training log as metric histories for MLflow's charts:
     {"training.<field>": [(step, value, seconds since the fit began), ...]}.
@@ -100,23 +131,33 @@ def training_curves(training_log: list) -> dict[str, list[tuple[int, float, floa
     hyper-parameter of the candidate); with several grid candidates each
     gets its own curves, "training.<field>.candidate<k>". Seconds are the
     running sum of the entries' "seconds" where they have one."""
-    groups: dict = {}
-    for entry in training_log:
-        step = entry.get("epoch", entry.get("step"))
-        if isinstance(step, int):
-            groups.setdefault(entry.get("candidate"), []).append(entry)
+    groups = _candidate_groups(training_log)
     curves = {}
     for candidate, entries in groups.items():
         suffix = "" if len(groups) == 1 else f".candidate{candidate}"
-        elapsed = np.cumsum([float(e.get("seconds", 0.0)) for e in entries])
-        for field in entries[0]:
-            values = [e.get(field) for e in entries]
-            numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
-            if field in _CURVE_INDEX or not numeric or len(set(values)) < 2:
-                continue
-            curves[f"training.{field}{suffix}"] = [(int(e.get("epoch", e.get("step"))), float(v), float(s))
-                                                   for e, v, s in zip(entries, values, elapsed)]
+        curves.update({f"{name}{suffix}": points for name, points in _curves(entries)[0].items()})
     return curves
+
+
+def _model_curves(training_log: list) -> dict:
+    """The model run's own curves: the one candidate's; none where several
+    candidates are child runs (candidate_runs)."""
+    return {} if len(_candidate_groups(training_log)) > 1 else training_curves(training_log)
+
+
+def candidate_runs(training_log: list) -> dict[str, dict]:
+    """{candidate: {"histories": its curves, "params": its constant fields}}
+    of a log with several grid candidates (or ensemble members,
+    "<member>.<candidate>"): each is a child run of the model run in MLflow;
+    {} for one candidate, whose curves the model run holds itself."""
+    groups = _candidate_groups(training_log)
+    if len(groups) < 2:
+        return {}
+    out = {}
+    for candidate, entries in groups.items():
+        curves, constants = _curves(entries)
+        out[str(candidate)] = {"histories": curves, "params": {"candidate": str(candidate), **constants}}
+    return out
 
 
 def write_model_record(record_path, key: ModelKey, context: dict, result: dict, model_dir, errors_path,
@@ -129,6 +170,7 @@ def write_model_record(record_path, key: ModelKey, context: dict, result: dict, 
     (training, validation, normalization, test splits), whose hashes the
     tracking job tags its run with."""
     model_meta = json.loads((Path(model_dir) / "method.json").read_text())
+    training_log = json.loads((Path(model_dir) / "training_log.json").read_text())
     params = {"method": key.method, "variant": key.variant, "dataset": key.dataset,
               "train_block": key.block, "horizon": key.cell.p, "history": key.cell.h, "averaging": key.cell.averaging,
               "budget": context["budget"], "data_source": context["data_source"],
@@ -161,7 +203,8 @@ def write_model_record(record_path, key: ModelKey, context: dict, result: dict, 
         # evaluation (MLflow's Duration); a re-evaluated model gets a new
         # record, hence a new run, even when its numbers are the same (seeded)
         "started_at": model_meta.get("fit_started_at"),
-        "histories": training_curves(json.loads((Path(model_dir) / "training_log.json").read_text())),
+        "histories": _model_curves(training_log),
+        "candidates": candidate_runs(training_log),
         "evaluated_at": time.time(),
     })
 
@@ -223,19 +266,70 @@ def _saved_model(record: dict) -> str | None:
     return None
 
 
-def _log_records(uri: str, records: list[dict], names: list[str]) -> tuple[dict, dict]:
-    """Create the store and experiments, then log every record whose run is
-    not already there: ({experiment: id}, {key: run_id})."""
-    experiments = store.init_store(uri, connection.artifact_root(uri), names)
+def _parent_runs(uri: str, existing: dict, datasets: dict[str, str], results: str) -> dict[str, str]:
+    """{experiment: run id} of each experiment's parent run (key
+    store.PARENT_KEY): its FINISHED run where there is one, else a new one."""
+    parents = {}
+    for name, dataset in datasets.items():
+        key = store.PARENT_KEY.format(dataset=dataset)
+        kept = [run for run in existing.get(name, {}).get(key) or [] if store.is_finished(run)]
+        if kept:
+            parents[name] = kept[0].info.run_id
+            continue
+        note = (f"Every run of {dataset} in results tree {results}: the model runs, their rollouts and the "
+                f"report run are its children.")
+        parents[name] = run_log.log_parent_run(
+            uri, name, key, {"results_name": results, "dataset": dataset},
+            {"results_name": results, **run_log.standard_tags(f"{RULES_FILE}: rule track", note)},
+            run_name=f"{results} · {dataset}")
+        log.info("parent run of %s: %s", name, parents[name])
+    return parents
+
+
+#: a grid candidate's run key: its model run's key, then "#candidate" and the candidate
+CANDIDATE_KEY = "{key}#candidate{candidate}"
+
+
+def _log_candidates(uri: str, record: dict, model_run: str, existing: dict) -> None:
+    """A child run of the model run per grid candidate (or ensemble member)
+    of the record (record["candidates"], candidate_runs); one already there,
+    FINISHED and a child of this very model run, is kept."""
+    for candidate, run in (record.get("candidates") or {}).items():
+        key = CANDIDATE_KEY.format(key=record["key"], candidate=candidate)
+        old = [r for r in existing.get(key) or [] if store.is_finished(r)]
+        if old and old[0].data.tags.get(store.PARENT_TAG) == model_run:
+            continue
+        points = [point for curve in run["histories"].values() for point in curve]
+        start = record.get("started_at")
+        end = start + max(seconds for _, _, seconds in points) if start is not None and points else None
+        name = f"{record.get('run_name') or record['key']} · candidate {candidate}"
+        # the model run's source, commit and user, as the UI shows them
+        tags = {k: v for k, v in record["run_tags"].items() if k.startswith("mlflow.source.") or k == store.USER_TAG}
+        run_log.log_candidate_run(uri, record["experiment"], key, run["params"], {**tags, store.PARENT_TAG: model_run},
+                                  run_log.RunExtras(start_time=start, end_time=end, histories=run["histories"],
+                                                    run_name=name))
+
+
+def _log_records(uri: str, records: list[dict], datasets: dict[str, str], results: str) -> tuple[dict, dict, dict]:
+    """Create the store and experiments ({name: dataset}) and each one's
+    parent run, then log every record whose run is not already there, as a
+    child of its experiment's parent: ({experiment: id}, {key: run_id},
+    {dataset: parent run id})."""
+    experiments = store.init_store(uri, connection.artifact_root(uri), list(datasets))
     log.info("MLflow store %s ready: %s", connection.redact(uri), experiments)
     existing = {name: store.keyed_runs(uri, name) for name in experiments}
-    runs, logged = {}, 0
+    parents = _parent_runs(uri, existing, datasets, results)
+    runs, logged, orphans = {}, 0, []
     for i, record in enumerate(records, 1):
         old, *others = existing.get(record["experiment"], {}).get(record["key"]) or [None]
+        parent = parents[record["experiment"]]
         # only a FINISHED run of this very record counts: a run left RUNNING
         # by a killed job (or FAILED) is replaced, and deleted with the others
         if old is not None and store.is_finished(old) and old.data.tags.get(RECORD_TAG) == record["digest"]:
             runs[record["key"]] = old.info.run_id
+            if old.data.tags.get(store.PARENT_TAG) != parent:   # its parent run was logged anew
+                orphans.append((old.info.run_id, parent))
+            _log_candidates(uri, record, old.info.run_id, existing.get(record["experiment"], {}))
             if others:
                 # a kept run's siblings (RUNNING from a killed job, or an older run a
                 # killed replacement did not delete) would leave the key two runs
@@ -244,16 +338,22 @@ def _log_records(uri: str, records: list[dict], names: list[str]) -> tuple[dict,
                          len(others))
             continue
         runs[record["key"]] = run_log.log_model_run(
-            uri, record["experiment"], record["key"], record["params"], record["metrics"], record["run_tags"],
+            uri, record["experiment"], record["key"], record["params"], record["metrics"],
+            {**record["run_tags"], store.PARENT_TAG: parent},
             record["artifacts"], start_time=record.get("started_at"), end_time=record.get("evaluated_at"),
             histories=record.get("histories"), datasets=record["datasets"], pyfunc_model=_saved_model(record),
             model_name=record.get("model_name"), input_example=record.get("input_example"),
             run_name=record.get("run_name"))
+        _log_candidates(uri, record, runs[record["key"]], existing.get(record["experiment"], {}))
         logged += 1
         if logged % 20 == 0:
             log.info("logged %d runs (%d of %d records read)", logged, i, len(records))
+    for parent in set(parents.values()):
+        run_log.set_parent(uri, [run_id for run_id, of in orphans if of == parent], parent)
+    if orphans:
+        log.info("%d kept runs made children of their experiment's new parent run", len(orphans))
     log.info("%d runs logged, %d unchanged", logged, len(runs) - logged)
-    return experiments, runs
+    return experiments, runs, {datasets[name]: run_id for name, run_id in parents.items()}
 
 
 def _warn_credentials(uri: str) -> None:
@@ -309,14 +409,14 @@ def track_models(records, runs, tracking: dict, results_name: str, datasets: lis
         return
     uri = connection.tracking_uri(tracking.get("uri"))
     _warn_credentials(uri)
-    names = [experiment_name(results_name, d) for d in datasets]
+    names = {experiment_name(results_name, d): d for d in datasets}
     result, failed = _tracked(uri, tracking, f"{len(loaded)} model records",
-                              lambda: _log_records(uri, loaded, names))
+                              lambda: _log_records(uri, loaded, names, results_name))
     content = {"uri": connection.redact(uri), "results_name": results_name}
     if failed is not None:
-        content.update(failed=failed, experiments={}, runs={})
+        content.update(failed=failed, experiments={}, runs={}, parents={})
     else:
-        content.update(experiments=result[0], runs=result[1])
+        content.update(experiments=result[0], runs=result[1], parents=result[2])
     write_json(runs, content)
 
 
@@ -358,12 +458,18 @@ def _report_note(config: dict, correlation: dict) -> str:
             f"each finding's verdict (finding.*).")
 
 
+def parent_runs(runs_path) -> dict[str, str]:
+    """{dataset: parent run id} that track wrote to runs.json ({} where it logged none)."""
+    return dict(json.loads(Path(runs_path).read_text()).get("parents") or {})
+
+
 def track_report(outputs: dict, config: dict, correlations: list[dict], found, manifest_path=None,
-                 figures: dict | None = None) -> None:
+                 figures: dict | None = None, parents: dict | None = None) -> None:
     """One report run per dataset: the report, tables, figures ({key:
     {dataset: path}}, every figure the aggregate rule declares) and data
     manifest as artifacts; tau and each finding's verdict (finding.a1, ... and finding.a1.all, ...)
-    as params. Writes outputs["run"] ({uri (redacted), datasets, runs}) in
+    as params; a child of the dataset's parent run where track logged one
+    (parents: {dataset: run id}, records.parent_runs). Writes outputs["run"] ({uri (redacted), datasets, runs}) in
     any case: a tracking failure adds {"failed": "<one line>"} and logs one
     warning line; tracking.enabled false writes {"disabled": true} and
     imports no MLflow."""
@@ -389,10 +495,12 @@ def track_report(outputs: dict, config: dict, correlations: list[dict], found, m
                       "kendall_tau_low": corr["low"], "kendall_tau_high": corr["high"],
                       **{finding_param(key, label_set): verdict for key, label_set, verdict
                          in zip(verdicts["id"], verdicts["label_set"], verdicts["verdict"])}}
+            parent = {store.PARENT_TAG: parents[corr["dataset"]]} if corr["dataset"] in (parents or {}) else {}
             runs[corr["dataset"]] = run_log.log_report_run(
-                uri, experiment_name(results_name(config), corr["dataset"]), f"report/{corr['dataset']}",
-                files, params, {"data_source": config["data"]["source"], "git_commit": git_commit(),
-                                **run_log.standard_tags(f"{RULES_FILE}: rule aggregate", _report_note(config, corr))})
+                uri, experiment_name(results_name(config), corr["dataset"]),
+                store.REPORT_KEY.format(dataset=corr["dataset"]), files, params,
+                {"data_source": config["data"]["source"], "git_commit": git_commit(), **parent,
+                 **run_log.standard_tags(f"{RULES_FILE}: rule aggregate", _report_note(config, corr))})
             log.info("report run for %s: %s", corr["dataset"], runs[corr["dataset"]])
         return runs
 

@@ -291,3 +291,28 @@ def log_report_run(
     """Log the report's run (replacing any earlier one with ``key``): its
     ``files`` as artifacts, plus params and tags; return its run id."""
     return _log_keyed_run(uri, experiment_name, key, "report", params, {}, tags, files)
+
+
+def log_parent_run(uri: str, experiment_name: str, key: str, params: Mapping, tags: Mapping,
+                   run_name: str) -> str:
+    """Log an experiment's parent run (run type "results", replacing any
+    earlier one with ``key``): the run every model run and the report run of
+    the experiment are children of (tag store.PARENT_TAG); return its run id."""
+    return _log_keyed_run(uri, experiment_name, key, "results", params, {}, tags, {}, RunExtras(run_name=run_name))
+
+
+def set_parent(uri: str, run_ids, parent_id: str) -> None:
+    """Make the runs ``run_ids`` children of ``parent_id`` (kept runs whose
+    parent run was logged anew)."""
+    client = connection._client(uri)
+    for run_id in run_ids:
+        connection._with_retries(lambda: client.set_tag(run_id, store.PARENT_TAG, parent_id),
+                                 f"setting the parent of {run_id}")
+
+
+def log_candidate_run(uri: str, experiment_name: str, key: str, params: Mapping, tags: Mapping,
+                      extras: RunExtras) -> str:
+    """Log one grid candidate's (or ensemble member's) run, a child of its
+    model run (tags carry store.PARENT_TAG): its params and training curves
+    (extras.histories), replacing any earlier run with ``key``; return its run id."""
+    return _log_keyed_run(uri, experiment_name, key, "candidate", params, {}, tags, {}, extras)

@@ -36,7 +36,14 @@ from transdyn.tracking import connection
 log = logging.getLogger(__name__)
 
 KEY_TAG = "transdyn.key"
-RUN_TYPE_TAG = "transdyn.run_type"   # "model" or "report"
+RUN_TYPE_TAG = "transdyn.run_type"   # "model", "report" or "results" (a parent run)
+#: MLflow's tag of a child run: its parent's run id (the UI nests the child under it)
+PARENT_TAG = "mlflow.parentRunId"
+#: the key of an experiment's parent run: one per results tree and dataset,
+#: every model run and the report run its children
+PARENT_KEY = "results/{dataset}"
+#: the report run's key of a dataset (records.track_report logs it)
+REPORT_KEY = "report/{dataset}"
 NONFINITE_TAG = "transdyn.nonfinite_metrics"
 #: MLflow's own tags, which its UI shows as a run's Source, Created by and
 #: Description (mlflow.utils.mlflow_tags); "LOCAL": a process on this machine
@@ -74,9 +81,10 @@ HEADLINE = {"iid": "iid.angle", "transfer": "transfer.angle"}
 #: the experiment's description (its mlflow.note.content): what a run is and
 #: which of its metrics to show, as the runs table shows none unasked
 EXPERIMENT_NOTE = (
-    "One run per trained model, named like 'nn p10 h1 raw · real b0' (method, horizon p, history h, raw or "
-    "averaged actions, data variant, training block; the stable key is its tag transdyn.key), and one report "
-    "run. The links `make ui` prints open the runs table with the metrics "
+    "One parent run per results tree (named like 'emulator · Sines'; expand it with the + left of its name) "
+    "and, as its children, one run per trained model, named like 'nn p10 h1 raw · real b0' (method, horizon p, "
+    "history h, raw or averaged actions, data variant, training block; the stable key is its tag "
+    "transdyn.key), and one report run. The links `make ui` prints open the runs table with the metrics "
     f"{HEADLINE['iid']} and {HEADLINE['transfer']} (else add them under Columns): the mean absolute angle "
     "error (rad, eq. 2) on the training block's test rollouts and its mean over the other blocks' (transfer); "
     "the per-split errors are test_iid.mae.angle, test_transfer_1.mae.velocity and so on. Each model run's "

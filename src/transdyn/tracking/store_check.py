@@ -19,21 +19,18 @@ from typing import Mapping
 from transdyn.core.files import write_atomically
 from transdyn.tracking import connection, store
 
-#: the report run's key of a dataset (records.track_report logs it)
-REPORT_KEY = "report/{dataset}"
-
-
-def _claimed_runs(path) -> dict | None:
+def _claimed_runs(path, field: str = "runs") -> dict | None:
     """The runs a runs.json / report_run.json says were logged ({name: run
-    id}); None when the file is missing, or says tracking failed or was off
-    (an outage is re-logged on the user's word: RELOG_ADVICE)."""
+    id}; field "parents": runs.json's parent runs, {dataset: run id}); None
+    when the file is missing, or says tracking failed or was off (an outage
+    is re-logged on the user's word: RELOG_ADVICE)."""
     try:
         content = json.loads(Path(path).read_text())
     except (OSError, ValueError):
         return None
     if content.get("failed") or content.get("disabled"):
         return None
-    return dict(content.get("runs") or {})
+    return dict(content.get(field) or {})
 
 
 def _active_keyed_runs(db: Path, experiments: list[str]) -> list[tuple[str, str, str]]:
@@ -134,10 +131,12 @@ def check_store(tracking_cfg: Mapping, records: Mapping[str, str | os.PathLike],
                     f"against {runs_path}")
         if claimed is None and not rows:
             return None
-        named = {**(claimed or {}), **{REPORT_KEY.format(dataset=d): run_id for d, run_id in reported.items()}}
+        parents = _claimed_runs(runs_path, "parents") or {}
+        named = {**(claimed or {}), **{store.REPORT_KEY.format(dataset=d): run_id for d, run_id in reported.items()},
+                 **{store.PARENT_KEY.format(dataset=d): run_id for d, run_id in parents.items()}}
         # records missing or newer than runs.json: Snakemake reruns track for them anyway
         lacks = _what_lacks(rows, considered, set(records) - set(considered), named,
-                            {REPORT_KEY.format(dataset=d) for d in datasets})
+                            {store.REPORT_KEY.format(dataset=d) for d in datasets})
     if not lacks:
         return None
     message = (f"transdyn: the MLflow store {db} {', '.join(lacks)}: track reruns (then aggregate) "
