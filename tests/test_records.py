@@ -16,7 +16,7 @@ from transdyn.evaluation.findings import FINDING_COLUMNS
 from transdyn.reporting import assemble, outputs
 from transdyn.core import grid
 from transdyn.core.grid import ModelKey
-from transdyn.tracking import connection, run_log, store, ui_links
+from transdyn.tracking import connection, curves, run_log, store, ui_links
 from transdyn.tracking import records as run_records
 
 
@@ -315,14 +315,14 @@ def test_tracking_off_imports_no_mlflow_and_the_report_says_so(tmp_path, monkeyp
 def test_training_curves_from_a_grid_search_log():
     log = [dict(candidate=c, epoch=e, train_loss=1.0 / (e + 1 + c), val_loss=2.0 / (e + 1), seconds=0.5, lr=1e-3 * (c + 1))
            for c in (0, 1) for e in range(3)]
-    curves = run_records.training_curves(log)
+    found = curves.training_curves(log)
     # lr is constant within a candidate: a hyper-parameter, not a curve
-    assert sorted(curves) == ["training.train_loss.candidate0", "training.train_loss.candidate1",
-                              "training.val_loss.candidate0", "training.val_loss.candidate1"]
-    assert curves["training.val_loss.candidate1"] == [(0, 2.0, 0.5), (1, 1.0, 1.0), (2, 2.0 / 3, 1.5)]
-    single = run_records.training_curves([dict(step=50, elbo=1.0), dict(step=100, elbo=3.0), dict(stage="done")])
+    assert sorted(found) == ["training.train_loss.candidate0", "training.train_loss.candidate1",
+                             "training.val_loss.candidate0", "training.val_loss.candidate1"]
+    assert found["training.val_loss.candidate1"] == [(0, 2.0, 0.5), (1, 1.0, 1.0), (2, 2.0 / 3, 1.5)]
+    single = curves.training_curves([dict(step=50, elbo=1.0), dict(step=100, elbo=3.0), dict(stage="done")])
     assert single == {"training.elbo": [(50, 1.0, 0.0), (100, 3.0, 0.0)]}
-    assert run_records.training_curves([dict(windows=10, seconds=0.1)]) == {}   # a closed-form fit has no curve
+    assert curves.training_curves([dict(windows=10, seconds=0.1)]) == {}   # a closed-form fit has no curve
 
 
 def test_a_record_s_training_curve_becomes_a_metric_history(tmp_path, monkeypatch):
@@ -444,8 +444,8 @@ def test_grid_candidates_are_child_runs_of_their_model_run(tmp_path, monkeypatch
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     log = [dict(candidate=c, epoch=e, val_loss=2.0 / (e + 1 + c), seconds=0.5, lr=1e-3 * (c + 1))
            for c in (0, 1) for e in range(3)]
-    assert run_records.candidate_runs(log[:3]) == {}          # one candidate: the model run's own curves
-    candidates = run_records.candidate_runs(log)
+    assert curves.candidate_runs(log[:3]) == {}          # one candidate: the model run's own curves
+    candidates = curves.candidate_runs(log)
     assert candidates["1"] == {"histories": {"training.val_loss": [(0, 1.0, 0.5), (1, 2.0 / 3, 1.0), (2, 0.5, 1.5)]},
                                "params": {"candidate": "1", "lr": 0.002}}
     path = _record(tmp_path, "real/Sines/b0/nn/p1_h1_raw", 0.1)

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from transdyn.core.revision import git_commit
-from transdyn.tracking import connection, provenance, run_log, store, ui_links
+from transdyn.tracking import connection, curves, provenance, run_log, store, ui_links
 from transdyn.evaluation.evaluate import errors_by_metric, split_kind
 from transdyn.core.files import write_json
 from transdyn.core.grid import ModelKey, block_tag, experiment_name, results_name
@@ -89,77 +89,6 @@ def run_note(key: ModelKey, context: dict, model_meta: dict, metrics: dict) -> s
     return " ".join(parts)
 
 
-#: training-log fields that index an entry rather than measure it
-_CURVE_INDEX = ("candidate", "member", "epoch", "step", "phase", "seconds")
-
-
-def _candidate_groups(training_log: list) -> dict:
-    """{grid candidate (None: the only one): its log entries with an int "epoch" or "step"}, in log order."""
-    groups: dict = {}
-    for entry in training_log:
-        step = entry.get("epoch", entry.get("step"))
-        if isinstance(step, int):
-            groups.setdefault(entry.get("candidate"), []).append(entry)
-    return groups
-
-
-def _curves(entries: list) -> tuple[dict, dict]:
-    """({"training.<field>": [(step, value, seconds since the fit began), ...]}, {field: value})
-    of one candidate's entries: a numeric field that changes along them is a
-    curve, one that stays constant a hyper-parameter of the candidate."""
-    elapsed = np.cumsum([float(e.get("seconds", 0.0)) for e in entries])
-    curves, constants = {}, {}
-    for field in entries[0]:
-        values = [e.get(field) for e in entries]
-        numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
-        if field in _CURVE_INDEX or not numeric:
-            continue
-        if len(set(values)) < 2:
-            constants[field] = values[0]
-            continue
-        curves[f"training.{field}"] = [(int(e.get("epoch", e.get("step"))), float(v), float(t))
-                                       for e, v, t in zip(entries, values, elapsed)]
-    return curves, constants
-
-
-def training_curves(training_log: list) -> dict[str, list[tuple[int, float, float]]]:
-    """A method's training log as metric histories for MLflow's charts:
-    {"training.<field>": [(step, value, seconds since the fit began), ...]}.
-
-    Entries with an "epoch" or "step" are points; a numeric field that
-    changes along the curve is a curve (one that stays constant is a
-    hyper-parameter of the candidate); with several grid candidates each
-    gets its own curves, "training.<field>.candidate<k>". Seconds are the
-    running sum of the entries' "seconds" where they have one."""
-    groups = _candidate_groups(training_log)
-    curves = {}
-    for candidate, entries in groups.items():
-        suffix = "" if len(groups) == 1 else f".candidate{candidate}"
-        curves.update({f"{name}{suffix}": points for name, points in _curves(entries)[0].items()})
-    return curves
-
-
-def _model_curves(training_log: list) -> dict:
-    """The model run's own curves: the one candidate's; none where several
-    candidates are child runs (candidate_runs)."""
-    return {} if len(_candidate_groups(training_log)) > 1 else training_curves(training_log)
-
-
-def candidate_runs(training_log: list) -> dict[str, dict]:
-    """{candidate: {"histories": its curves, "params": its constant fields}}
-    of a log with several grid candidates (or ensemble members,
-    "<member>.<candidate>"): each is a child run of the model run in MLflow;
-    {} for one candidate, whose curves the model run holds itself."""
-    groups = _candidate_groups(training_log)
-    if len(groups) < 2:
-        return {}
-    out = {}
-    for candidate, entries in groups.items():
-        curves, constants = _curves(entries)
-        out[str(candidate)] = {"histories": curves, "params": {"candidate": str(candidate), **constants}}
-    return out
-
-
 def write_model_record(record_path, key: ModelKey, context: dict, result: dict, model_dir, errors_path,
                        data: dict | None = None) -> Path:
     """The record of one evaluated model's run, for `track_models`.
@@ -203,8 +132,8 @@ def write_model_record(record_path, key: ModelKey, context: dict, result: dict, 
         # evaluation (MLflow's Duration); a re-evaluated model gets a new
         # record, hence a new run, even when its numbers are the same (seeded)
         "started_at": model_meta.get("fit_started_at"),
-        "histories": _model_curves(training_log),
-        "candidates": candidate_runs(training_log),
+        "histories": curves.model_curves(training_log),
+        "candidates": curves.candidate_runs(training_log),
         "evaluated_at": time.time(),
     })
 
@@ -292,7 +221,7 @@ CANDIDATE_KEY = "{key}#candidate{candidate}"
 
 def _log_candidates(uri: str, record: dict, model_run: str, existing: dict) -> None:
     """A child run of the model run per grid candidate (or ensemble member)
-    of the record (record["candidates"], candidate_runs); one already there,
+    of the record (record["candidates"], curves.candidate_runs); one already there,
     FINISHED and a child of this very model run, is kept."""
     for candidate, run in (record.get("candidates") or {}).items():
         key = CANDIDATE_KEY.format(key=record["key"], candidate=candidate)
