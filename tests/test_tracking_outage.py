@@ -50,7 +50,7 @@ def _free_port() -> int:
 def _record(root: Path, key: str, angle: float, n_files: int = 0) -> Path:
     """A model run record as the evaluate job writes it, with real artifacts
     (``n_files`` extra files in the model folder make its upload slow)."""
-    variant, dataset, method, cell = key.split("/")
+    variant, dataset, _, method, cell = key.split("/")
     model = root / "models" / key
     model.mkdir(parents=True)
     (model / "method.json").write_text("{}")
@@ -74,7 +74,7 @@ def _record(root: Path, key: str, angle: float, n_files: int = 0) -> Path:
 
 
 def _records(root: Path, n: int) -> list[Path]:
-    return [_record(root, f"real/Sines/nn/p{i + 1}_h1_raw", 0.1 * (i + 1)) for i in range(n)]
+    return [_record(root, f"real/Sines/b0/nn/p{i + 1}_h1_raw", 0.1 * (i + 1)) for i in range(n)]
 
 
 def _track(records, runs_path: Path, uri: str, **cfg) -> tuple[dict, float]:
@@ -90,8 +90,8 @@ def _warnings(caplog) -> list[str]:
 
 def _assert_failed(tracked: dict, caplog, what: str) -> None:
     """runs.json and the log of a track job that could not track."""
-    assert set(tracked) == {"uri", "results_name", "failed", "experiments", "runs"}
-    assert tracked["experiments"] == {} and tracked["runs"] == {} and what in tracked["failed"]
+    assert set(tracked) == {"uri", "results_name", "failed", "experiments", "runs", "parents"}
+    assert tracked["experiments"] == {} and tracked["runs"] == {} == tracked["parents"] and what in tracked["failed"]
     assert "\n" not in tracked["failed"]
     failures = [w for w in _warnings(caplog) if "MLflow tracking failed" in w]
     assert len(failures) == 1, _warnings(caplog)
@@ -125,10 +125,12 @@ def _sqlite_store(template_db: Path, root: Path) -> str:
     return uri
 
 
-def _runs_of(uri: str, view=ViewType.ALL) -> list:
+def _runs_of(uri: str, view=ViewType.ALL, run_type: str = "model") -> list:
+    """The experiment's runs of one type: the model runs (or the parent run, "results")."""
     client = MlflowClient(uri)
     experiment = client.get_experiment_by_name(EXPERIMENT)
-    return client.search_runs([experiment.experiment_id], run_view_type=view, max_results=1000)
+    runs = client.search_runs([experiment.experiment_id], run_view_type=view, max_results=1000)
+    return [r for r in runs if r.data.tags.get("transdyn.run_type") == run_type]
 
 
 # ------------------------------------------------------------ no server
@@ -192,6 +194,9 @@ def test_a_corrupt_store_fails_nothing_and_a_repaired_one_logs_every_record(tmp_
     runs = _runs_of(uri)
     assert sorted(r.info.run_id for r in runs) == sorted(tracked["runs"].values())
     assert all(r.info.status == "FINISHED" for r in runs)
+    [parent] = _runs_of(uri, run_type="results")     # the experiment's one parent run, every model run its child
+    assert tracked["parents"] == {"Sines": parent.info.run_id}
+    assert {r.data.tags["mlflow.parentRunId"] for r in runs} == {parent.info.run_id}
     print(f"corrupt store: track gave up after {elapsed:.2f} s")
 
 
@@ -228,7 +233,7 @@ def _artifact_dir(db: Path, run_id: str) -> Path:
 def test_a_track_job_killed_mid_upload_leaves_no_run_that_counts(tmp_path, template_db):
     uri = _sqlite_store(template_db, tmp_path)
     db = connection.sqlite_path(uri)
-    records = [_record(tmp_path, "real/Sines/nn/p1_h1_raw", 0.1, n_files=40000)]
+    records = [_record(tmp_path, "real/Sines/b0/nn/p1_h1_raw", 0.1, n_files=40000)]
     child = subprocess.Popen([sys.executable, "-c", KILLED_TRACK, uri, str(tmp_path / "killed.json"),
                               *map(str, records)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
@@ -255,7 +260,7 @@ def test_a_track_job_killed_mid_upload_leaves_no_run_that_counts(tmp_path, templ
     tracked, _ = _track(records, tmp_path / "runs.json", uri)
     runs = _runs_of(uri)
     assert [r.info.status for r in runs] == ["FINISHED"] and runs[0].info.run_id != half
-    assert tracked["runs"] == {"real/Sines/nn/p1_h1_raw": runs[0].info.run_id}
+    assert tracked["runs"] == {"real/Sines/b0/nn/p1_h1_raw": runs[0].info.run_id}
     assert not _half_logged(db)
     print(f"killed after {len(uploaded)} of 40000 artifact files; the rerun replaced the half-logged run")
 
@@ -282,7 +287,7 @@ def test_credentials_never_reach_runs_json_the_report_or_the_log(tmp_path, caplo
     # links, even from a runs.json written with the raw URI
     raw = tmp_path / "raw_runs.json"
     raw.write_text(json.dumps({"uri": uri, "results_name": LABEL, "experiments": {EXPERIMENT: "1"},
-                               "runs": {"real/Sines/nn/p1_h1_raw": "abc"}}))
+                               "runs": {"real/Sines/b0/nn/p1_h1_raw": "abc"}}))
     [(_, link)] = run_records.links(raw, "http://127.0.0.1:5000")
     assert link.startswith("http://127.0.0.1:") and "@" not in link
     written = (tmp_path / "runs.json").read_text() + outputs["run"].read_text() + link + caplog.text
@@ -449,7 +454,7 @@ def test_basic_auth_server_login_refusal_outage_and_recovery(auth_server, tmp_pa
     caplog.clear()
     capsys.readouterr()
     secret_uri = server.uri.replace("http://", f"http://admin:{server.password}@")
-    records.append(_record(tmp_path / "records", "sim/Sines/nn/p1_h1_raw", 0.5))
+    records.append(_record(tmp_path / "records", "sim/Sines/b0/nn/p1_h1_raw", 0.5))
     tracked, _ = _track(records, tmp_path / "runs.json", secret_uri)
     assert "failed" not in tracked and len(tracked["runs"]) == N_SERVER_RECORDS + 1
     shown = capsys.readouterr()
@@ -457,6 +462,6 @@ def test_basic_auth_server_login_refusal_outage_and_recovery(auth_server, tmp_pa
     _login(monkeypatch, server.password)
     for run in _runs_of(server.uri):   # nor in what MLflow holds
         written += json.dumps({**run.data.params, **run.data.tags, "name": run.info.run_name})
-    assert server.password not in written and "sim/Sines/nn/p1_h1_raw" in written
+    assert server.password not in written and "sim/Sines/b0/nn/p1_h1_raw" in written
     with capsys.disabled():
         print("\n" + "\n".join(timings))
