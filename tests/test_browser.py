@@ -191,9 +191,14 @@ def test_the_printed_url_opens_the_runs_table(mlflow_ui, store, smoke_data):
     parent = runs["results/Sines"]
     assert parent.info.run_name == "emulator · Sines" and parent.info.run_name in text, text[:2000]
     assert RUN_NAME.findall(text) == ["nn p10 h1 raw · real b0"], text[:2000]   # the description's example only
-    children = {run.info.run_name for key, run in runs.items() if key != "results/Sines"}
+    kinds = {key: run.data.tags["transdyn.run_type"] for key, run in runs.items()}
+    children = {run.info.run_name for key, run in runs.items() if kinds[key] in ("model", "report")}
     assert all(run.data.tags["mlflow.parentRunId"] == parent.info.run_id for key, run in runs.items()
-               if key != "results/Sines")
+               if kinds[key] in ("model", "report"))
+    # a grid model's candidates (here the ensembles' members) are children of its model run
+    members = {key: run for key, run in runs.items() if kinds[key] == "candidate"}
+    assert members and all(run.data.tags["mlflow.parentRunId"] == runs[key.split("#")[0]].info.run_id
+                           for key, run in members.items())
     # expanded by a click: the table renders the rows in view (virtualized): many, each a child of this store
     listed = _expanded_run_names(url, parent.info.run_name, smoke_data / "results/screenshots/mlflow-runs.png")
     assert listed[0] == parent.info.run_name and len(listed) >= 11, listed

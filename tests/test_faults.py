@@ -450,11 +450,17 @@ def _check_store_matches(workdir: Path, keys: list[str]) -> None:
     _check_runs(runs, keys)
     active = {r.data.tags["transdyn.key"]: r.info.run_id for r in runs if r.info.lifecycle_stage == "active"}
     tracked = json.loads((workdir / RUNS_JSON).read_text())
-    assert tracked["runs"] == {k: v for k, v in active.items() if k not in ("report/Sines", "results/Sines")}
+    assert tracked["runs"] == {k: v for k, v in active.items()
+                               if k not in ("report/Sines", "results/Sines") and "#candidate" not in k}
     assert json.loads((workdir / REPORT_RUN).read_text())["runs"] == {"Sines": active["report/Sines"]}
     assert tracked["parents"] == {"Sines": active["results/Sines"]}     # the one parent run, every run its child
     assert {r.data.tags.get("mlflow.parentRunId") for r in runs if r.info.lifecycle_stage == "active"
-            and r.data.tags["transdyn.key"] != "results/Sines"} == {active["results/Sines"]}
+            and r.data.tags["transdyn.run_type"] in ("model", "report")} == {active["results/Sines"]}
+    # an ensemble's members: children of their model run, one FINISHED run each
+    members = [r for r in runs if r.info.lifecycle_stage == "active" and r.data.tags["transdyn.run_type"] == "candidate"]
+    assert all(r.info.status == "FINISHED" and r.data.tags["mlflow.parentRunId"]
+                           == active[r.data.tags["transdyn.key"].split("#")[0]] for r in members)
+    assert len({r.data.tags["transdyn.key"] for r in members}) == len(members)
     html = (workdir / "results/emulator/report.html").read_text()
     assert sorted(set(re.findall(r"/runs/([0-9a-f]{32})", html))) == sorted(tracked["runs"].values())
 

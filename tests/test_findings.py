@@ -246,6 +246,9 @@ def test_a_claim_whose_interval_contains_the_threshold_is_inconclusive(claim):
     found = verdicts(**CASES[claim][2])
     assert found.loc[claim, "verdict"] == INCONCLUSIVE, found.loc[claim, ["value", "note"]].to_dict()
     assert "not shown converged" not in found.loc[claim, "note"]
+    if claim == "d1":   # the note names the cells whose tests decide it: neither side of 1.2x
+        assert re.search(r"undecided, the ratio's test clearing 1.2x neither way: \S+ p\d+ \(1\.\d\dx\)",
+                         found.loc[claim, "note"]), found.loc[claim, "note"]
 
 
 def test_d3_fails_on_identical_orderings_and_is_inconclusive_when_only_unconverged_pairs_reverse():

@@ -12,7 +12,7 @@ import pandas as pd
 import pytest
 
 from transdyn.cli import main
-from transdyn.evaluation.findings import markdown
+from transdyn.evaluation.findings import INCONCLUSIVE, markdown
 from transdyn.data.fingerprint import MODULES
 from transdyn.reporting import results_doc
 from transdyn.reporting.results_doc import answer, digests, git_reader, results_markdown, stale_digests
@@ -85,9 +85,32 @@ def test_the_committed_page_is_current():
     """docs/results.md was made from a run of this checkout's default config,
     emulator code and data: a change to any of them needs a new run."""
     page = ROOT / "docs" / "results.md"
-    if "<!-- digests:" not in page.read_text():
-        pytest.skip("docs/results.md predates the digest record: regenerate it from the default run")
+    assert "<!-- digests:" in page.read_text(), "docs/results.md records no digests: regenerate it"
     assert stale_digests(page) == []
+
+
+#: a copy of the published default run's findings and convergence tables (the run docs/results.md shows)
+DEFAULT_RUN = ROOT / "tests" / "data" / "default_run"
+
+
+def test_on_the_default_run_every_model_is_converged_and_the_guard_decides_nothing():
+    """The convergence guard idle on the published run: every model shown
+    converged, so no row on the paper's methods is inconclusive for
+    convergence; an inconclusive row is one whose interval (or whose cells'
+    tests) clear the threshold neither way, as its note or value says."""
+    convergence = pd.read_csv(DEFAULT_RUN / "convergence.csv")
+    assert (convergence["converged"] == convergence["models"]).all() and convergence["models"].sum() == 158 + 82   # models, rollouts
+    found = pd.read_csv(DEFAULT_RUN / "findings.csv").fillna("")
+    paper = found[found["label_set"] == "paper"].set_index("id")
+    assert len(paper) == 11 and not paper["note"].str.contains("not shown converged").any()
+    inconclusive = paper[paper["verdict"] == INCONCLUSIVE]
+    assert sorted(inconclusive.index) == ["a1", "d1"]
+    for claim, row in inconclusive.iterrows():
+        assert re.search(r"the interval \[[^]]+\] contains", row["note"]) or re.search(r"\b\d+ undecided", row["value"]), \
+            (claim, row["value"], row["note"])
+    # the page shows these very tables
+    text = (ROOT / "docs" / "results.md").read_text()
+    assert all(f"| {row.dataset} | {claim} |" in text for claim, row in paper.iterrows())
 
 
 def test_the_answer_is_read_off_the_tables():

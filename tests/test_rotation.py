@@ -4,6 +4,7 @@ name the right blocks, and the rotation summary ranks each block apart."""
 
 import copy
 import re
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -14,6 +15,7 @@ from smoke_run import snakemake  # tests/ is on pytest's sys.path
 from test_splits import CHANNELS, SMALL, decode, labelled_recording
 
 from transdyn.core.config import ConfigError, check_consistency, load_config
+from transdyn.core import paths as paths_module
 from transdyn.plan import model_keys
 from transdyn.data import recordings
 from transdyn.data.splits import rotation_splits, split_indices, write_splits
@@ -48,6 +50,10 @@ def test_a_blocks_training_split_holds_exactly_its_rollouts(tmp_path):
     paths = write_splits(full_path, tmp_path / "splits", "Toy", SMALL, train_blocks=(2,),
                          names=("training_b2", "validation_b2"))
     assert set(paths) == {"training_b2", "validation_b2"}          # only these are written
+    # write_splits spells the file names itself (data/splits.py is code the data digest covers);
+    # core.paths.split_file, which the split stage checks them against, spells them the same
+    assert {split: Path(path) for split, path in paths.items()} == {
+        split: paths_module.split_file(tmp_path / "splits", "Toy", split) for split in paths}
     assert sorted(p.name for p in (tmp_path / "splits").glob("*.npz")) == ["Toy_training_b2.npz",
                                                                            "Toy_validation_b2.npz"]
     for split, expected in (("training_b2", [17, 18, 19, 20]), ("validation_b2", [16])):

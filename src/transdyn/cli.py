@@ -33,7 +33,8 @@ from transdyn.core.layout import expected_rollouts
 from transdyn.core.revision import git_commit
 from transdyn.data.acquire import acquire_recording
 from transdyn.data.recordings import load_recording
-from transdyn.data.splits import split_file, split_names
+from transdyn.core.paths import split_file
+from transdyn.data.splits import split_names
 from transdyn.evaluation.findings import markdown
 from transdyn.experiments import ablation
 from transdyn.reporting.results_doc import write_results_doc

@@ -108,14 +108,15 @@ def rule_name(method):
 # cpus_per_task give it more, and transdyn.core.threads holds numpy, torch and
 # TensorFlow to it) and declares the memory it peaks at, so that
 # `snakemake -j2 --resources mem_mb=N` keeps the jobs running at once within N.
-# The peaks are the largest max_rss of each rule's benchmark files in a default
-# run on the emulator (2 cores), rounded up with a third to spare; docs/operations.md
-# ("Memory") says which run measured each.
+# The peaks are the largest max_rss of each rule's benchmark files in the
+# fresh-clone default run of 957985c on the emulator (2 cores), with a third to
+# spare (bench/bench_memory.py's suggestion); split_block, which the default does
+# not run, is an estimate.
 MEM_MB = {
-    "acquire": 1200, "twin": 1200, "split": 800, "split_block": 800, "normalize": 400, "data_figures": 1200,
-    "manifest": 400, "train_linear": 1300, "train_linear_sgd": 1000, "train_nn": 1800, "train_nn_ensemble": 1800,
-    "train_svgp": 2200, "train_eql": 700, "train_sysid_cad": 800, "train_sysid_ls": 800, "train_sysid_lmi": 800,
-    "evaluate": 1000, "rollout": 700, "shift": 800, "track": 1000, "aggregate": 1500,
+    "acquire": 1200, "twin": 1100, "split": 800, "split_block": 800, "normalize": 400, "data_figures": 1200,
+    "manifest": 200, "train_linear": 1400, "train_linear_sgd": 900, "train_nn": 1800, "train_nn_ensemble": 1900,
+    "train_svgp": 2200, "train_eql": 700, "train_sysid_cad": 300, "train_sysid_ls": 400, "train_sysid_lmi": 400,
+    "evaluate": 1000, "rollout": 700, "shift": 800, "track": 400, "aggregate": 600,
 }
 #: a rule MEM_MB does not list (a method a user added)
 DEFAULT_MEM_MB = 2000

@@ -63,6 +63,11 @@ def parse(template: str, path) -> dict | None:
     return match.groupdict() if match else None
 
 
+def split_file(out_dir, dataset: str, split: str) -> Path:
+    """The file of one split in out_dir: SPLIT's file name, ``{dataset}_{split}.npz``."""
+    return Path(out_dir) / fill(SPLIT.rsplit("/", 1)[1], dataset=dataset, split=split)
+
+
 def model_dir_key(model_dir) -> ModelKey:
     """The key of a model directory (MODEL below any results tree)."""
     fields = parse(MODEL, model_dir)

@@ -19,7 +19,8 @@ from typing import Mapping
 from transdyn.core.layout import expected_rollouts
 from transdyn.data import acquire
 from transdyn.data.recordings import DEFAULT_MAX_BYTES, RecordingError, load_recording
-from transdyn.data.splits import split_file, split_names
+from transdyn.core.paths import split_file
+from transdyn.data.splits import split_names
 
 log = logging.getLogger(__name__)
 

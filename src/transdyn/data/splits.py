@@ -139,11 +139,6 @@ def split_recording(arrays: dict, layout: dict, train_blocks=(0,), names=None) -
     }
 
 
-def split_file(out_dir, dataset: str, split: str) -> Path:
-    """The file of one split in out_dir: ``{dataset}_{split}.npz`` (core.paths.SPLIT's name)."""
-    return Path(out_dir) / f"{dataset}_{split}.npz"
-
-
 def write_splits(full_path, out_dir, dataset: str, layout: dict, train_blocks=(0,), names=None) -> dict[str, Path]:
     """Write `{out_dir}/{dataset}_{split}.npz` for every split of a `_full`
     file, with the rotation's training and validation splits of
@@ -172,5 +167,5 @@ def write_splits(full_path, out_dir, dataset: str, layout: dict, train_blocks=(0
             "n_prefix": int(layout["n_prefix"]),
             "source_metadata": source_metadata,
         }
-        paths[split] = save_recording(split_file(out_dir, dataset, split), arrays, metadata=metadata)
+        paths[split] = save_recording(out_dir / f"{dataset}_{split}.npz", arrays, metadata=metadata)
     return paths

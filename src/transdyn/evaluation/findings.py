@@ -607,7 +607,7 @@ def claim_d1(ev: Evidence, label_set: str) -> Row:
     above, short, below = (inference.holm([c[k] for c in cells]) for k in ("p_above", "p_short", "p_below"))
     unconverged = set(ev.unconverged(labels))
     support = undecided = 0
-    lower, not_substantial = [], []
+    lower, not_substantial, unclear = [], [], []
     for cell, pa, ps, pb in zip(cells, above, short, below):
         name = f"{cell['label']} p{cell['p']} ({cell['ratio']:.2f}x)"
         if cell["label"] in unconverged:
@@ -620,6 +620,7 @@ def claim_d1(ev: Evidence, label_set: str) -> Row:
             not_substantial.append(name)
         else:
             undecided += 1
+            unclear.append(name)
     n = len(cells)
     verdict = FAILS if lower else _by_fraction(support, undecided, n, D1_MIN_FRACTION)
     ratios = np.array([c["ratio"] for c in cells])
@@ -628,6 +629,9 @@ def claim_d1(ev: Evidence, label_set: str) -> Row:
              f"min {ratios.min():.2f}")
     notes = [f"transfer below iid: {', '.join(lower[:6])}" if lower else "",
              f"not substantially higher: {', '.join(not_substantial[:6])}" if not_substantial else "",
+             # the cells whose tests clear neither side of the threshold decide an inconclusive verdict
+             f"undecided, the ratio's test clearing {D1_MIN_RATIO:g}x neither way: {', '.join(unclear[:6])}"
+             + (f" and {len(unclear) - 6} more" if len(unclear) > 6 else "") if unclear else "",
              f"undecided as not shown converged: {_names(unconverged)}" if unconverged else ""]
     return Row(value, verdict, support / n, (support + undecided) / n, "; ".join(n_ for n_ in notes if n_),
                support / n)

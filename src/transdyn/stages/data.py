@@ -7,7 +7,7 @@ import logging
 from pathlib import Path
 
 from transdyn.core.grid import Cell
-from transdyn.core.paths import declared_as_written
+from transdyn.core.paths import declared_as_written, split_file
 from transdyn.data import recordings, release, windows
 from transdyn.data import splits as data_splits   # `splits`: the split rule's output
 from transdyn.data.twin import write_twin
@@ -34,9 +34,9 @@ def twin(recording, npz, dataset: str, data: dict, twin_options: dict, dt: float
 
 def _splits_dir(declared, dataset: str, names) -> Path:
     """The folder of a rule's declared split files, which must be exactly
-    the files of the splits `names` there (data_splits.split_file)."""
+    the files of the splits `names` there (core.paths.split_file)."""
     out_dir = Path(next(iter(declared))).parent
-    declared_as_written(declared, [data_splits.split_file(out_dir, dataset, name) for name in names], "splits")
+    declared_as_written(declared, [split_file(out_dir, dataset, name) for name in names], "splits")
     return out_dir
 
 
