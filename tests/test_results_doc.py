@@ -108,8 +108,9 @@ def test_on_the_default_run_every_model_is_converged_and_the_guard_decides_nothi
     for claim, row in inconclusive.iterrows():
         assert re.search(r"the interval \[[^]]+\] contains", row["note"]) or re.search(r"\b\d+ undecided", row["value"]), \
             (claim, row["value"], row["note"])
-    # the page shows these very tables
+    # the page shows these very tables, and says what its intervals cover
     text = (ROOT / "docs" / "results.md").read_text()
+    assert "**Intervals** resample the test rollouts only" in text
     assert all(f"| {row.dataset} | {claim} |" in text for claim, row in paper.iterrows())
 
 

@@ -130,6 +130,9 @@ def _header(run: Path, paths: dict, convergence: pd.DataFrame) -> list[str]:
              f"- **Tables built at commit** {report_commit(paths['report'])}; **models evaluated at** {trained}",
              f"- **Convergence:** {shown} of {total} models shown converged (the rest decide nothing: "
              "their claims are inconclusive)",
+             "- **Intervals** resample the test rollouts only: each label is one trained model (one training "
+             "seed), so the spread between training runs is not in them (resampling seeds too would cost "
+             "3 trainings of the deciding labels, beyond this run's budget)",
              f"- **Digests** (at {f'commit {at}' if at else 'the checkout that wrote this page'}): "
              + ", ".join(f"{name} `{value}`" for name, value in stamp.items())
              + ". A test fails when the checkout's differ: then rerun the default and regenerate the page.",
