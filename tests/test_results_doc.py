@@ -26,7 +26,7 @@ def test_the_page_of_the_smoke_run_is_its_tables(smoke_data, tmp_path):
     found = pd.read_csv(run / "tables" / "findings.csv")
     assert markdown(found, "paper") in text and markdown(found, "all") in text
     ranks = pd.read_csv(run / "tables" / "average_ranks.csv")
-    assert text.index("## The answer\n\n" + "\n".join(answer(found, ranks))) < text.index("- **Data:**")
+    assert text.index("## The answer\n\n" + "\n".join(answer(found, ranks, "emulator"))) < text.index("- **Data:**")
     assert "- **Budget:** smoke" in text
     assert "These results come from the lab emulator, not the real robot." in text
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
@@ -127,9 +127,11 @@ def test_the_answer_is_read_off_the_tables():
                                     "the interval [0.2, 0.9] contains 0.95", "", ""],
                               estimate=[2.0, 0.9, 0.6, 0.1, 0.4], low=[1.5, 0.8, 0.2, 0.0, 0.12],
                               high=[3.0, 1.0, 0.9, 0.2, 0.61]))
-    assert answer(found, ranks) == [
-        "On Sines (real robot data, the paper's methods), **nn-his1** ranks best on iid data (average rank 1.25, "
+    assert answer(found, ranks, "edmond") == [
+        "On Sines (real robot data; the paper's methods), **nn-his1** ranks best on iid data (average rank 1.25, "
         "best in 98% of the bootstrap resamples) and **linear-sgd-his10** on transfer data (1.10, 96%). Kendall's "
         "tau between the iid and transfer orderings is 0.40 [0.12, 0.61]. Of the paper's 5 claims, 2 hold, 1 does "
         "not hold and 2 are inconclusive (1 because a model not shown converged decides them, 1 because the "
         "evidence clears its threshold neither way)."]
+    assert answer(found, ranks, "emulator")[0].startswith(
+        "On Sines (the real variant: the lab emulator's recordings, not the robot's; the paper's methods), ")

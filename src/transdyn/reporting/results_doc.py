@@ -164,10 +164,16 @@ def _verdict_counts(rows: pd.DataFrame) -> str:
             f"and {open_n} {'is' if open_n == 1 else 'are'} inconclusive{why}{untestable}")
 
 
-def answer(found: pd.DataFrame, ranks: pd.DataFrame) -> list[str]:
+#: what the real variant's recordings are, per data source (the emulator's stand in for the robot)
+REAL_VARIANT = {"emulator": "the real variant: the lab emulator's recordings, not the robot's"}
+
+
+def answer(found: pd.DataFrame, ranks: pd.DataFrame, source: str) -> list[str]:
     """The page's opening: per dataset, the best label on iid and on transfer
     with P(best), tau between the two orderings (claim d3's), and how the
-    paper's claims came out; every number read from the run's tables."""
+    paper's claims came out; every number read from the run's tables.
+    source: the run's data source (data.source), which says what "real" is."""
+    real = REAL_VARIANT.get(source, "real robot data")
     lines = []
     for dataset, part in ranks[ranks["label_set"] == "paper"].groupby("dataset"):
         rows = found[(found["label_set"] == "paper") & (found["dataset"] == dataset)]
@@ -182,7 +188,7 @@ def answer(found: pd.DataFrame, ranks: pd.DataFrame) -> list[str]:
         tau = (f" Kendall's tau between the iid and transfer orderings is {d3['estimate'].iloc[0]:.2f} "
                f"[{d3['low'].iloc[0]:.2f}, {d3['high'].iloc[0]:.2f}]." if len(d3) and pd.notna(d3["low"].iloc[0])
                else "")
-        lines.append(f"On {dataset} (real robot data, the paper's methods), {best}.{tau} Of the paper's "
+        lines.append(f"On {dataset} ({real}; the paper's methods), {best}.{tau} Of the paper's "
                      f"{len(rows)} claims, {_verdict_counts(rows)}.")
     return lines
 
@@ -194,7 +200,8 @@ def results_markdown(run) -> str:
     found, ranks = pd.read_csv(paths["findings"]), pd.read_csv(paths["ranks"])
     convergence, rotation = pd.read_csv(paths["convergence"]), pd.read_csv(paths["rotation"])
     parts = _header(run, paths, convergence)
-    parts[3:3] = ["## The answer", "", *answer(found, ranks), ""]
+    source = json.loads(paths["manifest"].read_text()).get("data_source", "")
+    parts[3:3] = ["## The answer", "", *answer(found, ranks, source), ""]
     parts += ["", "## Findings on the paper's methods", "", findings_markdown(found, "paper"),
               "", "## Findings on every label (sensitivity)", "", findings_markdown(found, "all")]
     for dataset, part in ranks[ranks["label_set"] == "paper"].groupby("dataset"):
