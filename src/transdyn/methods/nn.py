@@ -379,14 +379,20 @@ class NeuralNetworkEnsemble(Method):
         self.members_ = [Method.load(directory / f"member_{k}") for k in range(int(self.hyperparameters["n_members"]))]
 
 
+def _nn_hyperparameters() -> dict[str, inspect.Parameter]:
+    """nn's hyper-parameters: its constructor's parameters but self and seed."""
+    return {name: p for name, p in inspect.signature(NeuralNetwork.__init__).parameters.items()
+            if name not in ("self", "seed")}
+
+
 def member_hyperparameters(given: dict) -> dict:
     """An ensemble member's hyper-parameters: `given`, and nn's defaults for
     the others (a name nn does not take is refused, naming it)."""
-    parameters = inspect.signature(NeuralNetwork.__init__).parameters
-    unknown = sorted(set(given) - set(parameters) | set(given) & {"self", "seed"})
+    parameters = _nn_hyperparameters()
+    unknown = sorted(set(given) - set(parameters))
     if unknown:
         raise TypeError(f"nn-ensemble: {unknown[0]!r} is not a hyper-parameter of nn (nor n_members, stacked)")
-    return {name: given.get(name, p.default) for name, p in parameters.items() if name not in ("self", "seed")}
+    return {name: given.get(name, p.default) for name, p in parameters.items()}
 
 
 def _ensemble_signature() -> inspect.Signature:
@@ -394,8 +400,7 @@ def _ensemble_signature() -> inspect.Signature:
     what inspect.signature (the registry, the config validation) reads."""
     own = [p for p in inspect.signature(NeuralNetworkEnsemble.__init__).parameters.values()
            if p.kind is not inspect.Parameter.VAR_KEYWORD]
-    members = [p.replace(kind=inspect.Parameter.KEYWORD_ONLY)
-               for name, p in inspect.signature(NeuralNetwork.__init__).parameters.items() if name not in ("self", "seed")]
+    members = [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in _nn_hyperparameters().values()]
     return inspect.Signature(own + members)
 
 
