@@ -92,6 +92,28 @@ def test_job_arguments_passes_the_named_fields_and_the_derived_ones():
                                                      output={"errors": "e"}))
 
 
+@pytest.mark.parametrize("text", ["real/Sines/b3/nn/p10_h1_raw", "sim/GPs/b0/rec-sysid-ls/p100_h1_avg",
+                                  "lab/Sines/b0/nn/p10_h1_raw", "real/Circles/b0/nn/p10_h1_raw",
+                                  "real/Sines/3/nn/p10_h1_raw", "real/Sines/b0/n n/p10_h1_raw",
+                                  "real/Sines/b0/nn/p10_h1", "real/Sines/b0/nn/p10_h1_raw/x", "real/Sines/b0//p1_h1_raw"])
+def test_a_model_key_parses_exactly_where_the_path_parser_reads_a_model_directory(text):
+    """The two readers of a key (ModelKey.parse of the key, paths.model_dir_key
+    of a path ending in it) accept and refuse the same texts, and agree."""
+    from transdyn.core.grid import ModelKey
+    from transdyn.core.paths import model_dir_key
+
+    try:
+        from_path = model_dir_key(f"results/emulator/models/{text}")
+    except ValueError:
+        from_path = None
+    try:
+        parsed = ModelKey.parse(text)
+    except ValueError as error:
+        assert from_path is None and str(error).startswith(f"model key {text!r}: expected")
+        return
+    assert parsed == from_path and parsed.path == text
+
+
 LAYERS = ("core", "data", "methods", "evaluation", "tracking", "reporting", "experiments")
 TOP = ("transdyn.plan", "transdyn.stages", "transdyn.cli")
 

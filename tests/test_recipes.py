@@ -172,3 +172,82 @@ def test_the_search_runs_recipe_tabulates_one_methods_errors_across_cells(smoke_
             continue   # the smoke grid's rotation block: the same cells again, checked through b0
         errors, _ = load_errors(results / "errors" / f"{key}.npz")
         assert any(abs(value - errors["test_iid"]["mae/angle"].mean()) < 1e-9 for value in row["iid"]), key
+
+
+def _reference_overlay(tmp_path: Path, reference_file: Path) -> Path:
+    """The recipe's overlay, its reference pointed at reference_file."""
+    block = yaml.safe_load(_blocks("yaml")[3])
+    assert block["reference"] == "docs/reference/emulator-default.npz" and list(block["methods"]) == ["mean-change"]
+    overlay = tmp_path / "my-method.yaml"
+    overlay.write_text(yaml.safe_dump({**block, "reference": str(reference_file)}))
+    return overlay
+
+
+@pytest.mark.workflow
+def test_the_reference_recipe_ranks_a_new_method_against_a_smoke_reference(smoke_data, tmp_path):
+    """docs/extending.md's recipe on the smoke grid: the smoke run exported as
+    a reference by the recipe's command, a new method added, and a fresh run
+    that trains only it, ranks it beside the reference's rows and says so."""
+    import shlex
+    import time
+
+    import pandas as pd
+
+    repo = _copy_of_the_checkout(tmp_path / "repo")
+    module = _blocks("python")[0]
+    (repo / "src/transdyn/methods/mean_change.py").write_text(module)
+    env = {**os.environ, "PYTHONPATH": str(repo / "src")}
+    command = shlex.split(_blocks("bash")[0].strip())
+    assert command[:3] == ["transdyn", "reference", "export"]
+    # written beside this test's files, not into the shared smoke tree
+    reference_file = tmp_path / command[command.index("--out") + 1]
+    command[command.index("--out") + 1] = str(reference_file)
+    exported = subprocess.run([sys.executable, "-m", "transdyn.cli", *command[1:], "--configfile", str(SMOKE)],
+                              cwd=smoke_data, env=env, capture_output=True, text=True)
+    assert exported.returncode == 0, exported.stdout + exported.stderr
+    overlay = _reference_overlay(tmp_path, reference_file)
+    work = tmp_path / "work"
+    snakemake = [str(Path(sys.executable).parent / "snakemake"), "--configfile", str(SMOKE), str(overlay),
+                 "--directory", str(work), f"-j{os.cpu_count() or 1}"]
+    start = time.perf_counter()
+    run = subprocess.run(snakemake, cwd=repo, env=env, capture_output=True, text=True)
+    seconds = time.perf_counter() - start
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    stats = (run.stdout + run.stderr).split("Job stats:")[1].split("\n\n")[0]   # Snakemake's table of jobs per rule
+    jobs = dict(re.findall(r"^(\w+)\s+(\d+)$", stats, flags=re.M))
+    trained = {rule: int(n) for rule, n in jobs.items() if rule.startswith("train_")}
+    assert trained == {"train_mean_change": 16}, jobs          # 2 variants x 2 p x 2 inputs x 2 blocks
+    print(f"ranked one new method against the smoke reference in {seconds:.0f} s")
+    tables = work / "results" / "emulator" / "tables"
+    ranks = pd.read_csv(tables / "average_ranks.csv")
+    assert {"mean-change-his1", "nn-his1", "svgp-his1", "sysid-ls"} <= set(ranks["label"])
+    # the reference's rows are the smoke run's own: their summary rows are its, number for number
+    mine, theirs = (pd.read_csv(folder / "summary.csv") for folder in (tables, smoke_data / "results/emulator/tables"))
+    baseline = mine[~mine["label"].str.contains("mean-change")].reset_index(drop=True)
+    pd.testing.assert_frame_equal(baseline, theirs.reset_index(drop=True))
+    page = (work / "results" / "emulator" / "report.html").read_text()
+    assert "Rows read from the reference (not trained in this run)" in page
+    assert f"are read from the reference {reference_file}" in page
+    report_run = yaml.safe_load((work / "results" / "emulator" / "mlflow" / "report_run.json").read_text())
+    import mlflow
+
+    mlflow.set_tracking_uri(report_run["uri"])
+    params = mlflow.get_run(report_run["runs"]["Sines"]).data.params
+    assert params["reference"] == str(reference_file) and "mean-change" not in params["reference.methods"]
+
+
+@pytest.mark.workflow
+def test_the_reference_recipe_refuses_a_reference_of_other_data_before_any_job(tmp_path):
+    """The published default's reference under the smoke layout: refused at
+    start, in one line naming the data digest, and nothing written."""
+    overlay = tmp_path / "reference.yaml"
+    overlay.write_text(yaml.safe_dump({"reference": yaml.safe_load(_blocks("yaml")[3])["reference"]}))
+    work = tmp_path / "work"
+    run = subprocess.run([str(Path(sys.executable).parent / "snakemake"), "-s", str(ROOT / "Snakefile"),
+                          "--configfile", str(SMOKE), str(overlay), "--directory", str(work), "-j1", "-n"],
+                         cwd=ROOT, capture_output=True, text=True)
+    assert run.returncode != 0
+    output = run.stdout + run.stderr
+    assert re.search(r"config key 'reference': \S+emulator-default.npz: its data digest \w{12} differs from this "
+                     r"run's \w{12}", output), output[-2000:]
+    assert not (work / "results").exists()

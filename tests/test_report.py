@@ -102,7 +102,7 @@ def test_report_has_contents_how_to_read_captions_and_its_script(tmp_path):
 
 
 def test_every_output_is_declared_once_with_its_caption():
-    from transdyn.core.config import REPO_ROOT
+    from transdyn.core.revision import REPO_ROOT
     from transdyn.reporting import outputs
 
     keys = [o.key for o in outputs.OUTPUTS]

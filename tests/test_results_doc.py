@@ -15,7 +15,9 @@ from transdyn.cli import main
 from transdyn.evaluation.findings import INCONCLUSIVE, markdown
 from transdyn.data.fingerprint import MODULES
 from transdyn.reporting import results_doc
-from transdyn.reporting.results_doc import answer, digests, git_reader, results_markdown, stale_digests
+from transdyn.core import revision
+from transdyn.core.revision import git_reader
+from transdyn.reporting.results_doc import answer, digests, results_markdown, stale_digests
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -64,7 +66,7 @@ def test_a_page_goes_stale_on_a_one_line_emulator_change_or_a_new_default(tmp_pa
         shutil.copyfile(ROOT / path, tmp_path / path)
     page = tmp_path / "results.md"
     page.write_text(f"# Results of one run\n<!-- digests: {json.dumps(digests(), sort_keys=True)} -->\n")
-    monkeypatch.setattr(results_doc, "REPO_ROOT", tmp_path)
+    monkeypatch.setattr(revision, "REPO_ROOT", tmp_path)
     assert stale_digests(page) == []
     config = tmp_path / results_doc.CONFIG_FILE
     config.write_text(config.read_text() + "# a comment changes nothing\n")

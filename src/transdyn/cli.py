@@ -9,6 +9,7 @@
     transdyn emulator-ablation --units groups --out results/emulator_ablation.md
     transdyn findings results/emulator/tables/findings.csv
     transdyn results-doc results/quick --out docs/results.md
+    transdyn reference export results/emulator --out docs/reference/emulator-default.npz
 
 Every subcommand takes --configfile (repeatable overlays over config.yaml).
 """
@@ -38,7 +39,7 @@ from transdyn.data.splits import split_names
 from transdyn.evaluation.findings import markdown
 from transdyn.experiments import ablation
 from transdyn.reporting.results_doc import write_results_doc
-from transdyn.tracking import connection, provenance, ui_links
+from transdyn.tracking import connection, provenance, reference, ui_links
 
 
 def _config(args) -> dict:
@@ -128,6 +129,16 @@ def _results_doc(args) -> None:
     print(write_results_doc(args.run, args.out))
 
 
+def _reference(args) -> None:
+    """`transdyn reference export RUN`: the run's models and rollouts (those its config scores) as one file."""
+    config = _config(args)
+    out = Path(args.out) if args.out else Path(args.run) / "reference.npz"
+    written = reference.export(args.run, out, config, plan.scored_keys(config))
+    held = reference.load(written)
+    print(f"{written}: {len(held.keys)} models and rollouts of {', '.join(sorted(held.methods))}, "
+          f"{written.stat().st_size / 1e6:.1f} MB, digests {held.header['digests']}")
+
+
 def _ui_links(args) -> None:
     """What `make ui` prints before it serves: where the runs are."""
     ui = args.ui or _config(args)["tracking"]["ui"]
@@ -194,6 +205,10 @@ def _parser() -> argparse.ArgumentParser:
     p = command("results-doc", _results_doc, "write docs/results.md from one run's tables (results/<name>/)")
     p.add_argument("run", help="the run's results tree, e.g. results/emulator")
     p.add_argument("--out", default="docs/results.md")
+    p = command("reference", _reference, "export a finished run's errors as a reference to rank new methods against")
+    p.add_argument("action", choices=["export"])
+    p.add_argument("run", help="the run's results tree, e.g. results/emulator")
+    p.add_argument("--out", default=None, help="the reference file (default: <run>/reference.npz)")
     p = command("ui-links", _ui_links, "print the MLflow UI's links to each experiment's runs table and models")
     p.add_argument("--db", default=str(connection.DEFAULT_DB), help="the sqlite store (default: %(default)s)")
     p.add_argument("--ui", default=None, help="where the UI serves (default: the config's tracking.ui)")

@@ -128,6 +128,14 @@ def recursive_keys(config: dict, method: str | None = None) -> list[tuple[ModelK
             for key in model_keys(config, method) if key.cell.p == 1 for p in recursive_horizons(config)]
 
 
+def scored_keys(config: dict, reference=None) -> list[ModelKey]:
+    """The key of every model and of every one-step model's recursive
+    rollouts the protocol scores, but those a reference holds
+    (tracking.reference.Reference.holds: its rows are read, not trained)."""
+    keys = model_keys(config) + [key for key, _ in recursive_keys(config)]
+    return [key for key in keys if reference is None or not reference.holds(key)]
+
+
 def train_priority(config: dict, key: ModelKey) -> int:
     """Snakemake's priority of a train job: the longest jobs start first, so a
     run does not end on one long job started last. A job's cost grows with

@@ -1,6 +1,9 @@
 # Default budget: the full protocol with reduced training budgets (docs/protocol.md, "Budgets").
 # smoke.yaml and paper.yaml overlay this file (snakemake --configfile ...).
 budget: default
+# reference: docs/reference/emulator-default.npz   # rank against a finished run's
+# models instead of training them again (docs/extending.md, "Rank your method
+# against the reference"); unset here: every method is trained
 
 data:
   # emulator (offline default: the lab emulator records both datasets) |

@@ -2,16 +2,36 @@
 from snakemake.logging import logger
 
 from transdyn.core.config import report_config, train_blocks
-from transdyn.plan import model_keys, recursive_horizons, recursive_keys, reused_model, train_priority, validate
+from transdyn.plan import model_keys, recursive_horizons, reused_model, scored_keys, train_priority, validate
 from transdyn.core.grid import CELL, DATASETS, VARIANTS, ModelKey, cells, experiment_name, results_name, role_blocks
 from transdyn.data.splits import SPLITS, rotation_splits, test_split, training_split, validation_split
 from transdyn.core import paths
 from transdyn.data.recordings import metadata_path
 from transdyn.data.fingerprint import recording_digest
 from transdyn.reporting import outputs
+from transdyn.tracking import reference as references
 from transdyn.tracking.store_check import check_store
 
 validate(config)
+
+
+def repository_path(path):
+    """A config path relative to the repository (absolute paths as they are)."""
+    return path if os.path.isabs(path) else os.path.join(workflow.basedir, path)
+
+
+def open_reference():
+    """The reference the config ranks against (config key reference), checked
+    against this run's protocol and digests before any job; None without one."""
+    if not config.get("reference"):
+        return None
+    held = references.load(repository_path(config["reference"]))
+    references.check_config(held, config)
+    return held
+
+
+# Its methods' rows are read from it: none of their models is trained or evaluated here.
+REFERENCE = open_reference()
 
 # Every output lives under R: results of different data (emulator, the real
 # release, a local copy) never share a tree, so they can never mix.
@@ -142,8 +162,9 @@ def train_priority_of(method):
 
 
 def model_dirs(method=None):
-    """Model directories of every (method, cell) the protocol allows."""
-    return [MODEL.format(**key.wildcards) for key in model_keys(config, method)]
+    """Model directories of every (method, cell) the protocol allows, but the reference's."""
+    return [MODEL.format(**key.wildcards) for key in model_keys(config, method)
+            if REFERENCE is None or not REFERENCE.holds(key)]
 
 
 def split_path(wildcards, split):
@@ -184,20 +205,20 @@ def training_split_file(wildcards):
     return split_path(wildcards, training_split(int(wildcards.block)))
 
 
-def scored_keys():
-    """The key of every model and of every one-step model's recursive rollouts to a horizon."""
-    return model_keys(config) + [key for key, _ in recursive_keys(config)]
-
-
 def errors_files(suffix=".npz"):
     """Errors file (or its MLflow run record, suffix .record.json) of every
-    model and of every one-step model's recursive rollouts."""
-    return [ERRORS.format(**key.wildcards) + suffix for key in scored_keys()]
+    model and of every one-step model's recursive rollouts this run scores."""
+    return [ERRORS.format(**key.wildcards) + suffix for key in scored_keys(config, REFERENCE)]
 
 
 def records_by_key():
     """{run key: its record} of every model and rollout (errors_files' records)."""
-    return {key.path: ERRORS.format(**key.wildcards) + ".record.json" for key in scored_keys()}
+    return {key.path: ERRORS.format(**key.wildcards) + ".record.json" for key in scored_keys(config, REFERENCE)}
+
+
+def reference_file():
+    """[the reference file] where the run ranks against one, else []."""
+    return [str(REFERENCE.path)] if REFERENCE else []
 
 
 # a one-step model's rollouts to every recursive horizon P, one job: errors
@@ -264,9 +285,7 @@ def convergence_check():
     """[the convergence check the report's table reads] (report.convergence_check,
     relative to the repository), or [] when the config names none."""
     path = config["report"].get("convergence_check")
-    if not path:
-        return []
-    return [path if os.path.isabs(path) else os.path.join(workflow.basedir, path)]
+    return [repository_path(path)] if path else []
 
 
 def report_outputs():

@@ -93,6 +93,8 @@ rule aggregate:
         manifest=MANIFEST,
         # bench_convergence's record: the 4x check beside each method's in-run verdicts
         check=convergence_check(),
+        # the reference whose methods' rows rank beside this run's (config key reference)
+        reference=reference_file(),
     output:
         reported("aggregate"),
     params:

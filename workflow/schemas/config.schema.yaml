@@ -35,6 +35,10 @@ $defs:
       amplitude: {$ref: "#/$defs/nonneg3"}
 
 properties:
+  reference:
+    description: "a reference (transdyn reference export results/<name>; a path relative to the repository): its methods' rows are read from it and rank beside this run's, which trains only the others; null or absent: none"
+    type: [string, "null"]
+
   budget:
     description: name of the budget, printed in the report next to every figure
     type: string

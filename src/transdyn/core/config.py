@@ -20,9 +20,6 @@ from transdyn.core.layout import block_size
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 DEFAULT_CONFIG = CONFIG_DIR / "config.yaml"
 SCHEMA = CONFIG_DIR / "config.schema.yaml"
-#: the checkout's root, for what only a checkout has (its git history:
-#: transdyn.reporting.results_doc); an installed package does not use it
-REPO_ROOT = Path(__file__).resolve().parents[3]
 
 
 class ConfigError(ValueError):

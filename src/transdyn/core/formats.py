@@ -10,6 +10,7 @@ FORMATS = {
     "errors": (1, "rerun the evaluate and rollout jobs: snakemake -j2 -R evaluate rollout"),
     "model": (2, "retrain it: snakemake -j2 -R train_<method>"),
     "normalization": (1, "rerun the normalize jobs: snakemake -j2 -R normalize"),
+    "reference": (1, "export it again: transdyn reference export results/<name>"),
 }
 
 

@@ -101,6 +101,7 @@ def block_tag(block: int) -> str:
 RUN_NAME = "{method} p{p} h{h} {avg} · {variant} b{block}"
 #: its MLflow logged model's name (MLflow refuses "/", ":", "." and "%" in one)
 MODEL_NAME = "{method}-p{p}-h{h}-{avg}-{variant}-b{block}"
+_KEY_PATTERN = re.compile(rf"({'|'.join(VARIANTS)})/({'|'.join(DATASETS)})/b(\d+)/([A-Za-z0-9_-]+)/(p\d+_h\d+_\w+)")
 
 
 @dataclass(frozen=True, order=True)
@@ -130,12 +131,15 @@ class ModelKey:
 
     @classmethod
     def parse(cls, text: str) -> "ModelKey":
-        """The inverse of `path`: "real/Sines/b0/nn/p10_h1_raw"."""
-        parts = str(text).split("/")
-        block = parts[2][1:] if len(parts) == 5 and parts[2].startswith("b") else ""
-        if not block.isdigit():
-            raise ValueError(f"model key {text!r}: expected {KEY}")
-        return cls(parts[0], parts[1], int(block), parts[3], Cell.from_name(parts[4]))
+        """The inverse of `path`: "real/Sines/b0/nn/p10_h1_raw"; as strict as
+        core.paths.parse of a path ending in it (a known variant and dataset,
+        a method name of letters, digits, "_" and "-")."""
+        match = _KEY_PATTERN.fullmatch(str(text))
+        if not match:
+            raise ValueError(f"model key {text!r}: expected {KEY} (variant {' or '.join(VARIANTS)}, "
+                             f"dataset {' or '.join(DATASETS)})")
+        variant, dataset, block, method, cell = match.groups()
+        return cls(variant, dataset, int(block), method, Cell.from_name(cell))
 
     @property
     def wildcards(self) -> dict:

@@ -1,9 +1,15 @@
-"""The code revision a result was made with: reports, errors files and MLflow runs name it."""
+"""The code revision a result was made with: reports, errors files and MLflow
+runs name it; the repository's files as they are, or as they were at a commit
+(the digests of what a published result rests on are taken there)."""
 
 from __future__ import annotations
 
 import subprocess
+from collections.abc import Callable
 from pathlib import Path
+
+#: the checkout's root, for what only a checkout has (its git history); an installed package does not use it
+REPO_ROOT = Path(__file__).resolve().parents[3]
 
 
 def git_commit(short: bool = True) -> str:
@@ -16,3 +22,18 @@ def git_commit(short: bool = True) -> str:
         return "unknown"
     commit = done.stdout.strip()
     return commit if done.returncode == 0 and commit else "unknown"
+
+
+def worktree_reader(path: str) -> bytes:
+    """A repository file's bytes in this checkout (path relative to its root)."""
+    return (REPO_ROOT / path).read_bytes()
+
+
+def git_reader(commit: str) -> Callable[[str], bytes]:
+    """A reader of repository files as they were at `commit` (git show)."""
+    def read(path: str) -> bytes:
+        done = subprocess.run(["git", "show", f"{commit}:{path}"], cwd=REPO_ROOT, capture_output=True, timeout=30)
+        if done.returncode:
+            raise FileNotFoundError(f"{path} at commit {commit}: {done.stderr.decode().strip()}")
+        return done.stdout
+    return read

@@ -10,6 +10,8 @@ block's own test rollouts, test_transfer_k block k's (column test_block).
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pandas as pd
 
@@ -40,14 +42,15 @@ def _data_of(meta: dict) -> str:
     return str(meta.get("results_name") or meta.get("data_source") or "unknown")
 
 
-def _loaded(paths):
-    """(path, errors, metadata) of each errors file, its model keys checked.
+def _loaded(paths, more=()):
+    """(path, errors, metadata) of each errors file, then of each of `more`
+    (already read: a reference's models, (name, errors, metadata)), its model
+    keys checked.
 
     Files evaluated on different data (the emulator's, the real release...)
     are refused: a table or ranking over both would compare nothing."""
     first = None
-    for path in paths:
-        errors, meta = load_errors(path)
+    for path, errors, meta in itertools.chain(((path, *load_errors(path)) for path in paths), more):
         _check_model_keys(path, meta)
         if first is None:
             first = (path, _data_of(meta))
@@ -274,9 +277,10 @@ def _model_table(loaded) -> pd.DataFrame:
     return frame
 
 
-def result_tables(paths) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
-    """error_table, model_table and reliability_table of the same files, each read once."""
-    loaded = list(_loaded(paths))
+def result_tables(paths, more=()) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+    """error_table, model_table and reliability_table of the same files (and
+    of `more`: (name, errors, metadata) read elsewhere, a reference's), each read once."""
+    loaded = list(_loaded(paths, more))
     return _error_table(loaded), _model_table(loaded), _reliability_table(loaded)
 
 

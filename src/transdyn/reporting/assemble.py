@@ -18,7 +18,7 @@ from transdyn.evaluation.label_sets import paper_rows
 from transdyn.evaluation.shift import SHIFT_COLUMNS
 from transdyn.core import benchmarks
 from transdyn.reporting import figures as plot, outputs as declared, report
-from transdyn.tracking import provenance, records
+from transdyn.tracking import provenance, records, reference as references
 
 log = logging.getLogger(__name__)
 
@@ -116,7 +116,7 @@ def _captions(captions: dict | None, config: dict) -> tuple[dict, dict]:
 
 
 def aggregate(errors, runs, outputs: dict, config: dict, manifest=None, captions=None, shift=(), check=(),
-              data_digest=None) -> None:
+              data_digest=None, reference=()) -> None:
     """rule aggregate: every output of reporting.outputs' aggregate entries,
     report.html last, then the report's MLflow run.
 
@@ -127,8 +127,14 @@ def aggregate(errors, runs, outputs: dict, config: dict, manifest=None, captions
     shift: the shift CSVs (rule shift); check: [bench_convergence's record]
     or [], whose 4x checks at this run's hyper-parameters and on its data
     (data_digest: fingerprint.recording_digest of the run's config) join
-    the convergence table."""
-    every_df, every_model, reliability = long_tables.result_tables(errors)
+    the convergence table; reference: [a reference (tracking.reference)
+    whose models rank beside this run's] or [], checked against the run's
+    data manifest before anything is written."""
+    held = _reference(list(reference), manifest)
+    if held is not None:   # the held methods' hyper-parameters are the reference's, not this config's
+        config = {**config, "methods": {**config["methods"], **{
+            name: {"hyperparameters": hp} for name, hp in held.header["methods"].items()}}}
+    every_df, every_model, reliability = long_tables.result_tables(errors, held.entries() if held else ())
     block = primary_block(config)
     df, models = every_df[every_df["block"] == block], every_model[every_model["block"] == block]
     results = [_dataset_results(df, models, d, outputs, config) for d in config["benchmark"]["datasets"]]
@@ -144,6 +150,9 @@ def aggregate(errors, runs, outputs: dict, config: dict, manifest=None, captions
     figure_files, table_frames = _shown(tables, shown, outputs, config)
     table_frames[report.UNCONVERGED_TITLE] = long_tables.unconverged_models(every_model)
     context = _context(runs, outputs, config, every_model, tables["findings"], correlations[0], captions)
+    if held is not None:
+        table_frames[report.REFERENCE_TITLE] = pd.DataFrame(references.held_rows(held))
+        context["reference_note"] = references.note(held, len(every_model))
     if manifest:
         data_manifest = provenance.load_manifest(manifest)
         table_frames[report.INPUTS_TITLE] = provenance.input_hashes_table(data_manifest)
@@ -153,7 +162,22 @@ def aggregate(errors, runs, outputs: dict, config: dict, manifest=None, captions
     report.write_report(outputs["report"], table_frames, figure_files, context)
     records.track_report(outputs, config, correlations, tables["findings"], manifest,
                          figures={output.key: outputs[output.key] for output in declared.figures()},
-                         parents=records.parent_runs(runs))
+                         parents=records.parent_runs(runs), params=references.params(held) if held else None)
+
+
+def _reference(paths: list, manifest):
+    """The reference of paths ([] or [one file]), its data files checked
+    against the run's manifest; None without one."""
+    if not paths:
+        return None
+    held = references.load(paths[0])
+    if not manifest:
+        raise references.ReferenceMismatch(f"{held.path}: a run ranked against a reference needs its data "
+                                           "manifest, to compare the data files")
+    references.check_files(held, provenance.load_manifest(manifest))
+    log.info("%d models and rollouts read from the reference %s (evaluated at %s)", len(held.keys), held.path,
+             ", ".join(held.commits))
+    return held
 
 
 def _context(runs, outputs: dict, config: dict, models, found, correlation: dict, captions) -> dict:

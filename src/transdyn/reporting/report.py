@@ -73,7 +73,7 @@ def _header(context: dict) -> dict:
                 budget=context.get("budget", "unknown"), source=_described(source),
                 emulator=EMULATOR_WARNING if source == "emulator" else None,
                 commit_label=Markup(COMMIT_LABEL), commit=context.get("git_commit") or git_commit(),
-                provenance=context.get("provenance_note"))
+                provenance=context.get("provenance_note"), reference=context.get("reference_note"))
 
 
 _VERDICT_CLASS = {HOLDS: "holds", FAILS: "fails", INCONCLUSIVE: "inconclusive", UNTESTABLE: "untestable"}
@@ -486,19 +486,20 @@ def budget_hyperparameters(config: dict) -> pd.DataFrame:
     """Every method's hyper-parameters in this budget beside the paper
     budget's (config.yaml with paper.yaml over it): method, hyper-parameter,
     value, paper, trimmed ("yes" where they differ)."""
-    paper = load_config(PAPER_OVERLAY)["methods"]
+    paper_methods = load_config(PAPER_OVERLAY)["methods"]
     rows = []
     for method, entry in config["methods"].items():
         mine = _flat(entry.get("hyperparameters") or {})
-        theirs = _flat((paper.get(method) or {}).get("hyperparameters") or {})
+        theirs = _flat((paper_methods.get(method) or {}).get("hyperparameters") or {})
         for name in [*mine, *(n for n in theirs if n not in mine)]:
-            value, reference = mine.get(name, UNSET), theirs.get(name, UNSET)
+            value, paper = mine.get(name, UNSET), theirs.get(name, UNSET)
             rows.append({"method": method, "hyper-parameter": name, "value": _value_text(value),
-                         "paper": _value_text(reference), "trimmed": "yes" if value != reference else ""})
+                         "paper": _value_text(paper), "trimmed": "yes" if value != paper else ""})
     return pd.DataFrame(rows, columns=["method", "hyper-parameter", "value", "paper", "trimmed"])
 
 
 INPUTS_TITLE = "Input data (sha256, size, origin; `transdyn verify` re-checks them)"
+REFERENCE_TITLE = "Rows read from the reference (not trained in this run)"
 UNCONVERGED_TITLE = ("Models not converged by the plateau rule (tail_improvement: relative fall of the best "
                      "validation loss over the last `patience` checks)")
 

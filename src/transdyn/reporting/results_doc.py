@@ -14,15 +14,14 @@ import hashlib
 import json
 import re
 import shutil
-import subprocess
 from collections.abc import Callable
 from pathlib import Path
 
 import pandas as pd
 import yaml
 
-from transdyn.core.config import REPO_ROOT
 from transdyn.core.files import write_atomically
+from transdyn.core.revision import git_reader, worktree_reader
 from transdyn.data.fingerprint import emulator_code_digest, recording_digest
 from transdyn.core.paths import MANIFEST
 from transdyn.evaluation.findings import FAILS, HOLDS, INCONCLUSIVE, UNTESTABLE
@@ -42,21 +41,6 @@ RANK_SHOWN = ("label", "iid_rank", "iid_low", "iid_high", "p_best_iid", "transfe
 DIGEST_NAMES = ("default config", "emulator code", "data")
 CONFIG_FILE = "workflow/config/config.yaml"   # in git: the file DEFAULT_CONFIG links to
 _STAMP = re.compile(r"<!-- digests: (\{.*?\}) -->")
-
-
-def worktree_reader(path: str) -> bytes:
-    """A repository file's bytes in this checkout (path relative to its root)."""
-    return (REPO_ROOT / path).read_bytes()
-
-
-def git_reader(commit: str) -> Callable[[str], bytes]:
-    """A reader of repository files as they were at `commit` (git show)."""
-    def read(path: str) -> bytes:
-        done = subprocess.run(["git", "show", f"{commit}:{path}"], cwd=REPO_ROOT, capture_output=True, timeout=30)
-        if done.returncode:
-            raise FileNotFoundError(f"{path} at commit {commit}: {done.stderr.decode().strip()}")
-        return done.stdout
-    return read
 
 
 def digests(read: Callable[[str], bytes] | None = None) -> dict[str, str | None]:

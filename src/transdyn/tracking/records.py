@@ -393,12 +393,13 @@ def parent_runs(runs_path) -> dict[str, str]:
 
 
 def track_report(outputs: dict, config: dict, correlations: list[dict], found, manifest_path=None,
-                 figures: dict | None = None, parents: dict | None = None) -> None:
+                 figures: dict | None = None, parents: dict | None = None, params: dict | None = None) -> None:
     """One report run per dataset: the report, tables, figures ({key:
     {dataset: path}}, every figure the aggregate rule declares) and data
     manifest as artifacts; tau and each finding's verdict (finding.a1, ... and finding.a1.all, ...)
     as params; a child of the dataset's parent run where track logged one
-    (parents: {dataset: run id}, records.parent_runs). Writes outputs["run"] ({uri (redacted), datasets, runs}) in
+    (parents: {dataset: run id}, records.parent_runs); params: more params of
+    every report run (the reference its rows came from). Writes outputs["run"] ({uri (redacted), datasets, runs}) in
     any case: a tracking failure adds {"failed": "<one line>"} and logs one
     warning line; tracking.enabled false writes {"disabled": true} and
     imports no MLflow."""
@@ -419,15 +420,15 @@ def track_report(outputs: dict, config: dict, correlations: list[dict], found, m
         runs = {}
         for corr in correlations:
             verdicts = found[found["dataset"] == corr["dataset"]]
-            params = {"budget": config["budget"], "data_source": config["data"]["source"],
-                      "results_name": results_name(config), "kendall_tau": corr["tau"],
-                      "kendall_tau_low": corr["low"], "kendall_tau_high": corr["high"],
-                      **{finding_param(key, label_set): verdict for key, label_set, verdict
-                         in zip(verdicts["id"], verdicts["label_set"], verdicts["verdict"])}}
+            run_params = {"budget": config["budget"], "data_source": config["data"]["source"],
+                          "results_name": results_name(config), "kendall_tau": corr["tau"],
+                          "kendall_tau_low": corr["low"], "kendall_tau_high": corr["high"],
+                          **{finding_param(key, label_set): verdict for key, label_set, verdict
+                             in zip(verdicts["id"], verdicts["label_set"], verdicts["verdict"])}, **(params or {})}
             parent = {store.PARENT_TAG: parents[corr["dataset"]]} if corr["dataset"] in (parents or {}) else {}
             runs[corr["dataset"]] = run_log.log_report_run(
                 uri, experiment_name(results_name(config), corr["dataset"]),
-                store.REPORT_KEY.format(dataset=corr["dataset"]), files, params,
+                store.REPORT_KEY.format(dataset=corr["dataset"]), files, run_params,
                 {"data_source": config["data"]["source"], "git_commit": git_commit(), **parent,
                  **run_log.standard_tags(f"{RULES_FILE}: rule aggregate", _report_note(config, corr))})
             log.info("report run for %s: %s", corr["dataset"], runs[corr["dataset"]])
