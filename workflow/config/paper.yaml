@@ -11,7 +11,7 @@ methods:
         layers: [2, 3, 4]
         units: [64, 128, 256, 512]
       batch_size: 512
-      max_epochs: 40        # reference settings files; the paper states none
+      max_epochs: 40        # the published code's settings files; the paper states none
       patience: 40          # reference: no early stopping (the best epoch is still kept)
       max_batches_per_epoch: null
       max_validation_windows: null
@@ -50,7 +50,7 @@ methods:
       weight_average: null
       division_threshold: 0.1
       batch_size: 512
-      adam_beta1: 0.4       # reference settings file
+      adam_beta1: 0.4       # the published code's settings file
       max_batches_per_epoch: null
       max_validation_windows: null
       cache_mb: 1024

@@ -49,7 +49,7 @@ if TYPE_CHECKING:
     from transdyn.methods._eql_network import EQLNetwork
 
 #: log(1 - 0.7) - log(0.7) = log(3/7) ~ -0.847: Louizos et al.'s initialisation
-#: log(1 - d) - log(d) with "drop rate" d = 0.7 (the reference setting). It
+#: log(1 - d) - log(d) with "drop rate" d = 0.7 (the published code's setting). It
 #: gives P(gate != 0) = sigmoid(log_alpha - beta log(-gamma/zeta)) ~ 0.68 and a
 #: deterministic gate of sigmoid(log_alpha) * 1.2 - 0.1 = 0.26 at the start.
 LOG_ALPHA_INIT = math.log(3.0 / 7.0)
@@ -70,7 +70,7 @@ class EquationLearner(TorchGridMethod):
         penalty; each phase ends earlier when its validation objective
         plateaus (patience, lr_factor, lr_cuts, min_delta: the plateau rule
         of methods/plateau.py, as for nn; patience >= the epochs: fixed-length
-        phases, as the reference code).
+        phases, as the published code).
       division_threshold: theta of the division units, the same in training
         and at test. Default 0.1, about Sahoo et al.'s annealed training
         threshold 1/sqrt(epoch + 1) after the paper's 40 epochs; with 1e-3 the
@@ -78,7 +78,7 @@ class EquationLearner(TorchGridMethod):
       log_alpha_init: initial log_alpha of every gate (default log(3/7)).
       batch_size, adam_beta1, max_batches_per_epoch, max_validation_windows,
       device, cache_mb, weight_average: as for nn (adam_beta1 0.4 in the
-      reference settings).
+      published code's settings).
     """
 
     support = Support(averaging=(True,))   # the paper's EQL averages

@@ -4,7 +4,7 @@ The network maps standardized inputs x = stats.scale_inputs(inputs) to the
 standardized change z = stats.scale_change(y_{t+p} - y_t); a prediction is
 y_t + stats.unscale_change(net(x)).
 
-Protocol (the paper, Sec. V.B a, and its reference code): minibatch Adam (paper batch 512); l2 penalty on the
+Protocol (the paper, Sec. V.B a, and its published code): minibatch Adam (paper batch 512); l2 penalty on the
 hidden layers' kernels; grid search over learning rate, l2, number of hidden
 layers and units per layer, each candidate early-stopped on the validation
 split, the one with the lowest validation MSE kept.
@@ -45,7 +45,7 @@ def build_mlp(input_dim: int, layers: int, units: int, output_dim: int) -> torch
 def hidden_kernel_l2(net: torch.nn.Sequential) -> torch.Tensor:
     """sum ||W||^2 over the hidden layers' kernels (not biases, not the output layer).
 
-    Keras' kernel_regularizer=l2(c) form, as in the reference implementation:
+    Keras' kernel_regularizer=l2(c) form, as in the paper's published implementation:
     loss = MSE + c * sum ||W||^2. With Adam this equals coupled weight decay
     of 2c on those kernels.
     """
@@ -63,7 +63,7 @@ class NeuralNetwork(TorchGridMethod):
     Hyper-parameters (config entry `methods: nn:`):
       grid: {lr, l2, layers, units} lists; the full product is searched.
         layers = number of hidden layers, as the paper words it (the
-        reference code's num_layers also counted the output layer);
+        published code's num_layers also counted the output layer);
         l2 = c in loss + c * sum ||W||^2 over the hidden kernels.
       batch_size: Adam minibatch size (paper 512).
       max_batches_per_epoch: null = full epoch, else a random subset of

@@ -12,7 +12,7 @@ forward to predict p steps ahead.
 Parameters theta (36,) follow `transdyn.data.robot`: 3 x 10 inertial parameters
 (about each joint frame's origin), 3 viscous, 3 Coulomb.
 
-Identification data (the paper's reference code): every training
+Identification data (the paper's published code): every training
 rollout's angles, velocities and applied torques u (the constrained torques,
 the model inputs) are smoothed in time (Gaussian, sigma 1 step), the
 accelerations are forward differences of the smoothed velocity, 10 % of each
