@@ -448,6 +448,10 @@ def test_grid_candidates_are_child_runs_of_their_model_run(tmp_path, monkeypatch
     candidates = curves.candidate_runs(log)
     assert candidates["1"] == {"histories": {"training.val_loss": [(0, 1.0, 0.5), (1, 2.0 / 3, 1.0), (2, 0.5, 1.5)]},
                                "params": {"candidate": "1", "lr": 0.002}}
+    # what a record holds, grouped once: several candidates are children only, one is the model run's own curves
+    assert curves.run_curves(log) == ({}, candidates)
+    one = curves.run_curves(log[:3])
+    assert one == (curves.training_curves(log[:3]), {}) and one[0]["training.val_loss"][0] == (0, 2.0, 0.5)
     path = _record(tmp_path, "real/Sines/b0/nn/p1_h1_raw", 0.1)
     record = json.loads(path.read_text())
     path.write_text(json.dumps({**record, "histories": {}, "run_name": "nn p1 h1 raw · real b0",

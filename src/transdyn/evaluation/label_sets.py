@@ -40,7 +40,7 @@ def family(method: str) -> str:
     """A registered method's family ("flexible", "rigid", "sysid", "other");
     "other" for a name no class is registered under (a recursive rollout's
     rec-<method>, a method of another checkout)."""
-    return methods.family(method) if method in methods.names() else "other"
+    return methods.family(method) if methods.is_registered(method) else "other"
 
 
 def paper_rows(frame):

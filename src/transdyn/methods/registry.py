@@ -82,6 +82,12 @@ def names() -> list[str]:
     return sorted(REGISTRY)
 
 
+def is_registered(name: str) -> bool:
+    """Whether a class is registered under `name` (the built-ins imported first)."""
+    import_builtins()
+    return name in REGISTRY
+
+
 def _unknown(name: str) -> KeyError:
     return KeyError(f"unknown method {name!r}; registered: {names()}")
 

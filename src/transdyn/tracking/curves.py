@@ -48,7 +48,10 @@ def training_curves(training_log: list) -> dict[str, list[tuple[int, float, floa
     hyper-parameter of the candidate); with several grid candidates each
     gets its own curves, "training.<field>.candidate<k>". Seconds are the
     running sum of the entries' "seconds" where they have one."""
-    groups = _candidate_groups(training_log)
+    return _all_curves(_candidate_groups(training_log))
+
+
+def _all_curves(groups: dict) -> dict:
     curves = {}
     for candidate, entries in groups.items():
         suffix = "" if len(groups) == 1 else f".candidate{candidate}"
@@ -56,10 +59,12 @@ def training_curves(training_log: list) -> dict[str, list[tuple[int, float, floa
     return curves
 
 
-def model_curves(training_log: list) -> dict:
-    """The model run's own curves: the one candidate's; none where several
-    candidates are child runs (candidate_runs)."""
-    return {} if len(_candidate_groups(training_log)) > 1 else training_curves(training_log)
+def run_curves(training_log: list) -> tuple[dict, dict]:
+    """(the model run's own curves, candidate_runs) of one log, grouped once:
+    one candidate's curves are the model run's; several candidates are child
+    runs, and the model run has none of its own."""
+    groups = _candidate_groups(training_log)
+    return ({}, _candidate_runs(groups)) if len(groups) > 1 else (_all_curves(groups), {})
 
 
 def candidate_runs(training_log: list) -> dict[str, dict]:
@@ -68,8 +73,10 @@ def candidate_runs(training_log: list) -> dict[str, dict]:
     "<member>.<candidate>"): each is a child run of the model run in MLflow;
     {} for one candidate, whose curves the model run holds itself."""
     groups = _candidate_groups(training_log)
-    if len(groups) < 2:
-        return {}
+    return _candidate_runs(groups) if len(groups) > 1 else {}
+
+
+def _candidate_runs(groups: dict) -> dict[str, dict]:
     out = {}
     for candidate, entries in groups.items():
         curves, constants = _curves(entries)

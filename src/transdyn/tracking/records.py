@@ -119,6 +119,7 @@ def write_model_record(record_path, key: ModelKey, context: dict, result: dict, 
     if recursive:
         # a recursive rollout: its model artifact is the one-step model it feeds back
         tags["recursive_of"] = str(result["metadata"]["recursive_of"])
+    histories, candidates = curves.run_curves(training_log)
     return write_json(record_path, {
         "key": key.path,
         "experiment": experiment_name(context["results_name"], key.dataset),
@@ -132,8 +133,8 @@ def write_model_record(record_path, key: ModelKey, context: dict, result: dict, 
         # evaluation (MLflow's Duration); a re-evaluated model gets a new
         # record, hence a new run, even when its numbers are the same (seeded)
         "started_at": model_meta.get("fit_started_at"),
-        "histories": curves.model_curves(training_log),
-        "candidates": curves.candidate_runs(training_log),
+        "histories": histories,
+        "candidates": candidates,
         "evaluated_at": time.time(),
     })
 
