@@ -243,3 +243,22 @@ def test_the_formatted_table_says_diverged_and_by_construction(table):
         "| (every unit on), no-change, mrad | 93.000 | 93.000 | 93.000 | 93.000 |",
         "| (every unit off), no-change, mrad | 98.000 | 98.000 | 98.000 | 98.000 |",
     ]
+
+
+@pytest.mark.parametrize(("layout", "n_training", "n_steps"), [("reduced", 6, 3000), ("config", 38, 15000)])
+def test_the_cli_layout_and_horizons_reach_the_recordings(monkeypatch, tmp_path, layout, n_training, n_steps):
+    """`--layout config` records at the config's own sizes (the release's), the
+    default at the reduced ones; `--horizons` are the horizons scored."""
+    from transdyn.cli import main
+
+    seen = {}
+
+    def rows(dataset, config, members, always, unit_orders, models, horizons, exact):
+        seen[dataset] = (config["layout"]["n_training"], config["layout"]["n_steps_recorded"], horizons, models)
+        return [ablation._row(dataset, ablation.ALL_ON, ("linear-his10", "iid", 10), error=0.001, baseline=0.01)]
+
+    monkeypatch.setattr(ablation, "_dataset_rows", rows)
+    monkeypatch.setattr(ablation, "page", lambda *args: "the page")   # the rows above are not a whole table
+    assert main(["emulator-ablation", "--units", "groups", "--orders", "10", "--datasets", "Sines", "--models",
+                 "linear-his10", "--horizons", "10", "--layout", layout, "--base", "rotor_inertia"]) == 0
+    assert seen == {"Sines": (n_training, n_steps, (10,), ("linear-his10",))}

@@ -102,7 +102,7 @@ def _verify(args) -> None:
 def _ablation(args) -> None:
     n_orders = None if args.orders == 0 else args.orders
     table = ablation.run(_config(args), args.units, n_orders, args.datasets, args.models or None, args.base,
-                         only=args.only or None)
+                         layout=ablation.LAYOUTS[args.layout], only=args.only or None, horizons=tuple(args.horizons))
     command = "transdyn " + " ".join(args.argv)
     title = f"per {args.units[:-1]}, base: {', '.join(args.base) or 'none'}"
     text = ablation.page({title: table}, command, git_commit(), datetime.date.today().isoformat())
@@ -198,6 +198,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="effects on in every recording, outside the attribution")
     p.add_argument("--only", nargs="+", default=[], metavar="UNIT",
                    help="attribute to these units only (the other effects stay on)")
+    p.add_argument("--layout", default="reduced", choices=sorted(ablation.LAYOUTS),
+                   help="reduced: 4 blocks of 3 test, 1 validation, 6 training rollouts of 2 s (default); "
+                        "config: the config's layout (the release's: 9, 3, 38 rollouts of 14 s)")
+    p.add_argument("--horizons", nargs="+", type=int, default=list(ablation.HORIZONS),
+                   help=f"the horizons p scored (default: {' '.join(map(str, ablation.HORIZONS))})")
     p.add_argument("--out", default=None, help="write the Markdown table here (and a .csv beside it)")
     p = command("findings", _findings, "print a run's findings table (tables/findings.csv) as Markdown")
     p.add_argument("table")

@@ -59,6 +59,8 @@ log = logging.getLogger(__name__)
 
 #: reduced datasets: 4 blocks x (3 test + 1 validation + 6 training) rollouts of 2000 steps after the prefix
 LAYOUT = {"n_test": 3, "n_validation": 1, "n_training": 6, "n_steps_recorded": 3000, "n_prefix": 1000}
+#: the layouts `transdyn emulator-ablation --layout` names: the reduced one, or the config's own (the release's sizes)
+LAYOUTS = {"reduced": LAYOUT, "config": {}}
 HORIZONS = (1, 10, 100)
 DATASETS = ("Sines", "GPs")
 STRIDE = 5
