@@ -154,4 +154,5 @@ def test_a_reference_held_table_and_note_name_its_methods_and_commit(smoke_refer
     assert set(table["evaluated_at"]) == {", ".join(held.commits)}
     line = reference.note(held, len(held.keys) + 16)
     assert line.startswith(f"{len(held.keys)} of the {len(held.keys) + 16} models and rollouts ranked here")
-    assert f"evaluated at commit {', '.join(held.commits)}" in line
+    assert f"evaluated at commit {', '.join(held.commits)}; the others were trained" in line
+    assert reference.note(held, len(held.keys)).endswith(f"evaluated at commit {', '.join(held.commits)}")

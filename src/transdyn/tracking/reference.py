@@ -289,10 +289,11 @@ def held_rows(reference: Reference) -> list[dict]:
 
 def note(reference: Reference, n_models: int) -> str:
     """One line for the report's header: which rows are the reference's, and from where."""
+    others = "; the others were trained and evaluated in this run" if n_models > len(reference.keys) else ""
     return (f"{len(reference.keys)} of the {n_models} models and rollouts ranked here ("
             f"{', '.join(sorted(reference.methods))}) are read from the reference {reference.path}, exported "
             f"{reference.header['exported_at']} from {reference.header['run']} and evaluated at commit "
-            f"{', '.join(reference.commits)}; the others were trained and evaluated in this run")
+            f"{', '.join(reference.commits)}{others}")
 
 
 def params(reference: Reference) -> dict:
