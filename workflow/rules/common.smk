@@ -26,7 +26,8 @@ def open_reference():
     if not config.get("reference"):
         return None
     held = references.load(repository_path(config["reference"]))
-    references.check_config(held, config)
+    if workflow.is_main_process:   # once per run: a local copy's digest hashes its files
+        references.check_config(held, config)
     return held
 
 
