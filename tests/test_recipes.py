@@ -229,10 +229,9 @@ def test_the_reference_recipe_ranks_a_new_method_against_a_smoke_reference(smoke
     assert "Rows read from the reference (not trained in this run)" in page
     assert f"are read from the reference {reference_file}" in page
     report_run = yaml.safe_load((work / "results" / "emulator" / "mlflow" / "report_run.json").read_text())
-    import mlflow
+    from mlflow import MlflowClient   # a client of its own: set_tracking_uri would leak into later tests
 
-    mlflow.set_tracking_uri(report_run["uri"])
-    params = mlflow.get_run(report_run["runs"]["Sines"]).data.params
+    params = MlflowClient(tracking_uri=report_run["uri"]).get_run(report_run["runs"]["Sines"]).data.params
     assert params["reference"] == str(reference_file) and "mean-change" not in params["reference.methods"]
 
 
