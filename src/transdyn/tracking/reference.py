@@ -24,6 +24,7 @@ and each model's errors file arrays, grouped by dtype and length into
 from __future__ import annotations
 
 import datetime
+import functools
 import hashlib
 import json
 import subprocess
@@ -101,11 +102,11 @@ class Reference:
     path: Path
     header: dict
 
-    @property
+    @functools.cached_property   # read once: the Snakefile asks holds() of every key at every start
     def keys(self) -> list[ModelKey]:
         return [ModelKey.parse(model["key"]) for model in self.header["models"]]
 
-    @property
+    @functools.cached_property
     def methods(self) -> frozenset[str]:
         """The methods whose models (and recursive rollouts) it holds."""
         return frozenset(key.method.removeprefix(RECURSIVE_PREFIX) for key in self.keys)
