@@ -209,10 +209,13 @@ def test_the_printed_url_opens_the_runs_table(mlflow_ui, store, smoke_data):
     assert "open the runs table with the metrics iid.angle and transfer.angle" in text   # the experiment's description
     # the shared view: the headline metrics are columns beside the run name
     assert re.search(r"Run Name (Created )?Metrics iid\.angle transfer\.angle ", text), text[:3000]
-    # the footer counts the runs loaded: every run of the store up to the UI's
-    # first page (100 runs in MLflow 3.18; "Load more" fetches the rest)
+    # the footer counts the runs loaded: at least the UI's first page of the
+    # store's runs (100 in MLflow 3.18; "Load more" fetches the rest), and a
+    # few more where the UI also fetched the children of a parent run in that
+    # page (which ones fall in the page depends on the runs' start times, i.e.
+    # on the jobs' timing: a CI run here showed 102 of 152), never more than the store holds
     shown = int(re.search(r"(\d+)\s*matching runs", text).group(1))
-    assert shown == min(len(runs), MLFLOW_UI_PAGE), (shown, len(runs))
+    assert min(len(runs), MLFLOW_UI_PAGE) <= shown <= len(runs), (shown, len(runs))
 
 
 def test_mlflow_run_page_shows_logged_model_source_datasets_and_curve(mlflow_ui, store, smoke_data):
