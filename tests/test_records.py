@@ -444,12 +444,12 @@ def test_grid_candidates_are_child_runs_of_their_model_run(tmp_path, monkeypatch
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     log = [dict(candidate=c, epoch=e, val_loss=2.0 / (e + 1 + c), seconds=0.5, lr=1e-3 * (c + 1))
            for c in (0, 1) for e in range(3)]
-    assert curves.candidate_runs(log[:3]) == {}          # one candidate: the model run's own curves
-    candidates = curves.candidate_runs(log)
+    assert curves.run_curves(log[:3])[1] == {}          # one candidate: the model run's own curves
+    own, candidates = curves.run_curves(log)
     assert candidates["1"] == {"histories": {"training.val_loss": [(0, 1.0, 0.5), (1, 2.0 / 3, 1.0), (2, 0.5, 1.5)]},
                                "params": {"candidate": "1", "lr": 0.002}}
     # what a record holds, grouped once: several candidates are children only, one is the model run's own curves
-    assert curves.run_curves(log) == ({}, candidates)
+    assert own == {} and set(candidates) == {"0", "1"}
     one = curves.run_curves(log[:3])
     assert one == (curves.training_curves(log[:3]), {}) and one[0]["training.val_loss"][0] == (0, 2.0, 0.5)
     path = _record(tmp_path, "real/Sines/b0/nn/p1_h1_raw", 0.1)

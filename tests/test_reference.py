@@ -138,7 +138,8 @@ def test_an_export_with_another_config_or_of_an_unfinished_run_writes_nothing(sm
                                           r".*\.npz was trained with 40"):
         reference.export(smoke_data / "results" / "emulator", out, config, plan.scored_keys(config))
     config = load_config(SMOKE)
-    with pytest.raises(FileNotFoundError, match="no manifest.json, not a finished run's results tree"):
+    unwritten = r"^no manifest .*/manifest\.json \(the workflow writes it with the data\)$"   # provenance.load_manifest
+    with pytest.raises(FileNotFoundError, match=unwritten):
         reference.export(tmp_path, out, config, plan.scored_keys(config))
     (tmp_path / "manifest.json").write_text(json.dumps({"results_name": "emulator", "files": {}}))
     with pytest.raises(FileNotFoundError, match="not a finished run of this config, missing .*errors/real/Sines"):

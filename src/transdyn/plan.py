@@ -128,12 +128,16 @@ def recursive_keys(config: dict, method: str | None = None) -> list[tuple[ModelK
             for key in model_keys(config, method) if key.cell.p == 1 for p in recursive_horizons(config)]
 
 
+def unheld(keys: list[ModelKey], reference=None) -> list[ModelKey]:
+    """keys but those a reference holds (tracking.reference.Reference.holds:
+    its rows are read, not trained); every key without one."""
+    return [key for key in keys if reference is None or not reference.holds(key)]
+
+
 def scored_keys(config: dict, reference=None) -> list[ModelKey]:
     """The key of every model and of every one-step model's recursive
-    rollouts the protocol scores, but those a reference holds
-    (tracking.reference.Reference.holds: its rows are read, not trained)."""
-    keys = model_keys(config) + [key for key, _ in recursive_keys(config)]
-    return [key for key in keys if reference is None or not reference.holds(key)]
+    rollouts the protocol scores, but those a reference holds (unheld)."""
+    return unheld(model_keys(config) + [key for key, _ in recursive_keys(config)], reference)
 
 
 def train_priority(config: dict, key: ModelKey) -> int:

@@ -2,7 +2,7 @@
 from snakemake.logging import logger
 
 from transdyn.core.config import report_config, train_blocks
-from transdyn.plan import model_keys, recursive_horizons, reused_model, scored_keys, train_priority, validate
+from transdyn.plan import model_keys, recursive_horizons, reused_model, scored_keys, train_priority, unheld, validate
 from transdyn.core.grid import CELL, DATASETS, VARIANTS, ModelKey, cells, experiment_name, results_name, role_blocks
 from transdyn.data.splits import SPLITS, rotation_splits, test_split, training_split, validation_split
 from transdyn.core import paths
@@ -164,8 +164,7 @@ def train_priority_of(method):
 
 def model_dirs(method=None):
     """Model directories of every (method, cell) the protocol allows, but the reference's."""
-    return [MODEL.format(**key.wildcards) for key in model_keys(config, method)
-            if REFERENCE is None or not REFERENCE.holds(key)]
+    return [MODEL.format(**key.wildcards) for key in unheld(model_keys(config, method), REFERENCE)]
 
 
 def split_path(wildcards, split):

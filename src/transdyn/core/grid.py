@@ -101,7 +101,9 @@ def block_tag(block: int) -> str:
 RUN_NAME = "{method} p{p} h{h} {avg} · {variant} b{block}"
 #: its MLflow logged model's name (MLflow refuses "/", ":", "." and "%" in one)
 MODEL_NAME = "{method}-p{p}-h{h}-{avg}-{variant}-b{block}"
-_KEY_PATTERN = re.compile(rf"({'|'.join(VARIANTS)})/({'|'.join(DATASETS)})/b(\d+)/([A-Za-z0-9_-]+)/(p\d+_h\d+_\w+)")
+#: what a method name may hold (core.paths.WILDCARDS reads it too)
+METHOD_PATTERN = r"[A-Za-z0-9_-]+"
+_KEY_PATTERN = re.compile(rf"({'|'.join(VARIANTS)})/({'|'.join(DATASETS)})/b(\d+)/({METHOD_PATTERN})/(p\d+_h\d+_\w+)")
 
 
 @dataclass(frozen=True, order=True)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from transdyn.core.grid import AVERAGING_TAGS, CELL, DATASETS, KEY, VARIANTS, ModelKey
+from transdyn.core.grid import AVERAGING_TAGS, CELL, DATASETS, KEY, METHOD_PATTERN, VARIANTS, ModelKey
 
 RECORDING = "data/{variant}/{dataset}_full.npz"
 SPLITS_DIR = "data/{variant}/splits"
@@ -33,7 +33,7 @@ WILDCARDS = {
     "p": r"\d+",
     "h": r"\d+",
     "avg": "|".join(AVERAGING_TAGS.values()),
-    "method": r"[A-Za-z0-9_-]+",
+    "method": METHOD_PATTERN,
 }
 
 

@@ -24,6 +24,12 @@ def _module_bytes(name: str) -> bytes:
     return (Path(__file__).parent / f"{name}.py").read_bytes()
 
 
+def modules_of(read_file: Callable[[str], bytes]) -> Callable[[str], bytes]:
+    """A reader of MODULES' sources (by module name) from a reader of
+    repository files (by path), e.g. core.revision.git_reader(commit)."""
+    return lambda name: read_file(f"src/transdyn/data/{name}.py")
+
+
 def _hashed(digest, read: Callable[[str], bytes] | None) -> str:
     """digest updated with the MODULES' sources in order, as 12 hex digits."""
     for name in MODULES:

@@ -22,7 +22,7 @@ import yaml
 
 from transdyn.core.files import write_atomically
 from transdyn.core.revision import git_reader, worktree_reader
-from transdyn.data.fingerprint import emulator_code_digest, recording_digest
+from transdyn.data.fingerprint import emulator_code_digest, modules_of, recording_digest
 from transdyn.core.paths import MANIFEST
 from transdyn.evaluation.findings import FAILS, HOLDS, INCONCLUSIVE, UNTESTABLE
 from transdyn.evaluation.findings import markdown as findings_markdown
@@ -50,7 +50,7 @@ def digests(read: Callable[[str], bytes] | None = None) -> dict[str, str | None]
     read(path) -> bytes of a repository file; default: this checkout's."""
     read = read or worktree_reader
     config = yaml.safe_load(read(CONFIG_FILE))
-    module = lambda name: read(f"src/transdyn/data/{name}.py")   # noqa: E731 (a one-line adapter)
+    module = modules_of(read)
     canonical = json.dumps(config, sort_keys=True, separators=(",", ":")).encode()
     return dict(zip(DIGEST_NAMES, (hashlib.sha256(canonical).hexdigest()[:12], emulator_code_digest(module),
                                    recording_digest(config, module))))

@@ -60,20 +60,13 @@ def _all_curves(groups: dict) -> dict:
 
 
 def run_curves(training_log: list) -> tuple[dict, dict]:
-    """(the model run's own curves, candidate_runs) of one log, grouped once:
-    one candidate's curves are the model run's; several candidates are child
-    runs, and the model run has none of its own."""
+    """(the model run's own curves, its candidate runs) of one log, grouped
+    once. One candidate's curves are the model run's. Several grid
+    candidates (or ensemble members, "<member>.<candidate>") are child runs
+    of the model run in MLflow, {candidate: {"histories": its curves,
+    "params": its constant fields}}, and the model run has none of its own."""
     groups = _candidate_groups(training_log)
     return ({}, _candidate_runs(groups)) if len(groups) > 1 else (_all_curves(groups), {})
-
-
-def candidate_runs(training_log: list) -> dict[str, dict]:
-    """{candidate: {"histories": its curves, "params": its constant fields}}
-    of a log with several grid candidates (or ensemble members,
-    "<member>.<candidate>"): each is a child run of the model run in MLflow;
-    {} for one candidate, whose curves the model run holds itself."""
-    groups = _candidate_groups(training_log)
-    return _candidate_runs(groups) if len(groups) > 1 else {}
 
 
 def _candidate_runs(groups: dict) -> dict[str, dict]:

@@ -222,7 +222,7 @@ CANDIDATE_KEY = "{key}#candidate{candidate}"
 
 def _log_candidates(uri: str, record: dict, model_run: str, existing: dict) -> None:
     """A child run of the model run per grid candidate (or ensemble member)
-    of the record (record["candidates"], curves.candidate_runs); one already there,
+    of the record (record["candidates"], curves.run_curves); one already there,
     FINISHED and a child of this very model run, is kept."""
     for candidate, run in (record.get("candidates") or {}).items():
         key = CANDIDATE_KEY.format(key=record["key"], candidate=candidate)

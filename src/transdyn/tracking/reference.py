@@ -39,10 +39,11 @@ from transdyn.core.config import ConfigError, train_blocks
 from transdyn.core.files import json_default, write_atomically
 from transdyn.core.grid import ModelKey, results_name
 from transdyn.core.revision import git_commit, git_reader
-from transdyn.data.fingerprint import recording_digest
+from transdyn.data.fingerprint import modules_of, recording_digest
 from transdyn.data.recordings import sha256_of
 from transdyn.evaluation.evaluate import load_errors
 from transdyn.evaluation.recursive import PREFIX as RECURSIVE_PREFIX
+from transdyn.tracking import provenance
 
 #: the benchmark's protocol: which rollouts each split holds, what a window
 #: and an error are (eq. (1) and (2)), how splits play their roles. Bump it when
@@ -227,7 +228,7 @@ def _code_at(commits: set[str]) -> Callable[[str], bytes] | None:
         read("src/transdyn/data/emulator.py")
     except (FileNotFoundError, OSError, subprocess.SubprocessError):
         return None
-    return lambda name: read(f"src/transdyn/data/{name}.py")
+    return modules_of(read)
 
 
 def export(run, out, config: dict, keys: list[ModelKey], read: Callable[[str], bytes] | None = None) -> Path:
@@ -237,9 +238,7 @@ def export(run, out, config: dict, keys: list[ModelKey], read: Callable[[str], b
     the digests (read: the emulator's code, default as it was at the one
     commit the models were evaluated at, else this checkout's) and the sha256 of every data file in the run's manifest."""
     run = Path(run)
-    manifest = json.loads((run / paths.MANIFEST).read_text()) if (run / paths.MANIFEST).is_file() else None
-    if manifest is None:
-        raise FileNotFoundError(f"{run}: no {paths.MANIFEST}, not a finished run's results tree")
+    manifest = provenance.load_manifest(run / paths.MANIFEST)
     models, arrays = [], {}
     for key in keys:
         errors_path = run / f"{paths.fill(paths.ERRORS, **key.wildcards)}.npz"
@@ -278,8 +277,8 @@ def held_rows(reference: Reference) -> list[dict]:
     """Per method the reference holds: its models and rollouts, how many were
     shown converged, and the commits they were evaluated at (rows of report.html's table)."""
     rows: dict[str, dict] = {}
-    for model in reference.header["models"]:
-        method = ModelKey.parse(model["key"]).method
+    for key, model in zip(reference.keys, reference.header["models"]):
+        method = key.method
         row = rows.setdefault(method, {"method": method, "models": 0, "converged": 0, "evaluated_at": set()})
         row["models"] += 1
         row["converged"] += bool(model["record"]["converged"])
