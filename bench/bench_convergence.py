@@ -17,7 +17,7 @@ learners minimize; every output weighs the same, while the score is
 dominated by the velocities, the largest numbers in physical units), the
 in-run verdict of the 1x fit and the checks it took.
 
-    .venv/bin/python bench/bench_convergence.py [--methods nn svgp] [--cells 10,1,raw ...]
+    .venv/bin/python bench/bench_convergence.py [--methods nn svgp] [--cells p10_h1_raw ...]
         [--factor 4] [--config workflow/config/config.yaml] [--csv out.csv]
 """
 
@@ -41,7 +41,7 @@ BUDGET_KEYS = {"nn": ("max_epochs", "patience"),   # nn-ensemble: its members ar
                "linear-sgd": ("max_epochs", "patience"), "svgp": ("n_steps", "patience")}
 #: svgp's collapsed optimizer: its check is 4x the subsample of the bound, the iterations and the patience
 COLLAPSED_KEYS = ("n_subsample", "max_iterations", "patience")
-DEFAULT_CELLS = ["1,1,raw", "10,10,raw", "100,1,avg", "1000,10,avg", "1000,1,raw"]
+DEFAULT_CELLS = ["p1_h1_raw", "p10_h10_raw", "p100_h1_avg", "p1000_h10_avg", "p1000_h1_raw"]
 TOLERANCE = 0.05
 #: where the check is kept for the report's convergence table (report.convergence_check)
 RECORD = "docs/convergence_check.csv"
@@ -98,7 +98,7 @@ def _run(cache: Path, spec: dict) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--methods", nargs="*", default=list(BUDGET_KEYS))
-    parser.add_argument("--cells", nargs="*", default=DEFAULT_CELLS, help="p,h,avg|raw")
+    parser.add_argument("--cells", nargs="*", default=DEFAULT_CELLS, help="cells p{p}_h{h}_{avg|raw}")
     parser.add_argument("--factor", type=float, default=4.0)
     parser.add_argument("--config", type=Path, action="append", default=None,
                         help="overlay(s) over workflow/config/config.yaml")
@@ -123,6 +123,7 @@ def main() -> None:
     import pandas as pd
 
     from transdyn.core.config import load_config
+    from transdyn.core.grid import Cell
     from transdyn.evaluation.tables import hyperparameters_digest
     from transdyn.methods import support
     from transdyn.core.revision import git_commit
@@ -140,8 +141,7 @@ def main() -> None:
           f"{'fit 1x s':>9s} {'fit 4x s':>9s}  within 5 %  in-run (1x): converged, checks", flush=True)
     for method in args.methods:
         for cell in args.cells:
-            p, h, kind = cell.split(",")
-            p, h, avg = int(p), int(h), kind == "avg"
+            p, h, avg = Cell.from_name(cell)
             if not support(method).allows(p, h, avg):
                 continue
             base = config["methods"][method]["hyperparameters"]
@@ -172,14 +172,14 @@ def main() -> None:
 def record_markdown(record) -> str:
     """The record as the README shows it: one row per (method, cell, data), in the record's order;
     `data` is the recording digest it was measured on ("older" for rows from before digests)."""
-    lines = ["| learner | cell (p, h, inputs) | score 1x | score 4x | gap | MSE gap | fit 1x / 4x [s] "
+    lines = ["| learner | cell | score 1x | score 4x | gap | MSE gap | fit 1x / 4x [s] "
              "| checks 1x / 4x | in-run verdict (1x) | within 5 % | data | commit |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     digests = record["data_digest"] if "data_digest" in record else [None] * len(record)
     for r, digest in zip(record.itertuples(), digests):
         verdict = "converged" if r.converged_1x is True or str(r.converged_1x) == "True" else "**not converged**"
         data = digest if isinstance(digest, str) and digest else "older"
-        lines.append(f"| {r.method} | {r.cell.replace(',', ', ')} | {r.score_1x:.4g} | {r.score_4x:.4g} "
+        lines.append(f"| {r.method} | {r.cell} | {r.score_1x:.4g} | {r.score_4x:.4g} "
                      f"| {100 * r.gap:.1f} % | {100 * r.mse_gap:.1f} % | {r.fit_s_1x:.0f} / {r.fit_s_4x:.0f} "
                      f"| {r.checks_1x} / {r.checks_4x} | {verdict} | {'yes' if r.gap <= TOLERANCE else '**no**'} "
                      f"| {data} | {r.git_commit} |")

@@ -13,7 +13,7 @@ tests/test_calibration.py: 1e-4 after 30 steps), but round-off grows over a
 fit as in any training: measured 0.2 % after 200 steps and 1.6 % after 600
 at p = 10, h = 10 raw (2026-12-23), so the two are not bit-equal.
 
-    .venv/bin/python bench/bench_ensemble.py [--cells 10,10,raw 1000,10,raw] [--members 4] [--max-epochs 5]
+    .venv/bin/python bench/bench_ensemble.py [--cells p10_h10_raw p1000_h10_raw] [--members 4] [--max-epochs 5]
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cells", nargs="*", default=["10,10,raw", "1000,10,raw"], help="p,h,avg|raw")
+    parser.add_argument("--cells", nargs="*", default=["p10_h10_raw", "p1000_h10_raw"], help="cells p{p}_h{h}_{avg|raw}")
     parser.add_argument("--members", type=int, default=4, help="members trained (the ensemble's n_members - 1)")
     parser.add_argument("--max-epochs", type=int, default=5)
     parser.add_argument("--cache", type=Path, default=Path("/tmp/transdyn-bench-training"))

@@ -10,7 +10,7 @@ requirement is |ratio - 1| <= 2 %. Cells with p = 1000 and raw inputs are
 skipped unless --big (the design of all windows is 13 GB): there lstsq sees
 the same `max_windows` subset as `linear`.
 
-    .venv/bin/python bench/bench_linear_exact.py [--cells 10,10,raw 100,1,avg ...]
+    .venv/bin/python bench/bench_linear_exact.py [--cells p10_h10_raw p100_h1_avg ...]
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-DEFAULT_CELLS = ["1,1,raw", "1,10,raw", "10,1,raw", "10,10,raw", "100,1,raw", "100,10,raw",
-                 "10,10,avg", "100,10,avg", "1000,1,avg", "1000,10,avg"]
+DEFAULT_CELLS = ["p1_h1_raw", "p1_h10_raw", "p10_h1_raw", "p10_h10_raw", "p100_h1_raw", "p100_h10_raw",
+                 "p10_h10_avg", "p100_h10_avg", "p1000_h1_avg", "p1000_h10_avg"]
 SPLITS = {"iid": ["test_iid"], "transfer": ["test_transfer_1", "test_transfer_2", "test_transfer_3"]}
 
 
@@ -83,20 +83,20 @@ def main() -> None:
     from bench_training import _record_split
 
     from transdyn.core.config import load_config
+    from transdyn.core.grid import Cell
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cells", nargs="*", default=DEFAULT_CELLS, help="p,h,avg|raw")
+    parser.add_argument("--cells", nargs="*", default=DEFAULT_CELLS, help="cells p{p}_h{h}_{avg|raw}")
     parser.add_argument("--big", action="store_true", help="also p = 1000 raw cells")
     parser.add_argument("--cache", type=Path, default=Path("/tmp/transdyn-bench-training"))
     args = parser.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)
     _record_split(args.cache)
     config = load_config()
-    cells = args.cells + (["1000,1,raw", "1000,10,raw"] if args.big else [])
+    cells = args.cells + (["p1000_h1_raw", "p1000_h10_raw"] if args.big else [])
     print("cell         split     linear/lstsq (angle rad, velocity rad/s, torque Nm)   ratio-1 per channel")
     for cell in cells:
-        p, h, kind = cell.split(",")
-        _cell(args.cache, config, int(p), int(h), kind == "avg")
+        _cell(args.cache, config, *Cell.from_name(cell))
 
 
 if __name__ == "__main__":

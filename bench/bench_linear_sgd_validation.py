@@ -7,7 +7,7 @@ cache), alternating the two settings `--repeats` times in one process, one
 thread; the fits are equal bit for bit (tests/test_linear.py), so only the
 time differs.
 
-    .venv/bin/python bench/bench_linear_sgd_validation.py [--cells 10,10,raw 1000,10,avg] [--repeats 2]
+    .venv/bin/python bench/bench_linear_sgd_validation.py [--cells p10_h10_raw p1000_h10_avg] [--repeats 2]
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cells", nargs="*", default=["10,10,raw", "1000,10,avg"], help="p,h,avg|raw")
+    parser.add_argument("--cells", nargs="*", default=["p10_h10_raw", "p1000_h10_avg"], help="cells p{p}_h{h}_{avg|raw}")
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--cache", type=Path, default=Path("/tmp/transdyn-bench-training"))
     args = parser.parse_args()

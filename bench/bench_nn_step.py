@@ -7,7 +7,7 @@ plus standardizing (`BatchSource.batch`, uncached as at p = 1000 raw), and
 one Adam step of the config's 2 x 128 network on a gathered batch. It says
 what folding the standardization into the first layer could save at most.
 
-    .venv/bin/python bench/bench_nn_step.py [--cells 1000,10,raw] [--batches 30]
+    .venv/bin/python bench/bench_nn_step.py [--cells p1000_h10_raw] [--batches 30]
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ def _ms(fn, n: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cells", nargs="*", default=["1000,10,raw"], help="p,h,avg|raw")
+    parser.add_argument("--cells", nargs="*", default=["p1000_h10_raw"], help="cells p{p}_h{h}_{avg|raw}")
     parser.add_argument("--batches", type=int, default=30)
     parser.add_argument("--cache", type=Path, default=Path("/tmp/transdyn-bench-training"))
     args = parser.parse_args()

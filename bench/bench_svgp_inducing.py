@@ -7,7 +7,7 @@ subprocess per fit with one thread, as a train job runs. Prints the
 validation score (mean |error| over the 9 outputs, physical units), what
 each doubling of M still buys in it, the fit time, and how the fit ended.
 
-    .venv/bin/python bench/bench_svgp_inducing.py [--cells 100,1,avg 10,10,raw] [--inducing 64 128 256 512]
+    .venv/bin/python bench/bench_svgp_inducing.py [--cells p100_h1_avg p10_h10_raw] [--inducing 64 128 256 512]
 """
 
 from __future__ import annotations
@@ -23,22 +23,24 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cells", nargs="*", default=["100,1,avg", "10,10,raw"], help="p,h,avg|raw")
+    parser.add_argument("--cells", nargs="*", default=["p100_h1_avg", "p10_h10_raw"], help="cells p{p}_h{h}_{avg|raw}")
     parser.add_argument("--inducing", nargs="*", type=int, default=[64, 128, 256, 512])
     parser.add_argument("--cache", type=Path, default=Path("/tmp/transdyn-bench-training"))
     args = parser.parse_args()
     from bench_convergence import _run
     from bench_training import prepared
 
+    from transdyn.core.grid import Cell
+
     config = prepared(args.cache)
     base = config["methods"]["svgp"]["hyperparameters"]
     stride = int(config["training"]["validation_stride"])
     print(f"{'cell':12s} {'M':>5s} {'score':>10s} {'doubling buys':>14s} {'fit [s]':>8s}  ended", flush=True)
     for cell in args.cells:
-        p, h, kind = cell.split(",")
+        p, h, avg = Cell.from_name(cell)
         previous = None
         for m in args.inducing:
-            spec = dict(method="svgp", p=int(p), h=int(h), avg=kind == "avg", stride=stride,
+            spec = dict(method="svgp", p=p, h=h, avg=avg, stride=stride,
                         hp=dict(base, n_inducing=m))
             out = _run(args.cache, spec)
             gain = "" if previous is None else f"{100 * (previous - out['score']) / previous:13.1f}%"

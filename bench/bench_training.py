@@ -62,12 +62,13 @@ def prepared(cache: Path) -> dict:
 
 def cell_windows(cache: Path, cell: str, stride: int):
     """(training windows, validation windows at `stride`, standardization) of
-    cell "p,h,avg|raw" from the cached splits."""
+    cell "p{p}_h{h}_{avg|raw}" from the cached splits."""
+    from transdyn.core.grid import Cell
     from transdyn.data.windows import compute_standardization, windows_from_split
 
-    p, h, kind = cell.split(",")
-    train = windows_from_split(cache / "Sines_training.npz", int(p), int(h), kind == "avg")
-    validation = windows_from_split(cache / "Sines_validation.npz", int(p), int(h), kind == "avg", stride=stride)
+    p, h, avg = Cell.from_name(cell)
+    train = windows_from_split(cache / "Sines_training.npz", p, h, avg)
+    validation = windows_from_split(cache / "Sines_validation.npz", p, h, avg, stride=stride)
     return train, validation, compute_standardization(train)
 
 

@@ -14,6 +14,7 @@ from transdyn.reporting.report import EMULATOR_WARNING, write_report
 from transdyn.evaluation.tables import (convergence_table, error_table, model_table, result_tables,
                                         summary_table, transfer_gap, unconverged_models)
 from transdyn.core.grid import method_label
+from transdyn.evaluation.label_sets import label
 from transdyn.evaluation.evaluate import save_errors
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -100,12 +101,21 @@ def table(paths):
 
 # ---- labels and table ----------------------------------------------------------
 
-@pytest.mark.parametrize("args,label", [
+@pytest.mark.parametrize("args,expected", [
     (("nn", 10, True), "avg-nn-his10"), (("nn", 1, False), "nn-his1"), (("linear", 1, False), "linear-his1"),
     (("eql", 10, True), "avg-eql-his10"), (("sysid-ls", 1, False), "sysid-ls"), (("sysid-cad", 1, False), "sysid-cad"),
 ])
-def test_method_label(args, label):
-    assert method_label(*args) == label
+def test_label(args, expected):
+    assert label(*args) == expected
+
+
+def test_method_label_single_history():
+    """The suffix follows the class's support, not the name: a single-history
+    method loses it, whatever it is called; grid alone spells both."""
+    assert method_label("sysid-ls", 1, False) == "sysid-ls-his1"
+    assert method_label("sysid-ls", 1, False, single_history=True) == "sysid-ls"
+    assert method_label("foo", 1, True, single_history=True) == "avg-foo"
+    assert label("not-registered", 3, False) == "not-registered-his3"
 
 
 def test_error_table_long_format(table):

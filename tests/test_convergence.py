@@ -124,17 +124,17 @@ def test_convergence_table_joins_the_check_measured_at_the_run_hyperparameters_a
     nn_hp, svgp_hp, eql_hp = dict(max_epochs=10, patience=3), dict(n_steps=100, patience=2), dict(lr=0.01)
     data = "a1b2c3d4e5f6"
     check = pd.DataFrame([
-        dict(method="nn", cell="1,1,raw", hyperparameters_digest=hyperparameters_digest(nn_hp), data_digest=data,
+        dict(method="nn", cell="p1_h1_raw", hyperparameters_digest=hyperparameters_digest(nn_hp), data_digest=data,
              gap=0.02, git_commit="abc"),
-        dict(method="nn", cell="10,10,raw", hyperparameters_digest=hyperparameters_digest(nn_hp),
+        dict(method="nn", cell="p10_h10_raw", hyperparameters_digest=hyperparameters_digest(nn_hp),
              data_digest=data, gap=0.04, git_commit="abc"),
         # measured at other hyper-parameters: not this run's check
-        dict(method="nn", cell="100,1,avg", hyperparameters_digest="000000000000", data_digest=data, gap=0.5,
+        dict(method="nn", cell="p100_h1_avg", hyperparameters_digest="000000000000", data_digest=data, gap=0.5,
              git_commit="old"),
-        dict(method="svgp", cell="1,1,raw", hyperparameters_digest="111111111111", data_digest=data, gap=0.3,
+        dict(method="svgp", cell="p1_h1_raw", hyperparameters_digest="111111111111", data_digest=data, gap=0.3,
              git_commit="old"),
         # at the run's hyper-parameters, but on other data (an older emulator): not checked, never a pass
-        dict(method="eql", cell="100,1,avg", hyperparameters_digest=hyperparameters_digest(eql_hp),
+        dict(method="eql", cell="p100_h1_avg", hyperparameters_digest=hyperparameters_digest(eql_hp),
              data_digest="ffffffffffff", gap=0.01, git_commit="old")])
     hyperparameters = {"nn": nn_hp, "nn-ensemble": dict(nn_hp, n_members=5), "svgp": svgp_hp, "eql": eql_hp,
                        "linear": {}}

@@ -10,7 +10,8 @@ from transdyn.data import recordings
 from transdyn.data.windows import Windows, compute_standardization
 from transdyn.evaluation.recursive import evaluate_rollouts, rollout
 from transdyn.evaluation.tables import COLUMNS, diverged_table
-from transdyn.core.grid import Cell, method_label
+from transdyn.core.grid import Cell
+from transdyn.evaluation.label_sets import label
 from transdyn.methods import get
 
 
@@ -123,9 +124,9 @@ def test_evaluate_rollouts_reports_a_diverging_model(system_and_model, tmp_path)
 
 
 def test_rec_labels():
-    assert method_label("rec-linear", 10, False) == "rec-linear-his10"
-    assert method_label("rec-nn", 1, True) == "rec-avg-nn-his1"
-    assert method_label("rec-sysid-ls", 1, False) == "rec-sysid-ls"
+    assert label("rec-linear", 10, False) == "rec-linear-his10"
+    assert label("rec-nn", 1, True) == "rec-avg-nn-his1"
+    assert label("rec-sysid-ls", 1, False) == "rec-sysid-ls"
 
 
 def test_rollouts_only_to_horizons_of_the_benchmark_grid():

@@ -8,10 +8,10 @@ from __future__ import annotations
 
 from transdyn import methods  # the registry's declarations only: no torch/TensorFlow import
 from transdyn.core.config import ConfigError, check_consistency, train_blocks
-from transdyn.core.grid import Cell, ModelKey, method_label
+from transdyn.core.grid import Cell, ModelKey
 from transdyn.data.windows import input_width
 from transdyn.evaluation import metrics
-from transdyn.evaluation.label_sets import PAPER_METHODS
+from transdyn.evaluation.label_sets import PAPER_METHODS, label
 from transdyn.evaluation.recursive import recursive_name
 
 
@@ -64,7 +64,8 @@ def check_paper_methods(config: dict) -> None:
     """The paper's methods give at least two labels on real data: the
     report's Figure 5, Kendall tau and findings rank those (else aggregate
     would stop at the end of the run, with no ranking to make)."""
-    labels = sorted({key.label for name in PAPER_METHODS if name in config["methods"]
+    labels = sorted({label(key.method, key.cell.h, key.cell.averaging)
+                     for name in PAPER_METHODS if name in config["methods"]
                      for key in model_keys(config, name) if key.variant == "real"})
     if len(labels) < 2:
         raise ConfigError(f"config key 'methods': the paper's methods ({', '.join(PAPER_METHODS)}) give "

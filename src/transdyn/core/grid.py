@@ -101,6 +101,15 @@ def block_tag(block: int) -> str:
 RUN_NAME = "{method} p{p} h{h} {avg} · {variant} b{block}"
 #: its MLflow logged model's name (MLflow refuses "/", ":", "." and "%" in one)
 MODEL_NAME = "{method}-p{p}-h{h}-{avg}-{variant}-b{block}"
+#: the method-name prefix of a one-step model's recursive rollouts: "rec-linear"
+RECURSIVE_PREFIX = "rec-"
+
+
+def trained_method(method: str) -> str:
+    """The method whose trained model a key's rows come from: "rec-linear" -> "linear", "nn" -> "nn"."""
+    return method.removeprefix(RECURSIVE_PREFIX)
+
+
 #: what a method name may hold (core.paths.WILDCARDS reads it too)
 METHOD_PATTERN = r"[A-Za-z0-9_-]+"
 _KEY_PATTERN = re.compile(rf"({'|'.join(VARIANTS)})/({'|'.join(DATASETS)})/b(\d+)/({METHOD_PATTERN})/(p\d+_h\d+_\w+)")
@@ -169,11 +178,6 @@ class ModelKey:
         ``runs:/<run id>/<name>`` URI) in the experiment's Models tab."""
         return MODEL_NAME.format(**self.wildcards)
 
-    @property
-    def label(self) -> str:
-        """The paper's name of the model's method and cell (method_label)."""
-        return method_label(self.method, self.cell.h, self.cell.averaging)
-
     def replace(self, **changes) -> "ModelKey":
         """This key with some fields changed: key.replace(method="rec-nn", cell=Cell(10, 1, False))."""
         return dataclasses.replace(self, **changes)
@@ -199,17 +203,17 @@ def experiment_name(results_name: str, dataset: str) -> str:
     return f"transdyn-{results_name}-{dataset}"
 
 
-def method_label(method: str, history: int, averaging: bool) -> str:
+def method_label(method: str, history: int, averaging: bool, single_history: bool = False) -> str:
     """The paper's name of a method at a history and averaging, e.g. "avg-nn-his10", "linear-his1".
 
-    System identification methods ("sysid-*") only take h = 1, so they carry
-    no history suffix (the paper's Figure 4 names them plainly). A one-step
-    model's recursive rollouts ("rec-<method>") are its label behind "rec-":
+    A method that takes a single history (single_history; the system
+    identification methods take h = 1 only) carries no history suffix, as
+    the paper's Figure 4 names them plainly; evaluation.label_sets.label
+    reads that from the method's class. A one-step model's recursive
+    rollouts ("rec-<method>") are its label behind "rec-":
     "rec-avg-nn-his10", "rec-sysid-ls".
     """
-    if method.startswith("rec-"):
-        return "rec-" + method_label(method[len("rec-"):], history, averaging)
+    if method.startswith(RECURSIVE_PREFIX):
+        return RECURSIVE_PREFIX + method_label(method[len(RECURSIVE_PREFIX):], history, averaging, single_history)
     label = f"avg-{method}" if averaging else method
-    if method.startswith("sysid-"):
-        return label
-    return f"{label}-his{int(history)}"
+    return label if single_history else f"{label}-his{int(history)}"

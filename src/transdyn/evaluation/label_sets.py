@@ -14,6 +14,7 @@ rigid ones that gain.
 from __future__ import annotations
 
 from transdyn import methods
+from transdyn.core.grid import method_label, trained_method
 
 #: the methods of the paper (its linear model was trained by SGD: linear-sgd)
 PAPER_METHODS = ("nn", "svgp", "eql", "linear-sgd", "sysid-cad", "sysid-ls", "sysid-lmi")
@@ -41,6 +42,15 @@ def family(method: str) -> str:
     "other" for a name no class is registered under (a recursive rollout's
     rec-<method>, a method of another checkout)."""
     return methods.family(method) if methods.is_registered(method) else "other"
+
+
+def label(method: str, history: int, averaging: bool) -> str:
+    """The paper's name of a method (or its recursive rollouts) at a history
+    and averaging (core.grid.method_label): without a history suffix where
+    the method's class supports a single history, as the sysid methods do."""
+    trained = trained_method(method)
+    histories = methods.support(trained).histories if methods.is_registered(trained) else None
+    return method_label(method, history, averaging, single_history=histories is not None and len(histories) == 1)
 
 
 def paper_rows(frame):

@@ -19,23 +19,23 @@ file counts the windows; nothing is dropped.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
-from transdyn.data.windows import N_ACT, N_OBS, Windows, start_indices
-import time
-from transdyn.data.recordings import load_recording, observations_actions
-from transdyn.evaluation import evaluate as scoring
-from transdyn.methods import Method, no_change_prediction
-from transdyn.evaluation.evaluate import directory_bytes
+from transdyn.core.grid import RECURSIVE_PREFIX
 from transdyn.core.revision import git_commit
+from transdyn.data.recordings import load_recording, observations_actions
+from transdyn.data.windows import N_ACT, N_OBS, Windows, start_indices
+from transdyn.evaluation import evaluate as scoring
+from transdyn.evaluation.evaluate import directory_bytes
+from transdyn.methods import Method, no_change_prediction
 
-#: the label prefix of a recursive rollout's method: "rec-linear"
-PREFIX = "rec-"
 
 
 def recursive_name(method: str) -> str:
     """The method name of a one-step model's rollouts: "linear" -> "rec-linear"."""
-    return PREFIX + method
+    return RECURSIVE_PREFIX + method
 
 
 def _history(x: np.ndarray, rollout: np.ndarray, last: np.ndarray, h: int) -> np.ndarray:

@@ -10,17 +10,18 @@ block's own test rollouts, test_transfer_k block k's (column test_block).
 
 from __future__ import annotations
 
+import hashlib
 import itertools
+import json
 
 import numpy as np
 import pandas as pd
-
-from transdyn.core.grid import method_label
-from transdyn.evaluation.evaluate import ERROR_TYPES, RELIABILITY, errors_by_metric, load_errors, split_kind
-from transdyn.evaluation.metrics import RELIABILITY_LEVELS
 from scipy import stats
-import hashlib
-import json
+
+from transdyn.core.grid import RECURSIVE_PREFIX
+from transdyn.evaluation.evaluate import ERROR_TYPES, RELIABILITY, errors_by_metric, load_errors, split_kind
+from transdyn.evaluation import label_sets
+from transdyn.evaluation.metrics import RELIABILITY_LEVELS
 
 COLUMNS = ("variant", "dataset", "block", "method", "label", "p", "h", "averaging", "split", "split_kind",
            "test_block", "rollout", "metric", "error_type", "error", "baseline")
@@ -73,7 +74,7 @@ def _test_blocks(meta: dict, splits) -> dict[str, int]:
 def _file_table(errors: dict, meta: dict) -> pd.DataFrame:
     """The long-format rows of one errors file."""
     fixed = {key: meta[key] for key in _MODEL_KEYS}
-    fixed["label"] = method_label(meta["method"], meta["h"], meta["averaging"])
+    fixed["label"] = label_sets.label(meta["method"], meta["h"], meta["averaging"])
     fixed["block"] = _block(meta)
     test_blocks = _test_blocks(meta, errors)
     frames = []
@@ -196,7 +197,7 @@ def diverged_table(df: pd.DataFrame, metric: str, error_type: str = "angle") -> 
     keys = ["variant", "dataset", "block", "label", "p", "split_kind"]
     out = chosen.assign(diverged=~np.isfinite(chosen["error"])).groupby(keys, sort=True).agg(
         n_rollouts=("error", "size"), diverged=("diverged", "sum")).reset_index()
-    recursive = out["label"].str.startswith("rec-")
+    recursive = out["label"].str.startswith(RECURSIVE_PREFIX)
     shown = recursive | out.groupby(["variant", "dataset", "block", "label"])["diverged"].transform("sum").gt(0)
     return out[shown].reset_index(drop=True)
 
@@ -255,7 +256,7 @@ def _model_row(meta: dict) -> dict:
     # a method without a convergence verdict: unknown, never assumed converged
     convergence = meta.get("convergence") or {}
     return dict({key: meta[key] for key in _MODEL_KEYS}, block=_block(meta),
-                label=method_label(meta["method"], meta["h"], meta["averaging"]),
+                label=label_sets.label(meta["method"], meta["h"], meta["averaging"]),
                 converged=convergence.get("converged"), tail_improvement=convergence.get("tail_improvement"),
                 criterion=convergence.get("criterion"), validation_score=meta.get("validation_score"),
                 fit_seconds=meta.get("fit_seconds"), predict_us_per_window=meta.get("predict_us_per_window"),
@@ -302,7 +303,7 @@ def reliability_table(paths) -> pd.DataFrame:
 def _reliability_table(loaded) -> pd.DataFrame:
     rows = []
     for _, errors, meta in loaded:
-        label = method_label(meta["method"], meta["h"], meta["averaging"])
+        label = label_sets.label(meta["method"], meta["h"], meta["averaging"])
         for error_type in ERROR_TYPES:
             curves = {split: per[RELIABILITY + error_type] for split, per in errors.items()
                       if RELIABILITY + error_type in per}

@@ -37,12 +37,11 @@ import numpy as np
 from transdyn.core import formats, paths
 from transdyn.core.config import ConfigError, train_blocks
 from transdyn.core.files import json_default, write_atomically
-from transdyn.core.grid import ModelKey, results_name
+from transdyn.core.grid import ModelKey, results_name, trained_method
 from transdyn.core.revision import git_commit, git_reader
 from transdyn.data.fingerprint import modules_of, recording_digest
 from transdyn.data.recordings import sha256_of
 from transdyn.evaluation.evaluate import load_errors
-from transdyn.evaluation.recursive import PREFIX as RECURSIVE_PREFIX
 from transdyn.tracking import provenance
 
 #: the benchmark's protocol: which rollouts each split holds, what a window
@@ -110,7 +109,7 @@ class Reference:
     @functools.cached_property
     def methods(self) -> frozenset[str]:
         """The methods whose models (and recursive rollouts) it holds."""
-        return frozenset(key.method.removeprefix(RECURSIVE_PREFIX) for key in self.keys)
+        return frozenset(trained_method(key.method) for key in self.keys)
 
     @property
     def commits(self) -> list[str]:
@@ -119,7 +118,7 @@ class Reference:
 
     def holds(self, key: ModelKey) -> bool:
         """Whether the model of key (or the one-step model of a rollout's key) is the reference's."""
-        return key.method.removeprefix(RECURSIVE_PREFIX) in self.methods
+        return trained_method(key.method) in self.methods
 
     def entries(self) -> Iterator[tuple[str, dict, dict]]:
         """(name, {split: {name: array}}, metadata) of every model, as the errors files had them."""
@@ -197,7 +196,7 @@ def _record_summary(record: dict, metadata: dict) -> dict:
 
 def _check_trained_as_configured(key: ModelKey, record: dict, config: dict, path) -> None:
     """The config's hyper-parameters of key's method are those its model was trained with."""
-    base = key.method.removeprefix(RECURSIVE_PREFIX)
+    base = trained_method(key.method)
     for name, value in (config["methods"][base].get("hyperparameters") or {}).items():
         trained = record["params"].get(f"hp.{name}")
         if _digest(trained) != _digest(value):
@@ -253,7 +252,7 @@ def export(run, out, config: dict, keys: list[ModelKey], read: Callable[[str], b
         arrays.update({f"{key.path}/{group}": value for group, value in stacked.items()})
         models.append({"key": key.path, "groups": names, "metadata": metadata,
                        "record": _record_summary(record, metadata)})
-    held = sorted({key.method.removeprefix(RECURSIVE_PREFIX) for key in keys})
+    held = sorted({trained_method(key.method) for key in keys})
     read = read or _code_at({model["metadata"].get("git_commit", "unknown") for model in models})
     header = {"protocol": PROTOCOL_VERSION, "results_name": results_name(config),
               "data_source": config["data"]["source"], "digests": digests(config, read),
