@@ -39,12 +39,13 @@ def main() -> None:
 
     import torch
 
+    from transdyn.methods import inherit, own_hyperparameters
     from transdyn.methods.nn import NeuralNetwork, fit_stacked
 
     torch.set_num_threads(1)
     config = prepared(args.cache)
-    hp = {k: v for k, v in config["methods"]["nn-ensemble"]["hyperparameters"].items()
-          if k not in ("n_members", "stacked")}
+    hp = {k: v for k, v in inherit(config["methods"])["nn-ensemble"]["hyperparameters"].items()
+          if k not in own_hyperparameters("nn-ensemble")}
     hp["max_epochs"] = args.max_epochs
     stride = config["training"]["validation_stride"]
     print(f"{'cell':12s} {'members':>7s} {'one after another [s]':>22s} {'stacked [s]':>12s} {'ratio':>6s} "

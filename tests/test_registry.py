@@ -281,6 +281,32 @@ def test_the_ensemble_takes_over_the_cells_nn_model_only_when_configured_alike()
     other = copy.deepcopy(config)
     other["methods"]["nn"]["variants"] = ["sim"]
     assert reused_model(other, ensemble) is None
+    other = copy.deepcopy(config)
+    other["methods"]["nn"]["hyperparameters"]["patience"] = 7   # the ensemble inherits it: still alike
+    assert reused_model(other, ensemble) is not None
+
+
+def test_the_ensemble_inherits_nns_hyperparameters_from_the_config():
+    """The config gives nn's hyper-parameters once: nn-ensemble's entry holds
+    only its own (n_members), and methods.inherit fills in nn's entry's, its
+    own over them; an inherited entry comes out the same; nn's constructor
+    defaults fill in only where the config has no nn entry."""
+    from transdyn.core.config import load_config
+    from transdyn.methods import inherit, own_hyperparameters
+
+    raw = load_config()["methods"]
+    assert own_hyperparameters("nn-ensemble") == {"n_members", "stacked"}
+    assert set(raw["nn-ensemble"]["hyperparameters"]) <= own_hyperparameters("nn-ensemble")
+    entries = inherit(raw)
+    assert entries["nn-ensemble"]["hyperparameters"] == {**raw["nn"]["hyperparameters"], "n_members": 5}
+    assert entries["nn-ensemble"]["histories"] == raw["nn-ensemble"]["histories"] == [10]
+    assert inherit(entries) == entries and raw["nn-ensemble"]["hyperparameters"] == {"n_members": 5}
+    assert all(entries[name] == raw[name] for name in raw if name != "nn-ensemble")
+    over = inherit({"nn": {"hyperparameters": {"patience": 3, "lr_cuts": 1}},
+                    "nn-ensemble": {"hyperparameters": {"n_members": 2, "patience": 9}}})
+    assert over["nn-ensemble"]["hyperparameters"] == {"patience": 9, "lr_cuts": 1, "n_members": 2}
+    alone = inherit({"nn-ensemble": {"hyperparameters": {"n_members": 2}}})
+    assert alone["nn-ensemble"]["hyperparameters"] == {"n_members": 2}
 
 
 def test_a_lazy_module_loads_at_its_first_attribute_only():

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from transdyn import plan
+from transdyn import methods, plan
 from transdyn.stages import data as data_stages
 from transdyn.core import logs
 from transdyn.core.config import load_config
@@ -45,6 +45,7 @@ from transdyn.tracking import connection, provenance, reference, ui_links
 def _config(args) -> dict:
     """The merged config, checked as the workflow checks it at start-up."""
     config = load_config(*args.configfile)
+    config["methods"] = methods.inherit(config["methods"])
     plan.validate(config)
     return config
 

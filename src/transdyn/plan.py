@@ -152,21 +152,17 @@ def train_priority(config: dict, key: ModelKey) -> int:
     return input_width(*key.cell) * int(hyperparameters.get("n_members", 1))
 
 
-#: method -> (the method whose model of the same cell is its first member where configured
-#: alike, the hyper-parameters that are the method's own and not that member's)
-REUSES = {"nn-ensemble": ("nn", ("n_members", "stacked"))}
-
-
 def reused_model(config: dict, key: ModelKey) -> ModelKey | None:
     """The key of the model whose fit the train job of `key` takes over
     (nn-ensemble's member 0 is the cell's nn model: the same seed and, where
     the config gives both the same hyper-parameters, the same fit), or None:
     no such method, the other method not configured alike, or that cell not
     trained by it. The train job checks the model again before it uses it."""
-    other, own_keys = REUSES.get(key.method, (None, ()))
-    entries = config["methods"]
+    other = methods.get(key.method).hyperparameters_of
+    entries = methods.inherit(config["methods"])   # as the workflow sees them, whoever loaded the config
     if other not in entries:
         return None
+    own_keys = methods.own_hyperparameters(key.method)
     own = {k: v for k, v in (entries[key.method].get("hyperparameters") or {}).items() if k not in own_keys}
     if own != (entries[other].get("hyperparameters") or {}):
         return None

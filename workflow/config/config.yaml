@@ -255,25 +255,15 @@ methods:
     # variance, a distribution whose calibration the report scores. Each
     # member costs one nn fit, so the default budget runs one history and
     # raw inputs (the nn cells of the paper's best labels, nn-his10).
-    # Member 0 is the cell's nn model, taken over (the same seed and
-    # hyper-parameters); the other members train stacked, as one network.
+    # Its other hyper-parameters are nn's entry's (the class takes them,
+    # methods.inherit; one given here overrides nn's), so member 0 is the
+    # cell's nn model, taken over (the same seed and hyper-parameters); the
+    # other members train stacked, as one network.
     variants: [real]
     histories: [10]
     averaging: [false]
     hyperparameters:
       n_members: 5
-      grid: {lr: [0.003], l2: [0.0001], layers: [2], units: [128]}   # nn's point
-      batch_size: 512
-      max_batches_per_epoch: 200
-      max_epochs: 300
-      patience: 5
-      lr_factor: 0.3
-      lr_cuts: 2
-      min_delta: 0.002
-      weight_average: 0.999
-      max_validation_windows: null
-      cache_mb: 1024
-      device: auto
   svgp:
     variants: [real, sim]
     # optimizer collapsed: Z, the kernels and the noise by L-BFGS-B on the

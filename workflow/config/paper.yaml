@@ -20,20 +20,11 @@ methods:
       cache_mb: 1024          # full epochs: every window gathered once pays (below 1 GB)
       device: auto
   nn-ensemble:
-    # the paper's nn epochs per member; the grid is not searched again per
-    # member (5 x 108 fits): nn's default point
+    # the paper's nn epochs per member (nn's entry above, taken over); the
+    # grid is not searched again per member (5 x 108 fits): nn's default point
     hyperparameters:
       n_members: 5
       grid: {lr: [0.003], l2: [0.0001], layers: [2], units: [128]}
-      batch_size: 512
-      max_epochs: 40
-      patience: 40
-      max_batches_per_epoch: null
-      max_validation_windows: null
-      lr_cuts: 0
-      weight_average: null
-      cache_mb: 1024
-      device: auto
   eql:
     hyperparameters:
       grid:

@@ -15,8 +15,7 @@ methods:
   nn:
     hyperparameters: {max_epochs: 10, max_batches_per_epoch: 100, patience: 3, weight_average: null}
   nn-ensemble:
-    hyperparameters: {n_members: 3, max_epochs: 10, max_batches_per_epoch: 100, patience: 3,
-                      weight_average: null}
+    hyperparameters: {n_members: 3}   # and nn's above
   svgp:
     hyperparameters: {n_inducing: 50, n_steps: 150, eval_every: 50, patience: 3, n_subsample: 1024,
                       max_iterations: 100}

@@ -27,7 +27,7 @@ methods:
     hyperparameters: {max_epochs: 40}
   nn-ensemble:
     histories: [1]           # the smoke grid's only history
-    hyperparameters: {n_members: 3, max_epochs: 40}
+    hyperparameters: {n_members: 3}   # and nn's, max_epochs 40 included
   eql:
     hyperparameters: {epochs_phase1: 20, epochs_phase2: 20}
   svgp:

@@ -2,6 +2,7 @@
 from snakemake.logging import logger
 
 from transdyn.core.config import report_config, train_blocks
+from transdyn.methods import inherit
 from transdyn.plan import model_keys, recursive_horizons, reused_model, scored_keys, train_priority, unheld, validate
 from transdyn.core.grid import CELL, DATASETS, VARIANTS, ModelKey, cells, experiment_name, results_name, role_blocks
 from transdyn.data.splits import SPLITS, rotation_splits, test_split, training_split, validation_split
@@ -12,6 +13,7 @@ from transdyn.reporting import outputs
 from transdyn.tracking import reference as references
 from transdyn.tracking.store_check import check_store
 
+config["methods"] = inherit(config["methods"])   # nn-ensemble: nn's hyper-parameters, given once
 validate(config)
 
 

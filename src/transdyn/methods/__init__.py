@@ -4,8 +4,9 @@ this package registers its methods when imported."""
 
 from transdyn.methods.base import Method, no_change_prediction
 from transdyn.methods.registry import (FAMILIES, REGISTRY, Support, constructor_hyperparameters, family, get,
-                                       hyperparameters, import_builtins, is_registered, names, register, support)
+                                       hyperparameters, import_builtins, inherit, is_registered, names,
+                                       own_hyperparameters, register, support)
 
 __all__ = ["FAMILIES", "REGISTRY", "Method", "Support", "constructor_hyperparameters", "family", "get",
-           "hyperparameters", "import_builtins", "is_registered", "names", "no_change_prediction", "register",
-           "support"]
+           "hyperparameters", "import_builtins", "inherit", "is_registered", "names", "no_change_prediction",
+           "own_hyperparameters", "register", "support"]

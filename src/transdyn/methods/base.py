@@ -37,6 +37,12 @@ class Method:
     #: how the paper's reading groups it: "flexible" (learns anything it is shown),
     #: "rigid" (a fixed, simple structure), "sysid" (physics, identified) or "other"
     family: ClassVar[str] = "other"
+    #: the method whose config entry's hyper-parameters this one's default to
+    #: (registry.inherit: nn-ensemble's members are nn models, so the config
+    #: gives nn's once), and whose model of the same cell the train job hands
+    #: to reuse_member where both are configured alike (plan.reused_model);
+    #: None: the constructor's defaults only
+    hyperparameters_of: ClassVar[str | None] = None
     #: True where the method predicts a Gaussian per output (_predict_distribution):
     #: evaluate then scores its calibration too (metrics with needs_variance)
     predicts_distribution: ClassVar[bool] = False

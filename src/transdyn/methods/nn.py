@@ -308,7 +308,7 @@ class NeuralNetworkEnsemble(Method):
     """
 
     family = "flexible"
-
+    hyperparameters_of = "nn"   # the config's nn entry: member 0 is then the cell's nn model
     predicts_distribution = True
 
     def __init__(self, seed: int = 0, n_members: int = 5, stacked: bool = True, **member):

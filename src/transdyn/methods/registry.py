@@ -3,7 +3,9 @@ place, its class: its name (`@register("nn")`, the one line that registers
 it), the (p, h, averaging) cells it supports (`support`), its family
 (`family`: flexible or rigid, for claim d2 and the rotation; sysid;
 "other" by default) and its hyper-parameters, its constructor's keyword
-arguments (read from the signature, as scikit-learn does).
+arguments (read from the signature, as scikit-learn does), defaulting to
+another method's config entry where it names one (`hyperparameters_of`,
+`inherit`).
 
 The built-ins are the public modules of this package (names without a
 leading underscore), imported on the first lookup: none of them imports
@@ -119,6 +121,31 @@ def constructor_hyperparameters(cls: type) -> frozenset[str] | None:
         return None
     kinds = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
     return frozenset(p.name for p in parameters if p.kind in kinds and p.name != "seed")
+
+
+def own_hyperparameters(name: str) -> frozenset[str]:
+    """The hyper-parameters method `name` has beside those it takes from its
+    class's hyperparameters_of (nn-ensemble: n_members, stacked); all of them
+    for a method that takes none."""
+    other = get(name).hyperparameters_of
+    return (hyperparameters(name) or frozenset()) - (hyperparameters(other) or frozenset() if other else frozenset())
+
+
+def inherit(entries: dict) -> dict:
+    """The config's `methods` entries with the hyper-parameters each takes
+    from another method's entry filled in (its class's hyperparameters_of,
+    where the config has that entry): the other's, then its own over them.
+    A new mapping; the entries given are not changed, and an entry inherited
+    already comes out the same (the workflow, the command and the results
+    page all call it)."""
+    out = {}
+    for name, entry in entries.items():
+        other = get(name).hyperparameters_of if is_registered(name) else None
+        if other in entries:
+            given = entry.get("hyperparameters") or {}
+            entry = dict(entry, hyperparameters={**(entries[other].get("hyperparameters") or {}), **given})
+        out[name] = entry
+    return out
 
 
 def hyperparameters(name: str) -> frozenset[str] | None:

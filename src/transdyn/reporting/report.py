@@ -25,6 +25,7 @@ from transdyn.core.files import write_atomically
 from transdyn.core.revision import git_commit
 from transdyn.core.config import CONFIG_DIR, describe_source, load_config, train_blocks
 from transdyn.core.grid import ModelKey, block_tag
+from transdyn.methods import inherit
 
 EMULATOR_WARNING = "These data come from the lab emulator, not from the real robot"
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -486,7 +487,7 @@ def budget_hyperparameters(config: dict) -> pd.DataFrame:
     """Every method's hyper-parameters in this budget beside the paper
     budget's (config.yaml with paper.yaml over it): method, hyper-parameter,
     value, paper, trimmed ("yes" where they differ)."""
-    paper_methods = load_config(PAPER_OVERLAY)["methods"]
+    paper_methods = inherit(load_config(PAPER_OVERLAY)["methods"])
     rows = []
     for method, entry in config["methods"].items():
         mine = _flat(entry.get("hyperparameters") or {})

@@ -26,6 +26,7 @@ from transdyn.data.fingerprint import emulator_code_digest, modules_of, recordin
 from transdyn.core.paths import MANIFEST
 from transdyn.evaluation.findings import FAILS, HOLDS, INCONCLUSIVE, UNTESTABLE
 from transdyn.evaluation.findings import markdown as findings_markdown
+from transdyn.methods import inherit
 from transdyn.reporting.outputs import BY_KEY
 from transdyn.reporting.report import report_commit
 
@@ -50,6 +51,8 @@ def digests(read: Callable[[str], bytes] | None = None) -> dict[str, str | None]
     read(path) -> bytes of a repository file; default: this checkout's."""
     read = read or worktree_reader
     config = yaml.safe_load(read(CONFIG_FILE))
+    # its meaning, not its spelling: a method's inherited hyper-parameters count whether given or inherited
+    config["methods"] = inherit(config["methods"])
     module = modules_of(read)
     canonical = json.dumps(config, sort_keys=True, separators=(",", ":")).encode()
     return dict(zip(DIGEST_NAMES, (hashlib.sha256(canonical).hexdigest()[:12], emulator_code_digest(module),

@@ -42,6 +42,7 @@ from transdyn.core.revision import git_commit, git_reader
 from transdyn.data.fingerprint import modules_of, recording_digest
 from transdyn.data.recordings import sha256_of
 from transdyn.evaluation.evaluate import load_errors
+from transdyn.methods import inherit
 from transdyn.tracking import provenance
 
 #: the benchmark's protocol: which rollouts each split holds, what a window
@@ -238,6 +239,7 @@ def export(run, out, config: dict, keys: list[ModelKey], read: Callable[[str], b
     commit the models were evaluated at, else this checkout's) and the sha256 of every data file in the run's manifest."""
     run = Path(run)
     manifest = provenance.load_manifest(run / paths.MANIFEST)
+    config = {**config, "methods": inherit(config["methods"])}   # as the workflow trained them, however loaded
     models, arrays = [], {}
     for key in keys:
         errors_path = run / f"{paths.fill(paths.ERRORS, **key.wildcards)}.npz"
