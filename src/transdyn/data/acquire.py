@@ -17,7 +17,6 @@ from typing import Mapping
 from transdyn.data import dataverse, recordings
 from transdyn.core.files import write_atomically
 from transdyn.core.layout import expected_rollouts
-from transdyn.core.paths import declared_as_written
 from transdyn.data.recordings import RecordingError, RecordingTooLarge, check_arrays, load_recording
 from transdyn.data import emulator
 
@@ -203,8 +202,7 @@ def acquire_recording(config: Mapping, dataset: str, dest: str | os.PathLike, me
     Returns dest. On any failure dest is not written (an older dest is untouched).
     """
     dest = Path(dest)
-    if meta is not None:
-        declared_as_written([meta], [recordings.metadata_path(dest)], "meta")
+    recordings.check_declared_sidecar(meta, dest)
     data = config["data"]
     source = data.get("source")
     if source == "emulator":

@@ -21,8 +21,7 @@ def twin(recording, npz, dataset: str, data: dict, twin_options: dict, dt: float
     recordings.metadata_path of npz): the release's own twin where
     ``data.twin`` is release and the release has one (Sines), else our CAD
     twin of the real recording (transdyn.data.twin.write_twin)."""
-    if meta is not None:
-        declared_as_written([meta], [recordings.metadata_path(npz)], "meta")
+    recordings.check_declared_sidecar(meta, npz)
     if release.uses_release_twin(data, dataset):
         release.install_release_twin(data, dataset, npz, layout)
         return
