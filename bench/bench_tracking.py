@@ -6,7 +6,8 @@ model (p = 10, h = 10) into a fresh sqlite store, as the track job does
 its artifacts), with this checkout's code and with another checkout's
 (`--before`, e.g. `git worktree add /tmp/before <rev>`), one fresh
 subprocess each, alternating, `--repeats` times. Reports the best seconds
-per run of each and the ratio after / before. Keyword arguments the other
+per run of each, the artifact bytes stored per run (the logged model's
+code copy is most of them) and the ratios after / before. Keyword arguments the other
 checkout's `log_model_run` lacks (model_name, input_example, run_name) are
 left out there, and one from before `tracking.store` was split (into
 connection, store, run_log, ...) has `log_model_run` in `store`.
@@ -65,17 +66,20 @@ for i in range(n_runs):
     log_model_run(uri, "bench", f"real/Sines/b0/linear/p10_h10_raw{i}", {"method": "linear"}, metrics, {},
                   {"model": root / "model"}, histories=curve, datasets=datasets,
                   pyfunc_model=root / "model", **extra)
-print(json.dumps({"per_run": (time.perf_counter() - wall) / n_runs}))
+per_run = (time.perf_counter() - wall) / n_runs
+stored = sum(p.stat().st_size for p in root.rglob("*") if p.is_file() and "model" not in p.relative_to(root).parts[:1]
+             and p.name != "mlflow.db")
+print(json.dumps({"per_run": per_run, "bytes_per_run": stored / n_runs}))
 """
 
 
-def log_once(checkout: Path, runs: int) -> float:
-    """Seconds per logged run with `checkout`'s code."""
+def log_once(checkout: Path, runs: int) -> dict:
+    """{per_run: seconds, bytes_per_run: artifact bytes} per logged run with `checkout`'s code."""
     env = dict(os.environ, PYTHONPATH=str(checkout / "src"), OMP_NUM_THREADS="1")
     with tempfile.TemporaryDirectory() as root:
         out = subprocess.run([sys.executable, "-c", CHILD, root, str(runs)], env=env, check=True,
                              capture_output=True, text=True).stdout
-    return float(json.loads(out.strip().splitlines()[-1])["per_run"])
+    return json.loads(out.strip().splitlines()[-1])
 
 
 def main(argv=None) -> None:
@@ -86,14 +90,16 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     trees = {"before": args.before.resolve(), "after": ROOT}
     best = {name: float("inf") for name in trees}
+    stored = {}
     for _ in range(args.repeats):
         for name, tree in trees.items():
-            best[name] = min(best[name], log_once(tree, args.runs))
-    print(f"| checkout | s per model run (best of {args.repeats}, {args.runs} runs each) |")
-    print("|---|---|")
+            measured = log_once(tree, args.runs)
+            best[name], stored[name] = min(best[name], measured["per_run"]), measured["bytes_per_run"]
+    print(f"| checkout | s per model run (best of {args.repeats}, {args.runs} runs each) | stored kB per run |")
+    print("|---|---|---|")
     for name, tree in trees.items():
-        print(f"| {name} ({tree}) | {best[name]:.3f} |")
-    print(f"after / before: {best['after'] / best['before']:.2f}x")
+        print(f"| {name} ({tree}) | {best[name]:.3f} | {stored[name] / 1e3:.0f} |")
+    print(f"after / before: {best['after'] / best['before']:.2f}x time, {stored['after'] / stored['before']:.2f}x bytes")
 
 
 if __name__ == "__main__":

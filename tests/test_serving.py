@@ -130,10 +130,41 @@ def test_the_logged_model_carries_its_code_and_pinned_requirements(logged):
     folder = Path(urlparse(model.artifact_location).path)
     copied = folder / "code" / "transdyn"
     assert (copied / "methods" / "linear.py").read_bytes() == Path(sys.modules[LinearRidge.__module__].__file__).read_bytes()
-    assert not list(copied.rglob("__pycache__")) and (copied / "configs" / "config.yaml").is_file()
+    files = sorted(p.relative_to(copied) for p in copied.rglob("*") if p.is_file())
+    assert files == list(serving.code_files()) and Path("tracking/serving.py") in files
+    assert Path("methods/svgp.py") in files and Path("data/windows.py") in files   # every method, what they import
+    assert not any(p.parts[0] in ("reporting", "stages", "evaluation", "configs") for p in files)
     pins = (folder / "requirements.txt").read_text().split()
     assert f"numpy=={metadata.version('numpy')}" in pins and f"mlflow=={metadata.version('mlflow')}" in pins
     assert f"torch=={metadata.version('torch').split('+')[0]}" in pins and len(pins) >= 15
+
+
+def test_the_logged_model_loads_from_its_own_code_where_transdyn_is_not_installed(logged, tmp_path):
+    """A fresh Python whose transdyn install is hidden loads the logged
+    model from its files alone (its code copy on sys.path, put there by
+    MLflow) and predicts as the Method."""
+    from urllib.parse import urlparse
+
+    model, _, run_id, uri, test = logged
+    folder = Path(urlparse(_logged_model(uri, run_id)[2].artifact_location).path)
+    rows = np.arange(4)
+    np.save(tmp_path / "rows.npy", _frame(test, rows).to_numpy())
+    code = (
+        "import sys\n"
+        "sys.path = [p for p in sys.path if not p.endswith('/src')]\n"       # the editable install's entry
+        "sys.meta_path = [f for f in sys.meta_path if 'editable' not in repr(f).lower()]\n"
+        "import importlib.util, numpy as np, pandas as pd, mlflow.pyfunc\n"
+        "assert importlib.util.find_spec('transdyn') is None\n"
+        f"loaded = mlflow.pyfunc.load_model({str(folder)!r})\n"
+        f"frame = pd.DataFrame(np.load({str(tmp_path / 'rows.npy')!r}), columns={serving.input_columns(test.input_dim)!r})\n"
+        "import transdyn\n"
+        f"np.save({str(tmp_path / 'out.npy')!r}, loaded.predict(frame).to_numpy())\n"
+        "print(transdyn.__file__)\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,
+                          env={k: v for k, v in os.environ.items() if k != "PYTHONPATH"})
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.strip().endswith("code/transdyn/__init__.py") and "/src/" not in done.stdout
+    np.testing.assert_array_equal(np.load(tmp_path / "out.npy"), model.predict(test.inputs(rows), test.current(rows)))
 
 
 def test_the_logged_model_registers_and_loads_by_its_registered_name(logged, monkeypatch):

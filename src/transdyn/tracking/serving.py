@@ -12,6 +12,8 @@ predictions bit for bit.
 
 from __future__ import annotations
 
+import ast
+import functools
 import json
 import re
 import shutil
@@ -78,12 +80,64 @@ def requirements() -> list[str]:
     return [f"{name}=={metadata.version(name).split('+')[0]}" for name in names]
 
 
+#: the package's root folder (src/transdyn)
+PACKAGE = Path(__file__).resolve().parents[1]
+
+
+def _module_file(module: str) -> Path | None:
+    """The source file of a transdyn module or package (None: not one)."""
+    path = PACKAGE.parent.joinpath(*module.split("."))
+    for candidate in (path / "__init__.py", path.with_suffix(".py")):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def _imported(path: Path) -> set[str]:
+    """The transdyn modules a source file imports, at any place in it (a
+    function's heavy import included) and with a name imported from a
+    package that is a module itself."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.level == 0 and (node.module or "").startswith("transdyn"):
+            found.add(node.module)
+            found.update(f"{node.module}.{a.name}" for a in node.names if _module_file(f"{node.module}.{a.name}"))
+        elif isinstance(node, ast.Import):
+            found.update(a.name for a in node.names if a.name.startswith("transdyn"))
+    return found
+
+
+@functools.cache
+def code_files() -> tuple[Path, ...]:
+    """The package's files a loaded model needs, relative to PACKAGE: this
+    module (the pyfunc), every method module (the registry imports all of
+    them where a model loads) and what they import, at any depth, with
+    their packages' __init__.py; read from the sources, so that a logged
+    model carries the quarter of the package it runs, not all of it."""
+    todo = [__name__] + [f"transdyn.methods.{p.stem}" for p in (PACKAGE / "methods").glob("*.py")]
+    seen: set[str] = set()
+    while todo:
+        module = todo.pop()
+        if module in seen:
+            continue
+        seen.add(module)
+        parts = module.split(".")
+        todo.extend(".".join(parts[:i]) for i in range(1, len(parts)))   # its packages
+        path = _module_file(module)
+        if path is not None:
+            todo.extend(_imported(path))
+    return tuple(sorted({_module_file(m).relative_to(PACKAGE) for m in seen if _module_file(m)}))
+
+
 def _code_copy(folder: Path) -> Path:
-    """The transdyn package without bytecode, in folder: the pyfunc's
-    code_paths, which MLflow puts on sys.path where it loads the model, so
-    that serving needs no install of transdyn itself."""
-    return Path(shutil.copytree(Path(__file__).resolve().parents[1], folder / "transdyn",
-                                ignore=shutil.ignore_patterns("__pycache__", "*.pyc")))
+    """code_files in folder/transdyn: the pyfunc's code_paths, which MLflow
+    puts on sys.path where it loads the model, so that serving needs no
+    install of transdyn itself."""
+    for relative in code_files():
+        target = folder / "transdyn" / relative
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(PACKAGE / relative, target)
+    return folder / "transdyn"
 
 
 def save_pyfunc(model_dir, out_dir, input_example=None, mlflow_model=None) -> Path:
