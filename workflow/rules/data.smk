@@ -7,7 +7,6 @@ rule acquire:
         meta=sidecar(fill(RECORDING, variant="real")),
     params:
         config=data_params,
-    threads: 1
     resources:
         mem_mb=mem_mb_of("acquire"),
     conda:
@@ -31,7 +30,6 @@ rule twin:
         dt=config["emulator"]["dt"],
         data=config["data"],
         layout=config["layout"],
-    threads: 1
     resources:
         mem_mb=mem_mb_of("twin"),
     conda:
@@ -52,7 +50,6 @@ rule split:
     params:
         layout=config["layout"],
         data=config["data"],
-    threads: 1
     resources:
         mem_mb=mem_mb_of("split"),
     conda:
@@ -65,31 +62,21 @@ rule split:
         "../scripts/stage.py"
 
 
-rule split_block:
+use rule split as split_block with:
     # The training and validation splits of a rotation block (benchmark.
     # train_blocks): a rule of its own, so that adding a block leaves block 0's
     # splits, and every model trained on them, untouched.
     wildcard_constraints:
         block=r"[1-9]\d*",
-    input:
-        recording=RECORDING,
     output:
         training=fill(SPLIT, split="training_b{block}"),
         validation=fill(SPLIT, split="validation_b{block}"),
-    params:
-        layout=config["layout"],
-        data=config["data"],
-    threads: 1
     resources:
         mem_mb=mem_mb_of("split_block"),
-    conda:
-        "../../envs/transdyn.yaml"
     log:
         f"{R}/logs/split_block/{{variant}}_{{dataset}}_b{{block}}.log",
     benchmark:
         f"{R}/benchmarks/split_block/{{variant}}_{{dataset}}_b{{block}}.tsv"
-    script:
-        "../scripts/stage.py"
 
 
 rule normalize:
@@ -99,7 +86,6 @@ rule normalize:
         normalization=normalization_outputs(),
     params:
         cells=normalization_cells(),
-    threads: 1
     resources:
         mem_mb=mem_mb_of("normalize"),
     conda:
@@ -126,7 +112,6 @@ rule data_figures:
         distributions=config["controllers"]["Sines"]["distributions"],
         rollout=config["figures"]["rollout"],
         source=config["data"]["source"],
-    threads: 1
     resources:
         mem_mb=mem_mb_of("data_figures"),
     conda:
@@ -149,7 +134,6 @@ rule manifest:
     params:
         # the sections data files depend on: a method's settings do not touch it
         config={key: config[key] for key in DATA_CONFIG_SECTIONS + ("twin", "benchmark")},
-    threads: 1
     resources:
         mem_mb=mem_mb_of("manifest"),
     conda:

@@ -17,7 +17,6 @@ rule evaluate:
         context=evaluation_context(),
         # which block's test rollouts each test role holds
         test_blocks=test_blocks,
-    threads: 1
     resources:
         mem_mb=mem_mb_of("evaluate"),
     conda:
@@ -46,7 +45,6 @@ rule track:
         tracking=config["tracking"],
         results_name=results_name(config),
         datasets=config["benchmark"]["datasets"],
-    threads: 1
     resources:
         mem_mb=mem_mb_of("track"),
     conda:
@@ -72,7 +70,6 @@ rule shift:
         shift_options=config["evaluation"]["shift"],
         stride=config["evaluation"]["stride"],
         seed=config["training"]["seed"],
-    threads: 1
     resources:
         mem_mb=mem_mb_of("shift"),
     conda:
@@ -103,7 +100,6 @@ rule aggregate:
         config=report_config(config),
         # the data the convergence check must have been measured on
         data_digest=recording_digest(config),
-    threads: 1
     resources:
         mem_mb=mem_mb_of("aggregate"),
     conda:
@@ -130,7 +126,6 @@ rule rollout:
         context=evaluation_context(),
         test_blocks=test_blocks,
         horizons=recursive_horizons(config),
-    threads: 1
     resources:
         mem_mb=mem_mb_of("rollout"),
     conda:
