@@ -32,15 +32,20 @@ def _imports(path: Path) -> set[str]:
     return names
 
 
-def _rules() -> set[str]:
-    return set(re.findall(r"^rule (\w+):", "".join(p.read_text() for p in RULES.glob("*.smk")), flags=re.M))
+def _rules(inherited: bool = True) -> set[str]:
+    """The workflow's named rules: those it defines (rule X:) and, where
+    inherited, those it derives from another (use rule Y as X with:)."""
+    text = "".join(p.read_text() for p in RULES.glob("*.smk"))
+    derived = set(re.findall(r"^use rule \w+ as (\w+) with:", text, flags=re.M)) if inherited else set()
+    return set(re.findall(r"^rule (\w+):", text, flags=re.M)) | derived
 
 
 def test_every_rule_runs_the_one_generic_script():
     assert sorted(p.name for p in (ROOT / "workflow" / "scripts").glob("*.py")) == ["stage.py"]
     scripts = re.findall(r"^\s+script:\n\s+\"([^\"]+)\"", "".join(p.read_text() for p in RULES.glob("*.smk")),
                          flags=re.M)
-    assert len(scripts) == len(_rules()) + 1 and set(scripts) == {"../scripts/stage.py"}   # + the train_<method> loop
+    # one per rule it defines, + the train_<method> loop (a derived rule runs its parent's)
+    assert len(scripts) == len(_rules(inherited=False)) + 1 and set(scripts) == {"../scripts/stage.py"}
 
 
 def test_every_rule_has_a_stage_and_every_stage_a_rule():

@@ -127,7 +127,7 @@ def rule_name(method):
     return f"train_{method.replace('-', '_')}"
 
 
-# Every job runs on one thread (Snakemake's default; --set-threads or Slurm's
+# Every job runs on one thread (rules' threads: 1; --set-threads or Slurm's
 # cpus_per_task give it more, and transdyn.core.threads holds numpy, torch and
 # TensorFlow to it) and declares the memory it peaks at, so that
 # `snakemake -j2 --resources mem_mb=N` keeps the jobs running at once within N.

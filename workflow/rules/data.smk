@@ -7,6 +7,7 @@ rule acquire:
         meta=sidecar(fill(RECORDING, variant="real")),
     params:
         config=data_params,
+    threads: 1
     resources:
         mem_mb=mem_mb_of("acquire"),
     conda:
@@ -30,6 +31,7 @@ rule twin:
         dt=config["emulator"]["dt"],
         data=config["data"],
         layout=config["layout"],
+    threads: 1
     resources:
         mem_mb=mem_mb_of("twin"),
     conda:
@@ -50,6 +52,7 @@ rule split:
     params:
         layout=config["layout"],
         data=config["data"],
+    threads: 1
     resources:
         mem_mb=mem_mb_of("split"),
     conda:
@@ -86,6 +89,7 @@ rule normalize:
         normalization=normalization_outputs(),
     params:
         cells=normalization_cells(),
+    threads: 1
     resources:
         mem_mb=mem_mb_of("normalize"),
     conda:
@@ -112,6 +116,7 @@ rule data_figures:
         distributions=config["controllers"]["Sines"]["distributions"],
         rollout=config["figures"]["rollout"],
         source=config["data"]["source"],
+    threads: 1
     resources:
         mem_mb=mem_mb_of("data_figures"),
     conda:
@@ -134,6 +139,7 @@ rule manifest:
     params:
         # the sections data files depend on: a method's settings do not touch it
         config={key: config[key] for key in DATA_CONFIG_SECTIONS + ("twin", "benchmark")},
+    threads: 1
     resources:
         mem_mb=mem_mb_of("manifest"),
     conda:

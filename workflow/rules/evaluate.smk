@@ -17,6 +17,7 @@ rule evaluate:
         context=evaluation_context(),
         # which block's test rollouts each test role holds
         test_blocks=test_blocks,
+    threads: 1
     resources:
         mem_mb=mem_mb_of("evaluate"),
     conda:
@@ -45,6 +46,7 @@ rule track:
         tracking=config["tracking"],
         results_name=results_name(config),
         datasets=config["benchmark"]["datasets"],
+    threads: 1
     resources:
         mem_mb=mem_mb_of("track"),
     conda:
@@ -70,6 +72,7 @@ rule shift:
         shift_options=config["evaluation"]["shift"],
         stride=config["evaluation"]["stride"],
         seed=config["training"]["seed"],
+    threads: 1
     resources:
         mem_mb=mem_mb_of("shift"),
     conda:
@@ -100,6 +103,7 @@ rule aggregate:
         config=report_config(config),
         # the data the convergence check must have been measured on
         data_digest=recording_digest(config),
+    threads: 1
     resources:
         mem_mb=mem_mb_of("aggregate"),
     conda:
@@ -126,6 +130,7 @@ rule rollout:
         context=evaluation_context(),
         test_blocks=test_blocks,
         horizons=recursive_horizons(config),
+    threads: 1
     resources:
         mem_mb=mem_mb_of("rollout"),
     conda:

@@ -14,6 +14,7 @@ for _method in config["methods"]:
         params:
             hyperparameters=config["methods"][_method]["hyperparameters"],
             training_options=config["training"],
+        threads: 1
         resources:
             mem_mb=mem_mb_of(rule_name(_method)),
         conda:
