@@ -2,6 +2,8 @@
 exact against the closed-form multi-step prediction of a known linear
 system, diverging rollouts reported, and the errors file of a rollout."""
 
+import re
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -12,7 +14,7 @@ from transdyn.evaluation.recursive import evaluate_rollouts, rollout
 from transdyn.evaluation.tables import COLUMNS, diverged_table
 from transdyn.core.grid import Cell
 from transdyn.evaluation.label_sets import label
-from transdyn.methods import get
+from transdyn.methods import Method, get
 
 
 def _linear_system(n_rollouts=6, n_steps=1300, seed=0):
@@ -168,3 +170,111 @@ def test_the_diverged_table_counts_per_split_kind_every_recursive_label_and_ever
     assert got == {("b", "iid"): (2, 0), ("b", "transfer"): (4, 3), ("rec-a", "iid"): (2, 0),
                    ("rec-a", "transfer"): (3, 0)}
     assert table["label"].tolist() == ["b", "b", "rec-a", "rec-a"] and table["p"].eq(10).all()
+
+
+# ---- what evaluate_rollouts reports besides the errors ---------------------------
+
+@pytest.fixture(scope="module")
+def averaged_model_and_splits(system_and_model, tmp_path_factory):
+    """An h = 3 averaged one-step model saved with known training facts, and
+    two test splits of the linear system (its recordings' channels)."""
+    a, b, y, u, _ = system_and_model
+    root = tmp_path_factory.mktemp("rollouts")
+    train = Windows(y, u, 1, 3, True)
+    model = get("linear")(seed=3, ridge=0.0, jitter=1e-12)
+    model.fit(train, Windows(y[:2], u[:2], 1, 3, True, stride=7), compute_standardization(train))
+    model.fit_seconds_, model.train_peak_rss_mb_ = 1.25, 12.5
+    model.save(root / "model")
+    splits = {}
+    for role, rows in (("test_iid", slice(0, 3)), ("test_transfer_1", slice(3, 5))):
+        arrays = {"measured_angles": y[rows, :, 0:3], "measured_velocities": y[rows, :, 3:6],
+                  "measured_torques": y[rows, :, 6:9], "constrained_torques": u[rows], "desired_torques": u[rows]}
+        splits[role] = recordings.save_recording(root / f"Toy_{role}.npz", arrays, metadata={"split": role})
+    return Method.load(root / "model"), root / "model", splits
+
+
+class _Clock:
+    """time.perf_counter advancing 1 s a call: a rollout of a split then takes exactly 1 s."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self):
+        self.now += 1.0
+        return self.now
+
+
+def test_a_rollouts_result_and_metadata_are_the_models_facts_and_its_own(averaged_model_and_splits, monkeypatch):
+    """Each P's result: the errors of every split on the shared starts at the
+    stride (exact for this exact one-step model), every metric asked for, its
+    seconds (P / max P of each split's rollout, summed over the splits) and its
+    metadata: the one-step model's facts, the caller's (but method and p),
+    its own counts and costs."""
+    from transdyn.core.revision import git_commit
+    from transdyn.data.windows import start_indices
+    from transdyn.evaluation import recursive
+    from transdyn.data.recordings import observations_actions
+    from transdyn.evaluation.evaluate import directory_bytes, rollout_errors
+
+    model, model_dir, splits = averaged_model_and_splits
+    monkeypatch.setattr(recursive.time, "perf_counter", _Clock())
+    given = {"method": "ignored", "p": 999, "dataset": "Toy", "variant": "real", "block": 0}
+    results = evaluate_rollouts(model_dir, splits, stride=50, horizons=[100, 10], metadata=given,
+                                metrics=("mae", "rmse"))
+    assert sorted(results) == [10, 100]
+    length = recordings.load_recording(splits["test_iid"])["measured_angles"].shape[1]
+    starts = start_indices(length, 100, 3, "shared", 50)
+    n_windows = {"test_iid": 3 * starts.size, "test_transfer_1": 2 * starts.size}
+    for p, result in results.items():
+        assert set(result) == {"errors", "n_windows", "seconds", "input_example", "metadata"}
+        assert result["n_windows"] == n_windows and result["seconds"] == pytest.approx(2 * p / 100)
+        for split, errors in result["errors"].items():
+            np.testing.assert_array_equal(errors["starts"], starts)
+            obs, act = observations_actions(recordings.load_recording(splits[split]))
+            rows, t = np.repeat(np.arange(obs.shape[0]), starts.size), np.tile(starts, obs.shape[0])
+            expected = rollout_errors(rollout(model, obs, act, starts, [p])[p], obs[rows, t + p], rows,
+                                      obs.shape[0], ("mae", "rmse"))
+            for name in ("mae/angle", "rmse/angle", "mae/torque"):
+                np.testing.assert_array_equal(errors[name], expected[name])
+            assert errors["mae/angle"].shape == (obs.shape[0],)
+        total = sum(n_windows.values())
+        assert result["metadata"] == {
+            "method": "rec-linear", "p": p, "h": 3, "averaging": True, "stride": 50,
+            "recursive_of": str(model_dir), "validation_score": model.validation_score_, "fit_seconds": 1.25,
+            "convergence": model.convergence_, "seeds": {"model": 3}, "git_commit": git_commit(),
+            "dataset": "Toy", "variant": "real", "block": 0, "n_windows": n_windows,
+            "evaluate_seconds": result["seconds"], "metrics": ["mae", "rmse"],
+            "predict_us_per_window": 1e6 * result["seconds"] / total, "model_bytes": directory_bytes(model_dir),
+            "n_parameters": model.n_parameters_, "train_peak_rss_mb": 12.5}
+
+
+def test_rollout_refuses_channels_of_the_wrong_shape(system_and_model):
+    """Observations (S, T, 9) and actions (S, T, 3), each checked on its own."""
+    a, b, y, u, model = system_and_model
+    starts = np.array([9])
+    for obs, act in ((y[0], u), (y[..., :8], u), (y, u[..., :2]), (y, u[:, :-1])):
+        with pytest.raises(ValueError, match=r"observations \(S, T, 9\) and actions \(S, T, 3\) expected, "
+                                             f"got {re.escape(str(obs.shape))} and {re.escape(str(act.shape))}"):
+            rollout(model, obs, act, starts, [2])
+
+
+def test_a_diverging_rollout_warns_of_nothing_and_batches_change_nothing(system_and_model):
+    """Overflow and invalid values of a diverging model are counted by the
+    scoring, not warned about, whatever the caller's numpy settings; the
+    batch size only splits the work (to the last bit but BLAS's rounding)."""
+    import warnings
+
+    a, b, y, u, model = system_and_model
+    unstable = get("linear")(seed=0)
+    unstable.__dict__.update(model.__dict__)
+    unstable.weights_ = 10.0 * model.weights_
+    starts = np.arange(9, 200, 13)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        diverged = rollout(unstable, y, u, starts, [1000])[1000]
+    assert not np.isfinite(diverged).all()
+    whole = rollout(model, y, u, starts, [1, 50])
+    for batch_size in (1, 7, 10_000):
+        parts = rollout(model, y, u, starts, [1, 50], batch_size=batch_size)
+        for p in (1, 50):
+            np.testing.assert_allclose(parts[p], whole[p], rtol=1e-12, atol=1e-14)   # BLAS rounds by batch
