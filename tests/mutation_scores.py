@@ -33,7 +33,19 @@ KILLED = {"killed", "timeout", "segfault", "caught by type check"}
 SURVIVED = {"survived", "no tests"}
 
 #: surviving mutants that change nothing observable: mutant name -> why
-EQUIVALENT: dict[str, str] = {}
+EQUIVALENT: dict[str, str] = {
+    # numpy < 2 (the lock's) reads any negative size as the one unknown dimension
+    "transdyn.evaluation.recursive.x__inputs__mutmut_21": "numpy < 2 reads reshape(n, -2) as reshape(n, -1)",
+    "transdyn.evaluation.recursive.x__inputs__mutmut_27": "numpy < 2 reads reshape(n, -2) as reshape(n, -1)",
+    # the batch size only splits the work of a rollout
+    "transdyn.evaluation.recursive.x_rollout__mutmut_1": "a default batch of 65537 rows instead of 65536: only the batches change: the same rows predicted by the same model, some of them more than once (tests/test_recursive.py: batches change nothing)",
+    "transdyn.evaluation.recursive.x_evaluate_rollouts__mutmut_1": "a default batch of 65537 rows instead of 65536: only the batches change: the same rows predicted by the same model, some of them more than once (tests/test_recursive.py: batches change nothing)",
+    "transdyn.evaluation.recursive.x_evaluate_rollouts__mutmut_46": "rollout's default batch size instead of the caller's: only the batches change: the same rows predicted by the same model, some of them more than once (tests/test_recursive.py: batches change nothing)",
+    "transdyn.evaluation.recursive.x_rollout__mutmut_87": "batches starting at every row: only the batches change: the same rows predicted by the same model, some of them more than once (tests/test_recursive.py: batches change nothing)",
+    "transdyn.evaluation.recursive.x_rollout__mutmut_90": "each batch from row 0: only the batches change: the same rows predicted by the same model, some of them more than once (tests/test_recursive.py: batches change nothing)",
+    "transdyn.evaluation.recursive.x_rollout__mutmut_91": "each batch to the last row: only the batches change: the same rows predicted by the same model, some of them more than once (tests/test_recursive.py: batches change nothing)",
+    "transdyn.evaluation.recursive.x_rollout__mutmut_92": "each batch from row 0: only the batches change: the same rows predicted by the same model, some of them more than once (tests/test_recursive.py: batches change nothing)",
+}
 
 
 def mutmut_statuses(root: Path) -> dict[str, dict[str, str]]:

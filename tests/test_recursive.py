@@ -214,7 +214,7 @@ def test_a_rollouts_result_and_metadata_are_the_models_facts_and_its_own(average
     from transdyn.data.windows import start_indices
     from transdyn.evaluation import recursive
     from transdyn.data.recordings import observations_actions
-    from transdyn.evaluation.evaluate import directory_bytes, rollout_errors
+    from transdyn.evaluation.evaluate import directory_bytes, input_example, rollout_errors
 
     model, model_dir, splits = averaged_model_and_splits
     monkeypatch.setattr(recursive.time, "perf_counter", _Clock())
@@ -237,6 +237,9 @@ def test_a_rollouts_result_and_metadata_are_the_models_facts_and_its_own(average
             for name in ("mae/angle", "rmse/angle", "mae/torque"):
                 np.testing.assert_array_equal(errors[name], expected[name])
             assert errors["mae/angle"].shape == (obs.shape[0],)
+        # the one-step model's input (p = 1) on the first split's shared starts, as its MLflow model takes it
+        obs, act = observations_actions(recordings.load_recording(splits["test_iid"]))
+        assert result["input_example"] == input_example(Windows(obs, act, 1, 3, True, starts="shared"))
         total = sum(n_windows.values())
         assert result["metadata"] == {
             "method": "rec-linear", "p": p, "h": 3, "averaging": True, "stride": 50,
@@ -246,6 +249,14 @@ def test_a_rollouts_result_and_metadata_are_the_models_facts_and_its_own(average
             "evaluate_seconds": result["seconds"], "metrics": ["mae", "rmse"],
             "predict_us_per_window": 1e6 * result["seconds"] / total, "model_bytes": directory_bytes(model_dir),
             "n_parameters": model.n_parameters_, "train_peak_rss_mb": 12.5}
+
+
+def test_no_test_split_scores_nothing_and_costs_nothing_per_window(averaged_model_and_splits):
+    """No test split: no windows, no seconds, and no cost per window (not a division by zero)."""
+    _, model_dir, _ = averaged_model_and_splits
+    result = evaluate_rollouts(model_dir, {}, stride=50, horizons=[10])[10]
+    assert result["errors"] == {} and result["n_windows"] == {} and result["seconds"] == 0.0
+    assert result["input_example"] is None and result["metadata"]["predict_us_per_window"] is None
 
 
 def test_rollout_refuses_channels_of_the_wrong_shape(system_and_model):
