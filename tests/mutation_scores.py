@@ -45,6 +45,18 @@ EQUIVALENT: dict[str, str] = {
     "transdyn.evaluation.recursive.x_rollout__mutmut_90": "each batch from row 0: only the batches change: the same rows predicted by the same model, some of them more than once (tests/test_recursive.py: batches change nothing)",
     "transdyn.evaluation.recursive.x_rollout__mutmut_91": "each batch to the last row: only the batches change: the same rows predicted by the same model, some of them more than once (tests/test_recursive.py: batches change nothing)",
     "transdyn.evaluation.recursive.x_rollout__mutmut_92": "each batch from row 0: only the batches change: the same rows predicted by the same model, some of them more than once (tests/test_recursive.py: batches change nothing)",
+    # rankings: numpy and pandas defaults that are the values written out
+    "transdyn.evaluation.rankings.x_paired_difference__mutmut_4": "the other operand's float makes the difference float",
+    "transdyn.evaluation.rankings.x_paired_difference__mutmut_6": "the other operand's float makes the difference float",
+    "transdyn.evaluation.rankings.x_paired_difference__mutmut_8": "the other operand's float makes the difference float",
+    "transdyn.evaluation.rankings.x_paired_difference__mutmut_10": "the other operand's float makes the difference float",
+    "transdyn.evaluation.rankings.x_paired_difference__mutmut_16": "rng.integers(n) draws from [0, n) as rng.integers(0, n) does, the same stream",
+    "transdyn.evaluation.rankings.x_average_rank_matrix__mutmut_17": "rankdata's default method is \"average\"",
+    "transdyn.evaluation.rankings.x_average_ranks__mutmut_32": "a 1-d mean is ranked as the one column the 2-d mean is",
+    "transdyn.evaluation.rankings.x_average_ranks__mutmut_34": "a 1-d mean is ranked as the one column the 2-d mean is",
+    "transdyn.evaluation.rankings.x_kind_matrix__mutmut_16": "pivot_table's default mean of the one value a cell has is that value",
+    "transdyn.evaluation.rankings.x_kind_matrix__mutmut_43": "the error column is float64 already",
+    "transdyn.evaluation.rankings.x_rank_correlation__mutmut_57": "tau pairs the two kinds' ranks label by label: the same in any common order",
 }
 
 

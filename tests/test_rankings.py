@@ -112,10 +112,11 @@ def test_all_labels_tied_give_nan_tau_and_interval():
     df = table({"A": same, "B": same, "C": same})
     ranks = average_ranks(df, error_types=("angle",))
     assert (ranks["iid_rank"] == 2.0).all() and (ranks["transfer_rank"] == 2.0).all()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")    # scipy may warn about constant input
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")    # scipy may warn about constant input; numpy's all-NaN percentile must not
         result = correlation(df, n_bootstrap=50)
     assert np.isnan(result["tau"]) and np.isnan(result["low"]) and np.isnan(result["high"])
+    assert not [w for w in caught if "All-NaN" in str(w.message)]
 
 
 def test_diverged_labels_tie_with_the_average_rank():
@@ -201,3 +202,145 @@ def test_the_paired_p_value_counts_the_observed_difference():
 
     out = paired_difference(np.zeros(20), np.ones(20), n_bootstrap=1, rng=np.random.default_rng(0))
     assert out["p_value"] == 0.5 and out["difference"] == 1.0
+
+
+def test_the_best_pair_is_compared_at_every_p_both_have_on_the_ranked_slice_only():
+    """best_pair_differences with its defaults: for iid and for transfer, the
+    two best-ranked labels, at the p both have, paired by (split, rollout),
+    on the real variant, the dataset asked, mae and angle only (the other
+    variant, dataset, metric and error type differ, so any of them mixed in
+    changes the numbers); the draws in order from one generator of seed 0."""
+    from transdyn.evaluation.rankings import best_pair_differences, paired_difference
+
+    rng = np.random.default_rng(11)
+    has = {"A": (1, 10, 100), "B": (1, 10, 1000), "C": (1,)}
+    splits = ("test_iid", *TRANSFER)
+    errors = {(label, p, split): rng.random(4) for label, ps in has.items() for p in ps for split in splits}
+    rows = []
+    for (label, p, split), values in errors.items():
+        for variant, dataset, metric, error_type, scale in (("real", "Sines", "mae", "angle", 1.0),
+                                                             ("sim", "Sines", "mae", "angle", 3.0),
+                                                             ("real", "GPs", "mae", "angle", 5.0),
+                                                             ("real", "Sines", "rmse", "angle", 7.0),
+                                                             ("real", "Sines", "mae", "velocity", 9.0)):
+            for rollout, value in enumerate(values):
+                rows.append(dict(variant=variant, dataset=dataset, block=0, method=label, label=label, p=p, h=1,
+                                 averaging=False, split=split,
+                                 test_block=int(split.split("_")[-1]) if "transfer" in split else 0,
+                                 split_kind="iid" if split == "test_iid" else "transfer", rollout=rollout,
+                                 metric=metric, error_type=error_type, error=scale * value, baseline=1.0))
+    df = pd.DataFrame(rows, columns=list(COLUMNS)).sample(frac=1.0, random_state=0)   # row order plays no part
+    ranks = pd.DataFrame({"iid_rank": [1.0, 2.0, 3.0], "transfer_rank": [3.0, 1.0, 2.0]}, index=["A", "B", "C"])
+    got = best_pair_differences(df, ranks, dataset="Sines")
+    draws = np.random.default_rng(0)
+    expected = []
+    for kind, best, second, ps, kind_splits in (("iid", "A", "B", (1, 10), ("test_iid",)),
+                                                ("transfer", "B", "C", (1,), TRANSFER)):
+        for p in ps:
+            pair = [np.concatenate([errors[label, p, s] for s in sorted(kind_splits)]) for label in (best, second)]
+            expected.append(dict(kind=kind, best=best, second=second, p=p,
+                                 **paired_difference(pair[0], pair[1], 1000, draws)))
+    pd.testing.assert_frame_equal(got, pd.DataFrame(expected))
+    assert list(got.columns) == ["kind", "best", "second", "p", "difference", "low", "high", "p_value", "n_rollouts"]
+    assert got["n_rollouts"].tolist() == [4, 4, 12]
+
+
+def _slice_and_decoys(seed=5):
+    """(the whole table, its real/Sines/mae/angle+velocity slice): labels A, B,
+    C at p 1 and 10 (C: the same error everywhere), D at p 1 on the iid split
+    only; the decoy rows (sim, GPs, rmse, torque) scaled, so that any of them
+    mixed into the slice changes every number."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    cells = [(label, p) for label in "ABC" for p in (1, 10)] + [("D", 1)]
+    for label, p in cells:
+        for split in ("test_iid", *TRANSFER) if label != "D" else ("test_iid",):
+            for error_type in ("angle", "velocity", "torque"):
+                values = np.full(3, 0.5) if label == "C" else rng.random(3) + (split != "test_iid") * "AB".find(label)
+                for variant, dataset, metric, scale in (("real", "Sines", "mae", 1.0), ("sim", "Sines", "mae", 3.0),
+                                                        ("real", "GPs", "mae", 5.0), ("real", "Sines", "rmse", 7.0)):
+                    for rollout, value in enumerate(values):
+                        rows.append(dict(variant=variant, dataset=dataset, block=0, method=label, label=label, p=p,
+                                         h=1, averaging=False, split=split,
+                                         test_block=int(split.split("_")[-1]) if "transfer" in split else 0,
+                                         split_kind="iid" if split == "test_iid" else "transfer", rollout=rollout,
+                                         metric=metric, error_type=error_type, error=scale * value, baseline=1.0))
+    full = pd.DataFrame(rows, columns=list(COLUMNS))
+    ranked = full[(full["variant"] == "real") & (full["dataset"] == "Sines") & (full["metric"] == "mae")
+                  & full["error_type"].isin(["angle", "velocity"]) & (full["label"] != "D")]
+    return full[full["label"] != "D"], ranked, full
+
+
+def test_ranks_and_tau_read_their_slice_only_with_their_defaults():
+    """average_ranks and rank_correlation of the whole table (dataset named)
+    are those of their slice: the real variant, mae, angle and velocity; the
+    defaults are 1000 resamples of seed 0, and a rerun repeats the numbers."""
+    whole, ranked, _ = _slice_and_decoys()
+    ranks = average_ranks(whole, dataset="Sines")
+    pd.testing.assert_frame_equal(ranks, average_ranks(ranked))
+    assert ranks.index.name == "label" and list(ranks.columns[:2]) == ["iid_rank", "transfer_rank"]
+    tau = rank_correlation(whole, dataset="Sines")
+    assert tau == rank_correlation(ranked, n_bootstrap=1000, seed=0) == rank_correlation(ranked)
+    assert tau["n_labels"] == 3 and tau["n_bootstrap"] == 1000 and isinstance(tau["p_value"], float)
+
+
+def test_the_transfer_gap_reads_its_slice_and_its_interval_is_the_shared_draws_percentiles():
+    """transfer_gap_intervals with its defaults on the whole table: the
+    real/Sines/mae/angle slice only; gap = transfer - iid mean, ratio their
+    quotient; low/high the 2.5/97.5 percentiles of the gap over the shared
+    draws (iid first, then transfer, from one generator of seed 0, by
+    kind_matrix and resampled_columns); a constant label's interval is [0, 0],
+    which excludes nothing; a cell without transfer rollouts gets NaN."""
+    from transdyn.evaluation.rankings import kind_matrix, resampled_columns, transfer_gap_intervals
+
+    _, _, full = _slice_and_decoys()
+    got = transfer_gap_intervals(full, dataset="Sines")
+    angle = full[(full["variant"] == "real") & (full["dataset"] == "Sines") & (full["metric"] == "mae")
+                 & (full["error_type"] == "angle")]
+    cells, iid, iid_blocks = kind_matrix(angle, "iid")
+    transfer_cells, transfer, transfer_blocks = kind_matrix(angle, "transfer")
+    transfer = pd.DataFrame(transfer, index=transfer_cells).reindex(cells).to_numpy()
+    rng = np.random.default_rng(0)
+    iid_draws = iid[:, resampled_columns(iid_blocks, 1000, rng)].mean(axis=2)
+    gaps = transfer[:, resampled_columns(transfer_blocks, 1000, rng)].mean(axis=2) - iid_draws
+    assert got["label"].tolist() == ["A", "A", "B", "B", "C", "C", "D"] and got["p"].tolist() == [1, 10] * 3 + [1]
+    np.testing.assert_array_equal(got["iid_mean"], iid.mean(axis=1))
+    np.testing.assert_array_equal(got["gap"], got["transfer_mean"] - got["iid_mean"])
+    np.testing.assert_array_equal(got["ratio"], got["transfer_mean"] / got["iid_mean"])
+    np.testing.assert_array_equal(got["low"], np.percentile(gaps, 2.5, axis=1))
+    np.testing.assert_array_equal(got["high"], np.percentile(gaps, 97.5, axis=1))
+    constant = got[got["label"] == "C"]
+    assert (constant["low"] == 0).all() and (constant["high"] == 0).all() and not constant["interval_excludes_0"].any()
+    assert got.loc[got["label"] == "B", "interval_excludes_0"].all()   # B's transfer errors are 1 higher
+    assert got[got["label"] == "D"][["transfer_mean", "gap", "low", "high"]].isna().all(axis=None)
+    pd.testing.assert_frame_equal(got, transfer_gap_intervals(full, dataset="Sines", n_bootstrap=1000, seed=0))
+
+
+def test_ranks_and_tau_of_another_variant_metric_and_error_type_read_that_slice():
+    """The slice asked for is the one ranked, point estimate and resamples alike."""
+    whole, _, full = _slice_and_decoys()
+    sim_torque = whole[(whole["variant"] == "sim") & (whole["error_type"] == "torque")]
+    assert rank_correlation(whole, variant="sim", error_types=("torque",), dataset="Sines", n_bootstrap=200) == \
+        rank_correlation(sim_torque, variant="sim", error_types=("torque",), n_bootstrap=200)
+    rmse = whole[(whole["metric"] == "rmse") & (whole["error_type"] != "torque")]
+    assert rank_correlation(whole, metric="rmse", dataset="Sines", n_bootstrap=200) == \
+        rank_correlation(rmse, metric="rmse", n_bootstrap=200)
+    with_d = average_ranks(full, dataset="Sines")   # D: iid rollouts only, counted over its iid groups
+    assert with_d.loc["D", "n_groups"] == 2 and np.isnan(with_d.loc["D", "transfer_rank"])
+
+
+def test_the_rank_matrix_ranks_integer_means_as_averages_under_the_label_index():
+    from transdyn.evaluation.rankings import average_rank_matrix
+
+    ranks = average_rank_matrix(["a", "b", "c"], ["g", "g", "g"], np.array([[1], [1], [2]]))
+    assert ranks.index.name == "label" and ranks[0].tolist() == [1.5, 1.5, 3.0]
+
+
+def test_models_lacking_rollouts_are_named_by_the_first_three_of_them():
+    from transdyn.evaluation.rankings import kind_matrix
+
+    short = {label: {"test_iid": np.arange(1.0)} for label in "BCDE"}   # four models lack rollouts 1..5
+    df = table({"A": {"test_iid": np.arange(6.0)}, **short})
+    with pytest.raises(ValueError, match=r"iid: some models lack test rollouts the others have, e.g. \[[^]]*\]$") as err:
+        kind_matrix(df, "iid")
+    assert str(err.value).count("(") == 3
