@@ -246,13 +246,13 @@ def test_the_best_pair_is_compared_at_every_p_both_have_on_the_ranked_slice_only
 
 
 def _slice_and_decoys(seed=5):
-    """(the whole table, its real/Sines/mae/angle+velocity slice): labels A, B,
-    C at p 1 and 10 (C: the same error everywhere), D at p 1 on the iid split
-    only; the decoy rows (sim, GPs, rmse, torque) scaled, so that any of them
+    """(the table without D, its real/Sines/mae/angle+velocity slice, the
+    whole table): labels A, B, C, E-H at p 1 and 10 (C: the same error
+    everywhere; B's transfer errors 1 higher), D at p 1 on the iid split only; the decoy rows (sim, GPs, rmse, torque) scaled, so that any of them
     mixed into the slice changes every number."""
     rng = np.random.default_rng(seed)
     rows = []
-    cells = [(label, p) for label in "ABC" for p in (1, 10)] + [("D", 1)]
+    cells = [(label, p) for label in "ABCEFGH" for p in (1, 10)] + [("D", 1)]
     for label, p in cells:
         for split in ("test_iid", *TRANSFER) if label != "D" else ("test_iid",):
             for error_type in ("angle", "velocity", "torque"):
@@ -265,7 +265,7 @@ def _slice_and_decoys(seed=5):
                                          test_block=int(split.split("_")[-1]) if "transfer" in split else 0,
                                          split_kind="iid" if split == "test_iid" else "transfer", rollout=rollout,
                                          metric=metric, error_type=error_type, error=scale * value, baseline=1.0))
-    full = pd.DataFrame(rows, columns=list(COLUMNS))
+    full = pd.DataFrame(rows, columns=list(COLUMNS)).sample(frac=1.0, random_state=1)   # no row order to lean on
     ranked = full[(full["variant"] == "real") & (full["dataset"] == "Sines") & (full["metric"] == "mae")
                   & full["error_type"].isin(["angle", "velocity"]) & (full["label"] != "D")]
     return full[full["label"] != "D"], ranked, full
@@ -281,7 +281,19 @@ def test_ranks_and_tau_read_their_slice_only_with_their_defaults():
     assert ranks.index.name == "label" and list(ranks.columns[:2]) == ["iid_rank", "transfer_rank"]
     tau = rank_correlation(whole, dataset="Sines")
     assert tau == rank_correlation(ranked, n_bootstrap=1000, seed=0) == rank_correlation(ranked)
-    assert tau["n_labels"] == 3 and tau["n_bootstrap"] == 1000 and isinstance(tau["p_value"], float)
+    assert tau["n_labels"] == 7 and tau["n_bootstrap"] == 1000 and isinstance(tau["p_value"], float)
+    assert rank_correlation(ranked, seed=1) != tau   # the seed shows in the interval
+    # the interval: the 2.5 and 97.5 percentiles of tau over resamples drawn iid first, then transfer
+    from transdyn.evaluation.rankings import average_rank_matrix, kind_matrix, resampled_columns
+
+    rng, resampled = np.random.default_rng(0), {}
+    for kind in ("iid", "transfer"):
+        cells, values, blocks = kind_matrix(ranked, kind)
+        means = values[:, resampled_columns(blocks, 1000, rng)].mean(axis=2)
+        groups = list(zip(cells.get_level_values("p"), cells.get_level_values("error_type")))
+        resampled[kind] = average_rank_matrix(cells.get_level_values("label"), groups, means).reindex(ranks.index)
+    taus = stats.kendalltau(resampled["iid"].to_numpy().T, resampled["transfer"].to_numpy().T, axis=1).statistic
+    assert (tau["low"], tau["high"]) == tuple(np.nanpercentile(taus, [2.5, 97.5]))
 
 
 def test_the_transfer_gap_reads_its_slice_and_its_interval_is_the_shared_draws_percentiles():
@@ -303,7 +315,8 @@ def test_the_transfer_gap_reads_its_slice_and_its_interval_is_the_shared_draws_p
     rng = np.random.default_rng(0)
     iid_draws = iid[:, resampled_columns(iid_blocks, 1000, rng)].mean(axis=2)
     gaps = transfer[:, resampled_columns(transfer_blocks, 1000, rng)].mean(axis=2) - iid_draws
-    assert got["label"].tolist() == ["A", "A", "B", "B", "C", "C", "D"] and got["p"].tolist() == [1, 10] * 3 + [1]
+    assert got["label"].tolist() == ["A", "A", "B", "B", "C", "C", "D", *"EEFFGGHH"]
+    assert got["p"].tolist() == [1, 10] * 3 + [1] + [1, 10] * 4
     np.testing.assert_array_equal(got["iid_mean"], iid.mean(axis=1))
     np.testing.assert_array_equal(got["gap"], got["transfer_mean"] - got["iid_mean"])
     np.testing.assert_array_equal(got["ratio"], got["transfer_mean"] / got["iid_mean"])
@@ -344,3 +357,14 @@ def test_models_lacking_rollouts_are_named_by_the_first_three_of_them():
     with pytest.raises(ValueError, match=r"iid: some models lack test rollouts the others have, e.g. \[[^]]*\]$") as err:
         kind_matrix(df, "iid")
     assert str(err.value).count("(") == 3
+
+
+def test_a_best_pair_without_a_common_p_gives_the_empty_table_with_its_columns():
+    from transdyn.evaluation.rankings import best_pair_differences
+
+    df = pd.concat([table({"A": {s: [1.0, 2.0] for s in ("test_iid", *TRANSFER)}}, p=100),
+                    table({"B": {s: [2.0, 3.0] for s in ("test_iid", *TRANSFER)}}, p=1000)])
+    ranks = pd.DataFrame({"iid_rank": [1.0, 2.0], "transfer_rank": [1.0, 2.0]}, index=["A", "B"])
+    got = best_pair_differences(df, ranks, n_bootstrap=10)
+    assert got.empty and list(got.columns) == ["kind", "best", "second", "p", "difference", "low", "high",
+                                               "p_value", "n_rollouts"]
