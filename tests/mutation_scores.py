@@ -33,18 +33,26 @@ KILLED = {"killed", "timeout", "segfault", "caught by type check"}
 SURVIVED = {"survived", "no tests"}
 
 #: surviving mutants that change nothing observable: mutant name -> why
+#: why a mutant that only changes how a rollout is batched is equivalent
+_BATCHES = ("only the batches change: the same rows predicted by the same model, some of them more than once "
+            "(tests/test_recursive.py: batches change nothing)")
+
+#: why a mutant of code that runs at import time survives (not equivalent: mutmut cannot reach it)
+_IMPORT_TIME = ("not reachable by mutmut: import-time code (NeuralNetworkEnsemble's signature) runs unmutated "
+                "before a mutant is chosen; test_registry checks the signature it builds")
+
 EQUIVALENT: dict[str, str] = {
     # numpy < 2 (the lock's) reads any negative size as the one unknown dimension
     "transdyn.evaluation.recursive.x__inputs__mutmut_21": "numpy < 2 reads reshape(n, -2) as reshape(n, -1)",
     "transdyn.evaluation.recursive.x__inputs__mutmut_27": "numpy < 2 reads reshape(n, -2) as reshape(n, -1)",
     # the batch size only splits the work of a rollout
-    "transdyn.evaluation.recursive.x_rollout__mutmut_1": "a default batch of 65537 rows instead of 65536: only the batches change: the same rows predicted by the same model, some of them more than once (tests/test_recursive.py: batches change nothing)",
-    "transdyn.evaluation.recursive.x_evaluate_rollouts__mutmut_1": "a default batch of 65537 rows instead of 65536: only the batches change: the same rows predicted by the same model, some of them more than once (tests/test_recursive.py: batches change nothing)",
-    "transdyn.evaluation.recursive.x_evaluate_rollouts__mutmut_46": "rollout's default batch size instead of the caller's: only the batches change: the same rows predicted by the same model, some of them more than once (tests/test_recursive.py: batches change nothing)",
-    "transdyn.evaluation.recursive.x_rollout__mutmut_87": "batches starting at every row: only the batches change: the same rows predicted by the same model, some of them more than once (tests/test_recursive.py: batches change nothing)",
-    "transdyn.evaluation.recursive.x_rollout__mutmut_90": "each batch from row 0: only the batches change: the same rows predicted by the same model, some of them more than once (tests/test_recursive.py: batches change nothing)",
-    "transdyn.evaluation.recursive.x_rollout__mutmut_91": "each batch to the last row: only the batches change: the same rows predicted by the same model, some of them more than once (tests/test_recursive.py: batches change nothing)",
-    "transdyn.evaluation.recursive.x_rollout__mutmut_92": "each batch from row 0: only the batches change: the same rows predicted by the same model, some of them more than once (tests/test_recursive.py: batches change nothing)",
+    "transdyn.evaluation.recursive.x_rollout__mutmut_1": "a default batch of 65537 rows instead of 65536: " + _BATCHES,
+    "transdyn.evaluation.recursive.x_evaluate_rollouts__mutmut_1": "a default batch of 65537 rows instead of 65536: " + _BATCHES,
+    "transdyn.evaluation.recursive.x_evaluate_rollouts__mutmut_46": "rollout's default batch size instead of the caller's: " + _BATCHES,
+    "transdyn.evaluation.recursive.x_rollout__mutmut_87": "batches starting at every row: " + _BATCHES,
+    "transdyn.evaluation.recursive.x_rollout__mutmut_90": "each batch from row 0: " + _BATCHES,
+    "transdyn.evaluation.recursive.x_rollout__mutmut_91": "each batch to the last row: " + _BATCHES,
+    "transdyn.evaluation.recursive.x_rollout__mutmut_92": "each batch from row 0: " + _BATCHES,
     # rankings: numpy and pandas defaults that are the values written out
     "transdyn.evaluation.rankings.x_paired_difference__mutmut_4": "the other operand's float makes the difference float",
     "transdyn.evaluation.rankings.x_paired_difference__mutmut_6": "the other operand's float makes the difference float",
@@ -57,6 +65,8 @@ EQUIVALENT: dict[str, str] = {
     "transdyn.evaluation.rankings.x_kind_matrix__mutmut_16": "pivot_table's default mean of the one value a cell has is that value",
     "transdyn.evaluation.rankings.x_kind_matrix__mutmut_43": "the error column is float64 already",
     "transdyn.evaluation.rankings.x_rank_correlation__mutmut_57": "tau pairs the two kinds' ranks label by label: the same in any common order",
+    # nn: code run once, when the module is imported, before mutmut chooses a mutant
+    **{f"transdyn.methods.nn.x__ensemble_signature__mutmut_{i}": _IMPORT_TIME for i in range(1, 8)},
 }
 
 
