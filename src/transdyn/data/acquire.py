@@ -17,6 +17,7 @@ from typing import Mapping
 from transdyn.data import dataverse, recordings
 from transdyn.core.files import write_atomically
 from transdyn.core.layout import expected_rollouts
+from transdyn.core.paths import declared_as_written
 from transdyn.data.recordings import RecordingError, RecordingTooLarge, check_arrays, load_recording
 from transdyn.data import emulator
 
@@ -191,6 +192,16 @@ def _acquire_emulator(config: Mapping, dataset: str, dest: Path) -> Path:
     return recordings.save_recording(dest, arrays, metadata)
 
 
+def check_declared_sidecar(meta, path) -> None:
+    """Refuse, before anything is written, a rule that declares the sidecar
+    of the recording at path (output `meta`) anywhere but
+    recordings.metadata_path(path); None: no rule declared one (a call
+    without Snakemake). Here, not in recordings.py, whose source is part of
+    the recordings' digest (data.fingerprint)."""
+    if meta is not None:
+        declared_as_written([meta], [recordings.metadata_path(path)], "meta")
+
+
 def acquire_recording(config: Mapping, dataset: str, dest: str | os.PathLike, meta=None) -> Path:
     """Produce dest = ``<dataset>_full.npz`` from the source named by ``data.source``.
 
@@ -202,7 +213,7 @@ def acquire_recording(config: Mapping, dataset: str, dest: str | os.PathLike, me
     Returns dest. On any failure dest is not written (an older dest is untouched).
     """
     dest = Path(dest)
-    recordings.check_declared_sidecar(meta, dest)
+    check_declared_sidecar(meta, dest)
     data = config["data"]
     source = data.get("source")
     if source == "emulator":

@@ -26,7 +26,6 @@ from typing import Mapping
 import numpy as np
 
 from transdyn.core.files import json_text, write_atomically
-from transdyn.core.paths import declared_as_written
 
 CHANNELS = (
     "measured_angles",  # rad
@@ -307,14 +306,6 @@ def metadata_path(path: str | os.PathLike) -> Path:
     """The JSON sidecar of a recording: ``<dir>/<stem>.meta.json``."""
     path = Path(path)
     return path.with_name(f"{path.stem}.meta.json")
-
-
-def check_declared_sidecar(meta, path) -> None:
-    """Refuse, before anything is written, a rule that declares the sidecar
-    of the recording at path (output `meta`) anywhere but metadata_path(path);
-    None: no rule declared one (a call without Snakemake)."""
-    if meta is not None:
-        declared_as_written([meta], [metadata_path(path)], "meta")
 
 
 def metadata_text(metadata: Mapping) -> str:

@@ -9,6 +9,7 @@ from pathlib import Path
 from transdyn.core.grid import Cell
 from transdyn.core.paths import declared_as_written, split_file
 from transdyn.data import recordings, release, windows
+from transdyn.data.acquire import check_declared_sidecar
 from transdyn.data import splits as data_splits   # `splits`: the split rule's output
 from transdyn.data.twin import write_twin
 
@@ -21,7 +22,7 @@ def twin(recording, npz, dataset: str, data: dict, twin_options: dict, dt: float
     recordings.metadata_path of npz): the release's own twin where
     ``data.twin`` is release and the release has one (Sines), else our CAD
     twin of the real recording (transdyn.data.twin.write_twin)."""
-    recordings.check_declared_sidecar(meta, npz)
+    check_declared_sidecar(meta, npz)
     if release.uses_release_twin(data, dataset):
         release.install_release_twin(data, dataset, npz, layout)
         return
